@@ -1,0 +1,72 @@
+"""Entry point of the ``kerb`` command.
+
+Global options ``--db PATH`` and ``--json`` work before and after the subcommand: they are
+lifted out of ``argv`` before typer parses it. Bad input (:class:`pipeline.errors.KerbError`)
+ends in one line on stderr and exit code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from cli.apps import app
+from cli.common import STATE
+
+# Command modules register their commands on the groups in cli.apps when imported.
+from cli import network, ingest, simulate, match, mine, plan, validate, export, runs, nightly  # noqa: E402,F401
+
+
+def _lift_global_options(argv: list[str]) -> list[str]:
+    """Remove ``--db X`` / ``--db=X`` / ``--json`` from anywhere in argv into :data:`STATE`."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        a = argv[i]
+        if a == "--json":
+            STATE.json = True
+        elif a == "--db":
+            if i + 1 >= len(argv):
+                sys.stderr.write("kerb: error: --db needs a path\n")
+                raise SystemExit(2)
+            STATE.db = Path(argv[i + 1])
+            i += 1
+        elif a.startswith("--db="):
+            STATE.db = Path(a.split("=", 1)[1])
+        elif a == "--":
+            out.extend(argv[i:])
+            break
+        else:
+            out.append(a)
+        i += 1
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run kerb with ``argv`` (default ``sys.argv[1:]``)."""
+    args = _lift_global_options(list(sys.argv[1:] if argv is None else argv))
+    try:
+        from pipeline.errors import KerbError
+    except ImportError:  # pragma: no cover - the package is always importable when installed
+        KerbError = RuntimeError  # type: ignore[misc,assignment]
+    try:
+        app(args=args, prog_name="kerb", standalone_mode=True)
+    except KerbError as e:
+        sys.stderr.write(f"kerb: error: {e}\n")
+        raise SystemExit(getattr(e, "exit_code", 2)) from None
+    except KeyboardInterrupt:
+        sys.stderr.write("kerb: interrupted\n")
+        raise SystemExit(130) from None
+
+
+@app.callback()
+def _root() -> None:
+    """kerb: decide where a plug-in hybrid drives electric so that its exhaust reaches the fewest people.
+
+    Global options (before or after the subcommand): --db PATH (default data/kerb.duckdb, env
+    KERB_DB) and --json (machine-readable output).
+    """
+
+
+if __name__ == "__main__":
+    main()

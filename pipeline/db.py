@@ -1,0 +1,165 @@
+"""The DuckDB database: connection, schema, and the run log every stage writes.
+
+One DuckDB file holds everything (``data/kerb.duckdb`` by default, env ``KERB_DB``).
+The schema is the set of idempotent DDL files in ``sql/`` (one per table), applied in
+file-name order on every read-write connection, so an old database is brought up to date
+and a new one is created the same way.
+
+A DuckDB file admits one read-write process *or* many read-only ones. Stages run inside
+:func:`stage_run`, which commits the stage's rows and its ``runs`` row in one transaction:
+a killed stage leaves no partial result behind, only a ``runs`` row marked ``aborted``
+on the next start.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import duckdb
+
+from pipeline.errors import KerbError
+
+#: Repository folder holding one DDL file per table.
+SQL_DIR = Path(__file__).resolve().parents[1] / "sql"
+
+#: Default database location, relative to the working directory.
+DEFAULT_DB = Path("data") / "kerb.duckdb"
+
+
+def default_db_path() -> Path:
+    """Return the database path from ``KERB_DB`` or the default ``data/kerb.duckdb``."""
+    return Path(os.environ.get("KERB_DB", str(DEFAULT_DB)))
+
+
+def artefact_dir(db_path: str | os.PathLike) -> Path:
+    """Folder beside the database for files that do not fit in tables (the SUMO net, ...).
+
+    ``data/kerb.duckdb`` -> ``data/kerb.sumo/``.
+    """
+    p = Path(db_path)
+    return p.with_name(p.stem + ".sumo")
+
+
+def ddl_files() -> list[Path]:
+    """The DDL files in the order they are applied."""
+    return sorted(SQL_DIR.glob("*.sql"))
+
+
+def ensure_schema(con: duckdb.DuckDBPyConnection) -> None:
+    """Apply every DDL file in ``sql/`` (all are idempotent: ``CREATE ... IF NOT EXISTS``)."""
+    for f in ddl_files():
+        con.execute(f.read_text())
+
+
+def connect(db_path: str | os.PathLike | None = None, read_only: bool = False) -> duckdb.DuckDBPyConnection:
+    """Open the kerb database.
+
+    Parameters
+    ----------
+    db_path : path, optional
+        Database file; defaults to :func:`default_db_path`.
+    read_only : bool
+        Open read-only (many readers may do so at once; no schema changes).
+
+    Returns
+    -------
+    duckdb.DuckDBPyConnection
+
+    Raises
+    ------
+    KerbError
+        When the file cannot be opened (locked by a writer, not a DuckDB file, missing when
+        read-only).
+    """
+    path = Path(db_path) if db_path is not None else default_db_path()
+    if read_only and not path.exists():
+        raise KerbError(f"{path}: database does not exist (run `kerb network build` first)")
+    if not read_only:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        con = duckdb.connect(str(path), read_only=read_only)
+    except duckdb.IOException as e:
+        first = str(e).splitlines()[0]
+        raise KerbError(f"{path}: cannot open database: {first}") from None
+    except duckdb.Error as e:
+        first = str(e).splitlines()[0]
+        raise KerbError(f"{path}: not a usable DuckDB database: {first}") from None
+    if not read_only:
+        ensure_schema(con)
+        # Only one read-write process can hold the file, so a 'running' row is a dead run.
+        con.execute(
+            "UPDATE runs SET status = 'aborted', ended_at = now() WHERE status = 'running'"
+        )
+    return con
+
+
+def table_exists(con: duckdb.DuckDBPyConnection, name: str) -> bool:
+    """True when ``name`` is a table in the main schema."""
+    return bool(
+        con.execute(
+            "SELECT count(*) FROM information_schema.tables WHERE table_name = ?", [name]
+        ).fetchone()[0]
+    )
+
+
+@dataclass
+class RunRecord:
+    """What a stage reports about itself; filled in by the stage inside :func:`stage_run`."""
+
+    run_id: int
+    stage: str
+    rows_in: int = 0
+    rows_out: int = 0
+    message: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+@contextmanager
+def stage_run(con: duckdb.DuckDBPyConnection, stage: str, params: dict | None = None) -> Iterator[RunRecord]:
+    """Run a stage atomically and log it in ``runs``.
+
+    The ``runs`` row is committed first with status ``running``; the stage's writes and the
+    final status are committed together, so a crash leaves either the whole result or none.
+
+    Parameters
+    ----------
+    con : duckdb.DuckDBPyConnection
+        A read-write connection.
+    stage : str
+        Stage name (``network``, ``ingest.gps``, ``match``, ...).
+    params : dict, optional
+        Parameters worth keeping (stored as JSON).
+
+    Yields
+    ------
+    RunRecord
+        Set ``rows_in``, ``rows_out`` and ``message`` on it.
+    """
+    run_id = con.execute("SELECT nextval('runs_seq')").fetchone()[0]
+    con.execute(
+        "INSERT INTO runs (run_id, stage, started_at, status, params) VALUES (?, ?, ?, 'running', ?)",
+        [run_id, stage, datetime.now(timezone.utc), json.dumps(params or {}, default=str, sort_keys=True)],
+    )
+    rec = RunRecord(run_id=run_id, stage=stage)
+    con.execute("BEGIN TRANSACTION")
+    try:
+        yield rec
+    except BaseException as exc:
+        con.execute("ROLLBACK")
+        status = "failed" if isinstance(exc, Exception) else "aborted"
+        con.execute(
+            "UPDATE runs SET status = ?, ended_at = ?, message = ? WHERE run_id = ?",
+            [status, datetime.now(timezone.utc), str(exc).splitlines()[0] if str(exc) else type(exc).__name__, run_id],
+        )
+        raise
+    con.execute(
+        "UPDATE runs SET status = 'ok', ended_at = ?, rows_in = ?, rows_out = ?, message = ? WHERE run_id = ?",
+        [datetime.now(timezone.utc), rec.rows_in, rec.rows_out, rec.message, run_id],
+    )
+    con.execute("COMMIT")
