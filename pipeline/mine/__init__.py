@@ -1,0 +1,1 @@
+"""Mining stage: route store, Markov model, segment energy, pedestrian density and flows."""
