@@ -1,0 +1,139 @@
+"""Input files as units of work: content hash, idempotency, quarantine rows.
+
+A file is identified by the SHA-256 of its bytes, so the same file under another name is
+still recognised, and an edited file is new. Every stage that reads files (GPS, CAN, OBD,
+pedestrian density) records each file in ``ingested_files`` inside the same transaction as
+its rows, so "already ingested" means "its rows are in the database".
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from datetime import datetime, timezone
+from pathlib import Path
+
+import duckdb
+
+from pipeline.errors import InputFileError
+
+#: Read size for hashing (large enough to be fast, small enough to keep memory flat).
+_BLOCK = 1 << 20
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 hex digest of a file's bytes, read in blocks (memory stays flat).
+
+    Parameters
+    ----------
+    path : path
+        The file.
+
+    Returns
+    -------
+    str
+        64 hex digits.
+
+    Raises
+    ------
+    InputFileError
+        When the file does not exist or cannot be read.
+    """
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            while block := f.read(_BLOCK):
+                h.update(block)
+    except FileNotFoundError:
+        raise InputFileError(path, "file not found") from None
+    except IsADirectoryError:
+        raise InputFileError(path, "is a directory, not a file") from None
+    except OSError as e:
+        raise InputFileError(path, f"cannot read: {e.strerror or e}") from None
+    return h.hexdigest()
+
+
+def is_ingested(con: duckdb.DuckDBPyConnection, sha256: str, kind: str) -> bool:
+    """True when a file with this content was already ingested as ``kind``.
+
+    Parameters
+    ----------
+    con : duckdb.DuckDBPyConnection
+    sha256 : str
+        From :func:`file_sha256`.
+    kind : str
+        ``gps``, ``can``, ``obd`` or ``density``.
+    """
+    return bool(
+        con.execute(
+            "SELECT count(*) FROM ingested_files WHERE sha256 = ? AND kind = ?", [sha256, kind]
+        ).fetchone()[0]
+    )
+
+
+def record_file(con: duckdb.DuckDBPyConnection, sha256: str, path, kind: str, vehicle_id: str | None,
+                rows_ok: int, rows_bad: int, run_id: int | None) -> None:
+    """Write the ``ingested_files`` row of one file (call inside the file's transaction).
+
+    Parameters
+    ----------
+    con : duckdb.DuckDBPyConnection
+    sha256, path, kind, vehicle_id
+        Identity of the file; ``vehicle_id`` may be None (a file naming several vehicles,
+        or one with no vehicle such as pedestrian counts).
+    rows_ok, rows_bad : int
+        Rows kept and rows quarantined.
+    run_id : int, optional
+        The ``runs`` row of the stage run.
+    """
+    con.execute(
+        "INSERT INTO ingested_files (sha256, path, kind, vehicle_id, rows_ok, rows_bad, ingested_at, run_id) "
+        "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+        [sha256, str(Path(path)), kind, vehicle_id, int(rows_ok), int(rows_bad),
+         datetime.now(timezone.utc), run_id],
+    )
+
+
+def quarantine(con: duckdb.DuckDBPyConnection, source_path, rows: list[tuple[int, str, str]],
+               file_sha256: str | None, run_id: int | None) -> int:
+    """Write quarantine rows for one file (call inside the file's transaction).
+
+    Parameters
+    ----------
+    con : duckdb.DuckDBPyConnection
+    source_path : path
+        The file the rows came from.
+    rows : list of (row_number, reason, raw)
+        ``row_number`` as the user would count it in the file (None when not row-based),
+        ``reason`` a short human sentence, ``raw`` the offending text.
+    file_sha256 : str, optional
+    run_id : int, optional
+
+    Returns
+    -------
+    int
+        Number of rows written.
+    """
+    if not rows:
+        return 0
+    import pandas as pd
+
+    df = pd.DataFrame(
+        {
+            "source_path": str(Path(source_path)),
+            "row_number": pd.array([r[0] for r in rows], dtype="Int64"),
+            "reason": [str(r[1]) for r in rows],
+            "raw": [None if r[2] is None else str(r[2]) for r in rows],
+            "file_sha256": file_sha256,
+            "run_id": pd.array([run_id] * len(rows), dtype="Int64"),
+        }
+    )
+    con.register("_kerb_quarantine_rows", df)
+    try:
+        con.execute(
+            "INSERT INTO quarantine (source_path, row_number, reason, raw, file_sha256, run_id) "
+            "SELECT source_path, row_number, reason, raw, file_sha256, run_id FROM _kerb_quarantine_rows"
+        )
+    finally:
+        con.unregister("_kerb_quarantine_rows")
+    return len(rows)
