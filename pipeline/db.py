@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import json
 import os
+import sys
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -46,6 +48,20 @@ def artefact_dir(db_path: str | os.PathLike) -> Path:
     return p.with_name(p.stem + ".sumo")
 
 
+def snapshot_path(db_path: str | os.PathLike) -> Path:
+    """Read-only copy of the last complete state, published by the nightly batch.
+
+    ``data/kerb.duckdb`` -> ``data/kerb.snapshot.duckdb``. Readers fall back to it while a
+    writer holds the database (see :func:`connect`).
+    """
+    p = Path(db_path)
+    return p.with_name(p.stem + ".snapshot" + (p.suffix or ".duckdb"))
+
+
+def _is_lock_error(e: Exception) -> bool:
+    return "lock" in str(e).lower()
+
+
 def ddl_files() -> list[Path]:
     """The DDL files in the order they are applied."""
     return sorted(SQL_DIR.glob("*.sql"))
@@ -65,7 +81,9 @@ def connect(db_path: str | os.PathLike | None = None, read_only: bool = False) -
     db_path : path, optional
         Database file; defaults to :func:`default_db_path`.
     read_only : bool
-        Open read-only (many readers may do so at once; no schema changes).
+        Open read-only (many readers may do so at once; no schema changes). While a writer
+        holds the file, the reader gets the latest snapshot (:func:`snapshot_path`) instead,
+        with a one-line note on stderr.
 
     Returns
     -------
@@ -82,14 +100,31 @@ def connect(db_path: str | os.PathLike | None = None, read_only: bool = False) -
         raise KerbError(f"{path}: database does not exist (run `kerb network build` first)")
     if not read_only:
         path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        con = duckdb.connect(str(path), read_only=read_only)
-    except duckdb.IOException as e:
-        first = str(e).splitlines()[0]
-        raise KerbError(f"{path}: cannot open database: {first}") from None
-    except duckdb.Error as e:
-        first = str(e).splitlines()[0]
-        raise KerbError(f"{path}: not a usable DuckDB database: {first}") from None
+    # A writer waits briefly for readers to let go (they hold the file for well under a
+    # second); a reader blocked by a writer answers from the last published snapshot.
+    deadline = time.monotonic() + float(os.environ.get("KERB_LOCK_WAIT_S", "30"))
+    while True:
+        try:
+            con = duckdb.connect(str(path), read_only=read_only)
+            break
+        except duckdb.IOException as e:
+            first = str(e).splitlines()[0]
+            if _is_lock_error(e) and read_only:
+                snap = snapshot_path(path)
+                try:
+                    con = duckdb.connect(str(snap), read_only=True)
+                except duckdb.Error:
+                    raise KerbError(f"{path}: database is being written by another process and no "
+                                    f"snapshot ({snap}) is available yet: {first}") from None
+                sys.stderr.write(f"kerb: note: {path} is busy (a writer holds it); answering from snapshot {snap}\n")
+                return con
+            if _is_lock_error(e) and time.monotonic() < deadline:
+                time.sleep(0.1)
+                continue
+            raise KerbError(f"{path}: cannot open database: {first}") from None
+        except duckdb.Error as e:
+            first = str(e).splitlines()[0]
+            raise KerbError(f"{path}: not a usable DuckDB database: {first}") from None
     if not read_only:
         ensure_schema(con)
         # Only one read-write process can hold the file, so a 'running' row is a dead run.
