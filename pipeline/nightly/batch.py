@@ -1,0 +1,256 @@
+"""``kerb nightly``: one incremental, crash-safe batch over the configured inputs.
+
+Order: network (only when the OSM file or its options changed) -> ingest new inbox files ->
+match unmatched trips -> re-mine vehicles whose trips changed -> re-plan vehicles whose mined
+model or the pedestrian density changed -> validate a sample (when the validate stage exists)
+-> export schedules that changed. Every step compares the fingerprint of its inputs with the
+one recorded in ``nightly_state`` and is skipped when they are equal, so a batch with no new
+files only hashes what changed on disk and finishes in seconds.
+
+Crash safety comes from the stages (each commits its rows and its ``runs`` row in one
+transaction; a file is marked ingested in the transaction of its rows) plus the order used
+here: a step's state is recorded *after* the step committed, so a kill in between only makes
+the next batch redo that step, and every step replaces its own results (no duplicates).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+from pipeline import progress
+from pipeline.db import connect, stage_run
+from pipeline.nightly import stages
+from pipeline.nightly.config import KINDS, NightlyConfig, load_config
+from pipeline.nightly.lineage import input_files, record_plan_lineage, schedule_runs, write_sidecar
+from pipeline.nightly.snapshot import clean_stale, maybe_publish, publish_snapshot
+from pipeline.nightly.state import cached_sha256, combine, get_state, rows_fingerprint, set_state
+
+#: Tables a vehicle's mining reads / planning reads (their rows for that vehicle).
+MINE_INPUTS = ("trips", "matched_segments", "can_signals")
+PLAN_INPUTS = ("routes", "transitions", "segment_energy", "segment_flow")
+
+
+def _vehicle_fp(con, tables, vehicle: str) -> dict:
+    return {t: rows_fingerprint(con, t, "vehicle_id = ?", [vehicle]) for t in tables}
+
+
+def _record(con, step: str, items: list[tuple[str, str]], vehicle_for_lineage: str | None = None,
+            osm_sha: str | None = None) -> None:
+    """Record completed steps (and plan lineage) in one small transaction of our own."""
+    with stage_run(con, f"nightly.{step}", {"scopes": [s for s, _ in items]}) as rec:
+        if vehicle_for_lineage is not None:
+            rec.rows_out += record_plan_lineage(con, vehicle_for_lineage, osm_sha)
+        for scope, fp in items:
+            set_state(con, step, scope, fp, rec.run_id)
+
+
+class _Batch:
+    """State of one batch: the connection, the config, and what each step did."""
+
+    def __init__(self, cfg: NightlyConfig, db_path: Path, workers: int, scheduler: str | None):
+        self.cfg, self.db_path, self.workers, self.scheduler = cfg, db_path, workers, scheduler
+        self.con = connect(db_path)
+        self.summary: dict = {"config": str(cfg.path), "db": str(db_path), "steps": {}}
+        self.osm_sha = None
+
+    def committed(self) -> None:
+        """After a stage commit: publish a snapshot for readers when that is cheap."""
+        maybe_publish(self.con, self.db_path)
+
+    def note(self, step: str, value) -> None:
+        self.summary["steps"][step] = value
+
+    # -- network ---------------------------------------------------------------------------
+    def network(self) -> None:
+        cfg = self.cfg
+        self.osm_sha = cached_sha256(self.con, cfg.osm)
+        fp = combine(self.osm_sha, cfg.max_segment_m, cfg.build_sumo)
+        has_segments = self.con.execute("SELECT count(*) FROM segments").fetchone()[0] > 0
+        if has_segments and get_state(self.con, "network") == fp:
+            self.note("network", "unchanged")
+            return
+        progress.step(f"nightly: building network from {cfg.osm}")
+        out = stages.build_network(self.con, cfg, self.db_path)
+        _record(self.con, "network", [("", fp)])
+        self.committed()
+        self.note("network", out)
+
+    # -- ingest ----------------------------------------------------------------------------
+    def ingest(self) -> bool:
+        con, cfg = self.con, self.cfg
+        done: dict = {}
+        any_new = False
+        for v in cfg.vehicles:
+            for kind in KINDS:
+                files = v.files(kind)
+                new, seen = [], set()
+                for f in files:
+                    sha = cached_sha256(con, f)
+                    if sha in seen or stages.is_ingested(con, sha, kind):
+                        continue  # the same content delivered again (maybe under another name)
+                    seen.add(sha)
+                    new.append(f)
+                if not new:
+                    continue
+                any_new = True
+                progress.step(f"nightly: ingest {kind} {v.vehicle_id}: {len(new)} new file(s)")
+                done[f"{v.vehicle_id}/{kind}"] = stages.ingest(con, kind, new, v)
+                self.committed()
+        density_new = []
+        for src in cfg.density:
+            for f in src.files():
+                sha = cached_sha256(con, f)
+                if not stages.is_ingested(con, sha, "density"):
+                    density_new.append((f, src))
+        if density_new:
+            any_new = True
+            progress.step(f"nightly: ingest density: {len(density_new)} new file(s)")
+            done["density"] = [stages.ingest_density(con, f, src.locations) for f, src in density_new]
+            self.committed()
+        self.note("ingest", done or "no new files")
+        return any_new
+
+    # -- match -----------------------------------------------------------------------------
+    def match(self) -> None:
+        n = self.con.execute("SELECT count(*) FROM trips WHERE NOT coalesce(matched, false)").fetchone()[0]
+        if n == 0:
+            self.note("match", "no unmatched trips")
+            return
+        progress.step(f"nightly: matching {n} trip(s)")
+        self.note("match", stages.match(self.con, self.workers, self.scheduler))
+        self.committed()
+
+    # -- mine / plan / validate / export, per vehicle -------------------------------------------
+    def _density_fp(self) -> str:
+        return rows_fingerprint(self.con, "pedestrian_density")
+
+    def mine(self) -> list[str]:
+        changed, out = [], {}
+        net = rows_fingerprint(self.con, "segments")
+        for v in self.cfg.vehicles:
+            vid = v.vehicle_id
+            fp = combine(net, _vehicle_fp(self.con, MINE_INPUTS, vid), self._density_fp())
+            if get_state(self.con, "mine", vid) == fp:
+                continue
+            progress.step(f"nightly: mining {vid}")
+            out[vid] = stages.mine(self.con, vid, self.workers, self.scheduler)
+            _record(self.con, "mine", [(vid, fp)])
+            self.committed()
+            changed.append(vid)
+        self.note("mine", out or "unchanged")
+        return changed
+
+    def plan(self) -> list[str]:
+        cfg, changed, out = self.cfg, [], {}
+        for v in cfg.vehicles:
+            vid = v.vehicle_id
+            fp = combine(_vehicle_fp(self.con, PLAN_INPUTS, vid), self._density_fp(), cfg.problems,
+                         cfg.energy_statistic)
+            if get_state(self.con, "plan", vid) == fp:
+                continue
+            progress.step(f"nightly: planning {vid} ({', '.join(cfg.problems)})")
+            out[vid] = {p: stages.plan(self.con, vid, p, cfg, self.workers, self.scheduler) for p in cfg.problems}
+            _record(self.con, "plan", [(vid, fp)], vehicle_for_lineage=vid, osm_sha=self.osm_sha)
+            self.committed()
+            changed.append(vid)
+        self.note("plan", out or "unchanged")
+        return changed
+
+    def validate(self) -> None:
+        cfg = self.cfg
+        if cfg.validate_trips <= 0 or not stages.has_validate():
+            self.note("validate", "skipped (disabled)" if cfg.validate_trips <= 0 else "skipped (stage not available)")
+            return
+        out = {}
+        for v in cfg.vehicles:
+            vid = v.vehicle_id
+            fp = combine(rows_fingerprint(self.con, "schedules", "vehicle_id = ?", [vid]), cfg.validate_trips,
+                         cfg.budget_kwh)
+            if get_state(self.con, "validate", vid) == fp:
+                continue
+            progress.step(f"nightly: validating {vid} on {cfg.validate_trips} trip(s)")
+            out[vid] = stages.validate(self.con, vid, cfg, self.db_path)
+            _record(self.con, "validate", [(vid, fp)])
+            self.committed()
+        self.note("validate", out or "unchanged")
+
+    def export(self) -> None:
+        cfg, con = self.cfg, self.con
+        out = {}
+        cfg.export_dir.mkdir(parents=True, exist_ok=True)
+        net = rows_fingerprint(con, "segments")
+        for v in cfg.vehicles:
+            vid = v.vehicle_id
+            for problem in cfg.problems:
+                scope = f"{vid}/{problem}"
+                fp = combine(net, rows_fingerprint(con, "schedules", "vehicle_id = ? AND problem = ?", [vid, problem]))
+                path = cfg.export_dir / f"{vid}.{problem}.kerb.json"
+                if get_state(con, "export", scope) == fp and stages.export_ok(path):
+                    continue
+                if not con.execute("SELECT count(*) FROM schedules WHERE vehicle_id = ? AND problem = ?",
+                                   [vid, problem]).fetchone()[0]:
+                    continue
+                res = stages.export(con, vid, problem, path)
+                sha = cached_sha256(con, path)
+                runs = schedule_runs(con, vid, problem)
+                with stage_run(con, "nightly.export", {"vehicle": vid, "problem": problem, "path": str(path)}) as rec:
+                    con.execute(
+                        "INSERT OR REPLACE INTO exports (vehicle_id, problem, path, schedule_run_id, run_id, file_sha256, "
+                        "exported_at) VALUES (?, ?, ?, ?, ?, ?, now())",
+                        [vid, problem, str(path), max(runs) if runs else None, rec.run_id, sha])
+                    write_sidecar(path, {
+                        "schema": "kerb.lineage/1", "vehicle_id": vid, "problem": problem, "export": path.name,
+                        "export_sha256": sha, "schedule_run_ids": runs, "export_run_id": rec.run_id,
+                        "inputs": [{"sha256": s, "kind": k, "path": p} for s, k, p in input_files(con, vid)]
+                        + ([{"sha256": self.osm_sha, "kind": "osm", "path": str(cfg.osm)}] if self.osm_sha else []),
+                    })
+                    set_state(con, "export", scope, fp, rec.run_id)
+                    rec.rows_out = 1
+                out[scope] = {"path": str(path), **(res if isinstance(res, dict) else {})}
+        self.note("export", out or "unchanged")
+
+
+def run_nightly(config_path: str | os.PathLike, db_path: str | os.PathLike, workers: int = 1,
+                scheduler: str | None = None) -> dict:
+    """Run one incremental nightly batch.
+
+    Parameters
+    ----------
+    config_path : path
+        The ``kerb.toml`` (see :mod:`pipeline.nightly.config`).
+    db_path : path
+        The DuckDB file written (created when absent).
+    workers : int
+        Dask workers for the heavy stages (1 = serial, in process).
+    scheduler : str, optional
+        Address of an existing Dask scheduler (``tcp://host:8786``) instead of a local cluster.
+
+    Returns
+    -------
+    dict
+        What each step did (``"unchanged"`` when skipped), the snapshot path and the wall time.
+    """
+    t0 = time.perf_counter()
+    cfg = load_config(config_path)
+    b = _Batch(cfg, Path(db_path), workers, scheduler)
+    try:
+        clean_stale(b.db_path)
+        b.network()
+        b.ingest()
+        b.match()
+        b.mine()
+        b.plan()
+        b.validate()
+        b.export()
+        with stage_run(b.con, "nightly", {"config": str(cfg.path), "workers": workers, "scheduler": scheduler}) as rec:
+            rec.message = "; ".join(f"{k}: {'unchanged' if isinstance(v, str) else 'done'}"
+                                    for k, v in b.summary["steps"].items())
+        b.summary["snapshot"] = str(publish_snapshot(b.con, b.db_path))
+        b.summary["export_dir"] = str(cfg.export_dir)
+        b.summary["report_dir"] = str(cfg.report_dir)
+    finally:
+        b.con.close()
+    b.summary["wall_s"] = round(time.perf_counter() - t0, 3)
+    return b.summary

@@ -1,0 +1,151 @@
+"""The stage functions the nightly batch calls, behind one small interface.
+
+Each stage is owned by its own module (``pipeline.network``, ``pipeline.ingest``, ...); this
+module only looks them up (lazily: importing the nightly must stay cheap) and passes the
+options from ``kerb.toml``. Keyword arguments a stage does not declare are not passed, so a
+stage may grow options without breaking the batch.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from pathlib import Path
+from typing import Any, Callable
+
+from pipeline.errors import KerbError
+
+
+def _find(candidates: list[tuple[str, str]]) -> Callable | None:
+    for module, name in candidates:
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as e:
+            # Only "the stage module is not there"; a missing dependency inside it is a bug.
+            if e.name and (module == e.name or module.startswith(e.name + ".")):
+                continue
+            raise
+        fn = getattr(mod, name, None)
+        if callable(fn):
+            return fn
+    return None
+
+
+def _need(what: str, candidates: list[tuple[str, str]]) -> Callable:
+    fn = _find(candidates)
+    if fn is None:
+        raise KerbError(f"nightly: the {what} stage is not available in this installation "
+                        f"(looked for {', '.join(m + '.' + n for m, n in candidates)})")
+    return fn
+
+
+def _call(fn: Callable, *args, **kwargs) -> Any:
+    """Call ``fn`` with the keyword arguments it accepts."""
+    sig = inspect.signature(fn)
+    if not any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values()):
+        kwargs = {k: v for k, v in kwargs.items() if k in sig.parameters}
+    return fn(*args, **kwargs)
+
+
+def _jsonable(out: Any) -> Any:
+    return out if isinstance(out, (dict, list, str, int, float, type(None))) else str(out)
+
+
+# -- network ---------------------------------------------------------------------------------
+def build_network(con, cfg, db_path: Path) -> dict:
+    """Build segments, successors and the SUMO net from ``cfg.osm``."""
+    from pipeline.db import artefact_dir
+
+    fn = _need("network", [("pipeline.network", "build_network"), ("pipeline.network.build", "build_network")])
+    return _jsonable(_call(fn, con, cfg.osm, max_segment_m=cfg.max_segment_m,
+                           sumo_dir=artefact_dir(db_path), build_sumo=cfg.build_sumo))
+
+
+# -- ingest ----------------------------------------------------------------------------------
+def is_ingested(con, sha256: str, kind: str) -> bool:
+    """True when a file with this content is already in (see :mod:`pipeline.ingest.files`)."""
+    from pipeline.ingest.files import is_ingested as _is
+
+    return _is(con, sha256, kind)
+
+
+_INGEST = {
+    "gps": [("pipeline.ingest", "ingest_gps"), ("pipeline.ingest.gps", "ingest_gps")],
+    "can": [("pipeline.ingest", "ingest_can"), ("pipeline.ingest.can", "ingest_can")],
+    "obd": [("pipeline.ingest", "ingest_obd"), ("pipeline.ingest.obd", "ingest_obd")],
+}
+
+
+def ingest(con, kind: str, files: list[Path], inbox) -> dict:
+    """Ingest new files of one kind for one vehicle inbox."""
+    fn = _need(f"ingest {kind}", _INGEST[kind])
+    return _jsonable(_call(fn, con, [Path(f) for f in files], vehicle=inbox.vehicle_id,
+                           dbc=inbox.dbc, signals=inbox.signals, pids=inbox.pids))
+
+
+def ingest_density(con, path: Path, locations: Path | None) -> dict:
+    """Ingest one pedestrian-density file."""
+    fn = _need("ingest density", [("pipeline.mine", "ingest_density"), ("pipeline.mine.density", "ingest_density"),
+                                  ("pipeline.ingest", "ingest_density")])
+    return _jsonable(_call(fn, con, Path(path), locations=locations))
+
+
+# -- match / mine / plan ---------------------------------------------------------------------
+def match(con, workers: int, scheduler: str | None) -> dict:
+    """Map-match every unmatched trip."""
+    fn = _need("match", [("pipeline.match", "match_trips"), ("pipeline.match.matcher", "match_trips")])
+    return _jsonable(_call(fn, con, vehicle=None, workers=workers, scheduler=scheduler))
+
+
+def mine(con, vehicle: str, workers: int, scheduler: str | None) -> dict:
+    """Re-mine one vehicle: routes, transitions, segment energy, flows."""
+    fn = _need("mine", [("pipeline.mine", "mine"), ("pipeline.mine.stage", "mine")])
+    return _jsonable(_call(fn, con, vehicle=vehicle, workers=workers, scheduler=scheduler))
+
+
+def plan(con, vehicle: str, problem: str, cfg, workers: int, scheduler: str | None) -> dict:
+    """Re-plan one vehicle's schedules for one problem."""
+    fn = _need("plan", [("pipeline.plan", "plan"), ("pipeline.plan.stage", "plan"),
+                        ("pipeline.plan", "plan_schedules")])
+    return _jsonable(_call(fn, con, vehicle=vehicle, problem=problem, energy_statistic=cfg.energy_statistic,
+                           statistic=cfg.energy_statistic, workers=workers, scheduler=scheduler))
+
+
+# -- validate / export -----------------------------------------------------------------------
+_VALIDATE = [("pipeline.validate", "validate"), ("pipeline.validate.stage", "validate")]
+
+
+def has_validate() -> bool:
+    """True when the validate stage is installed."""
+    return _find(_VALIDATE) is not None
+
+
+def validate(con, vehicle: str, cfg, db_path: Path) -> dict:
+    """SUMO replay of a sample of the vehicle's trips; report under ``cfg.report_dir``."""
+    fn = _need("validate", _VALIDATE)
+    return _jsonable(_call(fn, con, vehicle=vehicle, trips=cfg.validate_trips, report=cfg.report_dir / vehicle,
+                           budget_kwh=cfg.budget_kwh, db_path=db_path))
+
+
+_EXPORT = [("pipeline.export", "export_schedule"), ("pipeline.export", "export_vehicle"), ("pipeline.export", "export")]
+_LOAD = [("pipeline.vehicle", "load_schedule"), ("pipeline.vehicle", "load"), ("pipeline.vehicle", "load_export")]
+
+
+def export(con, vehicle: str, problem: str, out: Path) -> dict:
+    """Write the vehicle's schedule table for ``problem`` to ``out`` (the stage writes tmp + rename)."""
+    fn = _need("export", _EXPORT)
+    return _jsonable(_call(fn, con, vehicle=vehicle, out=out, problem=problem))
+
+
+def export_ok(path: Path) -> bool:
+    """True when ``path`` exists and the vehicle-side loader accepts it (hash and schema check)."""
+    if not Path(path).is_file():
+        return False
+    load = _find(_LOAD)
+    if load is None:
+        return True
+    try:
+        load(Path(path))
+    except Exception:  # any refusal (tampered, truncated, wrong schema) means: write it again
+        return False
+    return True

@@ -1,0 +1,119 @@
+"""Input fingerprints and table checksums: how the nightly knows what is new.
+
+A step runs only when the fingerprint of its inputs differs from the one recorded in
+``nightly_state`` when it last completed. Fingerprints are order-independent sums of DuckDB
+row hashes, so they cost one scan and do not depend on physical row order; the same function
+gives the table checksums the reliability suite compares between a killed-and-rerun batch
+and an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from datetime import datetime, timezone
+from pathlib import Path
+
+import duckdb
+
+from pipeline.db import table_exists
+from pipeline.ingest.files import file_sha256
+
+#: Columns that differ between two runs over the same inputs: run-log ids and wall-clock times,
+#: the file-system metadata of the hash cache, and the bytes of export files (they carry their
+#: creation time). Everything else must be identical.
+VOLATILE_COLUMNS = frozenset({
+    "run_id", "schedule_run_id", "ingested_at", "created_at", "updated_at", "exported_at",
+    "started_at", "ended_at", "mtime_ns", "file_sha256",
+})
+#: Tables left out of checksums entirely: the run log (how many attempts a batch took is
+#: exactly what a kill changes) and the path/mtime hash cache.
+VOLATILE_TABLES = frozenset({"runs", "nightly_files"})
+
+
+def columns(con: duckdb.DuckDBPyConnection, table: str) -> list[str]:
+    """Column names of ``table`` in definition order."""
+    return [r[0] for r in con.execute(
+        "SELECT column_name FROM information_schema.columns WHERE table_name = ? ORDER BY ordinal_position",
+        [table]).fetchall()]
+
+
+def rows_fingerprint(con: duckdb.DuckDBPyConnection, table: str, where: str = "", params: list | None = None,
+                     exclude: frozenset[str] | set[str] = VOLATILE_COLUMNS) -> str:
+    """Order-independent fingerprint of the rows of ``table`` (optionally filtered).
+
+    Parameters
+    ----------
+    con : duckdb.DuckDBPyConnection
+    table : str
+        Table name (absent tables fingerprint as ``"absent"``).
+    where : str, optional
+        SQL condition, e.g. ``"vehicle_id = ?"``.
+    params : list, optional
+        Values for the ``?`` in ``where``.
+    exclude : set of str
+        Columns left out (volatile ones by default).
+
+    Returns
+    -------
+    str
+        ``"<row count>:<sum of row hashes>"``.
+    """
+    if not table_exists(con, table):
+        return "absent"
+    cols = [c for c in columns(con, table) if c not in exclude]
+    if not cols:
+        n = con.execute(f"SELECT count(*) FROM {table}" + (f" WHERE {where}" if where else ""), params or []).fetchone()[0]
+        return f"{n}:0"
+    expr = ", ".join(f'"{c}"' for c in cols)
+    n, h = con.execute(
+        f"SELECT count(*), coalesce(sum(hash({expr})::HUGEINT), 0) FROM {table}" + (f" WHERE {where}" if where else ""),
+        params or []).fetchone()
+    return f"{n}:{h}"
+
+
+def combine(*parts) -> str:
+    """One short fingerprint of several parts (strings, numbers, dicts, lists)."""
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:32]
+
+
+def table_checksums(con: duckdb.DuckDBPyConnection) -> dict[str, str]:
+    """Checksum of every table except :data:`VOLATILE_TABLES`, without :data:`VOLATILE_COLUMNS`.
+
+    Two databases built from the same inputs must give equal dicts, however many kills and
+    reruns one of them took.
+    """
+    names = [r[0] for r in con.execute(
+        "SELECT table_name FROM information_schema.tables WHERE table_schema = 'main' AND table_type = 'BASE TABLE' "
+        "ORDER BY table_name").fetchall()]
+    return {t: rows_fingerprint(con, t) for t in names if t not in VOLATILE_TABLES}
+
+
+def get_state(con: duckdb.DuckDBPyConnection, step: str, scope: str = "") -> str | None:
+    """The fingerprint ``step`` last completed on for ``scope`` (None if never)."""
+    r = con.execute("SELECT fingerprint FROM nightly_state WHERE step = ? AND scope = ?", [step, scope]).fetchone()
+    return r[0] if r else None
+
+
+def set_state(con: duckdb.DuckDBPyConnection, step: str, scope: str, fingerprint: str, run_id: int | None) -> None:
+    """Record that ``step`` completed for ``scope`` on ``fingerprint`` (call inside a stage_run)."""
+    con.execute(
+        "INSERT OR REPLACE INTO nightly_state (step, scope, fingerprint, run_id, updated_at) VALUES (?, ?, ?, ?, ?)",
+        [step, scope, fingerprint, run_id, datetime.now(timezone.utc)])
+
+
+def cached_sha256(con: duckdb.DuckDBPyConnection, path: str | os.PathLike) -> str:
+    """SHA-256 of a file, re-hashed only when its size or mtime changed since last seen.
+
+    The cache row is written in autocommit (it is only a cache: a lost row costs a re-hash).
+    """
+    p = Path(path).resolve()
+    st = p.stat()
+    r = con.execute("SELECT size, mtime_ns, sha256 FROM nightly_files WHERE path = ?", [str(p)]).fetchone()
+    if r and r[0] == st.st_size and r[1] == st.st_mtime_ns:
+        return r[2]
+    sha = file_sha256(p)
+    con.execute("INSERT OR REPLACE INTO nightly_files (path, size, mtime_ns, sha256) VALUES (?, ?, ?, ?)",
+                [str(p), st.st_size, st.st_mtime_ns, sha])
+    return sha
