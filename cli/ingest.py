@@ -2,4 +2,56 @@
 
 from __future__ import annotations
 
-from cli.apps import app  # noqa: F401
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from cli.apps import app, ingest_app  # noqa: F401
+from cli.common import db_path, emit
+
+
+def _parse_columns(spec: Optional[str]) -> Optional[dict]:
+    if not spec:
+        return None
+    from pipeline.errors import KerbError
+
+    out = {}
+    for part in spec.split(","):
+        if "=" not in part:
+            raise KerbError(f"--columns {spec!r}: expected ROLE=NAME[,ROLE=NAME...] (roles time, lat, lon, "
+                            "speed_kmh, speed_mps, vehicle)")
+        k, v = part.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def _human(result: dict) -> None:
+    for k, v in result.items():
+        if k != "per_file":
+            print(f"{k:36s} {v}")
+    for f in result.get("per_file", []):
+        state = "skipped (already ingested)" if f.get("skipped") else f"{f['rows_ok']} ok, {f['rows_bad']} quarantined"
+        print(f"  {f['path']}: {state}")
+
+
+@ingest_app.command("gps")
+def ingest_gps_cmd(
+    files: list[Path] = typer.Argument(..., help="GPS files: CSV, GPX, Parquet, SUMO FCD XML, VED CSV."),
+    vehicle: Optional[str] = typer.Option(None, "--vehicle", help="Vehicle id (may be left out when the file names its vehicles)."),
+    fmt: Optional[str] = typer.Option(None, "--format", help="Force the format: csv|gpx|parquet|fcd|ved."),
+    columns: Optional[str] = typer.Option(None, "--columns", help="CSV/Parquet column mapping, e.g. time=ts,lat=Lat,lon=Lng."),
+    t0: Optional[str] = typer.Option(None, "--t0", help="FCD: ISO time of simulation second 0 (default 2020-01-01T00:00:00Z)."),
+    gap_s: float = typer.Option(300.0, "--gap-s", help="Time gap (s) that ends a trip."),
+) -> None:
+    """Ingest GPS traces: validated, bad rows quarantined, split into trips."""
+    from pipeline.db import connect
+    from pipeline.ingest.gps_load import ingest_gps
+
+    con = connect(db_path())
+    try:
+        result = ingest_gps(con, [str(f) for f in files], vehicle=vehicle, fmt=fmt,
+                            columns=_parse_columns(columns), t0=t0, gap_s=gap_s)
+    finally:
+        con.close()
+    emit(result, _human)

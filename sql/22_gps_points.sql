@@ -1,4 +1,5 @@
--- Clean GPS fixes, one row per fix.
+-- Clean GPS fixes, one row per fix; (vehicle_id, t) is unique (a second fix at the same
+-- time is quarantined as a duplicate). source_trip: the trip number a file gave (VED).
 CREATE TABLE IF NOT EXISTS gps_points (
     vehicle_id   VARCHAR NOT NULL,
     t            TIMESTAMPTZ NOT NULL,
@@ -7,5 +8,7 @@ CREATE TABLE IF NOT EXISTS gps_points (
     speed_kmh    DOUBLE,
     trip_id      VARCHAR,
     file_sha256  VARCHAR,
-    row_number   BIGINT
+    row_number   BIGINT,
+    source_trip  VARCHAR
 );
+ALTER TABLE gps_points ADD COLUMN IF NOT EXISTS source_trip VARCHAR;

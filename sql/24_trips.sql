@@ -1,4 +1,5 @@
--- A vehicle's stream split into trips (time gap or ignition off).
+-- A vehicle's stream split into trips (time gap, ignition off, or a file's own trip number).
+-- matched goes back to FALSE whenever a trip's points change (re-split after new files).
 CREATE TABLE IF NOT EXISTS trips (
     vehicle_id   VARCHAR NOT NULL,
     trip_id      VARCHAR NOT NULL,
@@ -7,5 +8,7 @@ CREATE TABLE IF NOT EXISTS trips (
     n_points     BIGINT,
     short        BOOLEAN,
     matched      BOOLEAN DEFAULT FALSE,
+    split_reason VARCHAR,
     PRIMARY KEY (vehicle_id, trip_id)
 );
+ALTER TABLE trips ADD COLUMN IF NOT EXISTS split_reason VARCHAR;

@@ -1,0 +1,189 @@
+"""GPS ingest: read -> validate -> ``gps_points`` (+ VED signals -> ``can_signals``) -> trips."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pipeline.constructs.ingest import FileResult, RawChunk
+from pipeline.errors import InputFileError, KerbError
+from pipeline.ingest.files import quarantine
+from pipeline.ingest.gps import FORMATS, read_gps
+from pipeline.ingest.resample import insert_grid, to_grid
+from pipeline.ingest.run import ingest_files
+from pipeline.ingest.times import parse_times
+from pipeline.ingest.trips import GAP_S, resplit_trips
+from pipeline.ingest.validate import MAX_SPEED_MPS, FixValidator, check_values
+from pipeline.progress import track
+
+#: VED signal columns staged for resampling.
+_VED_SIGNALS = ("speed_kmh", "rpm", "fuel_rate_lph", "hv_current_a", "soc_pct", "hv_voltage_v")
+
+
+def ingest_gps(con, paths, vehicle: str | None = None, fmt: str | None = None, columns: dict | None = None,
+               t0: str | None = None, gap_s: float = GAP_S, max_speed_mps: float = MAX_SPEED_MPS) -> dict:
+    """``kerb ingest gps``: ingest GPS files (each file one transaction), then report.
+
+    Parameters
+    ----------
+    con : duckdb.DuckDBPyConnection
+    paths : list of path
+    vehicle : str, optional
+        Vehicle of rows whose file does not name one (required for CSV without a vehicle
+        column, GPX, Parquet without one).
+    fmt : str, optional
+        Force a format (csv, gpx, parquet, fcd, ved).
+    columns : dict, optional
+        Column mapping for CSV/Parquet (role -> column name).
+    t0 : str, optional
+        FCD time origin.
+    gap_s : float
+        Trip gap.
+    max_speed_mps : float
+        Jump threshold.
+
+    Returns
+    -------
+    dict
+        See :func:`pipeline.ingest.run.ingest_files`, plus ``vehicles`` and ``trips``.
+    """
+    if fmt is not None and fmt not in FORMATS:
+        raise KerbError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
+    touched: set = set()
+
+    def load(con, path, sha, run_id):
+        fr = load_gps_file(con, path, sha, run_id, vehicle=vehicle, fmt=fmt, columns=columns, t0=t0,
+                           max_speed_mps=max_speed_mps)
+        resplit_trips(con, fr.vehicles, gap_s=gap_s)
+        touched.update(fr.vehicles)
+        return fr
+
+    out = ingest_files(con, paths, "gps", load, {"vehicle": vehicle, "format": fmt, "gap_s": gap_s}, vehicle)
+    out["vehicles"] = sorted(touched)
+    out["trips"] = trip_summary(con, touched)
+    return out
+
+
+def trip_summary(con, vehicles) -> dict:
+    """Trips, short trips and unmatched trips of these vehicles."""
+    if not vehicles:
+        return {"trips": 0, "short": 0, "unmatched": 0}
+    n, s, u = con.execute(
+        "SELECT count(*), count(*) FILTER (WHERE short), count(*) FILTER (WHERE NOT matched) FROM trips "
+        "WHERE list_contains(?, vehicle_id)", [sorted(vehicles)]).fetchone()
+    return {"trips": int(n), "short": int(s), "unmatched": int(u)}
+
+
+def validate_chunk(chunk: RawChunk, validator: FixValidator, default_vehicle: str | None, name: str):
+    """Parse and check one chunk; returns (t_us, lat, lon, speed_kmh, vehicle, reasons)."""
+    n = len(chunk)
+    if chunk.time_us is not None:
+        t_us = np.round(chunk.time_us).astype(np.int64)
+        reasons = np.asarray(chunk.time_reason, dtype=object).copy()
+    else:
+        t_us, reasons = parse_times(chunk.time)
+    lat, lon, speed, vreason = check_values(chunk.lat, chunk.lon, chunk.speed_kmh)
+    take = (reasons == None) & (vreason != None)  # noqa: E711
+    reasons[take] = vreason[take]
+    if chunk.signal_reason is not None:
+        take = (reasons == None) & (chunk.signal_reason != None)  # noqa: E711
+        reasons[take] = chunk.signal_reason[take]
+    speed = speed * chunk.speed_factor
+    if chunk.vehicle_id is None:
+        if default_vehicle is None:
+            raise InputFileError(name, "the file names no vehicle: pass --vehicle")
+        veh = np.full(n, default_vehicle, dtype=object)
+    else:
+        veh = np.asarray([None if v is None or str(v).strip() == "" else str(v).strip() for v in chunk.vehicle_id],
+                         dtype=object)
+        if default_vehicle is not None:
+            veh[veh == None] = default_vehicle  # noqa: E711
+        missing = (veh == None) & (reasons == None)  # noqa: E711
+        reasons[missing] = "missing vehicle id (and no --vehicle given)"
+    trip = chunk.source_trip if chunk.source_trip is not None else np.full(n, "", dtype=object)
+    keys = np.asarray([f"{v}\x1f{s}" for v, s in zip(veh, trip)], dtype=object)
+    validator.check(keys, t_us, lat, lon, chunk.row_number, reasons)
+    return t_us, lat, lon, speed, veh, reasons
+
+
+def load_gps_file(con, source, sha: str, run_id: int | None, vehicle: str | None = None, fmt: str | None = None,
+                  columns: dict | None = None, t0: str | None = None,
+                  max_speed_mps: float = MAX_SPEED_MPS) -> FileResult:
+    """Read, validate and store one GPS file (inside the caller's transaction; no trips)."""
+    name = str(source)
+    validator = FixValidator(max_speed_mps)
+    ok = bad = 0
+    vehicles: set = set()
+    has_signals = False
+    con.execute("CREATE OR REPLACE TEMP TABLE _kerb_ved_sig (vehicle_id VARCHAR, t_s DOUBLE, "
+                + ", ".join(f"{c} DOUBLE" for c in _VED_SIGNALS) + ")")
+    try:
+        for chunk in track(read_gps(source, fmt, columns=columns, t0=t0), f"{Path(name).name}"):
+            t_us, lat, lon, speed, veh, reasons = validate_chunk(chunk, validator, vehicle, name)
+            good = reasons == None  # noqa: E711
+            df = pd.DataFrame({
+                "vehicle_id": veh[good], "t": pd.to_datetime(t_us[good], unit="us", utc=True),
+                "lat": lat[good], "lon": lon[good], "speed_kmh": speed[good], "trip_id": None,
+                "file_sha256": sha, "row_number": chunk.row_number[good],
+                "source_trip": (chunk.source_trip[good] if chunk.source_trip is not None else None),
+                "_i": np.flatnonzero(good),
+            })
+            dup = df.duplicated(["vehicle_id", "t"], keep="first").to_numpy()
+            dup_idx = list(df["_i"].to_numpy()[dup])
+            df = df[~dup]
+            con.register("_kerb_chunk", df)
+            try:
+                if len(df):
+                    lo, hi = df["t"].min(), df["t"].max()
+                    seen = con.execute(
+                        "SELECT c._i FROM _kerb_chunk c JOIN gps_points g ON g.vehicle_id = c.vehicle_id AND g.t = c.t "
+                        "WHERE g.t BETWEEN ? AND ?", [lo, hi]).fetchall()
+                    seen_idx = {r[0] for r in seen}
+                    con.execute(
+                        "INSERT INTO gps_points (vehicle_id, t, lat, lon, speed_kmh, trip_id, file_sha256, row_number, "
+                        "source_trip) SELECT vehicle_id, t, lat, lon, speed_kmh, trip_id, file_sha256, row_number, "
+                        "source_trip FROM _kerb_chunk c WHERE NOT EXISTS (SELECT 1 FROM gps_points g "
+                        "WHERE g.vehicle_id = c.vehicle_id AND g.t = c.t AND g.t BETWEEN ? AND ?)", [lo, hi])
+                else:
+                    seen_idx = set()
+            finally:
+                con.unregister("_kerb_chunk")
+            for i in dup_idx:
+                reasons[i] = "duplicate fix (same vehicle and time as an earlier row of this file)"
+            for i in seen_idx:
+                reasons[i] = "duplicate fix (this vehicle already has a fix at this time)"
+            good = reasons == None  # noqa: E711
+            rows = list(chunk.bad) + [(int(chunk.row_number[i]), reasons[i], chunk.raw(i))
+                                      for i in np.flatnonzero(~good)]
+            quarantine(con, name, rows, sha, run_id)
+            ok += int(good.sum())
+            bad += len(rows)
+            vehicles.update(veh[good].tolist())
+            if chunk.signals is not None and good.any():
+                has_signals = True
+                sig = chunk.signals.loc[good].reset_index(drop=True)
+                sdf = pd.DataFrame({"vehicle_id": veh[good], "t_s": t_us[good] / 1e6,
+                                    **{c: (sig[c].to_numpy() if c in sig else np.nan) for c in _VED_SIGNALS}})
+                con.register("_kerb_sig", sdf)
+                con.execute("INSERT INTO _kerb_ved_sig SELECT * FROM _kerb_sig")
+                con.unregister("_kerb_sig")
+        extra = {}
+        if has_signals:
+            extra["signal_rows"] = _ved_signals_to_grid(con, sha)
+    finally:
+        con.execute("DROP TABLE IF EXISTS _kerb_ved_sig")
+    return FileResult(path=name, sha256=sha, kind="gps", rows_ok=ok, rows_bad=bad,
+                      vehicles=sorted(vehicles), extra=extra)
+
+
+def _ved_signals_to_grid(con, sha: str) -> int:
+    """Resample the staged VED signals per vehicle onto the 1 Hz grid -> can_signals."""
+    n = 0
+    for (veh,) in con.execute("SELECT DISTINCT vehicle_id FROM _kerb_ved_sig ORDER BY 1").fetchall():
+        df = con.execute("SELECT * FROM _kerb_ved_sig WHERE vehicle_id = ? ORDER BY t_s", [veh]).df()
+        t = df["t_s"].to_numpy()
+        grid = to_grid({c: (t, df[c].to_numpy(dtype=float)) for c in _VED_SIGNALS}, max_gap_s=2.0)
+        n += insert_grid(con, grid, veh, sha, "ved")[0]
+    return n

@@ -1,0 +1,178 @@
+"""Validation rules for GPS fixes; each rejected fix gets a quarantine reason.
+
+Per value: coordinates missing, not numbers, NaN, out of range, or exactly (0, 0) (a
+receiver without a fix); speed not a number or negative. Per stream (one vehicle, or one
+vehicle-trip of a file that numbers its trips): a fix at the same time as the last kept fix
+(duplicate), earlier than it (time going backwards), or too far from it for a car
+(> ``max_speed_mps``). A fix is always compared with the last *kept* fix, so of a lone
+outlier between two good fixes only the outlier goes, never its good neighbours; and when
+``reanchor_after`` consecutive rejected fixes agree with each other, the stream is taken to
+have moved (the earlier anchor was the outlier) and goes on from the newest one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+from numba import njit
+
+#: A car does not move faster than this between two fixes (252 km/h).
+MAX_SPEED_MPS = 70.0
+#: Consecutive mutually consistent "jump" fixes after which the stream re-anchors.
+REANCHOR_AFTER = 3
+
+_OK, _DUP, _BACK, _JUMP = 0, 1, 2, 3
+
+
+def check_values(lat_raw, lon_raw, speed_raw=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Numeric and range checks of coordinates (and speed, km/h) for one chunk.
+
+    Returns
+    -------
+    lat, lon, speed_kmh : numpy.ndarray of float
+    reasons : numpy.ndarray of object
+        None for a good row, else the first failed rule.
+    """
+    n = len(lat_raw)
+    reasons = np.full(n, None, dtype=object)
+    lat = _to_float(lat_raw)
+    lon = _to_float(lon_raw)
+    lat_txt = pd.Series(lat_raw, dtype=object)
+    lon_txt = pd.Series(lon_raw, dtype=object)
+    for name, arr, txt, lim in (("latitude", lat, lat_txt, 90.0), ("longitude", lon, lon_txt, 180.0)):
+        bad = ~np.isfinite(arr) | (np.abs(arr) > lim)
+        for i in np.flatnonzero(bad & (reasons == None)):  # noqa: E711 - elementwise on object array
+            v = txt.iat[i]
+            if v is None or str(v).strip() == "":
+                reasons[i] = f"missing {name}"
+            elif np.isnan(arr[i]):
+                reasons[i] = f"{name} {str(v)[:30]!r} is not a number"
+            else:
+                reasons[i] = f"{name} {arr[i]:g} out of range (|{name}| <= {lim:g})"
+    zero = (lat == 0.0) & (lon == 0.0)
+    reasons[zero & (reasons == None)] = "latitude and longitude both 0 (receiver had no fix)"  # noqa: E711
+    if speed_raw is None:
+        speed = np.full(n, np.nan)
+    else:
+        speed = _to_float(speed_raw)
+        stxt = pd.Series(speed_raw, dtype=object)
+        given = ~stxt.map(lambda v: v is None or (isinstance(v, float) and np.isnan(v)) or str(v).strip() == "").to_numpy()
+        bad = given & (~np.isfinite(speed) | (speed < 0))
+        for i in np.flatnonzero(bad & (reasons == None)):  # noqa: E711
+            reasons[i] = f"speed {str(stxt.iat[i])[:30]!r} is not a non-negative number"
+        speed[~given] = np.nan
+    return lat, lon, speed, reasons
+
+
+def _to_float(raw) -> np.ndarray:
+    if isinstance(raw, np.ndarray) and raw.dtype.kind == "f":
+        return raw.astype(float)
+    return pd.to_numeric(pd.Series(raw, dtype=object), errors="coerce").to_numpy(dtype=float, copy=True)
+
+
+@njit(cache=True)
+def _haversine_m(lat1, lon1, lat2, lon2):
+    p1 = np.radians(lat1)
+    p2 = np.radians(lat2)
+    dp = p2 - p1
+    dl = np.radians(lon2 - lon1)
+    a = np.sin(dp / 2) ** 2 + np.cos(p1) * np.cos(p2) * np.sin(dl / 2) ** 2
+    return 2.0 * 6371008.8 * np.arcsin(np.sqrt(min(1.0, a)))
+
+
+@njit(cache=True)
+def _sequence_kernel(t, lat, lon, rown, state, max_speed, reanchor_after):
+    """Walk one stream's fixes in file order; ``state`` (float64[9]) carries over chunks.
+
+    state = [has_last, last_t, last_lat, last_lon, last_row,
+             cand_n, cand_t, cand_lat, cand_lon]
+    Returns (code, ref_row, value) per fix.
+    """
+    n = t.shape[0]
+    code = np.zeros(n, np.int8)
+    ref = np.zeros(n, np.int64)
+    val = np.zeros(n, np.float64)
+    for i in range(n):
+        if state[0] == 0.0:
+            state[0] = 1.0
+            state[1] = t[i]; state[2] = lat[i]; state[3] = lon[i]; state[4] = rown[i]
+            state[5] = 0.0
+            continue
+        dt = (t[i] - state[1]) / 1e6
+        if dt == 0.0:
+            code[i] = _DUP; ref[i] = np.int64(state[4])
+            continue
+        if dt < 0.0:
+            code[i] = _BACK; ref[i] = np.int64(state[4]); val[i] = -dt
+            continue
+        d = _haversine_m(state[2], state[3], lat[i], lon[i])
+        v = d / dt
+        if v > max_speed:
+            # A run of rejected fixes that agree with each other means the anchor was wrong.
+            consistent = False
+            if state[5] > 0.0:
+                dtc = (t[i] - state[6]) / 1e6
+                if dtc > 0.0 and _haversine_m(state[7], state[8], lat[i], lon[i]) / dtc <= max_speed:
+                    consistent = True
+            if consistent:
+                state[5] += 1.0
+            else:
+                state[5] = 1.0
+            state[6] = t[i]; state[7] = lat[i]; state[8] = lon[i]
+            if state[5] >= reanchor_after:
+                state[1] = t[i]; state[2] = lat[i]; state[3] = lon[i]; state[4] = rown[i]
+                state[5] = 0.0
+                continue
+            code[i] = _JUMP; ref[i] = np.int64(state[4]); val[i] = v
+            continue
+        state[1] = t[i]; state[2] = lat[i]; state[3] = lon[i]; state[4] = rown[i]
+        state[5] = 0.0
+    return code, ref, val
+
+
+class FixValidator:
+    """Sequence rules over a file read in chunks; keeps the last kept fix per stream.
+
+    Parameters
+    ----------
+    max_speed_mps : float
+        Fastest plausible movement between two fixes.
+    reanchor_after : int
+        Consecutive consistent rejected fixes after which the stream moves on.
+    """
+
+    def __init__(self, max_speed_mps: float = MAX_SPEED_MPS, reanchor_after: int = REANCHOR_AFTER):
+        self.max_speed = float(max_speed_mps)
+        self.reanchor_after = float(reanchor_after)
+        self.state: dict = {}
+
+    def check(self, keys: np.ndarray, t_us: np.ndarray, lat: np.ndarray, lon: np.ndarray,
+              row_numbers: np.ndarray, reasons: np.ndarray) -> None:
+        """Fill ``reasons`` (in place) for fixes that break a sequence rule.
+
+        Only rows whose reason is still None take part (a row already rejected for its
+        values never becomes anyone's anchor). ``keys`` names each row's stream.
+        """
+        live = np.flatnonzero(reasons == None)  # noqa: E711
+        if live.size == 0:
+            return
+        k = pd.Series(keys[live], dtype=object).fillna("")
+        for key, idx in k.groupby(k, sort=False).indices.items():
+            rows = live[idx]
+            st = self.state.get(key)
+            if st is None:
+                st = self.state[key] = np.zeros(9)
+            code, ref, val = _sequence_kernel(
+                t_us[rows].astype(np.float64), lat[rows], lon[rows],
+                row_numbers[rows].astype(np.float64), st, self.max_speed, self.reanchor_after,
+            )
+            for j in np.flatnonzero(code):
+                r = rows[j]
+                c = code[j]
+                if c == _DUP:
+                    reasons[r] = f"duplicate fix (same time as row {ref[j]})"
+                elif c == _BACK:
+                    reasons[r] = f"time goes backwards ({val[j]:.3f} s before row {ref[j]})"
+                else:
+                    reasons[r] = (f"impossible jump from row {ref[j]}: {val[j]:.0f} m/s "
+                                  f"> {self.max_speed:g} m/s")
