@@ -1,0 +1,198 @@
+"""Reading OpenStreetMap files: validation, conversion to OSM XML, the drivable-way filter.
+
+osmnx reads OSM XML only and netconvert reads OSM XML only, while users hand us ``.osm``,
+``.osm.gz``, ``.osm.bz2`` or ``.osm.pbf``. pyosmium (libosmium) reads all four, so every input
+goes through :func:`convert_osm` once: it writes a full OSM XML copy (for netconvert, which
+needs footways, signals and sidewalk tags) and a drivable-only copy (for osmnx, which would
+otherwise turn every footway and railway into graph edges: ``graph_from_xml`` has no filter).
+
+The drivable filter is osmnx's own ``network_type="drive"`` Overpass filter, re-implemented on
+tags with the same regex semantics (``!~`` means "absent or no regex match").
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from pipeline.errors import InputFileError
+
+#: Suffixes we accept (libosmium picks the format from them).
+SUFFIXES = (".osm", ".osm.gz", ".osm.bz2", ".osm.pbf", ".pbf")
+
+#: osmnx 2.1 ``drive`` filter: tag -> regex that must NOT match (tag absent is fine).
+_DRIVE_EXCLUDE = {
+    "area": re.compile("yes"),
+    "access": re.compile("private"),
+    "highway": re.compile(
+        "abandoned|bridleway|bus_guideway|construction|corridor|cycleway|elevator|escalator|"
+        "footway|no|path|pedestrian|planned|platform|proposed|raceway|razed|rest_area|service|"
+        "services|steps|track"
+    ),
+    "motor_vehicle": re.compile("no"),
+    "motorcar": re.compile("no"),
+    "service": re.compile("alley|driveway|emergency_access|parking|parking_aisle|private"),
+}
+
+
+def is_drivable(tags: dict[str, str]) -> bool:
+    """True when a way's tags pass osmnx's ``drive`` network filter.
+
+    Parameters
+    ----------
+    tags : dict
+        The OSM way's tags.
+    """
+    if "highway" not in tags:
+        return False
+    for key, rx in _DRIVE_EXCLUDE.items():
+        v = tags.get(key)
+        if v is not None and rx.search(v):
+            return False
+    return True
+
+
+@dataclass
+class OsmExtract:
+    """What :func:`convert_osm` produced.
+
+    Attributes
+    ----------
+    full_xml : Path
+        Every node/way/relation of the input as OSM XML (netconvert's input).
+    drive_xml : Path
+        Drivable ways and the nodes they use, as OSM XML (osmnx's input).
+    n_nodes, n_ways, n_drivable_ways : int
+        Counts read from the input.
+    sha256 : str
+        SHA-256 of the input file's bytes.
+    """
+
+    full_xml: Path
+    drive_xml: Path
+    n_nodes: int
+    n_ways: int
+    n_drivable_ways: int
+    n_clipped_ways: int
+    sha256: str
+    way_tags: dict[int, dict[str, str]]
+
+
+def file_sha256(path: Path) -> str:
+    """SHA-256 of a file's bytes (hex)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def check_osm_path(path: Path) -> None:
+    """Reject a path that cannot be an OSM file before any parsing.
+
+    Raises
+    ------
+    InputFileError
+        Missing, not a file, empty, or an unsupported suffix.
+    """
+    if not path.exists():
+        raise InputFileError(path, "no such file")
+    if not path.is_file():
+        raise InputFileError(path, "not a file")
+    if path.stat().st_size == 0:
+        raise InputFileError(path, "file is empty")
+    name = path.name.lower()
+    if not name.endswith(SUFFIXES):
+        raise InputFileError(path, f"unsupported file type (expected one of {', '.join(SUFFIXES)})")
+
+
+def convert_osm(path: Path, workdir: Path) -> OsmExtract:
+    """Read any supported OSM file and write the full and the drivable OSM XML copies.
+
+    Parameters
+    ----------
+    path : Path
+        ``.osm``, ``.osm.gz``, ``.osm.bz2`` or ``.osm.pbf``.
+    workdir : Path
+        Scratch folder for the two XML files.
+
+    Returns
+    -------
+    OsmExtract
+
+    Raises
+    ------
+    InputFileError
+        When libosmium cannot read the file (truncated PBF, text that is not OSM XML, ...) or
+        the file holds no drivable road.
+    """
+    import osmium
+    from osmium.osm import mutable
+
+    check_osm_path(path)
+    full_xml = workdir / "full.osm"
+    drive_xml = workdir / "drive.osm"
+    n_nodes = n_ways = 0
+    node_ids: set[int] = set()
+    drive_ways: list[tuple[int, list[int], dict[str, str]]] = []
+    try:
+        with osmium.SimpleWriter(str(full_xml), overwrite=True) as writer:
+            for obj in osmium.FileProcessor(str(path)):
+                writer.add(obj)
+                if obj.is_node():
+                    n_nodes += 1
+                    node_ids.add(obj.id)
+                elif obj.is_way():
+                    n_ways += 1
+                    tags = {t.k: t.v for t in obj.tags}
+                    if is_drivable(tags):
+                        drive_ways.append((obj.id, [n.ref for n in obj.nodes], tags))
+    except RuntimeError as e:
+        first = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise InputFileError(path, f"not a readable OSM file ({first})") from None
+    if n_nodes == 0 and n_ways == 0:
+        raise InputFileError(path, "no OSM nodes or ways in the file")
+    if not drive_ways:
+        raise InputFileError(path, f"no drivable road in the extract ({n_ways} ways, none a drivable highway)")
+
+    drive_ways, n_clipped = _clip_to_present_nodes(drive_ways, node_ids)
+    if not drive_ways:
+        raise InputFileError(path, "no drivable road in the extract (every drivable way lacks its nodes)")
+    needed = {ref for _, refs, _ in drive_ways for ref in refs}
+    with osmium.SimpleWriter(str(drive_xml), overwrite=True) as writer:
+        for node in osmium.FileProcessor(str(path), osmium.osm.NODE):
+            if node.id in needed:
+                writer.add(node)
+        for wid, refs, tags in drive_ways:
+            writer.add_way(mutable.Way(id=wid, nodes=refs, tags=tags))
+    return OsmExtract(full_xml, drive_xml, n_nodes, n_ways, len(drive_ways), n_clipped, file_sha256(path),
+                      {wid: tags for wid, _, tags in drive_ways})
+
+
+def _clip_to_present_nodes(ways, node_ids):
+    """Cut each way to its longest run of nodes present in the file.
+
+    Extracts clipped at a bounding box keep ways whose far ends reference nodes outside the
+    box; osmnx refuses such ways, and joining across the gap would invent a straight road.
+    The longest run of consecutive present nodes is the part inside the extract.
+    """
+    out, n_clipped = [], 0
+    for wid, refs, tags in ways:
+        if all(r in node_ids for r in refs):
+            out.append((wid, refs, tags))
+            continue
+        n_clipped += 1
+        best: list[int] = []
+        run: list[int] = []
+        for r in refs + [None]:
+            if r is not None and r in node_ids:
+                run.append(r)
+            else:
+                if len(run) > len(best):
+                    best = run
+                run = []
+        if len(best) >= 2:
+            out.append((wid, best, tags))
+    return out, n_clipped
