@@ -1,0 +1,179 @@
+"""Newson & Krumm (2009) hidden Markov model and its Viterbi decoding in log space.
+
+* Emission: Gaussian on the fix-to-road distance, ``log p = -0.5 (d / sigma)^2``.
+* Transition: exponential on ``|route distance - straight distance|``,
+  ``log p = -|d_route - d_gc| / beta``.
+* sigma from the data: ``1.4826 * median`` of the nearest-candidate distances (the MAD estimator
+  N&K used; the along-road error does not show in a distance-to-road, so this is the
+  cross-track sigma). beta from the data: ``median |d_route - d_gc| / ln 2`` over the decoded
+  transitions of a first pass (N&K's estimator, with the first pass standing in for truth).
+
+Why numba for Viterbi: the work per step is small (k x k pairs, k <= 10) but there are many
+steps, each needing a few bounded Dijkstra calls. A numpy formulation would vectorise the k x k
+max-plus but still pay Python overhead per step (~20 µs), more than the whole step costs
+compiled; numba runs the step loop, the routing and the cache without leaving machine code.
+
+Breakage (Valhalla Meili's idea): a time gap, a jump longer than ``breakage_m`` or faster than
+``max_speed_mps``, or a step where no candidate pair has a route within the bound, ends the
+current piece and starts a new one at the next fix, instead of failing the trip.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from pipeline.match.routing import cache_get, cache_put, dijkstra
+
+INF = np.inf
+
+
+@nb.njit(cache=True)
+def collapse_stationary(x, y, radius):
+    """Map each fix to the last kept fix; a fix within ``radius`` of it is not kept.
+
+    Returns ``rep`` (index into the kept fixes for every fix) and the kept fix indices.
+    """
+    m = len(x)
+    rep = np.empty(m, np.int64)
+    keep = np.empty(m, np.int64)
+    nk = 0
+    lx = 0.0
+    ly = 0.0
+    for i in range(m):
+        if nk == 0 or math.hypot(x[i] - lx, y[i] - ly) > radius:
+            keep[nk] = i
+            nk += 1
+            lx = x[i]
+            ly = y[i]
+        rep[i] = nk - 1
+    return rep, keep[:nk]
+
+
+@nb.njit(cache=True)
+def viterbi(ptr, cseg, coff, cdist, fx, fy, ft, sigma, beta, bound_factor, bound_slack,
+            max_speed, max_gap_s, breakage_m, reverse_tol,
+            length, succ_ptr, succ_idx, rev, uturn_pen, dist, pred, seen, done, tmark, stamp,
+            heap_d, heap_v, ck_s, ck_t, c_val, c_lim):
+    """Decode the most likely candidate per fix; every fix must have >= 1 candidate.
+
+    Returns
+    -------
+    choice : int64 array (P,)
+        Chosen candidate index of each fix.
+    start : bool array (P,)
+        True where a piece starts.
+    score : float64 array (C,)
+        Viterbi log score of each candidate (for the quality figure).
+    rdist : float64 array (C,)
+        Route distance of the best transition into each candidate (for beta estimation).
+    """
+    P = len(ptr) - 1
+    C = ptr[P]
+    score = np.full(C, -INF)
+    back = np.full(C, -1, np.int64)
+    rdist = np.full(C, np.nan)
+    emis = -0.5 * (cdist / sigma) ** 2
+    for c in range(ptr[0], ptr[1]):
+        score[c] = emis[c]
+    targets = np.empty(64, np.int32)
+    for p in range(P - 1):
+        a0, a1, b0, b1 = ptr[p], ptr[p + 1], ptr[p + 1], ptr[p + 2]
+        dgc = math.hypot(fx[p + 1] - fx[p], fy[p + 1] - fy[p])
+        dt = ft[p + 1] - ft[p]
+        linked = False
+        if dt <= max_gap_s and dgc <= breakage_m and dgc <= max_speed * max(dt, 1.0) + bound_slack:
+            bound = dgc * bound_factor + bound_slack
+            nt = min(b1 - b0, 64)
+            for j in range(nt):
+                targets[j] = cseg[b0 + j]
+            for a in range(a0, a1):
+                if score[a] == -INF:
+                    continue
+                sa = cseg[a]
+                rem = length[sa] - coff[a]
+                lim = bound - rem
+                # Is a search needed (a target neither trivially reachable nor cached)?
+                need = False
+                if lim >= 0.0:
+                    for b in range(b0, b1):
+                        sb = cseg[b]
+                        if sb == sa and coff[b] >= coff[a] - reverse_tol:
+                            continue
+                        hit, _ = cache_get(ck_s, ck_t, c_val, c_lim, sa, sb, lim)
+                        if not hit:
+                            need = True
+                            break
+                if need:
+                    stamp[0] += 1
+                    st = stamp[0]
+                    dijkstra(sa, lim, targets[:nt], length, succ_ptr, succ_idx, rev, uturn_pen,
+                             dist, pred, seen, done, tmark, st, heap_d, heap_v)
+                    for j in range(nt):
+                        t = targets[j]
+                        cache_put(ck_s, ck_t, c_val, c_lim, sa, t,
+                                  dist[t] if done[t] == st else INF, lim)
+                for b in range(b0, b1):
+                    sb = cseg[b]
+                    if sb == sa and coff[b] >= coff[a] - reverse_tol:
+                        r = max(coff[b] - coff[a], 0.0)
+                    else:
+                        if lim < 0.0:
+                            continue
+                        hit, dd = cache_get(ck_s, ck_t, c_val, c_lim, sa, sb, lim)
+                        if not hit or dd == INF:
+                            continue
+                        r = rem + dd + coff[b]
+                    if r > bound:
+                        continue
+                    v = score[a] - abs(r - dgc) / beta
+                    if v > score[b]:
+                        score[b] = v
+                        back[b] = a
+                        rdist[b] = r
+            for b in range(b0, b1):
+                if score[b] > -INF:
+                    linked = True
+                    break
+        for b in range(b0, b1):
+            if linked:
+                if score[b] > -INF:
+                    score[b] += emis[b]
+            else:
+                score[b] = emis[b]
+                back[b] = -1
+    choice = np.empty(P, np.int64)
+    start = np.zeros(P, np.bool_)
+    p = P - 1
+    while p >= 0:
+        best = ptr[p]
+        for c in range(ptr[p], ptr[p + 1]):
+            if score[c] > score[best]:
+                best = c
+        c = best
+        while True:
+            choice[p] = c
+            if back[c] == -1:
+                start[p] = True
+                break
+            c = back[c]
+            p -= 1
+        p -= 1
+    return choice, start, score, rdist
+
+
+def estimate_sigma(nearest: np.ndarray, lo: float = 2.0, hi: float = 40.0) -> float:
+    """N&K's robust sigma: ``1.4826 * median`` of the nearest-road distances, clipped."""
+    if len(nearest) == 0:
+        return lo
+    return float(np.clip(1.4826 * np.median(nearest), lo, hi))
+
+
+def estimate_beta(residuals: np.ndarray, lo: float = 0.5, hi: float = 50.0) -> float:
+    """N&K's beta: ``median |d_route - d_gc| / ln 2``, clipped."""
+    residuals = residuals[np.isfinite(residuals)]
+    if len(residuals) == 0:
+        return lo
+    return float(np.clip(np.median(residuals) / math.log(2.0), lo, hi))

@@ -1,0 +1,143 @@
+"""The matcher interface and its HMM implementation.
+
+A :class:`Matcher` turns one trip's fixes into a :class:`~pipeline.constructs.match.TripMatch`;
+the stage only talks to this interface, so another backend (e.g. a C++ one) can replace the HMM
+without touching the stage, the workers or the tables.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Protocol
+
+import numpy as np
+
+from pipeline.constructs.match import MatchParams, TripMatch
+from pipeline.match.candidates import find_candidates
+from pipeline.match.compact import MatchNetwork
+from pipeline.match.hmm import collapse_stationary, estimate_beta, estimate_sigma, viterbi
+from pipeline.match.routing import Router
+from pipeline.match.times import piece_rows
+
+
+class Matcher(Protocol):
+    """What the stage needs from a map matcher."""
+
+    net: MatchNetwork
+
+    def match(self, vehicle_id: str, trip_id: str, t: np.ndarray, lon: np.ndarray,
+              lat: np.ndarray) -> TripMatch:
+        """Match one trip (fixes in time order, ``t`` in epoch seconds)."""
+        ...
+
+
+class HmmMatcher:
+    """Newson & Krumm HMM over the segment graph (see :mod:`pipeline.match.hmm`).
+
+    Parameters
+    ----------
+    net : MatchNetwork
+    params : MatchParams, optional
+    """
+
+    #: Starting beta of the first pass when beta is estimated (m).
+    BETA0 = 5.0
+
+    def __init__(self, net: MatchNetwork, params: MatchParams | None = None):
+        self.net = net
+        self.params = params or MatchParams()
+        self.router = Router(net, uturn_penalty_m=self.params.uturn_penalty_m)
+
+    # -- one trip -----------------------------------------------------------------------
+    def match(self, vehicle_id, trip_id, t, lon, lat) -> TripMatch:
+        """Match one trip; never raises for bad fixes (the status says what happened)."""
+        p = self.params
+        t = np.asarray(t, np.float64)
+        n = len(t)
+        res = TripMatch(vehicle_id=vehicle_id, trip_id=trip_id, status="ok", n_fixes=n)
+        if n < p.min_fixes:
+            res.status = "too_few_fixes"
+            res.message = f"{n} fix(es); at least {p.min_fixes} needed"
+            return res
+        xy = self.net.to_metric(lon, lat)
+        if not np.isfinite(xy).all():
+            res.status = "off_network"
+            res.message = "coordinates outside the network's projection"
+            return res
+        sigma = p.sigma_m if p.sigma_m is not None else self._sigma_from_data(xy)
+        radius = p.radius_m if p.radius_m is not None else max(35.0, 5.0 * sigma)
+        collapse = p.collapse_m if p.collapse_m is not None else min(sigma, 10.0)
+        rtol = p.reverse_tol_m if p.reverse_tol_m is not None else min(2.0 * sigma, 30.0)
+        rep, keep = collapse_stationary(xy[:, 0], xy[:, 1], collapse)
+        last = np.r_[keep[1:] - 1, n - 1]
+        ptr, cseg, coff, cdist = find_candidates(self.net, xy[keep], radius, p.k)
+        has = np.diff(ptr) > 0
+        if not has.any():
+            res.status = "off_network"
+            res.message = f"no road within {radius:.0f} m of any fix"
+            res.sigma_m = sigma
+            return res
+        # Fixes without candidates drop out of the HMM (their neighbours are linked directly).
+        kf = np.flatnonzero(has)
+        ptr_k = np.r_[0, np.cumsum(np.diff(ptr)[kf])].astype(np.int64)
+        fx, fy = xy[keep[kf], 0], xy[keep[kf], 1]
+        ft = t[keep[kf]]
+        run = lambda beta: viterbi(  # noqa: E731
+            ptr_k, cseg, coff, cdist, fx, fy, ft, sigma, beta, p.bound_factor, p.bound_slack_m,
+            p.max_speed_mps, p.max_gap_s, p.breakage_m, rtol, *self.router.kernel_args())
+        beta = p.beta_m if p.beta_m is not None else self.BETA0
+        choice, start, score, rdist = run(beta)
+        if p.beta_m is None:
+            steps = ~start[1:]
+            dgc = np.hypot(np.diff(fx), np.diff(fy))
+            est = estimate_beta(np.abs(rdist[choice[1:]] - dgc)[steps])
+            if abs(est - beta) > 0.25 * beta:
+                beta = est
+                choice, start, score, rdist = run(beta)
+        res.sigma_m, res.beta_m = sigma, beta
+        self._assemble(res, kf, keep, last, rep, t, choice, start, cseg, coff, cdist, sigma, rtol)
+        return res
+
+    # -- helpers ------------------------------------------------------------------------
+    def _sigma_from_data(self, xy: np.ndarray) -> float:
+        # A subsample is enough for a median and keeps this off the hot path.
+        step = max(1, len(xy) // 200)
+        ptr, _, _, dist = find_candidates(self.net, xy[::step], 60.0, 1)
+        return estimate_sigma(dist)
+
+    def _assemble(self, res, kf, keep, last, rep, t, choice, start, cseg, coff, cdist, sigma, rtol):
+        n_rep = np.bincount(rep, minlength=len(keep))
+        starts = np.flatnonzero(start)
+        ends = np.r_[starts[1:], len(choice)]
+        seq = 0
+        piece = 0
+        matched = 0
+        like = []
+        for s, e in zip(starts, ends):
+            if e - s < 2:
+                continue
+            c = choice[s:e]
+            kidx = kf[s:e]
+            # The original fixes a kept fix stands for run up to the next kept fix with candidates.
+            nf = n_rep[kidx].astype(np.int64)
+            rows = piece_rows(self.router, cseg[c], coff[c], t[keep[kidx]], t[last[kidx]], nf, rtol)
+            for sidx, te, tx, fr, cnt in rows:
+                res.rows.append((seq, sidx, te, tx, piece, fr, cnt))
+                seq += 1
+            matched += int(nf.sum())
+            like.append(cdist[c])
+            piece += 1
+        res.n_pieces = piece
+        res.n_matched = matched
+        if piece == 0:
+            res.status = "unmatched"
+            res.message = "no two consecutive fixes could be linked by a route"
+            return
+        d = np.concatenate(like)
+        res.mean_dist_m = float(d.mean())
+        res.score = float(matched / res.n_fixes * np.mean(np.exp(-0.5 * (d / sigma) ** 2)))
+        res.status = "ok" if piece == 1 else "split"
+        if piece > 1:
+            res.message = f"{piece} pieces (gaps, jumps or unreachable steps)"
+        if not math.isfinite(res.score):
+            res.score = 0.0
