@@ -1,5 +1,90 @@
-"""CLI commands of the mine stage (thin layer over pipeline.mine)."""
+"""CLI commands of the mine stage (thin layer over pipeline.mine): mine, predict, ingest density."""
 
 from __future__ import annotations
 
-from cli.apps import app  # noqa: F401
+from pathlib import Path
+
+import typer
+
+from cli.apps import app, ingest_app
+from cli.common import db_path, emit
+
+
+@app.command("mine")
+def mine_cmd(
+    vehicle: str = typer.Option(None, "--vehicle", help="Only this vehicle (default: every vehicle with matched trips)."),
+    capacity: int = typer.Option(100, "--capacity", help="Routes kept per vehicle; a new route replaces the rarest."),
+    order: int = typer.Option(1, "--order", help="Markov order k (next segment depends on the last k)."),
+    min_fraction: float = typer.Option(0.5, "--min-fraction", help="Trim end segments covered less than this."),
+) -> None:
+    """Routes, Markov transitions, segment energy stats and flows from the matched trips."""
+    from pipeline.db import connect
+    from pipeline.mine.stage import mine
+
+    con = connect(db_path())
+    res = mine(con, vehicle=vehicle, capacity=capacity, order=order, min_fraction=min_fraction)
+
+    def human(r):
+        print(f"{r['vehicles']} vehicles, {r['trips']} trips -> {r['routes']} routes "
+              f"({r['routes_evicted']} evicted), {r['transitions']} transitions")
+        print(f"storage: route store {r['routes_bytes']} B, Markov model {r['markov_bytes']} B")
+        for v, e in r["energy"].items():
+            print(f"  {v}: {e['electric_traversals']}/{e['traversals']} traversals electric; "
+                  f"{e['segments_observed']} segments observed, {e['segments_model']} modelled")
+        print(f"flows: {r['flow_rows']} rows on {r['flow_segments']} segments")
+
+    emit(res, human)
+
+
+@app.command("predict")
+def predict_cmd(
+    vehicle: str = typer.Option(..., "--vehicle", help="Vehicle id."),
+    segment: str = typer.Option(..., "--segment", help="The segment the car is on (r_i)."),
+    prefix: str = typer.Option(None, "--prefix", help="Segments driven so far this trip, comma-separated."),
+    model: str = typer.Option("routes", "--model", help="routes (the paper's route store) or markov."),
+    top: int = typer.Option(20, "--top", help="Rows shown in the human output (JSON has all)."),
+) -> None:
+    """p_s for every segment reachable from SEGMENT, from the mined model."""
+    from pipeline.db import connect
+    from pipeline.mine.predict import predict
+
+    con = connect(db_path(), read_only=True)
+    pre = [s.strip() for s in prefix.split(",") if s.strip()] if prefix else None
+    res = predict(con, vehicle, segment, prefix=pre, model=model)
+
+    def human(r):
+        print(f"vehicle {r['vehicle']} on {r['segment']} ({r['model']} model): {r['message']}")
+        for s, p in list(r["probabilities"].items())[:top]:
+            print(f"  {p:8.4f}  {s}")
+        if len(r["probabilities"]) > top:
+            print(f"  ... {len(r['probabilities']) - top} more (--json for all)")
+
+    emit(res, human)
+
+
+@ingest_app.command("density")
+def ingest_density_cmd(
+    file: Path = typer.Argument(..., help="Footfall CSV, segment_id,hour,persons CSV, or SUMO edgeData XML."),
+    locations: Path = typer.Option(None, "--locations", help="Counter locations CSV (footfall layout)."),
+    fmt: str = typer.Option(None, "--format", help="footfall | csv | edgedata (default: detected)."),
+    sigma_m: float = typer.Option(150.0, "--sigma-m", help="Footfall: Gaussian distance-decay sigma (m)."),
+    cutoff_m: float = typer.Option(450.0, "--cutoff-m", help="Footfall: no spreading beyond this distance (m)."),
+) -> None:
+    """Pedestrian counts into pedestrian_density (d_s per segment and hour)."""
+    from pipeline.db import connect
+    from pipeline.mine.density import ingest_density
+
+    con = connect(db_path())
+    res = ingest_density(con, file, locations=locations, fmt=fmt, sigma_m=sigma_m, cutoff_m=cutoff_m)
+
+    def human(r):
+        if r["files_skipped_as_already_ingested"]:
+            print(f"{file}: already ingested, skipped")
+            return
+        print(f"{file} ({r['format']}): {r['rows_ok']} readings, {r['rows_bad']} quarantined, "
+              f"{r['segments']} segments with a density")
+        for k in ("counters_without_location", "locations_without_counts", "counters_off_network", "unknown_edges"):
+            if r.get(k):
+                print(f"  {k.replace('_', ' ')}: {', '.join(map(str, r[k]))}")
+
+    emit(res, human)

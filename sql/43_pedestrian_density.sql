@@ -1,4 +1,6 @@
--- Pedestrian density d_s per segment and hour (hour 0-23, or hour of week 0-167 with how='week').
+-- Pedestrian density d_s per segment and hour of day (0-23): persons per hour along the segment,
+-- the mean over all days with a reading. The hour-of-week profile is in pedestrian_density_week.
+-- source: footfall | edgedata | csv. A segment with no row has no estimate (unknown, not zero).
 CREATE TABLE IF NOT EXISTS pedestrian_density (
     segment_id   VARCHAR NOT NULL,
     hour         INTEGER NOT NULL,

@@ -13,6 +13,9 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from fractions import Fraction
 
+#: Marks "the trip ends here" in next-segment distributions (same convention as ``transitions``).
+END = ""
+
 
 def _remaining(segments: Sequence[str], origin: str, prefix: Sequence[str] | None) -> list[str] | None:
     """The part of a route from ``origin`` on, or None when the route is not consistent."""
@@ -24,6 +27,46 @@ def _remaining(segments: Sequence[str], origin: str, prefix: Sequence[str] | Non
             continue
         return list(segments[k:])
     return None
+
+
+def consistent_routes(
+    routes: Iterable[tuple[str, Sequence[str], float]],
+    origin: str,
+    prefix: Sequence[str] | None = None,
+    exact: bool = False,
+) -> list[tuple[str, float | Fraction, list[str]]]:
+    """The routes a car on ``origin`` (after ``prefix``) may be driving, with their counts.
+
+    Parameters
+    ----------
+    routes : iterable of (route_id, segments, count)
+    origin : str
+        The segment the car is on.
+    prefix : sequence of str, optional
+        Segments driven so far this trip, ending with ``origin``.
+    exact : bool
+        Counts as :class:`fractions.Fraction` instead of float.
+
+    Returns
+    -------
+    list of (route_id, count, remaining_segments)
+        ``remaining_segments`` starts with ``origin``; routes with count <= 0 are left out.
+
+    Raises
+    ------
+    ValueError
+        When ``prefix`` does not end with ``origin``.
+    """
+    if prefix and prefix[-1] != origin:
+        raise ValueError("prefix must end with the origin segment")
+    kept = []
+    for rid, segs, c in routes:
+        if c <= 0:
+            continue
+        rest = _remaining(segs, origin, prefix)
+        if rest is not None:
+            kept.append((rid, Fraction(c) if exact else float(c), rest))
+    return kept
 
 
 def route_probabilities(
@@ -46,11 +89,9 @@ def route_probabilities(
     dict
         route_id -> probability (sums to 1), empty when no route passes ``origin``.
     """
-    if prefix and prefix[-1] != origin:
-        raise ValueError("prefix must end with the origin segment")
-    kept = [(rid, float(c)) for rid, segs, c in routes if c > 0 and _remaining(segs, origin, prefix) is not None]
-    total = sum(c for _, c in kept)
-    return {rid: c / total for rid, c in kept} if total > 0 else {}
+    kept = consistent_routes(routes, origin, prefix)
+    total = sum(c for _, c, _ in kept)
+    return {rid: c / total for rid, c, _ in kept} if total > 0 else {}
 
 
 def segment_probabilities(
@@ -76,19 +117,39 @@ def segment_probabilities(
     dict
         segment_id -> p_s; ``p[origin] == 1`` whenever any route passes the origin.
     """
-    routes = list(routes)
-    kept = []
-    for rid, segs, c in routes:
-        if c <= 0:
-            continue
-        rest = _remaining(segs, origin, prefix)
-        if rest is not None:
-            kept.append((Fraction(c) if exact else float(c), set(rest)))
-    total = sum(c for c, _ in kept)
+    kept = consistent_routes(routes, origin, prefix, exact=exact)
+    total = sum(c for _, c, _ in kept)
     out: dict = {}
     if not total:
         return out
-    for c, segs in kept:
-        for s in segs:
+    for _, c, rest in kept:
+        for s in set(rest):
             out[s] = out.get(s, 0) + c
     return {s: (v / total) for s, v in out.items()}
+
+
+def next_segment_probabilities(
+    routes: Iterable[tuple[str, Sequence[str], float]],
+    origin: str,
+    prefix: Sequence[str] | None = None,
+) -> dict[str, float]:
+    """Distribution of the segment after ``origin`` under the route model (``END`` = trip ends).
+
+    Parameters
+    ----------
+    routes : iterable of (route_id, segments, count)
+    origin : str
+    prefix : sequence of str, optional
+
+    Returns
+    -------
+    dict
+        next segment id (or ``END``) -> probability; empty when no route passes ``origin``.
+    """
+    kept = consistent_routes(routes, origin, prefix)
+    total = sum(c for _, c, _ in kept)
+    out: dict[str, float] = {}
+    for _, c, rest in kept:
+        nxt = rest[1] if len(rest) > 1 else END
+        out[nxt] = out.get(nxt, 0.0) + c / total
+    return out
