@@ -65,3 +65,32 @@ def run_kerb(*args: str, db: Path | None = None, check: bool = False, env: dict 
 def kerb():
     """The CLI runner as a fixture."""
     return run_kerb
+
+
+@pytest.fixture(scope="session")
+def helsinki_network(tmp_path_factory, helsinki_pbf) -> Path:
+    """DB path of the Helsinki network, built once per session (segments, successors, SUMO net, mapping).
+
+    Shared by every stage's tests: treat it as read-only. A test that writes should use
+    ``helsinki_network_copy`` (the SUMO net path stored in it stays the session's net).
+    """
+    from pipeline.db import connect
+    from pipeline.network import build_network
+
+    db = tmp_path_factory.mktemp("helsinki_network") / "kerb.duckdb"
+    con = connect(db)
+    try:
+        build_network(con, helsinki_pbf, max_segment_m=100.0)
+    finally:
+        con.close()
+    return db
+
+
+@pytest.fixture
+def helsinki_network_copy(helsinki_network, tmp_path) -> Path:
+    """A private, writable copy of the session's Helsinki network database."""
+    import shutil
+
+    db = tmp_path / "kerb.duckdb"
+    shutil.copyfile(helsinki_network, db)
+    return db
