@@ -55,3 +55,23 @@ def ingest_gps_cmd(
     finally:
         con.close()
     emit(result, _human)
+
+
+@ingest_app.command("can")
+def ingest_can_cmd(
+    files: list[Path] = typer.Argument(..., help="CAN logs: candump .log/.log.gz, .asc, .blf, .trc."),
+    vehicle: str = typer.Option(..., "--vehicle", help="Vehicle id."),
+    dbc: Path = typer.Option(..., "--dbc", help="DBC file for the bus."),
+    signals: Optional[Path] = typer.Option(None, "--signals", help="Signal map TOML (which DBC signal is which quantity)."),
+    gap_s: float = typer.Option(300.0, "--gap-s", help="Time gap (s) that ends a trip."),
+) -> None:
+    """Ingest CAN logs: decoded with the DBC, mapped signals on a 1 Hz grid in can_signals."""
+    from pipeline.db import connect
+    from pipeline.ingest.can_load import ingest_can
+
+    con = connect(db_path())
+    try:
+        result = ingest_can(con, [str(f) for f in files], vehicle=vehicle, dbc=dbc, signals=signals, gap_s=gap_s)
+    finally:
+        con.close()
+    emit(result, _human)

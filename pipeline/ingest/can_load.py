@@ -1,0 +1,80 @@
+"""CAN ingest: decode each log, put the mapped signals on the 1 Hz grid, re-split trips."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pipeline.constructs.ingest import FileResult
+from pipeline.errors import KerbError
+from pipeline.ingest.can import decode_frames, failure_rows, iter_frames, load_dbc
+from pipeline.ingest.files import quarantine
+from pipeline.ingest.resample import insert_grid, to_grid
+from pipeline.ingest.run import ingest_files
+from pipeline.ingest.signals import load_signal_map
+from pipeline.ingest.trips import GAP_S, resplit_trips
+from pipeline.progress import step
+
+#: A grid second farther than this from every sample of a signal is NULL for it.
+MAX_GAP_S = 2.0
+
+
+def ingest_can(con, paths, vehicle: str, dbc, signals=None, gap_s: float = GAP_S) -> dict:
+    """``kerb ingest can``: decode CAN logs into ``can_signals`` (one transaction per file).
+
+    Parameters
+    ----------
+    con : duckdb.DuckDBPyConnection
+    paths : list of path
+        candump .log(.gz), .asc, .blf, .trc.
+    vehicle : str
+    dbc : path
+        DBC for the bus.
+    signals : path, optional
+        Signal map TOML (see :mod:`pipeline.ingest.signals`).
+    gap_s : float
+        Trip gap for the re-split (ignition from CAN can end trips).
+
+    Returns
+    -------
+    dict
+        Counts incl. ``frames_read``, ``frames_decoded``, ``frames_unknown``, ``signal_rows``.
+    """
+    if not vehicle:
+        raise KerbError("--vehicle is required for CAN logs")
+    db = load_dbc(dbc)
+    smap = load_signal_map(signals, db)
+
+    def load(con, path, sha, run_id):
+        fr = load_can_file(con, path, sha, run_id, vehicle, db, smap)
+        resplit_trips(con, [vehicle], gap_s=gap_s)
+        return fr
+
+    out = ingest_files(con, paths, "can", load, {"vehicle": vehicle, "dbc": str(dbc), "signals": str(signals)},
+                       vehicle)
+    for k in ("frames_read", "frames_decoded", "frames_unknown", "frames_failed", "signal_rows"):
+        out.setdefault(k, 0)
+    out["signals"] = {q: f"{m}.{s}" for q, (m, s) in smap.signals.items()}
+    return out
+
+
+def load_can_file(con, source, sha: str, run_id, vehicle: str, db, smap) -> FileResult:
+    """Decode one log and write its grid rows and quarantine rows (caller's transaction)."""
+    name = str(source)
+    bad: list = []
+    dec = decode_frames(iter_frames(source, None, bad), db, smap)
+    step(f"{Path(name).name}: {dec.frames_read} frames, {dec.frames_decoded} decoded, "
+         f"{dec.frames_unknown} unknown id, {dec.frames_failed} failed")
+    rows = bad + failure_rows(dec, db)
+    quarantine(con, name, rows, sha, run_id)
+    grid = to_grid(dec.samples, max_gap_s=MAX_GAP_S)
+    for q, f in smap.scale.items():
+        grid[q] = grid[q] * f
+    inserted, overlapping = insert_grid(con, grid, vehicle, sha, "can")
+    rows_bad = dec.frames_failed + sum(1 for r in bad)
+    return FileResult(
+        path=name, sha256=sha, kind="can", rows_ok=dec.frames_decoded, rows_bad=rows_bad, vehicles=[vehicle],
+        extra={"frames_read": dec.frames_read, "frames_decoded": dec.frames_decoded,
+               "frames_unknown": dec.frames_unknown, "frames_failed": dec.frames_failed,
+               "frames_other_channel": dec.frames_other_channel, "signal_rows": inserted,
+               "signal_rows_overlapping": overlapping},
+    )
