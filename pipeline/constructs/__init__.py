@@ -1,0 +1,1 @@
+"""Value types (dataclasses) shared between stages."""

@@ -1,0 +1,121 @@
+"""Value types of the planner: one optimisation instance and its solution.
+
+An :class:`Instance` is what ``kerb solve`` reads from JSON and what ``kerb plan`` builds from
+the tables for one origin segment and hour. A :class:`Solution` is what every solver (the exact
+knapsack path or HiGHS) returns, so the two can be compared field by field.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+#: Contract names of the three problems of the paper.
+PROBLEMS = ("expected", "robust", "flow")
+
+
+@dataclass(frozen=True)
+class Route:
+    """A stored route: its segments in driving order and how often it was driven."""
+
+    route_id: str
+    segments: tuple[str, ...]
+    count: float
+
+    def as_tuple(self) -> tuple[str, tuple[str, ...], float]:
+        """The ``(route_id, segments, count)`` triple that :mod:`pipeline.mine.probability` takes."""
+        return (self.route_id, self.segments, self.count)
+
+
+@dataclass(frozen=True)
+class SegmentData:
+    """What the planner knows of a segment: EV energy ē_s, pedestrians d_s, relative flow f_s."""
+
+    energy_kwh: float
+    pedestrians: float = 0.0
+    flow: float = 1.0
+
+
+@dataclass(frozen=True)
+class FleetGroup:
+    """Identical vehicles sharing an origin, a budget and a route store."""
+
+    group_id: str
+    vehicles: float
+    budget_kwh: float
+    origin: str
+    routes: tuple[Route, ...]
+
+
+@dataclass(frozen=True)
+class Instance:
+    """One planning problem (paper Problems 1–3), single vehicle or fleet.
+
+    With ``fleet`` non-empty the top-level ``routes``/``budget_kwh``/``origin`` are unused.
+    """
+
+    problem: str
+    segments: dict[str, SegmentData]
+    budget_kwh: float = 0.0
+    origin: str = ""
+    routes: tuple[Route, ...] = ()
+    green_zones: frozenset[str] = frozenset()
+    fleet: tuple[FleetGroup, ...] = ()
+    pollutant_caps: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class Solution:
+    """The answer to an :class:`Instance` (the ``kerb solve --json`` fields).
+
+    ``x`` is ``{segment: fraction}`` for one vehicle, ``{group: {segment: fraction}}`` for a fleet.
+    """
+
+    status: str
+    objective: float | None
+    x: dict
+    probabilities: dict
+    expected_energy_kwh: float | dict | None = None
+    worst_route_energy_kwh: float | dict | None = None
+    pollutant_units: dict | None = None
+    message: str = ""
+    #: When infeasible: the binding constraint and the best value reachable on it.
+    best_achievable: dict | None = None
+
+    def as_dict(self) -> dict:
+        """The JSON shape of ``kerb solve``."""
+        out = {
+            "status": self.status,
+            "objective": self.objective,
+            "x": self.x,
+            "probabilities": self.probabilities,
+            "expected_energy_kwh": self.expected_energy_kwh,
+            "worst_route_energy_kwh": self.worst_route_energy_kwh,
+            "message": self.message,
+        }
+        if self.pollutant_units is not None:
+            out["pollutant_units"] = self.pollutant_units
+        if self.best_achievable is not None:
+            out["best_achievable"] = self.best_achievable
+        return out
+
+
+@dataclass
+class ScheduleTable:
+    """Precomputed x_i^i(E) for every origin segment i × hour of one vehicle.
+
+    Problems 1/3: ``x = 1 if c <= 0 else clamp((E - a) / c, 0, 1)`` with ``a[o, h]`` the
+    expected energy of the segments ranked above the origin and ``c[o, h]`` that of the origin's
+    tie group. Problem 2: ``breakpoints[(o, h)] = [(E, x), ...]`` (piecewise linear).
+    """
+
+    vehicle: str
+    problem: str
+    energy: str
+    origins: list[str]
+    hours: int
+    a: object = None                 # ndarray (O, H) or None
+    c: object = None                 # ndarray (O, H) or None
+    own_energy: object = None        # ndarray (O,)
+    breakpoints: dict | None = None  # (o, h) -> [(E, x), ...]
+    density_missing: object = None   # ndarray (O, H) bool: origin had no density that hour
+    lineage: dict = field(default_factory=dict)

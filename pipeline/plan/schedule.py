@@ -1,0 +1,123 @@
+"""Precomputed schedules: the current segment's EV fraction as a function of remaining energy.
+
+The car re-plans on every segment and applies only the current segment's x, so the table
+needs ``x_i^i(E)`` for each origin i and hour (density, hence the ranking, changes by hour).
+
+Problems 1/3 (continuous knapsack, see knapsack.py): on origin i, p_i = 1 and the greedy
+fills tie groups in decreasing ratio. With ``a`` = expected energy Σ p_s ē_s of the segments
+ranked strictly above i and ``c`` = that of i's tie group (i's own ē_i when it has no tie),
+i's group receives nothing until E > a, then (E − a)/c each, up to 1:
+
+    x_i^i(E) = clamp((E − a) / c, 0, 1)            (c = 0: the origin costs nothing, x = 1)
+
+Problem 2: ``x_i^i(E)`` is piecewise linear (parametric LP); its breakpoints are traced exactly
+by :meth:`pipeline.plan.problems.RobustLP.breakpoints`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.constructs.instance import ScheduleTable
+from pipeline.mine.probability import _remaining, segment_probabilities
+from pipeline.plan.inputs import HOURS, PlanInputs
+from pipeline.plan.knapsack import TIE_RTOL
+from pipeline.plan.problems import RobustLP
+from pipeline.progress import track
+
+
+def x_closed_form(a: float, c: float, budget: float) -> float:
+    """``clamp((E − a)/c, 0, 1)``; 1 when the origin's group costs nothing."""
+    if c <= 0:
+        return 1.0
+    return min(max((budget - a) / c, 0.0), 1.0)
+
+
+def closed_form(cost: np.ndarray, ratio: np.ndarray, col: int) -> tuple[np.ndarray, np.ndarray]:
+    """``a`` and ``c`` for origin column ``col`` at every hour.
+
+    Parameters
+    ----------
+    cost : ndarray (n,)
+        p_s ē_s (``cost[col] = ē_i`` since p_i = 1).
+    ratio : ndarray (H, n)
+        d_s (× f_s) per hour.
+    col : int
+
+    Returns
+    -------
+    a, c : ndarray (H,)
+    """
+    r_i = ratio[:, col:col + 1]
+    tie = np.abs(ratio - r_i) <= TIE_RTOL * np.maximum(np.abs(ratio), np.abs(r_i))
+    above = (ratio > r_i) & ~tie
+    pos = cost > 0
+    a = (above & pos) @ cost
+    c = (tie & pos) @ cost
+    if cost[col] <= 0:
+        c = np.zeros_like(c)
+    return a, c
+
+
+def origin_arrays(inp: PlanInputs, origin: str) -> tuple[np.ndarray, np.ndarray, list[np.ndarray], int]:
+    """Global column indices, probabilities, routes (local columns) and the origin's column."""
+    routes = inp.routes_through(origin)
+    probs = segment_probabilities(routes, origin)
+    keys = list(probs)
+    local = {s: k for k, s in enumerate(keys)}
+    idx = np.fromiter((inp.index[s] for s in keys), dtype=np.int64, count=len(keys))
+    p = np.fromiter((float(probs[s]) for s in keys), dtype=float, count=len(keys))
+    rcols = []
+    for _, segs, _ in routes:
+        tail = _remaining(segs, origin, None)
+        if tail is not None:
+            rcols.append(np.array(sorted({local[s] for s in tail}), dtype=np.int64))
+    return idx, p, rcols, local[origin]
+
+
+def compute_schedule(inp: PlanInputs, problem: str = "expected", progress: bool = True) -> ScheduleTable:
+    """Schedules for every origin segment × hour of one vehicle.
+
+    Parameters
+    ----------
+    inp : PlanInputs
+    problem : {"expected", "robust", "flow"}
+
+    Returns
+    -------
+    ScheduleTable
+    """
+    origins = list(inp.by_segment)
+    O = len(origins)
+    a = np.zeros((O, HOURS))
+    c = np.zeros((O, HOURS))
+    own = np.zeros(O)
+    miss = np.zeros((O, HOURS), dtype=bool)
+    bps: dict = {} if problem == "robust" else None
+    it = track(range(O), f"plan {inp.vehicle} ({problem})", total=O) if progress else range(O)
+    for o in it:
+        origin = origins[o]
+        idx, p, rcols, col = origin_arrays(inp, origin)
+        e = inp.energy[idx]
+        own[o] = e[col]
+        miss[o] = ~inp.density_known[:, idx[col]]
+        ratio = inp.density[:, idx]
+        if problem == "flow":
+            ratio = ratio * inp.flow[:, idx]
+        if problem != "robust":
+            a[o], c[o] = closed_form(p * e, ratio, col)
+            continue
+        lp = RobustLP(e, rcols, p * ratio[0] * e)  # built once per origin; hours change costs
+        done: dict[bytes, list] = {}
+        for h in range(HOURS):
+            val = p * ratio[h] * e
+            key = val.tobytes()
+            if key not in done:
+                lp.set_value(val)
+                done[key] = lp.breakpoints(col)
+            bps[(o, h)] = done[key]
+    return ScheduleTable(
+        vehicle=inp.vehicle, problem=problem, energy=inp.energy_source, origins=origins, hours=HOURS,
+        a=None if problem == "robust" else a, c=None if problem == "robust" else c, own_energy=own,
+        breakpoints=bps, density_missing=miss, lineage=inp.lineage(),
+    )
