@@ -75,3 +75,23 @@ def ingest_can_cmd(
     finally:
         con.close()
     emit(result, _human)
+
+
+@ingest_app.command("obd")
+def ingest_obd_cmd(
+    files: list[Path] = typer.Argument(..., help="Polled OBD-II logs (CSV: time, header, pid, data|response)."),
+    vehicle: str = typer.Option(..., "--vehicle", help="Vehicle id."),
+    pids: Optional[Path] = typer.Option(None, "--pids", help="PID table CSV (e.g. the Prius Gen III table); default: standard mode 01 PIDs."),
+    signals: Optional[Path] = typer.Option(None, "--signals", help="TOML with an [obd] table: quantity = \"HEADER:ShortName\"."),
+    gap_s: float = typer.Option(300.0, "--gap-s", help="Time gap (s) that ends a trip."),
+) -> None:
+    """Ingest polled OBD-II logs decoded with a PID table (safe equation evaluator)."""
+    from pipeline.db import connect
+    from pipeline.ingest.obd_load import ingest_obd
+
+    con = connect(db_path())
+    try:
+        result = ingest_obd(con, [str(f) for f in files], vehicle=vehicle, pids=pids, signals=signals, gap_s=gap_s)
+    finally:
+        con.close()
+    emit(result, _human)
