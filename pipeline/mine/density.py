@@ -41,6 +41,7 @@ from pipeline.mine import edgedata, footfall
 
 SIGMA_M = 150.0
 CUTOFF_M = 3 * SIGMA_M
+NAME_RADIUS_M = 50.0
 FORMATS = ("footfall", "csv", "edgedata")
 
 
@@ -59,15 +60,10 @@ def detect_format(path: Path) -> str:
 
 
 def _segment_geometries(con: duckdb.DuckDBPyConnection):
-    """Segments as a metric GeoDataFrame (segment_id, name, geometry)."""
-    import geopandas as gpd
-    import shapely
+    """Segments in the network's metric CRS (segment_id, name, geometry)."""
+    from pipeline.network.store import metric_crs, segments_frame
 
-    df = con.execute("SELECT segment_id, name, geometry FROM segments WHERE geometry IS NOT NULL").df()
-    if df.empty:
-        raise KerbError("no road segments with geometry in the database (run `kerb network build` first)")
-    g = gpd.GeoDataFrame(df[["segment_id", "name"]], geometry=shapely.from_wkb(df["geometry"].map(bytes)), crs=4326)
-    return g.to_crs(g.estimate_utm_crs())
+    return segments_frame(con)[["segment_id", "name", "geometry"]].to_crs(metric_crs(con))
 
 
 def kernel_weights(con: duckdb.DuckDBPyConnection, points: pd.DataFrame, sigma_m: float = SIGMA_M,
@@ -83,7 +79,7 @@ def kernel_weights(con: duckdb.DuckDBPyConnection, points: pd.DataFrame, sigma_m
     -------
     (pandas.DataFrame, pandas.DataFrame)
         counter, segment_id, distance_m, w; and per counter its nearest segment
-        (counter, nearest_segment_id, nearest_name, distance_m, n_segments).
+        (counter, nearest_segment_id, nearest_name, distance_m, n_segments, names_within_50m).
     """
     import geopandas as gpd
 
@@ -99,11 +95,14 @@ def kernel_weights(con: duckdb.DuckDBPyConnection, points: pd.DataFrame, sigma_m
             rows.append((name, segs["segment_id"].iat[i], float(dist), math.exp(-dist**2 / (2 * sigma_m**2))))
         if len(idx):
             j = idx[int(np.argmin(d))]
-            near.append((name, segs["segment_id"].iat[j], segs["name"].iat[j], float(d.min()), len(idx)))
+            # Street names close by: the spot check that a counter lands on the street it is named after.
+            close = sorted({str(segs["name"].iat[i]) for i, x in zip(idx, d) if x <= NAME_RADIUS_M and segs["name"].iat[i]})
+            near.append((name, segs["segment_id"].iat[j], segs["name"].iat[j], float(d.min()), len(idx), close))
         else:
-            near.append((name, None, None, None, 0))
+            near.append((name, None, None, None, 0, []))
     return (pd.DataFrame(rows, columns=["counter", "segment_id", "distance_m", "w"]),
-            pd.DataFrame(near, columns=["counter", "nearest_segment_id", "nearest_name", "distance_m", "n_segments"]))
+            pd.DataFrame(near, columns=["counter", "nearest_segment_id", "nearest_name", "distance_m", "n_segments",
+                                        "names_within_50m"]))
 
 
 def spread(weights: pd.DataFrame, profile: pd.DataFrame, key: str) -> pd.DataFrame:

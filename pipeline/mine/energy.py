@@ -91,12 +91,13 @@ def traversal_energy(con: duckdb.DuckDBPyConnection, vehicle: str,
     a = ms["a"].to_numpy(float)
     b = ms["b"].to_numpy(float)
     dur = b - a
-    # Samples i with t[i] in [a, b], plus the one before a (its step reaches into the window).
+    # Steps lo..hi-1 span the window: lo is the last sample at or before a, hi the first at or after b.
     lo = np.clip(np.searchsorted(t, a, "right") - 1, 0, len(t) - 1)
     hi = np.clip(np.searchsorted(t, b, "left"), 0, len(t) - 1)
     inside = (a >= t[0]) & (b <= t[-1]) & (dur > 0)
     covered = inside & (bad_steps[hi] - bad_steps[lo] == 0)
-    all_ev = (non_ev[hi + 1] - non_ev[lo]) == 0
+    # Mode samples at or after t_exit belong to the next segment (the switch happens there).
+    all_ev = (non_ev[np.maximum(hi, lo + 1)] - non_ev[lo]) == 0
     kwh = (np.interp(b, t, energy_kj) - np.interp(a, t, energy_kj)) / 3600.0
     with np.errstate(invalid="ignore", divide="ignore"):
         mean_v = np.where(dur > 0, (np.interp(b, t, speed_int) - np.interp(a, t, speed_int)) / dur, np.nan)
