@@ -27,7 +27,10 @@ class MatchParams:
     bound_factor, bound_slack_m : float
         Route search bound = straight distance x factor + slack.
     max_speed_mps : float
-        Faster jumps are breaks (a fix jumping across the city).
+        A fix reached faster than this cannot be linked (a fix jumping across the city).
+    max_skip : int
+        Up to ``max_skip - 1`` unlinkable fixes in a row are skipped as outliers before the
+        trip is split.
     max_gap_s, breakage_m : float
         A longer time gap or straight jump splits the trip into pieces.
     uturn_penalty_m : float
@@ -45,6 +48,7 @@ class MatchParams:
     bound_factor: float = 2.0
     bound_slack_m: float = 150.0
     max_speed_mps: float = 70.0
+    max_skip: int = 4
     max_gap_s: float = 180.0
     breakage_m: float = 2000.0
     uturn_penalty_m: float = 30.0
@@ -63,7 +67,8 @@ class TripMatch:
     ----------
     vehicle_id, trip_id : str
     status : str
-        ``ok`` (one piece), ``split`` (several pieces), ``off_network`` (no fix near a road),
+        ``ok`` (one piece), ``split`` (several pieces), ``partial`` (under 80 % of the fixes
+        matched: outliers or off-network stretches), ``off_network`` (no fix near a road),
         ``too_few_fixes`` (fewer than ``min_fixes`` fixes), ``unmatched`` (fixes near roads
         but no two of them could be linked by a route).
     n_fixes : int

@@ -57,6 +57,7 @@ class MatchNetwork:
     _tree: object | None = field(default=None, repr=False, compare=False)
     _index: dict | None = field(default=None, repr=False, compare=False)
     _to_metric: object | None = field(default=None, repr=False, compare=False)
+    _fp: str | None = field(default=None, repr=False, compare=False)
 
     # -- construction -------------------------------------------------------------------
     @classmethod
@@ -79,7 +80,8 @@ class MatchNetwork:
         ids = segments["segment_id"].to_numpy(dtype=object)
         index = {s: i for i, s in enumerate(ids)}
         n = len(ids)
-        lines = shapely.from_wkb(segments["geometry"].to_numpy())
+        # DuckDB returns BLOBs as bytearray; shapely wants bytes.
+        lines = shapely.from_wkb([bytes(g) for g in segments["geometry"]])
         coords, owner = shapely.get_coordinates(lines, return_index=True)
         tf = Transformer.from_crs("EPSG:4326", crs, always_xy=True)
         x, y = tf.transform(coords[:, 0], coords[:, 1])
@@ -173,9 +175,12 @@ class MatchNetwork:
 
     def fingerprint(self) -> str:
         """Hash of ids, lengths and successors: workers cache one matcher per fingerprint."""
+        if self._fp is not None:
+            return self._fp
         h = hashlib.sha256()
         h.update("\n".join(self.segment_ids.tolist()).encode())
         h.update(np.round(self.length, 3).tobytes())
         h.update(self.succ_ptr.tobytes())
         h.update(self.succ_idx.tobytes())
-        return h.hexdigest()[:16]
+        self._fp = h.hexdigest()[:16]
+        return self._fp

@@ -103,3 +103,68 @@ def summarize(per: list[dict]) -> dict:
         "median_rmf": float(np.median(df["rmf"])),
         "trips": per,
     }
+
+
+def _truth_frame(path) -> pd.DataFrame:
+    from pathlib import Path
+
+    from pipeline.errors import InputFileError
+
+    p = Path(path)
+    if p.is_dir():
+        cand = [p / "segments.parquet", p / "truth" / "segments.parquet"]
+        p = next((c for c in cand if c.exists()), cand[0])
+    if not p.exists():
+        raise InputFileError(p, "truth file not found")
+    try:
+        df = pd.read_parquet(p)
+    except Exception as e:  # pyarrow raises several types for a non-Parquet file
+        raise InputFileError(p, f"not a readable Parquet file ({type(e).__name__})") from None
+    missing = {"trip_id", "seq", "segment_id"} - set(df.columns)
+    if missing:
+        raise InputFileError(p, f"missing column(s) {', '.join(sorted(missing))}")
+    return df
+
+
+def evaluate_db(con, truth_path, vehicle: str | None = None) -> dict:
+    """Score the database's ``matched_segments`` against a ground-truth Parquet.
+
+    Truth trips are paired with database trips by ``(vehicle_id, trip_id)`` when both exist,
+    else by the largest time overlap (the simulator names its trips, ingest names them again).
+
+    Parameters
+    ----------
+    con : duckdb.DuckDBPyConnection
+    truth_path : path
+        Parquet with ``trip_id, seq, segment_id`` (and ``t_enter, t_exit`` for pairing by time;
+        optionally ``vehicle_id``), or a folder holding ``segments.parquet``.
+    vehicle : str, optional
+        The vehicle the truth belongs to when it has no ``vehicle_id`` column.
+    """
+    truth = _truth_frame(truth_path)
+    if "vehicle_id" not in truth:
+        truth = truth.assign(vehicle_id=vehicle)
+    trips = con.execute("SELECT vehicle_id, trip_id, epoch(t_start) AS a, epoch(t_end) AS b FROM trips").df()
+    keys = set(zip(trips["vehicle_id"], trips["trip_id"]))
+    pair: dict = {}
+    for (v, tid), g in truth.groupby(["vehicle_id", "trip_id"], dropna=False):
+        if (v, tid) in keys:
+            pair[(v, tid)] = (v, tid)
+            continue
+        if "t_enter" not in g or "t_exit" not in g:
+            continue
+        a = pd.to_datetime(g["t_enter"], utc=True).min().timestamp()
+        b = pd.to_datetime(g["t_exit"], utc=True).max().timestamp()
+        cand = trips if v is None or pd.isna(v) else trips[trips["vehicle_id"] == v]
+        ov = (np.minimum(cand["b"], b) - np.maximum(cand["a"], a)).to_numpy()
+        if len(ov) and ov.max() > 0:
+            j = int(np.argmax(ov))
+            pair[(v, tid)] = (cand["vehicle_id"].iloc[j], cand["trip_id"].iloc[j])
+    truth = truth[[k in pair for k in zip(truth["vehicle_id"], truth["trip_id"])]].copy()
+    mapped = [pair[k] for k in zip(truth["vehicle_id"], truth["trip_id"])]
+    truth["vehicle_id"] = [m[0] for m in mapped]
+    truth["trip_id"] = [m[1] for m in mapped]
+    matched = con.execute("SELECT vehicle_id, trip_id, segment_id, fraction FROM matched_segments").df()
+    lengths = dict(con.execute("SELECT segment_id, length_m FROM segments").fetchall())
+    keep = ["vehicle_id", "trip_id", "seq", "segment_id"] + (["fraction"] if "fraction" in truth else [])
+    return evaluate_frames(matched, truth[keep], lengths)

@@ -13,9 +13,10 @@ steps, each needing a few bounded Dijkstra calls. A numpy formulation would vect
 max-plus but still pay Python overhead per step (~20 µs), more than the whole step costs
 compiled; numba runs the step loop, the routing and the cache without leaving machine code.
 
-Breakage (Valhalla Meili's idea): a time gap, a jump longer than ``breakage_m`` or faster than
-``max_speed_mps``, or a step where no candidate pair has a route within the bound, ends the
-current piece and starts a new one at the next fix, instead of failing the trip.
+Outliers and breakage (Valhalla Meili's idea): a fix that cannot be linked to the previous
+one (a jump longer than ``breakage_m`` or faster than ``max_speed_mps``, or no candidate pair
+with a route within the bound) is skipped as an outlier, up to ``max_skip`` in a row; then, or
+at a time gap, the current piece ends and a new one starts, instead of failing the trip.
 """
 
 from __future__ import annotations
@@ -53,98 +54,138 @@ def collapse_stationary(x, y, radius):
 
 
 @nb.njit(cache=True)
+def _link(a0, a1, b0, b1, dgc, bound, beta, reverse_tol, cseg, coff, score, back, rdist, stay,
+          targets, length, succ_ptr, succ_idx, rev, uturn_pen, dist, pred, seen, done, tmark, stamp,
+          heap_d, heap_v, ck_s, ck_t, c_val, c_lim):
+    """Best transitions from layer ``a0:a1`` into layer ``b0:b1``; True if any exists."""
+    nt = min(b1 - b0, len(targets))
+    for j in range(nt):
+        targets[j] = cseg[b0 + j]
+    for a in range(a0, a1):
+        if score[a] == -INF:
+            continue
+        sa = cseg[a]
+        rem = length[sa] - coff[a]
+        lim = bound - rem
+        # Is a search needed (a target neither on the same segment ahead nor cached)?
+        need = False
+        if lim >= 0.0:
+            for b in range(b0, b1):
+                sb = cseg[b]
+                if sb == sa and coff[b] >= coff[a] - reverse_tol:
+                    continue
+                hit, _ = cache_get(ck_s, ck_t, c_val, c_lim, sa, sb, lim)
+                if not hit:
+                    need = True
+                    break
+        if need:
+            stamp[0] += 1
+            st = stamp[0]
+            dijkstra(sa, lim, targets[:nt], length, succ_ptr, succ_idx, rev, uturn_pen,
+                     dist, pred, seen, done, tmark, st, heap_d, heap_v)
+            for j in range(nt):
+                t = targets[j]
+                cache_put(ck_s, ck_t, c_val, c_lim, sa, t, dist[t] if done[t] == st else INF, lim)
+        for b in range(b0, b1):
+            sb = cseg[b]
+            if sb == sa:
+                # Staying on the segment; a step back beyond the tolerance is paid for, which
+                # keeps slow, noisy driving linked without inventing a loop around the block.
+                back_m = max(coff[a] - coff[b] - reverse_tol, 0.0)
+                r = max(coff[b] - coff[a], 0.0)
+                v = score[a] - (abs(r - dgc) + back_m) / beta
+                if v > score[b]:
+                    score[b] = v
+                    back[b] = a
+                    rdist[b] = r
+                    stay[b] = True
+                if back_m == 0.0:
+                    continue
+            if lim < 0.0:
+                continue
+            hit, dd = cache_get(ck_s, ck_t, c_val, c_lim, sa, sb, lim)
+            if not hit or dd == INF:
+                continue
+            r = rem + dd + coff[b]
+            if r > bound:
+                continue
+            v = score[a] - abs(r - dgc) / beta
+            if v > score[b]:
+                score[b] = v
+                back[b] = a
+                rdist[b] = r
+                stay[b] = False
+    for b in range(b0, b1):
+        if score[b] > -INF:
+            return True
+    return False
+
+
+@nb.njit(cache=True)
 def viterbi(ptr, cseg, coff, cdist, fx, fy, ft, sigma, beta, bound_factor, bound_slack,
-            max_speed, max_gap_s, breakage_m, reverse_tol,
+            max_speed, max_gap_s, breakage_m, reverse_tol, max_skip,
             length, succ_ptr, succ_idx, rev, uturn_pen, dist, pred, seen, done, tmark, stamp,
             heap_d, heap_v, ck_s, ck_t, c_val, c_lim):
     """Decode the most likely candidate per fix; every fix must have >= 1 candidate.
 
+    A fix that cannot be linked to the last linked one (an outlier) is skipped, up to
+    ``max_skip`` in a row; after that, or at a time gap, a new piece starts right after the
+    last linked fix.
+
     Returns
     -------
     choice : int64 array (P,)
-        Chosen candidate index of each fix.
+        Chosen candidate of each fix, -1 for skipped fixes.
     start : bool array (P,)
         True where a piece starts.
     score : float64 array (C,)
-        Viterbi log score of each candidate (for the quality figure).
+        Viterbi log score of each candidate.
     rdist : float64 array (C,)
         Route distance of the best transition into each candidate (for beta estimation).
+    stay : bool array (C,)
+        The best transition into the candidate stays on the same segment (no route).
     """
     P = len(ptr) - 1
     C = ptr[P]
     score = np.full(C, -INF)
     back = np.full(C, -1, np.int64)
     rdist = np.full(C, np.nan)
+    stay = np.zeros(C, np.bool_)
+    clay = np.empty(C, np.int64)
+    for p in range(P):
+        clay[ptr[p]:ptr[p + 1]] = p
     emis = -0.5 * (cdist / sigma) ** 2
-    for c in range(ptr[0], ptr[1]):
-        score[c] = emis[c]
+    score[ptr[0]:ptr[1]] = emis[ptr[0]:ptr[1]]
     targets = np.empty(64, np.int32)
-    for p in range(P - 1):
-        a0, a1, b0, b1 = ptr[p], ptr[p + 1], ptr[p + 1], ptr[p + 2]
-        dgc = math.hypot(fx[p + 1] - fx[p], fy[p + 1] - fy[p])
-        dt = ft[p + 1] - ft[p]
+    prev = 0
+    q = 1
+    while q < P:
+        a0, a1, b0, b1 = ptr[prev], ptr[prev + 1], ptr[q], ptr[q + 1]
+        dt = ft[q] - ft[prev]
         linked = False
-        if dt <= max_gap_s and dgc <= breakage_m and dgc <= max_speed * max(dt, 1.0) + bound_slack:
-            bound = dgc * bound_factor + bound_slack
-            nt = min(b1 - b0, 64)
-            for j in range(nt):
-                targets[j] = cseg[b0 + j]
-            for a in range(a0, a1):
-                if score[a] == -INF:
-                    continue
-                sa = cseg[a]
-                rem = length[sa] - coff[a]
-                lim = bound - rem
-                # Is a search needed (a target neither trivially reachable nor cached)?
-                need = False
-                if lim >= 0.0:
-                    for b in range(b0, b1):
-                        sb = cseg[b]
-                        if sb == sa and coff[b] >= coff[a] - reverse_tol:
-                            continue
-                        hit, _ = cache_get(ck_s, ck_t, c_val, c_lim, sa, sb, lim)
-                        if not hit:
-                            need = True
-                            break
-                if need:
-                    stamp[0] += 1
-                    st = stamp[0]
-                    dijkstra(sa, lim, targets[:nt], length, succ_ptr, succ_idx, rev, uturn_pen,
-                             dist, pred, seen, done, tmark, st, heap_d, heap_v)
-                    for j in range(nt):
-                        t = targets[j]
-                        cache_put(ck_s, ck_t, c_val, c_lim, sa, t,
-                                  dist[t] if done[t] == st else INF, lim)
-                for b in range(b0, b1):
-                    sb = cseg[b]
-                    if sb == sa and coff[b] >= coff[a] - reverse_tol:
-                        r = max(coff[b] - coff[a], 0.0)
-                    else:
-                        if lim < 0.0:
-                            continue
-                        hit, dd = cache_get(ck_s, ck_t, c_val, c_lim, sa, sb, lim)
-                        if not hit or dd == INF:
-                            continue
-                        r = rem + dd + coff[b]
-                    if r > bound:
-                        continue
-                    v = score[a] - abs(r - dgc) / beta
-                    if v > score[b]:
-                        score[b] = v
-                        back[b] = a
-                        rdist[b] = r
+        if dt <= max_gap_s:
+            dgc = math.hypot(fx[q] - fx[prev], fy[q] - fy[prev])
+            if dgc <= breakage_m and dgc <= max_speed * max(dt, 1.0) + bound_slack:
+                linked = _link(a0, a1, b0, b1, dgc, dgc * bound_factor + bound_slack, beta,
+                               reverse_tol, cseg, coff, score, back, rdist, stay, targets,
+                               length, succ_ptr, succ_idx, rev, uturn_pen, dist, pred, seen,
+                               done, tmark, stamp, heap_d, heap_v, ck_s, ck_t, c_val, c_lim)
+        if linked:
             for b in range(b0, b1):
                 if score[b] > -INF:
-                    linked = True
-                    break
-        for b in range(b0, b1):
-            if linked:
-                if score[b] > -INF:
                     score[b] += emis[b]
-            else:
-                score[b] = emis[b]
-                back[b] = -1
-    choice = np.empty(P, np.int64)
+            prev = q
+            q += 1
+        elif dt <= max_gap_s and q - prev < max_skip and q + 1 < P:
+            q += 1  # skip q as an outlier, try the next fix
+        else:
+            s = prev + 1  # break: a new piece starts right after the last linked fix
+            for c in range(ptr[s], ptr[s + 1]):
+                score[c] = emis[c]
+                back[c] = -1
+            prev = s
+            q = s + 1
+    choice = np.full(P, -1, np.int64)
     start = np.zeros(P, np.bool_)
     p = P - 1
     while p >= 0:
@@ -152,16 +193,18 @@ def viterbi(ptr, cseg, coff, cdist, fx, fy, ft, sigma, beta, bound_factor, bound
         for c in range(ptr[p], ptr[p + 1]):
             if score[c] > score[best]:
                 best = c
+        if score[best] == -INF:
+            p -= 1
+            continue
         c = best
         while True:
-            choice[p] = c
+            choice[clay[c]] = c
             if back[c] == -1:
-                start[p] = True
+                start[clay[c]] = True
                 break
             c = back[c]
-            p -= 1
-        p -= 1
-    return choice, start, score, rdist
+        p = clay[c] - 1
+    return choice, start, score, rdist, stay
 
 
 def estimate_sigma(nearest: np.ndarray, lo: float = 2.0, hi: float = 40.0) -> float:

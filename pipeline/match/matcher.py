@@ -42,6 +42,8 @@ class HmmMatcher:
 
     #: Starting beta of the first pass when beta is estimated (m).
     BETA0 = 5.0
+    #: Below this share of matched fixes a trip is ``partial``.
+    PARTIAL = 0.8
 
     def __init__(self, net: MatchNetwork, params: MatchParams | None = None):
         self.net = net
@@ -84,18 +86,16 @@ class HmmMatcher:
         ft = t[keep[kf]]
         run = lambda beta: viterbi(  # noqa: E731
             ptr_k, cseg, coff, cdist, fx, fy, ft, sigma, beta, p.bound_factor, p.bound_slack_m,
-            p.max_speed_mps, p.max_gap_s, p.breakage_m, rtol, *self.router.kernel_args())
+            p.max_speed_mps, p.max_gap_s, p.breakage_m, rtol, p.max_skip, *self.router.kernel_args())
         beta = p.beta_m if p.beta_m is not None else self.BETA0
-        choice, start, score, rdist = run(beta)
+        out = run(beta)
         if p.beta_m is None:
-            steps = ~start[1:]
-            dgc = np.hypot(np.diff(fx), np.diff(fy))
-            est = estimate_beta(np.abs(rdist[choice[1:]] - dgc)[steps])
+            est = estimate_beta(self._residuals(out, fx, fy))
             if abs(est - beta) > 0.25 * beta:
                 beta = est
-                choice, start, score, rdist = run(beta)
+                out = run(beta)
         res.sigma_m, res.beta_m = sigma, beta
-        self._assemble(res, kf, keep, last, rep, t, choice, start, cseg, coff, cdist, sigma, rtol)
+        self._assemble(res, kf, keep, last, rep, t, out, cseg, coff, cdist, sigma)
         return res
 
     # -- helpers ------------------------------------------------------------------------
@@ -105,10 +105,22 @@ class HmmMatcher:
         ptr, _, _, dist = find_candidates(self.net, xy[::step], 60.0, 1)
         return estimate_sigma(dist)
 
-    def _assemble(self, res, kf, keep, last, rep, t, choice, start, cseg, coff, cdist, sigma, rtol):
+    @staticmethod
+    def _residuals(out, fx, fy) -> np.ndarray:
+        """|d_route - d_gc| of the decoded transitions (inside pieces, skipped fixes left out)."""
+        choice, start = out[0], out[1]
+        used = np.flatnonzero(choice >= 0)
+        linked = ~start[used[1:]]
+        a, b = used[:-1][linked], used[1:][linked]
+        dgc = np.hypot(fx[b] - fx[a], fy[b] - fy[a])
+        return np.abs(out[3][choice[b]] - dgc)
+
+    def _assemble(self, res, kf, keep, last, rep, t, out, cseg, coff, cdist, sigma):
+        choice, start, _, _, stay = out
         n_rep = np.bincount(rep, minlength=len(keep))
-        starts = np.flatnonzero(start)
-        ends = np.r_[starts[1:], len(choice)]
+        used = np.flatnonzero(choice >= 0)  # skipped outliers are not part of any piece
+        starts = np.flatnonzero(start[used])
+        ends = np.r_[starts[1:], len(used)]
         seq = 0
         piece = 0
         matched = 0
@@ -116,11 +128,10 @@ class HmmMatcher:
         for s, e in zip(starts, ends):
             if e - s < 2:
                 continue
-            c = choice[s:e]
-            kidx = kf[s:e]
-            # The original fixes a kept fix stands for run up to the next kept fix with candidates.
+            c = choice[used[s:e]]
+            kidx = kf[used[s:e]]
             nf = n_rep[kidx].astype(np.int64)
-            rows = piece_rows(self.router, cseg[c], coff[c], t[keep[kidx]], t[last[kidx]], nf, rtol)
+            rows = piece_rows(self.router, cseg[c], coff[c], t[keep[kidx]], t[last[kidx]], nf, stay[c])
             for sidx, te, tx, fr, cnt in rows:
                 res.rows.append((seq, sidx, te, tx, piece, fr, cnt))
                 seq += 1
@@ -137,7 +148,15 @@ class HmmMatcher:
         res.mean_dist_m = float(d.mean())
         res.score = float(matched / res.n_fixes * np.mean(np.exp(-0.5 * (d / sigma) ** 2)))
         res.status = "ok" if piece == 1 else "split"
+        notes = []
         if piece > 1:
-            res.message = f"{piece} pieces (gaps, jumps or unreachable steps)"
+            notes.append(f"{piece} pieces (gaps or unreachable steps)")
+        n_out = int((choice < 0).sum())
+        if n_out:
+            notes.append(f"{n_out} outlier fix(es) skipped")
+        if matched < self.PARTIAL * res.n_fixes:
+            res.status = "partial"
+            notes.append(f"only {matched} of {res.n_fixes} fixes matched")
+        res.message = "; ".join(notes)
         if not math.isfinite(res.score):
             res.score = 0.0

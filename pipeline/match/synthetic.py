@@ -54,7 +54,10 @@ def random_route(net: MatchNetwork, rng: np.random.Generator, length_m: float) -
         route = [d]
         while route[-1] != o:
             route.append(int(pred[route[-1]]))
-        return route[::-1]
+        route = route[::-1]
+        if any(net.rev[a] == b for a, b in zip(route, route[1:])):
+            continue  # a turnaround at a dead end: rare in real drives, draw another
+        return route
     return [int(rng.integers(net.n))]
 
 

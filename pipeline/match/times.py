@@ -13,7 +13,7 @@ from pipeline.match.routing import Router
 
 
 def piece_rows(router: Router, seg: np.ndarray, off: np.ndarray, t_first: np.ndarray,
-               t_last: np.ndarray, n_fix: np.ndarray, reverse_tol: float, limit: float = 20000.0):
+               t_last: np.ndarray, n_fix: np.ndarray, stay: np.ndarray, limit: float = 20000.0):
     """Segments driven by one matched piece.
 
     Parameters
@@ -26,8 +26,9 @@ def piece_rows(router: Router, seg: np.ndarray, off: np.ndarray, t_first: np.nda
         Time (epoch s) of the first and last original fix each kept fix stands for.
     n_fix : numpy.ndarray
         Original fixes each kept fix stands for.
-    reverse_tol : float
-        Backward offset moves on one segment up to this are noise (no re-route).
+    stay : numpy.ndarray of bool
+        The decoded transition into each fix stays on the previous fix's segment (no route;
+        a small step back is GPS noise).
     limit : float
         Search bound for route reconstruction (Viterbi already proved a route exists).
 
@@ -45,7 +46,7 @@ def piece_rows(router: Router, seg: np.ndarray, off: np.ndarray, t_first: np.nda
     pidx[0] = 0
     for k in range(1, len(seg)):
         sa, sb = int(seg[k - 1]), int(seg[k])
-        if sb == sa and off[k] >= off[k - 1] - reverse_tol:
+        if stay[k]:
             cum[k] = max(cum[k - 1], starts[-1] + off[k])
         else:
             mid = router.path(sa, sb, limit)

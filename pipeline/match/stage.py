@@ -1,0 +1,204 @@
+"""The match stage: unmatched trips -> ``matched_segments`` + ``match_quality``.
+
+Parallelism (Dask): trips are independent, so they are cut into batches (by trip, in a fixed
+order) and mapped over a Dask cluster — a ``LocalCluster`` of worker *processes* for
+``workers > 1`` or an existing scheduler for ``scheduler=ADDR``. Workers never open the DuckDB
+file: the stage reads the network once, ships the picklable :class:`MatchNetwork` to every
+worker (``scatter(broadcast=True)``), and each worker builds one matcher per network and
+reuses it. Results come back in submission order and this process, the single writer,
+stores them, so the tables are identical whatever the number of workers.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+
+import numpy as np
+import pandas as pd
+
+from pipeline.constructs.match import MatchParams, TripMatch
+from pipeline.db import stage_run
+from pipeline.errors import KerbError
+from pipeline.match.compact import MatchNetwork
+from pipeline.match.matcher import HmmMatcher
+from pipeline.progress import step, track
+
+#: Fixes per batch sent to a worker (big enough to hide scheduling overhead).
+BATCH_POINTS = 20000
+
+#: One matcher per (network, params) in each process (workers keep it between batches).
+_MATCHERS: dict = {}
+
+
+def _matcher(net: MatchNetwork, params: MatchParams) -> HmmMatcher:
+    key = (net.fingerprint(), params)
+    m = _MATCHERS.get(key)
+    if m is None:
+        _MATCHERS.clear()  # one network at a time: memory stays bounded
+        m = _MATCHERS[key] = HmmMatcher(net, params)
+    return m
+
+
+def match_batch(batch: list, net: MatchNetwork, params: MatchParams) -> list[TripMatch]:
+    """Match a batch of trips (runs on a worker or in-process).
+
+    Parameters
+    ----------
+    batch : list of tuple
+        ``(vehicle_id, trip_id, t, lon, lat)`` with numpy arrays, fixes in time order.
+    net : MatchNetwork
+    params : MatchParams
+    """
+    m = _matcher(net, params)
+    return [m.match(v, tid, t, lon, lat) for v, tid, t, lon, lat in batch]
+
+
+def _batches(fixes: pd.DataFrame, trips: list[tuple[str, str]]) -> list[list]:
+    groups = {k: g for k, g in fixes.groupby(["vehicle_id", "trip_id"], sort=False)}
+    out, cur, n = [], [], 0
+    empty = np.zeros(0)
+    for key in trips:
+        g = groups.get(key)
+        arrs = (empty, empty, empty) if g is None else (
+            g["t"].to_numpy(np.float64), g["lon"].to_numpy(np.float64), g["lat"].to_numpy(np.float64))
+        cur.append((key[0], key[1], *arrs))
+        n += len(arrs[0])
+        if n >= BATCH_POINTS:
+            out.append(cur)
+            cur, n = [], 0
+    if cur:
+        out.append(cur)
+    return out
+
+
+def _run_batches(batches, net, params, workers: int, scheduler: str | None) -> list[TripMatch]:
+    if scheduler is None and workers <= 1:
+        res = []
+        for b in track(batches, "matching", total=len(batches)):
+            res.extend(match_batch(b, net, params))
+        return res
+    from dask.distributed import Client, LocalCluster
+
+    cluster = None
+    try:
+        if scheduler is not None:
+            try:
+                client = Client(scheduler, timeout="10s")
+            except OSError as e:
+                raise KerbError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler ({e})") from None
+        else:
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                   dashboard_address=None, silence_logs=40)
+            client = Client(cluster)
+        with client:
+            net_f = client.scatter(net, broadcast=True)
+            futs = [client.submit(match_batch, b, net_f, params, pure=False) for b in batches]
+            res = []
+            for f in track(futs, "matching", total=len(futs)):
+                res.extend(f.result())
+            return res
+    finally:
+        if cluster is not None:
+            cluster.close()
+
+
+def _frames(results: list[TripMatch], net: MatchNetwork, run_id: int):
+    seg_rows, q_rows = [], []
+    for r in results:
+        for seq, sidx, te, tx, piece, fr, cnt in r.rows:
+            seg_rows.append((r.vehicle_id, r.trip_id, seq, net.segment_ids[sidx], te, tx, piece, fr, cnt))
+        q_rows.append((r.vehicle_id, r.trip_id, r.status, r.n_fixes, r.n_matched, r.n_pieces, len(r.rows),
+                       r.score, r.mean_dist_m, r.sigma_m, r.beta_m, r.message, run_id))
+    seg = pd.DataFrame(seg_rows, columns=["vehicle_id", "trip_id", "seq", "segment_id", "t_enter",
+                                          "t_exit", "piece", "fraction", "n_fixes"])
+    q = pd.DataFrame(q_rows, columns=["vehicle_id", "trip_id", "status", "n_fixes", "n_matched", "n_pieces",
+                                      "n_segments", "score", "mean_dist_m", "sigma_m", "beta_m", "message",
+                                      "run_id"])
+    return seg, q
+
+
+def match_trips(con, vehicle: str | None = None, workers: int = 1, scheduler: str | None = None,
+                params: MatchParams | None = None) -> dict:
+    """Map-match every unmatched trip (of one vehicle, or all).
+
+    Parameters
+    ----------
+    con : duckdb.DuckDBPyConnection
+        Read-write connection.
+    vehicle : str, optional
+        Only this vehicle's trips.
+    workers : int
+        > 1: a Dask LocalCluster with this many worker processes.
+    scheduler : str, optional
+        Address of an existing Dask scheduler (overrides ``workers``).
+    params : MatchParams, optional
+
+    Returns
+    -------
+    dict
+        ``trips``, ``status`` counts, ``segments`` written, ``points``, ``points_per_s`` ...
+
+    Raises
+    ------
+    KerbError
+        No network, bad ``workers``, unreachable scheduler, unknown vehicle.
+    """
+    if workers < 1:
+        raise KerbError(f"--workers {workers}: must be at least 1")
+    params = params or MatchParams()
+    net = MatchNetwork.from_db(con)
+    where, args = "NOT coalesce(matched, FALSE)", []
+    if vehicle is not None:
+        if not con.execute("SELECT count(*) FROM trips WHERE vehicle_id = ?", [vehicle]).fetchone()[0]:
+            raise KerbError(f"--vehicle {vehicle}: no trips for this vehicle (ingest its GPS first)")
+        where += " AND vehicle_id = ?"
+        args.append(vehicle)
+    trips = [tuple(r) for r in con.execute(
+        f"SELECT vehicle_id, trip_id FROM trips WHERE {where} ORDER BY vehicle_id, trip_id", args).fetchall()]
+    t0 = time.perf_counter()
+    run_params = {"vehicle": vehicle, "workers": workers, "scheduler": scheduler, **params.as_dict()}
+    with stage_run(con, "match", run_params) as rec:
+        fixes = con.execute(
+            f"""SELECT g.vehicle_id, g.trip_id, epoch(g.t) AS t, g.lon, g.lat
+                FROM gps_points g JOIN (SELECT vehicle_id, trip_id FROM trips WHERE {where}) u
+                  ON g.vehicle_id = u.vehicle_id AND g.trip_id = u.trip_id
+                ORDER BY g.vehicle_id, g.trip_id, g.t""", args).df()
+        step(f"matching {len(trips)} trip(s), {len(fixes)} fixes on {net.n} segments")
+        batches = _batches(fixes, trips)
+        results = _run_batches(batches, net, params, workers, scheduler) if trips else []
+        seg, q = _frames(results, net, rec.run_id)
+        con.execute("DELETE FROM match_quality WHERE (vehicle_id, trip_id) NOT IN "
+                    "(SELECT vehicle_id, trip_id FROM trips)")
+        if trips:
+            con.register("_kerb_match_todo", pd.DataFrame(trips, columns=["vehicle_id", "trip_id"]))
+            for table in ("matched_segments", "match_quality"):
+                con.execute(f"DELETE FROM {table} WHERE (vehicle_id, trip_id) IN "
+                            "(SELECT vehicle_id, trip_id FROM _kerb_match_todo)")
+            con.register("_kerb_match_seg", seg)
+            con.execute(
+                "INSERT INTO matched_segments (vehicle_id, trip_id, seq, segment_id, t_enter, t_exit, piece, "
+                "fraction, n_fixes) SELECT vehicle_id, trip_id, seq, segment_id, to_timestamp(t_enter), "
+                "to_timestamp(t_exit), piece, fraction, n_fixes FROM _kerb_match_seg")
+            con.register("_kerb_match_q", q)
+            con.execute("INSERT INTO match_quality SELECT * FROM _kerb_match_q")
+            con.execute("UPDATE trips SET matched = TRUE WHERE (vehicle_id, trip_id) IN "
+                        "(SELECT vehicle_id, trip_id FROM _kerb_match_todo)")
+            for name in ("_kerb_match_todo", "_kerb_match_seg", "_kerb_match_q"):
+                con.unregister(name)
+        wall = time.perf_counter() - t0
+        status = dict(sorted(Counter(r.status for r in results).items()))
+        rec.rows_in = len(fixes)
+        rec.rows_out = len(seg)
+        rec.message = ", ".join(f"{k}={v}" for k, v in status.items()) or "nothing to match"
+    return {
+        "trips": len(trips),
+        "matched": int(sum(r.status in ("ok", "split") for r in results)),
+        "status": status,
+        "segments": int(len(seg)),
+        "points": int(len(fixes)),
+        "workers": workers if scheduler is None else None,
+        "scheduler": scheduler,
+        "wall_s": round(wall, 3),
+        "points_per_s": round(len(fixes) / wall, 1) if wall > 0 else None,
+    }
