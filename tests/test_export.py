@@ -1,0 +1,116 @@
+"""Vehicle export file: round trip against the schedules table, refusal of truncated or edited
+files (through the CLI), and a lookup that needs only the standard library."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tests.conftest import REPO
+from tests.test_plan_schedule import fill_tables
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    from pipeline.db import connect
+    from pipeline.export import export_vehicle
+    from pipeline.plan.stage import plan
+
+    d = tmp_path_factory.mktemp("export")
+    db = d / "kerb.duckdb"
+    con = connect(db)
+    fill_tables(con)
+    con.execute("INSERT INTO network_meta VALUES ('fingerprint', 'osm:test-1')")
+    plan(con, "v1", "expected")
+    plan(con, "v1", "robust")
+    files = {p: export_vehicle(con, "v1", d / f"v1.{p}.kerb", p) for p in ("expected", "robust")}
+    con.close()
+    return db, files
+
+
+def test_roundtrip_matches_table(exported):
+    from pipeline.db import connect
+    from pipeline.plan.problems import interpolate
+    from pipeline.plan.schedule import x_closed_form
+    from pipeline.vehicle import VehicleSchedule
+
+    db, files = exported
+    con = connect(db, read_only=True)
+    for problem, info in files.items():
+        sched = VehicleSchedule.load(info["path"])
+        assert sched.header["vehicle_id"] == "v1" and sched.header["problem"] == problem
+        assert sched.header["network_fingerprint"] == "osm:test-1"
+        rows = con.execute("SELECT origin_segment_id, hour, a_kwh, e_kwh, breakpoints FROM schedules "
+                           "WHERE problem = ?", [problem]).fetchall()
+        assert info["rows"] == len(rows) == 7 * 24
+        for s, h, a, c, bp in rows:
+            for E in (-0.01, 0.0, 0.004, 0.02, 0.05, 0.3):
+                want = x_closed_form(a, c, E) if problem == "expected" else interpolate([tuple(p) for p in bp], E)
+                assert sched.x(s, E, h) == pytest.approx(want, abs=1e-12)
+    con.close()
+
+
+def test_export_needs_problem_when_several(exported, kerb, tmp_path):
+    db, _ = exported
+    cp = kerb("export", "--vehicle", "v1", "--out", str(tmp_path / "x.kerb"), db=db)
+    assert cp.returncode == 2 and "--problem" in cp.stderr
+    cp = kerb("export", "--vehicle", "v1", "--out", str(tmp_path / "x.kerb"), "--problem", "expected", "--json", db=db)
+    assert cp.returncode == 0, cp.stderr
+    assert json.loads(cp.stdout)["bytes"] == (tmp_path / "x.kerb").stat().st_size
+
+
+def _lookup(kerb, path, *extra):
+    return kerb("vehicle", "lookup", str(path), "--segment", "s1", "--remaining-kwh", "0.02", "--hour", "9", *extra)
+
+
+def test_cli_lookup_and_refusals(exported, kerb, tmp_path):
+    _, files = exported
+    good = files["expected"]["path"]
+    cp = _lookup(kerb, good, "--json")
+    assert cp.returncode == 0, cp.stderr
+    assert 0.0 <= json.loads(cp.stdout)["x"] <= 1.0
+    raw = open(good, "rb").read()
+    cases = {
+        "truncated": raw[:-7],
+        "altered": raw[:-20] + bytes([raw[-20] ^ 0x01]) + raw[-19:],
+        "header altered": raw.replace(b'"vehicle_id":"v1"', b'"vehicle_id":"v2"'),
+        "not a kerb schedule": b"hello\n",
+    }
+    for word, blob in cases.items():
+        p = tmp_path / "bad.kerb"
+        p.write_bytes(blob)
+        cp = _lookup(kerb, p)
+        assert cp.returncode == 2, word
+        assert word in cp.stderr and "Traceback" not in cp.stderr, (word, cp.stderr)
+    cp = kerb("vehicle", "lookup", good, "--segment", "zz", "--remaining-kwh", "0.1", "--hour", "1")
+    assert cp.returncode == 2 and "zz" in cp.stderr
+
+
+def test_lookup_imports_nothing_heavy(exported):
+    _, files = exported
+    code = (
+        "import sys\n"
+        "from cli.main import main\n"
+        f"sys.argv = ['kerb', 'vehicle', 'lookup', {files['robust']['path']!r}, '--segment', 's2',"
+        " '--remaining-kwh', '0.03', '--hour', '4']\n"
+        "try:\n    main()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
+        "heavy = [m for m in ('numpy', 'pandas', 'duckdb', 'highspy', 'scipy', 'pipeline.plan', 'pipeline.db')"
+        " if m in sys.modules]\n"
+        "print('HEAVY', heavy)\n"
+    )
+    cp = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
+    assert cp.returncode == 0, cp.stderr
+    assert "HEAVY []" in cp.stdout, cp.stdout
+
+
+def test_vehicle_module_is_stdlib_only():
+    import ast
+
+    tree = ast.parse((REPO / "pipeline" / "vehicle.py").read_text())
+    mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    mods |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+    assert mods <= set(sys.stdlib_module_names) | {"__future__", "pipeline"}, mods
