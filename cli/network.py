@@ -44,10 +44,14 @@ def build(
     """Build segments, successors, the SUMO net and the segment <-> SUMO mapping from OSM."""
     import time
 
+    from pipeline.network.osm import check_build_args
+
+    t0 = time.perf_counter()
+    check_build_args(osm_file, max_segment_m)  # fail fast, before the heavy imports
+
     from pipeline.db import connect
     from pipeline.network import network_info, prepare_network, write_prepared
 
-    t0 = time.perf_counter()
     # Compute everything before opening the database: bad input never touches it, and the
     # write lock is held only for the short final transaction.
     prep = prepare_network(osm_file, max_segment_m, build_sumo=not no_sumo)

@@ -13,11 +13,12 @@ tags with the same regex semantics (``!~`` means "absent or no regex match").
 from __future__ import annotations
 
 import hashlib
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.errors import InputFileError
+from pipeline.errors import InputFileError, KerbError
 
 #: Suffixes we accept (libosmium picks the format from them).
 SUFFIXES = (".osm", ".osm.gz", ".osm.bz2", ".osm.pbf", ".pbf")
@@ -106,6 +107,30 @@ def check_osm_path(path: Path) -> None:
     name = path.name.lower()
     if not name.endswith(SUFFIXES):
         raise InputFileError(path, f"unsupported file type (expected one of {', '.join(SUFFIXES)})")
+
+
+def check_build_args(osm_path, max_segment_m) -> tuple[Path, float]:
+    """Cheap checks of ``kerb network build`` arguments, before anything is parsed.
+
+    Returns
+    -------
+    (Path, float)
+        The OSM path and ``max_segment_m`` as a float.
+
+    Raises
+    ------
+    KerbError
+        ``max_segment_m`` not a positive finite number; the path fails :func:`check_osm_path`.
+    """
+    try:
+        max_m = float(max_segment_m)
+    except (TypeError, ValueError):
+        raise KerbError(f"--max-segment-m: not a number: {max_segment_m!r}") from None
+    if not math.isfinite(max_m) or max_m <= 0:
+        raise KerbError(f"--max-segment-m: must be a positive length in metres, got {max_segment_m}")
+    path = Path(osm_path)
+    check_osm_path(path)
+    return path, max_m
 
 
 def convert_osm(path: Path, workdir: Path) -> OsmExtract:

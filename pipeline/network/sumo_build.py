@@ -239,5 +239,25 @@ def map_segments_to_sumo(seg: pd.DataFrame, net) -> pd.DataFrame:
         edge_start_m=("edge_start_m", "min"), edge_end_m=("edge_end_m", "max"),
         mean_dist_m=("mean_dist_m", "mean"), way_match=("way_match", "max"),
     )
+    out = _untangle_edge_ranges(out)
     return out[["segment_id", "sumo_edge_id", "overlap_m", "seg_start_m", "seg_end_m",
                 "edge_start_m", "edge_end_m", "mean_dist_m", "way_match"]]
+
+
+def _untangle_edge_ranges(out: pd.DataFrame) -> pd.DataFrame:
+    """Make the ranges of consecutive segments on one SUMO edge meet at one position.
+
+    Sampling, the half-step margins and clamping at a clipped edge end let neighbouring ranges
+    overlap by a few metres; a position must belong to one segment, so each overlap is split at
+    its middle (never beyond either range's other end).
+    """
+    out = out.sort_values(["sumo_edge_id", "edge_start_m", "edge_end_m", "segment_id"], ignore_index=True)
+    e0 = out["edge_start_m"].to_numpy().copy()
+    e1 = out["edge_end_m"].to_numpy().copy()
+    edge = out["sumo_edge_id"].to_numpy()
+    for i in range(len(out) - 1):
+        if edge[i] == edge[i + 1] and e1[i] > e0[i + 1]:
+            b = min(max(0.5 * (e1[i] + e0[i + 1]), e0[i]), e1[i + 1])
+            e1[i], e0[i + 1] = b, b
+    out["edge_start_m"], out["edge_end_m"] = e0, e1
+    return out.sort_values(["segment_id", "seg_start_m"], ignore_index=True)
