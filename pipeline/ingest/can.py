@@ -103,7 +103,12 @@ def iter_frames(source: Source, fmt: str | None, bad: list) -> Iterator[can.Mess
             reader = can.BLFReader(binary)
         else:
             text = io.TextIOWrapper(binary, encoding="utf-8", errors="replace", newline=None)
-            reader = READERS[fmt](_CandumpLines(text, bad) if fmt == ".log" else text)
+            if fmt == ".log":
+                reader = can.CanutilsLogReader(_CandumpLines(text, bad))
+            elif fmt == ".asc":  # absolute times (from the "date" header), like every other format
+                reader = can.ASCReader(text, relative_timestamp=False)
+            else:
+                reader = READERS[fmt](text)
         for msg in reader:
             n += 1
             yield msg
