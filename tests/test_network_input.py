@@ -3,20 +3,13 @@
 from __future__ import annotations
 
 import duckdb
-import networkx as nx
-import osmium
+import numpy as np
 import pytest
+import shapely
 
+from pipeline.network.osm import copy_osm as _copy_osm
+from pipeline.network.segments import independent_ways
 from tests.conftest import run_kerb
-
-
-def _copy_osm(src, dst, keep=lambda obj: True):
-    """Write ``src`` to ``dst`` (format from the suffix) keeping the objects ``keep`` accepts."""
-    with osmium.SimpleWriter(str(dst), overwrite=True) as w:
-        for obj in osmium.FileProcessor(str(src)):
-            if keep(obj):
-                w.add(obj)
-    return dst
 
 
 def _ids(path) -> set[str]:
@@ -47,27 +40,15 @@ def test_every_format_gives_the_same_segments(helsinki_pbf, built_ids, tmp_path,
 
 def test_deleting_a_far_away_way_changes_only_its_own_ids(helsinki_pbf, helsinki_network, built_ids, tmp_path):
     con = duckdb.connect(str(helsinki_network), read_only=True)
-    seg = con.execute("SELECT segment_id, osm_way_id, osm_way_ids, from_node, to_node FROM segments").df()
+    seg = con.execute("SELECT segment_id, osm_way_id, osm_way_ids, from_node, to_node, geometry FROM segments").df()
     con.close()
-    # Junction graph (undirected): which ways can go without merging or cutting off other edges?
-    g = nx.MultiGraph()
-    for r in seg.drop_duplicates(["osm_way_id", "from_node", "to_node"]).itertuples():
-        g.add_edge(min(r.from_node, r.to_node), max(r.from_node, r.to_node), way=r.osm_way_id)
-    single = seg[seg["osm_way_ids"].map(len) == 1].groupby("osm_way_id")
-    centre = seg["from_node"].mode()[0]
-    candidates = []
-    for way, rows in single:
-        if (seg["osm_way_ids"].map(lambda ws: way in ws) & (seg["osm_way_id"] != way)).any():
-            continue  # the way also lies inside another edge
-        ends = set(rows["from_node"]) | set(rows["to_node"])
-        if len(ends) != 2 or any(len(set(g.neighbors(n))) < 4 for n in ends):
-            continue  # removing it would turn an end into a degree-2 node and merge edges
-        h = g.copy()
-        h.remove_edges_from([(u, v, k) for u, v, k, d in g.edges(keys=True, data=True) if d["way"] == way])
-        if nx.number_connected_components(h) == 1:
-            candidates.append(int(way))
+    candidates = independent_ways(seg)
     assert candidates, "no removable way in the Helsinki extract"
-    way = max(candidates, key=lambda w: (w != centre, w))
+    # the candidate farthest from the network's centre ("far away")
+    mid = shapely.centroid(shapely.from_wkb(seg["geometry"].map(bytes).to_numpy()))
+    cx, cy = shapely.get_x(mid), shapely.get_y(mid)
+    seg["d"] = np.hypot(cx - cx.mean(), cy - cy.mean())
+    way = int(seg[seg["osm_way_id"].isin(candidates)].groupby("osm_way_id")["d"].mean().idxmax())
     edited = _copy_osm(helsinki_pbf, tmp_path / "edited.osm.pbf", keep=lambda o: not (o.is_way() and o.id == way))
     after = _ids(edited)
     own = set(seg.loc[seg["osm_way_id"] == way, "segment_id"])

@@ -221,3 +221,18 @@ def _clip_to_present_nodes(ways, node_ids):
         if len(best) >= 2:
             out.append((wid, best, tags))
     return out, n_clipped
+
+
+def copy_osm(src, dst, keep=None) -> Path:
+    """Write ``src`` to ``dst`` (format from ``dst``'s suffix), keeping objects ``keep(obj)`` accepts.
+
+    Used to make edited copies of real extracts (one way deleted, roads removed) and to convert
+    between formats.
+    """
+    import osmium
+
+    with osmium.SimpleWriter(str(dst), overwrite=True) as w:
+        for obj in osmium.FileProcessor(str(src)):
+            if keep is None or keep(obj):
+                w.add(obj)
+    return Path(dst)

@@ -194,3 +194,38 @@ def _successors(G, edges, edge_ids, twin, n_parts) -> pd.DataFrame:
         for j in without_uturn or nxt:
             out.append((f"{edge_ids[i]}:{n - 1}", f"{edge_ids[j]}:0"))
     return pd.DataFrame(out, columns=["segment_id", "next_segment_id"]).drop_duplicates(ignore_index=True)
+
+
+def independent_ways(seg: pd.DataFrame) -> list[int]:
+    """Ways whose deletion from the OSM file must change no other segment's id.
+
+    A way qualifies when it is exactly one junction-to-junction edge (pair) of its own, both its
+    end junctions keep at least three other neighbours (so they stay junctions and no two edges
+    merge), and the junction graph stays connected without it (the largest component keeps
+    every other edge). The id rule promises that deleting such a way changes only its own ids.
+
+    Parameters
+    ----------
+    seg : pandas.DataFrame
+        ``osm_way_id, osm_way_ids, from_node, to_node`` of table ``segments``.
+
+    Returns
+    -------
+    list of int
+        Way ids, sorted.
+    """
+    g = nx.MultiGraph()
+    edges = seg.drop_duplicates(["osm_way_id", "from_node", "to_node"])
+    for way, u, v in zip(edges["osm_way_id"], edges["from_node"], edges["to_node"]):
+        g.add_edge(min(u, v), max(u, v), way=int(way))
+    in_other = {int(w) for ws, own in zip(seg["osm_way_ids"], seg["osm_way_id"]) for w in ws if w != own}
+    out = []
+    for way, rows in seg[seg["osm_way_ids"].map(len) == 1].groupby("osm_way_id"):
+        ends = set(rows["from_node"]) | set(rows["to_node"])
+        if int(way) in in_other or len(ends) != 2 or any(len(set(g.neighbors(n))) < 4 for n in ends):
+            continue
+        h = g.copy()
+        h.remove_edges_from([(u, v, k) for u, v, k, d in g.edges(keys=True, data=True) if d["way"] == way])
+        if nx.number_connected_components(h) == 1:
+            out.append(int(way))
+    return sorted(out)
