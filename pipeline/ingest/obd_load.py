@@ -116,7 +116,7 @@ def load_obd_file(con, source, sha: str, run_id, vehicle: str, table: PidTable, 
                 continue
             else:
                 ok += 1
-            for d, v in decoded:
+            for d, v in decoded or ():
                 vals["vehicle_id"].append(vehicle); vals["t"].append(t_us[i]); vals["header"].append(hdr)
                 vals["mode_pid"].append(pid); vals["name"].append(d.name); vals["short_name"].append(d.short)
                 vals["value"].append(v); vals["unit"].append(d.unit); vals["row_number"].append(ln)

@@ -56,7 +56,7 @@ def check_values(lat_raw, lon_raw, speed_raw=None) -> tuple[np.ndarray, np.ndarr
     else:
         speed = _to_float(speed_raw)
         stxt = pd.Series(speed_raw, dtype=object)
-        given = ~stxt.map(lambda v: v is None or (isinstance(v, float) and np.isnan(v)) or str(v).strip() == "").to_numpy()
+        given = ~stxt.map(lambda v: v is None or (isinstance(v, float) and np.isnan(v)) or str(v).strip() == "").to_numpy(dtype=bool)
         bad = given & (~np.isfinite(speed) | (speed < 0))
         for i in np.flatnonzero(bad & (reasons == None)):  # noqa: E711
             reasons[i] = f"speed {str(stxt.iat[i])[:30]!r} is not a non-negative number"
