@@ -25,7 +25,7 @@ from pipeline.nightly import stages
 from pipeline.nightly.config import KINDS, NightlyConfig, load_config
 from pipeline.nightly.lineage import input_files, record_plan_lineage, schedule_runs, write_sidecar
 from pipeline.nightly.snapshot import clean_stale, maybe_publish, publish_snapshot
-from pipeline.nightly.state import cached_sha256, combine, get_state, rows_fingerprint, set_state
+from pipeline.nightly.state import cached_sha256, columns, combine, get_state, rows_fingerprint, set_state
 
 #: Tables a vehicle's mining reads / planning reads (their rows for that vehicle).
 MINE_INPUTS = ("trips", "matched_segments", "can_signals")
@@ -33,7 +33,9 @@ PLAN_INPUTS = ("routes", "transitions", "segment_energy", "segment_flow")
 
 
 def _vehicle_fp(con, tables, vehicle: str) -> dict:
-    return {t: rows_fingerprint(con, t, "vehicle_id = ?", [vehicle]) for t in tables}
+    """Fingerprints of the vehicle's rows in ``tables`` (whole table for fleet-wide ones)."""
+    return {t: rows_fingerprint(con, t, "vehicle_id = ?", [vehicle]) if "vehicle_id" in columns(con, t)
+            else rows_fingerprint(con, t) for t in tables}
 
 
 def _record(con, step: str, items: list[tuple[str, str]], vehicle_for_lineage: str | None = None,
@@ -107,8 +109,12 @@ class _Batch:
         if density_new:
             any_new = True
             progress.step(f"nightly: ingest density: {len(density_new)} new file(s)")
-            done["density"] = [stages.ingest_density(con, f, src.locations) for f, src in density_new]
-            self.committed()
+            res = [stages.ingest_density(con, f, src.locations) for f, src in density_new]
+            if any(r.get("files", 1) for r in res if isinstance(r, dict)):
+                done["density"] = res
+                self.committed()
+            else:  # layouts keyed on more than the file (footfall + locations) were already in
+                any_new = bool(done)
         self.note("ingest", done or "no new files")
         return any_new
 
@@ -134,6 +140,8 @@ class _Batch:
             fp = combine(net, _vehicle_fp(self.con, MINE_INPUTS, vid), self._density_fp())
             if get_state(self.con, "mine", vid) == fp:
                 continue
+            if not self.con.execute("SELECT count(*) FROM matched_segments WHERE vehicle_id = ?", [vid]).fetchone()[0]:
+                continue  # nothing matched yet for this vehicle: nothing to mine
             progress.step(f"nightly: mining {vid}")
             out[vid] = stages.mine(self.con, vid, self.workers, self.scheduler)
             _record(self.con, "mine", [(vid, fp)])
@@ -150,6 +158,8 @@ class _Batch:
                          cfg.energy_statistic)
             if get_state(self.con, "plan", vid) == fp:
                 continue
+            if not self.con.execute("SELECT count(*) FROM routes WHERE vehicle_id = ?", [vid]).fetchone()[0]:
+                continue  # not mined yet (no trips): nothing to plan
             progress.step(f"nightly: planning {vid} ({', '.join(cfg.problems)})")
             out[vid] = {p: stages.plan(self.con, vid, p, cfg, self.workers, self.scheduler) for p in cfg.problems}
             _record(self.con, "plan", [(vid, fp)], vehicle_for_lineage=vid, osm_sha=self.osm_sha)
@@ -170,6 +180,8 @@ class _Batch:
                          cfg.budget_kwh)
             if get_state(self.con, "validate", vid) == fp:
                 continue
+            if not self.con.execute("SELECT count(*) FROM schedules WHERE vehicle_id = ?", [vid]).fetchone()[0]:
+                continue
             progress.step(f"nightly: validating {vid} on {cfg.validate_trips} trip(s)")
             out[vid] = stages.validate(self.con, vid, cfg, self.db_path)
             _record(self.con, "validate", [(vid, fp)])
@@ -186,7 +198,7 @@ class _Batch:
             for problem in cfg.problems:
                 scope = f"{vid}/{problem}"
                 fp = combine(net, rows_fingerprint(con, "schedules", "vehicle_id = ? AND problem = ?", [vid, problem]))
-                path = cfg.export_dir / f"{vid}.{problem}.kerb.json"
+                path = cfg.export_dir / f"{vid}.{problem}.kerb"
                 if get_state(con, "export", scope) == fp and stages.export_ok(path):
                     continue
                 if not con.execute("SELECT count(*) FROM schedules WHERE vehicle_id = ? AND problem = ?",

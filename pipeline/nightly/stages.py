@@ -47,8 +47,15 @@ def _call(fn: Callable, *args, **kwargs) -> Any:
     return fn(*args, **kwargs)
 
 
-def _jsonable(out: Any) -> Any:
-    return out if isinstance(out, (dict, list, str, int, float, type(None))) else str(out)
+def _jsonable(out: Any, depth: int = 0) -> Any:
+    """A stage's result made small for the batch summary: scalars, short lists, two levels of dicts."""
+    if isinstance(out, dict):
+        if depth >= 2:
+            return f"{len(out)} entries"
+        return {k: _jsonable(v, depth + 1) for k, v in out.items() if k != "per_file"}
+    if isinstance(out, (list, tuple)):
+        return [_jsonable(v, depth + 1) for v in out] if len(out) <= 5 else f"{len(out)} items"
+    return out if isinstance(out, (str, int, float, bool, type(None))) else str(out)
 
 
 # -- network ---------------------------------------------------------------------------------
@@ -70,22 +77,24 @@ def is_ingested(con, sha256: str, kind: str) -> bool:
 
 
 _INGEST = {
-    "gps": [("pipeline.ingest", "ingest_gps"), ("pipeline.ingest.gps", "ingest_gps")],
-    "can": [("pipeline.ingest", "ingest_can"), ("pipeline.ingest.can", "ingest_can")],
-    "obd": [("pipeline.ingest", "ingest_obd"), ("pipeline.ingest.obd", "ingest_obd")],
+    "gps": [("pipeline.ingest.gps_load", "ingest_gps"), ("pipeline.ingest", "ingest_gps")],
+    "can": [("pipeline.ingest.can_load", "ingest_can"), ("pipeline.ingest.can", "ingest_can"),
+            ("pipeline.ingest", "ingest_can")],
+    "obd": [("pipeline.ingest.obd_load", "ingest_obd"), ("pipeline.ingest.obd", "ingest_obd"),
+            ("pipeline.ingest", "ingest_obd")],
 }
 
 
 def ingest(con, kind: str, files: list[Path], inbox) -> dict:
     """Ingest new files of one kind for one vehicle inbox."""
     fn = _need(f"ingest {kind}", _INGEST[kind])
-    return _jsonable(_call(fn, con, [Path(f) for f in files], vehicle=inbox.vehicle_id,
+    return _jsonable(_call(fn, con, [str(f) for f in files], vehicle=inbox.vehicle_id,
                            dbc=inbox.dbc, signals=inbox.signals, pids=inbox.pids))
 
 
 def ingest_density(con, path: Path, locations: Path | None) -> dict:
     """Ingest one pedestrian-density file."""
-    fn = _need("ingest density", [("pipeline.mine", "ingest_density"), ("pipeline.mine.density", "ingest_density"),
+    fn = _need("ingest density", [("pipeline.mine.density", "ingest_density"), ("pipeline.mine", "ingest_density"),
                                   ("pipeline.ingest", "ingest_density")])
     return _jsonable(_call(fn, con, Path(path), locations=locations))
 
@@ -93,22 +102,21 @@ def ingest_density(con, path: Path, locations: Path | None) -> dict:
 # -- match / mine / plan ---------------------------------------------------------------------
 def match(con, workers: int, scheduler: str | None) -> dict:
     """Map-match every unmatched trip."""
-    fn = _need("match", [("pipeline.match", "match_trips"), ("pipeline.match.matcher", "match_trips")])
+    fn = _need("match", [("pipeline.match.stage", "match_trips"), ("pipeline.match", "match_trips")])
     return _jsonable(_call(fn, con, vehicle=None, workers=workers, scheduler=scheduler))
 
 
 def mine(con, vehicle: str, workers: int, scheduler: str | None) -> dict:
     """Re-mine one vehicle: routes, transitions, segment energy, flows."""
-    fn = _need("mine", [("pipeline.mine", "mine"), ("pipeline.mine.stage", "mine")])
+    fn = _need("mine", [("pipeline.mine.stage", "mine"), ("pipeline.mine", "mine")])
     return _jsonable(_call(fn, con, vehicle=vehicle, workers=workers, scheduler=scheduler))
 
 
 def plan(con, vehicle: str, problem: str, cfg, workers: int, scheduler: str | None) -> dict:
     """Re-plan one vehicle's schedules for one problem."""
-    fn = _need("plan", [("pipeline.plan", "plan"), ("pipeline.plan.stage", "plan"),
-                        ("pipeline.plan", "plan_schedules")])
-    return _jsonable(_call(fn, con, vehicle=vehicle, problem=problem, energy_statistic=cfg.energy_statistic,
-                           statistic=cfg.energy_statistic, workers=workers, scheduler=scheduler))
+    fn = _need("plan", [("pipeline.plan.stage", "plan"), ("pipeline.plan", "plan")])
+    return _jsonable(_call(fn, con, vehicle=vehicle, problem=problem, energy=cfg.energy_statistic,
+                           workers=workers, scheduler=scheduler))
 
 
 # -- validate / export -----------------------------------------------------------------------
@@ -127,8 +135,8 @@ def validate(con, vehicle: str, cfg, db_path: Path) -> dict:
                            budget_kwh=cfg.budget_kwh, db_path=db_path))
 
 
-_EXPORT = [("pipeline.export", "export_schedule"), ("pipeline.export", "export_vehicle"), ("pipeline.export", "export")]
-_LOAD = [("pipeline.vehicle", "load_schedule"), ("pipeline.vehicle", "load"), ("pipeline.vehicle", "load_export")]
+_EXPORT = [("pipeline.export", "export_vehicle")]
+_LOAD = [("pipeline.vehicle", "load")]
 
 
 def export(con, vehicle: str, problem: str, out: Path) -> dict:
