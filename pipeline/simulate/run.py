@@ -82,7 +82,7 @@ def _zone_fn(highway: dict[str, str] | None, index: SegmentIndex, net_types: dic
 
 
 def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highway: dict[str, str] | None = None,
-                    segment_length: dict[str, float] | None = None) -> dict:
+                    segment_length: dict[str, float] | None = None, successors: dict | None = None) -> dict:
     """Run the whole simulator (see module docstring).
 
     Parameters
@@ -96,6 +96,9 @@ def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highw
         segment_id -> OSM highway class (the EV zone); from the SUMO edge types when None.
     segment_length : dict, optional
         segment_id -> length (m), for energy per 100 m in the summary.
+    successors : dict, optional
+        segment_id -> set of next segment ids (``segment_successors``), to put back segments
+        too short to hold a step (see :func:`pipeline.simulate.truth.segment_runs`).
 
     Returns
     -------
@@ -160,7 +163,7 @@ def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highw
             bucket["fixes"].append(fixes)
             frames = canmod.trip_frames(d.steps, cfg.step_length, rng, db)
             bucket["frames"].extend(frames)
-            runs = segment_runs(d.steps, d.modes, cfg.step_length)
+            runs = segment_runs(d.steps, d.modes, cfg.step_length, successors, segment_length)
             seg_tables.append(runs)
             step_tables.append(d.steps)
             for dr in dropouts:
@@ -284,4 +287,7 @@ def simulate_from_db(con, cfg: DriveConfig) -> dict:
     rows = con.execute("SELECT segment_id, highway, length_m FROM segments").fetchall()
     highway = {s: h for s, h, _ in rows}
     length = {s: float(l) for s, _, l in rows}
-    return simulate_drives(cfg, net, index, highway, length)
+    succ: dict[str, set[str]] = {}
+    for a, b in con.execute("SELECT segment_id, next_segment_id FROM segment_successors").fetchall():
+        succ.setdefault(a, set()).add(b)
+    return simulate_drives(cfg, net, index, highway, length, succ)

@@ -23,8 +23,17 @@ def _utc(t: np.ndarray) -> pd.Series:
     return pd.to_datetime(np.round(np.asarray(t, dtype=float) * 1e6).astype("int64"), unit="us", utc=True)
 
 
-def segment_runs(steps: pd.DataFrame, modes: dict, dt: float) -> pd.DataFrame:
-    """Collapse a trip's steps into its true segment sequence (see module docstring)."""
+def segment_runs(steps: pd.DataFrame, modes: dict, dt: float, successors: dict | None = None,
+                 lengths: dict | None = None) -> pd.DataFrame:
+    """Collapse a trip's steps into its true segment sequence (see module docstring).
+
+    A segment shorter than one step's travel may hold no step end. With the network's
+    ``successors`` (segment -> set of next segments) such a skipped segment is put back: where
+    two consecutive segments are not successors, the shortest chain of at most
+    :data:`MAX_SKIPPED` segments joining them (no longer than the step could travel) is
+    inserted with ``n_steps = 0``, ``t_enter = t_exit`` = the time the next segment was entered,
+    and null amounts (their energy is booked in the next segment's step).
+    """
     cols = ["trip_id", "seq", "segment_id", "t_enter", "t_exit", "mode", "elec_kwh", "ev_kwh",
             "co2_mg", "nox_mg", "pmx_mg", "fuel_mg", "dist_m", "n_steps", "ev_steps"]
     if steps.empty:
@@ -35,7 +44,6 @@ def segment_runs(steps: pd.DataFrame, modes: dict, dt: float) -> pd.DataFrame:
     g = steps.assign(run=run, dist=steps["speed_ms"] * dt).groupby("run", sort=True)
     out = pd.DataFrame({
         "trip_id": g["trip_id"].first(),
-        "seq": np.arange(run[-1] + 1),
         "segment_id": g["segment_id"].first(),
         "t_enter": _utc(g["t"].first().to_numpy() - dt),
         "t_exit": _utc(g["t"].last().to_numpy()),
@@ -47,10 +55,57 @@ def segment_runs(steps: pd.DataFrame, modes: dict, dt: float) -> pd.DataFrame:
         "dist_m": g["dist"].sum().to_numpy(),
         "n_steps": g.size().to_numpy(),
         "ev_steps": g["ev"].sum().to_numpy(),
+        "first_step_m": g["dist"].first().to_numpy(),
     })
+    if successors:
+        out = _insert_skipped(out, successors, lengths or {})
     out["mode"] = ["ev" if modes.get(s, False) else "ice" for s in out["segment_id"]]
     out["ev_kwh"] = out["elec_kwh"].where(out["mode"] == "ev")
+    out["seq"] = np.arange(len(out))
     return out[cols].reset_index(drop=True)
+
+
+#: Longest chain of step-less segments put back between two observed ones.
+MAX_SKIPPED = 3
+
+
+def _chain(successors: dict, lengths: dict, a: str, b: str, max_m: float) -> list[str] | None:
+    """Shortest (by length) chain a -> x1..xk -> b with k <= MAX_SKIPPED, total x length <= max_m."""
+    frontier = [(0.0, [a])]
+    best = None
+    for _ in range(MAX_SKIPPED):
+        nxt = []
+        for used, path in frontier:
+            for s in successors.get(path[-1], ()):
+                if s in path:
+                    continue
+                if b in successors.get(s, ()):
+                    tot = used + lengths.get(s, 0.0)
+                    if tot <= max_m and (best is None or tot < best[0]):
+                        best = (tot, path[1:] + [s])
+                nxt.append((used + lengths.get(s, 0.0), path + [s]))
+        frontier = [f for f in nxt if f[0] <= max_m]
+        if best is not None or not frontier:
+            break
+    return best[1] if best else None
+
+
+def _insert_skipped(runs: pd.DataFrame, successors: dict, lengths: dict) -> pd.DataFrame:
+    rows = runs.to_dict("records")
+    out: list[dict] = []
+    for prev, r in zip([None] + rows[:-1], rows):
+        a, b = (prev or {}).get("segment_id"), r["segment_id"]
+        if isinstance(a, str) and isinstance(b, str) and b not in successors.get(a, ()):
+            # a joined junction can hide a short connector inside SUMO's internal lanes: allow 40 m
+            chain = _chain(successors, lengths, a, b, max(40.0, r["first_step_m"] + 10.0))
+            for s in chain or []:
+                out.append({**{k: np.nan for k in r}, "trip_id": r["trip_id"], "segment_id": s,
+                            "t_enter": r["t_enter"], "t_exit": r["t_enter"], "n_steps": 0, "ev_steps": 0})
+        out.append(r)
+    df = pd.DataFrame(out, columns=runs.columns)
+    df["n_steps"] = df["n_steps"].astype("int64")
+    df["ev_steps"] = df["ev_steps"].astype("int64")
+    return df
 
 
 def route_segments(edges, index) -> list[str]:
