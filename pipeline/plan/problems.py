@@ -168,10 +168,11 @@ class RobustLP:
         The basis stays primal feasible (hence optimal: dual feasibility does not depend on
         E) until a basic column reaches 0 or 1 or a basic row reaches E.
         """
-        b = self.lp.h.getBasis()
-        kb = self.lp._hs.HighsBasisStatus.kBasic
-        bcols = np.array([j for j, s in enumerate(b.col_status) if s == kb], dtype=np.int64)
-        nrows = np.array([r for r, s in enumerate(b.row_status) if s != kb], dtype=np.int64)
+        _, bv = self.lp.h.getBasicVariables()  # col j -> j, row r -> -(r + 1)
+        bv = np.asarray(bv, dtype=np.int64)
+        bcols = bv[bv >= 0]
+        brows = -bv[bv < 0] - 1
+        nrows = np.setdiff1d(self.all_rows, brows)
         dx = np.zeros(len(x))
         if len(bcols):
             M = self.A[np.ix_(nrows, bcols)]
@@ -191,7 +192,6 @@ class RobustLP:
             if dn.any():
                 t = min(t, float(np.min(x[dn] / -d[dn])))
             # basic rows: slack (E + s t) - (act + s t dact) must stay >= 0
-            brows = np.array([r for r, s in enumerate(b.row_status) if s == kb], dtype=np.int64)
             if len(brows):
                 g = sign * (dact[brows] - 1.0)
                 k = g > zero
@@ -207,40 +207,70 @@ class RobustLP:
             return 0.0
         return float((self.A[:, np.asarray(forced, bool)]).sum(axis=1).max())
 
+    def _line(self, col: int, budget: float) -> tuple[float, float, float, float, float]:
+        """Solve at E; return (E, x_col, dx_col/dE, lo, hi) with [lo, hi] where that basis holds."""
+        status, x, _ = self.solve(budget)
+        if status != "optimal":
+            raise RuntimeError(f"Problem 2 infeasible at budget {budget} >= its feasibility threshold")
+        dx, t_dn, t_up = self._interval(budget, x)
+        return (budget, float(x[col]), float(dx[col]), budget - t_dn, budget + t_up)
+
     def breakpoints(self, col: int, e_max: float | None = None, start: float = 0.0,
-                    tol: float = 1e-12) -> list[tuple[float, float]]:
+                    tol: float = 1e-12, max_solves: int = 5000) -> list[tuple[float, float]]:
         """Exact breakpoints ``[(E, x_col(E)), ...]`` of Problem 2's optimum on [start, e_max].
 
-        Walks the budget upward basis by basis (parametric right-hand side): each optimal
-        basis holds on an interval on which x is affine in E; its ends are breakpoints. At a
-        degenerate vertex the basis that holds just above the frontier is found by solving a
-        little further on and moving closer while that basis does not reach back to the
-        frontier. Beyond ``e_max`` (default: the most energy-hungry route) every x is 1.
+        Each solve gives the optimal basis at E, on whose interval [lo, hi] x is affine in E
+        (parametric right-hand side), hence a line for x_col. Between two solved budgets the
+        gap is closed by solving where their lines meet (the breakpoint when there is one)
+        and recursing; two bases that touch (``hi >= lo``) leave no gap. Equal lines across a
+        gap are checked once more at its middle before the gap is taken as linear. Beyond
+        ``e_max`` (default: the most energy-hungry route) every x is 1.
         """
         if e_max is None:
             e_max = float(self.route_energy.max()) if len(self.route_energy) else 0.0
-        span = max(e_max - start, 1e-12)
-        delta, min_delta = 1e-6 * span, 1e-10 * span
+        e_max = max(e_max, start)
+        min_w = 1e-9 * max(e_max - start, 1e-12)
+        budget = [max_solves]
         pts: list[tuple[float, float]] = []
-        F = E = start
-        for _ in range(100000):
-            status, x, _ = self.solve(E)
-            if status != "optimal":
-                raise RuntimeError(f"Problem 2 infeasible at budget {E} >= its feasibility threshold")
-            dx, t_dn, t_up = self._interval(E, x)
-            lo, hi = E - t_dn, min(E + t_up, e_max)
-            if lo > F + tol and E - F > min_delta:
-                E = F + (E - F) / 8  # skipped a breakpoint: look closer to the frontier
-                continue
-            a = max(lo, F)
-            pts.append((a, float(np.clip(x[col] + (a - E) * dx[col], 0.0, 1.0))))
-            pts.append((hi, float(np.clip(x[col] + (hi - E) * dx[col], 0.0, 1.0))))
-            F = max(hi, E)
-            if F >= e_max - tol:
-                break
-            E = min(F + delta, e_max)
-        else:  # pragma: no cover - would mean cycling
-            raise RuntimeError("Problem 2 breakpoint walk did not terminate")
+
+        def line(E):
+            budget[0] -= 1
+            L = self._line(col, E)
+            pts.append((L[0], min(max(L[1], 0.0), 1.0)))
+            return L
+
+        def at(L, e):
+            return min(max(L[1] + L[2] * (e - L[0]), 0.0), 1.0)
+
+        def close(L, R):
+            stack = [(L, R)]
+            while stack:
+                L, R = stack.pop()
+                a, b = max(L[4], L[0]), min(R[3], R[0])
+                if a >= b - tol or R[0] - L[0] <= min_w or budget[0] <= 0:
+                    j = min(max(a, L[0]), R[0])
+                    pts.append((j, at(L, j)))
+                    k = min(max(b, L[0]), R[0])
+                    pts.append((k, at(R, k)))
+                    continue
+                same = abs(L[2] - R[2]) <= 1e-9 * max(1.0, abs(L[2])) and abs(at(L, R[0]) - R[1]) <= 1e-10
+                if same:
+                    M = line((a + b) / 2)
+                    if abs(M[1] - at(L, M[0])) <= 1e-10 and abs(M[2] - L[2]) <= 1e-9 * max(1.0, abs(L[2])):
+                        continue
+                else:
+                    e = (a + b) / 2
+                    if L[2] != R[2]:
+                        e_star = (R[1] - L[1] + L[2] * L[0] - R[2] * R[0]) / (L[2] - R[2])
+                        if a < e_star < b:
+                            e = e_star
+                    M = line(e)
+                stack.append((M, R))
+                stack.append((L, M))
+
+        L0 = line(start)
+        if e_max > start:
+            close(L0, line(e_max))
         return simplify(pts, tol)
 
 

@@ -59,8 +59,10 @@ def closed_form(cost: np.ndarray, ratio: np.ndarray, col: int) -> tuple[np.ndarr
     return a, c
 
 
-def origin_arrays(inp: PlanInputs, origin: str) -> tuple[np.ndarray, np.ndarray, list[np.ndarray], int]:
-    """Global column indices, probabilities, routes (local columns) and the origin's column."""
+def origin_arrays(inp: PlanInputs, origin: str, with_routes: bool = True
+                  ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray], int]:
+    """Global column indices, probabilities, routes (local columns; only ``with_routes``,
+    which Problem 2 needs) and the origin's column."""
     routes = inp.routes_through(origin)
     probs = segment_probabilities(routes, origin)
     keys = list(probs)
@@ -68,7 +70,7 @@ def origin_arrays(inp: PlanInputs, origin: str) -> tuple[np.ndarray, np.ndarray,
     idx = np.fromiter((inp.index[s] for s in keys), dtype=np.int64, count=len(keys))
     p = np.fromiter((float(probs[s]) for s in keys), dtype=float, count=len(keys))
     rcols = []
-    for _, segs, _ in routes:
+    for _, segs, _ in (routes if with_routes else ()):
         tail = _remaining(segs, origin, None)
         if tail is not None:
             rcols.append(np.array(sorted({local[s] for s in tail}), dtype=np.int64))
@@ -97,7 +99,7 @@ def compute_schedule(inp: PlanInputs, problem: str = "expected", progress: bool 
     it = track(range(O), f"plan {inp.vehicle} ({problem})", total=O) if progress else range(O)
     for o in it:
         origin = origins[o]
-        idx, p, rcols, col = origin_arrays(inp, origin)
+        idx, p, rcols, col = origin_arrays(inp, origin, with_routes=problem == "robust")
         e = inp.energy[idx]
         own[o] = e[col]
         miss[o] = ~inp.density_known[:, idx[col]]

@@ -1,0 +1,205 @@
+"""Planner benchmark: all origins × 24 hours for one vehicle, export size, in-car lookup speed.
+
+Route store: 100 routes of 40-150 segments (random walks without repeats, from a handful of
+home/work places) with Zipf-like counts. Segment ids come from a real network database when
+one is given (``KERB_BENCH_NETWORK_DB``, e.g. a built Dublin DB; else ``data/kerb.duckdb`` if
+it has segments), otherwise synthetic ids on a synthetic grid. Energies ~ 0.15 kWh/km with
+noise, hourly pedestrian profiles (10 % of segment-hours missing), flows.
+
+Figures (also in ``bench/out/bench_plan.json``):
+
+* ``kerb plan`` stage wall time (read tables, compute, write ``schedules``) for Problems 1/3
+  (closed form) — goal <= 10 s on 2 cores — and the compute part alone;
+* Problem 2 (parametric HiGHS) on a sample of origins, extrapolated;
+* export file size per vehicle;
+* ``VehicleSchedule.x`` µs per query in process (goal <= 5 µs) against the peer that has no
+  table: re-solving Problem 1 in HiGHS on the car (model prebuilt, only the budget changed).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+
+
+def _network(rng: random.Random) -> tuple[dict[str, list[str]], dict[str, float], str, list]:
+    """Successor lists and lengths from a real network DB if available, else a synthetic grid."""
+    import duckdb
+
+    for cand in (os.environ.get("KERB_BENCH_NETWORK_DB"), "data/kerb.duckdb"):
+        if not cand or not Path(cand).exists():
+            continue
+        try:
+            con = duckdb.connect(cand, read_only=True)
+            segs = con.execute("SELECT segment_id, from_node, to_node, length_m FROM segments").fetchall()
+            succ_rows = con.execute("SELECT segment_id, next_segment_id FROM segment_successors").fetchall()
+            con.close()
+        except duckdb.Error:
+            continue
+        if len(segs) > 1000:
+            succ: dict[str, list[str]] = {}
+            for a, b in succ_rows:
+                succ.setdefault(a, []).append(b)
+            return succ, {s: float(length) for s, _, _, length in segs}, cand, segs
+    n = 60  # synthetic 60 x 60 grid, both directions
+    succ, length, segs = {}, {}, []
+    for i in range(n):
+        for j in range(n):
+            for di, dj in ((0, 1), (1, 0), (0, -1), (-1, 0)):
+                a, b = (i, j), (i + di, j + dj)
+                if 0 <= b[0] < n and 0 <= b[1] < n:
+                    sid = f"g{a[0]}_{a[1]}-{b[0]}_{b[1]}"
+                    length[sid] = rng.uniform(40, 100)
+                    segs.append((sid, a[0] * n + a[1], b[0] * n + b[1], length[sid]))
+    by_from: dict[tuple, list[str]] = {}
+    for sid in length:
+        a = sid[1:].split("-")[0]
+        by_from.setdefault(a, []).append(sid)
+    for sid in length:
+        b = sid.split("-")[1]
+        succ[sid] = by_from.get(b, [])
+    return succ, length, "synthetic grid", segs
+
+
+def make_store(seed: int = 0, n_routes: int = 100):
+    rng = random.Random(seed)
+    succ, length, source, segs = _network(rng)
+    starts = rng.sample(sorted(s for s in succ if succ[s]), 6)
+    routes = []
+    while len(routes) < n_routes:
+        want = rng.randint(40, 150)
+        cur = rng.choice(starts)
+        path, seen = [cur], {cur}
+        while len(path) < want:
+            nxt = [s for s in succ.get(cur, []) if s not in seen]
+            if not nxt:
+                break
+            cur = rng.choice(nxt)
+            path.append(cur)
+            seen.add(cur)
+        if len(path) >= 40:
+            routes.append((f"R{len(routes):03d}", path, max(1, int(200 / (len(routes) + 1) ** 1.1))))
+    return routes, length, source, segs
+
+
+def fill_db(db: Path, routes, length, segs, vehicle="bench"):
+    import pandas as pd
+
+    from pipeline.db import connect
+
+    rng = np.random.default_rng(1)
+    con = connect(db)
+    used = sorted({s for _, r, _ in routes for s in r})
+    con.register("_s", pd.DataFrame(segs, columns=["segment_id", "from_node", "to_node", "length_m"]))
+    con.execute("INSERT INTO segments (segment_id, from_node, to_node, length_m) SELECT * FROM _s")
+    con.register("_r", pd.DataFrame({"vehicle_id": vehicle, "route_id": [r for r, _, _ in routes],
+                                     "segments": [p for _, p, _ in routes], "count": [c for _, _, c in routes]}))
+    con.execute("INSERT INTO routes (vehicle_id, route_id, segments, count) SELECT * FROM _r")
+    mean = np.array([length[s] for s in used]) * 0.00015 * rng.uniform(0.6, 1.4, len(used))
+    con.register("_e", pd.DataFrame({"vehicle_id": vehicle, "segment_id": used, "n": 10, "mean_kwh": mean,
+                                     "max_kwh": mean * rng.uniform(1.1, 1.6, len(used)), "source": "model"}))
+    con.execute("INSERT INTO segment_energy BY NAME SELECT * FROM _e")
+    profile = 0.3 + np.sin(np.linspace(0, np.pi, 24)) ** 2
+    base = rng.lognormal(3, 1, len(used))
+    dens = np.outer(profile, base) * rng.uniform(0.8, 1.2, (24, len(used)))
+    hh, ss = np.meshgrid(np.arange(24), np.arange(len(used)), indexing="ij")
+    keep = rng.random((24, len(used))) > 0.1
+    con.register("_d", pd.DataFrame({"segment_id": np.array(used, dtype=object)[ss[keep]], "hour": hh[keep],
+                                     "persons": np.round(dens[keep], 1), "source": "bench"}))
+    con.execute("INSERT INTO pedestrian_density BY NAME SELECT * FROM _d")
+    con.register("_f", pd.DataFrame({"segment_id": np.array(used, dtype=object)[ss.ravel()], "hour": hh.ravel(),
+                                     "flow": rng.uniform(0.2, 3, ss.size), "source": "bench"}))
+    con.execute("INSERT INTO segment_flow BY NAME SELECT * FROM _f")
+    return con, used
+
+
+def main() -> None:
+    from pipeline.export import export_vehicle
+    from pipeline.plan.inputs import load_inputs
+    from pipeline.plan.problems import KnapsackLP, RobustLP
+    from pipeline.plan.schedule import compute_schedule, origin_arrays
+    from pipeline.plan.stage import plan
+    from pipeline.vehicle import VehicleSchedule
+
+    out: dict = {}
+    routes, length, source, segs = make_store()
+    lens = [len(p) for _, p, _ in routes]
+    with tempfile.TemporaryDirectory() as tmp:
+        db = Path(tmp) / "bench.duckdb"
+        con, used = fill_db(db, routes, length, segs)
+        out["store"] = {"network": source, "routes": len(routes), "segments_min_max": [min(lens), max(lens)],
+                        "distinct_segments": len(used)}
+        print(f"route store: {len(routes)} routes, {min(lens)}-{max(lens)} segments, {len(used)} distinct "
+              f"segments on {source}")
+        for problem in ("expected", "flow"):
+            t = time.perf_counter()
+            res = plan(con, "bench", problem)
+            wall = time.perf_counter() - t
+            out[f"plan_{problem}_s"] = round(wall, 3)
+            print(f"kerb plan --problem {problem}: {res['rows']} rows (origins x 24 h) in {wall:.2f} s "
+                  f"(goal <= 10 s)")
+        inp = load_inputs(con, "bench")
+        t = time.perf_counter()
+        compute_schedule(inp, "expected", progress=False)
+        out["compute_expected_s"] = round(time.perf_counter() - t, 3)
+        print(f"  of which the closed-form computation: {out['compute_expected_s']:.2f} s")
+        # Problem 2 on a sample of origins (HiGHS parametric walk per origin x distinct hour)
+        sample = random.Random(2).sample(sorted(inp.by_segment), 20)
+        t = time.perf_counter()
+        nbp = 0
+        for o in sample:
+            idx, p, rcols, col = origin_arrays(inp, o)
+            e = inp.energy[idx]
+            lp = RobustLP(e, rcols, p * inp.density[0, idx] * e)
+            for h in range(24):
+                lp.set_value(p * inp.density[h, idx] * e)
+                nbp += len(lp.breakpoints(col))
+        per = (time.perf_counter() - t) / (len(sample) * 24)
+        out["robust_ms_per_origin_hour"] = round(per * 1000, 2)
+        out["robust_extrapolated_s"] = round(per * len(inp.by_segment) * 24, 1)
+        print(f"Problem 2: {per * 1000:.1f} ms per origin x hour ({nbp / (len(sample) * 24):.1f} breakpoints avg) "
+              f"-> ~{out['robust_extrapolated_s']:.0f} s for all {len(inp.by_segment)} origins x 24 h")
+        path = Path(tmp) / "bench.kerb"
+        ex = export_vehicle(con, "bench", path, "expected")
+        out["export_bytes"] = ex["bytes"]
+        out["export_bytes_per_origin_hour"] = round(ex["bytes"] / (ex["origins"] * 24), 2)
+        print(f"export: {ex['bytes'] / 1024:.1f} KiB for {ex['origins']} origins x 24 h "
+              f"({out['export_bytes_per_origin_hour']:.2f} B per origin-hour)")
+        t = time.perf_counter()
+        sched = VehicleSchedule.load(path)
+        out["load_ms"] = round((time.perf_counter() - t) * 1000, 2)
+        rng = random.Random(3)
+        origins = sorted(inp.by_segment)
+        qs = [(rng.choice(origins), rng.uniform(0, 0.5), rng.randrange(24)) for _ in range(200_000)]
+        x = sched.x
+        t = time.perf_counter()
+        for s, E, h in qs:
+            x(s, E, h)
+        us = (time.perf_counter() - t) / len(qs) * 1e6
+        out["lookup_us"] = round(us, 3)
+        # peer: no table, re-solve Problem 1 with HiGHS on the car (model prebuilt per origin)
+        o = origins[0]
+        idx, p, rcols, col = origin_arrays(inp, o)
+        m = KnapsackLP(p * inp.energy[idx], inp.density[9, idx])
+        t = time.perf_counter()
+        for E in np.linspace(0, 0.5, 300):
+            m.solve(E)
+        peer = (time.perf_counter() - t) / 300 * 1e6
+        out["highs_resolve_us"] = round(peer, 1)
+        print(f"vehicle lookup: {us:.2f} us per query in process (goal <= 5 us; file load {out['load_ms']:.0f} ms); "
+              f"peer (HiGHS re-solve on the car, {len(idx)} columns): {peer:.0f} us -> {peer / us:.0f}x")
+        con.close()
+    (HERE / "out").mkdir(exist_ok=True)
+    (HERE / "out" / "bench_plan.json").write_text(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
