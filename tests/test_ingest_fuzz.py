@@ -231,3 +231,59 @@ def test_obd_rows(con, rows):
         con.execute("ROLLBACK")
     n = sum(1 for r in rows if ",".join(r).strip())
     assert fr.rows_ok + fr.rows_bad + fr.extra["rows_unknown_pid"] == n and q == fr.rows_bad
+
+
+def _reference_walk(t, lat, lon, max_speed=70.0, reanchor=3):
+    """Fix-by-fix statement of the sequence rules (slow, obviously right) to check the fast walk against."""
+    import math
+
+    def dist(a, b, c, d):
+        p1, p2 = math.radians(a), math.radians(c)
+        h = math.sin((p2 - p1) / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(math.radians(d - b) / 2) ** 2
+        return 2 * 6371008.8 * math.asin(math.sqrt(min(1.0, h)))
+
+    kept, anchor, cand, cand_n = [], None, None, 0
+    for i in range(len(t)):
+        if anchor is None:
+            anchor = i
+            kept.append(i)
+            continue
+        dt = (t[i] - t[anchor]) / 1e6
+        if dt <= 0:
+            continue
+        if dist(lat[anchor], lon[anchor], lat[i], lon[i]) / dt > max_speed:
+            ok = cand_n > 0 and (t[i] - t[cand]) > 0 and \
+                dist(lat[cand], lon[cand], lat[i], lon[i]) / ((t[i] - t[cand]) / 1e6) <= max_speed
+            cand_n = cand_n + 1 if ok else 1
+            cand = i
+            if cand_n >= reanchor:
+                anchor, cand_n = i, 0
+                kept.append(i)
+            continue
+        anchor, cand_n = i, 0
+        kept.append(i)
+    return kept
+
+
+@FUZZ
+@given(steps=st.lists(st.tuples(st.sampled_from([0, 1, 1, 1, 1, 2, -1]), st.sampled_from([0.0, 0.0, 0.0, 1e-4, 0.01, -0.01])),
+                      min_size=1, max_size=60),
+       chunk=st.integers(1, 25))
+def test_fast_walk_matches_reference(steps, chunk):
+    """The vectorised walk keeps exactly the fixes the fix-by-fix rules keep, across chunk boundaries."""
+    import numpy as np
+
+    from pipeline.ingest.validate import FixValidator
+
+    _count("gps sequence rules vs reference")
+    t = np.cumsum([s[0] for s in steps]).astype(np.int64) * 1_000_000 + 1_600_000_000_000_000
+    lat = 60.0 + np.cumsum([s[1] for s in steps])
+    lon = np.full(len(steps), 24.9)
+    v = FixValidator()
+    keep = []
+    for a in range(0, len(steps), chunk):
+        sl = slice(a, a + chunk)
+        reasons = np.full(len(t[sl]), None, dtype=object)
+        v.check(np.full(len(t[sl]), "k", dtype=object), t[sl], lat[sl], lon[sl], np.arange(len(t))[sl] + 2, reasons)
+        keep += [a + i for i in np.flatnonzero(reasons == None)]  # noqa: E711
+    assert keep == _reference_walk(t, lat, lon)

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
-from numba import njit
 
 #: A car does not move faster than this between two fixes (252 km/h).
 MAX_SPEED_MPS = 70.0
@@ -70,63 +69,89 @@ def _to_float(raw) -> np.ndarray:
     return pd.to_numeric(pd.Series(raw, dtype=object), errors="coerce").to_numpy(dtype=float, copy=True)
 
 
-@njit(cache=True)
 def _haversine_m(lat1, lon1, lat2, lon2):
+    """Great-circle distance in metres (numpy arrays or floats)."""
     p1 = np.radians(lat1)
     p2 = np.radians(lat2)
-    dp = p2 - p1
-    dl = np.radians(lon2 - lon1)
-    a = np.sin(dp / 2) ** 2 + np.cos(p1) * np.cos(p2) * np.sin(dl / 2) ** 2
-    return 2.0 * 6371008.8 * np.arcsin(np.sqrt(min(1.0, a)))
+    a = np.sin((p2 - p1) / 2) ** 2 + np.cos(p1) * np.cos(p2) * np.sin(np.radians(lon2 - lon1) / 2) ** 2
+    return 2.0 * 6371008.8 * np.arcsin(np.sqrt(np.minimum(1.0, a)))
 
 
-@njit(cache=True)
-def _sequence_kernel(t, lat, lon, rown, state, max_speed, reanchor_after):
-    """Walk one stream's fixes in file order; ``state`` (float64[9]) carries over chunks.
+class _Stream:
+    """Carry-over state of one stream: the last kept fix and the run of rejected jumps."""
 
-    state = [has_last, last_t, last_lat, last_lon, last_row,
-             cand_n, cand_t, cand_lat, cand_lon]
-    Returns (code, ref_row, value) per fix.
+    __slots__ = ("has", "t", "lat", "lon", "row", "cand_n", "cand_t", "cand_lat", "cand_lon")
+
+    def __init__(self):
+        self.has = False
+        self.cand_n = 0
+
+
+def _walk(t, lat, lon, rown, st: _Stream, max_speed: float, reanchor_after: int):
+    """Apply the sequence rules to one stream's fixes (file order); ``st`` carries over chunks.
+
+    Every fix is compared with the last kept one. That is the same as comparing with the
+    previous fix wherever nothing was rejected, so the comparison with the predecessor is
+    done for all fixes at once (numpy) and the fix-by-fix walk only runs from a suspect fix
+    until the stream is back in step: clean data costs no Python loop per row.
+    Returns (code, ref_row, value) arrays.
     """
     n = t.shape[0]
     code = np.zeros(n, np.int8)
     ref = np.zeros(n, np.int64)
-    val = np.zeros(n, np.float64)
-    for i in range(n):
-        if state[0] == 0.0:
-            state[0] = 1.0
-            state[1] = t[i]; state[2] = lat[i]; state[3] = lon[i]; state[4] = rown[i]
-            state[5] = 0.0
-            continue
-        dt = (t[i] - state[1]) / 1e6
-        if dt == 0.0:
-            code[i] = _DUP; ref[i] = np.int64(state[4])
-            continue
-        if dt < 0.0:
-            code[i] = _BACK; ref[i] = np.int64(state[4]); val[i] = -dt
-            continue
-        d = _haversine_m(state[2], state[3], lat[i], lon[i])
-        v = d / dt
-        if v > max_speed:
-            # A run of rejected fixes that agree with each other means the anchor was wrong.
-            consistent = False
-            if state[5] > 0.0:
-                dtc = (t[i] - state[6]) / 1e6
-                if dtc > 0.0 and _haversine_m(state[7], state[8], lat[i], lon[i]) / dtc <= max_speed:
-                    consistent = True
-            if consistent:
-                state[5] += 1.0
+    val = np.zeros(n)
+    if n == 0:
+        return code, ref, val
+    start = 0
+    if not st.has:
+        st.has, st.t, st.lat, st.lon, st.row, st.cand_n = True, t[0], lat[0], lon[0], rown[0], 0
+        start = 1
+    pt = np.r_[st.t, t[:-1]]
+    pla = np.r_[st.lat, lat[:-1]]
+    plo = np.r_[st.lon, lon[:-1]]
+    dt = (t - pt) / 1e6
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ok_prev = (dt > 0) & (_haversine_m(pla, plo, lat, lon) <= max_speed * dt)
+    suspects = np.flatnonzero(~ok_prev)
+    synced = st.cand_n == 0  # the last kept fix is the predecessor of fix `start`
+    i = start
+    while i < n:
+        if synced:
+            k = np.searchsorted(suspects, i)
+            j = int(suspects[k]) if k < suspects.size else n
+            if j > i:  # fixes i..j-1 each pass against their predecessor = the last kept fix
+                st.t, st.lat, st.lon, st.row = t[j - 1], lat[j - 1], lon[j - 1], rown[j - 1]
+            i = j
+            if i >= n:
+                break
+        # Slow path: fix i against the last kept fix.
+        d_t = (t[i] - st.t) / 1e6
+        if d_t == 0:
+            code[i], ref[i] = _DUP, st.row
+            synced = False
+        elif d_t < 0:
+            code[i], ref[i], val[i] = _BACK, st.row, -d_t
+            synced = False
+        else:
+            v = float(_haversine_m(st.lat, st.lon, lat[i], lon[i])) / d_t
+            if v > max_speed:
+                # A run of rejected fixes that agree with each other means the anchor was wrong.
+                consistent = False
+                if st.cand_n > 0:
+                    dtc = (t[i] - st.cand_t) / 1e6
+                    consistent = dtc > 0 and float(_haversine_m(st.cand_lat, st.cand_lon, lat[i], lon[i])) / dtc <= max_speed
+                st.cand_n = st.cand_n + 1 if consistent else 1
+                st.cand_t, st.cand_lat, st.cand_lon = t[i], lat[i], lon[i]
+                if st.cand_n >= reanchor_after:
+                    st.t, st.lat, st.lon, st.row, st.cand_n = t[i], lat[i], lon[i], rown[i], 0
+                    synced = True
+                else:
+                    code[i], ref[i], val[i] = _JUMP, st.row, v
+                    synced = False
             else:
-                state[5] = 1.0
-            state[6] = t[i]; state[7] = lat[i]; state[8] = lon[i]
-            if state[5] >= reanchor_after:
-                state[1] = t[i]; state[2] = lat[i]; state[3] = lon[i]; state[4] = rown[i]
-                state[5] = 0.0
-                continue
-            code[i] = _JUMP; ref[i] = np.int64(state[4]); val[i] = v
-            continue
-        state[1] = t[i]; state[2] = lat[i]; state[3] = lon[i]; state[4] = rown[i]
-        state[5] = 0.0
+                st.t, st.lat, st.lon, st.row, st.cand_n = t[i], lat[i], lon[i], rown[i], 0
+                synced = True
+        i += 1
     return code, ref, val
 
 
@@ -161,11 +186,10 @@ class FixValidator:
             rows = live[idx]
             st = self.state.get(key)
             if st is None:
-                st = self.state[key] = np.zeros(9)
-            code, ref, val = _sequence_kernel(
-                t_us[rows].astype(np.float64), lat[rows], lon[rows],
-                row_numbers[rows].astype(np.float64), st, self.max_speed, self.reanchor_after,
-            )
+                st = self.state[key] = _Stream()
+            code, ref, val = _walk(t_us[rows].astype(np.float64), lat[rows], lon[rows],
+                                   np.asarray(row_numbers[rows], dtype=np.int64), st, self.max_speed,
+                                   int(self.reanchor_after))
             for j in np.flatnonzero(code):
                 r = rows[j]
                 c = code[j]

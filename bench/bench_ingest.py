@@ -1,0 +1,132 @@
+"""Ingest throughput: GPS CSV rows/s (1 M synthetic rows) and CAN decode frames/s.
+
+GPS: a 1 M-row CSV is generated in a temp dir (streamed to disk), then ingested by
+``kerb ingest gps`` in a child process, so its peak RSS is measured on its own (memory must
+stay bounded however big the file). Peers on the same file: DuckDB ``read_csv`` into a table
+and ``pandas.read_csv`` (both load and parse only: no validation, quarantine or trips).
+CAN: the real RAV4 candump log (98,800 frames) when ../shared is there, else a synthetic
+log; kerb's read + decode + 1 Hz grid vs python-can reading alone.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+OUT = REPO / "bench" / "out"
+N_ROWS = int(os.environ.get("KERB_BENCH_GPS_ROWS", "1000000"))
+RAV4 = REPO.parent / "shared" / "data" / "can"
+
+
+def _write_csv(path: Path, n: int) -> None:
+    t0 = 1_714_557_600
+    with open(path, "w") as f:
+        f.write("time,lat,lon,speed\n")
+        for i in range(n):
+            # a 10 m/s drive with a 10-minute pause every 3000 s (trips), 1 Hz
+            t = t0 + i + (i // 3000) * 600
+            d = (i % 3000) * 10.0
+            f.write(f"{t},{60.17 + d * 0.7071 / 111195:.7f},{24.94 + d * 0.7071 / 55600:.7f},10.0\n")
+
+
+def _child(code: str) -> tuple[dict, float]:
+    """Run code in a child python; returns (its JSON stdout, its peak RSS in MB)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    cp = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO,
+                        env=dict(os.environ, KERB_PROGRESS="0"), check=True)
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return json.loads(cp.stdout.strip().splitlines()[-1]), max(peak, before) / 1024.0
+
+
+def bench_gps(tmp: Path) -> dict:
+    csv = tmp / "gps_1m.csv"
+    t = time.perf_counter()
+    _write_csv(csv, N_ROWS)
+    gen_s = time.perf_counter() - t
+    size_mb = csv.stat().st_size / 1e6
+    kerb, rss = _child(
+        "import json,time\nfrom pipeline.db import connect\nfrom pipeline.ingest.gps_load import ingest_gps\n"
+        f"con=connect({str(tmp / 'k.duckdb')!r}); t=time.perf_counter()\n"
+        f"r=ingest_gps(con,[{str(csv)!r}],vehicle='bench'); s=time.perf_counter()-t\n"
+        "print(json.dumps({'s':s,'ok':r['rows_ok'],'bad':r['rows_bad'],'trips':r['trips']['trips']}))")
+    duck, _ = _child(
+        "import json,time,duckdb\ncon=duckdb.connect(); t=time.perf_counter()\n"
+        f"con.execute(\"CREATE TABLE g AS SELECT * FROM read_csv('{csv}')\"); s=time.perf_counter()-t\n"
+        "print(json.dumps({'s':s,'n':con.execute('select count(*) from g').fetchone()[0]}))")
+    pdres, pd_rss = _child(
+        "import json,time,pandas as pd\nt=time.perf_counter()\n"
+        f"df=pd.read_csv({str(csv)!r}); s=time.perf_counter()-t\nprint(json.dumps({{'s':s,'n':len(df)}}))")
+    return {
+        "rows": N_ROWS, "file_mb": round(size_mb, 1), "generate_s": round(gen_s, 2),
+        "kerb_s": round(kerb["s"], 2), "kerb_rows_per_s": round(N_ROWS / kerb["s"]),
+        "kerb_rows_ok": kerb["ok"], "kerb_rows_bad": kerb["bad"], "kerb_trips": kerb["trips"],
+        "kerb_peak_rss_mb": round(rss, 1),
+        "duckdb_read_csv_rows_per_s": round(duck["n"] / duck["s"]),
+        "pandas_read_csv_rows_per_s": round(pdres["n"] / pdres["s"]),
+        "ratio_kerb_vs_duckdb": round((N_ROWS / kerb["s"]) / (duck["n"] / duck["s"]), 3),
+        "ratio_kerb_vs_pandas": round((N_ROWS / kerb["s"]) / (pdres["n"] / pdres["s"]), 3),
+    }
+
+
+def bench_can(tmp: Path) -> dict:
+    log = RAV4 / "comma2k19_rav4_2018-08-02_seg40.candump.log.gz"
+    dbc = RAV4 / "toyota_new_mc_pt.dbc"
+    smap = tmp / "rav4.toml"
+    smap.write_text('[signals]\nspeed_kmh = "SPEED.SPEED"\nengine_running = "ENGINE_RPM.ENGINE_RUNNING"\n'
+                    'rpm = "ENGINE_RPM.RPM"\n')
+    source = "rav4 (real)"
+    if not log.exists():
+        sys.path.insert(0, str(REPO))
+        import cantools
+
+        from tests.ingest_fixtures import TEST_DBC, TEST_MAP, can_messages, write_candump
+
+        dbc = tmp / "t.dbc"
+        dbc.write_text(TEST_DBC)
+        smap.write_text(TEST_MAP)
+        log = write_candump(tmp / "synthetic.log", can_messages(cantools.database.load_file(str(dbc)), n_s=4000))
+        source = "synthetic"
+    kerb, _ = _child(
+        "import json,time\nfrom pipeline.db import connect\nfrom pipeline.ingest.can_load import ingest_can\n"
+        f"con=connect({str(tmp / 'c.duckdb')!r}); t=time.perf_counter()\n"
+        f"r=ingest_can(con,[{str(log)!r}],vehicle='v',dbc={str(dbc)!r},signals={str(smap)!r}); s=time.perf_counter()-t\n"
+        "print(json.dumps({'s':s,'read':r['frames_read'],'dec':r['frames_decoded'],'unk':r['frames_unknown']}))")
+    peer, _ = _child(
+        "import json,time,can,gzip\nt=time.perf_counter()\n"
+        f"p={str(log)!r}\nf=gzip.open(p,'rt') if p.endswith('.gz') else open(p)\n"
+        "n=sum(1 for _ in can.CanutilsLogReader(f)); s=time.perf_counter()-t\nprint(json.dumps({'s':s,'n':n}))")
+    return {
+        "log": source, "frames_read": kerb["read"], "frames_decoded": kerb["dec"], "frames_unknown": kerb["unk"],
+        "kerb_s": round(kerb["s"], 2), "kerb_frames_per_s": round(kerb["read"] / kerb["s"]),
+        "python_can_read_only_frames_per_s": round(peer["n"] / peer["s"]),
+        "ratio_kerb_vs_python_can_read": round((kerb["read"] / kerb["s"]) / (peer["n"] / peer["s"]), 3),
+    }
+
+
+def main() -> None:
+    OUT.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="kerb_bench_ingest_") as d:
+        tmp = Path(d)
+        res = {"gps_csv": bench_gps(tmp), "can_decode": bench_can(tmp)}
+    g, c = res["gps_csv"], res["can_decode"]
+    print(f"GPS CSV ingest: {g['rows']:,} rows ({g['file_mb']} MB) in {g['kerb_s']} s = {g['kerb_rows_per_s']:,} rows/s, "
+          f"peak RSS {g['kerb_peak_rss_mb']} MB; ok {g['kerb_rows_ok']:,}, bad {g['kerb_rows_bad']}, trips {g['kerb_trips']}")
+    print(f"  peers (parse only): duckdb read_csv {g['duckdb_read_csv_rows_per_s']:,} rows/s "
+          f"(kerb x{g['ratio_kerb_vs_duckdb']}), pandas.read_csv {g['pandas_read_csv_rows_per_s']:,} rows/s "
+          f"(kerb x{g['ratio_kerb_vs_pandas']})")
+    print(f"CAN decode ({c['log']}): {c['frames_read']:,} frames read, {c['frames_decoded']:,} decoded, "
+          f"{c['frames_unknown']:,} unknown in {c['kerb_s']} s = {c['kerb_frames_per_s']:,} frames/s "
+          f"(python-can read alone {c['python_can_read_only_frames_per_s']:,} frames/s, kerb x{c['ratio_kerb_vs_python_can_read']})")
+    (OUT / "bench_ingest.json").write_text(json.dumps(res, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
