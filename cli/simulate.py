@@ -60,6 +60,8 @@ def drives(
     background_vph: float = typer.Option(0.0, "--background-vph", help="Random background cars inserted per hour."),
     pedestrians: bool = typer.Option(True, "--pedestrians/--no-pedestrians", help="Also walk pedestrians and write edgeData."),
     persons_per_day: int = typer.Option(3000, "--persons-per-day", help="Walkers simulated for the pedestrian day."),
+    ped_scale: float = typer.Option(1.0, "--ped-scale", help="Factor from simulated walkers to real counts (all edges)."),
+    ped_scale_csv: Optional[Path] = typer.Option(None, "--ped-scale-csv", help="Per-edge factors: CSV sumo_edge_id,factor (times --ped-scale)."),
     artefacts: bool = typer.Option(True, "--artefacts/--no-artefacts", help="Inject GPS artefacts (no-fix, outliers, duplicates, dropouts, frozen)."),
     sumo_net: Optional[Path] = typer.Option(None, "--sumo-net", help="Drive on a bare SUMO net (pseudo-segments) instead of the built network."),
 ) -> None:
@@ -72,7 +74,8 @@ def drives(
                       start_date=start_date, sampling_s=sampling_s, gps_sigma_m=gps_sigma_m, seed=seed,
                       step_length=step_length, one_off_share=one_off_share, ev_trip_share=ev_trip_share,
                       battery_kwh=battery_kwh, route_length_m=(lo_hi[0], lo_hi[1]), background_vph=background_vph,
-                      pedestrians=pedestrians, persons_per_day=persons_per_day, artefacts=artefacts)
+                      pedestrians=pedestrians, persons_per_day=persons_per_day, ped_scale=ped_scale,
+                      ped_scale_csv=ped_scale_csv, artefacts=artefacts)
     if sumo_net is not None:
         from pipeline.simulate.run import simulate_drives
         from pipeline.simulate.segmap import SegmentIndex

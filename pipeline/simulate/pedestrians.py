@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.errors import KerbError
+from pipeline.mine.edgedata import edge_counts_per_hour, read_edgedata
 from pipeline.sumo import SumoOptions, run_sumo, write_edgedata_additional
 
 #: Share of a day's walkers departing in each hour (city centre: lunch and evening peaks).
@@ -70,27 +71,12 @@ def write_person_trips(path: Path, edges: list[str], xy: np.ndarray, n_persons: 
     return n
 
 
-def read_edgedata(path: Path) -> pd.DataFrame:
-    """SUMO edgeData XML -> ``sumo_edge_id, begin, end, hour, persons, sampled_s`` (persons =
-    walkers who entered or started on the edge in the interval)."""
-    rows = []
-    for _, el in ET.iterparse(str(path)):
-        if el.tag != "interval":
-            continue
-        b, e = float(el.get("begin")), float(el.get("end"))
-        for ed in el.findall("edge"):
-            persons = float(ed.get("entered", 0)) + float(ed.get("departed", 0))
-            rows.append((ed.get("id"), b, e, int(b // 3600) % 24, persons, float(ed.get("sampledSeconds", 0))))
-        el.clear()
-    return pd.DataFrame(rows, columns=["sumo_edge_id", "begin", "end", "hour", "persons", "sampled_s"])
-
-
-def write_scaled_edgedata(src: Path, dst: Path, scale: dict[str, float] | float = 1.0) -> None:
+def write_scaled_edgedata(src: Path, dst: Path, scale: dict[str, float] | float = 1.0, default: float = 1.0) -> None:
     """Copy an edgeData file without SUMO's dated header, multiplying person counts by ``scale``
-    (one factor, or per edge id; edges not in the dict keep factor 1)."""
+    (one factor, or per edge id; edges not in the dict get ``default``)."""
     tree = ET.parse(str(src))
     for ed in tree.getroot().iter("edge"):
-        f = scale if isinstance(scale, (int, float)) else scale.get(ed.get("id"), 1.0)
+        f = scale if isinstance(scale, (int, float)) else scale.get(ed.get("id"), default)
         if f != 1.0:
             for a in _COUNT_ATTRS:
                 if ed.get(a) is not None:
@@ -142,13 +128,12 @@ def simulate_pedestrians(net_path: str | Path, out_dir: str | Path, *, persons_p
         raw = tmp / "edgedata.xml"
         add = write_edgedata_additional(tmp / "edgedata.add.xml", raw, 3600.0, persons=True, data_id="pedestrians")
         opts = SumoOptions(step_length=step_length, seed=seed, emissions=False, additional=[add], routes=[routes],
-                           end=24 * 3600.0 + 3 * 3600.0, extra=["--ignore-route-errors", "true"])
+                           end=24 * 3600.0, extra=["--ignore-route-errors", "true"])
         run_sumo(net_path, opts)
         dst = out_dir / "edgedata.xml"
         write_scaled_edgedata(raw, dst, scale)
-    dens = read_edgedata(dst)
-    # Walkers still out after midnight are counted in hour 0-2 of the same day.
-    dens = dens.groupby(["sumo_edge_id", "hour"], as_index=False)["persons"].sum()
+    # Read back the way `kerb ingest density` reads it (entered + departed per edge and hour).
+    dens = edge_counts_per_hour(read_edgedata(dst)).rename(columns={"edge_id": "sumo_edge_id", "per_h": "persons"})
     dens = dens.sort_values(["sumo_edge_id", "hour"]).reset_index(drop=True)
     dens["persons"] = dens["persons"].round(3)
     dens.to_csv(out_dir / "density.csv", index=False, lineterminator="\n")

@@ -56,6 +56,8 @@ class DriveConfig:
     background_vph: float = 0.0
     pedestrians: bool = True
     persons_per_day: int = 3000
+    ped_scale: float = 1.0
+    ped_scale_csv: Path | None = None
     artefacts: bool = True
     extra: dict = field(default_factory=dict)
 
@@ -124,7 +126,8 @@ def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highw
 
     import libsumo as t
 
-    per_day: dict[str, dict[str, list]] = {}
+    per_day: dict[str, dict[str, list] | None] = {}  # day -> pending fixes/frames (None once written)
+    n_fixes = n_frames = 0
     seg_tables, step_tables, trip_rows, artefacts = [], [], [], []
     with Simulation(net_path, SumoOptions(step_length=cfg.step_length, seed=cfg.seed)) as sim:
         lengths = {}
@@ -157,7 +160,13 @@ def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highw
                                background_vph=cfg.background_vph, candidates=candidates, seed=cfg.seed):
             tr = d.trip
             day = datetime.fromtimestamp(d.depart_unix, timezone.utc).strftime("%Y-%m-%d")
-            bucket = per_day.setdefault(day, {"fixes": [], "frames": []})
+            if day not in per_day:  # trips come in time order: the previous day is complete
+                for prev in [k for k, b in per_day.items() if b is not None]:
+                    counts = _flush_day(out, cfg.vehicle_id, prev, per_day[prev], artefacts)
+                    n_fixes, n_frames = n_fixes + counts[0], n_frames + counts[1]
+                    per_day[prev] = None
+                per_day[day] = {"fixes": [], "frames": []}
+            bucket = per_day[day]
             fixes, dropouts = gpsmod.sample_trip(d.steps, gmodel, rng)
             fixes.insert(0, "trip_id", tr.trip_id)
             bucket["fixes"].append(fixes)
@@ -186,19 +195,10 @@ def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highw
                 "origin_edge": tr.edges[0], "destination_edge": tr.edges[-1],
             })
 
-    step("writing GPS, CAN and truth files")
-    n_fixes = n_frames = 0
-    for day in sorted(per_day):
-        b = per_day[day]
-        fixes = pd.concat(b["fixes"], ignore_index=True)
-        gpath = out / "gps" / f"{cfg.vehicle_id}_{day}.csv"
-        lines = gpsmod.write_csv(gpath, cfg.vehicle_id, fixes)
-        n_fixes += len(fixes)
-        bad = fixes["artefact"].to_numpy() != ""
-        for ln, (_, r) in zip(np.asarray(lines)[bad], fixes[bad].iterrows()):
-            artefacts.append({"trip_id": r["trip_id"], "gps_file": f"gps/{gpath.name}", "row_number": int(ln),
-                              "t": float(r["t"]), "kind": r["artefact"], "n_missing": 0})
-        n_frames += canmod.write_candump(out / "can" / f"{cfg.vehicle_id}_{day}.log", sorted(b["frames"]))
+    step("writing the last day's files and the truth")
+    for prev in [k for k, b in per_day.items() if b is not None]:
+        counts = _flush_day(out, cfg.vehicle_id, prev, per_day[prev], artefacts)
+        n_fixes, n_frames = n_fixes + counts[0], n_frames + counts[1]
 
     segs = pd.concat(seg_tables, ignore_index=True)
     if segment_length:
@@ -227,7 +227,8 @@ def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highw
         from pipeline.simulate.pedestrians import simulate_pedestrians
 
         step(f"walking {cfg.persons_per_day} pedestrians for a day")
-        ped = simulate_pedestrians(net_path, out / "pedestrians", persons_per_day=cfg.persons_per_day, seed=cfg.seed)
+        ped = simulate_pedestrians(net_path, out / "pedestrians", persons_per_day=cfg.persons_per_day, seed=cfg.seed,
+                                   scale=_ped_scale(cfg))
         ped = {k: (str(Path(v).relative_to(out)) if k in ("edgedata", "density_csv") else v) for k, v in ped.items()}
 
     summary = summarise(segs, trips, plan, art)
@@ -241,6 +242,41 @@ def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highw
     summary["out_dir"] = str(out)
     summary["wall_s"] = round(time.perf_counter() - wall0, 2)
     return summary
+
+
+def _ped_scale(cfg: DriveConfig) -> float | dict[str, float]:
+    """Factor(s) from simulated walkers to real counts: ``--ped-scale`` times, per edge, the
+    factors of ``--ped-scale-csv`` (``sumo_edge_id,factor``)."""
+    if cfg.ped_scale < 0:
+        raise KerbError(f"--ped-scale {cfg.ped_scale}: must be >= 0")
+    if cfg.ped_scale_csv is None:
+        return cfg.ped_scale
+    path = Path(cfg.ped_scale_csv)
+    try:
+        df = pd.read_csv(path, dtype={"sumo_edge_id": str})
+    except (OSError, ValueError) as e:
+        raise KerbError(f"{path}: cannot read scale file: {e}") from None
+    if list(df.columns[:2]) != ["sumo_edge_id", "factor"]:
+        raise KerbError(f"{path}: expected columns sumo_edge_id,factor, found {list(df.columns)}")
+    f = pd.to_numeric(df["factor"], errors="coerce")
+    bad = f.isna() | (f < 0)
+    if bad.any():
+        i = int(np.flatnonzero(bad.to_numpy())[0])
+        raise KerbError(f"{path}: row {i + 2}: factor {df['factor'].iat[i]!r} is not a non-negative number")
+    return {e: cfg.ped_scale * float(x) for e, x in zip(df["sumo_edge_id"], f)}
+
+
+def _flush_day(out: Path, vehicle_id: str, day: str, bucket: dict, artefacts: list) -> tuple[int, int]:
+    """Write one day's GPS CSV and candump log; record the file lines of GPS artefacts."""
+    fixes = pd.concat(bucket["fixes"], ignore_index=True)
+    gpath = out / "gps" / f"{vehicle_id}_{day}.csv"
+    lines = np.asarray(gpsmod.write_csv(gpath, vehicle_id, fixes))
+    bad = fixes["artefact"].to_numpy() != ""
+    for ln, tid, t, kind in zip(lines[bad], fixes["trip_id"][bad], fixes["t"][bad], fixes["artefact"][bad]):
+        artefacts.append({"trip_id": tid, "gps_file": f"gps/{gpath.name}", "row_number": int(ln),
+                          "t": float(t), "kind": kind, "n_missing": 0})
+    n_frames = canmod.write_candump(out / "can" / f"{vehicle_id}_{day}.log", sorted(bucket["frames"]))
+    return len(fixes), n_frames
 
 
 def summarise(segs: pd.DataFrame, trips: pd.DataFrame, plan, art: pd.DataFrame) -> dict:
