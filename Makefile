@@ -27,7 +27,10 @@ demo: setup
 nightly: setup
 	$(BIN)/kerb nightly --config $(CONFIG)
 
+# The peers of the benchmarks (fastmm, leuvenmapmatching) are an optional extra: a failed
+# install only means their columns read "not installed".
 bench: setup
+	-$(BIN)/python -m pip install -q --disable-pip-version-check -e ".[bench]"
 	$(BIN)/python -m bench
 
 clean:
