@@ -121,6 +121,79 @@ def fill_db(db: Path, routes, length, segs, vehicle="bench"):
     return con, used
 
 
+def paper_figures() -> dict:
+    """The paper's case studies through the planner (Y network, worked example, 4-route sweep)
+    and the exact path against HiGHS on 1,000 random instances."""
+    from pipeline.constructs.instance import Instance, Route, SegmentData
+    from pipeline.plan.examples import four_routes, worked_example, y_network
+    from pipeline.plan.instance import parse_instance
+    from pipeline.plan.problems import KnapsackLP, RobustLP
+    from pipeline.plan.solve import prepare, solve_instance
+
+    fig: dict = {}
+    cases = {"P1": y_network("expected"), "P3": y_network("flow"),
+             "P3 cap r3<=800": y_network("flow", pollutant_caps={"r3": 800}),
+             "green r3, 0.04 kWh": y_network("flow", budget=0.04, green_zones=["r3"])}
+    for name, doc in cases.items():
+        sol = solve_instance(parse_instance(doc))
+        u = sol.pollutant_units
+        fig[f"Y {name}"] = {"status": sol.status, "units": {k: round(v, 9) for k, v in u.items()},
+                            "message": sol.message}
+        print(f"Y network {name:<20} {sol.status:<10} units r1/r2/r3 = "
+              f"{u['r1']:.0f}/{u['r2']:.0f}/{u['r3']:.0f}  {sol.message if sol.status != 'optimal' else ''}")
+    probs = solve_instance(parse_instance(worked_example())).probabilities
+    fig["worked_example_p"] = probs
+    print("worked example p(r1..r5) = " + ", ".join(f"{probs[f'r{k}']:.6f}" for k in range(1, 6))
+          + "  (1, 3/7, 1/7, 6/7, 4/7)")
+    routes, segs, mean, mx, dens = four_routes()
+    pm = prepare("expected", "r1", 0.0, routes, {s: SegmentData(mean[s], dens[s]) for s in segs}, frozenset())
+    px = prepare("expected", "r1", 0.0, routes, {s: SegmentData(mx[s], dens[s]) for s in segs}, frozenset())
+    m_avg, m_max = KnapsackLP(pm.cost, pm.ratio), KnapsackLP(px.cost, px.ratio)
+    m_rob = RobustLP(pm.e, pm.route_cols, pm.value)
+    total = float(pm.cost.sum())
+    gap_used = gap_max = over_p2 = 0.0
+    n_below = 0
+    diff = []
+    for E in np.linspace(0.0, 0.22, 1000):
+        _, x1, j_avg = m_avg.solve(E)
+        _, x2, j_max = m_max.solve(E)
+        _, x3, _ = m_rob.solve(E)
+        if E < total:
+            n_below += 1
+            gap_used = max(gap_used, abs(float(pm.cost @ x1) - E))
+        gap_max = max(gap_max, float(pm.value @ x2) - j_avg)
+        diff.append(j_max - j_avg)
+        over_p2 = max(over_p2, float((pm.route_energy(x3) - E).max()))
+    fig["sweep"] = {"total_expected_kwh": total, "budgets_below_total": n_below,
+                    "max_abs_used_minus_budget": gap_used, "max_Jmean(xmax)_minus_Jmean(xavg)": gap_max,
+                    "max_route_energy_minus_budget_P2": over_p2,
+                    "min_Vmax_minus_Vavg": float(min(diff))}
+    print(f"4-route sweep (1000 budgets 0-0.22 kWh, total expected {total:.4f} kWh): "
+          f"|used - budget| <= {gap_used:.1e} on {n_below} budgets below the total; "
+          f"J_avg(x_max) - J_avg(x_avg) <= {gap_max:.1e}; P2 max(route energy - budget) = {over_p2:.1e}; "
+          f"V_max - V_avg >= {min(diff):.3g} (each scored with its own energies)")
+    rng = np.random.default_rng(0)
+    worst, mism = 0.0, 0
+    for _ in range(1000):
+        n = int(rng.integers(1, 12))
+        ids = [f"s{k}" for k in range(n)]
+        sd = {s: SegmentData(float(rng.integers(0, 50)) / 1000, float(rng.integers(0, 6) * 10),
+                             float(rng.integers(1, 4))) for s in ids}
+        rts = tuple(Route(f"R{k}", tuple(["s0"] + [s for s in rng.permutation(ids)[: rng.integers(0, n + 1)]
+                                                  if s != "s0"]), int(rng.integers(1, 9)))
+                    for k in range(int(rng.integers(1, 5))))
+        inst = Instance(problem=str(rng.choice(["expected", "flow"])), segments=sd,
+                        budget_kwh=float(rng.integers(0, 150)) / 1000, origin="s0", routes=rts,
+                        green_zones=frozenset(rng.choice(ids, int(rng.integers(0, 3))).tolist()))
+        a, b = solve_instance(inst, "exact"), solve_instance(inst, "highs")
+        mism += a.status != b.status
+        if a.status == b.status == "optimal":
+            worst = max(worst, abs(a.objective - b.objective))
+    fig["exact_vs_highs"] = {"instances": 1000, "status_mismatches": mism, "max_objective_gap": worst}
+    print(f"exact knapsack vs HiGHS on 1000 random instances: {mism} status mismatches, max objective gap {worst:.1e}")
+    return fig
+
+
 def main() -> None:
     from pipeline.export import export_vehicle
     from pipeline.plan.inputs import load_inputs
@@ -129,7 +202,7 @@ def main() -> None:
     from pipeline.plan.stage import plan
     from pipeline.vehicle import VehicleSchedule
 
-    out: dict = {}
+    out: dict = {"paper": paper_figures()}
     routes, length, source, segs = make_store()
     lens = [len(p) for _, p, _ in routes]
     with tempfile.TemporaryDirectory() as tmp:

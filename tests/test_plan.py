@@ -13,28 +13,11 @@ from hypothesis import strategies as st
 
 from pipeline.constructs.instance import Instance, Route, SegmentData
 from pipeline.errors import KerbError
+from pipeline.plan.examples import four_routes, worked_example, y_network
 from pipeline.plan.instance import load_instance, parse_instance
 from pipeline.plan.knapsack import solve_knapsack
 from pipeline.plan.problems import KnapsackLP, RobustLP
 from pipeline.plan.solve import solve_instance
-
-SEG = {"energy_kwh": 0.025, "pedestrians": 50}
-
-
-def y_network(problem="expected", budget=0.01, **extra):
-    """The paper's Y network: r1, r2 -> r3; 20 vehicles from each of r1 and r2."""
-    return {
-        "problem": problem,
-        "segments": {"r1": dict(SEG, flow=20), "r2": dict(SEG, flow=20), "r3": dict(SEG, flow=40)},
-        "fleet": [
-            {"id": "from_r1", "vehicles": 20, "budget_kwh": budget, "origin": "r1",
-             "routes": [{"id": "A", "segments": ["r1", "r3"], "count": 1}]},
-            {"id": "from_r2", "vehicles": 20, "budget_kwh": budget, "origin": "r2",
-             "routes": [{"id": "B", "segments": ["r2", "r3"], "count": 1}]},
-        ],
-        **extra,
-    }
-
 
 def _solve_cli(kerb, tmp_path, inst: dict, name="inst.json"):
     p = tmp_path / name
@@ -90,13 +73,7 @@ def test_green_zone_over_budget_is_infeasible():
     assert "green_zones" in s.message and "0.025" in s.message
 
 
-WORKED = {
-    "problem": "expected", "budget_kwh": 0.05, "origin": "r1",
-    "routes": [{"id": "R1", "segments": ["r1", "r2", "r3"], "count": 100},
-               {"id": "R2", "segments": ["r1", "r2", "r4"], "count": 200},
-               {"id": "R3", "segments": ["r1", "r5", "r4"], "count": 400}],
-    "segments": {f"r{k}": {"energy_kwh": 0.01 * k, "pedestrians": 10 * k} for k in range(1, 6)},
-}
+WORKED = worked_example()
 
 
 def test_worked_example_probabilities(kerb, tmp_path):
@@ -104,25 +81,11 @@ def test_worked_example_probabilities(kerb, tmp_path):
     want = {"r1": Fraction(1), "r2": Fraction(3, 7), "r3": Fraction(1, 7), "r4": Fraction(6, 7), "r5": Fraction(4, 7)}
     assert r["probabilities"] == pytest.approx({k: float(v) for k, v in want.items()}, abs=1e-15)
     # Problem 2 on the same instance: each of the paper's three route constraints holds.
-    r2 = _solve_cli(kerb, tmp_path, dict(WORKED, problem="robust"), "robust.json")
+    r2 = _solve_cli(kerb, tmp_path, worked_example("robust"), "robust.json")
     x, e = r2["x"], {k: v["energy_kwh"] for k, v in WORKED["segments"].items()}
     for route in WORKED["routes"]:
         assert sum(e[s] * x[s] for s in route["segments"]) <= 0.05 + 1e-9
     assert r2["worst_route_energy_kwh"] <= 0.05 + 1e-9
-
-
-def four_routes(seed=7):
-    """A UCD-like store: 4 overlapping routes from r1 with probabilities 0.4/0.3/0.2/0.1."""
-    rng = np.random.default_rng(seed)
-    trunk = ["r1", "r2", "r3"]
-    routes = [trunk + ["a1", "a2", "a3", "a4"], trunk + ["a1", "b2", "b3"], ["r1", "c1", "c2", "c3", "c4", "c5"],
-              ["r1", "c1", "d2", "d3", "a4"]]
-    segs = sorted({s for r in routes for s in r})
-    mean = dict(zip(segs, rng.uniform(0.0, 0.05, len(segs))))
-    mx = {s: v * rng.uniform(1.0, 1.6) for s, v in mean.items()}
-    dens = dict(zip(segs, rng.uniform(1, 100, len(segs))))
-    rt = tuple(Route(f"R{k + 1}", tuple(r), c) for k, (r, c) in enumerate(zip(routes, (40, 30, 20, 10))))
-    return rt, segs, mean, mx, dens
 
 
 def _prep(energy, problem="expected"):
