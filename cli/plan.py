@@ -53,9 +53,18 @@ def plan(vehicle: Optional[str] = typer.Option(None, help="Vehicle id (default: 
 
     con = connect(db_path())
     try:
-        emit(run_plan(con, vehicle, problem, energy))
+        emit(run_plan(con, vehicle, problem, energy), _show_plan)
     finally:
         con.close()
+
+
+def _show_plan(r: dict) -> None:
+    print(f"planned {r['problem']} ({r['energy']} energy): {r['rows']} schedule rows")
+    for v, s in r["vehicles"].items():
+        print(f"  {v}: {s['origins']} origins x 24 h from {s['routes']} routes in {s['seconds']} s; filled gaps: "
+              f"{s['missing_density_segment_hours']} segment-hours without density (0 persons), "
+              f"{s['missing_flow_segment_hours']} without flow (1), {s['missing_energy_segments']} segments "
+              "without energy (vehicle median)")
 
 
 def _show_schedule(r: dict) -> None:
