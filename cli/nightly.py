@@ -27,5 +27,9 @@ def nightly(
         print(f"snapshot  {r['snapshot']}")
         print(f"exports   {r['export_dir']}")
         print(f"wall      {r['wall_s']} s")
+        for e in r.get("errors", []):
+            print(f"error     {e}")
 
     emit(out, human)
+    if out.get("errors"):
+        raise typer.Exit(1)

@@ -15,7 +15,7 @@ CREATE TABLE IF NOT EXISTS exports (
     path             VARCHAR NOT NULL,
     schedule_run_id  BIGINT,           -- the plan run whose schedule rows were exported
     run_id           BIGINT,           -- the nightly.export run
-    file_sha256      VARCHAR,
+    export_sha256    VARCHAR,          -- hash of the file bytes (they include the creation time)
     exported_at      TIMESTAMPTZ,
     PRIMARY KEY (vehicle_id, problem)
 );

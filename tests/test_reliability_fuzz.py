@@ -597,10 +597,8 @@ def test_fuzz_density_csv(con, workdir, rows):
     assert lost == 0, out
 
 
-@pytest.mark.xfail(reason="ingest bug found by the GPX fuzz: a GPX with no track points crashes in "
-                          "pipeline.ingest.validate.check_values (IndexError) instead of ingesting 0 rows",
-                   strict=False)
 def test_empty_gpx_is_not_a_crash(con, workdir):
+    """Regression: found by the GPX fuzz (IndexError in check_values on an empty chunk), fixed in ingest."""
     from pipeline.ingest.gps_load import ingest_gps
 
     path = _file(workdir, ".gpx", '<?xml version="1.0"?><gpx version="1.1" creator="t" '

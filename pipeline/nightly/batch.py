@@ -64,6 +64,21 @@ class _Batch:
     def note(self, step: str, value) -> None:
         self.summary["steps"][step] = value
 
+    def guard(self, step: str, scope: str, fn, *args):
+        """Run one vehicle's step; bad input of one vehicle must not stop the fleet's batch.
+
+        The error is kept in the summary (and the state is not recorded, so the next batch
+        tries again); the CLI exits non-zero when any step failed.
+        """
+        from pipeline.errors import KerbError
+
+        try:
+            return fn(*args)
+        except KerbError as e:
+            self.summary.setdefault("errors", []).append(f"{step} {scope}: {e}")
+            progress.step(f"nightly: {step} {scope} failed: {e}")
+            return None
+
     # -- network ---------------------------------------------------------------------------
     def network(self) -> None:
         cfg = self.cfg
@@ -72,6 +87,14 @@ class _Batch:
         has_segments = self.con.execute("SELECT count(*) FROM segments").fetchone()[0] > 0
         if has_segments and get_state(self.con, "network") == fp:
             self.note("network", "unchanged")
+            return
+        meta = dict(self.con.execute("SELECT key, value FROM network_meta").fetchall())
+        if (has_segments and meta.get("source_sha256") == self.osm_sha
+                and float(meta.get("max_segment_m", "nan")) == cfg.max_segment_m
+                and (bool(meta.get("sumo_net")) or not cfg.build_sumo)):
+            # Built by `kerb network build` from the same file and options: adopt it, no rebuild.
+            _record(self.con, "network", [("", fp)])
+            self.note("network", "adopted (already built from the same OSM file)")
             return
         progress.step(f"nightly: building network from {cfg.osm}")
         out = stages.build_network(self.con, cfg, self.db_path)
@@ -143,7 +166,9 @@ class _Batch:
             if not self.con.execute("SELECT count(*) FROM matched_segments WHERE vehicle_id = ?", [vid]).fetchone()[0]:
                 continue  # nothing matched yet for this vehicle: nothing to mine
             progress.step(f"nightly: mining {vid}")
-            out[vid] = stages.mine(self.con, vid, self.workers, self.scheduler)
+            out[vid] = self.guard("mine", vid, stages.mine, self.con, vid, self.workers, self.scheduler)
+            if out[vid] is None:
+                continue
             _record(self.con, "mine", [(vid, fp)])
             self.committed()
             changed.append(vid)
@@ -161,7 +186,10 @@ class _Batch:
             if not self.con.execute("SELECT count(*) FROM routes WHERE vehicle_id = ?", [vid]).fetchone()[0]:
                 continue  # not mined yet (no trips): nothing to plan
             progress.step(f"nightly: planning {vid} ({', '.join(cfg.problems)})")
-            out[vid] = {p: stages.plan(self.con, vid, p, cfg, self.workers, self.scheduler) for p in cfg.problems}
+            out[vid] = {p: self.guard("plan", vid, stages.plan, self.con, vid, p, cfg, self.workers, self.scheduler)
+                        for p in cfg.problems}
+            if any(v is None for v in out[vid].values()):
+                continue
             _record(self.con, "plan", [(vid, fp)], vehicle_for_lineage=vid, osm_sha=self.osm_sha)
             self.committed()
             changed.append(vid)
@@ -183,7 +211,9 @@ class _Batch:
             if not self.con.execute("SELECT count(*) FROM schedules WHERE vehicle_id = ?", [vid]).fetchone()[0]:
                 continue
             progress.step(f"nightly: validating {vid} on {cfg.validate_trips} trip(s)")
-            out[vid] = stages.validate(self.con, vid, cfg, self.db_path)
+            out[vid] = self.guard("validate", vid, stages.validate, self.con, vid, cfg, self.db_path)
+            if out[vid] is None:
+                continue
             _record(self.con, "validate", [(vid, fp)])
             self.committed()
         self.note("validate", out or "unchanged")
@@ -204,12 +234,14 @@ class _Batch:
                 if not con.execute("SELECT count(*) FROM schedules WHERE vehicle_id = ? AND problem = ?",
                                    [vid, problem]).fetchone()[0]:
                     continue
-                res = stages.export(con, vid, problem, path)
+                res = self.guard("export", scope, stages.export, con, vid, problem, path)
+                if res is None:
+                    continue
                 sha = cached_sha256(con, path)
                 runs = schedule_runs(con, vid, problem)
                 with stage_run(con, "nightly.export", {"vehicle": vid, "problem": problem, "path": str(path)}) as rec:
                     con.execute(
-                        "INSERT OR REPLACE INTO exports (vehicle_id, problem, path, schedule_run_id, run_id, file_sha256, "
+                        "INSERT OR REPLACE INTO exports (vehicle_id, problem, path, schedule_run_id, run_id, export_sha256, "
                         "exported_at) VALUES (?, ?, ?, ?, ?, ?, now())",
                         [vid, problem, str(path), max(runs) if runs else None, rec.run_id, sha])
                     write_sidecar(path, {
@@ -257,7 +289,7 @@ def run_nightly(config_path: str | os.PathLike, db_path: str | os.PathLike, work
         b.validate()
         b.export()
         with stage_run(b.con, "nightly", {"config": str(cfg.path), "workers": workers, "scheduler": scheduler}) as rec:
-            rec.message = "; ".join(f"{k}: {'unchanged' if isinstance(v, str) else 'done'}"
+            rec.message = "; ".join(f"{k}: {v if isinstance(v, str) else 'done'}"
                                     for k, v in b.summary["steps"].items())
         b.summary["snapshot"] = str(publish_snapshot(b.con, b.db_path))
         b.summary["export_dir"] = str(cfg.export_dir)

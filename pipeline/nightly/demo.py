@@ -75,11 +75,11 @@ folder = "exports"
 
 
 def simulate_inbox(db: Path, out: Path, vehicle: str = "demo1", trips: int = 40, days: int = 14,
-                   seed: int = 0, persons_per_day: int = 1500) -> dict:
+                   seed: int = 0, persons_per_day: int = 1500, pedestrians: bool = True) -> dict:
     """Simulate a drive history into ``out`` with the real CLI (own process: libsumo runs one simulation per process)."""
     cmd = [sys.executable, "-m", "cli.main", "--db", str(db), "--json", "simulate", "drives", "--vehicle", vehicle,
            "--out", str(out), "--trips", str(trips), "--days", str(days), "--seed", str(seed),
-           "--persons-per-day", str(persons_per_day)]
+           "--persons-per-day", str(persons_per_day), "--pedestrians" if pedestrians else "--no-pedestrians"]
     cp = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=dict(os.environ, KERB_PROGRESS="0"))
     if cp.returncode != 0:
         from pipeline.errors import KerbError

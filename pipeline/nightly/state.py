@@ -25,8 +25,10 @@ from pipeline.ingest.files import file_sha256
 #: creation time). Everything else must be identical.
 VOLATILE_COLUMNS = frozenset({
     "run_id", "schedule_run_id", "ingested_at", "created_at", "updated_at", "exported_at",
-    "started_at", "ended_at", "mtime_ns", "file_sha256",
+    "started_at", "ended_at", "mtime_ns", "export_sha256",
 })
+#: Rows that carry a wall-clock time in key/value tables (left out of checksums).
+VOLATILE_ROWS = {"network_meta": "key NOT IN ('built_at')"}
 #: Tables left out of checksums entirely: the run log (how many attempts a batch took is
 #: exactly what a kill changes) and the path/mtime hash cache.
 VOLATILE_TABLES = frozenset({"runs", "nightly_files"})
@@ -87,7 +89,7 @@ def table_checksums(con: duckdb.DuckDBPyConnection) -> dict[str, str]:
     names = [r[0] for r in con.execute(
         "SELECT table_name FROM information_schema.tables WHERE table_schema = 'main' AND table_type = 'BASE TABLE' "
         "ORDER BY table_name").fetchall()]
-    return {t: rows_fingerprint(con, t) for t in names if t not in VOLATILE_TABLES}
+    return {t: rows_fingerprint(con, t, VOLATILE_ROWS.get(t, "")) for t in names if t not in VOLATILE_TABLES}
 
 
 def get_state(con: duckdb.DuckDBPyConnection, step: str, scope: str = "") -> str | None:

@@ -1,0 +1,149 @@
+"""Fleet benchmark of the nightly batch (issue #9).
+
+1. Fleet: ``KERB_FLEET_VEHICLES`` (20) simulated vehicles x ``KERB_FLEET_DAYS`` (90) days in Dublin
+   (``../shared/data/dublin/dublin.osm.pbf``; skipped with a message when absent), about
+   ``KERB_FLEET_TRIPS_PER_DAY`` (2) trips a day at 1 Hz with CAN. One nightly over the whole
+   inbox with 1 and with 2 Dask workers, each on a fresh copy of the same network database:
+   end-to-end wall time, GPS points per second, and whether every table checksum is identical.
+2. Vehicle-year: one vehicle, 365 days of 1 Hz GPS + CAN (~300 k fixes), one nightly end to end.
+
+Simulated inputs are cached under ``bench/out/fleet/`` (not committed) so a rerun measures only
+the batch. Results: ``bench/out/bench_fleet.json``. Run: ``.venv/bin/python -m bench.bench_fleet``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+OUT = REPO / "bench" / "out"
+WORK = OUT / "fleet"
+DUBLIN = REPO.parent / "shared" / "data" / "dublin" / "dublin.osm.pbf"
+
+VEHICLES = int(os.environ.get("KERB_FLEET_VEHICLES", "20"))
+DAYS = int(os.environ.get("KERB_FLEET_DAYS", "90"))
+TRIPS_PER_DAY = float(os.environ.get("KERB_FLEET_TRIPS_PER_DAY", "2"))
+YEAR_TRIPS = int(os.environ.get("KERB_YEAR_TRIPS", "500"))
+YEAR_DAYS = int(os.environ.get("KERB_YEAR_DAYS", "365"))
+
+
+def _write_config(root: Path, osm: Path, vehicles: list[str]) -> Path:
+    from pipeline.nightly.demo import DBC, SIGNALS
+
+    root.mkdir(parents=True, exist_ok=True)
+    parts = [f'[network]\nosm = "{osm}"\nmax_segment_m = 100.0\n']
+    for v in vehicles:
+        (root / "inbox" / v).mkdir(parents=True, exist_ok=True)
+        parts.append(f'[[vehicles]]\nid = "{v}"\ninbox = ["inbox/{v}"]\ngps = ["gps/*.csv"]\ncan = ["can/*.log"]\n'
+                     f'dbc = "{DBC}"\nsignals = "{SIGNALS}"\n')
+    parts.append('[plan]\nproblems = ["expected"]\n[validate]\ntrips = 0\n[export]\nfolder = "exports"\n')
+    cfg = root / "kerb.toml"
+    cfg.write_text("\n".join(parts))
+    return cfg
+
+
+def _simulate(db: Path, out: Path, vehicle: str, trips: int, days: int, seed: int) -> dict:
+    done = out / "manifest.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    from pipeline.nightly.demo import simulate_inbox
+
+    shutil.rmtree(out, ignore_errors=True)
+    return simulate_inbox(db, out, vehicle, trips=trips, days=days, seed=seed, pedestrians=False)
+
+
+def _prepare(name: str, osm: Path, vehicles: list[str], trips: int, days: int) -> tuple[Path, Path]:
+    """Config, network template DB and simulated inboxes (cached)."""
+    from pipeline.nightly.batch import run_nightly
+
+    root = WORK / name
+    cfg = _write_config(root, osm, vehicles)
+    template = root / "template.duckdb"
+    if not template.exists():
+        t0 = time.perf_counter()
+        run_nightly(cfg, template)                         # network only: inboxes are empty
+        print(f"[{name}] network built in {time.perf_counter() - t0:.1f} s", flush=True)
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(max_workers=2) as ex:          # each simulation is its own process
+        list(ex.map(lambda iv: _simulate(template, root / "inbox" / iv[1], iv[1], trips, days, 1000 + iv[0]),
+                    enumerate(vehicles)))
+    print(f"[{name}] inputs ready ({time.perf_counter() - t0:.1f} s)", flush=True)
+    return cfg, template
+
+
+def _nightly(cfg: Path, template: Path, tag: str, workers: int) -> dict:
+    db = template.with_name(f"{tag}.duckdb")
+    for p in template.parent.glob(f"{tag}.*"):
+        shutil.rmtree(p) if p.is_dir() else p.unlink()
+    shutil.copyfile(template, db)
+    shutil.rmtree(cfg.parent / "exports", ignore_errors=True)
+    cmd = [sys.executable, "-m", "cli.main", "--db", str(db), "--json", "nightly", "--config", str(cfg),
+           "--workers", str(workers)]
+    t0 = time.perf_counter()
+    cp = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=dict(os.environ, KERB_PROGRESS="0"))
+    wall = time.perf_counter() - t0
+    if cp.returncode != 0:
+        raise SystemExit(f"nightly failed ({tag}): {cp.stderr[-2000:]}")
+    import duckdb
+
+    from pipeline.nightly.state import table_checksums
+
+    con = duckdb.connect(str(db), read_only=True)
+    try:
+        points = con.execute("SELECT count(*) FROM gps_points").fetchone()[0]
+        can_rows = con.execute("SELECT count(*) FROM can_signals").fetchone()[0]
+        stages = dict(con.execute(
+            "SELECT stage, round(sum(epoch(ended_at - started_at)), 2) FROM runs WHERE status = 'ok' GROUP BY 1").fetchall())
+        sums = table_checksums(con)
+    finally:
+        con.close()
+    t1 = time.perf_counter()
+    subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=dict(os.environ, KERB_PROGRESS="0"))
+    noop = time.perf_counter() - t1
+    r = {"workers": workers, "wall_s": round(wall, 1), "gps_points": points, "can_rows": can_rows,
+         "points_per_s": round(points / wall, 1), "noop_rerun_s": round(noop, 1), "stage_s": stages,
+         "checksums": sums}
+    print(f"[{tag}] workers={workers}: {wall:.1f} s, {points} GPS points, {points / wall:.0f} points/s, "
+          f"no-op rerun {noop:.1f} s", flush=True)
+    return r
+
+
+def main() -> dict:
+    """Run both benchmarks (sizes from the environment) and write ``bench/out/bench_fleet.json``."""
+    os.environ.setdefault("KERB_PROGRESS", "0")
+    OUT.mkdir(parents=True, exist_ok=True)
+    res: dict = {"sizes": {"vehicles": VEHICLES, "days": DAYS, "trips_per_day": TRIPS_PER_DAY,
+                           "year_trips": YEAR_TRIPS, "year_days": YEAR_DAYS}, "cpus": os.cpu_count()}
+    if not DUBLIN.exists():
+        print(f"bench_fleet: skipped: {DUBLIN} not present (../shared is absent)")
+        res["skipped"] = f"{DUBLIN} absent"
+        return res
+    if os.environ.get("KERB_SKIP_FLEET") != "1":
+        vehicles = [f"v{i:02d}" for i in range(VEHICLES)]
+        cfg, template = _prepare(f"dublin_{VEHICLES}x{DAYS}d", DUBLIN, vehicles, max(1, int(TRIPS_PER_DAY * DAYS)), DAYS)
+        one = _nightly(cfg, template, "w1", 1)
+        two = _nightly(cfg, template, "w2", 2)
+        same = one.pop("checksums") == two.pop("checksums")
+        res["fleet"] = {"w1": one, "w2": two, "identical_output": same,
+                        "speedup_2_vs_1": round(one["wall_s"] / two["wall_s"], 2)}
+        print(f"fleet: 1 worker {one['wall_s']} s, 2 workers {two['wall_s']} s, identical tables: {same}")
+    if os.environ.get("KERB_SKIP_YEAR") != "1":
+        cfg, template = _prepare(f"year_{YEAR_TRIPS}t{YEAR_DAYS}d", DUBLIN, ["year1"], YEAR_TRIPS, YEAR_DAYS)
+        y = _nightly(cfg, template, "year", 2)
+        y.pop("checksums")
+        res["vehicle_year"] = y
+        print(f"vehicle-year: {y['gps_points']} fixes, {y['can_rows']} CAN rows: {y['wall_s']} s end to end "
+              f"(goal <= 120 s on 2 cores)")
+    (OUT / "bench_fleet.json").write_text(json.dumps(res, indent=2, default=str))
+    return res
+
+
+if __name__ == "__main__":
+    main()

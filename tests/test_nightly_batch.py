@@ -1,0 +1,143 @@
+"""The nightly chain in process on the real Helsinki network with synthetic GPS traces.
+
+Traces come from :mod:`pipeline.match.synthetic` (random drives on the built segments plus GPS
+noise), written as plain CSV into a vehicle inbox, so the test needs no SUMO simulation.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import duckdb
+import pytest
+
+from pipeline.db import connect, snapshot_path
+from pipeline.nightly.batch import run_nightly
+from pipeline.nightly.lineage import sidecar_path
+from pipeline.nightly.state import table_checksums
+
+
+def _write_trips(con, folder, seeds, day: int) -> list:
+    from pipeline.match.compact import MatchNetwork
+    from pipeline.match.synthetic import make_trace
+
+    net = MatchNetwork.from_db(con)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"day{day:02d}.csv"
+    # VED layout: GPS and HV-battery signals in one file, so mining has energy to plan with.
+    lines = ["DayNum,VehId,Trip,Timestamp(ms),Latitude[deg],Longitude[deg],Vehicle Speed[km/h],"
+             "Engine RPM[RPM],HV Battery Current[A],HV Battery SOC[%],HV Battery Voltage[V]"]
+    for k, seed in enumerate(seeds):
+        tr = make_trace(net, seed, length_m=1500.0)
+        start = 100 + day + k / 24
+        for i, (la, lo) in enumerate(zip(tr.lat, tr.lon)):
+            lines.append(f"{start:.6f},car1,{day}_{k},{i * 1000},{la:.7f},{lo:.7f},{30 + i % 20},"
+                         f"0,{20 + (i * 7) % 30:.1f},{60 - i * 0.01:.2f},300.0")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory, helsinki_network, helsinki_pbf):
+    root = tmp_path_factory.mktemp("nightly")
+    db = root / "kerb.duckdb"
+    shutil.copyfile(helsinki_network, db)
+    inbox = root / "inbox" / "car1"
+    con = connect(db)
+    _write_trips(con, inbox, [1, 2, 3], day=1)
+    con.close()
+    cfg = root / "kerb.toml"
+    cfg.write_text(f'''[network]
+osm = "{helsinki_pbf}"
+[[vehicles]]
+id = "car1"
+inbox = "inbox/car1"
+gps = ["*.csv"]
+[plan]
+problems = ["expected"]
+[validate]
+trips = 0
+[export]
+folder = "exports"
+''')
+    first = run_nightly(cfg, db)
+    return {"root": root, "db": db, "cfg": cfg, "inbox": inbox, "first": first}
+
+
+def test_first_batch_runs_every_stage_and_adopts_the_built_network(setup):
+    s = setup["first"]["steps"]
+    assert s["network"].startswith("adopted")
+    assert s["ingest"]["car1/gps"]["files_ingested"] == 1
+    assert isinstance(s["match"], dict) and isinstance(s["mine"], dict) and isinstance(s["plan"], dict)
+    assert "car1/expected" in s["export"]
+    con = duckdb.connect(str(setup["db"]), read_only=True)
+    assert con.execute("SELECT count(*) FROM schedules WHERE vehicle_id = 'car1'").fetchone()[0] > 0
+    assert con.execute("SELECT count(*) FROM trips WHERE NOT matched").fetchone()[0] == 0
+    con.close()
+    assert snapshot_path(setup["db"]).exists()
+
+
+def test_lineage_links_schedules_and_export_to_input_files(setup):
+    con = duckdb.connect(str(setup["db"]), read_only=True)
+    run_ids = {r[0] for r in con.execute("SELECT DISTINCT run_id FROM schedules").fetchall()}
+    lin = con.execute("SELECT run_id, input_kind, input_sha256 FROM lineage").fetchall()
+    files = {r[0] for r in con.execute("SELECT sha256 FROM ingested_files WHERE kind = 'gps'").fetchall()}
+    con.close()
+    assert {r[0] for r in lin} == run_ids
+    assert files <= {r[2] for r in lin if r[1] == "gps"}
+    assert any(r[1] == "osm" for r in lin)
+    export = setup["root"] / "exports" / "car1.expected.kerb"
+    side = json.loads(sidecar_path(export).read_text())
+    assert side["schedule_run_ids"] == sorted(run_ids)
+    assert files <= {i["sha256"] for i in side["inputs"]}
+
+
+def test_no_new_files_is_a_no_op(setup):
+    before = _sums(setup["db"])
+    out = run_nightly(setup["cfg"], setup["db"])
+    assert all(v in ("unchanged", "no new files", "no unmatched trips") or str(v).startswith("skipped")
+               for k, v in out["steps"].items()), out["steps"]
+    assert _sums(setup["db"]) == before
+
+
+def test_same_file_under_another_name_is_not_ingested_again(setup):
+    src = sorted(setup["inbox"].glob("*.csv"))[0]
+    shutil.copyfile(src, setup["inbox"] / ("copy_of_" + src.name))
+    before = _sums(setup["db"])
+    out = run_nightly(setup["cfg"], setup["db"])
+    assert out["steps"]["ingest"] == "no new files"
+    assert _sums(setup["db"]) == before
+
+
+def test_tampered_export_is_rewritten(setup):
+    from pipeline.errors import KerbError
+    from pipeline.vehicle import load
+
+    f = setup["root"] / "exports" / "car1.expected.kerb"
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    f.write_bytes(bytes(data))
+    with pytest.raises(KerbError):
+        load(f)
+    out = run_nightly(setup["cfg"], setup["db"])
+    assert "car1/expected" in out["steps"]["export"]
+    load(f)
+
+
+def test_a_new_file_re_runs_only_what_depends_on_it(setup):
+    con = connect(setup["db"])
+    _write_trips(con, setup["inbox"], [7, 8], day=2)
+    con.close()
+    out = run_nightly(setup["cfg"], setup["db"])
+    assert out["steps"]["ingest"]["car1/gps"]["files_ingested"] == 1
+    assert isinstance(out["steps"]["mine"], dict) and "car1" in out["steps"]["mine"]
+    assert out["steps"]["network"] == "unchanged"
+
+
+def _sums(db) -> dict:
+    con = duckdb.connect(str(db), read_only=True)
+    try:
+        return table_checksums(con)
+    finally:
+        con.close()
