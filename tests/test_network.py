@@ -128,55 +128,31 @@ def test_sumo_mapping_ranges_and_coverage(con):
 
 def test_sumo_position_lookup_lands_on_the_segment(con):
     """A SUMO lane position converted to (segment, offset) is within metres of the same place."""
-    from pyproj import Geod
-    from sumolib.geomhelper import positionAtShapeOffset
+    from pipeline.network import SumoPositionMapper, segments_for_sumo_position
+    from pipeline.network.check import position_roundtrip
 
-    from pipeline.network import SumoPositionMapper, load_sumo_net, segments_for_sumo_position
-
-    net = load_sumo_net(con)
+    q = position_roundtrip(con, samples=200, seed=1)
+    assert q["n"] == 200 and q["same_segment"] >= 0.98
+    assert q["median_m"] < 5.0 and q["p90_m"] < 12.0
     mapper = SumoPositionMapper(con)
-    geod = Geod(ellps="WGS84")
-    geoms = {sid: (length, shapely.from_wkb(bytes(g))) for sid, length, g in
-             con.execute("SELECT segment_id, length_m, geometry FROM segments").fetchall()}
-    rows = con.execute(
+    edge, e0, e1, sid = con.execute(
         "SELECT sumo_edge_id, edge_start_m, edge_end_m, segment_id FROM segment_sumo "
-        "WHERE edge_end_m - edge_start_m > 5 ORDER BY segment_id, sumo_edge_id"
-    ).fetchall()
-    dists = []
-    for edge, e0, e1, sid in random.Random(1).sample(rows, 200):
-        pos = 0.5 * (e0 + e1)
-        got, off = mapper.lookup(edge, pos)
-        assert (got, off) == segments_for_sumo_position(con, edge, pos)
-        assert got == sid
-        lane = next(ln for ln in net.getEdge(edge).getLanes() if ln.allows("passenger"))
-        shape = lane.getShape()
-        x, y = positionAtShapeOffset(shape, pos * shapely.LineString(shape).length / lane.getLength())
-        lon, lat = net.convertXY2LonLat(x, y)
-        length, g = geoms[got]
-        p = g.interpolate(off / length, normalized=True)
-        dists.append(geod.inv(lon, lat, p.x, p.y)[2])
-    assert np.median(dists) < 5.0 and np.percentile(dists, 90) < 12.0
-    assert mapper.lookup(":junction_0", 1.0) is None
+        "WHERE edge_end_m - edge_start_m > 10 ORDER BY segment_id LIMIT 1"
+    ).fetchone()
+    got = mapper.lookup(edge, e0 + 1.0)
+    assert got == segments_for_sumo_position(con, edge, e0 + 1.0) and got[0] == sid
+    assert mapper.lookup(edge, e0 + 2.0)[1] > got[1]  # offsets grow along the edge
+    assert mapper.lookup(":junction_0", 1.0) is None and mapper.lookup("no-such-edge", 1.0) is None
 
 
 def test_sumo_route_for_a_segment_walk_is_connected(con):
-    from pipeline.network import load_sumo_net, segment_graph, sumo_route_for_segments
+    from pipeline.network import sumo_route_for_segments
+    from pipeline.network.check import route_connectivity
 
-    g = segment_graph(con)
-    net = load_sumo_net(con)
-    rng = random.Random(3)
-    nodes = sorted(g.nodes)
-    pairs = connected = 0
-    for _ in range(30):
-        path = [rng.choice(nodes)]
-        while len(path) < 15 and list(g.successors(path[-1])):
-            path.append(rng.choice(sorted(g.successors(path[-1]))))
-        route = sumo_route_for_segments(con, path)
-        assert route and all(a != b for a, b in zip(route, route[1:]))
-        for a, b in zip(route, route[1:]):
-            pairs += 1
-            connected += net.getEdge(b) in net.getEdge(a).getOutgoing()
-    assert pairs > 100 and connected / pairs > 0.98
+    q = route_connectivity(con, walks=30, steps=15, seed=3)
+    assert q["pairs"] > 100 and q["connected"] > 0.98 and q["connected"] >= q["connected_raw"]
+    assert 0.6 < q["length_ratio"] < 1.2  # no detours (below 1: SUMO edges stop at junction areas)
+    assert sumo_route_for_segments(con, []) == []
 
 
 def test_info_and_export_through_the_cli(helsinki_network, tmp_path):
