@@ -27,14 +27,26 @@ MODELS = ("routes", "markov")
 
 def routes_backoff_prefix(routes, origin: str, prefix: Sequence[str] | None) -> list[str] | None:
     """The longest tail of ``prefix`` (ending at ``origin``) that a stored route contains."""
-    if not prefix:
+    if not prefix or len(prefix) < 2:
         return None
     prefix = list(prefix)
-    for k in range(len(prefix)):
-        tail = prefix[k:]
-        if consistent_routes(routes, origin, tail):
-            return tail if len(tail) > 1 else None
-    return None
+    n = len(prefix)
+    best = 0
+    # For every occurrence of the origin in a route, how far back it agrees with the prefix:
+    # one backward walk per occurrence instead of one consistency pass per tail length.
+    for _, segs, c in routes:
+        if c <= 0:
+            continue
+        for k, s in enumerate(segs):
+            if s != origin:
+                continue
+            m = 1
+            while m < n and m <= k and segs[k - m] == prefix[n - 1 - m]:
+                m += 1
+            best = max(best, m)
+            if best == n:
+                return prefix
+    return prefix[n - best:] if best > 1 else None
 
 
 def route_model_predict(routes, origin: str, prefix: Sequence[str] | None = None) -> tuple[dict, dict, list | None]:
