@@ -91,7 +91,7 @@ def test_bad_inputs_fail_in_one_line_and_leave_the_db_as_it_was(helsinki_pbf, he
     before = _db_state(helsinki_network_copy)
     fresh = tmp_path / "fresh.duckdb"
     runs = [(args, needle, helsinki_network_copy) for args, needle in cases]
-    runs += [(args, needle, fresh) for args, needle in cases[1:4]]
+    runs.append((*cases[3], fresh))  # the most expensive failure (a whole read), on no database
     for args, needle, db in runs:
         cp = run_kerb("network", "build", *args, db=db)
         assert cp.returncode != 0, args

@@ -53,13 +53,6 @@ SAMPLE_STEP_M = 4.0
 _WAY_MISMATCH_PENALTY = 2 * TOLERANCE_M
 
 
-def netconvert_binary() -> Path:
-    """Path of the ``netconvert`` shipped by the ``eclipse-sumo`` wheel."""
-    import sumo
-
-    return Path(sumo.SUMO_HOME) / "bin" / "netconvert"
-
-
 def build_sumo_net(osm_xml: Path, out_path: Path) -> Path:
     """Run netconvert on an OSM XML file.
 
@@ -77,8 +70,11 @@ def build_sumo_net(osm_xml: Path, out_path: Path) -> Path:
     """
     import pyproj
 
+    from pipeline.sumo import sumo_binary
+
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [str(netconvert_binary()), "--osm-files", str(osm_xml), "-o", str(out_path), *NETCONVERT_OPTIONS]
+    cmd = [str(sumo_binary("netconvert")), "--osm-files", str(osm_xml), "-o", str(out_path), *NETCONVERT_OPTIONS]
+    # netconvert links PROJ but the wheel has no proj.db; pyproj ships one (silences warnings)
     env = dict(os.environ, PROJ_DATA=pyproj.datadir.get_data_dir())
     cp = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if cp.returncode != 0 or not out_path.exists():
