@@ -16,13 +16,15 @@ def mine_cmd(
     capacity: int = typer.Option(100, "--capacity", help="Routes kept per vehicle; a new route replaces the rarest."),
     order: int = typer.Option(1, "--order", help="Markov order k (next segment depends on the last k)."),
     min_fraction: float = typer.Option(0.5, "--min-fraction", help="Trim end segments covered less than this."),
+    flow_edgedata: Path = typer.Option(None, "--flow-edgedata", help="SUMO edgeData XML of vehicle counts for f_s."),
 ) -> None:
     """Routes, Markov transitions, segment energy stats and flows from the matched trips."""
     from pipeline.db import connect
     from pipeline.mine.stage import mine
 
     con = connect(db_path())
-    res = mine(con, vehicle=vehicle, capacity=capacity, order=order, min_fraction=min_fraction)
+    res = mine(con, vehicle=vehicle, capacity=capacity, order=order, min_fraction=min_fraction,
+               flow_edgedata=flow_edgedata)
 
     def human(r):
         print(f"{r['vehicles']} vehicles, {r['trips']} trips -> {r['routes']} routes "

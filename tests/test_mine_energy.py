@@ -101,3 +101,20 @@ def test_fleet_flow_is_relative_per_hour(tmp_db):
     assert res["flow_segments"] == 2
     f = dict(con.execute("SELECT segment_id, flow FROM segment_flow WHERE hour = 8").fetchall())
     assert f == pytest.approx({"x": 1.5, "y": 0.5})
+
+
+def test_flow_from_sumo_edgedata_takes_precedence(tmp_db, tmp_path):
+    con = connect(tmp_db)
+    con.executemany("INSERT INTO segment_sumo (segment_id, sumo_edge_id, overlap_m) VALUES (?, ?, ?)",
+                    [("x", "E1", 50.0), ("y", "E2", 40.0), ("y", "E3", 10.0)])
+    t = T0
+    con.execute("INSERT INTO matched_segments VALUES ('v', 't', 0, 'x', ?, ?, 0, 1.0, 3)", [t, t + timedelta(seconds=9)])
+    xml = tmp_path / "cars.xml"
+    xml.write_text('<meandata><interval begin="28800" end="32400">'
+                   '<edge id="E1" entered="30"/><edge id="E2" entered="10"/><edge id="E3" entered="50"/>'
+                   '<edge id="E9" entered="5"/></interval></meandata>')
+    res = mine(con, flow_edgedata=xml)
+    assert res["flow_edgedata_unknown_edges"] == 1
+    f = {s: (v, src) for s, v, src in con.execute("SELECT segment_id, flow, source FROM segment_flow WHERE hour = 8").fetchall()}
+    # y: overlap-weighted (40*10 + 10*50) / 50 = 18 vehicles; x: 30; mean 24.
+    assert f == {"x": (pytest.approx(30 / 24), "edgedata"), "y": (pytest.approx(18 / 24), "edgedata")}

@@ -23,7 +23,7 @@ def vehicles_with_trips(con: duckdb.DuckDBPyConnection) -> list[str]:
 
 
 def mine(con: duckdb.DuckDBPyConnection, vehicle: str | None = None, capacity: int = routes.DEFAULT_CAPACITY,
-         order: int = 1, min_fraction: float = routes.DEFAULT_MIN_FRACTION) -> dict:
+         order: int = 1, min_fraction: float = routes.DEFAULT_MIN_FRACTION, flow_edgedata=None) -> dict:
     """Mine routes, transitions, segment energy and fleet flows.
 
     Parameters
@@ -37,6 +37,9 @@ def mine(con: duckdb.DuckDBPyConnection, vehicle: str | None = None, capacity: i
         Markov order k (back-off to lower orders is stored too).
     min_fraction : float
         Partly covered end segments below this fraction are trimmed from routes.
+    flow_edgedata : path, optional
+        SUMO edgeData XML of vehicle counts: relative flows from it (source ``edgedata``)
+        take precedence over the fleet's own counts.
 
     Returns
     -------
@@ -54,7 +57,9 @@ def mine(con: duckdb.DuckDBPyConnection, vehicle: str | None = None, capacity: i
     todo = [vehicle] if vehicle else known
     out = {"vehicles": len(todo), "trips": 0, "routes": 0, "routes_evicted": 0, "transitions": 0,
            "routes_bytes": 0, "markov_bytes": 0, "energy": {}}
-    params = {"vehicle": vehicle, "capacity": capacity, "order": order, "min_fraction": min_fraction}
+    params = {"vehicle": vehicle, "capacity": capacity, "order": order, "min_fraction": min_fraction,
+              "flow_edgedata": str(flow_edgedata) if flow_edgedata else None}
+    sumo_flow = flow.edgedata_counts(con, flow_edgedata) if flow_edgedata else None
     with stage_run(con, "mine", params) as rec:
         for v in track(todo, "mining vehicles"):
             trips = list(routes.driven_trips(con, v, min_fraction))
@@ -67,6 +72,10 @@ def mine(con: duckdb.DuckDBPyConnection, vehicle: str | None = None, capacity: i
             out["routes_bytes"] += markov.storage_bytes(routes=store.as_tuples())
             out["markov_bytes"] += markov.storage_bytes(transitions=model.rows())
             out["energy"][v] = energy.segment_energy(con, v)
+        if sumo_flow is not None:
+            counts, unknown = sumo_flow
+            out["flow_edgedata_rows"] = flow.write_flow(con, flow.relative(counts), "edgedata")
+            out["flow_edgedata_unknown_edges"] = len(unknown)
         out.update(flow.fleet_flow(con))
         rec.rows_in = out["trips"]
         rec.rows_out = out["routes"] + out["transitions"] + out["flow_rows"] + sum(
