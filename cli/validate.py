@@ -2,4 +2,55 @@
 
 from __future__ import annotations
 
-from cli.apps import app  # noqa: F401
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from cli.apps import app
+from cli.common import db_path, emit
+
+
+def _human(r: dict) -> None:
+    rp = r["replay"]
+    print(f"validated {r['vehicle']}: {r['held_out_trips']} held-out trips x {len(r['strategies'])} strategies "
+          f"({r['runs']} runs, {r['runs_failed']} failed), budget {r['budget_kwh']:g} kWh")
+    print(f"replay: {rp['simulated_s']:.0f} simulated s, {rp['sim_s_per_wall_s']} simulated s per wall s")
+    red = {x["strategy"]: x for x in r["reduction_vs_none_opt"]}
+    redd = {x["strategy"]: x for x in r["reduction_vs_depleting"]}
+    print(f"{'strategy':<12} {'EV kWh':>8} {'overruns':>8} {'vs None-Opt':>22} {'vs depleting':>22}")
+
+    def pct(x):
+        return "-" if not x or x["median"] is None else f"{100 * x['median']:6.1f}% [{100 * x['q25']:.0f},{100 * x['q75']:.0f}]"
+
+    for t in r["table"]:
+        s = t["strategy"]
+        print(f"{s:<12} {t['energy_used_kwh']:8.4f} {t['overruns']:8d} {pct(red.get(s)):>22} {pct(redd.get(s)):>22}")
+    for k, v in r["checks"].items():
+        print(f"  {k}: {'holds' if v['holds'] else 'does not hold'}")
+    if r.get("report"):
+        print(f"report: {r['report']}")
+
+
+@app.command("validate")
+def validate_cmd(
+    vehicle: Optional[str] = typer.Option(None, "--vehicle", help="Vehicle (default: the only one with matched trips)."),
+    trips: int = typer.Option(50, "--trips", help="Held-out trips replayed (the newest; at most half of them)."),
+    report: Optional[Path] = typer.Option(None, "--report", help="Write report.html and the PNG figures here."),
+    budget_kwh: float = typer.Option(0.22, "--budget-kwh", help="EV budget per trip (5 % of 4.4 kWh)."),
+    seed: int = typer.Option(0, "--seed", help="SUMO / walker seed."),
+    strategies: Optional[str] = typer.Option(None, "--strategies", help="Comma-separated subset (default all)."),
+    walker_cap: int = typer.Option(150, "--walker-cap", help="Most walkers added per run."),
+) -> None:
+    """SUMO replay of held-out trips with pedestrians and per-segment re-planning; strategies compared."""
+    from pipeline.db import connect
+    from pipeline.validate.stage import validate
+
+    names = [s.strip() for s in strategies.split(",") if s.strip()] if strategies else None
+    con = connect(db_path())
+    try:
+        res = validate(con, vehicle=vehicle, trips=trips, report_dir=report, budget_kwh=budget_kwh, seed=seed,
+                       strategies=names, walker_cap=walker_cap)
+    finally:
+        con.close()
+    emit(res, _human)

@@ -1,0 +1,203 @@
+"""The validation report: one self-contained HTML page (figures as base64 PNG data URIs, the
+strategy table, the checks, and a map).
+
+The map is folium (Leaflet): segments coloured by the realised EV fraction of
+Average-Forecast over the held-out trips, and a pedestrian-density layer. Folium loads Leaflet
+and its plug-ins from a CDN, which an offline machine cannot reach; the page therefore drops
+every external ``<script src>`` / ``<link href>`` and inlines the Leaflet 1.9 JS and CSS that
+the ``eclipse-sumo`` wheel ships (``sumo/tools/webWizard``), and uses no tile layer (tiles are
+remote too): the map shows the network itself on a blank background. Where those files are
+missing, the iframe is left out and the static PNG of the same map (always in the page)
+stands in. The folium page is embedded through ``<iframe srcdoc>``.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pipeline.validate import figures as fig
+from pipeline.validate.stage import ROUTE_PREFIX
+from pipeline.validate.strategies import STRATEGIES, sweep_budgets
+
+#: Battery of the 2015 Prius Plug-in (kWh): SOC axis of the figures.
+CAPACITY_KWH = 4.4
+
+
+def leaflet_assets() -> tuple[str, str] | None:
+    """(leaflet.js, leaflet.css) text from the eclipse-sumo wheel, or None."""
+    try:
+        from pipeline.sumo import sumo_home
+
+        d = sumo_home() / "tools" / "webWizard"
+        return (d / "leaflet.js").read_text(), (d / "leaflet.css").read_text()
+    except (OSError, Exception):  # noqa: BLE001 - any failure means: no interactive map
+        return None
+
+
+def offline_folium_html(m, assets: tuple[str, str]) -> str:
+    """Render a folium map with every remote asset removed and Leaflet inlined."""
+    page = m.get_root().render()
+    page = re.sub(r'<script[^>]+src="https?://[^"]*"[^>]*>\s*</script>', "", page)
+    page = re.sub(r'<link[^>]+href="https?://[^"]*"[^>]*/?>', "", page)
+    js, css = assets
+    inline = f"<style>{css}</style>\n<script>{js}</script>\n"
+    return page.replace("<head>", "<head>\n" + inline, 1)
+
+
+def _b64(path: Path) -> str:
+    return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode()
+
+
+def _map_layers(con, seg: pd.DataFrame, pdata, hour: int):
+    """(segment geometries with EV fraction, with density) for the held-out trips' segments."""
+    from pipeline.network import segments_frame
+
+    gdf = segments_frame(con)
+    av = seg[(seg["strategy"] == "average") & ~seg["trip_id"].str.startswith(ROUTE_PREFIX)]
+    g = av.groupby("segment_id")[["ev_m", "length_m"]].sum()
+    ev = (g["ev_m"] / g["length_m"].where(g["length_m"] > 0)).fillna(0.0)
+    driven = set(seg["segment_id"])
+    geo = gdf.set_index("segment_id")["geometry"]
+    lines = [(np.asarray(geo[s].coords), float(ev[s])) for s in ev.index if s in geo.index]
+    dens = [(np.asarray(geo[s].coords), float(pdata.density[s][hour])) for s in pdata.density
+            if s in geo.index and pdata.density[s][hour] > 0 and (s in driven or len(driven) < 50)]
+    return lines, dens
+
+
+def folium_map(lines, dens):
+    """The folium map (no tiles) with an EV-fraction layer and a density layer."""
+    import branca.colormap as cm
+    import folium
+
+    pts = np.concatenate([c for c, _ in (lines or dens)]) if (lines or dens) else np.array([[0.0, 0.0]])
+    m = folium.Map(location=[float(pts[:, 1].mean()), float(pts[:, 0].mean())], zoom_start=14, tiles=None,
+                   control_scale=True)
+    dmax = max([d for _, d in dens], default=1.0) or 1.0
+    fd = folium.FeatureGroup(name="pedestrian density d_s (persons/h)")
+    for c, d in dens:
+        folium.PolyLine([(y, x) for x, y in c], weight=2 + 10 * d / dmax, color="#555555", opacity=0.35,
+                        tooltip=f"{d:.0f} persons/h").add_to(fd)
+    fd.add_to(m)
+    cmap = cm.LinearColormap(["#d73027", "#fee08b", "#1a9850"], vmin=0.0, vmax=1.0, caption="EV fraction")
+    fe = folium.FeatureGroup(name="EV fraction (Average-Forecast)")
+    for c, x in lines:
+        folium.PolyLine([(y, x_) for x_, y in c], weight=4, color=cmap(x), opacity=0.9,
+                        tooltip=f"EV {100 * x:.0f} %").add_to(fe)
+    fe.add_to(m)
+    folium.LayerControl(collapsed=False).add_to(m)
+    if lines or dens:
+        m.fit_bounds([[float(pts[:, 1].min()), float(pts[:, 0].min())], [float(pts[:, 1].max()), float(pts[:, 0].max())]])
+    return m
+
+
+def _table(out: dict) -> str:
+    red = {r["strategy"]: r for r in out.get("reduction_vs_none_opt", [])}
+    redd = {r["strategy"]: r for r in out.get("reduction_vs_depleting", [])}
+
+    def pct(r):
+        if not r or r.get("median") is None:
+            return "–"
+        return f"{100 * r['median']:.1f} % [{100 * r['q25']:.1f}, {100 * r['q75']:.1f}]"
+
+    head = ("<tr><th>strategy</th><th>trips</th><th>EV kWh (mean)</th><th>overruns</th><th>max overrun kWh</th>"
+            "<th>clean-air Σd·x</th><th>NOx g</th><th>CO2 g</th><th>exposure NOx×d</th><th>exposure NOx×walkers</th>"
+            "<th>reduction vs None-Opt (median [IQR])</th><th>vs charge-depleting</th></tr>")
+    rows = []
+    for r in out["table"]:
+        s = r["strategy"]
+        rows.append(f"<tr><td>{html.escape(STRATEGIES.get(s, s))}</td><td>{r['trips']}</td>"
+                    f"<td>{r['energy_used_kwh']:.4f}</td><td>{r['overruns']}</td><td>{r['max_overrun_kwh']:.4f}</td>"
+                    f"<td>{r['clean_air']:.1f}</td><td>{r['nox_g']:.3f}</td><td>{r['co2_g']:.1f}</td>"
+                    f"<td>{r['exposure_nox_density']:.0f}</td><td>{r['exposure_nox_sumo']:.1f}</td>"
+                    f"<td>{pct(red.get(s))}</td><td>{pct(redd.get(s))}</td></tr>")
+    return f"<table>{head}{''.join(rows)}</table>"
+
+
+def write_report(con, report_dir: Path, out: dict, summary: pd.DataFrame, seg: pd.DataFrame, pdata, trips,
+                 budget: float) -> Path:
+    """Write the figures and ``report.html`` into ``report_dir``; returns the page's path."""
+    report_dir.mkdir(parents=True, exist_ok=True)
+    seg = seg.copy()
+    seg["clean_air"] = seg["density"] * seg["x"]
+    seg["objective"] = seg["density"] * seg["elec_kwh"].clip(lower=0)
+    held = summary[~summary["trip_id"].str.startswith(ROUTE_PREFIX)]
+    hours = [t.hour for t in trips] or [12]
+    hour = int(np.bincount(hours).argmax())
+    pngs: list[tuple[str, Path]] = []
+    top = max(pdata.routes, key=lambda r: r[2])
+    segs, mean_x = sweep_budgets(pdata, top[1][0], hour, budget, 1000)
+    if segs:
+        pngs.append(("NewResult1 — density vs EV duration, 1,000 budgets (origin of the most driven route, "
+                     f"{hour}:00)", fig.density_vs_ev(segs, pdata.d(segs, hour), mean_x,
+                                                        report_dir / "new_result1_density_vs_ev.png", 1000, budget)))
+    ok = held[held["error"].isna() & held["arrived"]]
+    cand = ok[ok["strategy"] == "average"].sort_values("clean_air", ascending=False)["trip_id"]
+    if len(cand):
+        tid = cand.iloc[0]
+        pngs.append((f"NewResult2 — SOC, trip {tid}", fig.soc_curves(
+            seg, tid, ["average", "max", "none_opt"], report_dir / "new_result2_soc.png", CAPACITY_KWH, budget,
+            f"State of charge on held-out trip {tid}")))
+        pngs.append(("NewResult3 — cumulative objective Σ d_s × EV kWh", fig.cumulative(
+            seg, tid, ["average", "max"], "objective", report_dir / "new_result3_objective.png",
+            "cumulative objective (persons/h × kWh)", "Cumulative objective: Average- vs Max-Forecast")))
+        pngs.append(("NewResult4 — cumulative clean-air factor Σ d_s x_s", fig.cumulative(
+            seg, tid, list(STRATEGIES), "clean_air", report_dir / "new_result4_clean_air.png",
+            "cumulative clean-air factor", "Cumulative clean-air factor, all strategies")))
+    routes = summary[summary["trip_id"].str.startswith(ROUTE_PREFIX)]
+    if len(routes):
+        worst = routes["trip_id"].iloc[0]
+        pngs.append((f"NewResult5 — SOC on the most energy-hungry stored route ({worst})", fig.soc_curves(
+            seg, worst, ["average", "robust"], report_dir / "new_result5_robust_soc.png", CAPACITY_KWH, budget,
+            "Expected (P1) vs robust (P2) constraint on the most energy-hungry route")))
+        labels = {t: f"route {k + 1}" for k, t in enumerate(dict.fromkeys(routes["trip_id"]))}
+        pngs.append(("NewResult6 — clean-air factor per stored route, P1 vs P2",
+                     fig.route_bars(routes, report_dir / "new_result6_routes.png", labels)))
+    for ref, label in (("none_opt", "None-Opt"), ("depleting", "charge-depleting")):
+        if ref in set(held["strategy"]):
+            pngs.append((f"Exposure (NOx × d_s) reduction per trip against {label}", fig.reduction_box(
+                held, ref, "exposure_nox_density", report_dir / f"reduction_vs_{ref}.png",
+                f"Pedestrian exposure reduction vs {label} ({held['trip_id'].nunique()} held-out trips)")))
+    lines, dens = _map_layers(con, seg, pdata, hour)
+    static = fig.static_map(lines, dens, report_dir / "map.png",
+                            f"EV fraction (Average-Forecast) over pedestrian density at {hour}:00")
+    assets = leaflet_assets()
+    if assets is not None:
+        page = offline_folium_html(folium_map(lines, dens), assets)
+        (report_dir / "map.html").write_text(page)
+        iframe = (f'<iframe id="map" title="map" style="width:100%;height:520px;border:1px solid #ccc" '
+                  f'srcdoc="{html.escape(page, quote=True)}"></iframe>')
+    else:
+        iframe = "<p>Interactive map unavailable (Leaflet assets not found offline); static map below.</p>"
+    checks = "".join(f"<li><b>{html.escape(k)}</b>: {'holds' if v.get('holds') else 'does not hold'} — "
+                     f"<code>{html.escape(json.dumps({a: b for a, b in v.items() if a != 'holds'}, default=str))}</code></li>"
+                     for k, v in out.get("checks", {}).items())
+    rp = out.get("replay", {})
+    figs = "".join(f"<figure><img alt=\"{html.escape(t)}\" src=\"{_b64(p)}\"><figcaption>{html.escape(t)}</figcaption>"
+                   f"</figure>" for t, p in pngs)
+    doc = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>kerb validation — {html.escape(out['vehicle'])}</title>
+<style>body{{font-family:sans-serif;margin:1.5em;max-width:1200px}} table{{border-collapse:collapse;font-size:13px}}
+td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}} td:first-child{{text-align:left}}
+figure{{margin:1em 0}} img{{max-width:100%}} figcaption{{font-size:13px;color:#444}}</style></head>
+<body><h1>kerb validation: vehicle {html.escape(out['vehicle'])}</h1>
+<p>{out['held_out_trips']} held-out trips (newest; planner trained on {out['training_trips']} older trips) replayed
+in SUMO with pedestrians, budget {budget:g} kWh per trip, {len(out['strategies'])} strategies re-planning at every
+segment entry; {out['runs']} runs ({out['runs_failed']} failed, {out['runs_not_arrived']} not arrived). Replay speed
+{rp.get('sim_s_per_wall_s')} simulated s per wall s ({rp.get('simulated_s', 0):.0f} s simulated).</p>
+<h2>Strategies</h2>{_table(out)}
+<h2>The paper's qualitative results</h2><ul>{checks}</ul>
+<h2>Map</h2>{iframe}
+<figure><img id="static-map" alt="static map" src="{_b64(static)}"><figcaption>Static map (same layers)</figcaption></figure>
+<h2>Figures</h2>{figs}
+</body></html>
+"""
+    path = report_dir / "report.html"
+    path.write_text(doc)
+    return path

@@ -1,0 +1,212 @@
+"""The validate stage: replay held-out trips in SUMO under every strategy and compare them.
+
+``validate(con, ...)`` picks the held-out trips (:mod:`pipeline.validate.data`), drives each
+under every strategy in one libsumo simulation with walkers (:mod:`pipeline.validate.replay`),
+re-planning at every segment entry (:mod:`pipeline.validate.strategies`), turns the steps into
+metrics (:mod:`pipeline.validate.metrics`) stored in ``validation`` / ``validation_segments``,
+and, with ``report_dir``, writes the HTML report (:mod:`pipeline.validate.report`).
+
+Besides the held-out trips, the stored routes of the training store (up to
+``ROUTE_REPLAYS``, the most energy-hungry first) are each driven once under Average-Forecast
+and Robust, for the paper's Problem 2 figures (their rows have ``trip_id = 'route:<id>'`` and are
+left out of the per-trip statistics).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pipeline.db import stage_run
+from pipeline.errors import KerbError
+from pipeline.network import sumo_net_path, sumo_route_for_segments
+from pipeline.progress import step
+from pipeline.validate import data as vdata
+from pipeline.validate.metrics import reductions, run_summary, segment_table, strategy_table
+from pipeline.validate.replay import FractionIndex, HeldOutTrip, replay_runs
+from pipeline.validate.strategies import STRATEGIES, Context, decide_fraction
+
+#: Stored routes replayed under Average-Forecast and Robust (Problem 2 figures).
+ROUTE_REPLAYS = 4
+ROUTE_PREFIX = "route:"
+
+
+def _route_trips(con, pdata, hour: int) -> list[HeldOutTrip]:
+    """The most energy-hungry stored routes as trips to drive under P1 and P2."""
+    by_energy = sorted(pdata.routes, key=lambda r: -float(pdata.energy(r[1], "mean").sum()))
+    out = []
+    for rid, segs, _ in by_energy[:ROUTE_REPLAYS]:
+        edges = sumo_route_for_segments(con, segs)
+        if edges:
+            out.append(HeldOutTrip(ROUTE_PREFIX + rid, list(segs), edges, hour, None, ("average", "robust")))
+    return out
+
+
+def _checks(summary: pd.DataFrame, seg: pd.DataFrame, budget: float) -> dict:
+    """The paper's qualitative results, measured (each with the numbers behind it)."""
+    held = summary[~summary["trip_id"].str.startswith(ROUTE_PREFIX)]
+    out: dict = {}
+    av = seg[(seg["strategy"] == "average") & ~seg["trip_id"].str.startswith(ROUTE_PREFIX)]
+    if len(av) > 3 and av["density"].nunique() > 1:
+        dense = av["density"] > av["density"].median()
+        share = lambda m: float(av.loc[m, "ev_m"].sum() / max(av.loc[m, "length_m"].sum(), 1e-9))  # noqa: E731
+        out["ev_to_dense_segments"] = {"ev_share_dense": share(dense), "ev_share_sparse": share(~dense),
+                                       "spearman_density_x": float(av["density"].rank().corr(av["x"].rank())),
+                                       "holds": share(dense) > share(~dense)}
+    g = held.groupby("strategy")
+    if "average" in g.groups:
+        used = g.get_group("average")["energy_used_kwh"] / budget
+        out["average_spends_budget"] = {"median_used_over_budget": float(used.median()),
+                                        "q25": float(used.quantile(0.25)), "q75": float(used.quantile(0.75)),
+                                        "holds": bool(abs(used.median() - 1.0) <= 0.1)}
+    if {"average", "max"} <= set(g.groups):
+        a, m = g.get_group("average")["objective_realised"].mean(), g.get_group("max")["objective_realised"].mean()
+        out["max_objective_below_average"] = {"average": float(a), "max": float(m), "holds": bool(m < a)}
+    rt = summary[summary["trip_id"].str.startswith(ROUTE_PREFIX)]
+    if len(rt):
+        worst = rt["trip_id"].iloc[0]
+        w = rt[rt["trip_id"] == worst].set_index("strategy")
+        if {"average", "robust"} <= set(w.index):
+            out["robust_conservative_on_worst_route"] = {
+                "route": worst, "average_kwh": float(w.loc["average", "energy_used_kwh"]),
+                "robust_kwh": float(w.loc["robust", "energy_used_kwh"]),
+                "average_clean_air": float(w.loc["average", "clean_air"]),
+                "robust_clean_air": float(w.loc["robust", "clean_air"]),
+                "holds": bool(w.loc["robust", "energy_used_kwh"] <= w.loc["average", "energy_used_kwh"])}
+    return out
+
+
+def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str | Path | None = None,
+             budget_kwh: float = 0.22, seed: int = 0, strategies: list[str] | None = None,
+             walker_scale: float = 1.0, walker_cap: int = 150) -> dict:
+    """Replay held-out trips under the strategies and store the comparison.
+
+    Parameters
+    ----------
+    con : duckdb.DuckDBPyConnection
+        Read-write; needs a built network with SUMO net, matched trips, mined tables.
+    vehicle : str, optional
+        Default: the only vehicle with matched trips.
+    trips : int
+        Held-out trips (the newest; at most half of the vehicle's trips).
+    report_dir : path, optional
+        Write ``report.html`` and the PNG figures there.
+    budget_kwh : float
+        EV energy budget per trip (the paper: 0.22 kWh = 5 % of 4.4 kWh).
+    seed : int
+        SUMO and walker seed (same seed, same runs).
+    strategies : list of str, optional
+        Subset of :data:`pipeline.validate.strategies.STRATEGIES` (default all).
+    walker_scale, walker_cap : float, int
+        Walkers added per run = scale × persons present on the route at the trip's hour, at most cap.
+
+    Returns
+    -------
+    dict
+        Counts, exposure reductions against None-Opt and charge-depleting (median, quartiles),
+        overruns per strategy, the qualitative checks, replay speed, report path.
+    """
+    if budget_kwh <= 0:
+        raise KerbError(f"--budget-kwh {budget_kwh}: must be > 0")
+    names = list(strategies or STRATEGIES)
+    bad = [s for s in names if s not in STRATEGIES]
+    if bad:
+        raise KerbError(f"unknown strategy {bad[0]!r} (known: {', '.join(STRATEGIES)})")
+    v = vdata.pick_vehicle(con, vehicle)
+    net = sumo_net_path(con)
+    train, held = vdata.split_trips(con, v, trips)
+    step(f"validate {v}: {len({p.trip_id for p in train})} training trips, {len({p.trip_id for p in held})} held out")
+    todo, skipped = vdata.held_out_trips(con, held)
+    pdata = vdata.plan_data(con, v, train)
+    hours = [t.hour for t in todo] or [12]
+    routes = _route_trips(con, pdata, int(np.bincount(hours).argmax()))
+    index = FractionIndex.from_db(con)
+    ew = vdata.edge_weights(con, pdata.density)
+
+    def density_of(s: str, h: int) -> float:
+        return float(pdata.density[s][h]) if s in pdata.density else 0.0
+
+    def walker_weight(e: str, h: int) -> float:
+        return float(ew[e][h]) if e in ew else 0.0
+
+    def decide(name, trip, seg, prefix, left):
+        rest = None
+        if name == "oracle":
+            k = trip.segments.index(seg) if seg in trip.segments else None
+            rest = trip.segments[k:] if k is not None else [seg]
+        return decide_fraction(name, pdata, Context(seg, prefix, left, trip.hour, rest))
+
+    params = {"vehicle": v, "trips": trips, "budget_kwh": budget_kwh, "seed": seed, "strategies": names,
+              "walker_scale": walker_scale, "walker_cap": walker_cap}
+    with stage_run(con, "validate", params) as rec:
+        w0 = time.perf_counter()
+        with tempfile.TemporaryDirectory(prefix="kerb_validate_") as tmp:
+            n_runs = len(todo) * len(names) + sum(len(t.strategies) for t in routes)
+            from pipeline.progress import track
+
+            bar = iter(track(range(n_runs), "replaying", total=n_runs))
+            runs, persons, facts = replay_runs(
+                net, todo + routes, names, index, decide, budget_kwh=budget_kwh, seed=seed, work_dir=Path(tmp),
+                density_of=density_of, walker_weight=walker_weight, walker_scale=walker_scale,
+                walker_cap=walker_cap, progress=lambda: next(bar, None))
+        wall = time.perf_counter() - w0
+        segs = [segment_table(r, density_of, persons) for r in runs]
+        seg = pd.concat([s for s in segs if len(s)], ignore_index=True) if any(len(s) for s in segs) else segs[0]
+        summary = pd.DataFrame([run_summary(r, s, budget_kwh) for r, s in zip(runs, segs)])
+        _write(con, rec.run_id, v, summary, seg)
+        held_sum = summary[~summary["trip_id"].str.startswith(ROUTE_PREFIX)]
+        sim_s = float(summary["duration_s"].sum())
+        drive_wall = float(summary["wall_s"].sum())
+        out = {
+            "vehicle": v, "budget_kwh": budget_kwh, "seed": seed, "strategies": names,
+            "training_trips": len({p.trip_id for p in train}), "held_out_trips": len(todo),
+            "skipped_trips": skipped, "route_replays": [t.trip_id for t in routes], "runs": len(runs),
+            "runs_failed": int(summary["error"].notna().sum()),
+            "runs_not_arrived": int((~summary["arrived"]).sum()),
+            "reduction_vs_none_opt": _records(reductions(held_sum, "none_opt")) if "none_opt" in names else [],
+            "reduction_vs_depleting": _records(reductions(held_sum, "depleting")) if "depleting" in names else [],
+            "overruns": {k: int(g["overrun"].sum()) for k, g in held_sum.groupby("strategy")},
+            "table": _records(strategy_table(held_sum)),
+            "checks": _checks(summary, seg, budget_kwh),
+            "replay": {**facts, "simulated_s": sim_s, "drive_wall_s": round(drive_wall, 2),
+                       "sim_s_per_wall_s": round(sim_s / drive_wall, 1) if drive_wall > 0 else None,
+                       "stage_wall_s": round(wall, 2)},
+        }
+        if report_dir is not None:
+            from pipeline.validate.report import write_report
+
+            out["report"] = str(write_report(con, Path(report_dir), out, summary, seg, pdata, todo, budget_kwh))
+        rec.rows_in = len(todo)
+        rec.rows_out = len(summary) + len(seg)
+        rec.message = (f"{len(todo)} held-out trips x {len(names)} strategies, "
+                       f"{out['runs_failed']} failed, {sim_s:.0f} simulated s")
+    return out
+
+
+def _records(df: pd.DataFrame) -> list[dict]:
+    return [{k: (None if isinstance(v, float) and np.isnan(v) else v) for k, v in r.items()}
+            for r in df.to_dict("records")]
+
+
+def _write(con, run_id: int, vehicle: str, summary: pd.DataFrame, seg: pd.DataFrame) -> None:
+    con.execute("DELETE FROM validation WHERE vehicle_id = ?", [vehicle])
+    con.execute("DELETE FROM validation_segments WHERE vehicle_id = ?", [vehicle])
+    cols = [r[0] for r in con.execute("DESCRIBE validation").fetchall()]
+    df = summary.assign(run_id=run_id, vehicle_id=vehicle)[cols]
+    con.register("_kerb_val", df)
+    try:
+        con.execute("INSERT INTO validation SELECT * FROM _kerb_val")
+    finally:
+        con.unregister("_kerb_val")
+    if len(seg):
+        cols = [r[0] for r in con.execute("DESCRIBE validation_segments").fetchall()]
+        sdf = seg.assign(vehicle_id=vehicle)[cols]
+        con.register("_kerb_vseg", sdf)
+        try:
+            con.execute("INSERT INTO validation_segments SELECT * FROM _kerb_vseg")
+        finally:
+            con.unregister("_kerb_vseg")

@@ -1,0 +1,175 @@
+"""The engine-management strategies compared in validation, each answering "what fraction x of
+the segment I am entering do I drive electric?".
+
+All strategies are *online* (the paper's Remark after Problem 1): at every segment entry they
+re-plan from the segments driven so far (the route-store prediction conditioned on the prefix,
+:func:`pipeline.mine.predict.routes_backoff_prefix`), the energy actually left of the trip's
+budget (from SUMO's electricity output) and the densities of the trip's hour, and keep only
+x of the current segment.
+
+- ``none_opt`` — the paper's benchmark "None-Opt": no optimisation, the budget spread over the
+  predicted remaining route in proportion to the maximum observed ē_s, i.e. one common
+  fraction x = E_left / Σ p_s ē_max,s (capped at 1).
+- ``average`` — Problem 1 with mean ē_s ("Average-Forecast").
+- ``max`` — Problem 1 with max ē_s ("Max-Forecast").
+- ``robust`` — Problem 2 (energy constraint on every consistent route) with max ē_s: the
+  budget then holds on whichever stored route the driver takes even at the highest observed
+  consumption (with mean ē_s a saturated route overruns half of the time).
+- ``flow`` — Problem 3 (objective weighted by the relative flow f_s of the hour), mean ē_s.
+- ``depleting`` — the factory default: electric from the start until the budget is gone
+  (x = E_left / ē_s capped at 1, so the last electric segment is cut where the budget ends).
+- ``oracle`` — Problem 1, mean ē_s, with p_s = 1 on the true remaining route (upper bound).
+
+Off the stored routes (no route passes the segment) the predicting strategies have no
+forecast and keep the budget (x = 0); charge-depleting and the oracle do not need one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.mine.predict import routes_backoff_prefix
+from pipeline.mine.probability import consistent_routes
+from pipeline.plan.knapsack import solve_knapsack
+from pipeline.plan.problems import RobustLP
+
+#: Strategy names in report order, with their labels (the paper's names where it has them).
+STRATEGIES = {
+    "none_opt": "None-Opt",
+    "average": "Average-Forecast (P1)",
+    "max": "Max-Forecast (P1)",
+    "robust": "Robust (P2)",
+    "flow": "Flow (P3)",
+    "depleting": "Charge-depleting",
+    "oracle": "Oracle (P1, true route)",
+}
+
+
+@dataclass
+class PlanData:
+    """What the online planner knows: the training route store, ē_s and hourly d_s, f_s.
+
+    Attributes
+    ----------
+    routes : list of (route_id, segments, count)
+        Route store built from the training trips only (never the held-out ones).
+    e_mean, e_max : dict
+        Segment -> kWh in EV mode; a segment without an estimate gets ``fallback_kwh``.
+    density, flow : dict
+        Segment -> array of 24 hourly values (persons / relative flow); missing = 0 / 1.
+    """
+
+    routes: list[tuple[str, tuple[str, ...], float]]
+    e_mean: dict[str, float]
+    e_max: dict[str, float]
+    density: dict[str, np.ndarray]
+    flow: dict[str, np.ndarray] = field(default_factory=dict)
+    fallback_kwh: float = 0.02
+
+    def energy(self, segs: Sequence[str], kind: str = "mean") -> np.ndarray:
+        table = self.e_max if kind == "max" else self.e_mean
+        return np.array([max(float(table.get(s, self.fallback_kwh)), 0.0) for s in segs])
+
+    def d(self, segs: Sequence[str], hour: int) -> np.ndarray:
+        return np.array([float(self.density[s][hour]) if s in self.density else 0.0 for s in segs])
+
+    def f(self, segs: Sequence[str], hour: int) -> np.ndarray:
+        return np.array([float(self.flow[s][hour]) if s in self.flow else 1.0 for s in segs])
+
+
+@dataclass
+class Forecast:
+    """The planner's view from one segment: columns, p_s and the consistent routes' columns."""
+
+    segs: list[str]
+    p: np.ndarray
+    route_cols: list[np.ndarray]
+
+
+def forecast(routes, origin: str, prefix: Sequence[str] | None) -> Forecast | None:
+    """p_s over the segments still ahead on the routes consistent with ``prefix`` (None when
+    no stored route passes ``origin``)."""
+    used = routes_backoff_prefix(routes, origin, prefix)
+    kept = consistent_routes(routes, origin, used)
+    total = sum(c for _, c, _ in kept)
+    if not kept or total <= 0:
+        return None
+    index: dict[str, int] = {}
+    segs: list[str] = []
+    acc: list[float] = []
+    cols = []
+    for _, c, rest in kept:
+        col = []
+        for s in dict.fromkeys(rest):
+            if s not in index:
+                index[s] = len(segs)
+                segs.append(s)
+                acc.append(0.0)
+            acc[index[s]] += c
+            col.append(index[s])
+        cols.append(np.array(col, dtype=np.int64))
+    return Forecast(segs, np.array(acc) / total, cols)
+
+
+def plan(data: PlanData, problem: str, kind: str, fc: Forecast, budget: float, hour: int) -> np.ndarray:
+    """Solve Problem 1/2/3 over a forecast; x aligned with ``fc.segs``."""
+    if budget <= 0:
+        return np.zeros(len(fc.segs))
+    e = data.energy(fc.segs, kind)
+    d = data.d(fc.segs, hour)
+    if problem == "robust":
+        status, x, _ = RobustLP(e, fc.route_cols, fc.p * e * d, np.zeros(len(e), bool)).solve(budget)
+        return np.clip(x, 0.0, 1.0) if status == "optimal" else np.zeros(len(e))
+    ratio = d * data.f(fc.segs, hour) if problem == "flow" else d
+    return np.clip(solve_knapsack(fc.p * e, ratio, budget).x, 0.0, 1.0)
+
+
+@dataclass
+class Context:
+    """What the car knows when it enters ``segment``."""
+
+    segment: str
+    prefix: list[str]            # segments driven this trip, ending with ``segment``
+    energy_left_kwh: float       # budget minus EV energy used so far
+    hour: int
+    true_rest: list[str] | None = None   # oracle only: the true segments from here on
+
+
+def decide_fraction(name: str, data: PlanData, ctx: Context) -> float:
+    """x of ``ctx.segment`` under strategy ``name`` (see the module docstring)."""
+    left = ctx.energy_left_kwh
+    if left <= 0:
+        return 0.0
+    seg = ctx.segment
+    if name == "depleting":
+        e = float(data.energy([seg])[0])
+        return 1.0 if e <= 0 else min(1.0, left / e)
+    if name == "oracle":
+        rest = list(dict.fromkeys(ctx.true_rest or [seg]))
+        fc = Forecast(rest, np.ones(len(rest)), [np.arange(len(rest))])
+        return float(plan(data, "expected", "mean", fc, left, ctx.hour)[0])
+    fc = forecast(data.routes, seg, ctx.prefix)
+    if fc is None:
+        return 0.0
+    if name == "none_opt":
+        need = float(fc.p @ data.energy(fc.segs, "max"))
+        return 1.0 if need <= 0 else min(1.0, left / need)
+    problem, kind = {"average": ("expected", "mean"), "max": ("expected", "max"),
+                     "robust": ("robust", "max"), "flow": ("flow", "mean")}[name]
+    return float(plan(data, problem, kind, fc, left, ctx.hour)[0])
+
+
+def sweep_budgets(data: PlanData, origin: str, hour: int, budget: float, n: int = 1000,
+                  kind: str = "mean") -> tuple[list[str], np.ndarray]:
+    """Mean x per segment over ``n`` budgets linearly spaced in [0, budget] (the paper's
+    NewResult1: 1,000 budgets between 0 and 0.22 kWh), Problem 1 from ``origin``."""
+    fc = forecast(data.routes, origin, None)
+    if fc is None:
+        return [], np.zeros(0)
+    xs = np.zeros(len(fc.segs))
+    for b in np.linspace(0.0, budget, n):
+        xs += plan(data, "expected", kind, fc, float(b), hour)
+    return fc.segs, xs / n

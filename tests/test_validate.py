@@ -1,0 +1,148 @@
+"""Validation stage on the real Helsinki network: a simulated driver's history (SUMO), its
+true segment sequences standing in for matched trips, held-out trips replayed in libsumo with
+walkers under every strategy, the tables, the figures and the HTML report (rendered in
+headless Chromium when it is installed).
+
+Figures and screenshots go to ``reports/test_validate/`` (gitignored) for a person to look at.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from tests.conftest import REPO, run_kerb
+
+OUT = REPO / "reports" / "test_validate"
+BUDGET = 0.22
+
+
+def _fill_history(db: Path, tmp: Path) -> None:
+    """Simulate 10 trips on Helsinki; write matched_segments, segment_energy and densities."""
+    from pipeline.db import connect
+    from pipeline.simulate.run import DriveConfig, simulate_from_db
+
+    con = connect(db)
+    try:
+        cfg = DriveConfig(vehicle_id="hel1", out_dir=tmp / "sim", routes=2, trips=10, days=4, seed=3,
+                          pedestrians=False, artefacts=False, route_length_m=(800.0, 2000.0))
+        simulate_from_db(con, cfg)
+        truth = pd.read_parquet(tmp / "sim" / "truth" / "segments.parquet")
+        ms = truth[["trip_id", "seq", "segment_id", "t_enter", "t_exit"]].assign(vehicle_id="hel1")
+        con.register("_ms", ms)
+        con.execute("INSERT INTO matched_segments (vehicle_id, trip_id, seq, segment_id, t_enter, t_exit) "
+                    "SELECT vehicle_id, trip_id, seq, segment_id, t_enter, t_exit FROM _ms")
+        ev = truth.dropna(subset=["ev_kwh"]).groupby("segment_id")["ev_kwh"].agg(["size", "mean", "max"])
+        # Segments never driven electric get a length-based estimate (as the mining model would).
+        lengths = dict(con.execute("SELECT segment_id, length_m FROM segments").fetchall())
+        rows = [(s, int(r["size"]), float(r["mean"]), float(r["max"])) for s, r in ev.iterrows()]
+        per_m = float(np.median([m / max(lengths[s], 1.0) for s, _, m, _ in rows]))
+        for s in set(truth["segment_id"]) - set(ev.index):
+            rows.append((s, 0, per_m * lengths[s], 1.3 * per_m * lengths[s]))
+        con.executemany("INSERT INTO segment_energy VALUES ('hel1', ?, ?, ?, ?, NULL, NULL, 'test')", rows)
+        rng = np.random.default_rng(0)
+        segs = sorted(set(truth["segment_id"]))
+        dens = [(s, h, float(rng.lognormal(4.0, 1.0))) for s in segs for h in range(24)]
+        con.executemany("INSERT INTO pedestrian_density VALUES (?, ?, ?, 'test')", dens)
+    finally:
+        con.close()
+
+
+@pytest.fixture(scope="module")
+def validated(helsinki_network, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("validate")
+    db = tmp / "kerb.duckdb"
+    shutil.copyfile(helsinki_network, db)
+    _fill_history(db, tmp)
+    if OUT.exists():
+        shutil.rmtree(OUT)
+    cp = run_kerb("validate", "--trips", "3", "--report", str(OUT), "--budget-kwh", str(BUDGET), "--json", db=db)
+    assert cp.returncode == 0, cp.stderr
+    return db, json.loads(cp.stdout)
+
+
+def test_every_strategy_replayed_and_stored(validated):
+    from pipeline.db import connect
+    from pipeline.validate.strategies import STRATEGIES
+
+    db, res = validated
+    assert res["held_out_trips"] == 3 and res["training_trips"] == 7
+    assert res["runs_failed"] == 0 and res["runs_not_arrived"] == 0
+    con = connect(db, read_only=True)
+    rows = con.execute("SELECT strategy, count(*) FROM validation WHERE trip_id NOT LIKE 'route:%' "
+                       "GROUP BY 1").fetchall()
+    assert dict(rows) == {s: 3 for s in STRATEGIES}
+    # Per-segment rows add up to the per-run energy.
+    chk = con.execute("""SELECT max(abs(v.energy_used_kwh - s.e)) FROM validation v JOIN
+        (SELECT trip_id, strategy, sum(elec_kwh) e FROM validation_segments GROUP BY 1, 2) s USING (trip_id, strategy)""").fetchone()[0]
+    assert chk < 1e-9
+    run = con.execute("SELECT status, rows_in FROM runs WHERE stage = 'validate'").fetchall()
+    assert run == [("ok", 3)]
+
+
+def test_budget_and_fractions(validated):
+    from pipeline.db import connect
+
+    db, res = validated
+    con = connect(db, read_only=True)
+    v = con.execute("SELECT strategy, energy_used_kwh, nox_g FROM validation WHERE trip_id NOT LIKE 'route:%'").df()
+    # Robust (P2, max ē) keeps every trip within the budget; charge-depleting spends it.
+    assert res["overruns"]["robust"] == 0
+    dep = v[v["strategy"] == "depleting"]["energy_used_kwh"]
+    assert (dep > 0.5 * BUDGET).all()
+    # Planned fractions are fractions, and an x in (0, 1) shows up as part-electric metres.
+    seg = con.execute("SELECT x, ev_m, length_m FROM validation_segments").df()
+    assert seg["x"].between(0, 1).all()
+    part = seg[(seg["x"] > 0.2) & (seg["x"] < 0.8) & (seg["length_m"] > 30)]
+    if len(part):
+        share = part["ev_m"] / part["length_m"]
+        assert ((share > 0.05) & (share < 0.98)).mean() > 0.5
+    # Petrol metres emit NOx; an all-electric run would emit none.
+    assert (v[v["strategy"] == "none_opt"]["nox_g"] > 0).all()
+
+
+def test_no_exhaust_on_electric_pieces(validated):
+    from pipeline.db import connect
+
+    db, _ = validated
+    con = connect(db, read_only=True)
+    full = con.execute("SELECT sum(nox_mg), count(*) FROM validation_segments WHERE x >= 1 AND length_m > 5").fetchone()
+    assert full[1] > 0 and full[0] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_report_files(validated):
+    _, res = validated
+    page = Path(res["report"])
+    assert page.exists()
+    text = page.read_text()
+    for name in ("new_result1_density_vs_ev.png", "new_result2_soc.png", "new_result3_objective.png",
+                 "new_result4_clean_air.png", "new_result5_robust_soc.png", "new_result6_routes.png", "map.png"):
+        assert (OUT / name).stat().st_size > 5000, name
+    assert text.count("data:image/png;base64,") >= 7
+    assert "https://" not in text and "http://" not in text.replace("http://www.w3.org", "")
+    assert "srcdoc=" in text
+
+
+def test_report_renders_in_chromium(validated):
+    from tests.chromium import render
+
+    _, res = validated
+    shot, errors = render(Path(res["report"]), OUT / "screenshot_report.png")
+    assert shot.stat().st_size > 20000
+    assert errors == [], errors
+    map_shot, map_errors = render(OUT / "map.html", OUT / "screenshot_map.png", size="1200,800")
+    assert map_shot.stat().st_size > 10000
+    assert map_errors == [], map_errors
+
+
+def test_bad_input(validated, tmp_path):
+    db, _ = validated
+    cp = run_kerb("validate", "--budget-kwh", "0", db=db)
+    assert cp.returncode == 2 and "budget" in cp.stderr and "Traceback" not in cp.stderr
+    cp = run_kerb("validate", "--vehicle", "nobody", db=db)
+    assert cp.returncode == 2 and "nobody" in cp.stderr
