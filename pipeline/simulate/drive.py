@@ -131,11 +131,13 @@ def drive_trip(sim: Simulation, trip: PlannedTrip, depart_unix: float, index, ba
 
 def drive_history(sim: Simulation, plan: DriverPlan, index, zone: Callable[[str], bool], *,
                   capacity_kwh: float = 4.4, reserve: float = 0.15, min_gap_s: float = 600.0,
-                  background_vph: float = 0.0, candidates: list[str] | None = None, seed: int = 0):
+                  background_vph: float = 0.0, candidates: list[str] | None = None, seed: int = 0,
+                  bg_warmup_s: float = 300.0):
     """Drive every planned trip in time order (generator of :class:`DrivenTrip`).
 
     A trip that would start before the previous one ended (plus ``min_gap_s`` parked) leaves
-    later. The battery starts full and is charged to full where the plan says so.
+    later. The battery starts full and is charged to full where the plan says so. With
+    background traffic, ``bg_warmup_s`` of traffic run before each trip.
     """
     vtype = add_phev_type()
     battery = Battery(capacity_kwh=capacity_kwh, reserve=reserve)
@@ -146,6 +148,10 @@ def drive_history(sim: Simulation, plan: DriverPlan, index, zone: Callable[[str]
             battery.soc = 1.0
         depart = max(trip.depart_unix, free_at + min_gap_s)
         depart = float(np.ceil(depart))
+        if bg is not None:  # fill the streets before the car sets off
+            for _ in range(int(round(bg_warmup_s / sim.step_length))):
+                bg.tick()
+                sim.step()
         d = drive_trip(sim, trip, depart, index, battery, zone, vtype, bg)
         free_at = float(d.steps["t"].iloc[-1]) if len(d.steps) else depart
         yield d
