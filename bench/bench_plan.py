@@ -10,7 +10,8 @@ Figures (also in ``bench/out/bench_plan.json``):
 
 * ``kerb plan`` stage wall time (read tables, compute, write ``schedules``) for Problems 1/3
   (closed form) — goal <= 10 s on 2 cores — and the compute part alone;
-* Problem 2 (parametric HiGHS) on a sample of origins, extrapolated;
+* Problem 2 (one threshold LP per origin x hour) against tracing its breakpoints by
+  parametric HiGHS solves (sampled, extrapolated);
 * export file size per vehicle;
 * ``VehicleSchedule.x`` µs per query in process (goal <= 5 µs) against the peer that has no
   table: re-solving Problem 1 in HiGHS on the car (model prebuilt, only the budget changed).
@@ -32,17 +33,19 @@ HERE = Path(__file__).resolve().parent
 
 def _network(rng: random.Random) -> tuple[dict[str, list[str]], dict[str, float], str, list]:
     """Successor lists and lengths from a real network DB if available, else a synthetic grid."""
-    import duckdb
+    from pipeline.db import connect
+    from pipeline.errors import KerbError
 
     for cand in (os.environ.get("KERB_BENCH_NETWORK_DB"), "data/kerb.duckdb"):
         if not cand or not Path(cand).exists():
             continue
-        try:
-            con = duckdb.connect(cand, read_only=True)
+        try:  # read-only: falls back to the writer's snapshot while another process holds the file
+            con = connect(cand, read_only=True)
             segs = con.execute("SELECT segment_id, from_node, to_node, length_m FROM segments").fetchall()
             succ_rows = con.execute("SELECT segment_id, next_segment_id FROM segment_successors").fetchall()
             con.close()
-        except duckdb.Error:
+        except (KerbError, Exception) as e:  # a foreign or half-built database: use the synthetic grid
+            print(f"(network {cand} unusable: {str(e).splitlines()[0]})")
             continue
         if len(segs) > 1000:
             succ: dict[str, list[str]] = {}
@@ -224,22 +227,26 @@ def main() -> None:
         compute_schedule(inp, "expected", progress=False)
         out["compute_expected_s"] = round(time.perf_counter() - t, 3)
         print(f"  of which the closed-form computation: {out['compute_expected_s']:.2f} s")
-        # Problem 2 on a sample of origins (HiGHS parametric walk per origin x distinct hour)
-        sample = random.Random(2).sample(sorted(inp.by_segment), 20)
+        # Problem 2: one threshold LP per origin x hour (closed form, see RobustThreshold) ...
         t = time.perf_counter()
-        nbp = 0
+        res = plan(con, "bench", "robust")
+        out["plan_robust_s"] = round(time.perf_counter() - t, 3)
+        print(f"kerb plan --problem robust: {res['rows']} rows in {out['plan_robust_s']:.2f} s")
+        # ... against the peer: tracing the whole piecewise-linear x_i(E) by parametric HiGHS solves
+        sample = random.Random(2).sample(sorted(inp.by_segment), 10)
+        t = time.perf_counter()
         for o in sample:
             idx, p, rcols, col = origin_arrays(inp, o)
             e = inp.energy[idx]
             lp = RobustLP(e, rcols, p * inp.density[0, idx] * e)
             for h in range(24):
                 lp.set_value(p * inp.density[h, idx] * e)
-                nbp += len(lp.breakpoints(col))
+                lp.breakpoints(col)
         per = (time.perf_counter() - t) / (len(sample) * 24)
-        out["robust_ms_per_origin_hour"] = round(per * 1000, 2)
-        out["robust_extrapolated_s"] = round(per * len(inp.by_segment) * 24, 1)
-        print(f"Problem 2: {per * 1000:.1f} ms per origin x hour ({nbp / (len(sample) * 24):.1f} breakpoints avg) "
-              f"-> ~{out['robust_extrapolated_s']:.0f} s for all {len(inp.by_segment)} origins x 24 h")
+        out["robust_trace_ms_per_origin_hour"] = round(per * 1000, 2)
+        print(f"  peer: parametric breakpoint trace {per * 1000:.1f} ms per origin x hour -> "
+              f"~{per * len(inp.by_segment) * 24:.0f} s for all origins "
+              f"({per * len(inp.by_segment) * 24 / out['plan_robust_s']:.0f}x slower)")
         path = Path(tmp) / "bench.kerb"
         ex = export_vehicle(con, "bench", path, "expected")
         out["export_bytes"] = ex["bytes"]

@@ -37,30 +37,20 @@ def network_fingerprint(con) -> str:
     return "sha256:" + h.hexdigest()
 
 
-def _payload(rows: list, problem: str) -> tuple[bytes, str, int]:
+def _payload(rows: list) -> tuple[bytes, str, int]:
     origins = sorted({r[0] for r in rows})
     pos = {s: k for k, s in enumerate(origins)}
     m = len(origins) * HOURS
-    kind = "breakpoints" if problem == "robust" else "closed_form"
+    kind = "closed_form"  # every problem's x_i(E) is clamp((E - a)/c, 0, 1)
     seen = np.zeros(m, dtype=bool)
-    if kind == "closed_form":
-        a = np.zeros(m)
-        c = np.zeros(m)
-        for s, h, av, cv, _ in rows:
-            k = pos[s] * HOURS + h
-            a[k], c[k], seen[k] = av, cv, True
-        arrays = a.astype("<f8").tobytes() + c.astype("<f8").tobytes()
-    else:
-        pts = [[] for _ in range(m)]
-        for s, h, _, _, bp in rows:
-            k = pos[s] * HOURS + h
-            pts[k] = bp or []
-            seen[k] = True
-        cnt = np.array([len(p) for p in pts], dtype="<u4")
-        flat = [q for p in pts for q in p]
-        E = np.array([q[0] for q in flat], dtype="<f8")
-        X = np.array([q[1] for q in flat], dtype="<f8")
-        arrays = cnt.tobytes() + E.tobytes() + X.tobytes()
+    a = np.zeros(m)
+    c = np.zeros(m)
+    for s, h, av, cv in rows:
+        if av is None or cv is None:
+            raise KerbError(f"schedules: origin {s} hour {h} has no a_kwh/e_kwh (rerun `kerb plan`)")
+        k = pos[s] * HOURS + h
+        a[k], c[k], seen[k] = av, cv, True
+    arrays = a.astype("<f8").tobytes() + c.astype("<f8").tobytes()
     if not seen.all():
         raise KerbError(f"schedules incomplete: {int((~seen).sum())} origin×hour rows missing (rerun `kerb plan`)")
     index = json.dumps({"origins": origins, "hours": HOURS, "kind": kind}, separators=(",", ":")).encode()
@@ -97,19 +87,18 @@ def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | Non
     out = Path(out)
     with stage_run(con, "export", {"vehicle": vehicle, "problem": problem, "out": str(out)}) as rec:
         rows = con.execute(
-            "SELECT origin_segment_id, hour, a_kwh, e_kwh, breakpoints FROM schedules "
+            "SELECT origin_segment_id, hour, a_kwh, e_kwh FROM schedules "
             "WHERE vehicle_id = ? AND problem = ?", [vehicle, problem]).fetchall()
         energy = con.execute("SELECT any_value(energy) FROM schedules WHERE vehicle_id = ? AND problem = ?",
                              [vehicle, problem]).fetchone()[0]
-        payload, kind, n_origins = _payload(rows, problem)
+        payload, kind, n_origins = _payload(rows)
         header = {
             "format": "kerb-vehicle-schedule", "schema_version": SCHEMA_VERSION, "vehicle_id": vehicle,
             "network_fingerprint": network_fingerprint(con), "problem": problem, "energy": energy or "mean",
             "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"), "hours": HOURS,
             "n_origins": n_origins, "kind": kind, "compression": "zlib", "payload_bytes": len(payload),
             "payload_sha256": hashlib.sha256(payload).hexdigest(),
-            "x_formula": ("x = 1 if c <= 0 else clamp((E - a) / c, 0, 1)" if kind == "closed_form"
-                          else "piecewise-linear in E through the breakpoints, constant beyond the ends"),
+            "x_formula": "x = 1 if c <= 0 else clamp((E - a) / c, 0, 1)",
         }
         header["header_sha256"] = header_digest(header)
         data = MAGIC + json.dumps(header, sort_keys=True, separators=(",", ":")).encode() + b"\n" + payload

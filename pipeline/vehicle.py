@@ -7,14 +7,13 @@ Standard library only (this module may be copied onto the vehicle alone). File l
     rest     payload: zlib-compressed bytes         (``payload_bytes`` long, ``payload_sha256``)
 
 Decompressed payload: a 4-byte little-endian length, that many bytes of JSON index
-(``{"origins": [...], "hours": 24, "kind": "closed_form" | "breakpoints"}``), then packed
-little-endian arrays: closed form — float64 ``a[O*H]``, float64 ``c[O*H]``; breakpoints —
-uint32 ``count[O*H]``, float64 ``E[total]``, float64 ``x[total]`` (row-major, origin then hour).
+(``{"origins": [...], "hours": 24, "kind": "closed_form"}``), then packed little-endian
+float64 arrays ``a[O*H]`` and ``c[O*H]`` (row-major: origin, then hour). For every problem
+the car's EV fraction is ``x = 1 if c <= 0 else clamp((E - a) / c, 0, 1)``.
 """
 
 from __future__ import annotations
 
-import bisect
 import hashlib
 import json
 import sys
@@ -112,28 +111,11 @@ class VehicleSchedule:
         origins, H, kind = index["origins"], int(index["hours"]), index["kind"]
         off = 4 + n
         m = len(origins) * H
-        table: dict = {}
-        if kind == "closed_form":
-            a, off = _arr("d", body, m, off)
-            c, off = _arr("d", body, m, off)
-            for o, s in enumerate(origins):
-                b = o * H
-                table[s] = tuple((a[b + h], c[b + h]) for h in range(H))
-        elif kind == "breakpoints":
-            cnt, off = _arr("I", body, m, off)
-            total = sum(cnt)
-            E, off = _arr("d", body, total, off)
-            X, off = _arr("d", body, total, off)
-            k = 0
-            for o, s in enumerate(origins):
-                per = []
-                for h in range(H):
-                    j = cnt[o * H + h]
-                    per.append((tuple(E[k:k + j]), tuple(X[k:k + j])))
-                    k += j
-                table[s] = tuple(per)
-        else:
+        if kind != "closed_form":
             raise ScheduleFileError(f"{path}: unknown payload kind {kind!r}")
+        a, off = _arr("d", body, m, off)
+        c, off = _arr("d", body, m, off)
+        table = {s: tuple((a[o * H + h], c[o * H + h]) for h in range(H)) for o, s in enumerate(origins)}
         if off != len(body):
             raise ScheduleFileError(f"{path}: payload longer than its index says")
         return cls(header, table, kind)
@@ -159,23 +141,11 @@ class VehicleSchedule:
             raise ScheduleFileError(f"hour must be 0..{self.hours - 1}, got {hour!r}") from None
         if hour < 0:
             raise ScheduleFileError(f"hour must be 0..{self.hours - 1}, got {hour!r}")
-        E = remaining_kwh
-        if self.kind == "closed_form":
-            a, c = entry
-            if c <= 0:
-                return 1.0
-            v = (E - a) / c
-            return 0.0 if v <= 0.0 else (1.0 if v >= 1.0 else v)
-        es, xs = entry
-        if E < 0 or not es:
-            return 0.0
-        k = bisect.bisect_left(es, E)
-        if k == 0:
-            return xs[0]
-        if k == len(es):
-            return xs[-1]
-        e0, e1 = es[k - 1], es[k]
-        return xs[k] if e1 <= e0 else xs[k - 1] + (xs[k] - xs[k - 1]) * (E - e0) / (e1 - e0)
+        a, c = entry
+        if c <= 0:
+            return 1.0
+        v = (remaining_kwh - a) / c
+        return 0.0 if v <= 0.0 else (1.0 if v >= 1.0 else v)
 
 
 def load(path) -> VehicleSchedule:

@@ -49,8 +49,10 @@ def test_roundtrip_matches_table(exported):
         assert info["rows"] == len(rows) == 7 * 24
         for s, h, a, c, bp in rows:
             for E in (-0.01, 0.0, 0.004, 0.02, 0.05, 0.3):
-                want = x_closed_form(a, c, E) if problem == "expected" else interpolate([tuple(p) for p in bp], E)
+                want = x_closed_form(a, c, E)
                 assert sched.x(s, E, h) == pytest.approx(want, abs=1e-12)
+                if problem == "robust":  # the breakpoints column says the same
+                    assert interpolate([tuple(p) for p in bp], E) == pytest.approx(want, abs=1e-12)
     con.close()
 
 

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.plan.knapsack import solve_knapsack
-from pipeline.plan.problems import KnapsackLP, RobustLP, interpolate
+from pipeline.plan.problems import KnapsackLP, RobustLP, RobustThreshold, interpolate
 from pipeline.plan.schedule import closed_form, x_closed_form
 
 
@@ -56,19 +56,23 @@ def test_closed_form_with_ties_matches_knapsack(items, budget_milli):
     assert x_closed_form(a[0], c[0], E) == pytest.approx(solve_knapsack(cost, ratio[0], E).x[0], abs=1e-12)
 
 
-def test_problem2_breakpoints_match_direct_solves():
+def test_problem2_closed_form_breakpoints_and_direct_solves_agree():
+    """Three independent answers for Problem 2's x_i(E): the threshold closed form
+    clamp((E - a)/ē_i, 0, 1), the parametric breakpoint trace, and direct HiGHS solves."""
     rng = np.random.default_rng(11)
     worst = 0.0
-    for _ in range(25):
-        n = int(rng.integers(3, 30))
-        e, routes, p, d = random_problem(rng, n, int(rng.integers(1, 8)))
+    for _ in range(30):
+        n = int(rng.integers(3, 40))
+        e, routes, p, d = random_problem(rng, n, int(rng.integers(1, 10)))
         traced = RobustLP(e, routes, p * d * e).breakpoints(0)
+        a = RobustThreshold(e, routes, 0).threshold(p * d * e, d[0])
         direct = RobustLP(e, routes, p * d * e)
         emax = direct.route_energy.max()
         assert traced[0][0] == 0.0 and traced[-1] == (pytest.approx(emax), pytest.approx(1.0))
         for E in np.concatenate([np.linspace(0, emax * 1.1, 80), [bp[0] for bp in traced]]):
             _, x, _ = direct.solve(E)
-            worst = max(worst, abs(x[0] - interpolate(traced, E)))
+            closed = x_closed_form(a, e[0], E)
+            worst = max(worst, abs(x[0] - interpolate(traced, E)), abs(x[0] - closed))
     assert worst <= 1e-7
 
 

@@ -103,9 +103,10 @@ class Solution:
 class ScheduleTable:
     """Precomputed x_i^i(E) for every origin segment i × hour of one vehicle.
 
-    Problems 1/3: ``x = 1 if c <= 0 else clamp((E - a) / c, 0, 1)`` with ``a[o, h]`` the
-    expected energy of the segments ranked above the origin and ``c[o, h]`` that of the origin's
-    tie group. Problem 2: ``breakpoints[(o, h)] = [(E, x), ...]`` (piecewise linear).
+    Every problem: ``x = 1 if c <= 0 else clamp((E - a) / c, 0, 1)``. Problems 1/3: ``a[o, h]``
+    is the expected energy of the segments ranked above the origin, ``c[o, h]`` that of the
+    origin's tie group. Problem 2: ``a`` is the budget the rest of the routes gets first,
+    ``c = ē_origin`` (see :class:`pipeline.plan.problems.RobustThreshold`).
     """
 
     vehicle: str
@@ -113,9 +114,8 @@ class ScheduleTable:
     energy: str
     origins: list[str]
     hours: int
-    a: object = None                 # ndarray (O, H) or None
-    c: object = None                 # ndarray (O, H) or None
+    a: object = None                 # ndarray (O, H)
+    c: object = None                 # ndarray (O, H)
     own_energy: object = None        # ndarray (O,)
-    breakpoints: dict | None = None  # (o, h) -> [(E, x), ...]
     density_missing: object = None   # ndarray (O, H) bool: origin had no density that hour
     lineage: dict = field(default_factory=dict)

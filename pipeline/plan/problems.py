@@ -57,7 +57,8 @@ class SparseLP:
         self.h = new_highs()
         n = len(cost)
         self.n = n
-        self.h.addVars(n, np.asarray(lo, float), np.asarray(hi, float))
+        self.lo, self.hi = np.asarray(lo, float), np.asarray(hi, float)
+        self.h.addVars(n, self.lo, self.hi)
         if n:
             self.h.changeColsCost(n, np.arange(n, dtype=np.int32), np.asarray(cost, float))
         self.m = len(rows)
@@ -78,6 +79,7 @@ class SparseLP:
         self.h.changeRowsBounds(k, np.asarray(rows, np.int32), np.full(k, -inf), np.full(k, float(upper)))
 
     def set_col_bounds(self, cols: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+        self.lo[cols], self.hi[cols] = lo, hi
         self.h.changeColsBounds(len(cols), np.asarray(cols, np.int32), np.asarray(lo, float), np.asarray(hi, float))
 
     def solve(self) -> tuple[str, np.ndarray, float]:
@@ -86,7 +88,8 @@ class SparseLP:
         st = self.h.getModelStatus()
         ms = self._hs.HighsModelStatus
         if st == ms.kOptimal:
-            x = np.clip(np.asarray(self.h.getSolution().col_value, float), 0.0, 1.0) if self.n else np.zeros(0)
+            x = np.asarray(self.h.getSolution().col_value, float) if self.n else np.zeros(0)
+            x = np.clip(x, self.lo, self.hi)  # HiGHS may overshoot a bound by its tolerance
             return "optimal", x, float(self.h.getInfo().objective_function_value)
         if st in (ms.kInfeasible, ms.kUnboundedOrInfeasible):
             return "infeasible", np.zeros(self.n), float("nan")
@@ -272,6 +275,45 @@ class RobustLP:
         if e_max > start:
             close(L0, line(e_max))
         return simplify(pts, tol)
+
+
+class RobustThreshold:
+    """Problem 2's schedule on an origin i in closed form: ``x_i(E) = clamp((E − a)/ē_i, 0, 1)``.
+
+    The origin lies on every route ahead, so with ``y_s = ē_s x_s`` it enters every route row
+    with coefficient 1. Let F(B) be the optimum of the other segments when every route leaves
+    them budget B (concave, piecewise linear). Problem 2 is ``max_{y_i in [0, ē_i]} d_i y_i +
+    F(E − y_i)``; its optimum gives the rest the budget ``a`` where F's slope falls to d_i and
+    the origin the remainder: ``y_i = clamp(E − a, 0, ē_i)``. ``a = argmax_B F(B) − d_i B`` is
+    one LP — the rest's columns plus a column B, rows ``Σ_{s in R, s != i} ē_s x_s − B <= 0``,
+    objective ``Σ p_s d_s ē_s x_s − d_i B`` — built once per origin; hours change its costs.
+    (:meth:`RobustLP.breakpoints` traces the same function independently; the tests compare.)
+    """
+
+    def __init__(self, energy: np.ndarray, route_cols: Sequence[np.ndarray], col: int):
+        e = np.asarray(energy, float)
+        n = len(e)
+        self.rest = np.array([k for k in range(n) if k != col], dtype=np.int64)
+        pos = {int(k): j for j, k in enumerate(self.rest)}
+        b = len(self.rest)  # the column B
+        rows = []
+        top = 0.0
+        for c in route_cols:
+            cols = [pos[int(k)] for k in c if int(k) != col]
+            rows.append((np.array(cols + [b], dtype=np.int64), np.concatenate([e[self.rest[cols]], [-1.0]])))
+            top = max(top, float(e[self.rest[cols]].sum()))
+        self.col, self.e_i = col, float(e[col])
+        # beyond `top` the rest is saturated (F flat): B never needs more
+        self.lp = SparseLP(np.zeros(b + 1), np.zeros(b + 1), np.concatenate([np.ones(b), [top]]), rows,
+                           np.full(len(rows), -np.inf), np.zeros(len(rows)))
+
+    def threshold(self, value: np.ndarray, d_i: float) -> float:
+        """``a`` for objective coefficients ``value`` (p_s d_s ē_s per column) and origin density d_i."""
+        self.lp.set_cost(np.concatenate([np.asarray(value, float)[self.rest], [-float(d_i)]]))
+        status, x, _ = self.lp.solve()
+        if status != "optimal":  # pragma: no cover - x = 0, B = 0 is always feasible
+            raise RuntimeError("Problem 2 threshold LP not optimal")
+        return float(x[-1])
 
 
 def simplify(pts: list[tuple[float, float]], tol: float = 1e-12) -> list[tuple[float, float]]:

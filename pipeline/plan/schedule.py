@@ -10,8 +10,11 @@ i's group receives nothing until E > a, then (E − a)/c each, up to 1:
 
     x_i^i(E) = clamp((E − a) / c, 0, 1)            (c = 0: the origin costs nothing, x = 1)
 
-Problem 2: ``x_i^i(E)`` is piecewise linear (parametric LP); its breakpoints are traced exactly
-by :meth:`pipeline.plan.problems.RobustLP.breakpoints`.
+Problem 2 has the same form with ``c = ē_i`` and ``a`` the budget at which the marginal value
+of energy for the rest of the routes falls to d_i — one small LP per origin × hour, see
+:class:`pipeline.plan.problems.RobustThreshold` for the derivation. The tests check it against
+the exact piecewise-linear ``x_i(E)`` traced by :meth:`~pipeline.plan.problems.RobustLP.breakpoints`
+and against direct solves.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from pipeline.constructs.instance import ScheduleTable
 from pipeline.mine.probability import _remaining, segment_probabilities
 from pipeline.plan.inputs import HOURS, PlanInputs
 from pipeline.plan.knapsack import TIE_RTOL
-from pipeline.plan.problems import RobustLP
+from pipeline.plan.problems import RobustThreshold
 from pipeline.progress import track
 
 
@@ -95,7 +98,6 @@ def compute_schedule(inp: PlanInputs, problem: str = "expected", progress: bool 
     c = np.zeros((O, HOURS))
     own = np.zeros(O)
     miss = np.zeros((O, HOURS), dtype=bool)
-    bps: dict = {} if problem == "robust" else None
     it = track(range(O), f"plan {inp.vehicle} ({problem})", total=O) if progress else range(O)
     for o in it:
         origin = origins[o]
@@ -109,17 +111,16 @@ def compute_schedule(inp: PlanInputs, problem: str = "expected", progress: bool 
         if problem != "robust":
             a[o], c[o] = closed_form(p * e, ratio, col)
             continue
-        lp = RobustLP(e, rcols, p * ratio[0] * e)  # built once per origin; hours change costs
-        done: dict[bytes, list] = {}
+        th = RobustThreshold(e, rcols, col)  # built once per origin; hours change its costs
+        done: dict[bytes, float] = {}
         for h in range(HOURS):
             val = p * ratio[h] * e
             key = val.tobytes()
             if key not in done:
-                lp.set_value(val)
-                done[key] = lp.breakpoints(col)
-            bps[(o, h)] = done[key]
+                done[key] = th.threshold(val, ratio[h, col])
+            a[o, h] = done[key]
+        c[o] = e[col]
     return ScheduleTable(
         vehicle=inp.vehicle, problem=problem, energy=inp.energy_source, origins=origins, hours=HOURS,
-        a=None if problem == "robust" else a, c=None if problem == "robust" else c, own_energy=own,
-        breakpoints=bps, density_missing=miss, lineage=inp.lineage(),
+        a=a, c=c, own_energy=own, density_missing=miss, lineage=inp.lineage(),
     )

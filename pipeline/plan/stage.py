@@ -13,7 +13,6 @@ from pipeline.db import stage_run
 from pipeline.errors import KerbError
 from pipeline.plan.inputs import HOURS, load_inputs
 from pipeline.plan.schedule import compute_schedule, origin_arrays, x_closed_form
-from pipeline.plan.problems import interpolate
 
 
 def _check_problem(problem: str) -> None:
@@ -30,18 +29,22 @@ def schedule_frame(t: ScheduleTable):
         "vehicle_id": [t.vehicle] * (O * HOURS), "problem": [t.problem] * (O * HOURS),
         "origin_segment_id": np.repeat(np.array(t.origins, dtype=object), HOURS),
         "hour": np.tile(np.arange(HOURS, dtype=np.int32), O),
-        "a_kwh": t.a.ravel() if t.a is not None else np.full(O * HOURS, np.nan),
-        "e_kwh": t.c.ravel() if t.c is not None else np.full(O * HOURS, np.nan),
-        "breakpoints": ([[list(p) for p in t.breakpoints[(o, h)]] for o in range(O) for h in range(HOURS)]
-                        if t.breakpoints is not None else [None] * (O * HOURS)),
+        "a_kwh": t.a.ravel(),
+        "e_kwh": t.c.ravel(),
+        # Problem 2 rows also carry x(E) as breakpoints, for readers that expect them there
+        "breakpoints": ([_points(a, c) for a, c in zip(t.a.ravel(), t.c.ravel())]
+                        if t.problem == "robust" else [None] * (O * HOURS)),
         "origin_energy_kwh": np.repeat(t.own_energy, HOURS),
         "density_missing": t.density_missing.ravel(),
     }
-    df = pd.DataFrame(rows)
-    if t.a is None:
-        df["a_kwh"] = None
-        df["e_kwh"] = None
-    return df
+    return pd.DataFrame(rows)
+
+
+def _points(a: float, c: float) -> list[list[float]]:
+    """Breakpoints [[E, x], ...] of ``clamp((E - a)/c, 0, 1)`` on E >= 0 (a >= 0)."""
+    if c <= 0:
+        return [[0.0, 1.0]]
+    return [[0.0, 0.0]] + ([[float(a), 0.0]] if a > 0 else []) + [[float(a + c), 1.0]]
 
 
 def plan(con, vehicle: str | None = None, problem: str = "expected", energy: str = "mean") -> dict:
@@ -112,8 +115,8 @@ def schedule_show(con, vehicle: str, segment: str, budget: float, hour: int,
     if row is None:
         raise KerbError(f"no schedule for vehicle {vehicle!r} on segment {segment!r} at hour {hour}"
                         f"{' for ' + problem if problem else ''} (run `kerb plan` first)")
-    problem, a, c, bps, energy, dmiss = row
-    x_now = interpolate([tuple(p) for p in bps], budget) if problem == "robust" else x_closed_form(a, c, budget)
+    problem, a, c, _, energy, dmiss = row
+    x_now = x_closed_form(a, c, budget)
     from pipeline.constructs.instance import SegmentData
     from pipeline.plan.solve import prepare, solve_prepared
     from pipeline.constructs.instance import Route
