@@ -143,6 +143,16 @@ def test_sumo_position_lookup_lands_on_the_segment(con):
     assert got == segments_for_sumo_position(con, edge, e0 + 1.0) and got[0] == sid
     assert mapper.lookup(edge, e0 + 2.0)[1] > got[1]  # offsets grow along the edge
     assert mapper.lookup(":junction_0", 1.0) is None and mapper.lookup("no-such-edge", 1.0) is None
+    # and back: segment offset -> SUMO position -> the same segment and offset
+    for sid, s0, s1 in con.execute(
+        "SELECT segment_id, seg_start_m, seg_end_m FROM segment_sumo WHERE seg_end_m - seg_start_m > 10 "
+        "ORDER BY segment_id LIMIT 50"
+    ).fetchall():
+        off = 0.5 * (s0 + s1)
+        edge, pos = mapper.to_sumo(sid, off)
+        back, off2 = mapper.lookup(edge, pos)
+        assert back == sid and abs(off2 - off) < 0.5
+    assert mapper.to_sumo("no-such-segment", 1.0) is None
 
 
 def test_sumo_route_for_a_segment_walk_is_connected(con):

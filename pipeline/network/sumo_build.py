@@ -51,6 +51,8 @@ TOLERANCE_M = 15.0
 #: Sample spacing (m) along segments for the mapping.
 SAMPLE_STEP_M = 4.0
 _WAY_MISMATCH_PENALTY = 2 * TOLERANCE_M
+_EMPTY_MAPPING = pd.DataFrame(columns=["segment_id", "sumo_edge_id", "overlap_m", "seg_start_m", "seg_end_m",
+                                       "edge_start_m", "edge_end_m", "mean_dist_m", "way_match"])
 
 
 def build_sumo_net(osm_xml: Path, out_path: Path) -> Path:
@@ -152,8 +154,7 @@ def map_segments_to_sumo(seg: pd.DataFrame, net) -> pd.DataFrame:
     step(f"mapping {len(seg):,} segments onto SUMO edges")
     edges = sumo_edge_table(net)
     if edges.empty:
-        return pd.DataFrame(columns=["segment_id", "sumo_edge_id", "overlap_m", "seg_start_m", "seg_end_m",
-                                     "edge_start_m", "edge_end_m", "mean_dist_m", "way_match"])
+        return _EMPTY_MAPPING.copy()
     shapes = np.array(edges["shape"].tolist(), dtype=object)
     shape_len = shapely.length(shapes)
     seg_xy = lonlat_to_net_xy(net, shapely.from_wkb(seg["geometry"].to_numpy()))
@@ -172,11 +173,13 @@ def map_segments_to_sumo(seg: pd.DataFrame, net) -> pd.DataFrame:
 
     tree = shapely.STRtree(shapes)
     pair_seg, pair_edge = tree.query(seg_xy, predicate="dwithin", distance=TOLERANCE_M)
+    if len(pair_seg) == 0:
+        return _EMPTY_MAPPING.copy()
     # Expand (segment, edge) pairs to (sample, edge) rows.
     first_sample = np.concatenate([[0], np.cumsum(n_s)[:-1]])
     reps = n_s[pair_seg]
     row_edge = np.repeat(pair_edge, reps)
-    row_sample = np.repeat(first_sample[pair_seg], reps) + np.concatenate([np.arange(k) for k in reps]) if len(reps) else np.array([], int)
+    row_sample = np.repeat(first_sample[pair_seg], reps) + np.concatenate([np.arange(k) for k in reps])
     dist = shapely.distance(pts[row_sample], shapes[row_edge])
     pos = shapely.line_locate_point(shapes[row_edge], pts[row_sample])
     # Same direction: the lane's tangent at the projected point against the segment's tangent

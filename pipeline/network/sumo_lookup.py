@@ -71,9 +71,13 @@ class SumoPositionMapper:
         ).fetchall()
         self._starts: dict[str, list[float]] = {}
         self._ranges: dict[str, list[tuple]] = {}
+        self._by_segment: dict[str, list[tuple]] = {}
         for edge, e0, e1, sid, s0, s1 in rows:
             self._starts.setdefault(edge, []).append(e0)
             self._ranges.setdefault(edge, []).append((e0, e1, sid, s0, s1))
+            self._by_segment.setdefault(sid, []).append((s0, s1, edge, e0, e1))
+        for ranges in self._by_segment.values():
+            ranges.sort()
 
     def __contains__(self, edge_id: str) -> bool:
         return edge_id in self._ranges
@@ -104,6 +108,22 @@ class SumoPositionMapper:
         e0, e1, sid, s0, s1 = best[1]
         t = 0.0 if e1 <= e0 else min(max((pos_m - e0) / (e1 - e0), 0.0), 1.0)
         return sid, s0 + t * (s1 - s0)
+
+
+    def to_sumo(self, segment_id: str, offset_m: float) -> tuple[str, float] | None:
+        """The inverse: SUMO ``(edge_id, lane position)`` at ``offset_m`` metres into a segment.
+
+        Returns None for a segment without mapping; an offset in an unmapped stretch (a junction
+        area) goes to the nearest mapped range.
+        """
+        ranges = self._by_segment.get(segment_id)
+        if not ranges:
+            return None
+        s0, s1, edge, e0, e1 = min(
+            ranges, key=lambda r: 0.0 if r[0] <= offset_m <= r[1] else min(abs(offset_m - r[0]), abs(offset_m - r[1]))
+        )
+        t = 0.0 if s1 <= s0 else min(max((offset_m - s0) / (s1 - s0), 0.0), 1.0)
+        return edge, e0 + t * (e1 - e0)
 
 
 _MAPPERS: dict[tuple[int, str], SumoPositionMapper] = {}
