@@ -129,7 +129,14 @@ class MarkovModel:
         A = (sp.identity(n, format="csc") - Q).tocsc()
         e0 = np.zeros(n)
         e0[0] = 1.0
-        visits = splu(A.T.tocsc()).solve(e0)
+        try:
+            visits = splu(A.T.tocsc()).solve(e0)
+        except RuntimeError:
+            # Singular: a backed-off order-k chain can contain a loop with no observed way
+            # out. A vanishing leak to "trip ends" keeps the chain absorbing.
+            A = (sp.identity(n, format="csc") - (1 - 1e-9) * Q).tocsc()
+            Q = Q * (1 - 1e-9)
+            visits = splu(A.T.tocsc()).solve(e0)
         seg_of = [st[-1] for st in states]
         cyclic = self._cyclic_segments(seg_of, Q)
         p: dict[str, float] = defaultdict(float)

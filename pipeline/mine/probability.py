@@ -13,6 +13,9 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from fractions import Fraction
 
+#: A route store as the functions here take it: (route_id, segments, count) rows.
+RouteRows = Iterable[tuple[str, Sequence[str], float]]
+
 #: Marks "the trip ends here" in next-segment distributions (same convention as ``transitions``).
 END = ""
 
@@ -29,12 +32,8 @@ def _remaining(segments: Sequence[str], origin: str, prefix: Sequence[str] | Non
     return None
 
 
-def consistent_routes(
-    routes: Iterable[tuple[str, Sequence[str], float]],
-    origin: str,
-    prefix: Sequence[str] | None = None,
-    exact: bool = False,
-) -> list[tuple[str, float | Fraction, list[str]]]:
+def consistent_routes(routes: RouteRows, origin: str, prefix: Sequence[str] | None = None,
+                      exact: bool = False) -> list[tuple[str, float | Fraction, list[str]]]:
     """The routes a car on ``origin`` (after ``prefix``) may be driving, with their counts.
 
     Parameters
@@ -69,11 +68,7 @@ def consistent_routes(
     return kept
 
 
-def route_probabilities(
-    routes: Iterable[tuple[str, Sequence[str], float]],
-    origin: str,
-    prefix: Sequence[str] | None = None,
-) -> dict[str, float]:
+def route_probabilities(routes: RouteRows, origin: str, prefix: Sequence[str] | None = None) -> dict[str, float]:
     """p(R) for every stored route consistent with being on ``origin`` after ``prefix``.
 
     Parameters
@@ -94,12 +89,8 @@ def route_probabilities(
     return {rid: c / total for rid, c, _ in kept} if total > 0 else {}
 
 
-def segment_probabilities(
-    routes: Iterable[tuple[str, Sequence[str], float]],
-    origin: str,
-    prefix: Sequence[str] | None = None,
-    exact: bool = False,
-) -> dict[str, float | Fraction]:
+def segment_probabilities(routes: RouteRows, origin: str, prefix: Sequence[str] | None = None,
+                          exact: bool = False) -> dict[str, float | Fraction]:
     """p_s^i for every segment on a route through ``origin`` (the paper's formula).
 
     Parameters
@@ -128,11 +119,7 @@ def segment_probabilities(
     return {s: (v / total) for s, v in out.items()}
 
 
-def next_segment_probabilities(
-    routes: Iterable[tuple[str, Sequence[str], float]],
-    origin: str,
-    prefix: Sequence[str] | None = None,
-) -> dict[str, float]:
+def next_segment_probabilities(routes: RouteRows, origin: str, prefix: Sequence[str] | None = None) -> dict[str, float]:
     """Distribution of the segment after ``origin`` under the route model (``END`` = trip ends).
 
     Parameters
