@@ -8,11 +8,12 @@ Public API (other stages use these names)
 - :func:`segments_frame` (GeoDataFrame), :func:`segment_graph` (networkx DiGraph of segments).
 - :func:`export_segments` (GeoParquet).
 - :func:`sumo_route_for_segments`, :func:`segments_for_sumo_position`,
-  :class:`SumoPositionMapper` (fast, for the simulator's per-step lookups), :func:`load_sumo_net`.
+  :class:`SumoPositionMapper` (fast, for the simulator's per-step lookups; ``lookup`` SUMO ->
+  segment and ``to_sumo`` segment -> SUMO), :func:`load_sumo_net`.
 
 Modules: ``osm`` (reading/validating OSM, PBF -> XML, drivable filter), ``segments`` (cutting
 edges, ids, successors), ``sumo_build`` (netconvert + mapping), ``sumo_lookup`` (using the
-mapping), ``store`` (tables in and out).
+mapping), ``store`` (tables in and out), ``build`` (the stage), ``check`` (mapping quality).
 """
 
 # Names are resolved lazily (PEP 562) so that ``import pipeline.network.osm`` (used by the CLI to
