@@ -34,7 +34,6 @@ HERE = Path(__file__).resolve().parent
 def _network(rng: random.Random) -> tuple[dict[str, list[str]], dict[str, float], str, list]:
     """Successor lists and lengths from a real network DB if available, else a synthetic grid."""
     from pipeline.db import connect
-    from pipeline.errors import KerbError
 
     for cand in (os.environ.get("KERB_BENCH_NETWORK_DB"), "data/kerb.duckdb"):
         if not cand or not Path(cand).exists():
@@ -44,7 +43,7 @@ def _network(rng: random.Random) -> tuple[dict[str, list[str]], dict[str, float]
             segs = con.execute("SELECT segment_id, from_node, to_node, length_m FROM segments").fetchall()
             succ_rows = con.execute("SELECT segment_id, next_segment_id FROM segment_successors").fetchall()
             con.close()
-        except (KerbError, Exception) as e:  # a foreign or half-built database: use the synthetic grid
+        except Exception as e:  # a locked, foreign or half-built database: use the synthetic grid
             print(f"(network {cand} unusable: {str(e).splitlines()[0]})")
             continue
         if len(segs) > 1000:

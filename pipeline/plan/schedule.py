@@ -111,6 +111,11 @@ def compute_schedule(inp: PlanInputs, problem: str = "expected", progress: bool 
         if problem != "robust":
             a[o], c[o] = closed_form(p * e, ratio, col)
             continue
+        if len({r.tobytes() for r in rcols}) == 1:
+            # One distinct route ahead: every p_s = 1 and its constraint is the expected-energy
+            # one, so Problem 2 is Problem 1 here (and ties share equally, as there).
+            a[o], c[o] = closed_form(e, ratio, col)
+            continue
         th = RobustThreshold(e, rcols, col)  # built once per origin; hours change its costs
         done: dict[bytes, float] = {}
         for h in range(HOURS):
