@@ -155,7 +155,7 @@ def paper_figures() -> dict:
     total = float(pm.cost.sum())
     gap_used = gap_max = over_p2 = 0.0
     n_below = 0
-    diff = []
+    diff, ratios = [], []
     for E in np.linspace(0.0, 0.22, 1000):
         _, x1, j_avg = m_avg.solve(E)
         _, x2, j_max = m_max.solve(E)
@@ -164,15 +164,18 @@ def paper_figures() -> dict:
             n_below += 1
             gap_used = max(gap_used, abs(float(pm.cost @ x1) - E))
         gap_max = max(gap_max, float(pm.value @ x2) - j_avg)
+        if j_avg > 0:
+            ratios.append(float(pm.value @ x2) / j_avg)
         diff.append(j_max - j_avg)
         over_p2 = max(over_p2, float((pm.route_energy(x3) - E).max()))
     fig["sweep"] = {"total_expected_kwh": total, "budgets_below_total": n_below,
                     "max_abs_used_minus_budget": gap_used, "max_Jmean(xmax)_minus_Jmean(xavg)": gap_max,
                     "max_route_energy_minus_budget_P2": over_p2,
-                    "min_Vmax_minus_Vavg": float(min(diff))}
+                    "min_Vmax_minus_Vavg": float(min(diff)),
+                    "mean_Javg(xmax)/Javg(xavg)": float(np.mean(ratios))}
     print(f"4-route sweep (1000 budgets 0-0.22 kWh, total expected {total:.4f} kWh): "
           f"|used - budget| <= {gap_used:.1e} on {n_below} budgets below the total; "
-          f"J_avg(x_max) - J_avg(x_avg) <= {gap_max:.1e}; P2 max(route energy - budget) = {over_p2:.1e}; "
+          f"J_avg(x_max) - J_avg(x_avg) <= {gap_max:.1e} (mean ratio {np.mean(ratios):.3f}); P2 max(route energy - budget) = {over_p2:.1e}; "
           f"V_max - V_avg >= {min(diff):.3g} (each scored with its own energies)")
     rng = np.random.default_rng(0)
     worst, mism = 0.0, 0

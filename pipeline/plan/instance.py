@@ -45,6 +45,18 @@ class _Ctx:
             self.fail(where, f"must be an object, got {type(v).__name__}")
         return v
 
+    def items(self, v: Any, where: str, default_prefix: str, kind: str):
+        """Yield (where, object, id) for each element of a list of objects with unique ids."""
+        seen = set()
+        for k, item in enumerate(self.lst(v, where)):
+            w = f"{where}[{k}]"
+            item = self.obj(item, w)
+            iid = self.string(item.get("id", f"{default_prefix}{k + 1}"), f"{w}.id")
+            if iid in seen:
+                self.fail(f"{w}.id", f"duplicate {kind} id {iid!r}")
+            seen.add(iid)
+            yield w, item, iid
+
     def lst(self, v: Any, where: str) -> list:
         if not isinstance(v, list):
             self.fail(where, f"must be a list, got {type(v).__name__}")
@@ -53,14 +65,7 @@ class _Ctx:
 
 def _routes(ctx: _Ctx, v: Any, where: str, segments: dict) -> tuple[Route, ...]:
     out = []
-    seen = set()
-    for k, r in enumerate(ctx.lst(v, where)):
-        w = f"{where}[{k}]"
-        r = ctx.obj(r, w)
-        rid = ctx.string(r.get("id", f"R{k + 1}"), f"{w}.id")
-        if rid in seen:
-            ctx.fail(f"{w}.id", f"duplicate route id {rid!r}")
-        seen.add(rid)
+    for w, r, rid in ctx.items(v, where, "R", "route"):
         segs = ctx.lst(r.get("segments"), f"{w}.segments")
         if not segs:
             ctx.fail(f"{w}.segments", "must not be empty")
@@ -139,14 +144,7 @@ def parse_instance(data: Any, source: str = "instance") -> Instance:
     fleet_raw = data.get("fleet")
     if fleet_raw is not None:
         groups = []
-        seen = set()
-        for k, g in enumerate(ctx.lst(fleet_raw, "fleet")):
-            w = f"fleet[{k}]"
-            g = ctx.obj(g, w)
-            gid = ctx.string(g.get("id", f"g{k + 1}"), f"{w}.id")
-            if gid in seen:
-                ctx.fail(f"{w}.id", f"duplicate group id {gid!r}")
-            seen.add(gid)
+        for w, g, gid in ctx.items(fleet_raw, "fleet", "g", "group"):
             origin = ctx.string(g.get("origin"), f"{w}.origin")
             routes = _routes(ctx, g.get("routes"), f"{w}.routes", segments)
             _check_origin(ctx, origin, routes, f"{w}.origin")
