@@ -17,6 +17,7 @@ def mine_cmd(
     order: int = typer.Option(1, "--order", help="Markov order k (next segment depends on the last k)."),
     min_fraction: float = typer.Option(0.5, "--min-fraction", help="Trim end segments covered less than this."),
     flow_edgedata: Path = typer.Option(None, "--flow-edgedata", help="SUMO edgeData XML of vehicle counts for f_s."),
+    evaluate: bool = typer.Option(False, "--evaluate", help="Also score both route models on the newest 25 % of trips."),
 ) -> None:
     """Routes, Markov transitions, segment energy stats and flows from the matched trips."""
     from pipeline.db import connect
@@ -25,6 +26,12 @@ def mine_cmd(
     con = connect(db_path())
     res = mine(con, vehicle=vehicle, capacity=capacity, order=order, min_fraction=min_fraction,
                flow_edgedata=flow_edgedata)
+    if evaluate:
+        from pipeline.mine.evaluate import evaluate_vehicle
+        from pipeline.mine.stage import vehicles_with_trips
+
+        res["evaluation"] = {v: evaluate_vehicle(con, v, capacity=capacity, order=order)
+                             for v in ([vehicle] if vehicle else vehicles_with_trips(con))}
 
     def human(r):
         print(f"{r['vehicles']} vehicles, {r['trips']} trips -> {r['routes']} routes "
@@ -34,6 +41,11 @@ def mine_cmd(
             print(f"  {v}: {e['electric_traversals']}/{e['traversals']} traversals electric; "
                   f"{e['segments_observed']} segments observed, {e['segments_model']} modelled")
         print(f"flows: {r['flow_rows']} rows on {r['flow_segments']} segments")
+        for v, ev in r.get("evaluation", {}).items():
+            last = ev["rows"][-1]
+            print(f"  {v}: held-out {ev['test_trips']} trips after {last['trips_seen']} seen: next-segment top-1 "
+                  f"routes {last['top1_routes']:.3f} / markov {last['top1_markov']:.3f}, "
+                  f"Brier {last['brier_routes']:.4f} / {last['brier_markov']:.4f}")
 
     emit(res, human)
 

@@ -126,9 +126,13 @@ def test_kerb_mine_then_predict_both_models(tmp_db, kerb):
     insert_trips(con, "v1", [["r0", "r1", "r5", "r4", "r6"]], start=T0 + timedelta(days=60),
                  fractions={0: [0.1, 1.0, 1.0, 1.0, 0.3]}, tag="late")
     con.close()
-    cp = kerb("mine", "--vehicle", "v1", "--json", db=tmp_db, check=True)
+    cp = kerb("mine", "--vehicle", "v1", "--evaluate", "--json", db=tmp_db, check=True)
     res = json.loads(cp.stdout)
     assert res["trips"] == 701 and res["routes"] == 3 and res["routes_evicted"] == 0
+    last = res["evaluation"]["v1"]["rows"][-1]
+    # The newest 175 trips are all r1-r5-r4, but the 526 older ones favour r2 after r1
+    # (300 vs 226): r1 -> r2 is wrong, r5 -> r4 right, for both models.
+    assert last["trips_seen"] == 526 and last["top1_routes"] == last["top1_markov"] == 0.5
     assert 0 < res["markov_bytes"] < res["routes_bytes"] * 10
     con = connect(tmp_db, read_only=True)
     counts = dict(con.execute("SELECT array_to_string(segments, '>'), count FROM routes WHERE vehicle_id='v1'").fetchall())

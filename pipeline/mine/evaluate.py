@@ -130,3 +130,16 @@ def evaluate_models(trips: Sequence[DrivenTrip], train_sizes: Sequence[int] | No
         rows.append(row)
     return {"test_trips": len(test), "train_trips": len(train), "rows": rows,
             "consistency": {"p_sets_checked": checked, "p_out_of_range": bad_range, "origin_not_one": origin_not_one}}
+
+
+def evaluate_vehicle(con, vehicle: str, capacity: int = DEFAULT_CAPACITY, order: int = 1,
+                     test_share: float = 0.25) -> dict:
+    """:func:`evaluate_models` on ``vehicle``'s matched trips (oldest first)."""
+    from pipeline.errors import KerbError
+    from pipeline.mine.routes import driven_trips
+
+    trips = list(driven_trips(con, vehicle))
+    try:
+        return evaluate_models(trips, capacity=capacity, order=order, test_share=test_share)
+    except ValueError as e:
+        raise KerbError(f"vehicle {vehicle!r}: cannot evaluate: {e}") from None
