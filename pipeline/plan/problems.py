@@ -302,14 +302,23 @@ class RobustThreshold:
             cols = [pos[int(k)] for k in c if int(k) != col]
             rows.append((np.array(cols + [b], dtype=np.int64), np.concatenate([e[self.rest[cols]], [-1.0]])))
             top = max(top, float(e[self.rest[cols]].sum()))
-        self.col, self.e_i = col, float(e[col])
+        self.col, self.e_i, self.e_rest = col, float(e[col]), e[self.rest]
         # beyond `top` the rest is saturated (F flat): B never needs more
         self.lp = SparseLP(np.zeros(b + 1), np.zeros(b + 1), np.concatenate([np.ones(b), [top]]), rows,
                            np.full(len(rows), -np.inf), np.zeros(len(rows)))
 
     def threshold(self, value: np.ndarray, d_i: float) -> float:
-        """``a`` for objective coefficients ``value`` (p_s d_s ē_s per column) and origin density d_i."""
-        self.lp.set_cost(np.concatenate([np.asarray(value, float)[self.rest], [-float(d_i)]]))
+        """``a`` for objective coefficients ``value`` (p_s d_s ē_s per column) and origin density d_i.
+
+        When F's slope equals d_i over an interval (ties, e.g. segments without density) every
+        ``a`` in it is optimal; a relative 1e-9 on B's cost picks the smallest, i.e. the origin
+        goes first among equals (it is driven now; the plan ahead may still change).
+        """
+        value = np.asarray(value, float)
+        rest = value[self.rest]
+        ratios = rest[self.e_rest > 0] / self.e_rest[self.e_rest > 0]  # p_s d_s: value per kWh
+        scale = max(float(d_i), float(ratios.max()) if len(ratios) else 0.0, 1.0)
+        self.lp.set_cost(np.concatenate([rest, [-float(d_i) - 1e-9 * scale]]))
         status, x, _ = self.lp.solve()
         if status != "optimal":  # pragma: no cover - x = 0, B = 0 is always feasible
             raise RuntimeError("Problem 2 threshold LP not optimal")
