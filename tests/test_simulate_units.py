@@ -178,3 +178,14 @@ def test_routes_overlap_from_a_common_home():
     assert has_uturn(["1#0", "-1#0"]) and not has_uturn(["1#0", "2#0"])
     c = chi_square([80, 60, 40, 20], [0.4, 0.3, 0.2, 0.1])
     assert c["chi2"] == pytest.approx(0.0) and c["p_value"] == pytest.approx(1.0)
+
+
+def test_candump_gzip_is_reproducible(tmp_path):
+    import gzip
+
+    frames = canmod.trip_frames(_steps(30), 1.0, np.random.default_rng(0), canmod.load_dbc())
+    a, b, plain = tmp_path / "a.log.gz", tmp_path / "b.log.gz", tmp_path / "p.log"
+    for p in (a, b, plain):
+        assert canmod.write_candump(p, frames) == len(frames)
+    assert a.read_bytes() == b.read_bytes()
+    assert gzip.decompress(a.read_bytes()) == plain.read_bytes()

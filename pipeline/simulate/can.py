@@ -95,10 +95,20 @@ def trip_frames(steps: pd.DataFrame, dt: float, rng: np.random.Generator, db, pa
 
 
 def write_candump(path, frames: list[tuple[float, int, bytes]], channel: str = "can0") -> int:
-    """Write frames in Linux ``candump -l`` format ``(unix_time) canN ID#DATA``; returns count."""
-    with open(path, "w", newline="\n") as f:
-        for t, fid, data in frames:
-            f.write(f"({t:.6f}) {channel} {fid:03X}#{data.hex().upper()}\n")
+    """Write frames in Linux ``candump -l`` format ``(unix_time) canN ID#DATA``; returns count.
+
+    A path ending in ``.gz`` is gzip-compressed with a zero header time and no file name, so
+    equal frames give equal bytes.
+    """
+    text = "".join(f"({t:.6f}) {channel} {fid:03X}#{data.hex().upper()}\n" for t, fid, data in frames)
+    if str(path).endswith(".gz"):
+        import gzip
+
+        with open(path, "wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as f:
+            f.write(text.encode())
+    else:
+        with open(path, "w", newline="\n") as f:
+            f.write(text)
     return len(frames)
 
 

@@ -59,6 +59,7 @@ class DriveConfig:
     ped_scale: float = 1.0
     ped_scale_csv: Path | None = None
     artefacts: bool = True
+    can_gzip: bool = False
     extra: dict = field(default_factory=dict)
 
 
@@ -162,7 +163,7 @@ def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highw
             day = datetime.fromtimestamp(d.depart_unix, timezone.utc).strftime("%Y-%m-%d")
             if day not in per_day:  # trips come in time order: the previous day is complete
                 for prev in [k for k, b in per_day.items() if b is not None]:
-                    counts = _flush_day(out, cfg.vehicle_id, prev, per_day[prev], artefacts)
+                    counts = _flush_day(out, cfg.vehicle_id, prev, per_day[prev], artefacts, cfg.can_gzip)
                     n_fixes, n_frames = n_fixes + counts[0], n_frames + counts[1]
                     per_day[prev] = None
                 per_day[day] = {"fixes": [], "frames": []}
@@ -191,13 +192,14 @@ def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highw
                 "fuel_g": float(st["fuel_mg"].sum() / 1000), "dist_m": float((st["speed_ms"] * cfg.step_length).sum()),
                 "n_steps": len(st), "n_segments": len(runs), "n_fixes": len(fixes), "n_frames": len(frames),
                 "arrived": d.arrived, "teleported": d.teleported,
-                "gps_file": f"gps/{cfg.vehicle_id}_{day}.csv", "can_file": f"can/{cfg.vehicle_id}_{day}.log",
+                "gps_file": f"gps/{cfg.vehicle_id}_{day}.csv",
+                "can_file": f"can/{cfg.vehicle_id}_{day}.log" + (".gz" if cfg.can_gzip else ""),
                 "origin_edge": tr.edges[0], "destination_edge": tr.edges[-1],
             })
 
     step("writing the last day's files and the truth")
     for prev in [k for k, b in per_day.items() if b is not None]:
-        counts = _flush_day(out, cfg.vehicle_id, prev, per_day[prev], artefacts)
+        counts = _flush_day(out, cfg.vehicle_id, prev, per_day[prev], artefacts, cfg.can_gzip)
         n_fixes, n_frames = n_fixes + counts[0], n_frames + counts[1]
 
     segs = pd.concat(seg_tables, ignore_index=True)
@@ -266,7 +268,8 @@ def _ped_scale(cfg: DriveConfig) -> float | dict[str, float]:
     return {e: cfg.ped_scale * float(x) for e, x in zip(df["sumo_edge_id"], f)}
 
 
-def _flush_day(out: Path, vehicle_id: str, day: str, bucket: dict, artefacts: list) -> tuple[int, int]:
+def _flush_day(out: Path, vehicle_id: str, day: str, bucket: dict, artefacts: list,
+               gz: bool = False) -> tuple[int, int]:
     """Write one day's GPS CSV and candump log; record the file lines of GPS artefacts."""
     fixes = pd.concat(bucket["fixes"], ignore_index=True)
     gpath = out / "gps" / f"{vehicle_id}_{day}.csv"
@@ -275,7 +278,8 @@ def _flush_day(out: Path, vehicle_id: str, day: str, bucket: dict, artefacts: li
     for ln, tid, t, kind in zip(lines[bad], fixes["trip_id"][bad], fixes["t"][bad], fixes["artefact"][bad]):
         artefacts.append({"trip_id": tid, "gps_file": f"gps/{gpath.name}", "row_number": int(ln),
                           "t": float(t), "kind": kind, "n_missing": 0})
-    n_frames = canmod.write_candump(out / "can" / f"{vehicle_id}_{day}.log", sorted(bucket["frames"]))
+    suffix = ".log.gz" if gz else ".log"
+    n_frames = canmod.write_candump(out / "can" / f"{vehicle_id}_{day}{suffix}", sorted(bucket["frames"]))
     return len(fixes), n_frames
 
 
