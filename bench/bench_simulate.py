@@ -8,7 +8,8 @@ Figures: wall time; GPS fixes and CAN frames; route counts against the configure
 0-0.05 kWh per segment; exhaust on EV-driven segments; the GPS/CAN files through ``kerb ingest``
 (quarantined rows against the injected artefacts, CAN pack energy against the truth). Peer:
 the same route driven through TraCI (``sumo`` over a socket) instead of libsumo, steps per
-second. Results: ``bench/out/bench_simulate.json``. Run: ``.venv/bin/python -m bench.bench_simulate``.
+second. ``KERB_SIM_DB`` reuses a database where the network is already built. Results:
+``bench/out/bench_simulate.json``. Run: ``.venv/bin/python -m bench.bench_simulate``.
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ def _kerb(*args: str, db: Path) -> dict:
 
 
 def _network(osm: Path) -> Path:
+    if os.environ.get("KERB_SIM_DB"):  # a network already built from the same OSM file
+        return Path(os.environ["KERB_SIM_DB"])
     db = WORK / f"{osm.name.split('.')[0].lower()}.duckdb"
     if not db.exists():
         WORK.mkdir(parents=True, exist_ok=True)
