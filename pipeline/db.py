@@ -176,7 +176,10 @@ def stage_run(con: duckdb.DuckDBPyConnection, stage: str, params: dict | None = 
     RunRecord
         Set ``rows_in``, ``rows_out`` and ``message`` on it.
     """
-    run_id = con.execute("SELECT nextval('runs_seq')").fetchone()[0]
+    # DuckDB does not restore a sequence's position from the WAL after a kill -9 (nextval
+    # restarts below ids already committed), so never hand out an id at or below the largest.
+    run_id = con.execute(
+        "SELECT greatest(nextval('runs_seq'), (SELECT coalesce(max(run_id), 0) + 1 FROM runs))").fetchone()[0]
     con.execute(
         "INSERT INTO runs (run_id, stage, started_at, status, params) VALUES (?, ?, ?, 'running', ?)",
         [run_id, stage, datetime.now(timezone.utc), json.dumps(params or {}, default=str, sort_keys=True)],
