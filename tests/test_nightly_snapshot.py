@@ -129,3 +129,24 @@ def test_many_readers_during_a_writer_never_fail(tmp_db):
         failed += cp.returncode != 0
     w.wait()
     assert issued >= 3 and failed == 0
+
+
+def test_run_ids_stay_unique_after_kill9(tmp_db):
+    """Found by the kill -9 suite: DuckDB loses the sequence position on kill -9 (WAL replay)."""
+    code = textwrap.dedent(f"""
+        import os, sys
+        sys.path.insert(0, {str(REPO)!r})
+        from pipeline.db import connect, stage_run
+        con = connect({str(tmp_db)!r})
+        for _ in range(3):
+            with stage_run(con, "x"):
+                pass
+        os.kill(os.getpid(), 9)
+    """)
+    subprocess.run([sys.executable, "-c", code], cwd=REPO)
+    con = connect(tmp_db)
+    with stage_run(con, "after-kill") as rec:
+        pass
+    assert rec.run_id == 4
+    assert con.execute("SELECT count(DISTINCT run_id) FROM runs").fetchone()[0] == 4
+    con.close()

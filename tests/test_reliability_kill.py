@@ -53,9 +53,10 @@ def _run(db: Path, cfg: Path, timeout: float = 1200) -> tuple[dict, float]:
 
 
 def _checksums(db: Path) -> dict:
+    """Table checksums; empty tables are left out (a table another stage's DDL added since is not a difference)."""
     con = duckdb.connect(str(db), read_only=True)
     try:
-        return table_checksums(con)
+        return {t: v for t, v in table_checksums(con).items() if not v.startswith("0:")}
     finally:
         con.close()
 

@@ -64,17 +64,26 @@ class _Batch:
     def note(self, step: str, value) -> None:
         self.summary["steps"][step] = value
 
-    def guard(self, step: str, scope: str, fn, *args):
+    def guard(self, step: str, scope: str, fn, *args, any_error: bool = False):
         """Run one vehicle's step; bad input of one vehicle must not stop the fleet's batch.
 
         The error is kept in the summary (and the state is not recorded, so the next batch
-        tries again); the CLI exits non-zero when any step failed.
+        tries again); the CLI exits non-zero when any step failed. ``any_error``: also catch
+        bugs (validation is a check on the results, it must not hold back the exports); their
+        traceback goes to stderr.
         """
         from pipeline.errors import KerbError
 
         try:
             return fn(*args)
-        except KerbError as e:
+        except Exception as e:
+            if not (isinstance(e, KerbError) or any_error):
+                raise
+            if not isinstance(e, KerbError):
+                import traceback
+
+                traceback.print_exc()
+                e = f"{type(e).__name__}: {e}"
             self.summary.setdefault("errors", []).append(f"{step} {scope}: {e}")
             progress.step(f"nightly: {step} {scope} failed: {e}")
             return None
@@ -211,7 +220,7 @@ class _Batch:
             if not self.con.execute("SELECT count(*) FROM schedules WHERE vehicle_id = ?", [vid]).fetchone()[0]:
                 continue
             progress.step(f"nightly: validating {vid} on {cfg.validate_trips} trip(s)")
-            out[vid] = self.guard("validate", vid, stages.validate, self.con, vid, cfg, self.db_path)
+            out[vid] = self.guard("validate", vid, stages.validate, self.con, vid, cfg, self.db_path, any_error=True)
             if out[vid] is None:
                 continue
             _record(self.con, "validate", [(vid, fp)])

@@ -120,7 +120,7 @@ def plan(con, vehicle: str, problem: str, cfg, workers: int, scheduler: str | No
 
 
 # -- validate / export -----------------------------------------------------------------------
-_VALIDATE = [("pipeline.validate", "validate"), ("pipeline.validate.stage", "validate")]
+_VALIDATE = [("pipeline.validate.stage", "validate"), ("pipeline.validate", "validate")]
 
 
 def has_validate() -> bool:
@@ -131,8 +131,8 @@ def has_validate() -> bool:
 def validate(con, vehicle: str, cfg, db_path: Path) -> dict:
     """SUMO replay of a sample of the vehicle's trips; report under ``cfg.report_dir``."""
     fn = _need("validate", _VALIDATE)
-    return _jsonable(_call(fn, con, vehicle=vehicle, trips=cfg.validate_trips, report=cfg.report_dir / vehicle,
-                           budget_kwh=cfg.budget_kwh, db_path=db_path))
+    return _jsonable(_call(fn, con, vehicle=vehicle, trips=cfg.validate_trips, report_dir=cfg.report_dir / vehicle,
+                           budget_kwh=cfg.budget_kwh))
 
 
 _EXPORT = [("pipeline.export", "export_vehicle")]
