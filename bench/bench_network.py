@@ -127,6 +127,10 @@ def main() -> dict:
         seg = con.execute("SELECT segment_id, osm_way_id, osm_way_ids, from_node, to_node, geometry FROM segments").df()
         quality = {"positions": position_roundtrip(con, samples=500), "routes": route_connectivity(con, walks=100)}
         mapped_by_way = con.execute("SELECT avg(way_match::INT) FROM segment_sumo").fetchone()[0]
+        # pyrosm's network lists each two-way road once: compare with our km counting twins once
+        undirected_km = con.execute(
+            "SELECT sum(length_m) / 1000 FROM segments WHERE reverse_segment_id IS NULL OR segment_id < reverse_segment_id"
+        ).fetchone()[0]
         con.close()
         phases = _phases(pbf, work)
         peers = _peers(pbf, phases.pop("drive_xml"))
@@ -134,7 +138,7 @@ def main() -> dict:
     result = {
         "input": str(pbf),
         "wall_s_cli": round(wall, 2), "peak_rss_mb": round(rss_mb, 1),
-        "segments": info["segments"], "total_km": info["total_km"],
+        "segments": info["segments"], "total_km": info["total_km"], "undirected_km": round(undirected_km, 3),
         "max_segment_length_m": info["max_segment_length_m"],
         "length_vs_graph_pct": info["length_vs_graph_pct"], "osmnx_graph_total_km": info["osmnx_graph_total_km"],
         "share_with_successor": info["share_with_successor"],
@@ -142,8 +146,8 @@ def main() -> dict:
         "phases": phases, "peers": peers, "id_stability": stability, "mapping_quality": quality,
     }
     sec = sum(phases.values())
-    print(f"segments {result['segments']:,}, {result['total_km']} km drivable "
-          f"(osmnx {peers['osmnx_km']} km spherical, pyrosm {peers.get('pyrosm_km')} km)")
+    print(f"segments {result['segments']:,}, {result['total_km']} km drivable directed (osmnx {peers['osmnx_km']} km, "
+          f"spherical); {result['undirected_km']} km as roads (pyrosm driving: {peers.get('pyrosm_km')} km)")
     print(f"max segment {result['max_segment_length_m']} m; segment total vs graph {result['length_vs_graph_pct']:+.4f} %; "
           f"with successor {100 * result['share_with_successor']:.2f} %; SUMO coverage {100 * result['sumo_coverage']:.2f} %")
     print(f"wall {wall:.1f} s CLI (peak RSS {rss_mb:.0f} MB); phases {json.dumps(phases)} (sum {sec:.1f} s)")
