@@ -5,7 +5,9 @@
   ``(t_enter, t_exit]``, so consecutive segments tile the trip and integrating the CAN pack
   power over that interval gives ``elec_kwh``), ``mode`` (``ev`` / ``ice``), ``elec_kwh``
   (electricity drawn), ``ev_kwh`` (= ``elec_kwh`` when driven electrically, else null: the true
-  EV energy of the traversal), exhaust ``co2_mg, nox_mg, pmx_mg``, ``fuel_mg``, ``dist_m``.
+  EV energy of the traversal), exhaust ``co2_mg, nox_mg``, ``fuel_mg``, ``pmx_mg`` (HBEFA4's
+  PMx includes brake and tyre wear, so it is not zero in EV mode; CO2, NOx and fuel are),
+  ``dist_m``.
 * ``trips.parquet`` - one row per trip (route, times, energy, files, counts).
 * ``routes.parquet`` - the habitual routes (SUMO edges and segments, configured frequency).
 * ``gps_artefacts.parquet`` - every injected GPS artefact: file, line, kind, whether ingest
