@@ -187,11 +187,26 @@ def from_csv(con, path: Path):
 def from_edgedata(con, path: Path):
     """(hourly frame, None, quarantine rows, facts) for SUMO person edgeData."""
     per_edge = edgedata.edge_counts_per_hour(edgedata.read_edgedata(path))
-    seg, unknown, n_internal = edgedata.to_segments(con, per_edge)
-    bad = [(None, f"SUMO edge {e!r} maps to no segment (segment_sumo)", e) for e in unknown]
+    seg, unmapped, n_internal = edgedata.to_segments(con, per_edge)
+    # Walkers on footways and squares are real but off the drivable network (no segment):
+    # reported. An edge the SUMO net does not have at all is bad input: quarantined.
+    in_net = _sumo_edge_ids(con)
+    unknown = [e for e in unmapped if in_net is None or e not in in_net]
+    bad = [(None, f"SUMO edge {e!r} is not in the network's SUMO net nor mapped to a segment", e) for e in unknown]
     facts = {"edges": int(per_edge["edge_id"].nunique()), "internal_edge_rows_skipped": n_internal,
+             "edges_off_drivable_network": len(unmapped) - len(unknown),
              "unknown_edges": unknown, "readings": int(len(per_edge))}
     return seg.rename(columns={"value": "persons"}), None, {path: bad}, facts
+
+
+def _sumo_edge_ids(con) -> set[str] | None:
+    """Edge ids of the network's SUMO net, or None when there is none."""
+    from pipeline.network.sumo_lookup import load_sumo_net
+
+    try:
+        return {e.getID() for e in load_sumo_net(con).getEdges()}
+    except KerbError:
+        return None
 
 
 def _upsert(con, table: str, key: str, df: pd.DataFrame, source: str) -> int:
