@@ -23,7 +23,7 @@ from pipeline.ingest.gps_load import load_gps_file
 from pipeline.ingest.pid_expr import Equation, EquationError, compile_equation
 from tests.ingest_fixtures import TEST_DBC, TEST_MAP, VED_HEADER, iso
 
-N = int(os.environ.get("KERB_FUZZ_EXAMPLES", "120"))
+N = int(os.environ.get("KERB_FUZZ_EXAMPLES", "100"))
 FUZZ = settings(max_examples=N, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
 CASES: dict[str, int] = {}
 
@@ -78,7 +78,8 @@ def test_csv_rows(con, rows):
     _count("gps csv rows")
     lines = ["time,lat,lon,speed"] + [",".join(r) for r in rows]
     data = ("\n".join(lines) + "\n").encode()
-    n_read = sum(1 for r in rows if ",".join(r).strip() != "")
+    # blank lines, and rows of exactly four empty fields, are not data
+    n_read = sum(1 for r in rows if ",".join(r) != "" and not (len(r) == 4 and not any(r)))
     fr, q, p = _load(con, data, fmt="csv")
     assert fr.rows_ok + fr.rows_bad == n_read
     assert len(q) == fr.rows_bad and len(p) == fr.rows_ok

@@ -7,6 +7,7 @@ so a big file streams through; validation happens afterwards in one place
 
 from __future__ import annotations
 
+import csv
 import io
 import re
 from collections.abc import Iterator
@@ -17,7 +18,7 @@ import pandas as pd
 
 from pipeline.constructs.ingest import RawChunk
 from pipeline.errors import InputFileError, KerbError
-from pipeline.ingest.textio import CHUNK_ROWS, Source, chunked, head_bytes, iter_csv_rows, norm_name, source_name
+from pipeline.ingest.textio import CHUNK_ROWS, Source, head_bytes, norm_name, open_binary, sniff_delimiter, source_name
 
 FORMATS = ("csv", "gpx", "parquet", "fcd", "ved")
 
@@ -123,42 +124,114 @@ def resolve_columns(names: list[str], columns: dict | None, where: str) -> dict[
 
 
 def read_csv(source: Source, columns: dict | None = None, chunk_rows: int = CHUNK_ROWS) -> Iterator[RawChunk]:
-    """Plain GPS CSV: one fix per row; times ISO-8601 or epoch s/ms/us."""
-    rows = iter_csv_rows(source)
+    """Plain GPS CSV: one fix per row; times ISO-8601 or epoch s/ms/us.
+
+    Parsed by pyarrow's streaming CSV reader (fast, bounded memory), every column as raw
+    bytes so no value can fail the file; rows with the wrong number of fields come back
+    through pyarrow's invalid-row handler and become quarantine rows. Row numbers are
+    records counted from the header (= line numbers unless a quoted value spans lines).
+    Blank lines are not data and are not counted.
+    """
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    name = source_name(source)
+    with open_binary(source) as fb:
+        try:
+            first = fb.readline()
+        except (OSError, EOFError) as e:
+            raise InputFileError(name, f"cannot read: {e}") from None
+        line = first.decode("utf-8-sig", errors="replace").rstrip("\r\n")
+        if not line.strip():
+            raise InputFileError(name, "empty file (no header line)")
+        delim = sniff_delimiter(line)
+        header = next(csv.reader([line], delimiter=delim))
+        cols = resolve_columns(header, columns, name)
+        width = len(header)
+        names = [f"c{i}" for i in range(width)]
+        invalid: dict[int, tuple[str, str]] = {}
+
+        def on_invalid(row):
+            invalid[row.number] = (f"expected {width} fields, found {row.actual_columns}", row.text[:1000])
+            return "skip"
+
+        try:
+            reader = pacsv.open_csv(
+                fb,
+                read_options=pacsv.ReadOptions(column_names=names, use_threads=False,
+                                               block_size=max(256, min(1 << 23, chunk_rows * 48))),
+                parse_options=pacsv.ParseOptions(delimiter=delim, invalid_row_handler=on_invalid,
+                                                 ignore_empty_lines=False, newlines_in_values=True),
+                convert_options=pacsv.ConvertOptions(column_types={c: pa.binary() for c in names},
+                                                     strings_can_be_null=False, quoted_strings_can_be_null=False),
+            )
+        except (pa.ArrowException, OSError, EOFError) as e:
+            if isinstance(e, pa.ArrowInvalid) and "Empty CSV file" in str(e):
+                return
+            raise InputFileError(name, f"not a readable CSV file: {str(e).splitlines()[0]}") from None
+        cursor = 0  # record number (from the first data row) of the last row handed out
+        while True:
+            try:
+                batch = reader.read_next_batch()
+            except StopIteration:
+                break
+            except (pa.ArrowException, OSError, EOFError) as e:
+                raise InputFileError(name, f"CSV read failed after row {cursor + 1}: {str(e).splitlines()[0]}") from None
+            n = batch.num_rows
+            numbers = np.empty(n, dtype=np.int64)
+            bad = []
+            k = 0
+            while k < n:
+                cursor += 1
+                if cursor in invalid:
+                    reason, text = invalid.pop(cursor)
+                    bad.append((cursor + 1, reason, text))
+                    continue
+                numbers[k] = cursor + 1
+                k += 1
+            yield _batch_to_chunk(batch, numbers, bad, cols, width)
+        rest = [(num + 1, r, t) for num, (r, t) in sorted(invalid.items())]
+        if rest:
+            yield _batch_to_chunk(None, np.empty(0, dtype=np.int64), rest, cols, width)
+
+
+def _text_column(arr) -> np.ndarray:
+    """A binary Arrow column -> numpy object array of str (bad UTF-8 replaced, never fatal)."""
+    import pyarrow as pa
+
     try:
-        _, header, err = next(rows)
-    except StopIteration:
-        raise InputFileError(source_name(source), "empty file") from None
-    if header is None:
-        raise InputFileError(source_name(source), f"unreadable header: {err}")
-    cols = resolve_columns(header, columns, source_name(source))
-    width = len(header)
-    for block in chunked(rows, chunk_rows):
-        yield _rows_to_chunk(block, width, cols)
+        return arr.cast(pa.string()).to_numpy(zero_copy_only=False)
+    except pa.ArrowInvalid:
+        return np.asarray([b.decode("utf-8", errors="replace") for b in arr.to_pylist()], dtype=object)
 
 
-def _rows_to_chunk(block, width: int, cols: dict[str, int]) -> RawChunk:
-    good, bad = [], []
-    for line, fields, err in block:
-        if fields is None:
-            bad.append((line, err, None))
-        elif len(fields) != width:
-            bad.append((line, f"expected {width} fields, found {len(fields)}", ",".join(fields)[:1000]))
-        else:
-            good.append((line, fields))
-    rown = np.fromiter((g[0] for g in good), dtype=np.int64, count=len(good))
-    cells = list(zip(*(g[1] for g in good))) if good else [()] * width
+def _batch_to_chunk(batch, numbers: np.ndarray, bad: list, cols: dict[str, int], width: int) -> RawChunk:
+    if batch is None or batch.num_rows == 0:
+        empty = np.empty(0, dtype=object)
+        return RawChunk(row_number=numbers[:0], time=empty, lat=empty, lon=empty,
+                        speed_kmh=empty if ("speed_kmh" in cols or "speed_mps" in cols) else None,
+                        vehicle_id=empty if "vehicle" in cols else None, raw=lambda i: "", bad=bad)
+    import pyarrow.compute as pc
 
-    def col(role):
-        return np.asarray(cells[cols[role]], dtype=object) if role in cols and good else (
-            np.empty(0, dtype=object) if role in cols else None)
+    blank = None
+    for i in range(width):
+        e = pc.equal(pc.binary_length(batch.column(i)), 0)
+        blank = e if blank is None else pc.and_(blank, e)
+    keep = np.flatnonzero(~blank.to_numpy(zero_copy_only=False))
+    if keep.size < batch.num_rows:
+        import pyarrow as pa
 
-    speed = col("speed_kmh") if "speed_kmh" in cols else col("speed_mps")
-    return RawChunk(
-        row_number=rown, time=col("time"), lat=col("lat"), lon=col("lon"),
-        speed_kmh=speed, speed_factor=1.0 if "speed_kmh" in cols else 3.6,
-        vehicle_id=col("vehicle"), raw=lambda i: ",".join(good[i][1])[:1000], bad=bad,
-    )
+        batch = batch.take(pa.array(keep))
+        numbers = numbers[keep]
+    text = {role: _text_column(batch.column(i)) for role, i in cols.items()}
+    speed = text.get("speed_kmh", text.get("speed_mps"))
+
+    def raw(i, batch=batch):
+        return ",".join(_text_column(batch.column(c).slice(i, 1))[0] for c in range(width))[:1000]
+
+    return RawChunk(row_number=numbers, time=text["time"], lat=text["lat"], lon=text["lon"], speed_kmh=speed,
+                    speed_factor=1.0 if "speed_kmh" in cols else 3.6, vehicle_id=text.get("vehicle"),
+                    raw=raw, bad=bad)
 
 
 def read_gpx(source: Source) -> Iterator[RawChunk]:

@@ -84,26 +84,29 @@ def validate_chunk(chunk: RawChunk, validator: FixValidator, default_vehicle: st
         reasons = np.asarray(chunk.time_reason, dtype=object).copy()
     else:
         t_us, reasons = parse_times(chunk.time)
-    lat, lon, speed, vreason = check_values(chunk.lat, chunk.lon, chunk.speed_kmh)
+    lat, lon, speed, vreason = check_values(chunk.lat, chunk.lon, chunk.speed_kmh, chunk.speed_factor)
     take = (reasons == None) & (vreason != None)  # noqa: E711
     reasons[take] = vreason[take]
     if chunk.signal_reason is not None:
         take = (reasons == None) & (chunk.signal_reason != None)  # noqa: E711
         reasons[take] = chunk.signal_reason[take]
-    speed = speed * chunk.speed_factor
     if chunk.vehicle_id is None:
         if default_vehicle is None:
             raise InputFileError(name, "the file names no vehicle: pass --vehicle")
         veh = np.full(n, default_vehicle, dtype=object)
     else:
-        veh = np.asarray([None if v is None or str(v).strip() == "" else str(v).strip() for v in chunk.vehicle_id],
-                         dtype=object)
-        if default_vehicle is not None:
-            veh[veh == None] = default_vehicle  # noqa: E711
-        missing = (veh == None) & (reasons == None)  # noqa: E711
+        vs = pd.Series(chunk.vehicle_id, dtype=object)
+        vs = vs.map(lambda v: None if v is None or (isinstance(v, float) and np.isnan(v)) else str(v).strip())
+        veh = vs.to_numpy(dtype=object, copy=True)
+        unnamed = pd.isna(veh) | (veh == "")
+        veh[unnamed] = default_vehicle
+        missing = unnamed & (reasons == None) if default_vehicle is None else np.zeros(n, dtype=bool)  # noqa: E711
         reasons[missing] = "missing vehicle id (and no --vehicle given)"
-    trip = chunk.source_trip if chunk.source_trip is not None else np.full(n, "", dtype=object)
-    keys = np.asarray([f"{v}\x1f{s}" for v, s in zip(veh, trip)], dtype=object)
+    if chunk.source_trip is None:
+        keys = veh
+    else:
+        keys = (pd.Series(veh, dtype=object).astype(str) + "\x1f"
+                + pd.Series(chunk.source_trip, dtype=object).astype(str)).to_numpy(dtype=object)
     validator.check(keys, t_us, lat, lon, chunk.row_number, reasons)
     return t_us, lat, lon, speed, veh, reasons
 

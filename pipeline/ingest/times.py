@@ -45,9 +45,15 @@ def parse_times(values) -> tuple[np.ndarray, np.ndarray]:
     t = np.full(n, np.nan)
     if n == 0:
         return np.zeros(0, dtype=np.int64), reasons
-    txt = s.map(lambda v: "" if v is None or (isinstance(v, float) and np.isnan(v)) else str(v).strip())
+    if pd.api.types.infer_dtype(s, skipna=False) == "string":
+        txt = s.str.strip()
+    else:
+        txt = s.map(lambda v: "" if v is None or (isinstance(v, float) and np.isnan(v)) else str(v).strip())
     empty = (txt == "").to_numpy()
-    num = pd.to_numeric(txt.where(~empty, None), errors="coerce").to_numpy(dtype=float)
+    try:  # all numbers (epoch times): numpy parses the text directly
+        num = np.asarray(txt.to_numpy(dtype=object), dtype=float)
+    except (ValueError, TypeError):
+        num = pd.to_numeric(txt.where(~empty, None), errors="coerce").to_numpy(dtype=float)
     is_num = np.isfinite(num)
     t[is_num] = numeric_to_us(num[is_num])
     rest = ~is_num & ~empty

@@ -23,8 +23,23 @@ REANCHOR_AFTER = 3
 _OK, _DUP, _BACK, _JUMP = 0, 1, 2, 3
 
 
-def check_values(lat_raw, lon_raw, speed_raw=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Numeric and range checks of coordinates (and speed, km/h) for one chunk.
+#: Faster than this (km/h) a speed value is not a car's.
+MAX_SPEED_KMH = 500.0
+
+
+def _blank(raw) -> np.ndarray:
+    """True where a raw value is missing (None, NaN, empty or blank text)."""
+    s = pd.Series(raw, dtype=object)
+    if pd.api.types.infer_dtype(s, skipna=False) == "string":
+        return (s.str.strip() == "").to_numpy(dtype=bool)
+    return s.map(lambda v: v is None or (isinstance(v, float) and np.isnan(v)) or str(v).strip() == "").to_numpy(dtype=bool)
+
+
+def check_values(lat_raw, lon_raw, speed_raw=None, speed_factor: float = 1.0
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Numeric and range checks of coordinates (and speed) for one chunk.
+
+    ``speed_factor`` turns the file's speed unit into km/h (3.6 for m/s).
 
     Returns
     -------
@@ -53,20 +68,25 @@ def check_values(lat_raw, lon_raw, speed_raw=None) -> tuple[np.ndarray, np.ndarr
     if speed_raw is None:
         speed = np.full(n, np.nan)
     else:
-        speed = _to_float(speed_raw)
+        with np.errstate(over="ignore", invalid="ignore"):
+            speed = _to_float(speed_raw) * speed_factor
         stxt = pd.Series(speed_raw, dtype=object)
-        given = ~stxt.map(lambda v: v is None or (isinstance(v, float) and np.isnan(v)) or str(v).strip() == "").to_numpy(dtype=bool)
-        bad = given & (~np.isfinite(speed) | (speed < 0))
+        given = ~_blank(speed_raw)
+        bad = given & (~np.isfinite(speed) | (speed < 0) | (speed > MAX_SPEED_KMH))
         for i in np.flatnonzero(bad & (reasons == None)):  # noqa: E711
-            reasons[i] = f"speed {str(stxt.iat[i])[:30]!r} is not a non-negative number"
+            reasons[i] = f"speed {str(stxt.iat[i])[:30]!r} is not a number in 0..{MAX_SPEED_KMH:g} km/h"
         speed[~given] = np.nan
     return lat, lon, speed, reasons
 
 
 def _to_float(raw) -> np.ndarray:
+    """Values -> float64 (NaN where not a number); the fast numpy parse first, pandas when it refuses."""
     if isinstance(raw, np.ndarray) and raw.dtype.kind == "f":
         return raw.astype(float)
-    return pd.to_numeric(pd.Series(raw, dtype=object), errors="coerce").to_numpy(dtype=float, copy=True)
+    try:
+        return np.asarray(raw, dtype=float).copy()
+    except (ValueError, TypeError):
+        return pd.to_numeric(pd.Series(raw, dtype=object), errors="coerce").to_numpy(dtype=float, copy=True)
 
 
 def _haversine_m(lat1, lon1, lat2, lon2):
