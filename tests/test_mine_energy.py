@@ -56,9 +56,14 @@ def test_segment_energy_from_aligned_signals(tmp_db):
     # One trip where the engine comes on halfway through "a": that traversal is not electric.
     trips.append((["a", "e"], {"a": (50.0, True, 300.0), "e": (6.0, True, 300.0)}))
     build(con, trips)
-    con.execute("UPDATE can_signals SET ev_mode = false WHERE t = ?", [T0 + timedelta(hours=4, seconds=10)])
+    con.execute("UPDATE can_signals SET engine_running = true, ev_mode = false WHERE t = ?",
+                [T0 + timedelta(hours=4, seconds=10)])
+
+    # Waiting at a light on "d" in trip 0: ingest's ev_mode is false (not moving), engine still off.
+    con.execute("UPDATE can_signals SET speed_kmh = 0, ev_mode = false WHERE t = ?", [T0 + timedelta(seconds=55)])
 
     trav = traversal_energy(con, "v1")
+    assert trav[(trav.trip_id == "t0") & (trav.segment_id == "d")].electric.iloc[0]
     first = trav[(trav.trip_id == "t0") & (trav.segment_id == "a")].iloc[0]
     # 8 kW for 20 s = 160 kJ; the step into "b" (16 kW) is outside the window.
     assert first.kwh == pytest.approx(8.0 * 20 / 3600, rel=0.03) and first.electric

@@ -4,8 +4,9 @@ For every matched traversal (``matched_segments`` t_enter .. t_exit) the HV batt
 is ∫ V·I dt over the decoded signals (``can_signals`` on its 1 Hz grid; ``hv_power_kw``
 when the decoder computed it, else ``hv_voltage_v * hv_current_a``; positive = the battery
 is discharged). Only traversals driven electrically count towards ē_s: every signal sample
-inside the window says EV mode (``ev_mode``, or ``engine_running = false`` when ``ev_mode``
-is NULL); a sample whose mode is unknown disqualifies the traversal. Partly driven end
+inside the window has the engine off (``engine_running = false``; ``ev_mode`` when the engine
+state is NULL — ingest's ``ev_mode`` also requires motion, and a car waiting at a light in
+EV mode is still driving electrically); a sample whose mode is unknown disqualifies it. Partly driven end
 segments (``fraction`` below ``min_fraction``) and windows the signals do not cover without
 gaps are left out too: they would bias the mean downwards.
 
@@ -37,7 +38,7 @@ def _signals(con: duckdb.DuckDBPyConnection, vehicle: str) -> pd.DataFrame:
     return con.execute(
         """SELECT epoch_us(t) / 1e6 AS t,
                   coalesce(hv_power_kw, hv_voltage_v * hv_current_a / 1000.0) AS p_kw,
-                  coalesce(ev_mode, NOT engine_running) AS ev,
+                  coalesce(NOT engine_running, ev_mode) AS ev,
                   speed_kmh
            FROM can_signals WHERE vehicle_id = ? ORDER BY t""",
         [vehicle],
