@@ -41,6 +41,8 @@ def validate_cmd(
     seed: int = typer.Option(0, "--seed", help="SUMO / walker seed."),
     strategies: Optional[str] = typer.Option(None, "--strategies", help="Comma-separated subset (default all)."),
     walker_cap: int = typer.Option(150, "--walker-cap", help="Most walkers added per run."),
+    guard: bool = typer.Option(False, "--guard/--no-guard", help="Budget guard: petrol once the budget is spent, whatever the plan."),
+    rerender: bool = typer.Option(False, "--rerender", help="Only write the report again from the stored tables (needs --report)."),
 ) -> None:
     """SUMO replay of held-out trips with pedestrians and per-segment re-planning; strategies compared."""
     from pipeline.db import connect
@@ -49,8 +51,17 @@ def validate_cmd(
     names = [s.strip() for s in strategies.split(",") if s.strip()] if strategies else None
     con = connect(db_path())
     try:
+        if rerender:
+            from pipeline.errors import KerbError
+            from pipeline.validate.stage import rerender_report
+
+            if report is None:
+                raise KerbError("--rerender needs --report DIR")
+            res = rerender_report(con, report, vehicle)
+            emit(res, _human)
+            return
         res = validate(con, vehicle=vehicle, trips=trips, report_dir=report, budget_kwh=budget_kwh, seed=seed,
-                       strategies=names, walker_cap=walker_cap)
+                       strategies=names, walker_cap=walker_cap, guard=guard)
     finally:
         con.close()
     emit(res, _human)

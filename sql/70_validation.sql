@@ -29,5 +29,7 @@ CREATE TABLE IF NOT EXISTS validation (
     teleported           BOOLEAN,
     wall_s               DOUBLE,
     error                VARCHAR,
+    guard_cut            BOOLEAN,     -- the budget guard switched to petrol (the plan would have overrun)
     PRIMARY KEY (vehicle_id, trip_id, strategy)
 );
+ALTER TABLE validation ADD COLUMN IF NOT EXISTS guard_cut BOOLEAN;

@@ -20,7 +20,7 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
          "--hide-scrollbars", "--enable-logging=stderr", "--v=0", "--virtual-time-budget=5000"]
 
-_CONSOLE = re.compile(r":(INFO|WARNING|ERROR):CONSOLE\(\d+\)\] \"(.*)\", source: (.*)")
+_CONSOLE = re.compile(r":(INFO|WARNING|ERROR):CONSOLE[:(]\d+\)?\] \"(.*)\", source: (.*)")
 
 
 def chromium() -> str:

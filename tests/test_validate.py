@@ -61,7 +61,8 @@ def validated(helsinki_network, tmp_path_factory):
     _fill_history(db, tmp)
     if OUT.exists():
         shutil.rmtree(OUT)
-    cp = run_kerb("validate", "--trips", "3", "--report", str(OUT), "--budget-kwh", str(BUDGET), "--json", db=db)
+    cp = run_kerb("validate", "--trips", "3", "--report", str(OUT), "--budget-kwh", str(BUDGET), "--guard", "--json",
+                  db=db)
     assert cp.returncode == 0, cp.stderr
     return db, json.loads(cp.stdout)
 
@@ -91,10 +92,12 @@ def test_budget_and_fractions(validated):
     db, res = validated
     con = connect(db, read_only=True)
     v = con.execute("SELECT strategy, energy_used_kwh, nox_g FROM validation WHERE trip_id NOT LIKE 'route:%'").df()
-    # Robust (P2, max ē) keeps every trip within the budget; charge-depleting spends it.
+    # With the budget guard no strategy spends more than a step's energy over the budget, and
+    # Robust (P2, max ē) stays within it; charge-depleting spends it (the guard ends it).
     assert res["overruns"]["robust"] == 0
+    assert all(r["max_overrun_kwh"] < 0.005 for r in res["table"])
     dep = v[v["strategy"] == "depleting"]["energy_used_kwh"]
-    assert (dep > 0.5 * BUDGET).all()
+    assert (dep > 0.8 * BUDGET).all() and res["guard_cuts"]["depleting"] >= 1
     # Planned fractions are fractions, and an x in (0, 1) shows up as part-electric metres.
     seg = con.execute("SELECT x, ev_m, length_m FROM validation_segments").df()
     assert seg["x"].between(0, 1).all()

@@ -119,27 +119,30 @@ def reduction_box(summary: pd.DataFrame, against: str, column: str, path: Path, 
     return _save(fig, path)
 
 
-def static_map(lines: list[tuple[np.ndarray, float]], dens: list[tuple[np.ndarray, float]], path: Path,
-               title: str) -> Path:
-    """The map as a PNG (fallback and screenshot): segments coloured by EV fraction over the
-    pedestrian density in grey."""
+def static_map(lines: list[tuple[np.ndarray, float]], dens: list[tuple[np.ndarray, float]], net: list[np.ndarray],
+               path: Path, title: str) -> Path:
+    """The map as a PNG (fallback and screenshot): the road network in light grey, pedestrian
+    density as blue width, the segments driven coloured by EV fraction."""
     from matplotlib.collections import LineCollection
 
-    fig, ax = plt.subplots(figsize=(8, 6))
+    fig, ax = plt.subplots(figsize=(8, 6.5))
+    if net:
+        ax.add_collection(LineCollection(net, colors="#cccccc", linewidths=0.6))
     if dens:
         dmax = max(d for _, d in dens) or 1.0
-        ax.add_collection(LineCollection([c for c, _ in dens], colors="#999999",
-                                         linewidths=[0.5 + 5.0 * d / dmax for _, d in dens], alpha=0.5))
+        ax.add_collection(LineCollection([c for c, _ in dens], colors="#3b4cc0",
+                                         linewidths=[0.5 + 7.0 * d / dmax for _, d in dens], alpha=0.3))
     if lines:
-        lc = LineCollection([c for c, _ in lines], cmap="RdYlGn", linewidths=2.5)
+        lc = LineCollection([c for c, _ in lines], cmap="RdYlGn", linewidths=2.2)
         lc.set_array(np.array([x for _, x in lines]))
         lc.set_clim(0.0, 1.0)
         ax.add_collection(lc)
-        fig.colorbar(lc, ax=ax, label="EV fraction (Average-Forecast, realised)")
+        fig.colorbar(lc, ax=ax, label="EV fraction (Average-Forecast, realised)", shrink=0.8)
     ax.autoscale()
-    ax.set_aspect(1.0 / np.cos(np.radians(np.mean([c[:, 1].mean() for c, _ in (lines or dens)]))) if (lines or dens)
-                  else "auto")
+    pts = [c for c, _ in lines] or net
+    if pts:
+        ax.set_aspect(1.0 / np.cos(np.radians(float(np.concatenate(pts)[:, 1].mean()))))
     ax.set_xlabel("longitude")
-    ax.set_ylabel("latitude")
+    ax.set_ylabel("latitude (blue width: pedestrian density)")
     ax.set_title(title)
     return _save(fig, path)

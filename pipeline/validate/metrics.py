@@ -93,7 +93,7 @@ def run_summary(run: Run, seg: pd.DataFrame, budget_kwh: float) -> dict:
         "distance_m": dist, "duration_s": float(run.sim_s), "segments": int(len(seg)),
         "replans": len(run.decisions), "walkers": int(run.walkers),
         "arrived": bool(run.arrived), "teleported": bool(run.teleported),
-        "wall_s": float(run.wall_s), "error": run.error,
+        "wall_s": float(run.wall_s), "error": run.error, "guard_cut": bool(run.guard_cut),
     }
 
 
@@ -118,11 +118,14 @@ def reductions(summary: pd.DataFrame, against: str, column: str = "exposure_nox_
 
 def strategy_table(summary: pd.DataFrame) -> pd.DataFrame:
     """The report's table: per strategy, means and counts over the trips."""
+    cut = summary["guard_cut"] if "guard_cut" in summary else pd.Series(False, index=summary.index)
+    summary = summary.assign(guard_cut=cut.fillna(False).astype(bool), overrun=summary["overrun"].astype(bool))
     g = summary.groupby("strategy", sort=False)
     return pd.DataFrame({
         "trips": g.size(), "energy_used_kwh": g["energy_used_kwh"].mean(),
         "energy_used_p95_kwh": g["energy_used_kwh"].quantile(0.95),
         "overruns": g["overrun"].sum().astype(int), "max_overrun_kwh": g["overrun_kwh"].max(),
+        "guard_cuts": g["guard_cut"].sum().astype(int),
         "clean_air": g["clean_air"].mean(), "clean_air_realised": g["clean_air_realised"].mean(),
         "nox_g": g["nox_g"].mean(), "co2_g": g["co2_g"].mean(), "pmx_g": g["pmx_g"].mean(),
         "exposure_nox_density": g["exposure_nox_density"].mean(),

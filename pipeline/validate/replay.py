@@ -77,6 +77,8 @@ class FractionIndex:
         for lst in self._ranges.values():
             lst.sort()
         self.fraction: dict[str, float] = {}
+        #: When set and true, every piece is petrol (the budget guard: the energy is spent).
+        self.exhausted: Callable[[], bool] | None = None
 
     @classmethod
     def from_db(cls, con) -> "FractionIndex":
@@ -87,8 +89,9 @@ class FractionIndex:
         return cls(rows, lengths)
 
     def reset(self) -> None:
-        """Forget the fractions (a new run)."""
+        """Forget the fractions and the guard (a new run)."""
         self.fraction.clear()
+        self.exhausted = None
 
     def edges(self) -> list[str]:
         return list(self._ranges)
@@ -96,7 +99,11 @@ class FractionIndex:
     def on_edge(self, edge: str) -> list[tuple[str, float, float]]:
         """Pieces on an edge, sorted by start (head before tail where they start together)."""
         out = []
+        spent = self.exhausted is not None and self.exhausted()
         for e0, e1, seg, s0, s1 in self._ranges.get(edge, []):
+            if spent:  # new piece ids, so the controller asks again (and hears "petrol")
+                out.append((seg + TAIL, e0, e1))
+                continue
             x = self.fraction.get(seg)
             if x is None or x >= 1.0:
                 out.append((seg, e0, e1))
@@ -152,6 +159,7 @@ class Run:
     sim_s: float
     walkers: int = 0
     error: str | None = None
+    guard_cut: bool = False
 
 
 @dataclass
@@ -232,13 +240,16 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
                 decide: Callable, *, budget_kwh: float, seed: int, work_dir: Path,
                 density_of: Callable[[str, int], float], walker_weight: Callable[[str, int], float],
                 walker_scale: float = 1.0, walker_cap: int = 150, capacity_kwh: float = 4.4,
-                progress: Callable | None = None) -> tuple[list[Run], pd.DataFrame, dict]:
+                guard: bool = False, progress: Callable | None = None) -> tuple[list[Run], pd.DataFrame, dict]:
     """Drive every (trip, strategy) in one libsumo simulation.
 
     Parameters
     ----------
     decide : callable
         ``(strategy, trip, segment, prefix, energy_left_kwh) -> x`` (the online planner).
+    guard : bool
+        Budget guard: once the energy used plus the last step's would reach the budget, the
+        rest of the trip is petrol whatever the plan says (a car in charge-sustaining mode).
     density_of : callable
         ``(segment, hour) -> persons/hour`` (for the number of walkers).
     walker_weight : callable
@@ -276,7 +287,7 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
                                     walkers_for_route(trip, density_of, index.length, walker_scale, walker_cap))
                 for _ in range(30):  # let the new walkers spread out before the car comes
                     sim.step()
-                runs.append(_one_run(sim, t, trip, name, index, decide, budget_kwh, capacity_kwh, vtype, n_w))
+                runs.append(_one_run(sim, t, trip, name, index, decide, budget_kwh, capacity_kwh, vtype, n_w, guard))
                 if progress is not None:
                     progress()
         facts["walkers_added"] = walkers.n_added
@@ -304,7 +315,7 @@ def _route_xy(edges: Sequence[str]) -> np.ndarray:
 
 
 def _one_run(sim, t, trip: HeldOutTrip, name: str, index: FractionIndex, decide, budget_kwh: float,
-             capacity_kwh: float, vtype: str, n_walkers: int) -> Run:
+             capacity_kwh: float, vtype: str, n_walkers: int, guard: bool = False) -> Run:
     index.reset()
     # Start at half charge so that SUMO's regeneration is never clipped at a full battery.
     battery = Battery(capacity_kwh=capacity_kwh, soc=0.5, reserve=-1.0)
@@ -329,13 +340,29 @@ def _one_run(sim, t, trip: HeldOutTrip, name: str, index: FractionIndex, decide,
                           "t": sim.time})
         return x > 0
 
+    cut = {"at": None, "t": None, "used": 0.0, "step": 0.0}
+
+    def exhausted() -> bool:
+        if cut["at"] is not None:
+            return True
+        now, used = sim.time, used_kwh()
+        if now != cut["t"]:  # once per step: remember the last step's energy
+            cut["step"], cut["used"], cut["t"] = max(0.0, used - cut["used"]), used, now
+        if used + cut["step"] >= budget_kwh:
+            cut["at"] = now
+            return True
+        return False
+
     planned = PlannedTrip(trip_id=f"{trip.trip_id}|{name}", route_k=0, edges=tuple(trip.edges),
                           depart_unix=sim.time, ev_trip=False, charged_before=False)
     w0, s0 = time.perf_counter(), sim.time
+    if guard:
+        index.exhausted = exhausted
     try:
         d = drive_trip(sim, planned, sim.time, index, battery, zone, vtype, None, max_s=3 * 3600.0)
     except KerbError as e:
         return Run(trip.trip_id, name, trip.hour, pd.DataFrame(), decisions, False, False,
                    time.perf_counter() - w0, 0.0, n_walkers, str(e))
+    index.exhausted = None
     return Run(trip.trip_id, name, trip.hour, d.steps, decisions, d.arrived, d.teleported,
-               time.perf_counter() - w0, sim.time - s0, n_walkers)
+               time.perf_counter() - w0, sim.time - s0, n_walkers, guard_cut=cut["at"] is not None)

@@ -56,44 +56,62 @@ def _b64(path: Path) -> str:
 
 
 def _map_layers(con, seg: pd.DataFrame, pdata, hour: int):
-    """(segment geometries with EV fraction, with density) for the held-out trips' segments."""
+    """Polylines (lon/lat arrays) of the map: (segments driven with their realised EV fraction
+    under Average-Forecast, segments with their density at ``hour``, the network around them)."""
     from pipeline.network import segments_frame
 
     gdf = segments_frame(con)
     av = seg[(seg["strategy"] == "average") & ~seg["trip_id"].str.startswith(ROUTE_PREFIX)]
     g = av.groupby("segment_id")[["ev_m", "length_m"]].sum()
     ev = (g["ev_m"] / g["length_m"].where(g["length_m"] > 0)).fillna(0.0)
-    driven = set(seg["segment_id"])
     geo = gdf.set_index("segment_id")["geometry"]
     lines = [(np.asarray(geo[s].coords), float(ev[s])) for s in ev.index if s in geo.index]
-    dens = [(np.asarray(geo[s].coords), float(pdata.density[s][hour])) for s in pdata.density
-            if s in geo.index and pdata.density[s][hour] > 0 and (s in driven or len(driven) < 50)]
-    return lines, dens
+    if lines:
+        pts = np.concatenate([c for c, _ in lines])
+        pad = 0.004
+        (x0, y0), (x1, y1) = pts.min(axis=0) - pad, pts.max(axis=0) + pad
+        box = gdf.cx[x0:x1, y0:y1]
+    else:
+        box = gdf
+    net = [np.asarray(gm.coords) for gm in box.geometry]
+    dens = [(np.asarray(gm.coords), float(pdata.density[s][hour])) for s, gm in zip(box["segment_id"], box.geometry)
+            if s in pdata.density and pdata.density[s][hour] > 0]
+    return lines, dens, net
 
 
-def folium_map(lines, dens):
-    """The folium map (no tiles) with an EV-fraction layer and a density layer."""
+def _geojson(lines, key: str | None = None) -> dict:
+    feats = []
+    for item in lines:
+        coords, val = (item, None) if key is None else item
+        props = {} if key is None else {key: round(float(val), 4)}
+        feats.append({"type": "Feature", "properties": props,
+                      "geometry": {"type": "LineString", "coordinates": np.round(coords, 6).tolist()}})
+    return {"type": "FeatureCollection", "features": feats}
+
+
+def folium_map(lines, dens, net):
+    """The folium map (no tiles): network, density and EV-fraction layers."""
     import branca.colormap as cm
     import folium
 
-    pts = np.concatenate([c for c, _ in (lines or dens)]) if (lines or dens) else np.array([[0.0, 0.0]])
+    pts = np.concatenate([c for c, _ in lines] if lines else net or [np.zeros((1, 2))])
     m = folium.Map(location=[float(pts[:, 1].mean()), float(pts[:, 0].mean())], zoom_start=14, tiles=None,
                    control_scale=True)
+    folium.GeoJson(_geojson(net), name="road network",
+                   style_function=lambda f: {"color": "#bbbbbb", "weight": 1, "opacity": 0.8}).add_to(m)
     dmax = max([d for _, d in dens], default=1.0) or 1.0
-    fd = folium.FeatureGroup(name="pedestrian density d_s (persons/h)")
-    for c, d in dens:
-        folium.PolyLine([(y, x) for x, y in c], weight=2 + 10 * d / dmax, color="#555555", opacity=0.35,
-                        tooltip=f"{d:.0f} persons/h").add_to(fd)
-    fd.add_to(m)
-    cmap = cm.LinearColormap(["#d73027", "#fee08b", "#1a9850"], vmin=0.0, vmax=1.0, caption="EV fraction")
-    fe = folium.FeatureGroup(name="EV fraction (Average-Forecast)")
-    for c, x in lines:
-        folium.PolyLine([(y, x_) for x_, y in c], weight=4, color=cmap(x), opacity=0.9,
-                        tooltip=f"EV {100 * x:.0f} %").add_to(fe)
-    fe.add_to(m)
+    folium.GeoJson(_geojson(dens, "persons"), name="pedestrian density d_s (persons/h)",
+                   style_function=lambda f: {"color": "#3b4cc0", "opacity": 0.35,
+                                             "weight": 2 + 12 * f["properties"]["persons"] / dmax},
+                   tooltip=folium.GeoJsonTooltip(["persons"])).add_to(m)
+    cmap = cm.LinearColormap(["#d73027", "#fee08b", "#1a9850"], vmin=0.0, vmax=1.0,
+                             caption="EV fraction (Average-Forecast, realised)")
+    folium.GeoJson(_geojson(lines, "ev"), name="EV fraction (Average-Forecast)",
+                   style_function=lambda f: {"color": cmap(f["properties"]["ev"]), "weight": 4, "opacity": 0.95},
+                   tooltip=folium.GeoJsonTooltip(["ev"])).add_to(m)
+    cmap.add_to(m)
     folium.LayerControl(collapsed=False).add_to(m)
-    if lines or dens:
-        m.fit_bounds([[float(pts[:, 1].min()), float(pts[:, 0].min())], [float(pts[:, 1].max()), float(pts[:, 0].max())]])
+    m.fit_bounds([[float(pts[:, 1].min()), float(pts[:, 0].min())], [float(pts[:, 1].max()), float(pts[:, 0].max())]])
     return m
 
 
@@ -106,14 +124,14 @@ def _table(out: dict) -> str:
             return "–"
         return f"{100 * r['median']:.1f} % [{100 * r['q25']:.1f}, {100 * r['q75']:.1f}]"
 
-    head = ("<tr><th>strategy</th><th>trips</th><th>EV kWh (mean)</th><th>overruns</th><th>max overrun kWh</th>"
+    head = ("<tr><th>strategy</th><th>trips</th><th>EV kWh (mean)</th><th>overruns</th><th>max overrun kWh</th><th>guard cuts</th>"
             "<th>clean-air Σd·x</th><th>NOx g</th><th>CO2 g</th><th>exposure NOx×d</th><th>exposure NOx×walkers</th>"
             "<th>reduction vs None-Opt (median [IQR])</th><th>vs charge-depleting</th></tr>")
     rows = []
     for r in out["table"]:
         s = r["strategy"]
         rows.append(f"<tr><td>{html.escape(STRATEGIES.get(s, s))}</td><td>{r['trips']}</td>"
-                    f"<td>{r['energy_used_kwh']:.4f}</td><td>{r['overruns']}</td><td>{r['max_overrun_kwh']:.4f}</td>"
+                    f"<td>{r['energy_used_kwh']:.4f}</td><td>{r['overruns']}</td><td>{r['max_overrun_kwh']:.4f}</td><td>{r['guard_cuts']}</td>"
                     f"<td>{r['clean_air']:.1f}</td><td>{r['nox_g']:.3f}</td><td>{r['co2_g']:.1f}</td>"
                     f"<td>{r['exposure_nox_density']:.0f}</td><td>{r['exposure_nox_sumo']:.1f}</td>"
                     f"<td>{pct(red.get(s))}</td><td>{pct(redd.get(s))}</td></tr>")
@@ -164,12 +182,12 @@ def write_report(con, report_dir: Path, out: dict, summary: pd.DataFrame, seg: p
             pngs.append((f"Exposure (NOx × d_s) reduction per trip against {label}", fig.reduction_box(
                 held, ref, "exposure_nox_density", report_dir / f"reduction_vs_{ref}.png",
                 f"Pedestrian exposure reduction vs {label} ({held['trip_id'].nunique()} held-out trips)")))
-    lines, dens = _map_layers(con, seg, pdata, hour)
-    static = fig.static_map(lines, dens, report_dir / "map.png",
+    lines, dens, net = _map_layers(con, seg, pdata, hour)
+    static = fig.static_map(lines, dens, net, report_dir / "map.png",
                             f"EV fraction (Average-Forecast) over pedestrian density at {hour}:00")
     assets = leaflet_assets()
     if assets is not None:
-        page = offline_folium_html(folium_map(lines, dens), assets)
+        page = offline_folium_html(folium_map(lines, dens, net), assets)
         (report_dir / "map.html").write_text(page)
         iframe = (f'<iframe id="map" title="map" style="width:100%;height:520px;border:1px solid #ccc" '
                   f'srcdoc="{html.escape(page, quote=True)}"></iframe>')
@@ -188,7 +206,7 @@ td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}} td:first-child{{
 figure{{margin:1em 0}} img{{max-width:100%}} figcaption{{font-size:13px;color:#444}}</style></head>
 <body><h1>kerb validation: vehicle {html.escape(out['vehicle'])}</h1>
 <p>{out['held_out_trips']} held-out trips (newest; planner trained on {out['training_trips']} older trips) replayed
-in SUMO with pedestrians, budget {budget:g} kWh per trip, {len(out['strategies'])} strategies re-planning at every
+in SUMO with pedestrians, budget {budget:g} kWh per trip (budget guard {'on' if out.get('guard') else 'off'}), {len(out['strategies'])} strategies re-planning at every
 segment entry; {out['runs']} runs ({out['runs_failed']} failed, {out['runs_not_arrived']} not arrived). Replay speed
 {rp.get('sim_s_per_wall_s')} simulated s per wall s ({rp.get('simulated_s', 0):.0f} s simulated).</p>
 <h2>Strategies</h2>{_table(out)}

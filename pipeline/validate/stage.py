@@ -39,10 +39,10 @@ def _route_trips(con, pdata, hour: int) -> list[HeldOutTrip]:
     """The most energy-hungry stored routes as trips to drive under P1 and P2."""
     by_energy = sorted(pdata.routes, key=lambda r: -float(pdata.energy(r[1], "mean").sum()))
     out = []
-    for rid, segs, _ in by_energy[:ROUTE_REPLAYS]:
+    for k, (rid, segs, _) in enumerate(by_energy[:ROUTE_REPLAYS]):
         edges = sumo_route_for_segments(con, segs)
-        if edges:
-            out.append(HeldOutTrip(ROUTE_PREFIX + rid, list(segs), edges, hour, None, ("average", "robust")))
+        if edges:  # rank first: the most energy-hungry route sorts first in the tables too
+            out.append(HeldOutTrip(f"{ROUTE_PREFIX}{k + 1}:{rid}", list(segs), edges, hour, None, ("average", "robust")))
     return out
 
 
@@ -82,7 +82,7 @@ def _checks(summary: pd.DataFrame, seg: pd.DataFrame, budget: float) -> dict:
 
 def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str | Path | None = None,
              budget_kwh: float = 0.22, seed: int = 0, strategies: list[str] | None = None,
-             walker_scale: float = 1.0, walker_cap: int = 150) -> dict:
+             walker_scale: float = 1.0, walker_cap: int = 150, guard: bool = False) -> dict:
     """Replay held-out trips under the strategies and store the comparison.
 
     Parameters
@@ -103,6 +103,9 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
         Subset of :data:`pipeline.validate.strategies.STRATEGIES` (default all).
     walker_scale, walker_cap : float, int
         Walkers added per run = scale × persons present on the route at the trip's hour, at most cap.
+    guard : bool
+        Budget guard (petrol once the budget is spent, whatever the plan); off = the plans as
+        they are, so that overruns show how well each strategy keeps its budget by itself.
 
     Returns
     -------
@@ -141,7 +144,7 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
         return decide_fraction(name, pdata, Context(seg, prefix, left, trip.hour, rest))
 
     params = {"vehicle": v, "trips": trips, "budget_kwh": budget_kwh, "seed": seed, "strategies": names,
-              "walker_scale": walker_scale, "walker_cap": walker_cap}
+              "walker_scale": walker_scale, "walker_cap": walker_cap, "guard": guard}
     with stage_run(con, "validate", params) as rec:
         w0 = time.perf_counter()
         with tempfile.TemporaryDirectory(prefix="kerb_validate_") as tmp:
@@ -152,30 +155,19 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
             runs, persons, facts = replay_runs(
                 net, todo + routes, names, index, decide, budget_kwh=budget_kwh, seed=seed, work_dir=Path(tmp),
                 density_of=density_of, walker_weight=walker_weight, walker_scale=walker_scale,
-                walker_cap=walker_cap, progress=lambda: next(bar, None))
+                walker_cap=walker_cap, guard=guard, progress=lambda: next(bar, None))
         wall = time.perf_counter() - w0
         segs = [segment_table(r, density_of, persons) for r in runs]
         seg = pd.concat([s for s in segs if len(s)], ignore_index=True) if any(len(s) for s in segs) else segs[0]
         summary = pd.DataFrame([run_summary(r, s, budget_kwh) for r, s in zip(runs, segs)])
         _write(con, rec.run_id, v, summary, seg)
-        held_sum = summary[~summary["trip_id"].str.startswith(ROUTE_PREFIX)]
-        sim_s = float(summary["duration_s"].sum())
-        drive_wall = float(summary["wall_s"].sum())
         out = {
-            "vehicle": v, "budget_kwh": budget_kwh, "seed": seed, "strategies": names,
+            "vehicle": v, "budget_kwh": budget_kwh, "seed": seed, "strategies": names, "guard": guard,
             "training_trips": len({p.trip_id for p in train}), "held_out_trips": len(todo),
-            "skipped_trips": skipped, "route_replays": [t.trip_id for t in routes], "runs": len(runs),
-            "runs_failed": int(summary["error"].notna().sum()),
-            "runs_not_arrived": int((~summary["arrived"]).sum()),
-            "reduction_vs_none_opt": _records(reductions(held_sum, "none_opt")) if "none_opt" in names else [],
-            "reduction_vs_depleting": _records(reductions(held_sum, "depleting")) if "depleting" in names else [],
-            "overruns": {k: int(g["overrun"].sum()) for k, g in held_sum.groupby("strategy")},
-            "table": _records(strategy_table(held_sum)),
-            "checks": _checks(summary, seg, budget_kwh),
-            "replay": {**facts, "simulated_s": sim_s, "drive_wall_s": round(drive_wall, 2),
-                       "sim_s_per_wall_s": round(sim_s / drive_wall, 1) if drive_wall > 0 else None,
-                       "stage_wall_s": round(wall, 2)},
+            "skipped_trips": skipped, "route_replays": [t.trip_id for t in routes],
+            **summarise(summary, seg, names, budget_kwh),
         }
+        out["replay"] = {**facts, **out["replay"], "stage_wall_s": round(wall, 2)}
         if report_dir is not None:
             from pipeline.validate.report import write_report
 
@@ -183,7 +175,60 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
         rec.rows_in = len(todo)
         rec.rows_out = len(summary) + len(seg)
         rec.message = (f"{len(todo)} held-out trips x {len(names)} strategies, "
-                       f"{out['runs_failed']} failed, {sim_s:.0f} simulated s")
+                       f"{out['runs_failed']} failed, {out['replay']['simulated_s']:.0f} simulated s")
+    return out
+
+
+def summarise(summary: pd.DataFrame, seg: pd.DataFrame, names: list[str], budget_kwh: float) -> dict:
+    """Counts, reductions, overruns, the strategy table, the checks and the replay speed."""
+    held_sum = summary[~summary["trip_id"].str.startswith(ROUTE_PREFIX)]
+    sim_s = float(summary["duration_s"].sum())
+    drive_wall = float(summary["wall_s"].sum())
+    return {
+        "runs": len(summary), "runs_failed": int(summary["error"].notna().sum()),
+        "runs_not_arrived": int((~summary["arrived"].astype(bool)).sum()),
+        "reduction_vs_none_opt": _records(reductions(held_sum, "none_opt")) if "none_opt" in names else [],
+        "reduction_vs_depleting": _records(reductions(held_sum, "depleting")) if "depleting" in names else [],
+        "overruns": {k: int(g["overrun"].sum()) for k, g in held_sum.groupby("strategy")},
+        "guard_cuts": {k: int(g["guard_cut"].fillna(False).astype(bool).sum()) if "guard_cut" in g else 0
+                       for k, g in held_sum.groupby("strategy")},
+        "table": _records(strategy_table(held_sum)),
+        "checks": _checks(summary, seg, budget_kwh),
+        "replay": {"simulated_s": sim_s, "drive_wall_s": round(drive_wall, 2),
+                   "sim_s_per_wall_s": round(sim_s / drive_wall, 1) if drive_wall > 0 else None},
+    }
+
+
+def rerender_report(con, report_dir: str | Path, vehicle: str | None = None) -> dict:
+    """Write the report again from the stored ``validation`` tables of the last validate run
+    (no SUMO): same held-out split and planner knowledge, recomputed from its parameters."""
+    from pipeline.validate.report import write_report
+
+    row = con.execute("SELECT params FROM runs WHERE stage = 'validate' AND status = 'ok' "
+                      "ORDER BY run_id DESC LIMIT 1").fetchone()
+    if row is None:
+        raise KerbError("no finished validate run to report on (run `kerb validate` first)")
+    import json
+
+    p = json.loads(row[0])
+    v = vehicle or p["vehicle"]
+    summary = con.execute("SELECT * FROM validation WHERE vehicle_id = ? ORDER BY trip_id, strategy", [v]).df()
+    seg = con.execute("SELECT * FROM validation_segments WHERE vehicle_id = ? ORDER BY trip_id, strategy, seq",
+                      [v]).df()
+    if summary.empty:
+        raise KerbError(f"vehicle {v!r}: no rows in table 'validation'")
+    order = {k: i for i, k in enumerate(STRATEGIES)}
+    summary = summary.sort_values(["trip_id", "strategy"], key=lambda c: c.map(order) if c.name == "strategy" else c)
+    train, held = vdata.split_trips(con, v, int(p["trips"]))
+    todo, skipped = vdata.held_out_trips(con, held)
+    pdata = vdata.plan_data(con, v, train)
+    budget = float(p["budget_kwh"])
+    names = [s for s in STRATEGIES if s in set(summary["strategy"])]
+    out = {"vehicle": v, "budget_kwh": budget, "seed": p.get("seed"), "strategies": names, "guard": p.get("guard", False),
+           "training_trips": len({q.trip_id for q in train}), "held_out_trips": len(todo), "skipped_trips": skipped,
+           "route_replays": sorted(set(t for t in summary["trip_id"] if t.startswith(ROUTE_PREFIX))),
+           **summarise(summary, seg, names, budget)}
+    out["report"] = str(write_report(con, Path(report_dir), out, summary, seg, pdata, todo, budget))
     return out
 
 

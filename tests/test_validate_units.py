@@ -1,0 +1,125 @@
+"""Validation pieces without SUMO: the online strategies on the paper's worked example, the
+fractional segment index, the metrics, and the Chromium helper's error detection."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline.validate.replay import TAIL, FractionIndex, Run, base_segment
+from pipeline.validate.strategies import Context, PlanData, decide_fraction, forecast, plan, sweep_budgets
+
+# The paper's example: r1 r2 r3 (100 times), r1 r2 r4 (200), r1 r5 r4 (400).
+ROUTES = [("R1", ("r1", "r2", "r3"), 100.0), ("R2", ("r1", "r2", "r4"), 200.0), ("R3", ("r1", "r5", "r4"), 400.0)]
+E = {"r1": 0.02, "r2": 0.03, "r3": 0.05, "r4": 0.04, "r5": 0.06}
+D = {"r1": 10.0, "r2": 50.0, "r3": 80.0, "r4": 5.0, "r5": 20.0}
+
+
+def data() -> PlanData:
+    return PlanData(routes=ROUTES, e_mean=E, e_max={s: 1.5 * v for s, v in E.items()},
+                    density={s: np.full(24, d) for s, d in D.items()})
+
+
+def test_forecast_is_the_papers_probabilities_and_prefix_conditions_it():
+    fc = forecast(ROUTES, "r1", None)
+    p = dict(zip(fc.segs, fc.p))
+    assert p == pytest.approx({"r1": 1, "r2": 3 / 7, "r3": 1 / 7, "r4": 6 / 7, "r5": 4 / 7})
+    fc = forecast(ROUTES, "r2", ["r1", "r2"])
+    assert dict(zip(fc.segs, fc.p)) == pytest.approx({"r2": 1, "r3": 1 / 3, "r4": 2 / 3})
+    assert forecast(ROUTES, "nowhere", None) is None
+
+
+def test_average_spends_expected_budget_and_prefers_dense_segments():
+    d = data()
+    fc = forecast(ROUTES, "r1", None)
+    x = plan(d, "expected", "mean", fc, 0.03, 12)
+    cost = fc.p * d.energy(fc.segs)
+    assert float(cost @ x) == pytest.approx(0.03)
+    xs = dict(zip(fc.segs, x))
+    assert xs["r3"] == 1.0 and xs["r4"] == 0.0  # densest first, sparsest last
+
+
+def test_max_forecast_spends_less_energy_than_average():
+    d = data()
+    fc = forecast(ROUTES, "r1", None)
+    xa = plan(d, "expected", "mean", fc, 0.03, 12)
+    xm = plan(d, "expected", "max", fc, 0.03, 12)
+    cost = fc.p * d.energy(fc.segs)
+    assert float(cost @ xm) < float(cost @ xa)
+
+
+def test_robust_holds_on_every_route():
+    d = data()
+    fc = forecast(ROUTES, "r1", None)
+    x = plan(d, "robust", "max", fc, 0.05, 12)
+    e = d.energy(fc.segs, "max")
+    for col in fc.route_cols:
+        assert float(e[col] @ x[col]) <= 0.05 + 1e-9
+
+
+def test_decide_fraction_per_strategy():
+    d = data()
+    ctx = Context("r1", ["r1"], 0.05, 12, ["r1", "r5", "r4"])
+    # None-Opt: one fraction = E / sum p_s max e_s.
+    need = sum(p * 1.5 * E[s] for s, p in {"r1": 1, "r2": 3 / 7, "r3": 1 / 7, "r4": 6 / 7, "r5": 4 / 7}.items())
+    assert decide_fraction("none_opt", d, ctx) == pytest.approx(0.05 / need)
+    assert decide_fraction("depleting", d, ctx) == 1.0
+    assert decide_fraction("depleting", d, Context("r1", ["r1"], 0.01, 12)) == pytest.approx(0.5)
+    # The oracle knows the true route r1 r5 r4 (p = 1): r5 (d 20) outranks r1 (d 10) and takes all of the
+    # 0.05 kWh (it needs 0.06), so r1 gets nothing.
+    assert decide_fraction("oracle", d, ctx) == 0.0
+    assert decide_fraction("average", d, Context("nowhere", ["nowhere"], 0.05, 12)) == 0.0
+    for name in ("none_opt", "average", "max", "robust", "flow", "depleting", "oracle"):
+        assert decide_fraction(name, d, Context("r1", ["r1"], 0.0, 12, ["r1"])) == 0.0
+
+
+def test_sweep_budgets_mean_fraction_orders_by_density():
+    segs, mx = sweep_budgets(data(), "r1", 12, 0.22, n=200)
+    m = dict(zip(segs, mx))
+    assert m["r3"] > m["r2"] > m["r5"] > m["r1"] > m["r4"]
+
+
+def test_fraction_index_splits_a_segment_over_two_edges():
+    # Segment A (200 m) lies on e1 [0, 120] and e2 [0, 80]; segment B on e2 [80, 180].
+    idx = FractionIndex([("A", "e1", 0, 120, 0, 120), ("A", "e2", 0, 80, 120, 200), ("B", "e2", 80, 180, 0, 100)])
+    assert idx.locate("e2", 10) == "A"  # undecided: the head spans the whole segment
+    idx.fraction["A"] = 0.75  # the first 150 m electric: cut on e2 at 30 m
+    assert [p for p, _, _ in idx.on_edge("e1")] == ["A"]
+    assert idx.on_edge("e2")[:2] == [("A", 0.0, 30.0), ("A" + TAIL, 30.0, 80.0)]
+    assert idx.locate("e2", 29) == "A" and idx.locate("e2", 31) == "A" + TAIL and idx.locate("e2", 90) == "B"
+    assert idx.locate(":j_0", 3, "e2") == "A"
+    idx.fraction["A"] = 0.0
+    assert idx.locate("e1", 5) == "A" + TAIL
+    idx.reset()
+    assert idx.locate("e1", 5) == "A" and base_segment("A" + TAIL) == "A"
+
+
+def test_segment_table_folds_pieces_and_books_exposure():
+    from pipeline.validate.metrics import run_summary, segment_table
+
+    steps = pd.DataFrame({
+        "t": [1.0, 2.0, 3.0, 4.0], "segment_id": ["A", "A", "A" + TAIL, "B" + TAIL], "edge": ["e1", "e1", "e2", "e2"],
+        "speed_ms": [10.0] * 4, "ev": [True, True, False, False], "elec_wh": [5.0, 5.0, 0.0, 0.0],
+        "co2_mg": [0.0, 0.0, 900.0, 800.0], "nox_mg": [0.0, 0.0, 2.0, 1.0], "pmx_mg": [0.1] * 4})
+    run = Run("T", "average", 8, steps, [{"segment_id": "A", "x": 0.6}, {"segment_id": "B", "x": 0.0}],
+              True, False, 1.0, 4.0)
+    persons = pd.DataFrame({"sumo_edge_id": ["e2"], "minute": [0], "persons_present": [3.0]})
+    seg = segment_table(run, lambda s, h: {"A": 100.0, "B": 10.0}[s], persons)
+    assert list(seg["segment_id"]) == ["A", "B"]
+    a = seg.iloc[0]
+    assert a["ev_m"] == 20.0 and a["length_m"] == 30.0 and a["elec_kwh"] == pytest.approx(0.01)
+    assert a["exposure_nox_density"] == 200.0 and a["exposure_nox_sumo"] == 6.0
+    s = run_summary(run, seg, 0.005)
+    assert s["overrun"] and s["clean_air"] == pytest.approx(60.0) and s["energy_used_kwh"] == pytest.approx(0.01)
+
+
+def test_chromium_helper_sees_console_errors(tmp_path):
+    from tests.chromium import render
+
+    page = tmp_path / "bad.html"
+    page.write_text('<html><body><p>x</p><script>console.error("boom"); undefinedFn()</script></body></html>')
+    _, errors = render(page, tmp_path / "bad.png", size="400,300")
+    assert any("boom" in e for e in errors) and any("undefinedFn" in e for e in errors)
