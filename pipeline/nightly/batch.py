@@ -20,12 +20,12 @@ import time
 from pathlib import Path
 
 from pipeline import progress
-from pipeline.db import connect, stage_run
+from pipeline.db import connect, snapshot_path, stage_run
 from pipeline.nightly import stages
 from pipeline.nightly.config import KINDS, NightlyConfig, load_config
 from pipeline.nightly.lineage import input_files, record_plan_lineage, schedule_runs, write_sidecar
 from pipeline.nightly.snapshot import clean_stale, maybe_publish, publish_snapshot
-from pipeline.nightly.state import cached_sha256, columns, combine, get_state, rows_fingerprint, set_state
+from pipeline.nightly.state import FileHashes, columns, combine, get_state, ingested_set, rows_fingerprint, set_state
 
 #: Tables a vehicle's mining reads / planning reads (their rows for that vehicle).
 MINE_INPUTS = ("trips", "matched_segments", "can_signals")
@@ -55,6 +55,7 @@ class _Batch:
         self.cfg, self.db_path, self.workers, self.scheduler = cfg, db_path, workers, scheduler
         self.con = connect(db_path)
         self.summary: dict = {"config": str(cfg.path), "db": str(db_path), "steps": {}}
+        self.hashes = FileHashes(self.con)
         self.osm_sha = None
 
     def committed(self) -> None:
@@ -91,7 +92,7 @@ class _Batch:
     # -- network ---------------------------------------------------------------------------
     def network(self) -> None:
         cfg = self.cfg
-        self.osm_sha = cached_sha256(self.con, cfg.osm)
+        self.osm_sha = self.hashes.sha256(cfg.osm)
         fp = combine(self.osm_sha, cfg.max_segment_m, cfg.build_sumo)
         has_segments = self.con.execute("SELECT count(*) FROM segments").fetchone()[0] > 0
         if has_segments and get_state(self.con, "network") == fp:
@@ -116,13 +117,14 @@ class _Batch:
         con, cfg = self.con, self.cfg
         done: dict = {}
         any_new = False
+        already = ingested_set(con)
         for v in cfg.vehicles:
             for kind in KINDS:
                 files = v.files(kind)
                 new, seen = [], set()
                 for f in files:
-                    sha = cached_sha256(con, f)
-                    if sha in seen or stages.is_ingested(con, sha, kind):
+                    sha = self.hashes.sha256(f)
+                    if sha in seen or (sha, kind) in already:
                         continue  # the same content delivered again (maybe under another name)
                     seen.add(sha)
                     new.append(f)
@@ -135,8 +137,8 @@ class _Batch:
         density_new = []
         for src in cfg.density:
             for f in src.files():
-                sha = cached_sha256(con, f)
-                if not stages.is_ingested(con, sha, "density"):
+                sha = self.hashes.sha256(f)
+                if (sha, "density") not in already:
                     density_new.append((f, src))
         if density_new:
             any_new = True
@@ -246,7 +248,7 @@ class _Batch:
                 res = self.guard("export", scope, stages.export, con, vid, problem, path)
                 if res is None:
                     continue
-                sha = cached_sha256(con, path)
+                sha = self.hashes.sha256(path)
                 runs = schedule_runs(con, vid, problem)
                 with stage_run(con, "nightly.export", {"vehicle": vid, "problem": problem, "path": str(path)}) as rec:
                     con.execute(
@@ -300,7 +302,10 @@ def run_nightly(config_path: str | os.PathLike, db_path: str | os.PathLike, work
         with stage_run(b.con, "nightly", {"config": str(cfg.path), "workers": workers, "scheduler": scheduler}) as rec:
             rec.message = "; ".join(f"{k}: {v if isinstance(v, str) else 'done'}"
                                     for k, v in b.summary["steps"].items())
-        b.summary["snapshot"] = str(publish_snapshot(b.con, b.db_path))
+        worked = any(not isinstance(v, str) for v in b.summary["steps"].values())
+        snap = snapshot_path(b.db_path)
+        # A batch that changed nothing leaves the last snapshot as it is (no copy of a big file).
+        b.summary["snapshot"] = str(publish_snapshot(b.con, b.db_path) if worked or not snap.exists() else snap)
         b.summary["export_dir"] = str(cfg.export_dir)
         b.summary["report_dir"] = str(cfg.report_dir)
     finally:

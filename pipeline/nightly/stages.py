@@ -69,13 +69,6 @@ def build_network(con, cfg, db_path: Path) -> dict:
 
 
 # -- ingest ----------------------------------------------------------------------------------
-def is_ingested(con, sha256: str, kind: str) -> bool:
-    """True when a file with this content is already in (see :mod:`pipeline.ingest.files`)."""
-    from pipeline.ingest.files import is_ingested as _is
-
-    return _is(con, sha256, kind)
-
-
 _INGEST = {
     "gps": [("pipeline.ingest.gps_load", "ingest_gps"), ("pipeline.ingest", "ingest_gps")],
     "can": [("pipeline.ingest.can_load", "ingest_can"), ("pipeline.ingest.can", "ingest_can"),

@@ -105,17 +105,33 @@ def set_state(con: duckdb.DuckDBPyConnection, step: str, scope: str, fingerprint
         [step, scope, fingerprint, run_id, datetime.now(timezone.utc)])
 
 
-def cached_sha256(con: duckdb.DuckDBPyConnection, path: str | os.PathLike) -> str:
-    """SHA-256 of a file, re-hashed only when its size or mtime changed since last seen.
+class FileHashes:
+    """SHA-256 of inbox files, re-hashed only when a file's size or mtime changed since last seen.
 
-    The cache row is written in autocommit (it is only a cache: a lost row costs a re-hash).
+    The cache (``nightly_files``) is read once per batch; new rows are written in autocommit
+    (it is only a cache: a lost row costs a re-hash, never a wrong answer, since size and mtime
+    must both match).
     """
-    p = Path(path).resolve()
-    st = p.stat()
-    r = con.execute("SELECT size, mtime_ns, sha256 FROM nightly_files WHERE path = ?", [str(p)]).fetchone()
-    if r and r[0] == st.st_size and r[1] == st.st_mtime_ns:
-        return r[2]
-    sha = file_sha256(p)
-    con.execute("INSERT OR REPLACE INTO nightly_files (path, size, mtime_ns, sha256) VALUES (?, ?, ?, ?)",
-                [str(p), st.st_size, st.st_mtime_ns, sha])
-    return sha
+
+    def __init__(self, con: duckdb.DuckDBPyConnection):
+        self.con = con
+        self.known = {r[0]: (r[1], r[2], r[3]) for r in con.execute(
+            "SELECT path, size, mtime_ns, sha256 FROM nightly_files").fetchall()}
+
+    def sha256(self, path: str | os.PathLike) -> str:
+        """The file's SHA-256 (from the cache when size and mtime are unchanged)."""
+        p = Path(path).resolve()
+        st = p.stat()
+        r = self.known.get(str(p))
+        if r and r[0] == st.st_size and r[1] == st.st_mtime_ns:
+            return r[2]
+        sha = file_sha256(p)
+        self.con.execute("INSERT OR REPLACE INTO nightly_files (path, size, mtime_ns, sha256) VALUES (?, ?, ?, ?)",
+                         [str(p), st.st_size, st.st_mtime_ns, sha])
+        self.known[str(p)] = (st.st_size, st.st_mtime_ns, sha)
+        return sha
+
+
+def ingested_set(con: duckdb.DuckDBPyConnection) -> set[tuple[str, str]]:
+    """``(sha256, kind)`` of every file already in ``ingested_files``."""
+    return {(r[0], r[1]) for r in con.execute("SELECT sha256, kind FROM ingested_files").fetchall()}
