@@ -26,6 +26,18 @@ def _parse_columns(spec: Optional[str]) -> Optional[dict]:
     return out
 
 
+def _run(stage, files: list[Path], **kw) -> None:
+    """Open the database, run one ingest stage function on the files, print its result."""
+    from pipeline.db import connect
+
+    con = connect(db_path())
+    try:
+        result = stage(con, [str(f) for f in files], **kw)
+    finally:
+        con.close()
+    emit(result, _human)
+
+
 def _human(result: dict) -> None:
     for k, v in result.items():
         if k != "per_file":
@@ -45,16 +57,9 @@ def ingest_gps_cmd(
     gap_s: float = typer.Option(300.0, "--gap-s", help="Time gap (s) that ends a trip."),
 ) -> None:
     """Ingest GPS traces: validated, bad rows quarantined, split into trips."""
-    from pipeline.db import connect
     from pipeline.ingest.gps_load import ingest_gps
 
-    con = connect(db_path())
-    try:
-        result = ingest_gps(con, [str(f) for f in files], vehicle=vehicle, fmt=fmt,
-                            columns=_parse_columns(columns), t0=t0, gap_s=gap_s)
-    finally:
-        con.close()
-    emit(result, _human)
+    _run(ingest_gps, files, vehicle=vehicle, fmt=fmt, columns=_parse_columns(columns), t0=t0, gap_s=gap_s)
 
 
 @ingest_app.command("can")
@@ -66,15 +71,9 @@ def ingest_can_cmd(
     gap_s: float = typer.Option(300.0, "--gap-s", help="Time gap (s) that ends a trip."),
 ) -> None:
     """Ingest CAN logs: decoded with the DBC, mapped signals on a 1 Hz grid in can_signals."""
-    from pipeline.db import connect
     from pipeline.ingest.can_load import ingest_can
 
-    con = connect(db_path())
-    try:
-        result = ingest_can(con, [str(f) for f in files], vehicle=vehicle, dbc=dbc, signals=signals, gap_s=gap_s)
-    finally:
-        con.close()
-    emit(result, _human)
+    _run(ingest_can, files, vehicle=vehicle, dbc=dbc, signals=signals, gap_s=gap_s)
 
 
 @ingest_app.command("obd")
@@ -86,12 +85,6 @@ def ingest_obd_cmd(
     gap_s: float = typer.Option(300.0, "--gap-s", help="Time gap (s) that ends a trip."),
 ) -> None:
     """Ingest polled OBD-II logs decoded with a PID table (safe equation evaluator)."""
-    from pipeline.db import connect
     from pipeline.ingest.obd_load import ingest_obd
 
-    con = connect(db_path())
-    try:
-        result = ingest_obd(con, [str(f) for f in files], vehicle=vehicle, pids=pids, signals=signals, gap_s=gap_s)
-    finally:
-        con.close()
-    emit(result, _human)
+    _run(ingest_obd, files, vehicle=vehicle, pids=pids, signals=signals, gap_s=gap_s)

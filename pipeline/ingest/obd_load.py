@@ -14,7 +14,7 @@ from pipeline.ingest.obd import OBD_MAX_GAP_S, PidTable, _parse_bytes, decode_re
     quantity_map, standard_table
 from pipeline.ingest.resample import insert_grid, to_grid
 from pipeline.ingest.run import ingest_files
-from pipeline.ingest.textio import chunked, iter_csv_rows, norm_name, source_name
+from pipeline.ingest.textio import chunked, csv_with_header, norm_name, source_name
 from pipeline.ingest.times import parse_times
 from pipeline.ingest.trips import GAP_S, resplit_trips
 
@@ -66,13 +66,7 @@ def ingest_obd(con, paths, vehicle: str, pids=None, signals=None, gap_s: float =
 def load_obd_file(con, source, sha: str, run_id, vehicle: str, table: PidTable, qmap: dict) -> FileResult:
     """Decode one polled log and store it (caller's transaction)."""
     name = source_name(source)
-    rows = iter_csv_rows(source)
-    try:
-        _, header, err = next(rows)
-    except StopIteration:
-        raise InputFileError(name, "empty file") from None
-    if header is None:
-        raise InputFileError(name, f"unreadable header: {err}")
+    header, rows = csv_with_header(source)
     norm = [norm_name(h) for h in header]
     pos = {}
     for role, names in _LOG_COLUMNS.items():

@@ -110,6 +110,18 @@ def iter_csv_rows(source: Source) -> Iterator[tuple[int, list[str] | None, str |
             yield reader.line_num, fields, None
 
 
+def csv_with_header(source: Source) -> tuple[list[str], Iterator[tuple[int, list[str] | None, str | None]]]:
+    """The header fields and an iterator over the remaining records of :func:`iter_csv_rows`."""
+    rows = iter_csv_rows(source)
+    try:
+        _, header, err = next(rows)
+    except StopIteration:
+        raise InputFileError(source_name(source), "empty file") from None
+    if header is None:
+        raise InputFileError(source_name(source), f"unreadable header: {err}")
+    return header, rows
+
+
 def norm_name(name: str) -> str:
     """Column name normalised for recognition: lower case, no spaces/underscores/dashes."""
     return "".join(ch for ch in name.strip().lower() if ch not in " _-\ufeff")

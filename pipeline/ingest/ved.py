@@ -19,7 +19,7 @@ import pandas as pd
 
 from pipeline.constructs.ingest import RawChunk
 from pipeline.errors import InputFileError
-from pipeline.ingest.textio import CHUNK_ROWS, Source, chunked, iter_csv_rows, norm_name, source_name
+from pipeline.ingest.textio import CHUNK_ROWS, Source, chunked, csv_with_header, norm_name, source_name
 
 #: Day 0 of ``DayNum``.
 VED_EPOCH_US = int(pd.Timestamp("2017-11-01", tz="UTC").value // 1000)
@@ -40,13 +40,7 @@ SIGNAL_COLUMNS = {
 def read_ved(source: Source, chunk_rows: int = CHUNK_ROWS) -> Iterator[RawChunk]:
     """Read a VED CSV as chunks: fixes (vehicle per row, trip per row) plus their signals."""
     name = source_name(source)
-    rows = iter_csv_rows(source)
-    try:
-        _, header, err = next(rows)
-    except StopIteration:
-        raise InputFileError(name, "empty file") from None
-    if header is None:
-        raise InputFileError(name, f"unreadable header: {err}")
+    header, rows = csv_with_header(source)
     norm = [norm_name(h) for h in header]
     missing = [orig for key, orig in _REQUIRED.items() if key not in norm]
     if missing:
