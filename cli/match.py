@@ -54,6 +54,8 @@ def _show_eval(r: dict) -> None:
     print(f"trips scored      {r['n_trips']}")
     print(f"precision         {r['precision']:.4f}  (median {r['median_precision']:.4f})")
     print(f"recall            {r['recall']:.4f}  (median {r['median_recall']:.4f})")
+    if "recall_driven" in r:
+        print(f"recall (driven m) {r['recall_driven']:.4f}  (truth's driven metres on matched segments)")
     print(f"route mismatch    {r['rmf']:.4f}  (median {r['median_rmf']:.4f})")
 
 

@@ -30,7 +30,8 @@ def _weights(ids: Iterable[str], lengths: Mapping[str, float], fractions=None) -
 
 def score_trip(matched: list[str], truth: list[str], lengths: Mapping[str, float],
                matched_fraction: list[float] | None = None,
-               truth_fraction: list[float] | None = None) -> dict:
+               truth_fraction: list[float] | None = None,
+               truth_driven_m: list[float] | None = None) -> dict:
     """Precision, recall and RMF of one trip.
 
     Parameters
@@ -41,11 +42,17 @@ def score_trip(matched: list[str], truth: list[str], lengths: Mapping[str, float
         segment_id -> length in metres.
     matched_fraction, truth_fraction : list of float, optional
         Covered fraction of each listed segment.
+    truth_driven_m : list of float, optional
+        Metres the truth says were driven on each true segment (the simulator's ``dist_m``).
+        Gives ``recall_driven``: the share of the driven distance on matched segments, which
+        does not count the few metres a simulator attributes to a segment it only clips at a
+        junction as a whole missed segment.
 
     Returns
     -------
     dict
-        ``precision, recall, rmf, matched_m, true_m, common_m``.
+        ``precision, recall, rmf, matched_m, true_m, common_m`` (+ ``recall_driven,
+        driven_m, driven_common_m`` with ``truth_driven_m``).
     """
     wm = _weights(matched, lengths, matched_fraction)
     wt = _weights(truth, lengths, truth_fraction)
@@ -54,8 +61,15 @@ def score_trip(matched: list[str], truth: list[str], lengths: Mapping[str, float
     precision = common / m_len if m_len > 0 else (1.0 if t_len == 0 else 0.0)
     recall = common / t_len if t_len > 0 else 1.0
     rmf = ((t_len - common) + (m_len - common)) / t_len if t_len > 0 else 0.0
-    return {"precision": precision, "recall": recall, "rmf": rmf,
-            "matched_m": m_len, "true_m": t_len, "common_m": common}
+    out = {"precision": precision, "recall": recall, "rmf": rmf,
+           "matched_m": m_len, "true_m": t_len, "common_m": common}
+    if truth_driven_m is not None:
+        d = np.nan_to_num(np.asarray(truth_driven_m, dtype=float), nan=0.0)
+        hit = np.array([s in wm for s in truth], dtype=bool)
+        out["driven_m"] = float(d.sum())
+        out["driven_common_m"] = float(d[hit].sum())
+        out["recall_driven"] = out["driven_common_m"] / out["driven_m"] if out["driven_m"] > 0 else 1.0
+    return out
 
 
 def evaluate_frames(matched: pd.DataFrame, truth: pd.DataFrame, lengths: Mapping[str, float]) -> dict:
@@ -82,7 +96,8 @@ def evaluate_frames(matched: pd.DataFrame, truth: pd.DataFrame, lengths: Mapping
         m_ids = [] if mrows is None else mrows["segment_id"].tolist()
         m_fr = None if mrows is None else mrows["fraction"].fillna(1.0).tolist()
         t_fr = g["fraction"].tolist() if "fraction" in g else None
-        s = score_trip(m_ids, g["segment_id"].tolist(), lengths, m_fr, t_fr)
+        t_dr = g["dist_m"].tolist() if "dist_m" in g else None
+        s = score_trip(m_ids, g["segment_id"].tolist(), lengths, m_fr, t_fr, t_dr)
         per.append({"vehicle_id": key[0], "trip_id": key[1], **s})
     return summarize(per)
 
@@ -93,6 +108,9 @@ def summarize(per: list[dict]) -> dict:
         return {"trips": [], "n_trips": 0}
     df = pd.DataFrame(per)
     common, m_len, t_len = df["common_m"].sum(), df["matched_m"].sum(), df["true_m"].sum()
+    extra = {}
+    if "driven_m" in df and df["driven_m"].sum() > 0:
+        extra["recall_driven"] = float(df["driven_common_m"].sum() / df["driven_m"].sum())
     return {
         "n_trips": len(df),
         "precision": float(common / m_len) if m_len else 0.0,
@@ -101,6 +119,7 @@ def summarize(per: list[dict]) -> dict:
         "median_precision": float(np.median(df["precision"])),
         "median_recall": float(np.median(df["recall"])),
         "median_rmf": float(np.median(df["rmf"])),
+        **extra,
         "trips": per,
     }
 
@@ -166,5 +185,5 @@ def evaluate_db(con, truth_path, vehicle: str | None = None) -> dict:
     truth["trip_id"] = [m[1] for m in mapped]
     matched = con.execute("SELECT vehicle_id, trip_id, segment_id, fraction FROM matched_segments").df()
     lengths = dict(con.execute("SELECT segment_id, length_m FROM segments").fetchall())
-    keep = ["vehicle_id", "trip_id", "seq", "segment_id"] + (["fraction"] if "fraction" in truth else [])
+    keep = ["vehicle_id", "trip_id", "seq", "segment_id"] + [c for c in ("fraction", "dist_m") if c in truth]
     return evaluate_frames(matched, truth[keep], lengths)

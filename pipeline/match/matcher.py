@@ -20,14 +20,25 @@ from pipeline.match.routing import Router
 from pipeline.match.times import piece_rows
 
 
+def sigma_from_fixes(net: MatchNetwork, xy: np.ndarray, max_fixes: int = 2000) -> float:
+    """N&K's MAD sigma from the nearest-road distances of (a subsample of) fixes."""
+    xy = xy[np.isfinite(xy).all(axis=1)]
+    step = max(1, len(xy) // max_fixes)
+    _, _, _, dist = find_candidates(net, xy[::step], 60.0, 1)
+    return estimate_sigma(dist)
+
+
 class Matcher(Protocol):
     """What the stage needs from a map matcher."""
 
     net: MatchNetwork
 
     def match(self, vehicle_id: str, trip_id: str, t: np.ndarray, lon: np.ndarray,
-              lat: np.ndarray) -> TripMatch:
-        """Match one trip (fixes in time order, ``t`` in epoch seconds)."""
+              lat: np.ndarray, sigma_m: float | None = None) -> TripMatch:
+        """Match one trip (fixes in time order, ``t`` in epoch seconds).
+
+        ``sigma_m`` overrides the parameters' sigma (the stage passes a per-vehicle estimate).
+        """
         ...
 
 
@@ -40,8 +51,11 @@ class HmmMatcher:
     params : MatchParams, optional
     """
 
-    #: Starting beta of the first pass when beta is estimated (m).
-    BETA0 = 5.0
+    #: Beta of the first pass when beta is estimated, and of trips too short to estimate it (m).
+    BETA0 = 3.0
+    #: Fewest decoded transitions for a per-trip beta estimate (a median of a handful of
+    #: residuals of a first pass is noise: on sparse 30 s trips it made beta 10x too large).
+    MIN_BETA_SAMPLES = 30
     #: Below this share of matched fixes a trip is ``partial``.
     PARTIAL = 0.8
 
@@ -51,8 +65,11 @@ class HmmMatcher:
         self.router = Router(net, uturn_penalty_m=self.params.uturn_penalty_m)
 
     # -- one trip -----------------------------------------------------------------------
-    def match(self, vehicle_id, trip_id, t, lon, lat) -> TripMatch:
-        """Match one trip; never raises for bad fixes (the status says what happened)."""
+    def match(self, vehicle_id, trip_id, t, lon, lat, sigma_m=None) -> TripMatch:
+        """Match one trip; never raises for bad fixes (the status says what happened).
+
+        ``sigma_m`` overrides ``params.sigma_m`` (e.g. a per-vehicle estimate).
+        """
         p = self.params
         t = np.asarray(t, np.float64)
         n = len(t)
@@ -66,7 +83,8 @@ class HmmMatcher:
             res.status = "off_network"
             res.message = "coordinates outside the network's projection"
             return res
-        sigma = p.sigma_m if p.sigma_m is not None else self._sigma_from_data(xy)
+        sigma = sigma_m if sigma_m is not None else p.sigma_m
+        sigma = sigma if sigma is not None else self._sigma_from_data(xy)
         radius = p.radius_m if p.radius_m is not None else max(35.0, 5.0 * sigma)
         collapse = p.collapse_m if p.collapse_m is not None else min(sigma, 10.0)
         rtol = p.reverse_tol_m if p.reverse_tol_m is not None else min(2.0 * sigma, 30.0)
@@ -90,7 +108,8 @@ class HmmMatcher:
         beta = p.beta_m if p.beta_m is not None else self.BETA0
         out = run(beta)
         if p.beta_m is None:
-            est = estimate_beta(self._residuals(out, fx, fy))
+            resid = self._residuals(out, fx, fy)
+            est = estimate_beta(resid) if len(resid) >= self.MIN_BETA_SAMPLES else beta
             if abs(est - beta) > 0.25 * beta:
                 beta = est
                 out = run(beta)
@@ -100,10 +119,7 @@ class HmmMatcher:
 
     # -- helpers ------------------------------------------------------------------------
     def _sigma_from_data(self, xy: np.ndarray) -> float:
-        # A subsample is enough for a median and keeps this off the hot path.
-        step = max(1, len(xy) // 200)
-        ptr, _, _, dist = find_candidates(self.net, xy[::step], 60.0, 1)
-        return estimate_sigma(dist)
+        return sigma_from_fixes(self.net, xy)
 
     @staticmethod
     def _residuals(out, fx, fy) -> np.ndarray:

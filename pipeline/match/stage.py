@@ -21,7 +21,7 @@ from pipeline.constructs.match import MatchParams, TripMatch
 from pipeline.db import stage_run
 from pipeline.errors import KerbError
 from pipeline.match.compact import MatchNetwork
-from pipeline.match.matcher import HmmMatcher
+from pipeline.match.matcher import HmmMatcher, sigma_from_fixes
 from pipeline.progress import step, track
 
 #: Fixes per batch sent to a worker (big enough to hide scheduling overhead).
@@ -46,15 +46,28 @@ def match_batch(batch: list, net: MatchNetwork, params: MatchParams) -> list[Tri
     Parameters
     ----------
     batch : list of tuple
-        ``(vehicle_id, trip_id, t, lon, lat)`` with numpy arrays, fixes in time order.
+        ``(vehicle_id, trip_id, t, lon, lat, sigma_m)`` with numpy arrays, fixes in time order,
+        and the vehicle's sigma (None: estimated per trip).
     net : MatchNetwork
     params : MatchParams
     """
     m = _matcher(net, params)
-    return [m.match(v, tid, t, lon, lat) for v, tid, t, lon, lat in batch]
+    return [m.match(v, tid, t, lon, lat, sigma_m=sig) for v, tid, t, lon, lat, sig in batch]
 
 
-def _batches(fixes: pd.DataFrame, trips: list[tuple[str, str]]) -> list[list]:
+def vehicle_sigmas(net: MatchNetwork, fixes: pd.DataFrame) -> dict[str, float]:
+    """GPS sigma per vehicle, pooled over all its fixes (one receiver per car).
+
+    A trip of ten fixes (30 s sampling) cannot estimate a sigma on its own; the vehicle's
+    whole history can.
+    """
+    out = {}
+    for v, g in fixes.groupby("vehicle_id", sort=True):
+        out[v] = sigma_from_fixes(net, net.to_metric(g["lon"].to_numpy(), g["lat"].to_numpy()))
+    return out
+
+
+def _batches(fixes: pd.DataFrame, trips: list[tuple[str, str]], sigmas: dict) -> list[list]:
     groups = {k: g for k, g in fixes.groupby(["vehicle_id", "trip_id"], sort=False)}
     out, cur, n = [], [], 0
     empty = np.zeros(0)
@@ -62,7 +75,7 @@ def _batches(fixes: pd.DataFrame, trips: list[tuple[str, str]]) -> list[list]:
         g = groups.get(key)
         arrs = (empty, empty, empty) if g is None else (
             g["t"].to_numpy(np.float64), g["lon"].to_numpy(np.float64), g["lat"].to_numpy(np.float64))
-        cur.append((key[0], key[1], *arrs))
+        cur.append((key[0], key[1], *arrs, sigmas.get(key[0])))
         n += len(arrs[0])
         if n >= BATCH_POINTS:
             out.append(cur)
@@ -165,7 +178,8 @@ def match_trips(con, vehicle: str | None = None, workers: int = 1, scheduler: st
                   ON g.vehicle_id = u.vehicle_id AND g.trip_id = u.trip_id
                 ORDER BY g.vehicle_id, g.trip_id, g.t""", args).df()
         step(f"matching {len(trips)} trip(s), {len(fixes)} fixes on {net.n} segments")
-        batches = _batches(fixes, trips)
+        sigmas = vehicle_sigmas(net, fixes) if params.sigma_m is None and len(fixes) else {}
+        batches = _batches(fixes, trips, sigmas)
         results = _run_batches(batches, net, params, workers, scheduler) if trips else []
         seg, q = _frames(results, net, rec.run_id)
         con.execute("DELETE FROM match_quality WHERE (vehicle_id, trip_id) NOT IN "

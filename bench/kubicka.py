@@ -1,0 +1,116 @@
+"""The Kubicka et al. (2015) map-matching benchmark tracks through the normal kerb pipeline.
+
+Each track folder of ``../shared/data/kubicka/NNNNNNNN/`` holds its own road network
+(``.nodes``: ``lon<TAB>lat``, line number = node id; ``.arcs``: ``from<TAB>to``, line number =
+arc id, a two-way road being two arcs), the GPS track (``.track``: ``lon lat t``) and the true
+route (``.route``: arc ids in driving order).
+
+The network becomes OSM XML (node id = line + 1, each arc a one-way ``highway=primary`` way with
+id = arc id + 1, since OSM ids are positive) and goes through :func:`pipeline.network.build_network`
+like any map. osmnx merges chains of arcs between junctions into one edge, so a segment carries
+the arc ids of its whole edge (``osm_way_ids``); the true segments are therefore those whose
+ways include a true arc *and* whose geometry lies on the true arcs (overlap within 1 m), with
+the overlap as the truth fraction.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+import pandas as pd
+import shapely
+from pyproj import Transformer
+
+from pipeline.match.compact import MatchNetwork
+
+
+@dataclass
+class KubickaTrack:
+    """One benchmark track on its own network."""
+
+    name: str
+    net: MatchNetwork
+    t: np.ndarray
+    lon: np.ndarray
+    lat: np.ndarray
+    truth: list[int]
+    truth_fraction: list[float]
+
+
+def track_dirs(root: Path) -> list[Path]:
+    """Track folders in name order."""
+    return sorted(p for p in root.iterdir() if p.is_dir())
+
+
+def write_osm_xml(folder: Path, out: Path) -> Path:
+    """Turn a track's ``.nodes``/``.arcs`` into an OSM XML file (one one-way way per arc)."""
+    name = folder.name
+    nodes = np.loadtxt(folder / f"{name}.nodes", ndmin=2)
+    arcs = np.loadtxt(folder / f"{name}.arcs", dtype=np.int64, ndmin=2)
+    with open(out, "w") as f:
+        f.write("<?xml version='1.0' encoding='UTF-8'?>\n<osm version='0.6' generator='kerb-bench'>\n")
+        for i, (lon, lat) in enumerate(nodes):
+            f.write(f"<node id='{i + 1}' version='1' lat='{lat:.7f}' lon='{lon:.7f}'/>\n")
+        for j, (a, b) in enumerate(arcs):
+            f.write(f"<way id='{j + 1}' version='1'><nd ref='{a + 1}'/><nd ref='{b + 1}'/>"
+                    f"<tag k='highway' v='primary'/><tag k='oneway' v='yes'/>"
+                    f"<tag k='name' v={quoteattr(f'arc {j}')}/></way>\n")
+        f.write("</osm>\n")
+    return out
+
+
+def load_track(folder: Path, workdir: Path | None = None) -> KubickaTrack:
+    """Build the track's network with the kerb pipeline and map its true route to segments."""
+    from pipeline.db import connect
+    from pipeline.network import build_network
+
+    name = folder.name
+    work = Path(workdir or tempfile.mkdtemp(prefix=f"kubicka{name}-"))
+    work.mkdir(parents=True, exist_ok=True)
+    db = work / "kerb.duckdb"
+    built = db.exists()  # a workdir kept from an earlier run already holds the network
+    con = connect(db)
+    try:
+        if not built or not con.execute("SELECT count(*) FROM segments").fetchone()[0]:
+            build_network(con, write_osm_xml(folder, work / f"{name}.osm"), max_segment_m=100.0,
+                          build_sumo=False)
+        net = MatchNetwork.from_db(con)
+        ways = con.execute("SELECT segment_id, osm_way_ids FROM segments").df()
+    finally:
+        con.close()
+    trk = np.loadtxt(folder / f"{name}.track", ndmin=2)
+    route_arcs = np.loadtxt(folder / f"{name}.route", dtype=np.int64, ndmin=1)
+    truth, frac = _truth_segments(folder, net, ways, route_arcs)
+    return KubickaTrack(name=name, net=net, t=trk[:, 2], lon=trk[:, 0], lat=trk[:, 1], truth=truth,
+                        truth_fraction=frac)
+
+
+def _truth_segments(folder: Path, net: MatchNetwork, ways: pd.DataFrame, route_arcs: np.ndarray):
+    name = folder.name
+    nodes = np.loadtxt(folder / f"{name}.nodes", ndmin=2)
+    arcs = np.loadtxt(folder / f"{name}.arcs", dtype=np.int64, ndmin=2)
+    tf = Transformer.from_crs("EPSG:4326", net.crs, always_xy=True)
+    x, y = tf.transform(nodes[:, 0], nodes[:, 1])
+    true_way = set((route_arcs + 1).tolist())
+    arc_lines = shapely.linestrings(np.stack([np.column_stack([x[arcs[route_arcs, 0]], y[arcs[route_arcs, 0]]]),
+                                              np.column_stack([x[arcs[route_arcs, 1]], y[arcs[route_arcs, 1]]])],
+                                             axis=1))
+    zone = shapely.union_all(shapely.buffer(arc_lines, 1.0, cap_style="flat"))
+    way_of = dict(zip(ways["segment_id"], ways["osm_way_ids"]))
+    scored = []
+    for i, sid in enumerate(net.segment_ids):
+        w = way_of.get(sid)
+        if w is None or not true_way.intersection(int(v) for v in w):
+            continue
+        line = net.lines[i]
+        share = shapely.length(shapely.intersection(line, zone)) / max(line.length, 1e-9)
+        if share > 0.05:
+            # Order along the route: position of the first true arc of the segment's ways.
+            first = min(np.flatnonzero(np.isin(route_arcs + 1, np.asarray(w, dtype=np.int64))))
+            scored.append((first, float(net.length[i] and share), i))
+    scored.sort()
+    return [i for _, _, i in scored], [min(1.0, f) for _, f, _ in scored]

@@ -1,0 +1,126 @@
+"""Peers of the kerb matcher on exactly the same network and traces: fastmm and leuvenmapmatching.
+
+Both get the kerb segments as their graph, in the same metric CRS: a node per distinct segment
+end point (so parts of one OSM edge chain up), an edge per segment (fastmm) or per segment
+vertex pair (leuvenmapmatching, which matches to straight edges). Their answers are mapped back
+to segment indices, so one scorer serves all three.
+
+Settings follow the peers' documentation: fastmm needs ``reverse_tolerance`` (~20 m) on 1 Hz
+data or it loops around blocks; it precomputes an upper-bounded origin-destination table
+(UBODT, ``delta`` metres), timed separately. leuvenmapmatching uses its DistanceMatcher with
+an rtree index (else it scans the whole map for every fix).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+
+import numpy as np
+
+from pipeline.match.compact import MatchNetwork
+
+
+def available() -> dict[str, str | None]:
+    """Installed peer versions (None when missing)."""
+    out: dict[str, str | None] = {}
+    for name in ("fastmm", "leuvenmapmatching", "rtree"):
+        try:
+            from importlib.metadata import version
+
+            __import__(name)
+            out[name] = version(name)
+        except Exception:  # not installed or broken: reported, never fatal
+            out[name] = None
+    return out
+
+
+def _node_ids(net: MatchNetwork, pts: np.ndarray) -> np.ndarray:
+    key = np.round(pts, 2)  # 1 cm in metres: shared junction points get one id
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    return inv.ravel().astype(np.int64)
+
+
+class FastmmPeer:
+    """fastmm (C++ FMM fork) on the kerb segments."""
+
+    name = "fastmm"
+
+    def __init__(self, net: MatchNetwork, delta_m: float = 3000.0):
+        import fastmm
+
+        self.fastmm = fastmm
+        self.net = net
+        starts = net.xy[net.geom_ptr[:-1]]
+        ends = net.xy[net.geom_ptr[1:] - 1]
+        ids = _node_ids(net, np.vstack([starts, ends]))
+        src, dst = ids[: net.n], ids[net.n:]
+        self.network = fastmm.Network()
+        for i in range(net.n):
+            g = net.xy[net.geom_ptr[i]:net.geom_ptr[i + 1]]
+            self.network.add_edge(int(i), source=int(src[i]), target=int(dst[i]),
+                                  geom=[(float(x), float(y)) for x, y in g])
+        self.network.finalize()
+        t0 = time.perf_counter()
+        self.cache = tempfile.mkdtemp(prefix="fastmm-ubodt-")
+        self.matcher = fastmm.FastMapMatch(self.network, fastmm.TransitionMode.SHORTEST,
+                                           max_distance_between_candidates=delta_m, cache_dir=self.cache)
+        self.precompute_s = time.perf_counter() - t0
+        self.delta_m = delta_m
+
+    def match(self, x, y, t, sigma_m: float) -> list[int]:
+        """Segment indices in driving order (pieces concatenated)."""
+        traj = self.fastmm.Trajectory.from_xyt_tuples([(float(a), float(b), float(c)) for a, b, c in zip(x, y, t)])
+        res = self.matcher.match(traj, max_candidates=8, candidate_search_radius=max(50.0, 4 * sigma_m),
+                                 gps_error=sigma_m, reverse_tolerance=20.0)
+        out: list[int] = []
+        for sub in res.subtrajectories:
+            if sub.error_code != self.fastmm.MatchErrorCode.SUCCESS:
+                continue
+            for seg in sub.segments:
+                for e in seg.edges:
+                    if not out or out[-1] != e.edge_id:
+                        out.append(int(e.edge_id))
+        return out
+
+
+class LeuvenPeer:
+    """leuvenmapmatching's DistanceMatcher on the kerb segments (vertex graph, rtree index)."""
+
+    name = "leuvenmapmatching"
+
+    def __init__(self, net: MatchNetwork):
+        from leuvenmapmatching.map.inmem import InMemMap
+
+        self.net = net
+        t0 = time.perf_counter()
+        ids = _node_ids(net, net.xy)
+        self.map = InMemMap("kerb", use_latlon=False, use_rtree=True, index_edges=True)
+        for nid, (x, y) in zip(ids, net.xy):
+            self.map.add_node(int(nid), (float(y), float(x)))
+        self.edge_seg: dict[tuple[int, int], int] = {}
+        for i in range(net.n):
+            a, b = net.geom_ptr[i], net.geom_ptr[i + 1]
+            for u, v in zip(ids[a:b - 1], ids[a + 1:b]):
+                if u != v:
+                    self.map.add_edge(int(u), int(v))
+                    self.edge_seg[(int(u), int(v))] = i
+        self.map.purge()
+        self.precompute_s = time.perf_counter() - t0
+
+    def match(self, x, y, t, sigma_m: float) -> list[int]:
+        """Segment indices in driving order (as far as the matcher got)."""
+        from leuvenmapmatching.matcher.distance import DistanceMatcher
+
+        m = DistanceMatcher(self.map, max_dist=max(50.0, 4 * sigma_m), obs_noise=sigma_m,
+                            obs_noise_ne=2 * sigma_m, dist_noise=sigma_m, non_emitting_states=True,
+                            max_lattice_width=8)
+        states, _ = m.match([(float(b), float(a)) for a, b in zip(x, y)])
+        nodes = m.path_pred_onlynodes
+        out: list[int] = []
+        for u, v in zip(nodes, nodes[1:]):
+            s = self.edge_seg.get((int(u), int(v)))
+            if s is not None and (not out or out[-1] != s):
+                out.append(s)
+        return out
+
