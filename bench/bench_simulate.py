@@ -8,7 +8,8 @@ Figures: wall time; GPS fixes and CAN frames; route counts against the configure
 0-0.05 kWh per segment; exhaust on EV-driven segments; the GPS/CAN files through ``kerb ingest``
 (quarantined rows against the injected artefacts, CAN pack energy against the truth). Peer:
 the same route driven through TraCI (``sumo`` over a socket) instead of libsumo, steps per
-second. ``KERB_SIM_DB`` reuses a database where the network is already built. Results:
+second. Ablation: EV-segment exhaust with and without the one-step look-ahead class switch.
+``KERB_SIM_DB`` reuses a database where the network is already built. Results:
 ``bench/out/bench_simulate.json``. Run: ``.venv/bin/python -m bench.bench_simulate``.
 """
 
@@ -133,6 +134,22 @@ t.close()
     return res
 
 
+def _lookahead_ablation(db: Path, trips: int = 20) -> dict:
+    """Exhaust booked on EV-driven segments with the one-step look-ahead switch and without it."""
+    import pandas as pd
+
+    res = {}
+    for flag in ("--lookahead", "--no-lookahead"):
+        out = WORK / f"ablation{flag.replace('--', '_')}"
+        r = _kerb("simulate", "drives", "--vehicle", "abl", "--out", str(out), "--trips", str(trips), "--days", "7",
+                  "--seed", "1", "--no-pedestrians", flag, db=db)
+        segs = pd.read_parquet(out / "truth" / "segments.parquet")
+        ev = segs[segs["mode"] == "ev"]
+        res[flag.lstrip("-")] = {"co2_mg_on_ev": r["co2_mg_on_ev_segments"], "nox_mg_on_ev": r["nox_mg_on_ev_segments"],
+                                 "ev_traversals": len(ev), "ev_traversals_with_co2": int((ev["co2_mg"] > 0).sum())}
+    return res
+
+
 def main() -> None:
     if DUBLIN.exists():
         osm, city = DUBLIN, "dublin"
@@ -158,6 +175,7 @@ def main() -> None:
            "out_bytes": sum(p.stat().st_size for p in out.rglob("*") if p.is_file())}
     res["ingest"] = _ingest_check(db, out, vehicle)
     res["peer_traci"] = _traci_peer(db, out)
+    res["lookahead_ablation"] = _lookahead_ablation(db)
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / "bench_simulate.json").write_text(json.dumps(res, indent=2, default=str) + "\n")
     e = res["ev_kwh_per_traversal"]
@@ -173,6 +191,10 @@ def main() -> None:
     print(f"ingest: {i['gps_rows_bad']} GPS rows quarantined / {i['injected_to_quarantine']} injected "
           f"(exact match {i['quarantined_rows_match_injected']}, reasons {i['reasons_match']}); CAN "
           f"{i['can_frames_decoded']:,}/{i['can_frames_read']:,} decoded; CAN energy / truth {i['can_vs_truth_energy_ratio']:.4f}")
+    a = res["lookahead_ablation"]
+    print(f"one-step look-ahead switch: CO2 on EV segments {a['lookahead']['co2_mg_on_ev']} mg; switching on entry "
+          f"instead: {a['no-lookahead']['co2_mg_on_ev']:.0f} mg on {a['no-lookahead']['ev_traversals_with_co2']} of "
+          f"{a['no-lookahead']['ev_traversals']} EV traversals")
     p = res["peer_traci"]
     if "libsumo_over_traci" in p:
         print(f"peer: libsumo {p['libsumo']['steps_per_s']} steps/s vs TraCI {p['traci']['steps_per_s']} steps/s "

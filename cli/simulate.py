@@ -64,6 +64,8 @@ def drives(
     ped_scale_csv: Optional[Path] = typer.Option(None, "--ped-scale-csv", help="Per-edge factors: CSV sumo_edge_id,factor (times --ped-scale)."),
     artefacts: bool = typer.Option(True, "--artefacts/--no-artefacts", help="Inject GPS artefacts (no-fix, outliers, duplicates, dropouts, frozen)."),
     can_gzip: bool = typer.Option(False, "--can-gzip", help="Write the candump logs gzip-compressed (.log.gz, ~4x smaller)."),
+    lookahead: bool = typer.Option(True, "--lookahead/--no-lookahead", hidden=True,
+                                   help="Ablation: --no-lookahead switches the class only on the segment (leaks exhaust)."),
     sumo_net: Optional[Path] = typer.Option(None, "--sumo-net", help="Drive on a bare SUMO net (pseudo-segments) instead of the built network."),
 ) -> None:
     """Simulate a PHEV driver's history in SUMO: GPS, CAN (candump + DBC) and ground truth."""
@@ -76,7 +78,8 @@ def drives(
                       step_length=step_length, one_off_share=one_off_share, ev_trip_share=ev_trip_share,
                       battery_kwh=battery_kwh, route_length_m=(lo_hi[0], lo_hi[1]), background_vph=background_vph,
                       pedestrians=pedestrians, persons_per_day=persons_per_day, ped_scale=ped_scale,
-                      ped_scale_csv=ped_scale_csv, artefacts=artefacts, can_gzip=can_gzip)
+                      ped_scale_csv=ped_scale_csv, artefacts=artefacts, can_gzip=can_gzip,
+                      lookahead=lookahead)
     if sumo_net is not None:
         from pipeline.simulate.run import simulate_drives
         from pipeline.simulate.segmap import SegmentIndex

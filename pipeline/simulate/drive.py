@@ -89,14 +89,14 @@ class Background:
 
 def drive_trip(sim: Simulation, trip: PlannedTrip, depart_unix: float, index, battery: Battery,
                zone: Callable[[str], bool], vtype: str, background: Background | None = None,
-               max_s: float = 4 * 3600.0) -> DrivenTrip:
+               max_s: float = 4 * 3600.0, lookahead: bool = True) -> DrivenTrip:
     """Drive one trip to its end; see the module docstring."""
     import libsumo as t
 
     dt = sim.step_length
     vid = trip.trip_id
     route = list(trip.edges)
-    ctl = ModeController(vid, route, index, habit(trip, battery, zone), dt)
+    ctl = ModeController(vid, route, index, habit(trip, battery, zone), dt, lookahead)
     t0 = sim.time
     sim.add_vehicle(vid, route, vtype)
     ctl.before_step(None)
@@ -132,7 +132,7 @@ def drive_trip(sim: Simulation, trip: PlannedTrip, depart_unix: float, index, ba
 def drive_history(sim: Simulation, plan: DriverPlan, index, zone: Callable[[str], bool], *,
                   capacity_kwh: float = 4.4, reserve: float = 0.15, min_gap_s: float = 600.0,
                   background_vph: float = 0.0, candidates: list[str] | None = None, seed: int = 0,
-                  bg_warmup_s: float = 300.0):
+                  bg_warmup_s: float = 300.0, lookahead: bool = True):
     """Drive every planned trip in time order (generator of :class:`DrivenTrip`).
 
     A trip that would start before the previous one ended (plus ``min_gap_s`` parked) leaves
@@ -152,6 +152,6 @@ def drive_history(sim: Simulation, plan: DriverPlan, index, zone: Callable[[str]
             for _ in range(int(round(bg_warmup_s / sim.step_length))):
                 bg.tick()
                 sim.step()
-        d = drive_trip(sim, trip, depart, index, battery, zone, vtype, bg)
+        d = drive_trip(sim, trip, depart, index, battery, zone, vtype, bg, lookahead=lookahead)
         free_at = float(d.steps["t"].iloc[-1]) if len(d.steps) else depart
         yield d

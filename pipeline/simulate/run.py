@@ -60,6 +60,7 @@ class DriveConfig:
     ped_scale_csv: Path | None = None
     artefacts: bool = True
     can_gzip: bool = False
+    lookahead: bool = True
     extra: dict = field(default_factory=dict)
 
 
@@ -158,7 +159,8 @@ def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highw
                            start_date=cfg.start_date, one_off_share=cfg.one_off_share,
                            ev_trip_share=cfg.ev_trip_share, len_range_m=cfg.route_length_m)
         for d in drive_history(sim, plan, index, zone, capacity_kwh=cfg.battery_kwh,
-                               background_vph=cfg.background_vph, candidates=candidates, seed=cfg.seed):
+                               background_vph=cfg.background_vph, candidates=candidates, seed=cfg.seed,
+                               lookahead=cfg.lookahead):
             tr = d.trip
             day = datetime.fromtimestamp(d.depart_unix, timezone.utc).strftime("%Y-%m-%d")
             if day not in per_day:  # trips come in time order: the previous day is complete

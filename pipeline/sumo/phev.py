@@ -107,15 +107,20 @@ class ModeController:
         ``(segment_id, reading) -> bool`` (True = EV), called once per segment and trip when the
         segment first comes within reach; its answer holds for the whole traversal.
     step_length : float
+    lookahead : bool
+        False switches only once the car is on the segment (the naive way, which leaks the
+        first step's exhaust onto EV segments); kept for the ablation in ``bench_simulate``.
     """
 
     def __init__(self, veh_id: str, route: Sequence[str], index,
-                 decide: Callable[[str | None, StepReading | None], bool], step_length: float):
+                 decide: Callable[[str | None, StepReading | None], bool], step_length: float,
+                 lookahead: bool = True):
         self.veh_id = veh_id
         self.route = list(route)
         self.index = index
         self.decide = decide
         self.dt = step_length
+        self.lookahead = lookahead
         self.modes: dict[str | None, bool] = {}
         self._current: bool | None = None
         self._lengths: dict[str, float] = {}
@@ -151,7 +156,11 @@ class ModeController:
 
     def before_step(self, reading: StepReading | None) -> bool:
         """Set the class for the coming step from the vehicle's current state; returns EV?."""
-        if reading is None:  # not inserted yet: it appears at the start of its first edge
+        if not self.lookahead:
+            nxt = None if reading is None or reading.route_index + 1 >= len(self.route) else self.route[reading.route_index + 1]
+            ahead = [self.index.locate(self.route[0], 0.0) if reading is None
+                     else self.index.locate(reading.edge, reading.lane_pos, nxt)]
+        elif reading is None:  # not inserted yet: it appears at the start of its first edge
             ahead = self.reachable(0, self.route[0], 0.0, 10.0 + _MAX_ACCEL * self.dt * self.dt)
         else:
             reach = (reading.speed_ms + _MAX_ACCEL * self.dt) * self.dt + 0.5
