@@ -145,7 +145,10 @@ def read_csv(source: Source, columns: dict | None = None, chunk_rows: int = CHUN
         if not line.strip():
             raise InputFileError(name, "empty file (no header line)")
         delim = sniff_delimiter(line)
-        header = next(csv.reader([line], delimiter=delim))
+        try:
+            header = next(csv.reader([line.replace("\r", "").replace("\x00", "")], delimiter=delim))
+        except (csv.Error, StopIteration) as e:
+            raise InputFileError(name, f"unreadable header line: {e}") from None
         cols = resolve_columns(header, columns, name)
         width = len(header)
         names = [f"c{i}" for i in range(width)]
