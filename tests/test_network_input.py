@@ -109,3 +109,23 @@ def test_info_without_a_network_is_a_clear_error(tmp_path):
     connect(db).close()
     cp = run_kerb("network", "info", db=db)
     assert cp.returncode != 0 and "run `kerb network build" in cp.stderr and "Traceback" not in cp.stderr
+
+
+def test_a_rebuild_replaces_every_network_table(helsinki_pbf, helsinki_network_copy):
+    from pipeline.db import connect
+    from pipeline.network import build_network
+
+    con = connect(helsinki_network_copy)
+    try:
+        before = con.execute("SELECT count(*) FROM segments").fetchone()[0]
+        info = build_network(con, helsinki_pbf, max_segment_m=50.0, build_sumo=False)
+        assert info["segments"] > before and info["max_segment_length_m"] <= 50.0 + 1e-3
+        assert con.execute("SELECT max(length_m) FROM segments").fetchone()[0] <= 50.0 + 1e-3
+        assert con.execute("SELECT count(*) FROM segment_sumo").fetchone()[0] == 0
+        assert con.execute(
+            "SELECT count(*) FROM segment_successors x LEFT JOIN segments s USING (segment_id) WHERE s.segment_id IS NULL"
+        ).fetchone()[0] == 0
+        assert info["sumo_coverage"] is None and info["max_segment_m"] == 50.0
+        assert con.execute("SELECT count(*) FROM runs WHERE stage = 'network' AND status = 'ok'").fetchone()[0] == 2
+    finally:
+        con.close()
