@@ -141,3 +141,19 @@ def _sums(db) -> dict:
         return table_checksums(con)
     finally:
         con.close()
+
+
+def test_a_broken_file_is_reported_and_the_rest_goes_on(setup):
+    bad = setup["inbox"] / "zz_broken.csv"
+    bad.write_text("this is not a gps file\n")
+    con = connect(setup["db"])
+    good = _write_trips(con, setup["inbox"], [11], day=3)
+    con.close()
+    out = run_nightly(setup["cfg"], setup["db"])
+    assert any("zz_broken.csv" in e for e in out["errors"]), out.get("errors")
+    assert out["steps"]["ingest"]["car1/gps"]["files_ingested"] == 1
+    con = duckdb.connect(str(setup["db"]), read_only=True)
+    names = {r[0] for r in con.execute("SELECT path FROM ingested_files").fetchall()}
+    con.close()
+    assert str(good) in names and str(bad) not in names
+    bad.unlink()

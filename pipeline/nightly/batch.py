@@ -132,7 +132,14 @@ class _Batch:
                     continue
                 any_new = True
                 progress.step(f"nightly: ingest {kind} {v.vehicle_id}: {len(new)} new file(s)")
-                done[f"{v.vehicle_id}/{kind}"] = stages.ingest(con, kind, new, v)
+                # File by file: a broken file is reported and retried next time, the others go on.
+                agg: dict = {}
+                for f in new:
+                    r = self.guard("ingest", f"{v.vehicle_id}/{kind} {f.name}", stages.ingest, con, kind, [f], v)
+                    for k, val in (r or {}).items():
+                        if isinstance(val, (int, float)) and not isinstance(val, bool):
+                            agg[k] = agg.get(k, 0) + val
+                done[f"{v.vehicle_id}/{kind}"] = agg
                 self.committed()
         density_new = []
         for src in cfg.density:
@@ -143,7 +150,9 @@ class _Batch:
         if density_new:
             any_new = True
             progress.step(f"nightly: ingest density: {len(density_new)} new file(s)")
-            res = [stages.ingest_density(con, f, src.locations) for f, src in density_new]
+            res = [self.guard("ingest", f"density {f.name}", stages.ingest_density, con, f, src.locations)
+                   for f, src in density_new]
+            res = [r for r in res if r is not None]
             if any(r.get("files", 1) for r in res if isinstance(r, dict)):
                 done["density"] = res
                 self.committed()
