@@ -196,3 +196,38 @@ def test_file_is_one_transaction(con, tmp_path, monkeypatch):
     assert con.execute("SELECT status FROM runs").fetchone()[0] == "failed"
     monkeypatch.setattr(gl, "resplit_trips", real)
     assert ingest_gps(con, [f], vehicle="car")["rows_ok"] == 30
+
+
+def test_kill_leaves_whole_files_or_nothing(tmp_path, tmp_db):
+    """SIGKILL during an ingest: afterwards the file is either fully in or not at all, and a rerun completes it."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tests.conftest import REPO
+
+    t, lat, lon, sp = drive(80_000, dt=0.2, speed_mps=5.0)
+    f = write_csv(tmp_path / "big.csv", t, lat, lon, sp, time_style="s")
+    p = subprocess.Popen([sys.executable, "-m", "cli.main", "--db", str(tmp_db), "ingest", "gps", str(f),
+                          "--vehicle", "car"], cwd=REPO, env=dict(os.environ, KERB_PROGRESS="1"),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    started = False
+    for line in p.stderr:  # the stage announces the file once its transaction is open
+        if "ingesting big.csv" in line:
+            started = True
+            break
+    time.sleep(0.5)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert started
+    with connect(tmp_db) as c:
+        files = c.execute("SELECT count(*) FROM ingested_files").fetchone()[0]
+        points = c.execute("SELECT count(*) FROM gps_points").fetchone()[0]
+        assert (files, points) in ((0, 0), (1, 80_000))
+        status = [r[0] for r in c.execute("SELECT status FROM runs").fetchall()]
+        print(f"\nafter SIGKILL: {files} file(s), {points} points, runs {status}")
+        ingest_gps(c, [f], vehicle="car")
+        assert c.execute("SELECT count(*) FROM gps_points").fetchone()[0] == 80_000
+        assert c.execute("SELECT count(*) FROM ingested_files").fetchone()[0] == 1
