@@ -158,3 +158,16 @@ def test_kerb_mine_then_predict_both_models(tmp_db, kerb):
 def test_storage_bytes_counts_ids_and_counts():
     assert storage_bytes(routes=[("R", ["ab", "c"], 5)]) == 3 + 8
     assert storage_bytes(transitions=[(["x"], "ab", "", 2)]) == 1 + 2 + 0 + 8
+
+
+def test_route_prefix_backoff():
+    from pipeline.mine.predict import route_model_predict
+
+    # No route was driven r9 -> r2 -> r4, but r2 -> r4 was: back off to that tail.
+    p, nxt, used = route_model_predict(PAPER, "r4", ["r9", "r2", "r4"])
+    assert used == ["r2", "r4"] and p == {"r4": 1.0} and nxt == {END: 1.0}
+    p, nxt, used = route_model_predict(PAPER, "r2", ["r1", "r2"])
+    assert used == ["r1", "r2"] and nxt == pytest.approx({"r3": 1 / 3, "r4": 2 / 3})
+    assert route_model_predict(PAPER, "r4", ["x", "r4"])[2] is None
+    # Without back-off an unseen prefix leaves no route.
+    assert segment_probabilities(PAPER, "r4", prefix=["r9", "r2", "r4"]) == {}

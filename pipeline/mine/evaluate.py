@@ -18,8 +18,8 @@ from collections.abc import Sequence
 
 from pipeline.constructs.route import DrivenTrip
 from pipeline.mine.markov import MarkovModel, count_transitions, storage_bytes
-from pipeline.mine.predict import markov_model_predict, route_model_predict, routes_backoff_prefix
-from pipeline.mine.probability import END, next_segment_probabilities
+from pipeline.mine.predict import markov_model_predict, route_model_predict
+from pipeline.mine.probability import END, RouteIndex
 from pipeline.mine.routes import DEFAULT_CAPACITY, build_store
 
 #: Probabilities are clipped to [EPS, 1 - EPS] for the log-loss.
@@ -35,10 +35,8 @@ def _top1(dist: dict) -> str | None:
 def _ask(model_name: str, routes, markov: MarkovModel, seg: str, hist: list[str], with_p: bool):
     """(p_s or None, next-segment distribution) of one model; p_s only when asked (it costs more)."""
     if model_name == "routes":
-        if with_p:
-            p, nxt, _ = route_model_predict(routes, seg, hist)
-            return p, nxt
-        return None, next_segment_probabilities(routes, seg, routes_backoff_prefix(routes, seg, hist))
+        p, nxt, _ = route_model_predict(routes, seg, hist)
+        return (p if with_p else None), nxt
     if with_p:
         return markov_model_predict(markov, seg, hist)
     return None, markov.next_distribution(hist) or {}
@@ -98,7 +96,7 @@ def evaluate_models(trips: Sequence[DrivenTrip], train_sizes: Sequence[int] | No
     for n in train_sizes:
         seen = train[: min(n, len(train))]
         store = build_store(seen, capacity)
-        routes = store.as_tuples()
+        routes = RouteIndex(store.as_tuples())
         model = MarkovModel(count_transitions((t.segments for t in seen), order), order)
         acc = {"routes": [0, 0], "markov": [0, 0]}
         err = {m: [0.0, 0.0, 0] for m in acc}
@@ -122,7 +120,7 @@ def evaluate_models(trips: Sequence[DrivenTrip], train_sizes: Sequence[int] | No
                         bad_range += sum(not (0.0 <= v <= 1.0) for v in p.values())
                         origin_not_one += bool(p) and p.get(segs[i]) != 1.0
         row = {"trips_seen": len(seen), "n_routes": len(routes), "n_transitions": len(model.counts),
-               "routes_bytes": storage_bytes(routes=routes), "markov_bytes": storage_bytes(transitions=model.rows())}
+               "routes_bytes": storage_bytes(routes=routes.routes), "markov_bytes": storage_bytes(transitions=model.rows())}
         for m in acc:
             row[f"top1_{m}"] = acc[m][0] / acc[m][1] if acc[m][1] else None
             row[f"brier_{m}"] = err[m][0] / err[m][2] if err[m][2] else None

@@ -7,8 +7,8 @@ chain (:mod:`pipeline.mine.markov`).
 
 When a prefix is given and no stored route was driven through all of it (a new
 combination of familiar roads), the route model backs off to the longest tail of the
-prefix that some route does contain, down to the current segment alone; the answer says
-which prefix was used.
+prefix that some route does contain, down to the current segment alone
+(:meth:`RouteIndex.consistent`); the answer says which prefix was used.
 """
 
 from __future__ import annotations
@@ -19,40 +19,22 @@ import duckdb
 
 from pipeline.errors import KerbError
 from pipeline.mine.markov import MarkovModel, load_markov
-from pipeline.mine.probability import consistent_routes, next_segment_probabilities, segment_probabilities
+from pipeline.mine.probability import RouteIndex, consistent_routes, distributions
 from pipeline.mine.routes import load_routes
 
 MODELS = ("routes", "markov")
 
 
-def routes_backoff_prefix(routes, origin: str, prefix: Sequence[str] | None) -> list[str] | None:
-    """The longest tail of ``prefix`` (ending at ``origin``) that a stored route contains."""
-    if not prefix or len(prefix) < 2:
-        return None
-    prefix = list(prefix)
-    n = len(prefix)
-    best = 0
-    # For every occurrence of the origin in a route, how far back it agrees with the prefix:
-    # one backward walk per occurrence instead of one consistency pass per tail length.
-    for _, segs, c in routes:
-        if c <= 0:
-            continue
-        for k, s in enumerate(segs):
-            if s != origin:
-                continue
-            m = 1
-            while m < n and m <= k and segs[k - m] == prefix[n - 1 - m]:
-                m += 1
-            best = max(best, m)
-            if best == n:
-                return prefix
-    return prefix[n - best:] if best > 1 else None
-
-
 def route_model_predict(routes, origin: str, prefix: Sequence[str] | None = None) -> tuple[dict, dict, list | None]:
-    """(p_s, next-segment distribution, prefix used) under the route model with prefix back-off."""
-    used = routes_backoff_prefix(routes, origin, prefix)
-    return segment_probabilities(routes, origin, used), next_segment_probabilities(routes, origin, used), used
+    """(p_s, next-segment distribution, prefix used) under the route model with prefix back-off.
+
+    ``routes`` may be (route_id, segments, count) rows or a :class:`RouteIndex` (faster when
+    asked many times).
+    """
+    idx = routes if isinstance(routes, RouteIndex) else RouteIndex(routes)
+    kept, used = idx.consistent(origin, prefix, backoff=True)
+    p, nxt = distributions(kept)
+    return p, nxt, used
 
 
 def markov_model_predict(model: MarkovModel, origin: str, prefix: Sequence[str] | None = None) -> tuple[dict, dict]:

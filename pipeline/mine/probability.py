@@ -20,29 +20,88 @@ RouteRows = Iterable[tuple[str, Sequence[str], float]]
 END = ""
 
 
-def _remaining(segments: Sequence[str], origin: str, prefix: Sequence[str] | None) -> list[str] | None:
-    """The part of a route from ``origin`` on, or None when the route is not consistent."""
-    n = len(prefix) if prefix else 0
-    for k, s in enumerate(segments):
-        if s != origin:
-            continue
-        if n and (k + 1 < n or list(segments[k + 1 - n : k + 1]) != list(prefix)):
-            continue
-        return list(segments[k:])
-    return None
+class RouteIndex:
+    """A route store indexed by segment, for repeated questions (prediction, evaluation).
+
+    Parameters
+    ----------
+    routes : iterable of (route_id, segments, count)
+        Routes with count <= 0 are left out.
+    """
+
+    def __init__(self, routes: RouteRows):
+        self.routes = [(rid, list(segs), c) for rid, segs, c in routes if c > 0]
+        self._occ: dict[str, list[tuple[int, int]]] = {}
+        for r, (_, segs, _) in enumerate(self.routes):
+            for k, s in enumerate(segs):
+                self._occ.setdefault(s, []).append((r, k))
+
+    def __len__(self) -> int:
+        return len(self.routes)
+
+    def consistent(self, origin: str, prefix: Sequence[str] | None = None, backoff: bool = False,
+                   exact: bool = False) -> tuple[list[tuple[str, float | Fraction, list[str]]], list[str] | None]:
+        """Routes a car on ``origin`` after ``prefix`` may be driving, and the prefix used.
+
+        Parameters
+        ----------
+        origin : str
+        prefix : sequence of str, optional
+            Segments driven so far this trip, ending with ``origin``.
+        backoff : bool
+            When no route contains the whole prefix, use the longest tail of it that some
+            route contains (down to the origin alone) instead of answering "no route".
+        exact : bool
+            Counts as :class:`fractions.Fraction`.
+
+        Returns
+        -------
+        (list of (route_id, count, remaining_segments), list or None)
+            Each route once, from its first occurrence of ``origin`` that agrees with the
+            prefix; the prefix actually required (None: the origin alone).
+
+        Raises
+        ------
+        ValueError
+            When ``prefix`` does not end with ``origin``.
+        """
+        if prefix and prefix[-1] != origin:
+            raise ValueError("prefix must end with the origin segment")
+        hist = list(prefix) if prefix else [origin]
+        n = len(hist)
+        agree = []
+        # One backward walk per occurrence of the origin: how much of the prefix it agrees with.
+        for r, k in self._occ.get(origin, []):
+            segs, m = self.routes[r][1], 1
+            while m < n and m <= k and segs[k - m] == hist[n - 1 - m]:
+                m += 1
+            agree.append((r, k, m))
+        need = max((m for _, _, m in agree), default=0) if backoff else n
+        kept, done = [], set()
+        for r, k, m in agree:
+            if m >= need and r not in done:
+                done.add(r)
+                rid, segs, c = self.routes[r]
+                kept.append((rid, Fraction(c) if exact else float(c), segs[k:]))
+        return kept, (hist[n - need:] if need > 1 else None)
 
 
-def consistent_routes(routes: RouteRows, origin: str, prefix: Sequence[str] | None = None,
+def _index(routes: RouteRows | RouteIndex) -> RouteIndex:
+    return routes if isinstance(routes, RouteIndex) else RouteIndex(routes)
+
+
+def consistent_routes(routes: RouteRows | RouteIndex, origin: str, prefix: Sequence[str] | None = None,
                       exact: bool = False) -> list[tuple[str, float | Fraction, list[str]]]:
     """The routes a car on ``origin`` (after ``prefix``) may be driving, with their counts.
 
     Parameters
     ----------
-    routes : iterable of (route_id, segments, count)
+    routes : iterable of (route_id, segments, count), or a :class:`RouteIndex`
     origin : str
         The segment the car is on.
     prefix : sequence of str, optional
-        Segments driven so far this trip, ending with ``origin``.
+        Segments driven so far this trip, ending with ``origin``; only routes driven
+        through all of it remain.
     exact : bool
         Counts as :class:`fractions.Fraction` instead of float.
 
@@ -56,16 +115,22 @@ def consistent_routes(routes: RouteRows, origin: str, prefix: Sequence[str] | No
     ValueError
         When ``prefix`` does not end with ``origin``.
     """
-    if prefix and prefix[-1] != origin:
-        raise ValueError("prefix must end with the origin segment")
-    kept = []
-    for rid, segs, c in routes:
-        if c <= 0:
-            continue
-        rest = _remaining(segs, origin, prefix)
-        if rest is not None:
-            kept.append((rid, Fraction(c) if exact else float(c), rest))
-    return kept
+    return _index(routes).consistent(origin, prefix, exact=exact)[0]
+
+
+def distributions(kept: list[tuple[str, float | Fraction, list[str]]]) -> tuple[dict, dict]:
+    """(p_s, next-segment distribution) from consistent routes and their counts."""
+    total = sum(c for _, c, _ in kept)
+    p: dict = {}
+    nxt: dict = {}
+    if not total:
+        return p, nxt
+    for _, c, rest in kept:
+        for s in set(rest):
+            p[s] = p.get(s, 0) + c
+        key = rest[1] if len(rest) > 1 else END
+        nxt[key] = nxt.get(key, 0) + c
+    return {s: v / total for s, v in p.items()}, {s: v / total for s, v in nxt.items()}
 
 
 def route_probabilities(routes: RouteRows, origin: str, prefix: Sequence[str] | None = None) -> dict[str, float]:
@@ -108,18 +173,11 @@ def segment_probabilities(routes: RouteRows, origin: str, prefix: Sequence[str] 
     dict
         segment_id -> p_s; ``p[origin] == 1`` whenever any route passes the origin.
     """
-    kept = consistent_routes(routes, origin, prefix, exact=exact)
-    total = sum(c for _, c, _ in kept)
-    out: dict = {}
-    if not total:
-        return out
-    for _, c, rest in kept:
-        for s in set(rest):
-            out[s] = out.get(s, 0) + c
-    return {s: (v / total) for s, v in out.items()}
+    return distributions(consistent_routes(routes, origin, prefix, exact=exact))[0]
 
 
-def next_segment_probabilities(routes: RouteRows, origin: str, prefix: Sequence[str] | None = None) -> dict[str, float]:
+def next_segment_probabilities(routes: RouteRows, origin: str,
+                               prefix: Sequence[str] | None = None) -> dict[str, float]:
     """Distribution of the segment after ``origin`` under the route model (``END`` = trip ends).
 
     Parameters
@@ -133,10 +191,4 @@ def next_segment_probabilities(routes: RouteRows, origin: str, prefix: Sequence[
     dict
         next segment id (or ``END``) -> probability; empty when no route passes ``origin``.
     """
-    kept = consistent_routes(routes, origin, prefix)
-    total = sum(c for _, c, _ in kept)
-    out: dict[str, float] = {}
-    for _, c, rest in kept:
-        nxt = rest[1] if len(rest) > 1 else END
-        out[nxt] = out.get(nxt, 0.0) + c / total
-    return out
+    return {s: float(v) for s, v in distributions(consistent_routes(routes, origin, prefix))[1].items()}
