@@ -30,6 +30,8 @@ CREATE TABLE IF NOT EXISTS validation (
     wall_s               DOUBLE,
     error                VARCHAR,
     guard_cut            BOOLEAN,     -- the budget guard switched to petrol (the plan would have overrun)
+    guard_cut_t          DOUBLE,      -- when (simulation s)
     PRIMARY KEY (vehicle_id, trip_id, strategy)
 );
 ALTER TABLE validation ADD COLUMN IF NOT EXISTS guard_cut BOOLEAN;
+ALTER TABLE validation ADD COLUMN IF NOT EXISTS guard_cut_t DOUBLE;

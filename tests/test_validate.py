@@ -114,7 +114,10 @@ def test_no_exhaust_on_electric_pieces(validated):
 
     db, _ = validated
     con = connect(db, read_only=True)
-    full = con.execute("SELECT sum(nox_mg), count(*) FROM validation_segments WHERE x >= 1 AND length_m > 5").fetchone()
+    # Segments planned fully electric, before the budget guard (if it did) switched to petrol.
+    full = con.execute("""SELECT sum(s.nox_mg), count(*) FROM validation_segments s JOIN validation v
+        USING (vehicle_id, trip_id, strategy)
+        WHERE s.x >= 1 AND s.length_m > 5 AND (v.guard_cut_t IS NULL OR s.t_exit < v.guard_cut_t)""").fetchone()
     assert full[1] > 0 and full[0] == pytest.approx(0.0, abs=1e-6)
 
 

@@ -94,6 +94,7 @@ def run_summary(run: Run, seg: pd.DataFrame, budget_kwh: float) -> dict:
         "replans": len(run.decisions), "walkers": int(run.walkers),
         "arrived": bool(run.arrived), "teleported": bool(run.teleported),
         "wall_s": float(run.wall_s), "error": run.error, "guard_cut": bool(run.guard_cut),
+        "guard_cut_t": run.guard_cut_t,
     }
 
 

@@ -160,6 +160,7 @@ class Run:
     walkers: int = 0
     error: str | None = None
     guard_cut: bool = False
+    guard_cut_t: float | None = None   # simulation time the guard switched to petrol
 
 
 @dataclass
@@ -365,4 +366,5 @@ def _one_run(sim, t, trip: HeldOutTrip, name: str, index: FractionIndex, decide,
                    time.perf_counter() - w0, 0.0, n_walkers, str(e))
     index.exhausted = None
     return Run(trip.trip_id, name, trip.hour, d.steps, decisions, d.arrived, d.teleported,
-               time.perf_counter() - w0, sim.time - s0, n_walkers, guard_cut=cut["at"] is not None)
+               time.perf_counter() - w0, sim.time - s0, n_walkers, guard_cut=cut["at"] is not None,
+               guard_cut_t=cut["at"])

@@ -131,7 +131,7 @@ def _table(out: dict) -> str:
     for r in out["table"]:
         s = r["strategy"]
         rows.append(f"<tr><td>{html.escape(STRATEGIES.get(s, s))}</td><td>{r['trips']}</td>"
-                    f"<td>{r['energy_used_kwh']:.4f}</td><td>{r['overruns']}</td><td>{r['max_overrun_kwh']:.4f}</td><td>{r['guard_cuts']}</td>"
+                    f"<td>{r['energy_used_kwh']:.4f}</td><td>{r['overruns']}</td><td>{r['max_overrun_kwh']:.4f}</td><td>{r.get('guard_cuts', '–')}</td>"
                     f"<td>{r['clean_air']:.1f}</td><td>{r['nox_g']:.3f}</td><td>{r['co2_g']:.1f}</td>"
                     f"<td>{r['exposure_nox_density']:.0f}</td><td>{r['exposure_nox_sumo']:.1f}</td>"
                     f"<td>{pct(red.get(s))}</td><td>{pct(redd.get(s))}</td></tr>")

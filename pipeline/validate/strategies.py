@@ -3,7 +3,8 @@ the segment I am entering do I drive electric?".
 
 All strategies are *online* (the paper's Remark after Problem 1): at every segment entry they
 re-plan from the segments driven so far (the route-store prediction conditioned on the prefix,
-:func:`pipeline.mine.predict.routes_backoff_prefix`), the energy actually left of the trip's
+with the mining stage's back-off to the longest tail some route contains,
+:meth:`pipeline.mine.probability.RouteIndex.consistent`), the energy actually left of the trip's
 budget (from SUMO's electricity output) and the densities of the trip's hour, and keep only
 x of the current segment.
 
@@ -31,8 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.mine.predict import routes_backoff_prefix
-from pipeline.mine.probability import consistent_routes
+from pipeline.mine.probability import RouteIndex
 from pipeline.plan.knapsack import solve_knapsack
 from pipeline.plan.problems import RobustLP
 
@@ -68,6 +68,14 @@ class PlanData:
     density: dict[str, np.ndarray]
     flow: dict[str, np.ndarray] = field(default_factory=dict)
     fallback_kwh: float = 0.02
+    _index: RouteIndex | None = field(default=None, repr=False)
+
+    @property
+    def index(self) -> RouteIndex:
+        """The route store indexed by segment (built once)."""
+        if self._index is None:
+            self._index = RouteIndex(self.routes)
+        return self._index
 
     def energy(self, segs: Sequence[str], kind: str = "mean") -> np.ndarray:
         table = self.e_max if kind == "max" else self.e_mean
@@ -91,9 +99,9 @@ class Forecast:
 
 def forecast(routes, origin: str, prefix: Sequence[str] | None) -> Forecast | None:
     """p_s over the segments still ahead on the routes consistent with ``prefix`` (None when
-    no stored route passes ``origin``)."""
-    used = routes_backoff_prefix(routes, origin, prefix)
-    kept = consistent_routes(routes, origin, used)
+    no stored route passes ``origin``); ``routes`` are rows or a :class:`RouteIndex`."""
+    idx = routes if isinstance(routes, RouteIndex) else RouteIndex(routes)
+    kept, _ = idx.consistent(origin, prefix, backoff=True)
     total = sum(c for _, c, _ in kept)
     if not kept or total <= 0:
         return None
@@ -151,7 +159,7 @@ def decide_fraction(name: str, data: PlanData, ctx: Context) -> float:
         rest = list(dict.fromkeys(ctx.true_rest or [seg]))
         fc = Forecast(rest, np.ones(len(rest)), [np.arange(len(rest))])
         return float(plan(data, "expected", "mean", fc, left, ctx.hour)[0])
-    fc = forecast(data.routes, seg, ctx.prefix)
+    fc = forecast(data.index, seg, ctx.prefix)
     if fc is None:
         return 0.0
     if name == "none_opt":
@@ -166,7 +174,7 @@ def sweep_budgets(data: PlanData, origin: str, hour: int, budget: float, n: int 
                   kind: str = "mean") -> tuple[list[str], np.ndarray]:
     """Mean x per segment over ``n`` budgets linearly spaced in [0, budget] (the paper's
     NewResult1: 1,000 budgets between 0 and 0.22 kWh), Problem 1 from ``origin``."""
-    fc = forecast(data.routes, origin, None)
+    fc = forecast(data.index, origin, None)
     if fc is None:
         return [], np.zeros(0)
     xs = np.zeros(len(fc.segs))

@@ -1,0 +1,148 @@
+"""Validation benchmark: cost of online re-planning and replay speed.
+
+Figures (also in ``bench/out/bench_validate.json``):
+
+* µs per segment-entry decision of every strategy on a synthetic route store (100 routes of
+  40-120 segments from one home, Zipf counts): the knapsack strategies against Robust (a HiGHS
+  LP per decision) — the peer is the same Problem 1 solved with HiGHS (``KnapsackLP``);
+* replay speed of a finished validation (simulated s per wall s of driving, per strategy) from
+  the ``validation`` table of ``KERB_BENCH_VALIDATE_DB`` (default ``data/kerb.duckdb``) when it
+  has rows; and, on that database's network, one route driven twice in the same libsumo
+  simulation: with the simulator's whole-segment switching and no planning (peer) and with the
+  fractional index and Average-Forecast re-planning at every entry (ours).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+
+
+def _store(rng: random.Random, n_routes: int = 100):
+    segs = [f"s{k}" for k in range(3000)]
+    routes = []
+    for r in range(n_routes):
+        n = rng.randint(40, 120)
+        body = rng.sample(segs[1:], n - 1)
+        routes.append((f"R{r}", tuple(["home"] + body), float(max(1, int(200 / (r + 1))))))
+    return routes
+
+
+def decision_speed() -> dict:
+    from pipeline.plan.problems import KnapsackLP
+    from pipeline.validate.strategies import STRATEGIES, Context, PlanData, decide_fraction, forecast
+
+    rng = random.Random(0)
+    routes = _store(rng)
+    allsegs = {s for _, ss, _ in routes for s in ss}
+    e = {s: rng.uniform(0.005, 0.05) for s in allsegs}
+    data = PlanData(routes=routes, e_mean=e, e_max={s: 1.4 * v for s, v in e.items()},
+                    density={s: np.full(24, rng.lognormvariate(4, 1)) for s in allsegs})
+    out = {}
+    r0 = routes[0][1]
+    for name in STRATEGIES:
+        n, t0 = 0, time.perf_counter()
+        for k in range(0, 40, 2):  # entries along the most frequent route
+            decide_fraction(name, data, Context(r0[k], list(r0[: k + 1]), 0.22, 12, list(r0[k:])))
+            n += 1
+        out[name] = round(1e6 * (time.perf_counter() - t0) / n, 1)
+    fc = forecast(routes, "home", None)
+    cost, ratio = fc.p * data.energy(fc.segs), data.d(fc.segs, 12)
+    KnapsackLP(cost, ratio).solve(0.22)  # first HiGHS construction pays for the import
+    t0 = time.perf_counter()
+    for _ in range(20):
+        KnapsackLP(cost, ratio).solve(0.22)
+    out["peer_highs_p1_build_and_solve"] = round(1e6 * (time.perf_counter() - t0) / 20, 1)
+    return out
+
+
+def replay_speed(db: Path) -> dict | None:
+    from pipeline.db import connect
+
+    if not db.exists():
+        return None
+    try:
+        con = connect(db, read_only=True)
+        df = con.execute("SELECT strategy, sum(duration_s) sim, sum(wall_s) wall, count(*) n FROM validation "
+                         "GROUP BY 1 ORDER BY 1").df()
+        con.close()
+    except Exception as e:  # locked or foreign database
+        print(f"({db}: {str(e).splitlines()[0]})")
+        return None
+    if df.empty:
+        return None
+    return {r.strategy: {"runs": int(r.n), "sim_s_per_wall_s": round(r.sim / r.wall, 1)} for r in df.itertuples()}
+
+
+def peer_drive(db: Path) -> dict | None:
+    """One stored route driven with the simulator's plain switching and with ours."""
+    from pipeline.db import connect
+    from pipeline.network import sumo_net_path, sumo_route_for_segments
+    from pipeline.simulate.drive import Battery, drive_trip
+    from pipeline.simulate.segmap import SegmentIndex
+    from pipeline.constructs.drive import PlannedTrip
+    from pipeline.sumo import Simulation, SumoOptions, add_phev_type
+    from pipeline.validate import data as vdata
+    from pipeline.validate.replay import FractionIndex
+    from pipeline.validate.strategies import Context, decide_fraction
+
+    if not db.exists():
+        return None
+    try:
+        con = connect(db, read_only=True)
+        v = vdata.pick_vehicle(con, None)
+        train, _ = vdata.split_trips(con, v, 1)
+        pdata = vdata.plan_data(con, v, train)
+        rid, segs, _ = max(pdata.routes, key=lambda r: r[2])
+        edges = sumo_route_for_segments(con, segs)
+        net, plain, frac = sumo_net_path(con), SegmentIndex.from_db(con), FractionIndex.from_db(con)
+        con.close()
+    except Exception as e:  # no validated vehicle there
+        print(f"({db}: {str(e).splitlines()[0]})")
+        return None
+    out = {}
+    with Simulation(net, SumoOptions(seed=0)) as sim:
+        vt = add_phev_type()
+        for label, index in (("peer_plain_switching", plain), ("ours_fraction_replanning", frac)):
+            bat = Battery(soc=0.5, reserve=-1.0)
+            prefix: list[str] = []
+
+            def zone(piece, index=index, bat=bat, prefix=prefix):
+                if index is plain:
+                    return True
+                if piece.endswith("#petrol"):
+                    return False
+                prefix.append(piece)
+                x = decide_fraction("average", pdata, Context(piece, list(prefix), 0.22 - (0.5 - bat.soc) * 4.4, 12))
+                index.fraction[piece] = x
+                return x > 0
+
+            trip = PlannedTrip(f"bench_{label}", 0, tuple(edges), sim.time, False, False)
+            w0, s0 = time.perf_counter(), sim.time
+            drive_trip(sim, trip, sim.time, index, bat, zone, vt)
+            out[label] = round((sim.time - s0) / (time.perf_counter() - w0), 1)
+    out["ratio_ours_vs_peer"] = round(out["ours_fraction_replanning"] / out["peer_plain_switching"], 2)
+    return out
+
+
+def main() -> None:
+    db = Path(os.environ.get("KERB_BENCH_VALIDATE_DB", "data/kerb.duckdb"))
+    res = {"decision_us": decision_speed()}
+    print("µs per segment-entry decision:", res["decision_us"])
+    res["replay_from_table"] = replay_speed(db)
+    print(f"replay speed from {db} (simulated s per wall s):", res["replay_from_table"])
+    res["drive_peer"] = peer_drive(db)
+    print("one route, simulated s per wall s:", res["drive_peer"])
+    (HERE / "out").mkdir(exist_ok=True)
+    (HERE / "out" / "bench_validate.json").write_text(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()
