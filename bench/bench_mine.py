@@ -183,8 +183,9 @@ def simulated_history() -> dict | None:
     import pandas as pd
 
     from pipeline.db import connect
+    from pipeline.constructs.route import DrivenTrip
     from pipeline.mine.evaluate import evaluate_models
-    from pipeline.mine.routes import driven_trips
+    from pipeline.mine.routes import canonical_sequence, driven_trips
 
     con = connect(db, read_only=True)
     vehicle = con.execute("SELECT vehicle_id FROM matched_segments LIMIT 1").fetchone()[0]
@@ -201,14 +202,18 @@ def simulated_history() -> dict | None:
         r = rel[j["source"] == src]
         out[f"energy_{src}_segments"] = int(len(r))
         out[f"energy_{src}_median_rel_error"] = round(float(r.median()), 4) if len(r) else None
-    truth_trips = [list(g.sort_values("seq")["segment_id"]) for _, g in tr.groupby("trip_id", sort=False)]
-    from pipeline.constructs.route import DrivenTrip
-
-    order = tr.groupby("trip_id")["t_enter"].min().sort_values().index
-    by = dict(zip(tr.groupby("trip_id", sort=False).groups, truth_trips))
-    tt = [DrivenTrip(vehicle, t, 0, [s for s in by[t] if isinstance(s, str)]) for t in order]
+    tt = []
+    for tid, g in sorted(tr.groupby("trip_id"), key=lambda kv: kv[1]["t_enter"].min()):
+        segs = canonical_sequence([x for x in g.sort_values("seq")["segment_id"] if isinstance(x, str)])
+        tt.append(DrivenTrip(vehicle, tid, 0, segs, g["t_enter"].min()))
     out["evaluation_on_true_sequences"] = evaluate_models(tt)
     return out
+
+
+def _print_rows(rows) -> None:
+    for r in rows:
+        print(f"  seen {r['trips_seen']:4d}: top1 routes {r['top1_routes']:.3f} markov {r['top1_markov']:.3f} | "
+              f"Brier {r['brier_routes']:.4f} / {r['brier_markov']:.4f} | bytes {r['routes_bytes']} / {r['markov_bytes']}")
 
 
 def main() -> None:
@@ -220,9 +225,7 @@ def main() -> None:
     print(f"Helsinki driver: {h['trips']} trips on {h['segments']} segments; exact p_s solve {h['exact_solve_ms']} ms "
           f"vs Monte Carlo 10k walks {h['monte_carlo_10k_ms']} ms (x{h['speedup_vs_monte_carlo']}, "
           f"MC max error {h['monte_carlo_max_abs_error']})")
-    for row in h["evaluation"]["rows"]:
-        print(f"  seen {row['trips_seen']:4d}: top1 routes {row['top1_routes']:.3f} markov {row['top1_markov']:.3f} | "
-              f"Brier {row['brier_routes']:.4f} / {row['brier_markov']:.4f} | bytes {row['routes_bytes']} / {row['markov_bytes']}")
+    _print_rows(h["evaluation"]["rows"])
     d = dublin_density()
     if d is None:
         print("Dublin density: skipped (../shared absent)")
@@ -235,9 +238,12 @@ def main() -> None:
         print("simulated history: skipped (set KERB_BENCH_MINE_DB and KERB_BENCH_MINE_TRUTH)")
     else:
         res["simulated_history"] = s
-        last = s["evaluation"]["rows"][-1]
-        print(f"simulated history: top1 routes {last['top1_routes']:.3f} markov {last['top1_markov']:.3f}, "
-              f"energy median rel error {s['energy_observed_median_rel_error']}")
+        print(f"simulated history ({s['matched_trips']} matched trips): EV energy per segment vs truth, median "
+              f"relative error {s['energy_observed_median_rel_error']} observed, {s['energy_model_median_rel_error']} model")
+        print("  held-out, matched trips:")
+        _print_rows(s["evaluation"]["rows"])
+        print("  held-out, true sequences:")
+        _print_rows(s["evaluation_on_true_sequences"]["rows"][-1:])
     (OUT / "bench_mine.json").write_text(json.dumps(res, indent=2, default=str))
 
 
