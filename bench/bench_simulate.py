@@ -53,6 +53,8 @@ def _ingest_check(db: Path, out: Path, vehicle: str) -> dict:
     import duckdb
     import pandas as pd
 
+    from pipeline.simulate.truth import compare_quarantine
+
     work = WORK / "ingest.duckdb"
     shutil.copyfile(db, work)
     t0 = time.perf_counter()
@@ -66,16 +68,13 @@ def _ingest_check(db: Path, out: Path, vehicle: str) -> dict:
         can_kwh = con.execute("SELECT sum(hv_power_kw) / 3600 FROM can_signals").fetchone()[0]
     finally:
         con.close()
-    art = pd.read_parquet(out / "truth" / "gps_artefacts.parquet")
-    want = art[art["expect_quarantine"]]
-    exp = {(Path(f).name, int(r)): p for f, r, p in want[["gps_file", "row_number", "reason_prefix"]].itertuples(index=False)}
-    got = {(Path(p).name, int(r)): reason for p, r, reason in q}
+    cmp = compare_quarantine(out, q)
     truth_kwh = float(pd.read_parquet(out / "truth" / "segments.parquet")["elec_kwh"].sum())
     return {
         "ingest_wall_s": round(wall, 1), "gps_rows_ok": g["rows_ok"], "gps_rows_bad": g["rows_bad"],
-        "injected_to_quarantine": len(exp), "quarantined_rows_match_injected": got.keys() == exp.keys(),
-        "reasons_match": all(got.get(k, "").startswith(p) for k, p in exp.items()),
-        "unexpected_quarantine": len(set(got) - set(exp)), "missed_artefacts": len(set(exp) - set(got)),
+        "injected_to_quarantine": cmp["expected"], "quarantined_rows_match_injected": cmp["exact"],
+        "reasons_match": cmp["reasons_ok"], "unexpected_quarantine": len(cmp["unexpected"]),
+        "missed_artefacts": len(cmp["missed"]),
         "can_frames_read": c["frames_read"], "can_frames_decoded": c["frames_decoded"], "can_rows_bad": c["rows_bad"],
         "can_energy_kwh": can_kwh, "truth_energy_kwh": truth_kwh,
         "can_vs_truth_energy_ratio": (can_kwh / truth_kwh) if truth_kwh else None,

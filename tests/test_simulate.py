@@ -14,6 +14,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from pipeline.simulate.truth import compare_quarantine
 from tests.conftest import run_kerb
 
 ARGS = ["--vehicle", "hel1", "--trips", "4", "--days", "2", "--seed", "3", "--persons-per-day", "120"]
@@ -138,11 +139,10 @@ def test_ingest_quarantines_exactly_the_injected_artefacts(sim, helsinki_network
         power = con.execute("SELECT sum(hv_power_kw) / 3600 FROM can_signals WHERE vehicle_id = 'hel1'").fetchone()[0]
     finally:
         con.close()
-    got = {(Path(p).name, int(r)): reason for p, r, reason in q.itertuples(index=False)}
-    exp = {(Path(f).name, int(r)): pre for f, r, pre in want[["gps_file", "row_number", "reason_prefix"]].itertuples(index=False)}
-    assert got.keys() == exp.keys()
-    for k, prefix in exp.items():
-        assert got[k].startswith(prefix), (k, got[k], prefix)
+    cmp = compare_quarantine(out, q.itertuples(index=False))
+    assert cmp["expected"] == len(want) > 0
+    assert cmp["exact"], (cmp["unexpected"], cmp["missed"])
+    assert cmp["reasons_ok"]
     # CAN pack power integrates to SUMO's electricity (1 Hz grid of the ingest)
     segs = pd.read_parquet(out / "truth" / "segments.parquet")
     assert power == pytest.approx(segs["elec_kwh"].sum(), rel=0.02)

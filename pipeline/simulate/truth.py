@@ -123,3 +123,31 @@ def route_segments(edges, index) -> list[str]:
 def write_parquet(df: pd.DataFrame, path) -> None:
     """Parquet without pandas' index (deterministic bytes for equal content)."""
     df.to_parquet(path, index=False, compression="zstd")
+
+
+def compare_quarantine(out_dir, quarantined) -> dict:
+    """Check ingest's quarantine against the injected GPS artefacts of a simulated history.
+
+    Parameters
+    ----------
+    out_dir : path
+        The simulator's output folder (reads ``truth/gps_artefacts.parquet``).
+    quarantined : iterable of (source_path, row_number, reason)
+        Rows of the ``quarantine`` table for the GPS files.
+
+    Returns
+    -------
+    dict
+        ``expected`` and ``quarantined`` counts, ``exact`` (same file/row set), ``reasons_ok``
+        (each reason starts with the expected prefix), ``unexpected`` and ``missed`` rows.
+    """
+    from pathlib import Path
+
+    art = pd.read_parquet(Path(out_dir) / "truth" / "gps_artefacts.parquet")
+    want = art[art["expect_quarantine"]]
+    exp = {(Path(f).name, int(r)): p for f, r, p in want[["gps_file", "row_number", "reason_prefix"]].itertuples(index=False)}
+    got = {(Path(p).name, int(r)): reason for p, r, reason in quarantined}
+    return {"expected": len(exp), "quarantined": len(got), "exact": got.keys() == exp.keys(),
+            "reasons_ok": all(str(got.get(k, "")).startswith(p) for k, p in exp.items()),
+            "unexpected": sorted(set(got) - set(exp)), "missed": sorted(set(exp) - set(got))}
+
