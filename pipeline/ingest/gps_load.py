@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import duckdb
 import numpy as np
 import pandas as pd
 
@@ -176,7 +177,10 @@ def load_gps_file(con, source, sha: str, run_id: int | None, vehicle: str | None
         if has_signals:
             extra["signal_rows"] = _ved_signals_to_grid(con, sha)
     finally:
-        con.execute("DROP TABLE IF EXISTS _kerb_ved_sig")
+        try:
+            con.execute("DROP TABLE IF EXISTS _kerb_ved_sig")
+        except duckdb.Error:
+            pass  # the transaction already failed: the rollback drops it, keep the first error
     return FileResult(path=name, sha256=sha, kind="gps", rows_ok=ok, rows_bad=bad,
                       vehicles=sorted(vehicles), extra=extra)
 

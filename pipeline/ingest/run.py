@@ -47,6 +47,8 @@ def ingest_files(con, paths, kind: str, load: Loader, params: dict | None = None
            "rows_ok": 0, "rows_bad": 0}
     per_file = []
     sums: dict = {}
+    # DuckDB's own progress bar would write into the terminal (and around --json output).
+    con.execute("SET enable_progress_bar = false")
     for p in paths:
         path = Path(p)
         out["files"] += 1

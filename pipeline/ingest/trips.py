@@ -12,6 +12,7 @@ that are no longer matched are removed.
 
 from __future__ import annotations
 
+import duckdb
 import pandas as pd
 
 #: Default trip-splitting parameters.
@@ -110,8 +111,11 @@ def resplit_trips(con, vehicles, gap_s: float = GAP_S, min_points: int = MIN_POI
         ).fetchone()
     finally:
         con.unregister("_kerb_veh")
-        for t in ("_kerb_pts", "_kerb_new_trips", "_kerb_trips"):
-            con.execute(f"DROP TABLE IF EXISTS {t}")
+        try:
+            for t in ("_kerb_pts", "_kerb_new_trips", "_kerb_trips"):
+                con.execute(f"DROP TABLE IF EXISTS {t}")
+        except duckdb.Error:
+            pass  # the transaction already failed: the rollback drops them, keep the first error
     return {"trips": int(n), "short_trips": int(short), "trips_unmatched": int(unmatched)}
 
 
