@@ -1,8 +1,9 @@
 """Ingest throughput: GPS CSV rows/s (1 M synthetic rows) and CAN decode frames/s.
 
 GPS: a 1 M-row CSV is generated in a temp dir (streamed to disk), then ingested by
-``kerb ingest gps`` in a child process, so its peak RSS is measured on its own (memory must
-stay bounded however big the file). Peers on the same file: DuckDB ``read_csv`` into a table
+``kerb ingest gps`` in a child process, so its peak RSS is measured on its own. The reader
+streams (flat memory); what grows is DuckDB's transaction-local storage, because a file's
+rows are committed in one transaction (~150 B per row before the commit compresses them). Peers on the same file: DuckDB ``read_csv`` into a table
 and ``pandas.read_csv`` (both load and parse only: no validation, quarantine or trips).
 CAN: the real RAV4 candump log (98,800 frames) when ../shared is there, else a synthetic
 log; kerb's read + decode + 1 Hz grid vs python-can reading alone.
@@ -68,7 +69,7 @@ def bench_gps(tmp: Path) -> dict:
         "rows": N_ROWS, "file_mb": round(size_mb, 1), "generate_s": round(gen_s, 2),
         "kerb_s": round(kerb["s"], 2), "kerb_rows_per_s": round(N_ROWS / kerb["s"]),
         "kerb_rows_ok": kerb["ok"], "kerb_rows_bad": kerb["bad"], "kerb_trips": kerb["trips"],
-        "kerb_peak_rss_mb": round(rss, 1),
+        "kerb_peak_rss_mb": round(rss, 1), "kerb_peak_rss_bytes_per_row": round(rss * 1024 * 1024 / N_ROWS),
         "duckdb_read_csv_rows_per_s": round(duck["n"] / duck["s"]),
         "pandas_read_csv_rows_per_s": round(pdres["n"] / pdres["s"]),
         "ratio_kerb_vs_duckdb": round((N_ROWS / kerb["s"]) / (duck["n"] / duck["s"]), 3),
