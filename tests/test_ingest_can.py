@@ -101,7 +101,9 @@ def test_bad_inputs_are_one_line_errors(con, tmp_path, bus):
     data = trunc.read_bytes()
     trunc.write_bytes(data[: len(data) // 2])
     out = ingest_can(con, [trunc], vehicle="car", dbc=dbc, signals=smap)  # keeps what it could read
-    assert out["rows_ok"] + out["rows_bad"] + out["frames_unknown"] >= out["frames_read"]
+    assert 0 < out["frames_read"] < 105 and out["rows_bad"] == 1
+    assert con.execute("SELECT reason FROM quarantine WHERE source_path LIKE '%t.blf'").fetchone()[0].startswith(
+        "BLF truncated: header announces 105 objects")
 
 
 def test_rav4_real_log(tmp_path, tmp_db):

@@ -164,11 +164,28 @@ def test_idempotent_and_cli(tmp_path, tmp_db):
     cp = run_kerb("--json", "ingest", "gps", str(a), str(g), "--vehicle", "car", db=tmp_db, check=True)
     first = json.loads(cp.stdout)
     assert first["files"] == 2 and first["rows_ok"] == 80 and first["files_skipped_as_already_ingested"] == 0
+    import cantools
+
+    from pipeline.ingest.can_load import ingest_can
+    from pipeline.ingest.obd_load import ingest_obd
+    from tests.ingest_fixtures import TEST_DBC, TEST_MAP, can_messages, write_candump
+
+    dbc, smap = tmp_path / "t.dbc", tmp_path / "m.toml"
+    dbc.write_text(TEST_DBC)
+    smap.write_text(TEST_MAP)
+    log = write_candump(tmp_path / "bus.log", can_messages(cantools.database.load_string(TEST_DBC), n_s=20))
+    obd = tmp_path / "obd.csv"
+    obd.write_text("time,header,pid,data\n" + "".join(f"{iso(T0 + 100 + s)},7E0,010D,{s:02X}\n" for s in range(20)))
     with connect(tmp_db) as c:
         ingest_gps(c, [v])
+        ingest_can(c, [log], vehicle="car", dbc=dbc, signals=smap)
+        ingest_obd(c, [obd], vehicle="car")
         before = snapshot(c)
+        assert all(before[t] for t in TABLES if t != "quarantine")
         again = ingest_gps(c, [a, g, v], vehicle="car")
         assert again["files_skipped_as_already_ingested"] == 3 and again["rows_ok"] == 0
+        assert ingest_can(c, [log], vehicle="car", dbc=dbc, signals=smap)["files_skipped_as_already_ingested"] == 1
+        assert ingest_obd(c, [obd], vehicle="car")["files_skipped_as_already_ingested"] == 1
         assert snapshot(c) == before
     bad = tmp_path / "x.csv"
     bad.write_text("foo,bar\n1,2\n")

@@ -112,6 +112,12 @@ def iter_frames(source: Source, fmt: str | None, bad: list) -> Iterator[can.Mess
         for msg in reader:
             n += 1
             yield msg
+        if fmt == ".blf":
+            # python-can stops quietly at a cut-off BLF; its header knows how much there was.
+            expected = getattr(reader, "object_count", 0) or 0
+            if n < expected:
+                bad.append((n + 1, f"BLF truncated: header announces {expected} objects, only {n} readable "
+                                   f"(file {getattr(reader, 'file_size', '?')} bytes when whole)", None))
     except Exception as e:  # python-can readers raise many types on corrupt input
         if isinstance(e, KerbError):
             raise
