@@ -36,6 +36,17 @@ def _settings(n: int):
                     suppress_health_check=list(HealthCheck))
 
 
+#: (reader, message) of every crash; the fuzz tests go on after one so that each reader runs all
+#: its cases, and test_zz_no_reader_crashed (last in the file) fails listing them.
+CRASHES: list[tuple[str, str]] = []
+
+
+def _crash(reader: str, message: str) -> None:
+    _count(reader, crashes=1)
+    if not any(r == reader for r, _ in CRASHES[-50:]) or len(CRASHES) < 200:
+        CRASHES.append((reader, message[:300]))
+
+
 def _count(reader: str, **kw) -> None:
     c = STATS.setdefault(reader, Counter())
     c["cases"] += 1
@@ -155,8 +166,8 @@ def _check_ingest(reader: str, con, fn, path: Path, n_rows: int, tables=("gps_po
         assert _rows(con, "quarantine") == before_q, "a refused file left quarantine rows"
         return
     except Exception as e:  # noqa: BLE001 - a crash is what this test counts
-        _count(reader, crashes=1)
-        raise AssertionError(f"{reader} crashed on {path}: {type(e).__name__}: {e}") from e
+        _crash(reader, f"{reader} crashed on {path}: {type(e).__name__}: {e}")
+        return
     if out.get("files_skipped_as_already_ingested"):
         _count(reader, skipped_duplicate=1)
         return
@@ -183,8 +194,8 @@ def _read_rows(reader: str, path: Path, fmt: str, n_rows: int) -> None:
         _count(reader, refused=1)
         return
     except Exception as e:  # noqa: BLE001
-        _count(reader, crashes=1)
-        raise AssertionError(f"{reader} crashed on {path}: {type(e).__name__}: {e}") from e
+        _crash(reader, f"{reader} crashed on {path}: {type(e).__name__}: {e}")
+        return
     lost = n_rows - (seen + bad)
     _count(reader, rows=n_rows, rows_lost=abs(lost))
     assert lost == 0, f"{reader}: {n_rows} rows written, {seen} read + {bad} unsplittable"
@@ -252,8 +263,8 @@ def test_fuzz_gps_gpx_reader(workdir, case):
         except KerbError:
             _count("gps_gpx_truncated", refused=1)
         except Exception as e:  # noqa: BLE001
-            _count("gps_gpx_truncated", crashes=1)
-            raise AssertionError(f"gpx reader crashed on truncated {path}: {type(e).__name__}: {e}") from e
+            _crash("gps_gpx_truncated", f"gpx reader crashed on truncated {path}: {type(e).__name__}: {e}")
+            return
         return
     _read_rows("gps_gpx_reader", path, "gpx", n)
 
@@ -289,8 +300,8 @@ def test_fuzz_gps_random_bytes(workdir, data):
     except KerbError:
         _count("gps_bytes", refused=1)
     except Exception as e:  # noqa: BLE001
-        _count("gps_bytes", crashes=1)
-        raise AssertionError(f"gps reader crashed on {data!r}: {type(e).__name__}: {e}") from e
+        _crash("gps_bytes", f"gps reader crashed on {data!r}: {type(e).__name__}: {e}")
+        return
 
 
 # --------------------------------------------------------------------------------------------
@@ -379,8 +390,8 @@ def test_fuzz_solve_instances(data):
         _count("solve", refused=1)
         return
     except Exception as e:  # noqa: BLE001
-        _count("solve", crashes=1)
-        raise AssertionError(f"solve crashed on {json.dumps(data)[:400]}: {type(e).__name__}: {e}") from e
+        _crash("solve", f"solve crashed on {json.dumps(data)[:400]}: {type(e).__name__}: {e}")
+        return
     _check_solution(inst, sol)
     _count("solve", solved=1, optimal=int(sol.status == "optimal"))
 
@@ -397,8 +408,8 @@ def test_fuzz_solve_json_text(workdir, text):
     except KerbError:
         _count("solve_text", refused=1)
     except Exception as e:  # noqa: BLE001
-        _count("solve_text", crashes=1)
-        raise AssertionError(f"load_instance crashed on {text!r}: {type(e).__name__}: {e}") from e
+        _crash("solve_text", f"load_instance crashed on {text!r}: {type(e).__name__}: {e}")
+        return
 
 
 # --------------------------------------------------------------------------------------------
@@ -455,8 +466,8 @@ def test_fuzz_nightly_config(workdir, lines):
         _count("kerb_toml", refused=1)
         assert str(e).startswith(str(path)), str(e)
     except Exception as e:  # noqa: BLE001
-        _count("kerb_toml", crashes=1)
-        raise AssertionError(f"load_config crashed on {lines}: {type(e).__name__}: {e}") from e
+        _crash("kerb_toml", f"load_config crashed on {lines}: {type(e).__name__}: {e}")
+        return
 
 
 # --------------------------------------------------------------------------------------------
@@ -524,8 +535,8 @@ def test_fuzz_can_candump_reader(workdir, can_db, lines):
         _count("can_candump", refused=1)
         return
     except Exception as e:  # noqa: BLE001
-        _count("can_candump", crashes=1)
-        raise AssertionError(f"CAN reader crashed on {lines[:5]}: {type(e).__name__}: {e}") from e
+        _crash("can_candump", f"CAN reader crashed on {lines[:5]}: {type(e).__name__}: {e}")
+        return
     parts = dec.frames_decoded + dec.frames_unknown + dec.frames_failed + dec.frames_other_channel
     lost = len(lines) - (dec.frames_read + len(bad))
     _count("can_candump", rows=len(lines), rows_lost=abs(lost) + abs(dec.frames_read - parts))
@@ -547,8 +558,8 @@ def test_fuzz_can_ingest(con, workdir, can_db, lines):
         assert _rows(con, "quarantine") == before_q
         return
     except Exception as e:  # noqa: BLE001
-        _count("can_ingest", crashes=1)
-        raise AssertionError(f"CAN ingest crashed on {path}: {type(e).__name__}: {e}") from e
+        _crash("can_ingest", f"CAN ingest crashed on {path}: {type(e).__name__}: {e}")
+        return
     if out.get("files_skipped_as_already_ingested"):
         return
     bad_lines = out["rows_bad"] - out["frames_failed"]
@@ -588,8 +599,8 @@ def test_fuzz_density_csv(con, workdir, rows):
         assert _rows(con, "quarantine") == before_q
         return
     except Exception as e:  # noqa: BLE001
-        _count("density_csv", crashes=1)
-        raise AssertionError(f"density reader crashed on {rows}: {type(e).__name__}: {e}") from e
+        _crash("density_csv", f"density reader crashed on {rows}: {type(e).__name__}: {e}")
+        return
     if out.get("files_skipped_as_already_ingested"):
         return
     lost = len(rows) - (out["rows_ok"] + out["rows_bad"])
@@ -608,3 +619,17 @@ def test_empty_gpx_is_not_a_crash(con, workdir):
     except KerbError:
         return
     assert out["rows_ok"] + out["rows_bad"] == 0
+
+
+def test_cr_nul_gps_file_is_refused_cleanly(workdir):
+    """Regression: found by the random-bytes fuzz (_csv.Error escaped for b'\\r\\x00'), fixed in ingest."""
+    _read_rows("gps_cr_nul", _file(workdir, ".dat", b"\r\x00"), None, 0)
+    assert not [c for c in CRASHES if c[0] == "gps_cr_nul"]
+
+
+def test_zz_no_reader_crashed():
+    """Every fuzzed reader above ran all its cases; none raised anything but a KerbError."""
+    first = {}
+    for reader, msg in CRASHES:
+        first.setdefault(reader, msg)
+    assert not CRASHES, f"{len(CRASHES)} crash(es): " + " | ".join(f"{r}: {m}" for r, m in first.items())
