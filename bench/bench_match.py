@@ -75,12 +75,12 @@ def load_net(db: Path):
 def dublin_simulated(db: Path, trips: int) -> list[dict]:
     rows = []
     for s, g in CONFIGS:
-        out = WORK / f"sim_{s:g}s_{g:g}m"
+        out = WORK / f"sim_{s:g}s_{g:g}m_{trips}trips"
         if not (out / "truth" / "segments.parquet").exists():
             kerb("simulate", "drives", "--vehicle", "dub", "--out", str(out), "--trips", str(trips),
                  "--sampling-s", str(s), "--gps-sigma-m", str(g), "--seed", "1", "--no-pedestrians",
                  "--one-off-share", "0.5", db=db)
-        work = WORK / f"sim_{s:g}s_{g:g}m.duckdb"
+        work = WORK / f"sim_{s:g}s_{g:g}m_{trips}trips.duckdb"
         shutil.copyfile(db, work)
         files = sorted(glob.glob(str(out / "gps" / "*")))
         kerb("ingest", "gps", *files, "--vehicle", "dub", db=work)
@@ -141,6 +141,7 @@ def peers_side_by_side(net, interval_s: float, sigma_m: float, n_traces: int, le
     if have["fastmm"]:
         fm = FastmmPeer(net, delta_m=max(1000.0, 40.0 * interval_s * 2))
         setup["fastmm"] = fm.precompute_s
+        print(f"  fastmm UBODT: delta {fm.delta_m:g} m, {fm.precompute_s:.1f} s, {fm.ubodt_mb:.0f} MB on disk")
         runners["fastmm"] = lambda tr: [(s, 1.0) for s in fm.match(tr.x, tr.y, tr.t, sigma_m)]
     else:
         print("  fastmm: not installed (pip install '.[bench]')")
@@ -175,6 +176,7 @@ def peers_side_by_side(net, interval_s: float, sigma_m: float, n_traces: int, le
     if "fastmm" in out:
         out["kerb_vs_fastmm_throughput"] = out["kerb"]["fixes_per_s"] / out["fastmm"]["fixes_per_s"]
         out["fastmm_delta_m"] = fm.delta_m
+        out["fastmm_ubodt_mb"] = fm.ubodt_mb
     return out
 
 

@@ -13,8 +13,11 @@ an rtree index (else it scans the whole map for every fix).
 
 from __future__ import annotations
 
+import os
 import tempfile
 import time
+from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 
@@ -33,6 +36,22 @@ def available() -> dict[str, str | None]:
         except Exception:  # not installed or broken: reported, never fatal
             out[name] = None
     return out
+
+
+@contextmanager
+def _quiet():
+    """Silence C++ logging written straight to fds 1/2 (fastmm's spdlog progress lines)."""
+    saved = [os.dup(1), os.dup(2)]
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 1)
+        os.dup2(null, 2)
+        yield
+    finally:
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, null):
+            os.close(fd)
 
 
 def _node_ids(net: MatchNetwork, pts: np.ndarray) -> np.ndarray:
@@ -55,17 +74,19 @@ class FastmmPeer:
         ends = net.xy[net.geom_ptr[1:] - 1]
         ids = _node_ids(net, np.vstack([starts, ends]))
         src, dst = ids[: net.n], ids[net.n:]
-        self.network = fastmm.Network()
-        for i in range(net.n):
-            g = net.xy[net.geom_ptr[i]:net.geom_ptr[i + 1]]
-            self.network.add_edge(int(i), source=int(src[i]), target=int(dst[i]),
-                                  geom=[(float(x), float(y)) for x, y in g])
-        self.network.finalize()
-        t0 = time.perf_counter()
-        self.cache = tempfile.mkdtemp(prefix="fastmm-ubodt-")
-        self.matcher = fastmm.FastMapMatch(self.network, fastmm.TransitionMode.SHORTEST,
-                                           max_distance_between_candidates=delta_m, cache_dir=self.cache)
-        self.precompute_s = time.perf_counter() - t0
+        with _quiet():
+            self.network = fastmm.Network()
+            for i in range(net.n):
+                g = net.xy[net.geom_ptr[i]:net.geom_ptr[i + 1]]
+                self.network.add_edge(int(i), source=int(src[i]), target=int(dst[i]),
+                                      geom=[(float(x), float(y)) for x, y in g])
+            self.network.finalize()
+            t0 = time.perf_counter()
+            self.cache = tempfile.mkdtemp(prefix="fastmm-ubodt-")
+            self.matcher = fastmm.FastMapMatch(self.network, fastmm.TransitionMode.SHORTEST,
+                                               max_distance_between_candidates=delta_m, cache_dir=self.cache)
+            self.precompute_s = time.perf_counter() - t0
+        self.ubodt_mb = sum(f.stat().st_size for f in Path(self.cache).iterdir()) / 2**20
         self.delta_m = delta_m
 
     def match(self, x, y, t, sigma_m: float) -> list[int]:

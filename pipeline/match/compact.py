@@ -58,6 +58,7 @@ class MatchNetwork:
     _index: dict | None = field(default=None, repr=False, compare=False)
     _to_metric: object | None = field(default=None, repr=False, compare=False)
     _fp: str | None = field(default=None, repr=False, compare=False)
+    _geom_length: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     # -- construction -------------------------------------------------------------------
     @classmethod
@@ -135,7 +136,7 @@ class MatchNetwork:
     # -- derived, rebuilt lazily (not pickled) -----------------------------------------
     def __getstate__(self):
         state = dict(self.__dict__)
-        for k in ("_lines", "_tree", "_index", "_to_metric"):
+        for k in ("_lines", "_tree", "_index", "_to_metric", "_geom_length"):
             state[k] = None
         return state
 
@@ -151,6 +152,16 @@ class MatchNetwork:
             owner = np.repeat(np.arange(self.n), np.diff(self.geom_ptr))
             self._lines = shapely.linestrings(self.xy, indices=owner)
         return self._lines
+
+    @property
+    def geom_length(self) -> np.ndarray:
+        """Length of each segment's metric polyline (offsets are measured along it)."""
+        if self._geom_length is None:
+            d = np.hypot(*np.diff(self.xy, axis=0).T)
+            owner = np.repeat(np.arange(self.n), np.diff(self.geom_ptr))
+            same = owner[1:] == owner[:-1]  # steps inside one segment, not across two
+            self._geom_length = np.bincount(owner[1:][same], weights=d[same], minlength=self.n)
+        return self._geom_length
 
     @property
     def tree(self) -> shapely.STRtree:

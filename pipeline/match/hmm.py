@@ -29,6 +29,8 @@ import numpy as np
 from pipeline.match.routing import cache_get, cache_put, dijkstra
 
 INF = np.inf
+#: Log-score beam of the Viterbi layers (nats): e^-40 is below any probability that matters.
+BEAM = 40.0
 
 
 @nb.njit(cache=True)
@@ -61,8 +63,13 @@ def _link(a0, a1, b0, b1, dgc, bound, beta, reverse_tol, cseg, coff, score, back
     nt = min(b1 - b0, len(targets))
     for j in range(nt):
         targets[j] = cseg[b0 + j]
+    top = -INF
     for a in range(a0, a1):
-        if score[a] == -INF:
+        top = max(top, score[a])
+    for a in range(a0, a1):
+        # Beam: a candidate e^BEAM times less likely than the layer's best would need the
+        # best's every continuation to be that much worse; not worth its routing work.
+        if score[a] == -INF or score[a] < top - BEAM:
             continue
         sa = cseg[a]
         rem = length[sa] - coff[a]

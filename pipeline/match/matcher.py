@@ -52,7 +52,7 @@ class HmmMatcher:
     """
 
     #: Beta of the first pass when beta is estimated, and of trips too short to estimate it (m).
-    BETA0 = 3.0
+    BETA0 = 2.0
     #: Fewest decoded transitions for a per-trip beta estimate (a median of a handful of
     #: residuals of a first pass is noise: on sparse 30 s trips it made beta 10x too large).
     MIN_BETA_SAMPLES = 30
@@ -110,7 +110,9 @@ class HmmMatcher:
         if p.beta_m is None:
             resid = self._residuals(out, fx, fy)
             est = estimate_beta(resid) if len(resid) >= self.MIN_BETA_SAMPLES else beta
-            if abs(est - beta) > 0.25 * beta:
+            # Accuracy is flat in beta within a factor ~2 (1 s: beta 2 and 4 score the same),
+            # so a second decoding is worth it only for a clearly different estimate.
+            if abs(est - beta) > 0.5 * beta:
                 beta = est
                 out = run(beta)
         res.sigma_m, res.beta_m = sigma, beta
@@ -119,7 +121,8 @@ class HmmMatcher:
 
     # -- helpers ------------------------------------------------------------------------
     def _sigma_from_data(self, xy: np.ndarray) -> float:
-        return sigma_from_fixes(self.net, xy)
+        # 60 fixes give the median within ~10 %; more would double the candidate search.
+        return sigma_from_fixes(self.net, xy, max_fixes=60)
 
     @staticmethod
     def _residuals(out, fx, fy) -> np.ndarray:
