@@ -171,3 +171,26 @@ def test_route_prefix_backoff():
     assert route_model_predict(PAPER, "r4", ["x", "r4"])[2] is None
     # Without back-off an unseen prefix leaves no route.
     assert segment_probabilities(PAPER, "r4", prefix=["r9", "r2", "r4"]) == {}
+
+
+def test_markov_first_passage_ratio_equals_absorbing_solve():
+    import random
+
+    rng = random.Random(1)
+    nodes = [f"n{i}" for i in range(30)]
+    seqs = []
+    for _ in range(300):  # random walks on a ring with jumps: cycles everywhere
+        cur = rng.choice(nodes[:3])
+        s = [cur]
+        while rng.random() < 0.93:
+            cur = nodes[(nodes.index(cur) + rng.choice([1, 2, -1, 5])) % 30]
+            s.append(cur)
+        seqs.append(s)
+    m = MarkovModel(count_transitions(seqs, 1))
+    p = m.visit_probabilities("n0")
+    states, Q = m._reachable(("n0",))
+    seg = [s[-1] for s in states]
+    for s, v in p.items():
+        if s != "n0":
+            assert v == pytest.approx(MarkovModel._hitting(Q, [seg.index(s)]), abs=1e-12)
+            assert 0.0 < v < 1.0

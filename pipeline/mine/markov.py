@@ -14,8 +14,11 @@ algebra over the states reachable from r_i:
 * the expected number of visits to every state, v = e_0 (I - Q)^-1 (one LU solve);
 * a segment that lies on no cycle of the reachable chain is visited at most once on any
   path, so its visiting probability equals its expected number of visits;
-* for the few segments on a cycle, the set of their states is made absorbing and the
-  hitting probability is solved for directly.
+* a segment on a cycle with a single state j (always so for order 1) is reached with
+  probability N[0, j] / N[j, j], N = (I - Q)^-1, the diagonal entries solved with the
+  same LU factors;
+* a segment on a cycle with several states (order >= 2) has the set of its states made
+  absorbing and the hitting probability solved for directly.
 """
 
 from __future__ import annotations
@@ -130,21 +133,38 @@ class MarkovModel:
         e0 = np.zeros(n)
         e0[0] = 1.0
         try:
-            visits = splu(A.T.tocsc()).solve(e0)
+            lu = splu(A)
         except RuntimeError:
             # Singular: a backed-off order-k chain can contain a loop with no observed way
             # out. A vanishing leak to "trip ends" keeps the chain absorbing.
-            A = (sp.identity(n, format="csc") - (1 - 1e-9) * Q).tocsc()
             Q = Q * (1 - 1e-9)
-            visits = splu(A.T.tocsc()).solve(e0)
+            A = (sp.identity(n, format="csc") - Q).tocsc()
+            lu = splu(A)
+        visits = lu.solve(e0, trans="T")  # row 0 of N = (I - Q)^-1
         seg_of = [st[-1] for st in states]
         cyclic = self._cyclic_segments(seg_of, Q)
         p: dict[str, float] = defaultdict(float)
         for i, s in enumerate(seg_of):
             if s not in cyclic:
                 p[s] += visits[i]
-        for s in cyclic:
-            p[s] = self._hitting(Q, [i for i, x in enumerate(seg_of) if x == s])
+        members: dict[str, list[int]] = defaultdict(list)
+        for i, s in enumerate(seg_of):
+            if s in cyclic:
+                members[s].append(i)
+        # A segment with a single state j: P(hit j) = N[0, j] / N[j, j] (first passage, then
+        # the expected returns); the diagonal entries come from the same LU factors.
+        single = [idx[0] for idx in members.values() if len(idx) == 1]
+        for chunk in range(0, len(single), 256):
+            cols = single[chunk : chunk + 256]
+            E = np.zeros((n, len(cols)))
+            E[cols, np.arange(len(cols))] = 1.0
+            diag = lu.solve(E)[cols, np.arange(len(cols))]
+            for j, d in zip(cols, diag):
+                p[seg_of[j]] = visits[j] / d
+        # Several states of one segment (order >= 2): make them absorbing and solve.
+        for s, idx in members.items():
+            if len(idx) > 1:
+                p[s] = self._hitting(Q, idx)
         p[origin] = 1.0
         return {s: float(min(1.0, max(0.0, v))) for s, v in p.items()}
 
