@@ -109,7 +109,12 @@ def folium_map(lines, dens, net):
     folium.GeoJson(_geojson(lines, "ev"), name="EV fraction (Average-Forecast)",
                    style_function=lambda f: {"color": cmap(f["properties"]["ev"]), "weight": 4, "opacity": 0.95},
                    tooltip=folium.GeoJsonTooltip(["ev"])).add_to(m)
-    cmap.add_to(m)
+    # branca's own legend needs d3 from a CDN: a plain HTML legend instead.
+    legend = ('<div style="position:absolute;bottom:24px;right:12px;z-index:1000;background:white;padding:4px 8px;'
+              'font:12px sans-serif;border:1px solid #999">EV fraction '
+              '<span style="background:linear-gradient(90deg,#d73027,#fee08b,#1a9850);display:inline-block;'
+              'width:90px;height:10px"></span> 0 → 1<br><span style="color:#3b4cc0">▬</span> width: pedestrians/h</div>')
+    m.get_root().html.add_child(folium.Element(legend))
     folium.LayerControl(collapsed=False).add_to(m)
     m.fit_bounds([[float(pts[:, 1].min()), float(pts[:, 0].min())], [float(pts[:, 1].max()), float(pts[:, 0].max())]])
     return m

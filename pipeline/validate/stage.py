@@ -168,14 +168,14 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
             **summarise(summary, seg, names, budget_kwh),
         }
         out["replay"] = {**facts, **out["replay"], "stage_wall_s": round(wall, 2)}
-        if report_dir is not None:
-            from pipeline.validate.report import write_report
-
-            out["report"] = str(write_report(con, Path(report_dir), out, summary, seg, pdata, todo, budget_kwh))
         rec.rows_in = len(todo)
         rec.rows_out = len(summary) + len(seg)
         rec.message = (f"{len(todo)} held-out trips x {len(names)} strategies, "
                        f"{out['runs_failed']} failed, {out['replay']['simulated_s']:.0f} simulated s")
+    if report_dir is not None:  # after the commit: a failing report never loses the replay
+        from pipeline.validate.report import write_report
+
+        out["report"] = str(write_report(con, Path(report_dir), out, summary, seg, pdata, todo, budget_kwh))
     return out
 
 
