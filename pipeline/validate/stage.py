@@ -35,14 +35,18 @@ ROUTE_REPLAYS = 4
 ROUTE_PREFIX = "route:"
 
 
-def _route_trips(con, pdata, hour: int) -> list[HeldOutTrip]:
-    """The most energy-hungry stored routes as trips to drive under P1 and P2."""
+def _route_trips(con, pdata, hour: int, strategies: list[str]) -> list[HeldOutTrip]:
+    """The most energy-hungry stored routes as trips to drive under P1 and P2 (those of them
+    among ``strategies``)."""
+    names = tuple(s for s in ("average", "robust") if s in strategies)
     by_energy = sorted(pdata.routes, key=lambda r: -float(pdata.energy(r[1], "mean").sum()))
     out = []
+    if not names:
+        return []
     for k, (rid, segs, _) in enumerate(by_energy[:ROUTE_REPLAYS]):
         edges = sumo_route_for_segments(con, segs)
         if edges:  # rank first: the most energy-hungry route sorts first in the tables too
-            out.append(HeldOutTrip(f"{ROUTE_PREFIX}{k + 1}:{rid}", list(segs), edges, hour, None, ("average", "robust")))
+            out.append(HeldOutTrip(f"{ROUTE_PREFIX}{k + 1}:{rid}", list(segs), edges, hour, None, names))
     return out
 
 
@@ -126,7 +130,7 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
     todo, skipped = vdata.held_out_trips(con, held)
     pdata = vdata.plan_data(con, v, train)
     hours = [t.hour for t in todo] or [12]
-    routes = _route_trips(con, pdata, int(np.bincount(hours).argmax()))
+    routes = _route_trips(con, pdata, int(np.bincount(hours).argmax()), names)
     index = FractionIndex.from_db(con)
     ew = vdata.edge_weights(con, pdata.density)
 
