@@ -86,6 +86,8 @@ def _batches(fixes: pd.DataFrame, trips: list[tuple[str, str]], sigmas: dict) ->
 
 
 def _run_batches(batches, net, params, workers: int, scheduler: str | None) -> list[TripMatch]:
+    if not batches and scheduler is None:
+        return []
     if scheduler is None and workers <= 1:
         res = []
         for b in track(batches, "matching", total=len(batches)):
@@ -97,8 +99,8 @@ def _run_batches(batches, net, params, workers: int, scheduler: str | None) -> l
     try:
         if scheduler is not None:
             try:
-                client = Client(scheduler, timeout="10s")
-            except OSError as e:
+                client = Client(scheduler, timeout="5s")
+            except (OSError, ValueError, TypeError) as e:
                 raise KerbError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler ({e})") from None
         else:
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
@@ -180,7 +182,9 @@ def match_trips(con, vehicle: str | None = None, workers: int = 1, scheduler: st
         step(f"matching {len(trips)} trip(s), {len(fixes)} fixes on {net.n} segments")
         sigmas = vehicle_sigmas(net, fixes) if params.sigma_m is None and len(fixes) else {}
         batches = _batches(fixes, trips, sigmas)
-        results = _run_batches(batches, net, params, workers, scheduler) if trips else []
+        # Also with nothing to match: a wrong --scheduler is reported every time, not only
+        # on nights with new trips.
+        results = _run_batches(batches, net, params, workers, scheduler)
         seg, q = _frames(results, net, rec.run_id)
         con.execute("DELETE FROM match_quality WHERE (vehicle_id, trip_id) NOT IN "
                     "(SELECT vehicle_id, trip_id FROM trips)")
