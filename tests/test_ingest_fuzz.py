@@ -12,6 +12,7 @@ import io
 import os
 import string
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -288,3 +289,33 @@ def test_fast_walk_matches_reference(steps, chunk):
         v.check(np.full(len(t[sl]), "k", dtype=object), t[sl], lat[sl], lon[sl], np.arange(len(t))[sl] + 2, reasons)
         keep += [a + i for i in np.flatnonzero(reasons == None)]  # noqa: E711
     assert keep == _reference_walk(t, lat, lon)
+
+
+@settings(max_examples=min(N, 25), deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
+@given(files=st.lists(st.lists(st.tuples(st.integers(0, 4000), st.integers(1, 40)), min_size=1, max_size=4),
+                      min_size=1, max_size=4))
+def test_windowed_resplit_equals_full(tmp_path_factory, files):
+    """Re-splitting only near each new file gives the same trips as re-splitting everything."""
+    from pipeline.ingest.gps_load import ingest_gps
+    from pipeline.ingest.trips import resplit_trips
+    from tests.ingest_fixtures import drive, write_csv
+
+    _count("trips windowed vs full re-split")
+    d = tmp_path_factory.mktemp("win")
+    c = connect(":memory:")
+    try:
+        for k, bursts in enumerate(files):  # each file: a few bursts of 1 Hz fixes at random offsets (s)
+            parts = [drive(n, t0=1_700_000_000 + 60 * start + 0.5 * k) for start, n in bursts]
+            t = np.concatenate([p[0] for p in parts])
+            order = np.argsort(t, kind="stable")
+            keep = order[np.r_[True, np.diff(t[order]) > 0]]
+            f = write_csv(d / f"f{k}.csv", t[keep], np.concatenate([p[1] for p in parts])[keep],
+                          np.concatenate([p[2] for p in parts])[keep], time_style="s")
+            ingest_gps(c, [f], vehicle="v", max_speed_mps=1e9)
+        q_trips = "SELECT trip_id, t_start, t_end, n_points, short FROM trips ORDER BY ALL"
+        q_pts = "SELECT t, trip_id FROM gps_points ORDER BY ALL"
+        windowed = (c.execute(q_trips).fetchall(), c.execute(q_pts).fetchall())
+        resplit_trips(c, ["v"])
+        assert (c.execute(q_trips).fetchall(), c.execute(q_pts).fetchall()) == windowed
+    finally:
+        c.close()

@@ -64,3 +64,5 @@ class FileResult:
     rows_bad: int = 0
     vehicles: list = field(default_factory=list)
     extra: dict = field(default_factory=dict)
+    #: vehicle -> (first, last) epoch microseconds of the rows added (what trips must be re-split)
+    windows: dict = field(default_factory=dict)

@@ -8,7 +8,7 @@ from pipeline.constructs.ingest import FileResult
 from pipeline.errors import KerbError
 from pipeline.ingest.can import decode_frames, failure_rows, iter_frames, load_dbc
 from pipeline.ingest.files import quarantine
-from pipeline.ingest.resample import insert_grid, to_grid
+from pipeline.ingest.resample import grid_window, insert_grid, to_grid
 from pipeline.ingest.run import ingest_files
 from pipeline.ingest.signals import load_signal_map
 from pipeline.ingest.trips import GAP_S, resplit_trips
@@ -46,7 +46,8 @@ def ingest_can(con, paths, vehicle: str, dbc, signals=None, gap_s: float = GAP_S
 
     def load(con, path, sha, run_id):
         fr = load_can_file(con, path, sha, run_id, vehicle, db, smap)
-        resplit_trips(con, [vehicle], gap_s=gap_s)
+        if fr.windows:  # ignition events and trip ids of the signal rows, in their time window
+            resplit_trips(con, [vehicle], gap_s=gap_s, windows=fr.windows)
         return fr
 
     out = ingest_files(con, paths, "can", load, {"vehicle": vehicle, "dbc": str(dbc), "signals": str(signals)},
@@ -73,6 +74,7 @@ def load_can_file(con, source, sha: str, run_id, vehicle: str, db, smap) -> File
     rows_bad = dec.frames_failed + sum(1 for r in bad)
     return FileResult(
         path=name, sha256=sha, kind="can", rows_ok=dec.frames_decoded, rows_bad=rows_bad, vehicles=[vehicle],
+        windows=grid_window(grid, vehicle),
         extra={"frames_read": dec.frames_read, "frames_decoded": dec.frames_decoded,
                "frames_unknown": dec.frames_unknown, "frames_failed": dec.frames_failed,
                "frames_other_channel": dec.frames_other_channel, "signal_rows": inserted,

@@ -57,7 +57,7 @@ def ingest_gps(con, paths, vehicle: str | None = None, fmt: str | None = None, c
     def load(con, path, sha, run_id):
         fr = load_gps_file(con, path, sha, run_id, vehicle=vehicle, fmt=fmt, columns=columns, t0=t0,
                            max_speed_mps=max_speed_mps)
-        resplit_trips(con, fr.vehicles, gap_s=gap_s)
+        resplit_trips(con, list(fr.windows), gap_s=gap_s, windows=fr.windows)
         touched.update(fr.vehicles)
         return fr
 
@@ -120,6 +120,7 @@ def load_gps_file(con, source, sha: str, run_id: int | None, vehicle: str | None
     validator = FixValidator(max_speed_mps)
     ok = bad = 0
     vehicles: set = set()
+    windows: dict = {}
     has_signals = False
     con.execute("CREATE OR REPLACE TEMP TABLE _kerb_ved_sig (vehicle_id VARCHAR, t_s DOUBLE, "
                 + ", ".join(f"{c} DOUBLE" for c in _VED_SIGNALS) + ")")
@@ -165,6 +166,11 @@ def load_gps_file(con, source, sha: str, run_id: int | None, vehicle: str | None
             ok += int(good.sum())
             bad += len(rows)
             vehicles.update(veh[good].tolist())
+            if good.any():
+                span = pd.DataFrame({"v": veh[good], "t": t_us[good]}).groupby("v")["t"].agg(["min", "max"])
+                for v, (a, b) in span.iterrows():
+                    w = windows.get(v)
+                    windows[v] = (int(a), int(b)) if w is None else (min(w[0], int(a)), max(w[1], int(b)))
             if chunk.signals is not None and good.any():
                 has_signals = True
                 sig = chunk.signals.loc[good].reset_index(drop=True)
@@ -182,7 +188,7 @@ def load_gps_file(con, source, sha: str, run_id: int | None, vehicle: str | None
         except duckdb.Error:
             pass  # the transaction already failed: the rollback drops it, keep the first error
     return FileResult(path=name, sha256=sha, kind="gps", rows_ok=ok, rows_bad=bad,
-                      vehicles=sorted(vehicles), extra=extra)
+                      vehicles=sorted(vehicles), extra=extra, windows=windows)
 
 
 def _ved_signals_to_grid(con, sha: str) -> int:

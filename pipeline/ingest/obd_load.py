@@ -12,7 +12,7 @@ from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest.files import quarantine
 from pipeline.ingest.obd import OBD_MAX_GAP_S, PidTable, _parse_bytes, decode_response, load_pid_table, \
     quantity_map, standard_table
-from pipeline.ingest.resample import insert_grid, to_grid
+from pipeline.ingest.resample import grid_window, insert_grid, to_grid
 from pipeline.ingest.run import ingest_files
 from pipeline.ingest.textio import chunked, csv_with_header, norm_name, source_name
 from pipeline.ingest.times import parse_times
@@ -52,7 +52,8 @@ def ingest_obd(con, paths, vehicle: str, pids=None, signals=None, gap_s: float =
 
     def load(con, path, sha, run_id):
         fr = load_obd_file(con, path, sha, run_id, vehicle, table, qmap)
-        resplit_trips(con, [vehicle], gap_s=gap_s)
+        if fr.windows:  # ignition events and trip ids of the signal rows, in their time window
+            resplit_trips(con, [vehicle], gap_s=gap_s, windows=fr.windows)
         return fr
 
     out = ingest_files(con, paths, "obd", load, {"vehicle": vehicle, "pids": str(pids)}, vehicle)
@@ -133,5 +134,6 @@ def load_obd_file(con, source, sha: str, run_id, vehicle: str, table: PidTable, 
     grid = to_grid({q: (np.asarray(t), np.asarray(v)) for q, (t, v) in samples.items()}, max_gap_s=OBD_MAX_GAP_S)
     inserted, overlapping = insert_grid(con, grid, vehicle, sha, "obd") if qmap else (0, 0)
     return FileResult(path=name, sha256=sha, kind="obd", rows_ok=ok, rows_bad=bad, vehicles=[vehicle],
+                      windows=grid_window(grid, vehicle),
                       extra={"rows_unknown_pid": unknown, "values": nvalues, "signal_rows": inserted,
                              "signal_rows_overlapping": overlapping})

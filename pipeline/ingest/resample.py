@@ -105,6 +105,13 @@ def derive(df: pd.DataFrame) -> pd.DataFrame:
     return df
 
 
+def grid_window(df: pd.DataFrame, vehicle_id: str) -> dict:
+    """``{vehicle: (first, last)}`` in epoch microseconds of grid rows (empty when there are none)."""
+    if df.empty:
+        return {}
+    return {vehicle_id: (int(df["t_s"].min()) * 1_000_000, int(df["t_s"].max()) * 1_000_000)}
+
+
 def insert_grid(con, df: pd.DataFrame, vehicle_id: str, file_sha256: str, source: str) -> tuple[int, int]:
     """Insert grid rows into ``can_signals``, skipping seconds this vehicle already has.
 

@@ -5,15 +5,21 @@ the ignition went off in between (``can_signals.ignition_on`` turning false; eng
 *not* a trip end for a hybrid, it is EV mode), or where the file's own trip number changes
 (VED). ``trip_id`` = ``{vehicle}-{t_start:%Y%m%dT%H%M%S}`` (UTC), so the same points give
 the same ids on every run. Trips are recomputed for the whole stream of every vehicle a file
-touched, inside that file's transaction; a trip whose points are unchanged (same id, ends
-and count) keeps its ``matched`` flag, any other is unmatched, and map-matching rows of trips
-that are no longer matched are removed.
+touched, inside that file's transaction, over the file's time window widened to every trip
+within ``gap_s`` of it (trips further away cannot change: new fixes only join or split trips
+they come near, and ignition events only add boundaries), so a nightly file costs its own
+size, not the vehicle's history. A trip whose points are unchanged (same id, ends and count)
+keeps its ``matched`` flag, any other is unmatched, and map-matching rows of trips that are no
+longer matched are removed.
 """
 
 from __future__ import annotations
 
 import duckdb
 import pandas as pd
+
+#: "Whole stream" window (epoch microseconds, 1900..2200).
+_T_ALL = (-2_208_988_800_000_000, 7_258_118_400_000_000)
 
 #: Default trip-splitting parameters.
 GAP_S = 300.0
@@ -22,7 +28,7 @@ MIN_DURATION_S = 60.0
 
 
 def resplit_trips(con, vehicles, gap_s: float = GAP_S, min_points: int = MIN_POINTS,
-                  min_duration_s: float = MIN_DURATION_S) -> dict:
+                  min_duration_s: float = MIN_DURATION_S, windows: dict | None = None) -> dict:
     """Recompute ``trips`` and ``gps_points.trip_id`` / ``can_signals.trip_id`` for vehicles.
 
     Parameters
@@ -34,6 +40,9 @@ def resplit_trips(con, vehicles, gap_s: float = GAP_S, min_points: int = MIN_POI
         Time gap that ends a trip.
     min_points, min_duration_s
         Trips with fewer fixes or shorter than this are kept but flagged ``short``.
+    windows : dict, optional
+        vehicle -> (first, last) time (epoch microseconds) of the data just added; a vehicle
+        without a window is re-split over its whole stream.
 
     Returns
     -------
@@ -43,8 +52,24 @@ def resplit_trips(con, vehicles, gap_s: float = GAP_S, min_points: int = MIN_POI
     vehicles = sorted({v for v in vehicles if v is not None})
     if not vehicles:
         return {"trips": 0, "short_trips": 0, "trips_unmatched": 0}
-    con.register("_kerb_veh", pd.DataFrame({"vehicle_id": vehicles}))
+    windows = windows or {}
+    lo = [windows.get(v, (_T_ALL[0], _T_ALL[1]))[0] for v in vehicles]
+    hi = [windows.get(v, (_T_ALL[0], _T_ALL[1]))[1] for v in vehicles]
+    con.register("_kerb_veh", pd.DataFrame({
+        "vehicle_id": vehicles,
+        "lo": pd.to_datetime(pd.Series(lo, dtype="int64"), unit="us", utc=True),
+        "hi": pd.to_datetime(pd.Series(hi, dtype="int64"), unit="us", utc=True)}))
     try:
+        # Widen each window to the trips within gap_s of it: only those can change.
+        con.execute(
+            """
+            CREATE OR REPLACE TEMP TABLE _kerb_win AS
+            SELECT w.vehicle_id, least(w.lo, coalesce(min(t.t_start), w.lo)) AS lo,
+                   greatest(w.hi, coalesce(max(t.t_end), w.hi)) AS hi
+            FROM _kerb_veh w LEFT JOIN trips t ON t.vehicle_id = w.vehicle_id
+                 AND epoch(t.t_end) >= epoch(w.lo) - ? AND epoch(t.t_start) <= epoch(w.hi) + ?
+            GROUP BY w.vehicle_id, w.lo, w.hi
+            """, [gap_s, gap_s])
         con.execute(_SPLIT_SQL, [gap_s])
         con.execute(
             """
@@ -76,7 +101,8 @@ def resplit_trips(con, vehicles, gap_s: float = GAP_S, min_points: int = MIN_POI
             FROM _kerb_new_trips n LEFT JOIN trips o ON o.vehicle_id = n.vehicle_id AND o.trip_id = n.trip_id
             """
         )
-        con.execute("DELETE FROM trips WHERE vehicle_id IN (SELECT vehicle_id FROM _kerb_veh)")
+        con.execute("DELETE FROM trips USING _kerb_win w WHERE trips.vehicle_id = w.vehicle_id "
+                    "AND trips.t_start BETWEEN w.lo AND w.hi")
         con.execute(
             "INSERT INTO trips (vehicle_id, trip_id, t_start, t_end, n_points, short, matched, split_reason) "
             "SELECT vehicle_id, trip_id, t_start, t_end, n_points, short, matched, split_reason FROM _kerb_trips"
@@ -96,7 +122,8 @@ def resplit_trips(con, vehicles, gap_s: float = GAP_S, min_points: int = MIN_POI
                 SELECT k.trip_id FROM _kerb_trips k
                 WHERE k.vehicle_id = can_signals.vehicle_id AND can_signals.t BETWEEN k.t_start AND k.t_end
                 LIMIT 1)
-            WHERE vehicle_id IN (SELECT vehicle_id FROM _kerb_veh)
+            WHERE EXISTS (SELECT 1 FROM _kerb_win w WHERE w.vehicle_id = can_signals.vehicle_id
+                          AND can_signals.t BETWEEN w.lo AND w.hi)
             """
         )
         con.execute(
@@ -112,7 +139,7 @@ def resplit_trips(con, vehicles, gap_s: float = GAP_S, min_points: int = MIN_POI
     finally:
         con.unregister("_kerb_veh")
         try:
-            for t in ("_kerb_pts", "_kerb_new_trips", "_kerb_trips"):
+            for t in ("_kerb_win", "_kerb_pts", "_kerb_new_trips", "_kerb_trips"):
                 con.execute(f"DROP TABLE IF EXISTS {t}")
         except duckdb.Error:
             pass  # the transaction already failed: the rollback drops them, keep the first error
@@ -133,8 +160,9 @@ WITH off AS (
     WHERE NOT ignition_on AND prev_on
 ), p AS (
     SELECT g.vehicle_id, g.t, g.source_trip, coalesce(o.k, 0) AS k
-    FROM gps_points g ASOF LEFT JOIN off o ON o.vehicle_id = g.vehicle_id AND g.t >= o.t
-    WHERE g.vehicle_id IN (SELECT vehicle_id FROM _kerb_veh)
+    FROM (SELECT g.vehicle_id, g.t, g.source_trip FROM gps_points g
+          JOIN _kerb_win w ON w.vehicle_id = g.vehicle_id AND g.t BETWEEN w.lo AND w.hi) g
+    ASOF LEFT JOIN off o ON o.vehicle_id = g.vehicle_id AND g.t >= o.t
 ), l AS (
     SELECT *, lag(t) OVER w AS prev_t, lag(source_trip) OVER w AS prev_trip, lag(k) OVER w AS prev_k
     FROM p WINDOW w AS (PARTITION BY vehicle_id ORDER BY t)
