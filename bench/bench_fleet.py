@@ -25,7 +25,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "bench" / "out"
 WORK = OUT / "fleet"
-DUBLIN = REPO.parent / "shared" / "data" / "dublin" / "dublin.osm.pbf"
+DUBLIN = Path(os.environ.get("KERB_DUBLIN_PBF", REPO.parent / "shared" / "data" / "dublin" / "dublin.osm.pbf"))
 
 VEHICLES = int(os.environ.get("KERB_FLEET_VEHICLES", "20"))
 DAYS = int(os.environ.get("KERB_FLEET_DAYS", "90"))
@@ -130,8 +130,10 @@ def main() -> dict:
         cfg, template = _prepare(f"dublin_{VEHICLES}x{DAYS}d", DUBLIN, vehicles, max(1, int(TRIPS_PER_DAY * DAYS)), DAYS)
         one = _nightly(cfg, template, "w1", 1)
         two = _nightly(cfg, template, "w2", 2)
-        same = one.pop("checksums") == two.pop("checksums")
+        c1, c2 = one.pop("checksums"), two.pop("checksums")
+        same = c1 == c2
         res["fleet"] = {"w1": one, "w2": two, "identical_output": same,
+                        "tables_differing": sorted(t for t in set(c1) | set(c2) if c1.get(t) != c2.get(t)),
                         "speedup_2_vs_1": round(one["wall_s"] / two["wall_s"], 2)}
         print(f"fleet: 1 worker {one['wall_s']} s, 2 workers {two['wall_s']} s, identical tables: {same}")
     if os.environ.get("KERB_SKIP_YEAR") != "1":
