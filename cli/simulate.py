@@ -62,6 +62,8 @@ def drives(
     persons_per_day: int = typer.Option(3000, "--persons-per-day", help="Walkers simulated for the pedestrian day."),
     ped_scale: float = typer.Option(1.0, "--ped-scale", help="Factor from simulated walkers to real counts (all edges)."),
     ped_scale_csv: Optional[Path] = typer.Option(None, "--ped-scale-csv", help="Per-edge factors: CSV sumo_edge_id,factor (times --ped-scale)."),
+    footfall: Optional[Path] = typer.Option(None, "--footfall", help="Real hourly counter file (Dublin footfall layout) to scale walkers to."),
+    footfall_locations: Optional[Path] = typer.Option(None, "--footfall-locations", help="Counter positions for --footfall (name,lat,lon CSV)."),
     artefacts: bool = typer.Option(True, "--artefacts/--no-artefacts", help="Inject GPS artefacts (no-fix, outliers, duplicates, dropouts, frozen)."),
     can_gzip: bool = typer.Option(False, "--can-gzip", help="Write the candump logs gzip-compressed (.log.gz, ~4x smaller)."),
     lookahead: bool = typer.Option(True, "--lookahead/--no-lookahead", hidden=True,
@@ -78,7 +80,8 @@ def drives(
                       step_length=step_length, one_off_share=one_off_share, ev_trip_share=ev_trip_share,
                       battery_kwh=battery_kwh, route_length_m=(lo_hi[0], lo_hi[1]), background_vph=background_vph,
                       pedestrians=pedestrians, persons_per_day=persons_per_day, ped_scale=ped_scale,
-                      ped_scale_csv=ped_scale_csv, artefacts=artefacts, can_gzip=can_gzip,
+                      ped_scale_csv=ped_scale_csv, footfall=footfall, footfall_locations=footfall_locations,
+                      artefacts=artefacts, can_gzip=can_gzip,
                       lookahead=lookahead)
     if sumo_net is not None:
         from pipeline.simulate.run import simulate_drives

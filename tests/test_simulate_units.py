@@ -189,3 +189,17 @@ def test_candump_gzip_is_reproducible(tmp_path):
         assert canmod.write_candump(p, frames) == len(frames)
     assert a.read_bytes() == b.read_bytes()
     assert gzip.decompress(a.read_bytes()) == plain.read_bytes()
+
+
+def test_config_errors_name_the_option(tmp_path):
+    from pipeline.errors import KerbError
+    from pipeline.simulate.run import DriveConfig, _validate
+
+    ok = tmp_path / "f.csv"
+    ok.write_text("x\n")
+    for kw, word in [({"vehicle_id": "a b"}, "--vehicle"), ({"sampling_s": -1}, "--sampling-s"),
+                     ({"routes": 0}, "--routes"), ({"footfall": ok}, "--footfall-locations"),
+                     ({"footfall": tmp_path / "missing.csv", "footfall_locations": ok}, "file not found")]:
+        cfg = DriveConfig(**{"vehicle_id": "v", "out_dir": tmp_path, **kw})
+        with pytest.raises(KerbError, match=word):
+            _validate(cfg)

@@ -87,9 +87,54 @@ def write_scaled_edgedata(src: Path, dst: Path, scale: dict[str, float] | float 
         fh.write("\n")
 
 
+def footfall_scale(net_path: Path, edgedata: Path, footfall_csv: Path, locations_csv: Path,
+                   radius_m: float = 40.0) -> tuple[float, dict]:
+    """Factor turning simulated walkers into the real counts of footfall counters.
+
+    For each counter with a location (the Dublin City Council layout, read with
+    :mod:`pipeline.mine.footfall`), the simulated walkers per hour on the walkable edges within
+    ``radius_m`` (both sidewalks of a street) are compared with the counter's mean hourly count;
+    the factor is the median of real / simulated over the counters with simulated walkers.
+
+    Returns
+    -------
+    factor : float
+    facts : dict
+        Per-counter real and simulated means, counters used, counters without walkers nearby.
+    """
+    import sumolib
+
+    from pipeline.mine import footfall
+
+    wide, _ = footfall.read_footfall(footfall_csv)
+    locs, _ = footfall.read_locations(locations_csv)
+    pairs, _, _ = footfall.match_counters(list(wide.columns), list(locs["name"]))
+    day, _ = footfall.hourly_profiles(wide[list(pairs)].rename(columns=pairs))
+    real = day.groupby("counter")["persons"].mean()
+    sim = edge_counts_per_hour(read_edgedata(edgedata))
+    # mean over all 24 hours, an hour without walkers counting as 0
+    sim_mean = sim.groupby("edge_id")["per_h"].sum() / 24.0
+    net = sumolib.net.readNet(str(net_path), withInternal=False)
+    rows = []
+    for _, loc in locs[locs["name"].isin(real.index)].iterrows():
+        x, y = net.convertLonLat2XY(loc["lon"], loc["lat"])
+        near = [e.getID() for e, _d in net.getNeighboringEdges(x, y, radius_m) if e.allows("pedestrian")]
+        rows.append({"counter": loc["name"], "real_per_h": float(real[loc["name"]]),
+                     "sim_per_h": float(sim_mean.reindex(near).fillna(0.0).sum()), "edges": len(near)})
+    facts = pd.DataFrame(rows, columns=["counter", "real_per_h", "sim_per_h", "edges"])
+    ok = facts[facts["sim_per_h"] > 0]
+    if ok.empty:
+        raise KerbError(f"{locations_csv}: no footfall counter lies within {radius_m:g} m of simulated walkers "
+                        "(is the counter file for this city? raise --persons-per-day)")
+    factor = float(np.median(ok["real_per_h"] / ok["sim_per_h"]))
+    return factor, {"footfall_factor": factor, "counters_used": int(len(ok)),
+                    "counters_without_walkers": facts.loc[facts["sim_per_h"] <= 0, "counter"].tolist(),
+                    "counters": facts.round(3).to_dict("records")}
+
+
 def simulate_pedestrians(net_path: str | Path, out_dir: str | Path, *, persons_per_day: int = 3000, seed: int = 0,
                          weights: dict[str, float] | None = None, scale: dict[str, float] | float = 1.0,
-                         step_length: float = 1.0) -> dict:
+                         step_length: float = 1.0, footfall: tuple[Path, Path] | None = None) -> dict:
     """Walk ``persons_per_day`` persons for 24 h and write their density per edge and hour.
 
     Parameters
@@ -104,6 +149,8 @@ def simulate_pedestrians(net_path: str | Path, out_dir: str | Path, *, persons_p
         Relative attractiveness per SUMO edge (origins are drawn by it); random hotspots if None.
     scale : float or dict
         Factor(s) turning simulated walkers into real counts (per edge id where a dict).
+    footfall : (footfall_csv, locations_csv), optional
+        Real counters: the counts are further multiplied by :func:`footfall_scale`.
 
     Returns
     -------
@@ -131,13 +178,17 @@ def simulate_pedestrians(net_path: str | Path, out_dir: str | Path, *, persons_p
                            end=24 * 3600.0, extra=["--ignore-route-errors", "true"])
         run_sumo(net_path, opts)
         dst = out_dir / "edgedata.xml"
-        write_scaled_edgedata(raw, dst, scale)
+        ff, facts = (1.0, None) if footfall is None else footfall_scale(net_path, raw, *footfall)
+        if isinstance(scale, dict):
+            write_scaled_edgedata(raw, dst, {e: f * ff for e, f in scale.items()}, default=ff)
+        else:
+            write_scaled_edgedata(raw, dst, scale * ff)
     # Read back the way `kerb ingest density` reads it (entered + departed per edge and hour).
     dens = edge_counts_per_hour(read_edgedata(dst)).rename(columns={"edge_id": "sumo_edge_id", "per_h": "persons"})
     dens = dens.sort_values(["sumo_edge_id", "hour"]).reset_index(drop=True)
     dens["persons"] = dens["persons"].round(3)
     dens.to_csv(out_dir / "density.csv", index=False, lineterminator="\n")
-    return {"persons": n, "edges_with_walkers": int(dens["sumo_edge_id"].nunique()),
+    return {"persons": n, "edges_with_walkers": int(dens["sumo_edge_id"].nunique()), "footfall": facts,
             "edgedata": str(dst), "density_csv": str(out_dir / "density.csv"),
             "busiest_hour": int(dens.groupby("hour")["persons"].sum().idxmax()) if len(dens) else None,
             "mean_persons_per_edge_hour": float(dens["persons"].mean()) if len(dens) else math.nan}

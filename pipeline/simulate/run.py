@@ -58,6 +58,8 @@ class DriveConfig:
     persons_per_day: int = 3000
     ped_scale: float = 1.0
     ped_scale_csv: Path | None = None
+    footfall: Path | None = None
+    footfall_locations: Path | None = None
     artefacts: bool = True
     can_gzip: bool = False
     lookahead: bool = True
@@ -75,6 +77,10 @@ def _validate(cfg: DriveConfig) -> None:
         raise KerbError(f"--routes ({cfg.routes}) and --trips ({cfg.trips}) must be at least 1")
     if cfg.battery_kwh <= 0:
         raise KerbError(f"--battery-kwh {cfg.battery_kwh}: must be > 0")
+    for p in (cfg.footfall, cfg.footfall_locations, cfg.ped_scale_csv):
+        if p is not None and not Path(p).is_file():
+            raise KerbError(f"{p}: file not found")
+    _footfall(cfg)  # both or neither
 
 
 def _zone_fn(highway: dict[str, str] | None, index: SegmentIndex, net_types: dict[str, str]):
@@ -232,7 +238,7 @@ def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highw
 
         step(f"walking {cfg.persons_per_day} pedestrians for a day")
         ped = simulate_pedestrians(net_path, out / "pedestrians", persons_per_day=cfg.persons_per_day, seed=cfg.seed,
-                                   scale=_ped_scale(cfg))
+                                   scale=_ped_scale(cfg), footfall=_footfall(cfg))
         ped = {k: (str(Path(v).relative_to(out)) if k in ("edgedata", "density_csv") else v) for k, v in ped.items()}
 
     summary = summarise(segs, trips, plan, art)
@@ -268,6 +274,12 @@ def _ped_scale(cfg: DriveConfig) -> float | dict[str, float]:
         i = int(np.flatnonzero(bad.to_numpy())[0])
         raise KerbError(f"{path}: row {i + 2}: factor {df['factor'].iat[i]!r} is not a non-negative number")
     return {e: cfg.ped_scale * float(x) for e, x in zip(df["sumo_edge_id"], f)}
+
+
+def _footfall(cfg: DriveConfig) -> tuple[Path, Path] | None:
+    if (cfg.footfall is None) != (cfg.footfall_locations is None):
+        raise KerbError("--footfall and --footfall-locations go together (counts and counter positions)")
+    return None if cfg.footfall is None else (Path(cfg.footfall), Path(cfg.footfall_locations))
 
 
 def _flush_day(out: Path, vehicle_id: str, day: str, bucket: dict, artefacts: list,
