@@ -248,3 +248,14 @@ def test_kill_leaves_whole_files_or_nothing(tmp_path, tmp_db):
         ingest_gps(c, [f], vehicle="car")
         assert c.execute("SELECT count(*) FROM gps_points").fetchone()[0] == 80_000
         assert c.execute("SELECT count(*) FROM ingested_files").fetchone()[0] == 1
+
+
+def test_duplicate_of_another_files_fix(con, tmp_path):
+    t, lat, lon, _ = drive(20)
+    ingest_gps(con, [write_csv(tmp_path / "a.csv", t, lat, lon)], vehicle="car")
+    t2, la2, lo2, _ = drive(10, t0=T0 + 15, lat0=float(lat[15]), lon0=float(lon[15]))  # 5 fixes overlap in time
+    out = ingest_gps(con, [write_csv(tmp_path / "b.csv", t2, la2, lo2)], vehicle="car")
+    assert (out["rows_ok"], out["rows_bad"]) == (5, 5)
+    q = con.execute("SELECT row_number, reason FROM quarantine ORDER BY row_number").fetchall()
+    assert [r for r, _ in q] == [2, 3, 4, 5, 6] and all("already has a fix" in why for _, why in q)
+    assert con.execute("SELECT count(*), count(DISTINCT t) FROM gps_points").fetchone() == (25, 25)

@@ -128,12 +128,7 @@ def quarantine(con: duckdb.DuckDBPyConnection, source_path, rows: list[tuple[int
             "run_id": pd.array([run_id] * len(rows), dtype="Int64"),
         }
     )
-    con.register("_kerb_quarantine_rows", df)
-    try:
-        con.execute(
-            "INSERT INTO quarantine (source_path, row_number, reason, raw, file_sha256, run_id) "
-            "SELECT source_path, row_number, reason, raw, file_sha256, run_id FROM _kerb_quarantine_rows"
-        )
-    finally:
-        con.unregister("_kerb_quarantine_rows")
+    # A relation, not a registered frame: inside the file's open transaction a registered
+    # frame would be kept alive until the commit.
+    con.from_df(df).insert_into("quarantine")
     return len(rows)

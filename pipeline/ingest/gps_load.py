@@ -136,29 +136,12 @@ def load_gps_file(con, source, sha: str, run_id: int | None, vehicle: str | None
                 "_i": np.flatnonzero(good),
             })
             dup = df.duplicated(["vehicle_id", "t"], keep="first").to_numpy()
-            dup_idx = list(df["_i"].to_numpy()[dup])
-            df = df[~dup]
-            con.register("_kerb_chunk", df)
-            try:
-                if len(df):
-                    lo, hi = df["t"].min(), df["t"].max()
-                    seen = con.execute(
-                        "SELECT c._i FROM _kerb_chunk c JOIN gps_points g ON g.vehicle_id = c.vehicle_id AND g.t = c.t "
-                        "WHERE g.t BETWEEN ? AND ?", [lo, hi]).fetchall()
-                    seen_idx = {r[0] for r in seen}
-                    con.execute(
-                        "INSERT INTO gps_points (vehicle_id, t, lat, lon, speed_kmh, trip_id, file_sha256, row_number, "
-                        "source_trip) SELECT vehicle_id, t, lat, lon, speed_kmh, trip_id, file_sha256, row_number, "
-                        "source_trip FROM _kerb_chunk c WHERE NOT EXISTS (SELECT 1 FROM gps_points g "
-                        "WHERE g.vehicle_id = c.vehicle_id AND g.t = c.t AND g.t BETWEEN ? AND ?)", [lo, hi])
-                else:
-                    seen_idx = set()
-            finally:
-                con.unregister("_kerb_chunk")
-            for i in dup_idx:
+            for i in df["_i"].to_numpy()[dup]:
                 reasons[i] = "duplicate fix (same vehicle and time as an earlier row of this file)"
-            for i in seen_idx:
-                reasons[i] = "duplicate fix (this vehicle already has a fix at this time)"
+            if (~dup).any():
+                # from_df().insert_into: a registered frame scanned inside an open transaction stays
+                # alive until the commit; a relation's does not (memory stays flat over chunks).
+                con.from_df(df.loc[~dup, _POINT_COLUMNS]).insert_into("gps_points")
             good = reasons == None  # noqa: E711
             rows = list(chunk.bad) + [(int(chunk.row_number[i]), reasons[i], chunk.raw(i))
                                       for i in np.flatnonzero(~good)]
@@ -176,9 +159,10 @@ def load_gps_file(con, source, sha: str, run_id: int | None, vehicle: str | None
                 sig = chunk.signals.loc[good].reset_index(drop=True)
                 sdf = pd.DataFrame({"vehicle_id": veh[good], "t_s": t_us[good] / 1e6,
                                     **{c: (sig[c].to_numpy() if c in sig else np.nan) for c in _VED_SIGNALS}})
-                con.register("_kerb_sig", sdf)
-                con.execute("INSERT INTO _kerb_ved_sig SELECT * FROM _kerb_sig")
-                con.unregister("_kerb_sig")
+                con.from_df(sdf).insert_into("_kerb_ved_sig")
+        n_dup = _drop_duplicates_of_earlier_fixes(con, name, sha, run_id)
+        ok -= n_dup
+        bad += n_dup
         extra = {}
         if has_signals:
             extra["signal_rows"] = _ved_signals_to_grid(con, sha)
@@ -189,6 +173,34 @@ def load_gps_file(con, source, sha: str, run_id: int | None, vehicle: str | None
             pass  # the transaction already failed: the rollback drops it, keep the first error
     return FileResult(path=name, sha256=sha, kind="gps", rows_ok=ok, rows_bad=bad,
                       vehicles=sorted(vehicles), extra=extra, windows=windows)
+
+
+_POINT_COLUMNS = ["vehicle_id", "t", "lat", "lon", "speed_kmh", "trip_id", "file_sha256", "row_number", "source_trip"]
+
+
+def _drop_duplicates_of_earlier_fixes(con, name: str, sha: str, run_id) -> int:
+    """Quarantine this file's fixes whose vehicle already has a fix at that time.
+
+    The earlier fix is from another file, or from an earlier row of this file in another
+    chunk or stream (in-chunk duplicates are caught before the insert). Done once per file,
+    set-based, after its rows are in.
+    """
+    dups = con.execute(
+        """
+        SELECT n.row_number, n.t, n.lat, n.lon, n.speed_kmh FROM gps_points n
+        WHERE n.file_sha256 = ? AND EXISTS (
+            SELECT 1 FROM gps_points o WHERE o.vehicle_id = n.vehicle_id AND o.t = n.t
+              AND (o.file_sha256 IS DISTINCT FROM n.file_sha256 OR o.row_number < n.row_number))
+        ORDER BY n.row_number
+        """, [sha]).fetchall()
+    if not dups:
+        return 0
+    con.execute("DELETE FROM gps_points WHERE file_sha256 = ? AND list_contains(?, row_number)",
+                [sha, [int(d[0]) for d in dups]])
+    quarantine(con, name, [(int(r), "duplicate fix (this vehicle already has a fix at this time)",
+                            f"{t.isoformat()},{lat},{lon},{'' if sp is None else sp}") for r, t, lat, lon, sp in dups],
+               sha, run_id)
+    return len(dups)
 
 
 def _ved_signals_to_grid(con, sha: str) -> int:

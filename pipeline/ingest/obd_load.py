@@ -123,11 +123,8 @@ def load_obd_file(con, source, sha: str, run_id, vehicle: str, table: PidTable, 
             df = pd.DataFrame(vals)
             df["t"] = pd.to_datetime(np.asarray(vals["t"], dtype=np.int64), unit="us", utc=True)
             df["file_sha256"] = sha
-            con.register("_kerb_obd", df)
-            con.execute("INSERT INTO obd_values (vehicle_id, t, header, mode_pid, name, short_name, value, unit, "
-                        "file_sha256, row_number) SELECT vehicle_id, t, header, mode_pid, name, short_name, value, "
-                        "unit, file_sha256, row_number FROM _kerb_obd")
-            con.unregister("_kerb_obd")
+            con.from_df(df[["vehicle_id", "t", "header", "mode_pid", "name", "short_name", "value", "unit",
+                            "file_sha256", "row_number"]]).insert_into("obd_values")
             nvalues += len(df)
         quarantine(con, name, qrows, sha, run_id)
         bad += len(qrows)
