@@ -29,8 +29,6 @@ import numpy as np
 from pipeline.match.routing import cache_get, cache_put, dijkstra
 
 INF = np.inf
-#: Log-score beam of the Viterbi layers (nats): e^-40 is below any probability that matters.
-BEAM = 40.0
 
 
 @nb.njit(cache=True)
@@ -63,13 +61,10 @@ def _link(a0, a1, b0, b1, dgc, bound, beta, reverse_tol, cseg, coff, score, back
     nt = min(b1 - b0, len(targets))
     for j in range(nt):
         targets[j] = cseg[b0 + j]
-    top = -INF
+    # No beam pruning: with a small beta (0.5 m on 1 Hz data) the true path can trail a wrong
+    # one by > 100 nats for a while (Kubicka track 16 lost 7 % precision with a 100-nat beam).
     for a in range(a0, a1):
-        top = max(top, score[a])
-    for a in range(a0, a1):
-        # Beam: a candidate e^BEAM times less likely than the layer's best would need the
-        # best's every continuation to be that much worse; not worth its routing work.
-        if score[a] == -INF or score[a] < top - BEAM:
+        if score[a] == -INF:
             continue
         sa = cseg[a]
         rem = length[sa] - coff[a]

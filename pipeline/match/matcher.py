@@ -20,6 +20,13 @@ from pipeline.match.routing import Router
 from pipeline.match.times import piece_rows
 
 
+def _within(ptr, cseg, coff, cdist, radius):
+    """Keep the candidates within ``radius`` (they are sorted nearest first per fix)."""
+    ok = cdist <= radius
+    c = np.r_[0, np.cumsum(ok)]
+    return c[ptr].astype(np.int64), cseg[ok], coff[ok], cdist[ok]
+
+
 def sigma_from_fixes(net: MatchNetwork, xy: np.ndarray, max_fixes: int = 2000) -> float:
     """N&K's MAD sigma from the nearest-road distances of (a subsample of) fixes."""
     xy = xy[np.isfinite(xy).all(axis=1)]
@@ -58,6 +65,8 @@ class HmmMatcher:
     MIN_BETA_SAMPLES = 30
     #: Below this share of matched fixes a trip is ``partial``.
     PARTIAL = 0.8
+    #: Search radius when sigma is still unknown (m); covers sigma up to 12 m in one search.
+    SIGMA_SEARCH_M = 60.0
 
     def __init__(self, net: MatchNetwork, params: MatchParams | None = None):
         self.net = net
@@ -84,13 +93,25 @@ class HmmMatcher:
             res.message = "coordinates outside the network's projection"
             return res
         sigma = sigma_m if sigma_m is not None else p.sigma_m
-        sigma = sigma if sigma is not None else self._sigma_from_data(xy)
-        radius = p.radius_m if p.radius_m is not None else max(35.0, 5.0 * sigma)
-        collapse = p.collapse_m if p.collapse_m is not None else min(sigma, 10.0)
-        rtol = p.reverse_tol_m if p.reverse_tol_m is not None else min(2.0 * sigma, 30.0)
+        # Stationary fixes are collapsed before anything else looks at them; without a sigma
+        # yet, 5 m (a parked receiver's wander) is the radius.
+        collapse = p.collapse_m if p.collapse_m is not None else (min(sigma, 10.0) if sigma else 5.0)
         rep, keep = collapse_stationary(xy[:, 0], xy[:, 1], collapse)
         last = np.r_[keep[1:] - 1, n - 1]
-        ptr, cseg, coff, cdist = find_candidates(self.net, xy[keep], radius, p.k)
+        kxy = xy[keep]
+        if sigma is None:
+            # One search serves both: the nearest-road distances give sigma (N&K's MAD), then
+            # the candidates are cut to the radius that sigma implies.
+            ptr, cseg, coff, cdist = find_candidates(self.net, kxy, self.SIGMA_SEARCH_M, p.k)
+            sigma = estimate_sigma(cdist[ptr[:-1][np.diff(ptr) > 0]])
+        else:
+            ptr = None
+        radius = p.radius_m if p.radius_m is not None else max(35.0, 5.0 * sigma)
+        if ptr is None or radius > self.SIGMA_SEARCH_M:
+            ptr, cseg, coff, cdist = find_candidates(self.net, kxy, radius, p.k)
+        elif radius < self.SIGMA_SEARCH_M:
+            ptr, cseg, coff, cdist = _within(ptr, cseg, coff, cdist, radius)
+        rtol = p.reverse_tol_m if p.reverse_tol_m is not None else min(2.0 * sigma, 30.0)
         has = np.diff(ptr) > 0
         if not has.any():
             res.status = "off_network"
@@ -120,9 +141,6 @@ class HmmMatcher:
         return res
 
     # -- helpers ------------------------------------------------------------------------
-    def _sigma_from_data(self, xy: np.ndarray) -> float:
-        # 60 fixes give the median within ~10 %; more would double the candidate search.
-        return sigma_from_fixes(self.net, xy, max_fixes=60)
 
     @staticmethod
     def _residuals(out, fx, fy) -> np.ndarray:

@@ -2,14 +2,58 @@
 
 Times are interpolated linearly in distance along the matched route between the fixes
 (each kept fix is on the route at its candidate's offset from the time of its first to the
-time of its last collapsed fix, so a stop stays a stop).
+time of its last collapsed fix, so a stop stays a stop). The route between consecutive fixes
+is rebuilt by the same bounded search as the transitions, compiled (a Python loop over the
+fixes cost more than the whole Viterbi decoding).
 """
 
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 
-from pipeline.match.routing import Router
+from pipeline.match.routing import Router, dijkstra
+
+
+@nb.njit(cache=True)
+def _route(seg, off, stay, limit, length, succ_ptr, succ_idx, rev, uturn_pen, dist, pred, seen,
+           done, tmark, stamp, heap_d, heap_v):
+    """Segments driven through the decoded fixes, each fix's route index and position."""
+    path = [np.int64(seg[0])]
+    starts = [0.0]
+    m = len(seg)
+    cum = np.empty(m)
+    pidx = np.empty(m, np.int64)
+    cum[0] = off[0]
+    pidx[0] = 0
+    target = np.empty(1, np.int32)
+    mids = []
+    for k in range(1, m):
+        sa, sb = seg[k - 1], seg[k]
+        if not stay[k]:
+            stamp[0] += 1
+            st = stamp[0]
+            target[0] = sb
+            dijkstra(sa, limit, target, length, succ_ptr, succ_idx, rev, uturn_pen, dist, pred, seen,
+                     done, tmark, st, heap_d, heap_v)
+            mids.clear()
+            if done[sb] == st:  # always, after Viterbi linked them; else jump honestly
+                v = pred[sb]
+                while v != sa:
+                    mids.append(np.int64(v))
+                    v = pred[v]
+            for j in range(len(mids) - 1, -2, -1):
+                s = mids[j] if j >= 0 else np.int64(sb)
+                starts.append(starts[-1] + length[path[-1]])
+                path.append(s)
+        cum[k] = max(cum[k - 1], starts[-1] + off[k])
+        pidx[k] = len(path) - 1
+    p = np.empty(len(path), np.int64)
+    sa_ = np.empty(len(path))
+    for j in range(len(path)):
+        p[j] = path[j]
+        sa_[j] = starts[j]
+    return p, sa_, cum, pidx
 
 
 def piece_rows(router: Router, seg: np.ndarray, off: np.ndarray, t_first: np.ndarray,
@@ -38,26 +82,10 @@ def piece_rows(router: Router, seg: np.ndarray, off: np.ndarray, t_first: np.nda
         ``(segment_index, t_enter, t_exit, fraction, n_fixes)`` in driving order.
     """
     length = router.net.length
-    path = [int(seg[0])]
-    starts = [0.0]
-    cum = np.empty(len(seg))
-    pidx = np.empty(len(seg), np.int64)
-    cum[0] = off[0]
-    pidx[0] = 0
-    for k in range(1, len(seg)):
-        sa, sb = int(seg[k - 1]), int(seg[k])
-        if stay[k]:
-            cum[k] = max(cum[k - 1], starts[-1] + off[k])
-        else:
-            mid = router.path(sa, sb, limit)
-            if mid is None:  # cannot happen after Viterbi linked them; keep going honestly
-                mid = ()
-            for s in (*mid, sb):
-                starts.append(starts[-1] + length[path[-1]])
-                path.append(s)
-            cum[k] = max(cum[k - 1], starts[-1] + off[k])
-        pidx[k] = len(path) - 1
-    starts_a = np.asarray(starts)
+    a = router.kernel_args()
+    path, starts_a, cum, pidx = _route(np.asarray(seg, np.int64), np.asarray(off, np.float64),
+                                       np.asarray(stay, np.bool_), float(limit), *a[:13])
+    path = path.tolist()
     xs = np.repeat(cum, 2)
     ts = np.column_stack([t_first, t_last]).ravel()
     enter = np.interp(starts_a, xs, ts)
