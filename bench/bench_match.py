@@ -302,7 +302,7 @@ def main() -> None:
         results["throughput"][f"{s:g}s_{g:g}m"] = peers_side_by_side(
             net, s, g, n_traces=8 if quick else 40, leuven_budget_s=20 if quick else 60)
     print("\n[4+6] kerb match: 1 vs 2 Dask workers; bad input", flush=True)
-    results["stage"] = stage_runs(db, net, n_traces=8 if quick else 60)
+    results["stage"] = stage_runs(db, net, n_traces=8 if quick else 300)
     print(f"\n[5] memory while matching {city}", flush=True)
     results["memory"] = peak_rss(db, n_traces=10 if quick else 60)
     results["load_avg_end"] = os.getloadavg()
