@@ -21,7 +21,7 @@ class MatchParams:
         Candidates kept per fix.
     collapse_m : float, optional
         Fixes closer than this to the last kept fix are collapsed (stationary / crawling);
-        default ``min(sigma, 10)``.
+        default ``min(sigma, 10)`` with a given sigma, else 5 m (collapsing comes first).
     reverse_tol_m : float, optional
         Backward movement along the same segment taken as noise; default ``min(2 sigma, 30)``.
     bound_factor, bound_slack_m : float

@@ -12,7 +12,8 @@ of an HMM only ever ask for short routes between nearby candidates, so a Dijkstr
 settles a handful of segments per call. Its answers go into a direct-mapped cache of fixed size
 (``cache_bits``; 2^16 slots = 1.5 MB): consecutive fixes mostly ask the same (source, target)
 pairs, so most transitions are cache hits; collisions simply overwrite, so memory never grows.
-Route reconstruction (the segments between two matched fixes) goes through a small LRU.
+:meth:`Router.path` (single route queries from Python) keeps its answers in a bounded LRU;
+the matcher's own route rebuild is compiled (:mod:`pipeline.match.times`).
 
 The kernels are compiled with numba (``cache=True`` keeps the machine code on disk, so workers
 and later runs do not recompile): a Python heap would cost ~1 µs per push, and the Viterbi loop
