@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.constructs.instance import ScheduleTable
-from pipeline.mine.probability import _remaining, segment_probabilities
+from pipeline.mine.probability import consistent_routes, segment_probabilities
 from pipeline.plan.inputs import HOURS, PlanInputs
 from pipeline.plan.knapsack import TIE_RTOL
 from pipeline.plan.problems import RobustThreshold
@@ -73,10 +73,8 @@ def origin_arrays(inp: PlanInputs, origin: str, with_routes: bool = True
     idx = np.fromiter((inp.index[s] for s in keys), dtype=np.int64, count=len(keys))
     p = np.fromiter((float(probs[s]) for s in keys), dtype=float, count=len(keys))
     rcols = []
-    for _, segs, _ in (routes if with_routes else ()):
-        tail = _remaining(segs, origin, None)
-        if tail is not None:
-            rcols.append(np.array(sorted({local[s] for s in tail}), dtype=np.int64))
+    for _, _, tail in (consistent_routes(routes, origin) if with_routes else ()):
+        rcols.append(np.array(sorted({local[s] for s in tail}), dtype=np.int64))
     return idx, p, rcols, local[origin]
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.constructs.instance import Instance, Route, SegmentData, Solution
-from pipeline.mine.probability import _remaining, segment_probabilities
+from pipeline.mine.probability import consistent_routes, segment_probabilities
 from pipeline.plan.knapsack import FEAS_TOL, solve_knapsack
 from pipeline.plan.problems import KnapsackLP, RobustLP
 
@@ -69,10 +69,7 @@ def prepare(problem: str, origin: str, budget: float, routes: tuple[Route, ...],
     seg_ids: list[str] = []
     index: dict[str, int] = {}
     route_ids, rest = [], []
-    for rid, segs, _ in triples:
-        tail = _remaining(segs, origin, None)
-        if tail is None:
-            continue
+    for rid, _, tail in consistent_routes(triples, origin):
         route_ids.append(rid)
         for s in tail:
             if s not in index:
