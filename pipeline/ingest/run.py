@@ -7,6 +7,7 @@ rerun skips what is already in (same SHA-256 = same file, whatever its name).
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Callable
 
@@ -15,6 +16,9 @@ from pipeline.db import stage_run
 from pipeline.errors import InputFileError
 from pipeline.ingest.files import file_sha256, is_ingested, record_file
 from pipeline.progress import step
+
+#: DuckDB memory cap while ingesting (env KERB_INGEST_MEMORY_LIMIT); bigger files spill to disk.
+INGEST_MEMORY_LIMIT = "1GB"
 
 #: load(con, path, sha256, run_id) -> FileResult (without the ingested_files row).
 Loader = Callable[..., FileResult]
@@ -49,6 +53,17 @@ def ingest_files(con, paths, kind: str, load: Loader, params: dict | None = None
     sums: dict = {}
     # DuckDB's own progress bar would write into the terminal (and around --json output).
     con.execute("SET enable_progress_bar = false")
+    # A file is one transaction, so its sorts/joins/updates must spill rather than grow with
+    # the file: cap DuckDB's memory for the ingest (restored afterwards).
+    old_limit = con.execute("SELECT current_setting('memory_limit')").fetchone()[0]
+    con.execute(f"SET memory_limit = '{os.environ.get('KERB_INGEST_MEMORY_LIMIT', INGEST_MEMORY_LIMIT)}'")
+    try:
+        return _ingest_each(con, paths, kind, load, params, vehicle_id, out, per_file, sums)
+    finally:
+        con.execute(f"SET memory_limit = '{old_limit}'")
+
+
+def _ingest_each(con, paths, kind, load, params, vehicle_id, out, per_file, sums) -> dict:
     for p in paths:
         path = Path(p)
         out["files"] += 1
