@@ -25,7 +25,9 @@ class MatchParams:
     reverse_tol_m : float, optional
         Backward movement along the same segment taken as noise; default ``min(2 sigma, 30)``.
     bound_factor, bound_slack_m : float
-        Route search bound = straight distance x factor + slack.
+        Route search bound = straight distance x factor + slack. 1.5 x + 100 m beat
+        2 x + 150 m on Kubicka (track 2: precision 0.951 -> 0.996) and on Dublin at 15 s, and
+        searches less: a route that long is a detour the fixes would show.
     max_speed_mps : float
         A fix reached faster than this cannot be linked (a fix jumping across the city).
     max_skip : int
@@ -45,8 +47,8 @@ class MatchParams:
     k: int = 8
     collapse_m: float | None = None
     reverse_tol_m: float | None = None
-    bound_factor: float = 2.0
-    bound_slack_m: float = 150.0
+    bound_factor: float = 1.5
+    bound_slack_m: float = 100.0
     max_speed_mps: float = 70.0
     max_skip: int = 4
     max_gap_s: float = 180.0
