@@ -100,10 +100,12 @@ def test_fraction_index_splits_a_segment_over_two_edges():
 def test_segment_table_folds_pieces_and_books_exposure():
     from pipeline.validate.metrics import run_summary, segment_table
 
+    # The last step is on an edge without segment (NaN once in a DataFrame): not booked.
     steps = pd.DataFrame({
-        "t": [1.0, 2.0, 3.0, 4.0], "segment_id": ["A", "A", "A" + TAIL, "B" + TAIL], "edge": ["e1", "e1", "e2", "e2"],
-        "speed_ms": [10.0] * 4, "ev": [True, True, False, False], "elec_wh": [5.0, 5.0, 0.0, 0.0],
-        "co2_mg": [0.0, 0.0, 900.0, 800.0], "nox_mg": [0.0, 0.0, 2.0, 1.0], "pmx_mg": [0.1] * 4})
+        "t": [1.0, 2.0, 3.0, 4.0, 5.0], "segment_id": ["A", "A", "A" + TAIL, "B" + TAIL, np.nan],
+        "edge": ["e1", "e1", "e2", "e2", "e9"], "speed_ms": [10.0] * 5, "ev": [True, True, False, False, False],
+        "elec_wh": [5.0, 5.0, 0.0, 0.0, 0.0], "co2_mg": [0.0, 0.0, 900.0, 800.0, 700.0],
+        "nox_mg": [0.0, 0.0, 2.0, 1.0, 1.0], "pmx_mg": [0.1] * 5})
     run = Run("T", "average", 8, steps, [{"segment_id": "A", "x": 0.6}, {"segment_id": "B", "x": 0.0}],
               True, False, 1.0, 4.0)
     persons = pd.DataFrame({"sumo_edge_id": ["e2"], "minute": [0], "persons_present": [3.0]})

@@ -49,7 +49,7 @@ COUNT_PERIOD_S = 60.0
 
 def base_segment(piece: str | None) -> str | None:
     """The segment a piece belongs to."""
-    if piece is None:
+    if not isinstance(piece, str):  # None (an edge without segment; NaN once in a DataFrame)
         return None
     return piece[: -len(TAIL)] if piece.endswith(TAIL) else piece
 

@@ -140,11 +140,20 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
     def walker_weight(e: str, h: int) -> float:
         return float(ew[e][h]) if e in ew else 0.0
 
+    first_pos: dict[str, dict[str, int]] = {}
+
     def decide(name, trip, seg, prefix, left):
         rest = None
         if name == "oracle":
-            k = trip.segments.index(seg) if seg in trip.segments else None
-            rest = trip.segments[k:] if k is not None else [seg]
+            # The true rest of the route: from seg in the matched sequence; a segment SUMO drives
+            # that the matcher did not list (a connector) is followed by the rest after the last
+            # matched segment driven so far.
+            pos = first_pos.setdefault(trip.trip_id, {s: i for i, s in reversed(list(enumerate(trip.segments)))})
+            if seg in pos:
+                rest = trip.segments[pos[seg]:]
+            else:
+                last = max((pos[s] for s in prefix if s in pos), default=-1)
+                rest = [seg] + trip.segments[last + 1:]
         return decide_fraction(name, pdata, Context(seg, prefix, left, trip.hour, rest))
 
     params = {"vehicle": v, "trips": trips, "budget_kwh": budget_kwh, "seed": seed, "strategies": names,
