@@ -201,17 +201,31 @@ def test_queries_during_a_nightly_never_fail(inbox):
                               text=True, cwd=REPO, env=_env())
     queries = [["runs", "--limit", "5"], ["predict", "--vehicle", "car1", "--segment", seg],
                ["schedule", "show", "--vehicle", "car1", "--segment", seg, "--budget-kwh", "0.5"]]
-    issued = failed = from_snapshot = 0
-    errors = []
-    while writer.poll() is None:
-        q = queries[issued % len(queries)]
-        cp = subprocess.run([sys.executable, "-m", "cli.main", "--db", str(db), "--json", *q], capture_output=True,
-                            text=True, cwd=REPO, env=_env())
-        issued += 1
-        from_snapshot += "answering from snapshot" in cp.stderr
-        if cp.returncode != 0:
-            failed += 1
-            errors.append(cp.stderr.strip().splitlines()[-1:])
+    import threading
+
+    counts = {"issued": 0, "failed": 0, "from_snapshot": 0}
+    errors: list = []
+    lock = threading.Lock()
+
+    def loop(k: int) -> None:   # three query processes at a time, back to back, while the batch runs
+        i = k
+        while writer.poll() is None:
+            cp = subprocess.run([sys.executable, "-m", "cli.main", "--db", str(db), "--json", *queries[i % 3]],
+                                capture_output=True, text=True, cwd=REPO, env=_env())
+            i += 1
+            with lock:
+                counts["issued"] += 1
+                counts["from_snapshot"] += "answering from snapshot" in cp.stderr
+                if cp.returncode != 0:
+                    counts["failed"] += 1
+                    errors.append(cp.stderr.strip().splitlines()[-1:])
+
+    threads = [threading.Thread(target=loop, args=(k,)) for k in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    issued, failed, from_snapshot = counts["issued"], counts["failed"], counts["from_snapshot"]
     assert writer.wait() == 0, writer.stderr.read()[-2000:]
     _record("queries_during_nightly", {"issued": issued, "failed": failed, "answered_from_snapshot": from_snapshot,
                                        "errors": errors[:5]})

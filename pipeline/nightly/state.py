@@ -20,12 +20,13 @@ import duckdb
 from pipeline.db import table_exists
 from pipeline.ingest.files import file_sha256
 
-#: Columns that differ between two runs over the same inputs: run-log ids and wall-clock times,
-#: the file-system metadata of the hash cache, and the bytes of export files (they carry their
-#: creation time). Everything else must be identical.
+#: Columns that differ between two runs over the same inputs: run-log ids and wall-clock times
+#: (``validation.wall_s`` is the replay's own duration), the file-system metadata of the hash
+#: cache, and the bytes of export files (they carry their creation time). Everything else
+#: must be identical.
 VOLATILE_COLUMNS = frozenset({
     "run_id", "schedule_run_id", "ingested_at", "created_at", "updated_at", "exported_at",
-    "started_at", "ended_at", "mtime_ns", "export_sha256",
+    "started_at", "ended_at", "mtime_ns", "export_sha256", "wall_s",
 })
 #: Rows that carry a wall-clock time in key/value tables (left out of checksums).
 VOLATILE_ROWS = {"network_meta": "key NOT IN ('built_at')"}
