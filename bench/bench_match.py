@@ -218,7 +218,8 @@ def stage_runs(db: Path, net, n_traces: int) -> dict:
         _insert_traces(work, net, traces, bad)
         cp = kerb("match", "--workers", str(workers), "--json", db=work)
         r = json.loads(cp.stdout)
-        out[f"workers_{workers}"] = {"wall_s": r["wall_s"], "fixes_per_s": r["points_per_s"], "status": r["status"]}
+        out[f"workers_{workers}"] = {"wall_s": r["wall_s"], "match_s": r["match_s"],
+                                     "fixes_per_s": r["points_per_s"], "status": r["status"]}
         con = connect(work, read_only=True)
         tables.append(con.execute("SELECT * FROM matched_segments ORDER BY ALL").df())
         if workers == 1:
@@ -230,11 +231,15 @@ def stage_runs(db: Path, net, n_traces: int) -> dict:
                 [f"b{n_traces:04d}"]).fetchone()[0])
         con.close()
         work.unlink()
-        print(f"  kerb match --workers {workers}: {r['wall_s']:.1f} s, {r['points_per_s']:,.0f} fixes/s "
-              f"(incl. Dask start-up), status {r['status']}", flush=True)
+        print(f"  kerb match --workers {workers}: stage {r['wall_s']:.1f} s ({r['points_per_s']:,.0f} fixes/s, incl. "
+              f"Dask start-up), matching {r['match_s']:.1f} s, {r['points']} fixes, status {r['status']}",
+              flush=True)
     out["identical"] = bool(tables[0].equals(tables[1]))
     out["speedup"] = out["workers_1"]["wall_s"] / out["workers_2"]["wall_s"]
-    print(f"  1 vs 2 workers identical: {out['identical']}, speed-up {out['speedup']:.2f}x")
+    out["speedup_matching"] = out["workers_1"]["match_s"] / out["workers_2"]["match_s"]
+    print(f"  1 vs 2 workers identical: {out['identical']}, speed-up {out['speedup']:.2f}x whole stage, "
+          f"{out['speedup_matching']:.2f}x matching part (cluster start-up excluded; load average "
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
     print("  bad input:")
     for row in out["bad_input"]:
         print(f"    {row['trip_id']}: {row['status']:<14} {row['n_matched']}/{row['n_fixes']} fixes  {row['message']}")

@@ -85,14 +85,16 @@ def _batches(fixes: pd.DataFrame, trips: list[tuple[str, str]], sigmas: dict) ->
     return out
 
 
-def _run_batches(batches, net, params, workers: int, scheduler: str | None) -> list[TripMatch]:
+def _run_batches(batches, net, params, workers: int, scheduler: str | None) -> tuple[list[TripMatch], float]:
+    """Results in batch order and the seconds spent matching (cluster start-up excluded)."""
     if not batches and scheduler is None:
-        return []
+        return [], 0.0
     if scheduler is None and workers <= 1:
         res = []
+        t0 = time.perf_counter()
         for b in track(batches, "matching", total=len(batches)):
             res.extend(match_batch(b, net, params))
-        return res
+        return res, time.perf_counter() - t0
     from dask.distributed import Client, LocalCluster
 
     cluster = None
@@ -107,12 +109,13 @@ def _run_batches(batches, net, params, workers: int, scheduler: str | None) -> l
                                    dashboard_address=None, silence_logs=40)
             client = Client(cluster)
         with client:
+            t0 = time.perf_counter()
             net_f = client.scatter(net, broadcast=True)
             futs = [client.submit(match_batch, b, net_f, params, pure=False) for b in batches]
             res = []
             for f in track(futs, "matching", total=len(futs)):
                 res.extend(f.result())
-            return res
+            return res, time.perf_counter() - t0
     finally:
         if cluster is not None:
             cluster.close()
@@ -184,7 +187,7 @@ def match_trips(con, vehicle: str | None = None, workers: int = 1, scheduler: st
         batches = _batches(fixes, trips, sigmas)
         # Also with nothing to match: a wrong --scheduler is reported every time, not only
         # on nights with new trips.
-        results = _run_batches(batches, net, params, workers, scheduler)
+        results, match_s = _run_batches(batches, net, params, workers, scheduler)
         seg, q = _frames(results, net, rec.run_id)
         con.execute("DELETE FROM match_quality WHERE (vehicle_id, trip_id) NOT IN "
                     "(SELECT vehicle_id, trip_id FROM trips)")
@@ -218,5 +221,6 @@ def match_trips(con, vehicle: str | None = None, workers: int = 1, scheduler: st
         "workers": workers if scheduler is None else None,
         "scheduler": scheduler,
         "wall_s": round(wall, 3),
+        "match_s": round(match_s, 3),
         "points_per_s": round(len(fixes) / wall, 1) if wall > 0 else None,
     }
