@@ -247,25 +247,36 @@ def stage_runs(db: Path, net, n_traces: int) -> dict:
     return out
 
 
-def peak_rss(db: Path, n_traces: int) -> dict:
-    """Peak RSS of a fresh process that loads the network and matches ``n_traces`` traces."""
+def peak_rss(db: Path, net, n_traces: int) -> dict:
+    """Peak RSS of a fresh process that loads the network and matches ``n_traces`` traces.
+
+    The traces are made here and handed over as a file, so the child's peak is the matcher's.
+    """
+    from pipeline.match.synthetic import make_trace
+
+    trs = [make_trace(net, 7000 + i, 3000.0, 1.0, 5.0) for i in range(n_traces)]
+    f = WORK / "rss_traces.npz"
+    np.savez(f, **{f"{k}_{i}": getattr(tr, k) for i, tr in enumerate(trs) for k in ("t", "lon", "lat")})
     code = (
-        "import resource, time, duckdb\n"
+        "import resource, duckdb, numpy as np\n"
         "from pipeline.match.compact import MatchNetwork\n"
         "from pipeline.match.matcher import HmmMatcher\n"
-        "from pipeline.match.synthetic import make_trace\n"
+        "r0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
         f"con = duckdb.connect({str(db)!r}, read_only=True); net = MatchNetwork.from_db(con); con.close()\n"
-        "m = HmmMatcher(net); n = 0\n"
-        f"trs = [make_trace(net, 7000 + i, 3000.0, 1.0, 5.0) for i in range({n_traces})]\n"
-        "base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
-        "for tr in trs:\n    m.match('v', 't', tr.t, tr.lon, tr.lat); n += len(tr.t)\n"
-        "print(n, base, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
+        f"z = np.load({str(f)!r}); m = HmmMatcher(net); n = 0\n"
+        "r1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+        f"for i in range({n_traces}):\n"
+        "    t, lon, lat = z[f't_{i}'], z[f'lon_{i}'], z[f'lat_{i}']\n"
+        "    m.match('v', 't', t, lon, lat); n += len(t)\n"
+        "print(n, r0, r1, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
     )
     cp = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
-    n, before, peak = (int(v) for v in cp.stdout.split())
-    out = {"fixes": n, "rss_before_matching_mb": before / 1024, "peak_rss_mb": peak / 1024}
-    print(f"  peak RSS {out['peak_rss_mb']:.0f} MB matching {n} fixes (process incl. Python, numba, "
-          f"shapely, DuckDB: {out['rss_before_matching_mb']:.0f} MB before the first trace)")
+    f.unlink()
+    n, r0, r1, peak = (int(v) for v in cp.stdout.split())
+    out = {"fixes": n, "rss_after_imports_mb": r0 / 1024, "rss_network_loaded_mb": r1 / 1024,
+           "peak_rss_mb": peak / 1024}
+    print(f"  peak RSS {out['peak_rss_mb']:.0f} MB matching {n} fixes on {net.n} segments "
+          f"(after imports {out['rss_after_imports_mb']:.0f} MB, network loaded {out['rss_network_loaded_mb']:.0f} MB)")
     return out
 
 
@@ -309,7 +320,7 @@ def main() -> None:
     print("\n[4+6] kerb match: 1 vs 2 Dask workers; bad input", flush=True)
     results["stage"] = stage_runs(db, net, n_traces=8 if quick else 300)
     print(f"\n[5] memory while matching {city}", flush=True)
-    results["memory"] = peak_rss(db, n_traces=10 if quick else 60)
+    results["memory"] = peak_rss(db, net, n_traces=10 if quick else 60)
     results["load_avg_end"] = os.getloadavg()
     OUT.mkdir(exist_ok=True)
     (OUT / "bench_match.json").write_text(json.dumps(results, indent=2, default=str))
