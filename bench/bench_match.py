@@ -257,18 +257,21 @@ def peak_rss(db: Path, net, n_traces: int) -> dict:
     trs = [make_trace(net, 7000 + i, 3000.0, 1.0, 5.0) for i in range(n_traces)]
     f = WORK / "rss_traces.npz"
     np.savez(f, **{f"{k}_{i}": getattr(tr, k) for i, tr in enumerate(trs) for k in ("t", "lon", "lat")})
+    # VmHWM, not ru_maxrss: Linux carries the parent's ru_maxrss over fork + exec.
     code = (
-        "import resource, duckdb, numpy as np\n"
+        "import duckdb, numpy as np\n"
+        "def hwm():\n"
+        "    return next(int(l.split()[1]) for l in open('/proc/self/status') if l.startswith('VmHWM'))\n"
         "from pipeline.match.compact import MatchNetwork\n"
         "from pipeline.match.matcher import HmmMatcher\n"
-        "r0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+        "r0 = hwm()\n"
         f"con = duckdb.connect({str(db)!r}, read_only=True); net = MatchNetwork.from_db(con); con.close()\n"
         f"z = np.load({str(f)!r}); m = HmmMatcher(net); n = 0\n"
-        "r1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+        "r1 = hwm()\n"
         f"for i in range({n_traces}):\n"
         "    t, lon, lat = z[f't_{i}'], z[f'lon_{i}'], z[f'lat_{i}']\n"
         "    m.match('v', 't', t, lon, lat); n += len(t)\n"
-        "print(n, r0, r1, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
+        "print(n, r0, r1, hwm())\n"
     )
     cp = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
     f.unlink()
@@ -318,7 +321,7 @@ def main() -> None:
         results["throughput"][f"{s:g}s_{g:g}m"] = peers_side_by_side(
             net, s, g, n_traces=8 if quick else 40, leuven_budget_s=20 if quick else 60)
     print("\n[4+6] kerb match: 1 vs 2 Dask workers; bad input", flush=True)
-    results["stage"] = stage_runs(db, net, n_traces=8 if quick else 300)
+    results["stage"] = stage_runs(db, net, n_traces=8 if quick else 1500)
     print(f"\n[5] memory while matching {city}", flush=True)
     results["memory"] = peak_rss(db, net, n_traces=10 if quick else 60)
     results["load_avg_end"] = os.getloadavg()
