@@ -10,7 +10,8 @@
 
 These need a simulated drive history (SUMO), so they are marked ``slow``:
 ``KERB_KILLS=20 .venv/bin/python -m pytest -q -m slow tests/test_reliability_kill.py``
-(``KERB_KILLS`` = kills, default 20). Figures go to ``bench/out/reliability_kill.json``.
+(``KERB_KILLS`` = kills, default 20; about 15-30 min on a busy 2-core machine). Figures go to
+``bench/out/reliability_kill.json``.
 """
 
 from __future__ import annotations
@@ -125,7 +126,9 @@ def test_kill9_during_nightly_then_rerun_equals_uninterrupted(inbox):
         while kills < KILLS:
             p = subprocess.Popen(_nightly_cmd(db, inbox["cfg"]), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                  cwd=REPO, env=_env())
-            time.sleep(rng.uniform(0.5, max(1.0, t_full)))
+            # Within a third of a full run: each rerun resumes from what the killed ones committed,
+            # so later kills of a round land in the later stages (match, mine, plan, export).
+            time.sleep(rng.uniform(0.5, max(1.0, t_full / 3)))
             if p.poll() is not None:                  # finished before the kill: this round is complete
                 break
             os.kill(p.pid, signal.SIGKILL)
