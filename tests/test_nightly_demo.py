@@ -1,10 +1,11 @@
 """``make demo`` is deterministic: two runs from scratch give the same table contents.
 
-Slow (two SUMO simulations): ``.venv/bin/python -m pytest -q -m slow tests/test_nightly_demo.py``.
+Slow (two SUMO simulations): ``KERB_SLOW=1 .venv/bin/python -m pytest -q tests/test_nightly_demo.py``.
 """
 
 from __future__ import annotations
 
+import os
 import shutil
 
 import duckdb
@@ -13,7 +14,9 @@ import pytest
 from pipeline.nightly.demo import build_demo
 from pipeline.nightly.state import table_checksums
 
-pytestmark = pytest.mark.slow
+#: Long (SUMO simulation, many batches): skipped in the default run so that CI stays fast.
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(os.environ.get("KERB_SLOW") != "1", reason="slow: run with `KERB_SLOW=1 .venv/bin/python -m pytest -q tests/test_nightly_demo.py`")]
 
 
 def _run(root, db) -> dict:

@@ -9,7 +9,7 @@
   runs: none fails (they answer from the snapshot).
 
 These need a simulated drive history (SUMO), so they are marked ``slow``:
-``KERB_KILLS=20 .venv/bin/python -m pytest -q -m slow tests/test_reliability_kill.py``
+``KERB_SLOW=1 KERB_KILLS=20 .venv/bin/python -m pytest -q tests/test_reliability_kill.py``
 (``KERB_KILLS`` = kills, default 20; about 15-30 min on a busy 2-core machine). Figures go to
 ``bench/out/reliability_kill.json``.
 """
@@ -32,7 +32,9 @@ import pytest
 from pipeline.nightly.state import table_checksums
 from tests.conftest import REPO
 
-pytestmark = pytest.mark.slow
+#: Long (SUMO simulation, many batches): skipped in the default run so that CI stays fast.
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(os.environ.get("KERB_SLOW") != "1", reason="slow: run with `KERB_SLOW=1 .venv/bin/python -m pytest -q tests/test_reliability_kill.py`")]
 
 KILLS = int(os.environ.get("KERB_KILLS", "20"))
 OUT = REPO / "bench" / "out" / "reliability_kill.json"
