@@ -4,8 +4,8 @@ Each test feeds generated files (good rows mixed with damaged ones) to a reader 
 checks the contract: the reader either refuses the whole file with one :class:`KerbError`, or
 accounts for every row (``rows_ok + rows_bad == rows written``, and the tables grew by exactly
 that much) — never another exception. Case counts per reader are written to
-``bench/out/reliability_fuzz.json``. ``KERB_FUZZ_SCALE`` multiplies them: the default 0.3 keeps the
-CI run near a minute (~3,400 cases); ``KERB_FUZZ_SCALE=1`` is the full suite (> 10,000 cases).
+``bench/out/reliability_fuzz.json``. The default run is 10,756 cases (about 40 s on an idle
+2-core machine); ``KERB_FUZZ_SCALE`` multiplies the counts (e.g. 0.2 for a quick look).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 from pipeline.db import connect
 from pipeline.errors import KerbError
 
-SCALE = float(os.environ.get("KERB_FUZZ_SCALE", "0.3"))
+SCALE = float(os.environ.get("KERB_FUZZ_SCALE", "1"))
 OUT = Path(__file__).resolve().parents[1] / "bench" / "out" / "reliability_fuzz.json"
 
 #: reader -> {"cases": n, "crashes": n, "rows_lost": n, "refused": n}
