@@ -89,7 +89,9 @@ def solve_knapsack(cost: np.ndarray, ratio: np.ndarray, budget: float,
     if len(idx):
         gcost = np.bincount(group, weights=cost[idx])
         before = np.concatenate([[0.0], np.cumsum(gcost)[:-1]])
-        frac = np.clip((left - before) / gcost, 0.0, 1.0)
+        # Denormal group costs overflow to inf; the clip turns that into the right 0 or 1.
+        with np.errstate(over="ignore"):
+            frac = np.clip((left - before) / gcost, 0.0, 1.0)
         x[idx] = frac[group]
     used = float(cost @ x)
     return KnapsackResult("optimal", x, float((cost * ratio) @ x), used, forced_cost)
