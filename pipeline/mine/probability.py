@@ -126,7 +126,7 @@ def distributions(kept: list[tuple[str, float | Fraction, list[str]]]) -> tuple[
     if not total:
         return p, nxt
     for _, c, rest in kept:
-        for s in set(rest):
+        for s in dict.fromkeys(rest):  # ordered: float sums must not depend on the hash seed
             p[s] = p.get(s, 0) + c
         key = rest[1] if len(rest) > 1 else END
         nxt[key] = nxt.get(key, 0) + c
