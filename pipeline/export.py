@@ -24,17 +24,16 @@ HOURS = 24
 
 
 def network_fingerprint(con) -> str:
-    """``network_meta['fingerprint']`` when the network stage set one, else a SHA-256 of ``segments``."""
+    """``network_meta['fingerprint']`` as the network stage stored it, else computed the same way."""
     if table_exists(con, "network_meta"):
         row = con.execute("SELECT value FROM network_meta WHERE key = 'fingerprint'").fetchone()
         if row and row[0]:
             return str(row[0])
-    h = hashlib.sha256()
-    if table_exists(con, "segments"):
-        for sid, a, b, length in con.execute(
-                "SELECT segment_id, from_node, to_node, length_m FROM segments ORDER BY segment_id").fetchall():
-            h.update(f"{sid}|{a}|{b}|{length!r}\n".encode())
-    return "sha256:" + h.hexdigest()
+    if not table_exists(con, "segments"):
+        return hashlib.sha256(b"").hexdigest()
+    from pipeline.network import network_fingerprint as from_segments
+
+    return from_segments(con)
 
 
 def _payload(rows: list) -> tuple[bytes, str, int]:

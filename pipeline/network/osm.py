@@ -12,13 +12,13 @@ tags with the same regex semantics (``!~`` means "absent or no regex match").
 
 from __future__ import annotations
 
-import hashlib
 import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.errors import InputFileError, KerbError
+from pipeline.ingest.files import file_sha256
 
 #: Suffixes we accept (libosmium picks the format from them).
 SUFFIXES = (".osm", ".osm.gz", ".osm.bz2", ".osm.pbf", ".pbf")
@@ -79,15 +79,6 @@ class OsmExtract:
     n_clipped_ways: int
     sha256: str
     way_tags: dict[int, dict[str, str]]
-
-
-def file_sha256(path: Path) -> str:
-    """SHA-256 of a file's bytes (hex)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def check_osm_path(path: Path) -> None:
