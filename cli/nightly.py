@@ -17,12 +17,7 @@ def nightly(
     scheduler: str = typer.Option(None, "--scheduler", help="Address of an existing Dask scheduler (tcp://host:8786)."),
 ) -> None:
     """One incremental batch: ingest new files, match, mine, plan, validate a sample, export what changed."""
-    import sys
-
-    from pipeline.nightly.batch import pin_hash_seed, run_nightly
-
-    pin_hash_seed(["-m", "cli.main", *sys.argv[1:]] if sys.argv[0].endswith("main.py") else
-                  [sys.argv[0], *sys.argv[1:]])
+    from pipeline.nightly.batch import run_nightly
 
     out = run_nightly(config, db_path(), workers=workers, scheduler=scheduler)
 

@@ -276,28 +276,6 @@ class _Batch:
         self.note("export", out or "unchanged")
 
 
-#: Python's per-process hash randomisation changes the iteration order of sets of strings, and
-#: with it the order of floating-point sums in stages that iterate over sets: results then
-#: differ in the last bit from run to run. A batch must be reproducible, so it runs with a
-#: fixed seed (Dask workers inherit it).
-HASH_SEED = "0"
-
-
-def pin_hash_seed(argv: list[str]) -> None:
-    """Re-execute this process with ``PYTHONHASHSEED`` fixed, unless it already is.
-
-    ``execv`` keeps the process id, so a supervisor (or ``kill -9``) still sees one process.
-    """
-    if os.environ.get("PYTHONHASHSEED") == HASH_SEED:
-        return
-    os.environ["PYTHONHASHSEED"] = HASH_SEED
-    import sys
-
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os.execv(sys.executable, [sys.executable, *argv])
-
-
 def run_nightly(config_path: str | os.PathLike, db_path: str | os.PathLike, workers: int = 1,
                 scheduler: str | None = None) -> dict:
     """Run one incremental nightly batch.

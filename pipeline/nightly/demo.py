@@ -126,9 +126,6 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--days", type=int, default=14, help="days the history spans (default 14)")
     ap.add_argument("--workers", type=int, default=1, help="Dask workers for the heavy stages")
     args = ap.parse_args(argv)
-    from pipeline.nightly.batch import pin_hash_seed
-
-    pin_hash_seed(["-m", "pipeline.nightly.demo", *(sys.argv[1:] if argv is None else argv)])
     os.environ.setdefault("KERB_PROGRESS", "1")
     from pipeline.errors import KerbError
 
