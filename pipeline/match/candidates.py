@@ -1,11 +1,12 @@
 """Candidate road positions for each fix: segments within a radius, nearest first.
 
-One STRtree envelope query for the whole trace (shapely 2 is vectorised), then, per (fix,
-segment) pair, the projection onto the segment's polyline: distance and offset from the start
-in one pass over the vertices, compiled with numba (GEOS ``distance`` + ``line_locate_point``
-walk the line twice and pay a call per pair). Only the ``k`` nearest segments of each fix
-are kept: beyond that the emission term makes them irrelevant and they would only cost
-transition work.
+A uniform grid over the segments' polyline pieces (built once per network, a few MB) and one
+compiled pass over the fixes: for each fix the grid cells its search box touches, each segment
+met there once, its exact projection (distance and offset from the start in one walk over the
+vertices) and an insertion into the fix's ``k`` best. No per-pair arrays, no global sort and no
+Python per fix: the STRtree query + numpy filtering + lexsort this replaces cost 4 µs a fix, more
+than the Viterbi decoding. Only the ``k`` nearest segments of each fix are kept: beyond that the
+emission term makes them irrelevant and they would only cost transition work.
 """
 
 from __future__ import annotations
@@ -14,56 +15,177 @@ import math
 
 import numba as nb
 import numpy as np
-import shapely
 
-from pipeline.match.compact import MatchNetwork
+#: Grid cell side (m): about a search radius, so a query touches ~3 x 3 cells.
+CELL_M = 50.0
+#: Most cells in a grid (the cell grows for very large networks; 8 bytes a cell).
+MAX_CELLS = 1 << 22
 
 
 @nb.njit(cache=True)
-def project(pi, si, px, py, xy, geom_ptr):
-    """Distance from fix ``pi[j]`` to segment ``si[j]`` and the offset (along the polyline,
-    in geometry metres) of the nearest point, for every pair ``j``."""
-    n = len(pi)
-    dist = np.empty(n)
-    off = np.empty(n)
-    for j in range(n):
-        x, y = px[pi[j]], py[pi[j]]
-        s = si[j]
-        best = np.inf
-        best_off = 0.0
-        along = 0.0
-        for v in range(geom_ptr[s], geom_ptr[s + 1] - 1):
-            ax, ay = xy[v, 0], xy[v, 1]
-            dx, dy = xy[v + 1, 0] - ax, xy[v + 1, 1] - ay
-            seg2 = dx * dx + dy * dy
-            u = 0.0
-            if seg2 > 0.0:
-                u = min(max(((x - ax) * dx + (y - ay) * dy) / seg2, 0.0), 1.0)
-            qx, qy = ax + u * dx - x, ay + u * dy - y
-            d = math.sqrt(qx * qx + qy * qy)
-            seg_len = math.sqrt(seg2)
-            if d < best:
-                best = d
-                best_off = along + u * seg_len
-            along += seg_len
-        dist[j] = best
-        off[j] = best_off
-    return dist, off
+def _project_one(x, y, s, xy, geom_ptr):
+    """Distance from ``(x, y)`` to segment ``s`` and the offset of the nearest point (geometry m)."""
+    best = np.inf
+    best_off = 0.0
+    along = 0.0
+    for v in range(geom_ptr[s], geom_ptr[s + 1] - 1):
+        ax, ay = xy[v, 0], xy[v, 1]
+        dx, dy = xy[v + 1, 0] - ax, xy[v + 1, 1] - ay
+        seg2 = dx * dx + dy * dy
+        u = 0.0
+        if seg2 > 0.0:
+            u = min(max(((x - ax) * dx + (y - ay) * dy) / seg2, 0.0), 1.0)
+        qx, qy = ax + u * dx - x, ay + u * dy - y
+        d = math.sqrt(qx * qx + qy * qy)
+        seg_len = math.sqrt(seg2)
+        if d < best:
+            best = d
+            best_off = along + u * seg_len
+        along += seg_len
+    return best, best_off
 
 
-def find_candidates(net: MatchNetwork, xy: np.ndarray, radius: float, k: int):
+@nb.njit(cache=True)
+def _grid_pairs(xy, geom_ptr, x0, y0, cell, nx, ny):
+    """(cell, segment) of every cell a polyline piece's bounding box touches (with repeats)."""
+    n = len(geom_ptr) - 1
+    total = 0
+    for pas in range(2):
+        if pas == 1:
+            cells = np.empty(total, np.int64)
+            segs = np.empty(total, np.int64)
+        k = 0
+        for s in range(n):
+            for v in range(geom_ptr[s], geom_ptr[s + 1] - 1):
+                w = v + 1
+                i0 = int((min(xy[v, 0], xy[w, 0]) - x0) / cell)
+                i1 = int((max(xy[v, 0], xy[w, 0]) - x0) / cell)
+                j0 = int((min(xy[v, 1], xy[w, 1]) - y0) / cell)
+                j1 = int((max(xy[v, 1], xy[w, 1]) - y0) / cell)
+                for j in range(max(j0, 0), min(j1, ny - 1) + 1):
+                    for i in range(max(i0, 0), min(i1, nx - 1) + 1):
+                        if pas == 1:
+                            cells[k] = j * nx + i
+                            segs[k] = s
+                        k += 1
+        total = k
+    return cells, segs
+
+
+class Grid:
+    """Uniform grid over a network's polyline pieces: ``cell_ptr`` (CSR) into ``cell_seg``.
+
+    A segment is listed in every cell that the bounding box of one of its pieces touches, so
+    every segment passing within ``r`` of a point is listed in a cell of the point's
+    ``2r``-box: the query finds exactly the segments within the radius.
+
+    Parameters
+    ----------
+    xy, geom_ptr : numpy.ndarray
+        The network's vertices and per-segment vertex ranges (:class:`MatchNetwork`).
+    """
+
+    def __init__(self, xy: np.ndarray, geom_ptr: np.ndarray):
+        lo = xy.min(axis=0) if len(xy) else np.zeros(2)
+        hi = xy.max(axis=0) if len(xy) else np.ones(2)
+        span = np.maximum(hi - lo, 1.0)
+        cell = max(CELL_M, float(np.sqrt(span[0] * span[1] / MAX_CELLS)))
+        self.x0, self.y0, self.cell = float(lo[0]), float(lo[1]), cell
+        self.nx, self.ny = int(span[0] // cell) + 1, int(span[1] // cell) + 1
+        cells, segs = _grid_pairs(xy, geom_ptr, self.x0, self.y0, cell, self.nx, self.ny)
+        n = max(len(geom_ptr) - 1, 1)
+        key = np.unique(cells * n + segs)  # sorted by cell, then segment
+        self.cell_seg = (key % n).astype(np.int32)
+        self.cell_ptr = np.zeros(self.nx * self.ny + 1, np.int64)
+        np.cumsum(np.bincount(key // n, minlength=self.nx * self.ny), out=self.cell_ptr[1:])
+        # Search scratch (one per process, like the Router's; not thread-safe).
+        self.mark = np.zeros(len(geom_ptr) - 1, np.int64)
+        self.stamp = np.zeros(1, np.int64)
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held by the grid."""
+        return self.cell_seg.nbytes + self.cell_ptr.nbytes + self.mark.nbytes
+
+
+@nb.njit(cache=True)
+def candidates_kernel(px, py, radius, k, xy, geom_ptr, geom_len, length, x0, y0, cell, nx, ny,
+                      cell_ptr, cell_seg, mark, stamp):
+    """Up to ``k`` segments within ``radius`` of every fix, sorted by (distance, index).
+
+    ``mark`` (one per segment) dedups segments met in several cells: ``mark[s] == stamp[0]``
+    once ``s`` has been looked at for the current fix; the stamp advances per fix, so the
+    array never needs clearing.
+    """
+    m = len(px)
+    k = max(k, 1)
+    ptr = np.zeros(m + 1, np.int64)
+    seg = np.empty(m * k, np.int32)
+    off = np.empty(m * k)
+    dist = np.empty(m * k)
+    bd = np.empty(k)
+    bs = np.empty(k, np.int32)
+    bo = np.empty(k)
+    c = 0
+    for p in range(m):
+        x, y = px[p], py[p]
+        nb_ = 0
+        stamp[0] += 1
+        st = stamp[0]
+        if not (math.isfinite(x) and math.isfinite(y)):
+            ptr[p + 1] = c
+            continue
+        i0 = max(int(math.floor((x - radius - x0) / cell)), 0)
+        i1 = min(int(math.floor((x + radius - x0) / cell)), nx - 1)
+        j0 = max(int(math.floor((y - radius - y0) / cell)), 0)
+        j1 = min(int(math.floor((y + radius - y0) / cell)), ny - 1)
+        for j in range(j0, j1 + 1):
+            for i in range(i0, i1 + 1):
+                q = j * nx + i
+                for e in range(cell_ptr[q], cell_ptr[q + 1]):
+                    s = cell_seg[e]
+                    if mark[s] == st:
+                        continue
+                    mark[s] = st
+                    d, o = _project_one(x, y, s, xy, geom_ptr)
+                    if d > radius:
+                        continue
+                    if nb_ == k and (d > bd[k - 1] or (d == bd[k - 1] and s > bs[k - 1])):
+                        continue
+                    # Insertion into the sorted k best (ties: lower segment index first).
+                    r = nb_ if nb_ < k else k - 1
+                    while r > 0 and (bd[r - 1] > d or (bd[r - 1] == d and bs[r - 1] > s)):
+                        if r < k:
+                            bd[r], bs[r], bo[r] = bd[r - 1], bs[r - 1], bo[r - 1]
+                        r -= 1
+                    bd[r], bs[r], bo[r] = d, s, o
+                    if nb_ < k:
+                        nb_ += 1
+        for r in range(nb_):
+            s = bs[r]
+            g = geom_len[s]
+            o = (bo[r] / max(g, 1e-9) if g > 0 else 0.0) * length[s]
+            seg[c] = s
+            off[c] = min(max(o, 0.0), length[s])
+            dist[c] = bd[r]
+            c += 1
+        ptr[p + 1] = c
+    return ptr, seg[:c].copy(), off[:c].copy(), dist[:c].copy()
+
+
+def find_candidates(net, xy: np.ndarray, radius: float, k: int):
     """Candidates of every fix.
 
     Parameters
     ----------
     net : MatchNetwork
-        The network (its STRtree is built on first use).
+        The network (its grid is built on first use).
     xy : numpy.ndarray, shape (m, 2)
         Fixes in the network's metric CRS.
     radius : float
         Search radius in metres.
     k : int
-        Keep at most ``k`` candidates per fix (nearest first).
+        Keep at most ``k`` candidates per fix (nearest first; equal distances: lower index).
 
     Returns
     -------
@@ -72,33 +194,13 @@ def find_candidates(net: MatchNetwork, xy: np.ndarray, radius: float, k: int):
     seg : numpy.ndarray of int32
         Segment index of each candidate.
     off : numpy.ndarray of float64
-        Offset of the projection point from the segment's start (m).
+        Offset of the projection point from the segment's start, rescaled to ``length_m``
+        (geodesic) so that it adds up with routed lengths (m).
     dist : numpy.ndarray of float64
         Distance from the fix to the projection point (m).
     """
-    m = len(xy)
-    if m == 0:
-        return np.zeros(1, np.int64), np.zeros(0, np.int32), np.zeros(0), np.zeros(0)
-    # Envelope-only query (cheap), then the exact projection of every hit and the radius filter.
-    boxes = shapely.box(xy[:, 0] - radius, xy[:, 1] - radius, xy[:, 0] + radius, xy[:, 1] + radius)
-    pi, si = net.tree.query(boxes)
-    d, off = project(pi, si, np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]), net.xy,
-                     net.geom_ptr)
-    near = d <= radius
-    pi, si, d, off = pi[near], si[near], d[near], off[near]
-    # Sort by fix, then distance, then segment index (a deterministic tie-break: twins of a
-    # two-way road lie at exactly the same distance).
-    order = np.lexsort((si, d, pi))
-    pi, si, d, off = pi[order], si[order], d[order], off[order]
-    counts = np.bincount(pi, minlength=m)
-    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    rank = np.arange(len(pi)) - np.repeat(start, counts)
-    keep = rank < k
-    pi, si, d, off = pi[keep], si[keep], d[keep], off[keep]
-    # Offsets are rescaled to ``length_m`` (geodesic) so that they add up with routed lengths.
-    geo_len = net.geom_length[si]
-    off = np.where(geo_len > 0, off / np.maximum(geo_len, 1e-9), 0.0) * net.length[si]
-    off = np.minimum(np.maximum(off, 0.0), net.length[si])
-    ptr = np.zeros(m + 1, np.int64)
-    ptr[1:] = np.cumsum(np.bincount(pi, minlength=m))
-    return ptr, si.astype(np.int32), off.astype(np.float64), d.astype(np.float64)
+    g = net.grid
+    xy = np.asarray(xy, np.float64)
+    return candidates_kernel(np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]),
+                             float(radius), int(k), net.xy, net.geom_ptr, net.geom_length, net.length,
+                             g.x0, g.y0, g.cell, g.nx, g.ny, g.cell_ptr, g.cell_seg, g.mark, g.stamp)

@@ -54,7 +54,7 @@ class MatchNetwork:
     crs: str
     osm_way_id: np.ndarray
     _lines: np.ndarray | None = field(default=None, repr=False, compare=False)
-    _tree: object | None = field(default=None, repr=False, compare=False)
+    _grid: object | None = field(default=None, repr=False, compare=False)
     _index: dict | None = field(default=None, repr=False, compare=False)
     _to_metric: object | None = field(default=None, repr=False, compare=False)
     _fp: str | None = field(default=None, repr=False, compare=False)
@@ -136,7 +136,7 @@ class MatchNetwork:
     # -- derived, rebuilt lazily (not pickled) -----------------------------------------
     def __getstate__(self):
         state = dict(self.__dict__)
-        for k in ("_lines", "_tree", "_index", "_to_metric", "_geom_length"):
+        for k in ("_lines", "_grid", "_index", "_to_metric", "_geom_length"):
             state[k] = None
         return state
 
@@ -164,11 +164,13 @@ class MatchNetwork:
         return self._geom_length
 
     @property
-    def tree(self) -> shapely.STRtree:
-        """STRtree over :attr:`lines`."""
-        if self._tree is None:
-            self._tree = shapely.STRtree(self.lines)
-        return self._tree
+    def grid(self):
+        """Spatial index of the candidate search (:class:`~pipeline.match.candidates.Grid`)."""
+        if self._grid is None:
+            from pipeline.match.candidates import Grid
+
+            self._grid = Grid(self.xy, self.geom_ptr)
+        return self._grid
 
     @property
     def index(self) -> dict:

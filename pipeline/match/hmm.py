@@ -56,11 +56,12 @@ def collapse_stationary(x, y, radius):
 @nb.njit(cache=True)
 def _link(a0, a1, b0, b1, dgc, bound, beta, reverse_tol, cseg, coff, score, back, rdist, stay,
           targets, length, succ_ptr, succ_idx, rev, uturn_pen, dist, pred, seen, done, tmark, stamp,
-          heap_d, heap_v, ck_s, ck_t, c_val, c_lim):
+          heap_d, heap_v, cache):
     """Best transitions from layer ``a0:a1`` into layer ``b0:b1``; True if any exists."""
     nt = min(b1 - b0, len(targets))
     for j in range(nt):
         targets[j] = cseg[b0 + j]
+    dd = np.empty(b1 - b0)  # D(sa -> sb) of the current source, looked up once per pair
     # No beam pruning: with a small beta (0.5 m on 1 Hz data) the true path can trail a wrong
     # one by > 100 nats for a while (Kubicka track 16 lost 7 % precision with a 100-nat beam).
     for a in range(a0, a1):
@@ -69,25 +70,31 @@ def _link(a0, a1, b0, b1, dgc, bound, beta, reverse_tol, cseg, coff, score, back
         sa = cseg[a]
         rem = length[sa] - coff[a]
         lim = bound - rem
-        # Is a search needed (a target neither on the same segment ahead nor cached)?
-        need = False
         if lim >= 0.0:
+            # A search is needed when a target is neither on the same segment ahead nor cached.
+            need = False
             for b in range(b0, b1):
                 sb = cseg[b]
                 if sb == sa and coff[b] >= coff[a] - reverse_tol:
+                    dd[b - b0] = INF  # never used: staying ahead needs no route
                     continue
-                hit, _ = cache_get(ck_s, ck_t, c_val, c_lim, sa, sb, lim)
+                hit, v = cache_get(cache, sa, sb, lim)
                 if not hit:
                     need = True
                     break
-        if need:
-            stamp[0] += 1
-            st = stamp[0]
-            dijkstra(sa, lim, targets[:nt], length, succ_ptr, succ_idx, rev, uturn_pen,
-                     dist, pred, seen, done, tmark, st, heap_d, heap_v)
-            for j in range(nt):
-                t = targets[j]
-                cache_put(ck_s, ck_t, c_val, c_lim, sa, t, dist[t] if done[t] == st else INF, lim)
+                dd[b - b0] = v
+            if need:
+                stamp[0] += 1
+                st = stamp[0]
+                dijkstra(sa, lim, targets[:nt], length, succ_ptr, succ_idx, rev, uturn_pen,
+                         dist, pred, seen, done, tmark, st, heap_d, heap_v)
+                for j in range(nt):
+                    t = targets[j]
+                    v = dist[t] if done[t] == st else INF
+                    cache_put(cache, sa, t, v, lim)
+                    dd[j] = v
+                for j in range(nt, b1 - b0):
+                    dd[j] = INF  # beyond the target buffer: never searched
         for b in range(b0, b1):
             sb = cseg[b]
             if sb == sa:
@@ -105,10 +112,10 @@ def _link(a0, a1, b0, b1, dgc, bound, beta, reverse_tol, cseg, coff, score, back
                     continue
             if lim < 0.0:
                 continue
-            hit, dd = cache_get(ck_s, ck_t, c_val, c_lim, sa, sb, lim)
-            if not hit or dd == INF:
+            d = dd[b - b0]
+            if d == INF:
                 continue
-            r = rem + dd + coff[b]
+            r = rem + d + coff[b]
             if r > bound:
                 continue
             v = score[a] - abs(r - dgc) / beta
@@ -127,7 +134,7 @@ def _link(a0, a1, b0, b1, dgc, bound, beta, reverse_tol, cseg, coff, score, back
 def viterbi(ptr, cseg, coff, cdist, fx, fy, ft, sigma, beta, bound_factor, bound_slack,
             max_speed, max_gap_s, breakage_m, reverse_tol, max_skip,
             length, succ_ptr, succ_idx, rev, uturn_pen, dist, pred, seen, done, tmark, stamp,
-            heap_d, heap_v, ck_s, ck_t, c_val, c_lim):
+            heap_d, heap_v, cache):
     """Decode the most likely candidate per fix; every fix must have >= 1 candidate.
 
     A fix that cannot be linked to the last linked one (an outlier) is skipped, up to
@@ -171,7 +178,7 @@ def viterbi(ptr, cseg, coff, cdist, fx, fy, ft, sigma, beta, bound_factor, bound
                 linked = _link(a0, a1, b0, b1, dgc, dgc * bound_factor + bound_slack, beta,
                                reverse_tol, cseg, coff, score, back, rdist, stay, targets,
                                length, succ_ptr, succ_idx, rev, uturn_pen, dist, pred, seen,
-                               done, tmark, stamp, heap_d, heap_v, ck_s, ck_t, c_val, c_lim)
+                               done, tmark, stamp, heap_d, heap_v, cache)
         if linked:
             for b in range(b0, b1):
                 if score[b] > -INF:
@@ -209,16 +216,18 @@ def viterbi(ptr, cseg, coff, cdist, fx, fy, ft, sigma, beta, bound_factor, bound
     return choice, start, score, rdist, stay
 
 
-def estimate_sigma(nearest: np.ndarray, lo: float = 2.0, hi: float = 40.0) -> float:
+@nb.njit(cache=True)
+def estimate_sigma(nearest, lo=2.0, hi=40.0):
     """N&K's robust sigma: ``1.4826 * median`` of the nearest-road distances, clipped."""
     if len(nearest) == 0:
         return lo
-    return float(np.clip(1.4826 * np.median(nearest), lo, hi))
+    return min(max(1.4826 * np.median(nearest), lo), hi)
 
 
-def estimate_beta(residuals: np.ndarray, lo: float = 0.5, hi: float = 50.0) -> float:
+@nb.njit(cache=True)
+def estimate_beta(residuals, lo=0.5, hi=50.0):
     """N&K's beta: ``median |d_route - d_gc| / ln 2``, clipped."""
     residuals = residuals[np.isfinite(residuals)]
     if len(residuals) == 0:
         return lo
-    return float(np.clip(np.median(residuals) / math.log(2.0), lo, hi))
+    return min(max(np.median(residuals) / math.log(2.0), lo), hi)

@@ -10,7 +10,7 @@ of an HMM only ever ask for short routes between nearby candidates, so a Dijkstr
 * never goes beyond the bound (straight-line distance x factor + slack),
 
 settles a handful of segments per call. Its answers go into a direct-mapped cache of fixed size
-(``cache_bits``; 2^16 slots = 1.5 MB): consecutive fixes mostly ask the same (source, target)
+(``cache_bits``; 2^16 slots = 2 MB): consecutive fixes mostly ask the same (source, target)
 pairs, so most transitions are cache hits; collisions simply overwrite, so memory never grows.
 :meth:`Router.path` (single route queries from Python) keeps its answers in a bounded LRU;
 the matcher's own route rebuild is compiled (:mod:`pipeline.match.times`).
@@ -125,24 +125,24 @@ def _slot(s, t, mask):
 
 
 @nb.njit(cache=True)
-def cache_get(ck_s, ck_t, c_val, c_lim, s, t, limit):
+def cache_get(cache, s, t, limit):
     """Cached ``D(s -> t)``: (True, value) when known for this ``limit``, else (False, 0)."""
-    i = _slot(s, t, len(ck_s) - 1)
-    if ck_s[i] == s and ck_t[i] == t:
-        v = c_val[i]
-        if v < INF or c_lim[i] >= limit:
+    i = _slot(s, t, len(cache) - 1)
+    if cache[i, 0] == s and cache[i, 1] == t:
+        v = cache[i, 2]
+        if v < INF or cache[i, 3] >= limit:
             return True, v
     return False, 0.0
 
 
 @nb.njit(cache=True)
-def cache_put(ck_s, ck_t, c_val, c_lim, s, t, value, limit):
+def cache_put(cache, s, t, value, limit):
     """Store ``D(s -> t)`` (``inf`` meaning "farther than ``limit``")."""
-    i = _slot(s, t, len(ck_s) - 1)
-    ck_s[i] = s
-    ck_t[i] = t
-    c_val[i] = value
-    c_lim[i] = limit
+    i = _slot(s, t, len(cache) - 1)
+    cache[i, 0] = s
+    cache[i, 1] = t
+    cache[i, 2] = value
+    cache[i, 3] = limit
 
 
 class Router:
@@ -154,7 +154,7 @@ class Router:
     uturn_penalty_m : float
         Extra cost of a U-turn onto the reverse twin.
     cache_bits : int
-        The distance cache has ``2**cache_bits`` slots (24 bytes each).
+        The distance cache has ``2**cache_bits`` slots (32 bytes each).
     path_cache : int
         Entries of the route LRU.
     """
@@ -174,11 +174,10 @@ class Router:
         self.heap_v = np.zeros(cap, np.int32)
         # stamp[0] is the search counter, kept in an array so numba kernels can advance it.
         self.stamp = np.zeros(1, np.int64)
-        size = 1 << cache_bits
-        self.ck_s = np.full(size, -1, np.int32)
-        self.ck_t = np.full(size, -1, np.int32)
-        self.c_val = np.zeros(size)
-        self.c_lim = np.zeros(size)
+        # One row per slot, (source, target, distance, limit): a lookup touches one cache line
+        # (four parallel arrays cost four misses, the Viterbi loop's main cost when warm).
+        self.cache = np.zeros((1 << cache_bits, 4))
+        self.cache[:, 0] = -1.0
         self._paths: OrderedDict = OrderedDict()
         self._path_cache = path_cache
 
@@ -187,7 +186,7 @@ class Router:
         n = self.net
         return (n.length, n.succ_ptr, n.succ_idx, n.rev, self.uturn_penalty_m,
                 self.dist, self.pred, self.seen, self.done, self.tmark, self.stamp,
-                self.heap_d, self.heap_v, self.ck_s, self.ck_t, self.c_val, self.c_lim)
+                self.heap_d, self.heap_v, self.cache)
 
     def distance(self, src: int, dst: int, limit: float = 5000.0) -> float:
         """``D(src -> dst)`` in metres (``inf`` beyond ``limit``)."""

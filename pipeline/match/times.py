@@ -12,7 +12,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from pipeline.match.routing import Router, dijkstra
+from pipeline.match.routing import dijkstra
 
 
 @nb.njit(cache=True)
@@ -56,62 +56,72 @@ def _route(seg, off, stay, limit, length, succ_ptr, succ_idx, rev, uturn_pen, di
     return p, sa_, cum, pidx
 
 
-def piece_rows(router: Router, seg: np.ndarray, off: np.ndarray, t_first: np.ndarray,
-               t_last: np.ndarray, n_fix: np.ndarray, stay: np.ndarray, limit: float = 20000.0):
+@nb.njit(cache=True)
+def piece_rows(seg, off, t_first, t_last, n_fix, stay, limit, length, succ_ptr, succ_idx, rev,
+               uturn_pen, dist, pred, seen, done, tmark, stamp, heap_d, heap_v):
     """Segments driven by one matched piece.
 
     Parameters
     ----------
-    router : Router
-        For the routes between consecutive fixes.
     seg, off : numpy.ndarray
         Chosen segment index and offset (m) of each kept fix of the piece, in order.
     t_first, t_last : numpy.ndarray
         Time (epoch s) of the first and last original fix each kept fix stands for.
-    n_fix : numpy.ndarray
+    n_fix : numpy.ndarray of int64
         Original fixes each kept fix stands for.
     stay : numpy.ndarray of bool
         The decoded transition into each fix stays on the previous fix's segment (no route;
         a small step back is GPS noise).
     limit : float
         Search bound for route reconstruction (Viterbi already proved a route exists).
+    length, ... heap_v
+        The network and the router's search state (:meth:`Router.kernel_args`).
 
     Returns
     -------
-    list of tuple
-        ``(segment_index, t_enter, t_exit, fraction, n_fixes)`` in driving order.
+    path, t_enter, t_exit, fraction, n_fixes : numpy.ndarray
+        One entry per driven segment, in driving order.
     """
-    length = router.net.length
-    a = router.kernel_args()
-    path, starts_a, cum, pidx = _route(np.asarray(seg, np.int64), np.asarray(off, np.float64),
-                                       np.asarray(stay, np.bool_), float(limit), *a[:13])
-    path = path.tolist()
-    xs = np.repeat(cum, 2)
-    ts = np.column_stack([t_first, t_last]).ravel()
+    path, starts_a, cum, pidx = _route(seg, off, stay, limit, length, succ_ptr, succ_idx, rev,
+                                       uturn_pen, dist, pred, seen, done, tmark, stamp, heap_d,
+                                       heap_v)
+    m = len(seg)
+    n = len(path)
+    xs = np.empty(2 * m)
+    ts = np.empty(2 * m)
+    for k in range(m):
+        xs[2 * k] = cum[k]
+        xs[2 * k + 1] = cum[k]
+        ts[2 * k] = t_first[k]
+        ts[2 * k + 1] = t_last[k]
     enter = np.interp(starts_a, xs, ts)
     enter[0] = t_first[0]
-    exit_ = np.empty_like(enter)
+    exit_ = np.empty(n)
     exit_[:-1] = enter[1:]
     exit_[-1] = t_last[-1]
-    counts = np.bincount(pidx, weights=n_fix, minlength=len(path)).astype(np.int64)
-    frac = np.ones(len(path))
-    seg_len = length[np.asarray(path)]
-    first_off = off[0]
+    counts = np.zeros(n, np.int64)
+    for k in range(m):
+        counts[pidx[k]] += n_fix[k]
+    frac = np.ones(n)
+    l0 = length[path[0]]
+    l1 = length[path[-1]]
     last_end = cum[-1] - starts_a[-1]
-    if len(path) == 1:
-        frac[0] = (last_end - first_off) / seg_len[0] if seg_len[0] > 0 else 1.0
+    if n == 1:
+        frac[0] = (last_end - off[0]) / l0 if l0 > 0 else 1.0
     else:
-        frac[0] = (seg_len[0] - first_off) / seg_len[0] if seg_len[0] > 0 else 1.0
-        frac[-1] = last_end / seg_len[-1] if seg_len[-1] > 0 else 1.0
-    frac = np.clip(frac, 0.0, 1.0)
-    rows = [(path[j], float(enter[j]), float(exit_[j]), float(frac[j]), int(counts[j]))
-            for j in range(len(path))]
+        frac[0] = (l0 - off[0]) / l0 if l0 > 0 else 1.0
+        frac[-1] = last_end / l1 if l1 > 0 else 1.0
+    frac = np.minimum(np.maximum(frac, 0.0), 1.0)
     # A fix exactly at a junction gives a zero-length boundary segment: fold it into its
     # neighbour so that no segment is reported as driven for 0 m.
-    if len(rows) > 1 and rows[0][3] <= 0.0:
-        s, te, tx, f, c = rows[1]
-        rows = [(s, rows[0][1], tx, f, c + rows[0][4])] + rows[2:]
-    if len(rows) > 1 and rows[-1][3] <= 0.0:
-        s, te, tx, f, c = rows[-2]
-        rows = rows[:-2] + [(s, te, rows[-1][2], f, c + rows[-1][4])]
-    return rows
+    lo, hi = 0, n
+    if hi - lo > 1 and frac[lo] <= 0.0:
+        enter[lo + 1] = enter[lo]
+        counts[lo + 1] += counts[lo]
+        lo += 1
+    if hi - lo > 1 and frac[hi - 1] <= 0.0:
+        exit_[hi - 2] = exit_[hi - 1]
+        counts[hi - 2] += counts[hi - 1]
+        hi -= 1
+    return (path[lo:hi].copy(), enter[lo:hi].copy(), exit_[lo:hi].copy(), frac[lo:hi].copy(),
+            counts[lo:hi].copy())
