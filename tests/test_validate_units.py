@@ -125,3 +125,72 @@ def test_chromium_helper_sees_console_errors(tmp_path):
     page.write_text('<html><body><p>x</p><script>console.error("boom"); undefinedFn()</script></body></html>')
     _, errors = render(page, tmp_path / "bad.png", size="400,300")
     assert any("boom" in e for e in errors) and any("undefinedFn" in e for e in errors)
+
+
+def _drive_worst_case(d: PlanData, route: tuple[str, ...], budget: float, planner: PlanData) -> float:
+    """Energy left after driving ``route`` online under Robust, each segment realised at its
+    worst case: x·ē_max + its allowance whenever x > 0 (the planner may not know the allowance)."""
+    left = budget
+    for k, s in enumerate(route):
+        x = decide_fraction("robust", planner, Context(s, list(route[: k + 1]), left, 12))
+        left -= (x * d.e_max[s] + d.reserve(s)) if x > 0 else 0.0
+    return left
+
+
+def test_robust_reserve_keeps_the_budget_at_worst_case_execution():
+    from pipeline.validate.allowance import Allowance
+
+    # Executed heads cost up to 0.004-0.012 kWh more than x·ē_max (the replay's waits and starts).
+    al = Allowance(per_segment={"r1": 0.004, "r2": 0.012, "r3": 0.006, "r4": 0.01, "r5": 0.008}, default_kwh=0.012)
+    d = PlanData(routes=ROUTES, e_mean=E, e_max={s: 1.5 * v for s, v in E.items()},
+                 density={s: np.full(24, v) for s, v in D.items()}, allowance=al)
+    blind = data()  # the same knowledge without the allowance (session 1's Robust)
+    worst_blind = 0.0
+    for budget in np.linspace(0.001, 0.2, 60):
+        for _, route, _ in ROUTES:
+            assert _drive_worst_case(d, route, float(budget), d) >= -1e-12
+            worst_blind = min(worst_blind, _drive_worst_case(d, route, float(budget), blind))
+    assert worst_blind < -0.005  # without the reserve the same worst case overruns
+    # The reserve is the current segment's allowance: Robust at E equals blind Robust at E - a_i.
+    assert decide_fraction("robust", d, Context("r1", ["r1"], 0.05, 12)) == pytest.approx(
+        decide_fraction("robust", blind, Context("r1", ["r1"], 0.046, 12)))
+    assert decide_fraction("robust", d, Context("r2", ["r1", "r2"], 0.012, 12)) == 0.0
+    assert decide_fraction("average", d, Context("r1", ["r1"], 0.05, 12)) == decide_fraction(
+        "average", blind, Context("r1", ["r1"], 0.05, 12))  # only Robust keeps a reserve
+
+
+def test_allowance_measures_the_wait_before_and_the_head_of_a_traversal(tmp_path):
+    from pipeline.db import connect
+    from pipeline.validate.allowance import realisation_allowance
+
+    con = connect(tmp_path / "k.duckdb")
+    t0 = pd.Timestamp("2026-01-05 08:00:00", tz="UTC")
+    # 10 s standing (engine off, 3.6 kW of auxiliaries), then segment A from t=10 to t=20:
+    # a start from the light (30 kW for 5 s) and cruising (8 kW), then B cruising to t=30.
+    speed = [0.0] * 10 + [10.0, 20.0, 30.0, 40.0, 50.0] + [50.0] * 16
+    power = [3.6] * 10 + [30.0] * 5 + [8.0] * 16
+    rows = [("v", t0 + pd.Timedelta(seconds=k), v, False, p) for k, (v, p) in enumerate(zip(speed, power))]
+    con.executemany("INSERT INTO can_signals (vehicle_id, t, speed_kmh, engine_running, hv_power_kw) "
+                    "VALUES (?, ?, ?, ?, ?)", rows)
+    con.executemany("INSERT INTO matched_segments (vehicle_id, trip_id, seq, segment_id, t_enter, t_exit) "
+                    "VALUES ('v', 'T1', ?, ?, ?, ?)",
+                    [(0, "A", t0 + pd.Timedelta(seconds=10), t0 + pd.Timedelta(seconds=20)),
+                     (1, "B", t0 + pd.Timedelta(seconds=20), t0 + pd.Timedelta(seconds=30))])
+    al = realisation_allowance(con, "v", {"T1"})
+    assert al.idle_kw == pytest.approx(3.6) and al.max_wait_s == 10.0
+    # Independent check of the bound on A: for every head share x, the wait in front (EV idling)
+    # plus the energy of the first x of the distance (and the step after) stays within
+    # x·E_A + allowance, with equality somewhere (it is the smallest such allowance).
+    t = np.arange(10, 21, dtype=float)
+    v = np.array(speed[10:21]) / 3.6
+    p = np.array(power[10:21])
+    e = np.concatenate([[0], np.cumsum(0.5 * (p[1:] + p[:-1]))]) / 3600.0
+    dist = np.concatenate([[0], np.cumsum(0.5 * (v[1:] + v[:-1]))])
+    wait_kwh = 3.6 * 10 / 3600.0
+    excess = [np.append(e[1:], e[-1])[j] - dist[j] / dist[-1] * e[-1] for j in range(len(t))]
+    assert al.of("A") == pytest.approx(wait_kwh + max(excess))
+    assert al.of("A") > wait_kwh + 0.005  # the start from the light is front-loaded
+    # B: no wait in front, steady cruising: only the one-step overhang of the head.
+    assert al.of("B") == pytest.approx(8.0 / 3600.0, rel=1e-6)
+    assert al.of("unknown") == al.default_kwh == max(al.of("A"), al.of("B"))
+    assert realisation_allowance(con, "v", set()).of("A") == 0.0

@@ -19,6 +19,7 @@ from pipeline.errors import KerbError
 from pipeline.mine import energy as energy_mod
 from pipeline.mine.routes import build_store, driven_trips
 from pipeline.network import sumo_route_for_segments
+from pipeline.validate.allowance import realisation_allowance
 from pipeline.validate.replay import HeldOutTrip
 from pipeline.validate.strategies import PlanData
 
@@ -78,7 +79,8 @@ def utc_hour(t) -> int:
 
 
 def plan_data(con, vehicle: str, train) -> PlanData:
-    """Route store, ē_s (mean, max) from the training trips; d_s and f_s per hour."""
+    """Route store, ē_s (mean, max) and Robust's realisation allowance from the training
+    trips; d_s and f_s per hour."""
     store = build_store(train)
     routes = [(rid, tuple(segs), float(c)) for rid, segs, c in store.as_tuples()]
     if not routes:
@@ -100,7 +102,8 @@ def plan_data(con, vehicle: str, train) -> PlanData:
     e_max = dict(zip(en["segment_id"], en["max_kwh"].astype(float)))
     fallback = float(np.nanmedian(list(e_mean.values())))
     return PlanData(routes=routes, e_mean=e_mean, e_max=e_max, density=_hourly(con, "pedestrian_density", "persons"),
-                    flow=_hourly(con, "segment_flow", "flow"), fallback_kwh=fallback)
+                    flow=_hourly(con, "segment_flow", "flow"), fallback_kwh=fallback,
+                    allowance=realisation_allowance(con, vehicle, train_ids))
 
 
 def _hourly(con, table: str, column: str) -> dict[str, np.ndarray]:

@@ -198,35 +198,49 @@ class Walkers:
         xy = np.array(xy, float).reshape(-1, 2)
         return cls(ids, xy, np.array(ln), weight_of, np.random.default_rng(seed + 7717), tree=cKDTree(xy))
 
-    def spawn(self, route_xy: np.ndarray, hour: int, n: int, dist_m: tuple[float, float] = (200.0, 1200.0)) -> int:
-        """Add up to ``n`` walkers starting near the route, weighted by the hour's density."""
+    def plan(self, route_xy: np.ndarray, hour: int, n: int,
+             dist_m: tuple[float, float] = (200.0, 1200.0)) -> list[tuple[int, float, tuple]]:
+        """Draw up to ``n`` walks starting near the route, weighted by the hour's density:
+        (origin edge, start position, stages). Routing a walk costs ~15 ms on a city net, so a
+        trip's walks are drawn and routed once and added again for each strategy (:meth:`add`)."""
         import libsumo as t
 
         if n <= 0 or len(self.edges) < 2:
-            return 0
+            return []
         near = sorted(set(j for hits in self.tree.query_ball_point(route_xy, WALKER_RADIUS_M) for j in hits))
         if not near:
-            return 0
+            return []
         w = np.array([self.weight_of(self.edges[j], hour) for j in near]) + 1e-3
         picks = self.rng.choice(near, size=n, p=w / w.sum())
-        added = 0
+        out = []
         for a in picks:
-            cand = [j for j in self.tree.query_ball_point(self.xy[a], dist_m[1])
-                    if np.hypot(*(self.xy[j] - self.xy[a])) >= dist_m[0]]
-            if not cand:
+            cand = np.asarray(self.tree.query_ball_point(self.xy[a], dist_m[1]), dtype=np.int64)
+            if len(cand):
+                cand = cand[np.hypot(*(self.xy[cand] - self.xy[a]).T) >= dist_m[0]]
+            if not len(cand):
                 continue
-            b = cand[int(self.rng.integers(len(cand)))]
-            pid = f"w{self.n_added}"
+            b = int(cand[int(self.rng.integers(len(cand)))])
             stages = t.simulation.findIntermodalRoute(self.edges[a], self.edges[b], modes="", pType="DEFAULT_PEDTYPE")
             if not stages:
                 continue
-            pos = float(self.rng.uniform(0.0, self.length[a]))
+            out.append((int(a), float(self.rng.uniform(0.0, self.length[a])), tuple(stages)))
+        return out
+
+    def add(self, walks: Sequence[tuple[int, float, tuple]]) -> int:
+        """Put the planned walks into the simulation now (new person ids each time)."""
+        import libsumo as t
+
+        for a, pos, stages in walks:
+            pid = f"w{self.n_added}"
             t.person.add(pid, self.edges[a], pos, depart=-3)  # -3: depart now
             for st in stages:
                 t.person.appendStage(pid, st)
             self.n_added += 1
-            added += 1
-        return added
+        return len(walks)
+
+    def spawn(self, route_xy: np.ndarray, hour: int, n: int, dist_m: tuple[float, float] = (200.0, 1200.0)) -> int:
+        """Draw, route and add up to ``n`` walkers at once."""
+        return self.add(self.plan(route_xy, hour, n, dist_m))
 
 
 def walkers_for_route(trip: HeldOutTrip, density_of: Callable[[str, int], float], lengths: dict[str, float],
@@ -281,17 +295,22 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
 
         vtype = add_phev_type()
         walkers = Walkers.from_simulation(walker_weight, seed)
+        routing = 0.0
         for trip in trips:
-            route_xy = _route_xy(trip.edges)
+            # The same walks (origins, destinations, routes) for every strategy of the trip.
+            r0 = time.perf_counter()
+            walks = walkers.plan(_route_xy(trip.edges), trip.hour,
+                                 walkers_for_route(trip, density_of, index.length, walker_scale, walker_cap))
+            routing += time.perf_counter() - r0
             for name in (trip.strategies or strategies):
-                n_w = walkers.spawn(route_xy, trip.hour,
-                                    walkers_for_route(trip, density_of, index.length, walker_scale, walker_cap))
+                n_w = walkers.add(walks)
                 for _ in range(30):  # let the new walkers spread out before the car comes
                     sim.step()
                 runs.append(_one_run(sim, t, trip, name, index, decide, budget_kwh, capacity_kwh, vtype, n_w, guard))
                 if progress is not None:
                     progress()
         facts["walkers_added"] = walkers.n_added
+        facts["walker_routing_s"] = round(routing, 2)
         facts["walk_edges"] = len(walkers.edges)
     finally:
         sim.close()

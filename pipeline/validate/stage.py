@@ -178,6 +178,7 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
             "vehicle": v, "budget_kwh": budget_kwh, "seed": seed, "strategies": names, "guard": guard,
             "training_trips": len({p.trip_id for p in train}), "held_out_trips": len(todo),
             "skipped_trips": skipped, "route_replays": [t.trip_id for t in routes],
+            "robust_allowance": pdata.allowance.facts() if pdata.allowance is not None else None,
             **summarise(summary, seg, names, budget_kwh),
         }
         out["replay"] = {**facts, **out["replay"], "stage_wall_s": round(wall, 2)}

@@ -15,7 +15,15 @@ x of the current segment.
 - ``max`` — Problem 1 with max ē_s ("Max-Forecast").
 - ``robust`` — Problem 2 (energy constraint on every consistent route) with max ē_s: the
   budget then holds on whichever stored route the driver takes even at the highest observed
-  consumption (with mean ē_s a saturated route overruns half of the time).
+  consumption (with mean ē_s a saturated route overruns half of the time). x·ē_max bounds
+  the energy of a share x only on average along the segment; as executed (electric head
+  first, mode switched one step early) the head and the wait in front of it cost more, by at
+  most the segment's realisation allowance a_i measured on the training trips
+  (:mod:`pipeline.validate.allowance`). So at each entry Problem 2 is solved with E_left − a_i
+  (a reserve for the current segment's realisation error): if x_i > 0 the segment costs at
+  most x_i ē_max,i + a_i, which leaves every route's rest of the plan fundable, so the energy
+  left never goes below zero while the training bounds hold. Re-planning at the next entry
+  starts from the energy actually left.
 - ``flow`` — Problem 3 (objective weighted by the relative flow f_s of the hour), mean ē_s.
 - ``depleting`` — the factory default: electric from the start until the budget is gone
   (x = E_left / ē_s capped at 1, so the last electric segment is cut where the budget ends).
@@ -35,6 +43,7 @@ import numpy as np
 from pipeline.mine.probability import RouteIndex
 from pipeline.plan.knapsack import solve_knapsack
 from pipeline.plan.problems import RobustLP
+from pipeline.validate.allowance import Allowance
 
 #: Strategy names in report order, with their labels (the paper's names where it has them).
 STRATEGIES = {
@@ -60,6 +69,8 @@ class PlanData:
         Segment -> kWh in EV mode; a segment without an estimate gets ``fallback_kwh``.
     density, flow : dict
         Segment -> array of 24 hourly values (persons / relative flow); missing = 0 / 1.
+    allowance : Allowance, optional
+        Per-segment realisation allowance (Robust's reserve); none = 0.
     """
 
     routes: list[tuple[str, tuple[str, ...], float]]
@@ -68,6 +79,7 @@ class PlanData:
     density: dict[str, np.ndarray]
     flow: dict[str, np.ndarray] = field(default_factory=dict)
     fallback_kwh: float = 0.02
+    allowance: Allowance | None = None
     _index: RouteIndex | None = field(default=None, repr=False)
 
     @property
@@ -80,6 +92,10 @@ class PlanData:
     def energy(self, segs: Sequence[str], kind: str = "mean") -> np.ndarray:
         table = self.e_max if kind == "max" else self.e_mean
         return np.array([max(float(table.get(s, self.fallback_kwh)), 0.0) for s in segs])
+
+    def reserve(self, segment: str) -> float:
+        """Robust's reserve for the realisation error of ``segment`` (kWh)."""
+        return self.allowance.of(segment) if self.allowance is not None else 0.0
 
     def d(self, segs: Sequence[str], hour: int) -> np.ndarray:
         return np.array([float(self.density[s][hour]) if s in self.density else 0.0 for s in segs])
@@ -167,6 +183,10 @@ def decide_fraction(name: str, data: PlanData, ctx: Context) -> float:
         return 1.0 if need <= 0 else min(1.0, left / need)
     problem, kind = {"average": ("expected", "mean"), "max": ("expected", "max"),
                      "robust": ("robust", "max"), "flow": ("flow", "mean")}[name]
+    if name == "robust":
+        left -= data.reserve(seg)
+        if left <= 0:
+            return 0.0
     return float(plan(data, problem, kind, fc, left, ctx.hour)[0])
 
 

@@ -1,0 +1,115 @@
+"""How far a segment's EV energy *as executed* can exceed x·ē_max: the Robust strategy's reserve.
+
+The planner's energy model is linear (driving a share x of segment s electric costs x·ē_s).
+Replaying Dublin showed where executed energy leaves it (session 2 diagnosis, planned vs
+realised energy per segment):
+
+* **waiting in EV mode before the segment** — the mode switches one step *before* an electric
+  piece, so a car standing at the stop line (or on the junction) in front of it idles
+  electrically (HBEFA4 ``(El)``: ~3.2 kW of auxiliaries, 0.9 Wh per second) and that energy is
+  booked on the piece before, outside every plan;
+* **the head is not average** — the electric part is driven first, and the first metres of a
+  segment hold the start from the junction (acceleration, the wait on the junction's internal
+  lane) while the braking at its end, with regeneration, falls in the petrol tail.
+
+Both are measured on the *training* trips (never the held-out ones) from the decoded CAN
+signals over the matched traversals, per segment s:
+
+* ``wait_s``: the longest standstill immediately before entering s (seconds, any mode: waits
+  depend on the signals, not on the mode), times the idle power of the vehicle (median battery
+  power while standing with the engine off);
+* ``head_s``: the largest excess of the energy of a head over its distance share,
+  ``max_t E(a..t+1) − D(a..t)/D(a..b)·E(a..b)`` over the electric traversals of s (one sample
+  further: the step that crosses the end of the head still runs electric).
+
+``allowance_s = wait_s + head_s`` bounds ``realised − x·ē_max,s`` for any x > 0 as far as the
+training history reaches (like ē_max itself); segments without traversals get the largest
+allowance seen.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.mine.energy import MAX_GAP_S, _cumulative, _signals
+
+#: A standstill ending this close before the entry time counts as a wait in front of the segment (s).
+WAIT_GAP_S = 2.0
+#: Speed below which the car stands (km/h).
+STAND_KMH = 0.5
+
+
+@dataclass
+class Allowance:
+    """Per-segment realisation allowance (kWh) and the figures behind it."""
+
+    per_segment: dict[str, float] = field(default_factory=dict)
+    default_kwh: float = 0.0
+    idle_kw: float = 0.0
+    max_wait_s: float = 0.0
+    max_head_kwh: float = 0.0
+
+    def of(self, segment: str) -> float:
+        return float(self.per_segment.get(segment, self.default_kwh))
+
+    def facts(self) -> dict:
+        v = np.array(list(self.per_segment.values()) or [0.0])
+        return {"segments": len(self.per_segment), "idle_kw": round(self.idle_kw, 3),
+                "max_wait_s": self.max_wait_s, "max_head_kwh": round(self.max_head_kwh, 5),
+                "median_kwh": round(float(np.median(v)), 5), "max_kwh": round(float(v.max()), 5)}
+
+
+def realisation_allowance(con, vehicle: str, train_ids: set[str]) -> Allowance:
+    """Measure :class:`Allowance` from ``vehicle``'s training traversals (see the module docstring)."""
+    ms = con.execute(
+        """SELECT trip_id, segment_id, epoch_us(t_enter) / 1e6 AS a, epoch_us(t_exit) / 1e6 AS b
+           FROM matched_segments WHERE vehicle_id = ? AND t_enter IS NOT NULL AND t_exit IS NOT NULL
+           ORDER BY trip_id, seq""", [vehicle]).df()
+    ms = ms[ms["trip_id"].isin(train_ids)]
+    sig = _signals(con, vehicle)
+    if ms.empty or len(sig) < 2:
+        return Allowance()
+    t = sig["t"].to_numpy(float)
+    p = sig["p_kw"].to_numpy(float)
+    v = sig["speed_kmh"].to_numpy(float)
+    ev = sig["ev"].astype("boolean").fillna(False).to_numpy(bool)
+    ok = np.diff(t) <= MAX_GAP_S
+    energy = _cumulative(t, np.nan_to_num(p), ok & ~np.isnan(p[1:]) & ~np.isnan(p[:-1])) / 3600.0  # kWh
+    dist = _cumulative(t, np.nan_to_num(v) / 3.6, ok)  # m
+    stand = np.nan_to_num(v, nan=np.inf) < STAND_KMH
+    idle = p[stand & ev & (np.nan_to_num(p) > 0)]
+    idle_kw = float(np.median(idle)) if len(idle) else 0.0
+    # Start time of the standstill each sample belongs to (NaN when moving).
+    run_start = np.full(len(t), np.nan)
+    for i in np.flatnonzero(stand):
+        run_start[i] = run_start[i - 1] if i > 0 and stand[i - 1] and ok[i - 1] else t[i]
+    non_ev = np.concatenate([[0], np.cumsum(~ev)])
+
+    wait: dict[str, float] = {}
+    head: dict[str, float] = {}
+    for seg, a, b in zip(ms["segment_id"], ms["a"].to_numpy(float), ms["b"].to_numpy(float)):
+        lo = int(np.clip(np.searchsorted(t, a, "right") - 1, 0, len(t) - 1))
+        hi = int(np.clip(np.searchsorted(t, b, "left"), 0, len(t) - 1))
+        # the last standstill ending within WAIT_GAP_S before entry
+        j = int(np.searchsorted(t, a, "right") - 1)
+        w = 0.0
+        while j >= 0 and t[j] >= a - WAIT_GAP_S - 1.0:
+            if stand[j]:
+                w = max(w, t[j] - run_start[j] + 1.0)
+                break
+            j -= 1
+        wait[seg] = max(wait.get(seg, 0.0), w)
+        if hi - lo < 1 or not (non_ev[hi] - non_ev[lo] == 0) or not ok[lo:hi].all():
+            continue  # not an electric traversal covered by the signals
+        e = energy[lo:hi + 1] - energy[lo]
+        d = dist[lo:hi + 1] - dist[lo]
+        if d[-1] <= 0:
+            continue
+        nxt = np.append(e[1:], e[-1])  # the step that crosses the head's end is still electric
+        head[seg] = max(head.get(seg, 0.0), float(np.max(nxt - d / d[-1] * e[-1])))
+    per = {s: idle_kw * wait.get(s, 0.0) / 3600.0 + max(head.get(s, 0.0), 0.0) for s in set(wait) | set(head)}
+    return Allowance(per_segment=per, default_kwh=max(per.values(), default=0.0), idle_kw=idle_kw,
+                     max_wait_s=float(max(wait.values(), default=0.0)),
+                     max_head_kwh=float(max(head.values(), default=0.0)))
