@@ -67,6 +67,8 @@ class HmmMatcher:
         self.net = net
         self.params = params or MatchParams()
         self.router = Router(net, uturn_penalty_m=self.params.uturn_penalty_m)
+        self._grid_args = (net.xy, net.geom_length, net.length, *net.grid.kernel_args())
+        self._router_args = self.router.kernel_args()
 
     # -- one trip -----------------------------------------------------------------------
     def match(self, vehicle_id, trip_id, t, lon, lat, sigma_m=None) -> TripMatch:
@@ -93,7 +95,7 @@ class HmmMatcher:
             _nan(p.collapse_m), _nan(p.radius_m), _nan(p.beta_m), _nan(p.reverse_tol_m), p.k,
             self.BETA0, self.MIN_BETA_SAMPLES, self.SIGMA_SEARCH_M, p.bound_factor, p.bound_slack_m,
             p.max_speed_mps, p.max_gap_s, p.breakage_m, p.max_skip, self.ROUTE_LIMIT_M,
-            *self._grid_args, *self.router.kernel_args())
+            self._grid_args, self._router_args)
         res.sigma_m = sigma
         if code == NO_CANDIDATES:
             res.status = "off_network"
@@ -104,12 +106,6 @@ class HmmMatcher:
         return res
 
     # -- helpers ------------------------------------------------------------------------
-
-    @property
-    def _grid_args(self) -> tuple:
-        g = self.net.grid
-        return (self.net.xy, self.net.geom_ptr, self.net.geom_length, g.x0, g.y0, g.cell, g.nx, g.ny,
-                g.cell_ptr, g.cell_seg, g.mark, g.stamp)
 
     def _result(self, res, rows, n_pieces, matched, n_out, d, sigma):
         seg, te, tx, piece, frac, cnt = (a.tolist() for a in rows)

@@ -61,14 +61,13 @@ def _residuals(choice, start, rdist, fx, fy):
 @nb.njit(cache=True)
 def match_kernel(x, y, t, sigma, collapse_m, radius_m, beta_m, reverse_tol_m, k, beta0,
                  min_beta_samples, sigma_search_m, bound_factor, bound_slack, max_speed, max_gap_s,
-                 breakage_m, max_skip, route_limit,
-                 xy, geom_ptr, geom_len, gx0, gy0, gcell, gnx, gny, cell_ptr, cell_seg, mark, gstamp,
-                 length, succ_ptr, succ_idx, rev, uturn_pen, dist, pred, seen, done, tmark, stamp,
-                 heap_d, heap_v, cache):
+                 breakage_m, max_skip, route_limit, gargs, rargs):
     """Match one trip's metric fixes ``x, y`` at times ``t``.
 
     ``sigma``, ``collapse_m``, ``radius_m``, ``beta_m``, ``reverse_tol_m``: NaN = estimated /
-    derived as in :class:`~pipeline.constructs.match.MatchParams`.
+    derived as in :class:`~pipeline.constructs.match.MatchParams`. ``gargs``: the arguments of
+    :func:`~pipeline.match.candidates.candidates_kernel` after the radius and ``k`` (network
+    and grid); ``rargs``: :meth:`~pipeline.match.routing.Router.kernel_args`.
 
     Returns
     -------
@@ -97,7 +96,6 @@ def match_kernel(x, y, t, sigma, collapse_m, radius_m, beta_m, reverse_tol_m, k,
     last[-1] = n - 1
     kx = x[keep]
     ky = y[keep]
-    gargs = (xy, geom_ptr, geom_len, length, gx0, gy0, gcell, gnx, gny, cell_ptr, cell_seg, mark, gstamp)
     if math.isnan(sigma):
         # One search serves both: the nearest-road distances give sigma (N&K's MAD), then the
         # candidates are cut to the radius that sigma implies.
@@ -132,8 +130,6 @@ def match_kernel(x, y, t, sigma, collapse_m, radius_m, beta_m, reverse_tol_m, k,
     fx = kx[kf]
     fy = ky[kf]
     ft = t[keep[kf]]
-    rargs = (length, succ_ptr, succ_idx, rev, uturn_pen, dist, pred, seen, done, tmark, stamp,
-             heap_d, heap_v, cache)
     beta = beta_m if not math.isnan(beta_m) else beta0
     choice, start, _, rdist, stay = viterbi(ptr_k, cseg, coff, cdist, fx, fy, ft, sigma, beta,
                                             bound_factor, bound_slack, max_speed, max_gap_s,
