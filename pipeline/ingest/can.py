@@ -1,7 +1,8 @@
-"""CAN logs: read with python-can, decode with cantools, resample mapped signals to 1 Hz.
+"""CAN logs: read (numpy for candump, python-can otherwise), decode against a cantools DBC.
 
 Formats by suffix (a trailing ``.gz`` is unpacked): candump ``.log`` (``candump -l``),
-Vector ``.asc``, ``.blf``, PEAK ``.trc``. Frames whose id is not in the DBC are counted
+Vector ``.asc``, ``.blf``, PEAK ``.trc``. Decoding is vectorised per arbitration id
+(:mod:`pipeline.ingest.can_decode`), bit-identical to cantools frame by frame. Frames whose id is not in the DBC are counted
 (``frames_unknown``), not errors. Frames that fail to decode go to quarantine, one row per
 (id, error) with the count and the first such frame, so a bus with a wrong DBC does not
 write a million identical rows. A candump line that is not a frame is a quarantine row of
@@ -22,6 +23,8 @@ import can
 import numpy as np
 
 from pipeline.errors import InputFileError, KerbError
+from pipeline.ingest.can_candump import parse_candump
+from pipeline.ingest.can_decode import FrameArrays, decode_arrays, frames_from_messages
 from pipeline.ingest.signals import SignalMap
 from pipeline.ingest.textio import Source, source_name
 
@@ -142,47 +145,54 @@ class Decoded:
     samples: dict = field(default_factory=dict)   # quantity -> ([t], [v])
 
 
-def decode_frames(frames, db, smap: SignalMap) -> Decoded:
-    """Decode every frame of a known id; collect the mapped quantities' samples."""
-    out = Decoded()
-    by_id = {m.frame_id: m for m in db.messages}
-    wanted = smap.by_message()
-    wanted_id = {m.frame_id: wanted[m.name] for m in db.messages if m.name in wanted}
-    samples = {q: ([], []) for q in smap.signals}
-    channels = set(smap.channels) if smap.channels else None
-    off = smap.time_offset_s
-    for msg in frames:
-        out.frames_read += 1
-        if channels is not None and str(msg.channel) not in channels:
-            out.frames_other_channel += 1
-            continue
-        if msg.is_error_frame or msg.is_remote_frame:
-            out.frames_unknown += 1
-            continue
-        m = by_id.get(msg.arbitration_id)
-        if m is None:
-            out.frames_unknown += 1
-            continue
+def read_frames(source: Source, fmt: str | None, bad: list) -> FrameArrays:
+    """All frames of a log as columns; unusable lines/tails are appended to ``bad``.
+
+    candump logs go through the whole-file numpy parser (:mod:`pipeline.ingest.can_candump`);
+    other formats, and candump files that parser hands back, through python-can
+    (:func:`iter_frames`). Both give the same frames and the same quarantine rows.
+    """
+    name = source_name(source)
+    fmt = fmt or can_format(name)
+    if fmt == ".log":
+        raw = _read_all(source, name)
+        if raw[:2] == b"\x1f\x8b":
+            try:
+                raw = gzip.decompress(raw)
+            except (OSError, EOFError, ValueError):  # python-can's path reports it exactly
+                raw = None
+        if raw is not None:
+            fast_bad: list = []
+            fa = parse_candump(raw, fast_bad)
+            if fa is not None:
+                bad.extend(fast_bad)
+                return fa
+    return frames_from_messages(iter_frames(source, fmt, bad))
+
+
+def _read_all(source: Source, name: str) -> bytes:
+    if isinstance(source, (str, Path)):
         try:
-            values = m.decode(bytes(msg.data), decode_choices=False, scaling=True)
-        except Exception as e:  # cantools DecodeError, struct/bitstruct errors on short data
-            out.frames_failed += 1
-            key = (msg.arbitration_id, f"{type(e).__name__}: {str(e)[:160]}")
-            f = out.failures.get(key)
-            if f is None:
-                out.failures[key] = [1, out.frames_read,
-                                     f"({msg.timestamp:.6f}) {msg.channel} {msg.arbitration_id:03X}#{bytes(msg.data).hex().upper()}"]
-            else:
-                f[0] += 1
-            continue
-        out.frames_decoded += 1
-        for sig, q in wanted_id.get(msg.arbitration_id, ()):
-            v = values.get(sig)
-            if v is not None:
-                samples[q][0].append(msg.timestamp + off)
-                samples[q][1].append(float(v))
-    out.samples = {q: (np.asarray(t, dtype=float), np.asarray(v, dtype=float)) for q, (t, v) in samples.items()}
-    return out
+            with open(source, "rb") as f:
+                return f.read()
+        except OSError as e:
+            raise InputFileError(name, f"cannot open: {e.strerror or e}") from None
+    raw = source.read()
+    source.seek(0)
+    return raw
+
+
+def decode_frames(frames, db, smap: SignalMap) -> Decoded:
+    """Decode every frame of a known id; collect the mapped quantities' samples.
+
+    Parameters
+    ----------
+    frames : FrameArrays or iterable of can.Message
+    db : cantools.database.Database
+    smap : SignalMap
+    """
+    fa = frames if isinstance(frames, FrameArrays) else frames_from_messages(frames)
+    return decode_arrays(fa, db, smap, Decoded())
 
 
 def failure_rows(dec: Decoded, db) -> list[tuple[int, str, str]]:

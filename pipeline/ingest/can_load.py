@@ -6,7 +6,7 @@ from pathlib import Path
 
 from pipeline.constructs.ingest import FileResult
 from pipeline.errors import KerbError
-from pipeline.ingest.can import decode_frames, failure_rows, iter_frames, load_dbc
+from pipeline.ingest.can import decode_frames, failure_rows, load_dbc, read_frames
 from pipeline.ingest.files import quarantine
 from pipeline.ingest.resample import grid_window, insert_grid, to_grid
 from pipeline.ingest.run import ingest_files
@@ -62,7 +62,7 @@ def load_can_file(con, source, sha: str, run_id, vehicle: str, db, smap) -> File
     """Decode one log and write its grid rows and quarantine rows (caller's transaction)."""
     name = str(source)
     bad: list = []
-    dec = decode_frames(iter_frames(source, None, bad), db, smap)
+    dec = decode_frames(read_frames(source, None, bad), db, smap)
     step(f"{Path(name).name}: {dec.frames_read} frames, {dec.frames_decoded} decoded, "
          f"{dec.frames_unknown} unknown id, {dec.frames_failed} failed")
     rows = bad + failure_rows(dec, db)
