@@ -9,7 +9,18 @@ Figures (also in ``bench/out/bench_validate.json``):
   the ``validation`` table of ``KERB_BENCH_VALIDATE_DB`` (default ``data/kerb.duckdb``) when it
   has rows; and, on that database's network, one route driven twice in the same libsumo
   simulation: with the simulator's whole-segment switching and no planning (peer) and with the
-  fractional index and Average-Forecast re-planning at every entry (ours).
+  fractional index and Average-Forecast re-planning at every entry (ours);
+* with ``KERB_BENCH_VALIDATE_RUN=1``: the whole validation as ONE ``kerb validate`` call on a
+  copy of that database (all strategies, ``KERB_BENCH_VALIDATE_TRIPS`` held-out trips, default
+  50, budget 0.22 kWh, ``--report bench/out/validate_report``): wall time of the call, replay
+  speed with and without start-up (SUMO start, walker routing), overruns per strategy (and how
+  often Robust's reserve was all that stood between it and an overrun: the guard is off),
+  exposure reductions and the four qualitative checks.
+
+Session 1's Dublin set-up (simulated driver #4 on ``dublin.osm.pbf``, real footfall): the
+chain in ``/tmp/val_work/chain.sh`` (simulate 160 trips, ingest GPS/CAN/density, match, mine)
+into ``/tmp/val_dublin.duckdb``; ``KERB_BENCH_VALIDATE_DB=/tmp/val_dublin.duckdb
+KERB_BENCH_VALIDATE_RUN=1 python -m bench validate``.
 """
 
 from __future__ import annotations
@@ -132,6 +143,50 @@ def peer_drive(db: Path) -> dict | None:
     return out
 
 
+def full_run(db: Path) -> dict | None:
+    """One ``kerb validate`` call over the held-out trips on a copy of ``db`` (see the docstring)."""
+    import shutil
+    import subprocess
+    import sys
+    import tempfile
+
+    if not db.exists():
+        return None
+    trips = os.environ.get("KERB_BENCH_VALIDATE_TRIPS", "50")
+    report = HERE / "out" / "validate_report"
+    with tempfile.TemporaryDirectory(prefix="kerb_bench_validate_") as tmp:
+        copy = Path(tmp) / "kerb.duckdb"
+        shutil.copyfile(db, copy)
+        cmd = [sys.executable, "-m", "cli.main", "--db", str(copy), "--json", "validate", "--trips", trips,
+               "--budget-kwh", "0.22", "--report", str(report)]
+        t0 = time.perf_counter()
+        cp = subprocess.run(cmd, capture_output=True, text=True, cwd=HERE.parent)
+        wall = time.perf_counter() - t0
+    if cp.returncode != 0:
+        print(f"(kerb validate failed: {cp.stderr.strip().splitlines()[-1:]})")
+        return None
+    return summarise_run(json.loads(cp.stdout), wall)
+
+
+def summarise_run(r: dict, wall: float) -> dict:
+    """The figures of a ``kerb validate --json`` result."""
+    rp = r["replay"]
+    overhead = rp.get("sumo_start_s", 0.0)
+    return {
+        "call_wall_s": round(wall, 1), "held_out_trips": r["held_out_trips"], "runs": r["runs"],
+        "runs_failed": r["runs_failed"], "simulated_s": rp["simulated_s"],
+        "sim_s_per_wall_s_driving": rp["sim_s_per_wall_s"],
+        "sim_s_per_wall_s_stage": round(rp["simulated_s"] / rp["stage_wall_s"], 1),
+        "sim_s_per_wall_s_call": round(rp["simulated_s"] / wall, 1),
+        "sumo_start_s": overhead, "walker_routing_s": rp.get("walker_routing_s"),
+        "stage_wall_s": rp["stage_wall_s"], "overruns": r["overruns"], "guard": r["guard"],
+        "robust_allowance": r.get("robust_allowance"),
+        "reduction_vs_none_opt": {x["strategy"]: [x["median"], x["q25"], x["q75"]] for x in r["reduction_vs_none_opt"]},
+        "reduction_vs_depleting": {x["strategy"]: [x["median"], x["q25"], x["q75"]] for x in r["reduction_vs_depleting"]},
+        "checks": {k: v.get("holds") for k, v in r["checks"].items()}, "report": r.get("report"),
+    }
+
+
 def main() -> None:
     db = Path(os.environ.get("KERB_BENCH_VALIDATE_DB", "data/kerb.duckdb"))
     res = {"decision_us": decision_speed()}
@@ -141,6 +196,9 @@ def main() -> None:
     res["drive_peer"] = peer_drive(db)
     print("one route, simulated s per wall s:", res["drive_peer"])
     (HERE / "out").mkdir(exist_ok=True)
+    if os.environ.get("KERB_BENCH_VALIDATE_RUN") == "1":
+        res["full_run"] = full_run(db)
+        print("one kerb validate call:", json.dumps(res["full_run"], indent=1))
     (HERE / "out" / "bench_validate.json").write_text(json.dumps(res, indent=2))
 
 

@@ -194,3 +194,17 @@ def test_allowance_measures_the_wait_before_and_the_head_of_a_traversal(tmp_path
     assert al.of("B") == pytest.approx(8.0 / 3600.0, rel=1e-6)
     assert al.of("unknown") == al.default_kwh == max(al.of("A"), al.of("B"))
     assert realisation_allowance(con, "v", set()).of("A") == 0.0
+
+
+def test_missing_or_nan_max_energy_never_reaches_a_plan():
+    from pipeline.validate.data import _repair_max
+
+    # B's mined ē_max is NaN, C has none: both become ē_mean x the median max/mean ratio (1.5).
+    e_mean = {"A": 0.02, "B": 0.01, "C": 0.04, "D": 0.01}
+    got = _repair_max(e_mean, {"A": 0.03, "B": float("nan"), "D": 0.015})
+    assert got == pytest.approx({"A": 0.03, "B": 0.015, "C": 0.06, "D": 0.015})
+    d = PlanData(routes=ROUTES, e_mean=E, e_max={**{s: 1.5 * v for s, v in E.items()}, "r5": float("nan")},
+                 density={s: np.full(24, v) for s, v in D.items()}, fallback_kwh=0.02)
+    assert np.isfinite(d.energy(["r5", "nowhere"], "max")).all()
+    # None-Opt's fraction stays a share of the budget (min(1, E / NaN) would be 1: all electric).
+    assert decide_fraction("none_opt", d, Context("r1", ["r1"], 0.01, 12)) < 0.5

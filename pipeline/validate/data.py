@@ -98,12 +98,27 @@ def plan_data(con, vehicle: str, train) -> PlanData:
                          "AND mean_kwh IS NOT NULL", [vehicle]).df()
     if en.empty:
         raise KerbError(f"vehicle {vehicle!r}: no electric traversals in the training trips (ē_s unknown)")
-    e_mean = dict(zip(en["segment_id"], en["mean_kwh"].astype(float)))
-    e_max = dict(zip(en["segment_id"], en["max_kwh"].astype(float)))
+    e_mean = {s: v for s, v in zip(en["segment_id"], en["mean_kwh"].astype(float)) if np.isfinite(v)}
+    e_max = _repair_max(e_mean, dict(zip(en["segment_id"], en["max_kwh"].astype(float))))
     fallback = float(np.nanmedian(list(e_mean.values())))
     return PlanData(routes=routes, e_mean=e_mean, e_max=e_max, density=_hourly(con, "pedestrian_density", "persons"),
                     flow=_hourly(con, "segment_flow", "flow"), fallback_kwh=fallback,
                     allowance=realisation_allowance(con, vehicle, train_ids))
+
+
+def _repair_max(e_mean: dict[str, float], e_max: dict[str, float]) -> dict[str, float]:
+    """ē_max with its gaps filled: a missing or NaN ē_max (the mining model's rows get NaN when
+    a segment in its fit has a zero mean) becomes ē_mean × the median max/mean ratio of the
+    segments that have both (at least 1). Left as NaN it would poison every plan whose
+    forecast contains the segment (a NaN cost makes the LP fail, and None-Opt's
+    ``min(1, E / NaN)`` is 1: all electric)."""
+    both = [e_max[s] / m for s, m in e_mean.items() if m > 0 and np.isfinite(e_max.get(s, np.nan))]
+    ratio = max(float(np.median(both)), 1.0) if both else 1.0
+    out = {s: v for s, v in e_max.items() if np.isfinite(v)}
+    for s, m in e_mean.items():
+        if s not in out:
+            out[s] = m * ratio
+    return out
 
 
 def _hourly(con, table: str, column: str) -> dict[str, np.ndarray]:

@@ -91,7 +91,8 @@ class PlanData:
 
     def energy(self, segs: Sequence[str], kind: str = "mean") -> np.ndarray:
         table = self.e_max if kind == "max" else self.e_mean
-        return np.array([max(float(table.get(s, self.fallback_kwh)), 0.0) for s in segs])
+        e = np.array([float(table.get(s, self.fallback_kwh)) for s in segs])
+        return np.clip(np.where(np.isfinite(e), e, self.fallback_kwh), 0.0, None)  # never NaN into a plan
 
     def reserve(self, segment: str) -> float:
         """Robust's reserve for the realisation error of ``segment`` (kWh)."""
