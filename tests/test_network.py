@@ -126,6 +126,33 @@ def test_sumo_mapping_ranges_and_coverage(con):
     assert m["way_match"].mean() > 0.9
 
 
+def test_sumo_mapping_keeps_each_edge_to_its_own_segments(con):
+    """An edge that carries its own way's segments carries no other way's, and no sliver of a
+    segment that lies beyond the edge's end (both put a car at joined junctions on a segment
+    that leaves the junction another way)."""
+    m = con.execute("SELECT * FROM segment_sumo").df()
+    own = m.groupby("sumo_edge_id")["way_match"].transform("max")
+    assert not (own & ~m["way_match"]).any()
+
+
+def test_mapping_drops_foreign_rows_and_past_end_slivers():
+    import pandas as pd
+
+    from pipeline.network.sumo_build import _drop_foreign_on_own_edges, _drop_past_end
+
+    rows = pd.DataFrame({
+        "segment_id": ["own", "connector", "before", "renamed", "stub"],
+        "sumo_edge_id": ["E", "E", "E", "R", "S"],
+        "way_match": [True, False, True, False, True],
+        "past_end": [False, False, True, False, True],
+    })
+    kept = _drop_foreign_on_own_edges(_drop_past_end(rows))
+    # E keeps its own segment; R (no way-matched row: netconvert renamed it) and the stub S
+    # (only slivers: a short edge inside one long segment) keep theirs
+    assert kept["segment_id"].tolist() == ["own", "renamed", "stub"]
+    assert "past_end" not in kept
+
+
 def test_sumo_position_lookup_lands_on_the_segment(con):
     """A SUMO lane position converted to (segment, offset) is within metres of the same place."""
     from pipeline.network import SumoPositionMapper, segments_for_sumo_position

@@ -5,10 +5,15 @@ nearest SUMO edge (lane shape of its first passenger lane) that
 
 - lies within :data:`TOLERANCE_M` (SUMO shifts each direction off the OSM centre line by
   half the road width, and clips edges at junctions),
-- runs the same way as the segment at that point, and
+- runs the same way as the segment at that point,
+- has the sample alongside it, not beyond one of its ends (netconvert clips edges at
+  junctions, so the last metres of a segment often lie in the junction; see
+  :func:`_drop_past_end`), and
 - carries one of the segment's OSM way ids (netconvert names edges ``123#0``, ``-123#1`` after
   way 123 and writes the original ids as ``origId``); an edge of another way is only taken when
-  no way-matched edge is in reach (e.g. netconvert merged or renamed edges at joined junctions).
+  no way-matched edge is in reach (e.g. netconvert merged or renamed edges at joined junctions),
+  and never on an edge that carries its own way's segments (see
+  :func:`_drop_foreign_on_own_edges`).
 
 Consecutive samples on the same edge become one ``segment_sumo`` row with the covered range in
 both frames: ``seg_start_m..seg_end_m`` (segment metres) and ``edge_start_m..edge_end_m``
@@ -50,6 +55,8 @@ NETCONVERT_OPTIONS = [
 TOLERANCE_M = 15.0
 #: Sample spacing (m) along segments for the mapping.
 SAMPLE_STEP_M = 4.0
+#: How far (m) beyond a lane's end a sample may lie and still be mapped onto that lane.
+PAST_END_M = 1.0
 _WAY_MISMATCH_PENALTY = 2 * TOLERANCE_M
 _EMPTY_MAPPING = pd.DataFrame(columns=["segment_id", "sumo_edge_id", "overlap_m", "seg_start_m", "seg_end_m",
                                        "edge_start_m", "edge_end_m", "mean_dist_m", "way_match"])
@@ -197,10 +204,16 @@ def map_segments_to_sumo(seg: pd.DataFrame, net) -> pd.DataFrame:
     edge_ways = edges["way_ids"].tolist()
     pair_match = np.array([bool(seg_ways[s] & edge_ways[e]) for s, e in zip(pair_seg, pair_edge)], dtype=bool)
     way_match = np.repeat(pair_match, reps)
+    # A sample beyond a lane's end (SUMO clips edges at junctions) projects onto the end point
+    # (see _drop_past_end).
+    proj = shapely.get_coordinates(shapely.line_interpolate_point(shapes[row_edge], pos))
+    unit = ev / np.maximum(np.linalg.norm(ev, axis=1, keepdims=True), 1e-9)
+    along = ((shapely.get_coordinates(pts[row_sample]) - proj) * unit).sum(axis=1)
+    past_end = ((pos <= 0.5) & (along < -PAST_END_M)) | ((pos >= L_e - 0.5) & (along > PAST_END_M))
     ok = (dist <= TOLERANCE_M) & forward
     cand = pd.DataFrame({
         "sample": row_sample[ok], "edge": row_edge[ok], "dist": dist[ok], "pos": pos[ok], "way_match": way_match[ok],
-        "cost": dist[ok] + np.where(way_match[ok], 0.0, _WAY_MISMATCH_PENALTY),
+        "past_end": past_end[ok], "cost": dist[ok] + np.where(way_match[ok], 0.0, _WAY_MISMATCH_PENALTY),
     })
     best = cand.sort_values(["sample", "cost", "edge"]).drop_duplicates("sample", keep="first").sort_values("sample")
 
@@ -211,7 +224,8 @@ def map_segments_to_sumo(seg: pd.DataFrame, net) -> pd.DataFrame:
     best["run"] = new_run.cumsum()
     runs = best.groupby("run").agg(seg=("seg", "first"), edge=("edge", "first"), j0=("j", "min"), j1=("j", "max"),
                                    p0=("pos", "first"), p1=("pos", "last"), dist=("dist", "mean"),
-                                   way_match=("way_match", "first"), n=("j", "size"))
+                                   way_match=("way_match", "first"), n=("j", "size"),
+                                   past_end=("past_end", "all"))
     # a lone sample on another edge inside a longer segment is noise (a lane crossing), not a mapping
     runs = runs[(runs["n"] > 1) | (n_s[runs["seg"].to_numpy()] <= 3)]
     seg_len = seg["length_m"].to_numpy()
@@ -230,17 +244,52 @@ def map_segments_to_sumo(seg: pd.DataFrame, net) -> pd.DataFrame:
         "edge_end_m": e1,
         "mean_dist_m": runs["dist"].to_numpy(),
         "way_match": runs["way_match"].to_numpy(),
+        "past_end": runs["past_end"].to_numpy(),
     })
     out["overlap_m"] = out["seg_end_m"] - out["seg_start_m"]
     # One row per (segment, edge): the rare second visit of an edge widens the range.
     out = out.groupby(["segment_id", "sumo_edge_id"], as_index=False, sort=True).agg(
         overlap_m=("overlap_m", "sum"), seg_start_m=("seg_start_m", "min"), seg_end_m=("seg_end_m", "max"),
         edge_start_m=("edge_start_m", "min"), edge_end_m=("edge_end_m", "max"),
-        mean_dist_m=("mean_dist_m", "mean"), way_match=("way_match", "max"),
+        mean_dist_m=("mean_dist_m", "mean"), way_match=("way_match", "max"), past_end=("past_end", "min"),
     )
+    out = _drop_foreign_on_own_edges(_drop_past_end(out))
     out = _untangle_edge_ranges(out)
     return out[["segment_id", "sumo_edge_id", "overlap_m", "seg_start_m", "seg_end_m",
                 "edge_start_m", "edge_end_m", "mean_dist_m", "way_match"]]
+
+
+def _drop_foreign_on_own_edges(out: pd.DataFrame) -> pd.DataFrame:
+    """Drop the rows of other ways' segments on an edge that carries its own way's segments.
+
+    Such rows come from joined junctions: netconvert merges a cluster of OSM nodes into one
+    junction, so the short OSM connectors inside it get no SUMO edge, and the edges that reach
+    into the cluster run alongside them for a few metres. The samples of a connector then fall
+    back onto a neighbouring edge of another way, and a car on that edge's tail would be put on
+    a connector that leaves the junction another way (e.g. the first metres of the side street
+    it is about to cross). The edge's positions belong to its own way's segments; the
+    connectors stay unmapped, like junction-internal lanes (the simulator's truth puts the
+    connector it drove back from the segment graph and the car's positions). An edge without
+    any way-matched row (netconvert renamed or merged it) keeps its rows.
+    """
+    own = out.groupby("sumo_edge_id")["way_match"].transform("max").astype(bool)
+    return out[out["way_match"].astype(bool) | ~own].reset_index(drop=True)
+
+
+def _drop_past_end(out: pd.DataFrame) -> pd.DataFrame:
+    """Drop the rows of segments that lie wholly beyond an edge's end, where the edge has others.
+
+    netconvert clips edges at junctions, so a segment's last metres often lie in the junction;
+    their samples project onto the end point of the lane that starts (or ends) there, and would
+    give that lane's first (or last) metre to a segment on the far side of the junction - the
+    very position a car entering the edge from the junction is put at. On an edge that carries
+    segments alongside it, such a sliver is dropped; on an edge that only carries slivers (a
+    stub of a few decimetres between two close junctions inside one long segment) it is the
+    only mapping the edge has and stays.
+    """
+    own = ~out["past_end"].astype(bool)
+    has_own = own.groupby(out["sumo_edge_id"]).transform("max")
+    return out[own | ~has_own].drop(columns="past_end").reset_index(drop=True)
 
 
 def _untangle_edge_ranges(out: pd.DataFrame) -> pd.DataFrame:
