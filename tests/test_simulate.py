@@ -112,8 +112,8 @@ def test_truth_consistent_with_network(sim, helsinki_network):
             if isinstance(a, str) and isinstance(b, str):
                 pairs += 1
                 ok += (a, b) in succ
-    # the rest are places where the segment <-> SUMO mapping itself is off
-    assert pairs > 50 and ok / pairs >= 0.95
+    # the rest are U-turns SUMO drives where the segment graph has none (tests/test_match_truth.py)
+    assert pairs > 50 and ok / pairs >= 0.98
     routes = pd.read_parquet(out / "truth" / "routes.parquet")
     assert len(routes) == 4 and np.isclose(routes["frequency"].sum(), 1.0)
     assert routes["frequency"].tolist() == pytest.approx([0.4, 0.3, 0.2, 0.1])

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import shapely
 
 from pipeline.errors import KerbError
 from pipeline.progress import step
@@ -30,7 +31,7 @@ from pipeline.simulate import gps as gpsmod
 from pipeline.simulate.drive import QUIET_HIGHWAYS, drive_history
 from pipeline.simulate.driver import chi_square, plan_driver
 from pipeline.simulate.segmap import SegmentIndex
-from pipeline.simulate.truth import route_segments, segment_runs, write_parquet
+from pipeline.simulate.truth import observed_span, route_segments, segment_runs, write_parquet
 from pipeline.sumo import Simulation, SumoOptions
 
 
@@ -92,7 +93,8 @@ def _zone_fn(highway: dict[str, str] | None, index: SegmentIndex, net_types: dic
 
 
 def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highway: dict[str, str] | None = None,
-                    segment_length: dict[str, float] | None = None, successors: dict | None = None) -> dict:
+                    segment_length: dict[str, float] | None = None, successors: dict | None = None,
+                    geometry: dict | None = None) -> dict:
     """Run the whole simulator (see module docstring).
 
     Parameters
@@ -109,6 +111,8 @@ def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highw
     successors : dict, optional
         segment_id -> set of next segment ids (``segment_successors``), to put back segments
         too short to hold a step (see :func:`pipeline.simulate.truth.segment_runs`).
+    geometry : dict, optional
+        segment_id -> shapely LineString (WGS84): which put-back chain the car drove.
 
     Returns
     -------
@@ -181,7 +185,8 @@ def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highw
             bucket["fixes"].append(fixes)
             frames = canmod.trip_frames(d.steps, cfg.step_length, rng, db)
             bucket["frames"].extend(frames)
-            runs = segment_runs(d.steps, d.modes, cfg.step_length, successors, segment_length)
+            runs = segment_runs(d.steps, d.modes, cfg.step_length, successors, segment_length, geometry,
+                                observed_span(fixes))
             seg_tables.append(runs)
             step_tables.append(d.steps)
             for dr in dropouts:
@@ -338,10 +343,11 @@ def simulate_from_db(con, cfg: DriveConfig) -> dict:
     index = SegmentIndex.from_db(con)
     if not index.edges():
         raise KerbError("segment_sumo is empty: the network has no SUMO mapping (rebuild without --no-sumo)")
-    rows = con.execute("SELECT segment_id, highway, length_m FROM segments").fetchall()
-    highway = {s: h for s, h, _ in rows}
-    length = {s: float(l) for s, _, l in rows}
+    rows = con.execute("SELECT segment_id, highway, length_m, geometry FROM segments").fetchall()
+    highway = {s: h for s, h, _, _ in rows}
+    length = {s: float(l) for s, _, l, _ in rows}
+    geometry = dict(zip([r[0] for r in rows], shapely.from_wkb([bytes(r[3]) for r in rows])))
     succ: dict[str, set[str]] = {}
     for a, b in con.execute("SELECT segment_id, next_segment_id FROM segment_successors").fetchall():
         succ.setdefault(a, set()).add(b)
-    return simulate_drives(cfg, net, index, highway, length, succ)
+    return simulate_drives(cfg, net, index, highway, length, succ, geometry)

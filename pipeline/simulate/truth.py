@@ -1,7 +1,10 @@
 """Ground truth of a simulated history, as Parquet tables in ``<out>/truth/``.
 
 * ``segments.parquet`` - per trip the true segment sequence: ``trip_id, seq, segment_id,
-  t_enter, t_exit`` (UTC; the steps whose motion ends on the segment span
+  fraction`` (the share of the segment driven: below 1 only on the first and last segment of
+  a trip, where the car departs and arrives), ``observed_fraction`` (the share driven between
+  the first and the last GPS fix that ingest keeps: what a map matcher can see; 0 on segments
+  driven before the first or after the last fix), ``t_enter, t_exit`` (UTC; the steps whose motion ends on the segment span
   ``(t_enter, t_exit]``, so consecutive segments tile the trip and integrating the CAN pack
   power over that interval gives ``elec_kwh``), ``mode`` (``ev`` / ``ice``), ``elec_kwh``
   (electricity drawn), ``ev_kwh`` (= ``elec_kwh`` when driven electrically, else null: the true
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+import shapely
 
 
 def _utc(t: np.ndarray) -> pd.Series:
@@ -26,17 +30,41 @@ def _utc(t: np.ndarray) -> pd.Series:
 
 
 def segment_runs(steps: pd.DataFrame, modes: dict, dt: float, successors: dict | None = None,
-                 lengths: dict | None = None) -> pd.DataFrame:
+                 lengths: dict | None = None, geometry: dict | None = None,
+                 observed: tuple[float, float] | None = None) -> pd.DataFrame:
     """Collapse a trip's steps into its true segment sequence (see module docstring).
 
-    A segment shorter than one step's travel may hold no step end. With the network's
-    ``successors`` (segment -> set of next segments) such a skipped segment is put back: where
-    two consecutive segments are not successors, the shortest chain of at most
-    :data:`MAX_SKIPPED` segments joining them (no longer than the step could travel) is
-    inserted with ``n_steps = 0``, ``t_enter = t_exit`` = the time the next segment was entered,
-    and null amounts (their energy is booked in the next segment's step).
+    Some segments hold no step end: one shorter than a step's travel, and the OSM connectors
+    inside a joined junction, which have no SUMO edge of their own (the car drives them on the
+    junction's internal lanes and the tails of the edges around it). With the network's
+    ``successors`` (segment -> set of next segments) they are put back: where two consecutive
+    observed segments are not successors, a chain of at most :data:`MAX_SKIPPED` segments
+    joining them is inserted with ``n_steps = 0``, ``t_enter = t_exit`` = the time the next
+    segment was entered, and null amounts (their energy is booked in the neighbouring steps).
+    Of the chains no longer than the car drove around the gap, the one nearest the car's
+    positions is taken when ``geometry`` is given (junctions often offer two connectors), else
+    the shortest.
+
+    Parameters
+    ----------
+    steps : pandas.DataFrame
+        One trip's steps (:data:`pipeline.simulate.drive.STEP_COLUMNS`).
+    modes : dict
+        segment_id -> True when driven electrically.
+    dt : float
+        Step length (s).
+    successors : dict, optional
+        segment_id -> set of next segment ids (``segment_successors``).
+    lengths : dict, optional
+        segment_id -> length (m).
+    geometry : dict, optional
+        segment_id -> shapely LineString in WGS84 (lon, lat).
+    observed : (float, float), optional
+        First and last time (epoch s) a GPS fix saw the car (:func:`observed_span`): gives
+        ``observed_fraction``, the share of each segment driven in that span (what a map
+        matcher can know of), next to ``fraction``, the share driven at all.
     """
-    cols = ["trip_id", "seq", "segment_id", "t_enter", "t_exit", "mode", "elec_kwh", "ev_kwh",
+    cols = ["trip_id", "seq", "segment_id", "fraction", "observed_fraction", "t_enter", "t_exit", "mode", "elec_kwh", "ev_kwh",
             "co2_mg", "nox_mg", "pmx_mg", "fuel_mg", "dist_m", "n_steps", "ev_steps"]
     if steps.empty:
         return pd.DataFrame(columns=cols)
@@ -57,53 +85,177 @@ def segment_runs(steps: pd.DataFrame, modes: dict, dt: float, successors: dict |
         "dist_m": g["dist"].sum().to_numpy(),
         "n_steps": g.size().to_numpy(),
         "ev_steps": g["ev"].sum().to_numpy(),
-        "first_step_m": g["dist"].first().to_numpy(),
     })
+    out["_run"] = np.arange(len(out), dtype=float)
+    track = _Track(steps, run, geometry) if geometry else None
     if successors:
-        out = _insert_skipped(out, successors, lengths or {})
+        out = _insert_skipped(out, successors, lengths or {}, track)
+    lengths = lengths or {}
+    out["fraction"] = _shares(out, run, track, lengths, 0, float(steps["speed_ms"].iloc[0]) * dt, len(steps) - 1)
+    if observed is None:
+        out["observed_fraction"] = out["fraction"]
+    else:
+        t = steps["t"].to_numpy(dtype=float)
+        k0 = min(int(np.searchsorted(t, observed[0] - 1e-6)), len(t) - 1)
+        k1 = max(int(np.searchsorted(t, observed[1] + 1e-6)) - 1, k0)
+        out["observed_fraction"] = _shares(out, run, track, lengths, k0, 0.0, k1)
     out["mode"] = ["ev" if modes.get(s, False) else "ice" for s in out["segment_id"]]
     out["ev_kwh"] = out["elec_kwh"].where(out["mode"] == "ev")
     out["seq"] = np.arange(len(out))
     return out[cols].reset_index(drop=True)
 
 
-#: Longest chain of step-less segments put back between two observed ones.
-MAX_SKIPPED = 3
+#: Longest chain of step-less segments put back between two observed ones (a joined junction
+#: can hold several OSM connectors in a row).
+MAX_SKIPPED = 4
+#: Slack (m) on the distance driven around a gap that a put-back chain may be long.
+CHAIN_SLACK_M = 30.0
 
 
-def _chain(successors: dict, lengths: dict, a: str, b: str, max_m: float) -> list[str] | None:
-    """Shortest (by length) chain a -> x1..xk -> b with k <= MAX_SKIPPED, total x length <= max_m."""
-    frontier = [(0.0, [a])]
-    best = None
-    for _ in range(MAX_SKIPPED):
-        nxt = []
-        for used, path in frontier:
-            for s in successors.get(path[-1], ()):
-                if s in path:
-                    continue
-                if b in successors.get(s, ()):
-                    tot = used + lengths.get(s, 0.0)
-                    if tot <= max_m and (best is None or tot < best[0]):
-                        best = (tot, path[1:] + [s])
-                nxt.append((used + lengths.get(s, 0.0), path + [s]))
-        frontier = [f for f in nxt if f[0] <= max_m]
-        if best is not None or not frontier:
-            break
-    return best[1] if best else None
+class _Track:
+    """The car's positions of one trip in a local metric frame, and segment shapes in it."""
+
+    def __init__(self, steps: pd.DataFrame, run: np.ndarray, geometry: dict):
+        lon, lat = steps["lon"].to_numpy(dtype=float), steps["lat"].to_numpy(dtype=float)
+        self.lon0, self.lat0 = float(np.mean(lon)), float(np.mean(lat))
+        # equirectangular about the trip's centre: < 0.1 % error over a city, plenty for metres
+        self.kx, self.ky = 111_320.0 * np.cos(np.radians(self.lat0)), 110_540.0
+        self.xy = self._xy(np.column_stack([lon, lat]))
+        self.run = run
+        self.geometry = geometry
+
+    def _xy(self, ll: np.ndarray) -> np.ndarray:
+        return np.column_stack([(ll[:, 0] - self.lon0) * self.kx, (ll[:, 1] - self.lat0) * self.ky])
+
+    def path(self, run_a: int, run_b: int):
+        """The car's polyline from the last position before run ``run_a`` to the end of ``run_b``."""
+        idx = np.flatnonzero((self.run >= run_a) & (self.run <= run_b))
+        lo = max(int(idx[0]) - 1, 0)
+        pts = self.xy[lo: int(idx[-1]) + 1]
+        return shapely.LineString(pts) if len(pts) > 1 else shapely.Point(pts[0])
+
+    def offset(self, segment: str, k: int, length_m: float) -> float | None:
+        """Metres along ``segment`` (of ``length_m``) of the car's position at step row ``k``."""
+        geom = self.geometry.get(segment)
+        if geom is None:
+            return None
+        line = shapely.LineString(self._xy(shapely.get_coordinates(geom)))
+        if line.length <= 0:
+            return None
+        return float(line.project(shapely.Point(self.xy[k]))) * length_m / line.length
+
+    def _line(self, segment: str):
+        geom = self.geometry.get(segment)
+        return None if geom is None else shapely.LineString(self._xy(shapely.get_coordinates(geom)))
+
+    def cost(self, a: str, chain: list[str], b: str, path) -> float:
+        """How far (m) the route a -> chain -> b and the car's ``path`` lie apart.
+
+        Both ways: the mean distance from points every ~2 m along the chain to the path, plus
+        the mean distance from the path's positions to the route (a chain that fits but leaves
+        part of the drive unexplained is no better than one that explains it).
+        """
+        lines = [self._line(s) for s in chain]
+        if any(x is None for x in lines):
+            return np.inf
+        pts = [shapely.line_interpolate_point(x, np.linspace(0.0, x.length, max(2, int(np.ceil(x.length / 2.0)) + 1)))
+               for x in lines]
+        there = float(np.mean(shapely.distance(np.concatenate(pts), path)))
+        route = shapely.union_all([x for x in [self._line(a), *lines, self._line(b)] if x is not None])
+        back = float(np.mean(shapely.distance(shapely.points(shapely.get_coordinates(path)), route)))
+        return there + back
 
 
-def _insert_skipped(runs: pd.DataFrame, successors: dict, lengths: dict) -> pd.DataFrame:
+def _shares(runs: pd.DataFrame, run: np.ndarray, track: _Track | None, lengths: dict,
+            k0: int, back_m: float, k1: int) -> np.ndarray:
+    """Share of each segment the car drove between step rows ``k0`` and ``k1``.
+
+    The stretch starts ``back_m`` metres before the car's position at step ``k0`` and ends at
+    its position at ``k1`` (both projected onto the segment's geometry): segments before and
+    after it get 0, the two it starts and ends on their part, the rest 1. Without geometry the
+    end segments count whole.
+    """
+    share = np.zeros(len(runs))
+    row_run = runs["_run"].to_numpy()
+    r0 = int(np.flatnonzero(row_run == run[k0])[0])
+    r1 = int(np.flatnonzero(row_run == run[k1])[0])
+    share[r0: r1 + 1] = 1.0
+    if track is None:
+        return share
+    ids = runs["segment_id"].tolist()
+    lo = hi = None
+    for r, k in ((r0, k0), (r1, k1)):
+        s = ids[r]
+        if not isinstance(s, str) or lengths.get(s, 0.0) <= 0:
+            continue
+        off = track.offset(s, k, lengths[s])
+        if off is None:
+            continue
+        if r == r0 and k == k0:
+            lo = max(0.0, off - back_m)
+        if r == r1 and k == k1:
+            hi = off
+    for r in {r0, r1}:
+        s = ids[r]
+        if isinstance(s, str) and lengths.get(s, 0.0) > 0:
+            a = lo if (r == r0 and lo is not None) else 0.0
+            b = hi if (r == r1 and hi is not None) else lengths[s]
+            share[r] = float(np.clip((b - a) / lengths[s], 0.0, 1.0))
+    return share
+
+
+def observed_span(fixes: pd.DataFrame) -> tuple[float, float] | None:
+    """First and last time (epoch s) of the fixes ingest keeps (none of the quarantined kinds)."""
+    from pipeline.simulate.gps import QUARANTINED_KINDS
+
+    ok = fixes[~fixes["artefact"].isin(list(QUARANTINED_KINDS))]
+    if ok.empty:
+        return None
+    return float(ok["t"].min()), float(ok["t"].max())
+
+
+def _chains(successors: dict, lengths: dict, a: str, b: str, max_m: float) -> list[tuple[float, list[str]]]:
+    """Every chain a -> x1..xk -> b (1 <= k <= MAX_SKIPPED, no repeats) with total x length <= max_m."""
+    found: list[tuple[float, list[str]]] = []
+    stack = [(0.0, [a])]
+    while stack:
+        used, path = stack.pop()
+        for s in sorted(successors.get(path[-1], ())):
+            tot = used + lengths.get(s, 0.0)
+            if s in path or s == b or tot > max_m:
+                continue
+            if b in successors.get(s, ()):
+                found.append((tot, path[1:] + [s]))
+            if len(path) < MAX_SKIPPED:
+                stack.append((tot, path + [s]))
+    return found
+
+
+def _insert_skipped(runs: pd.DataFrame, successors: dict, lengths: dict, track: _Track | None) -> pd.DataFrame:
     rows = runs.to_dict("records")
     out: list[dict] = []
-    for prev, r in zip([None] + rows[:-1], rows):
-        a, b = (prev or {}).get("segment_id"), r["segment_id"]
-        if isinstance(a, str) and isinstance(b, str) and b not in successors.get(a, ()):
-            # a joined junction can hide a short connector inside SUMO's internal lanes: allow 40 m
-            chain = _chain(successors, lengths, a, b, max(40.0, r["first_step_m"] + 10.0))
-            for s in chain or []:
-                out.append({**{k: np.nan for k in r}, "trip_id": r["trip_id"], "segment_id": s,
-                            "t_enter": r["t_enter"], "t_exit": r["t_enter"], "n_steps": 0, "ev_steps": 0})
+    last = None  # (row number, segment) of the last observed segment; runs without one are skipped over
+    for i, r in enumerate(rows):
+        b = r["segment_id"]
+        if not isinstance(b, str):
+            out.append(r)
+            continue
+        if last is not None and b not in successors.get(last[1], ()):
+            j, a = last
+            # the chain lies along what the car drove while it was booked to a, the gap and b
+            budget = float(np.nansum([rows[k]["dist_m"] for k in range(j, i + 1)])) + CHAIN_SLACK_M
+            cands = _chains(successors, lengths, a, b, budget)
+            if cands:
+                if track is not None:
+                    path = track.path(j, i)
+                    cands.sort(key=lambda c: (round(track.cost(a, c[1], b, path), 1), c[0], c[1]))
+                else:
+                    cands.sort(key=lambda c: (c[0], c[1]))
+                for s in cands[0][1]:
+                    out.append({**{k: np.nan for k in r}, "trip_id": r["trip_id"], "segment_id": s,
+                                "t_enter": r["t_enter"], "t_exit": r["t_enter"], "n_steps": 0, "ev_steps": 0})
         out.append(r)
+        last = (i, b)
     df = pd.DataFrame(out, columns=runs.columns)
     df["n_steps"] = df["n_steps"].astype("int64")
     df["ev_steps"] = df["ev_steps"].astype("int64")
