@@ -7,7 +7,9 @@
 
 Lengths are segment lengths; a matched segment counts with its reported ``fraction`` (the first
 and last segments of a piece are partly driven), a true segment with its full length unless a
-truth fraction is given. Repeated segments (loops) count once: a driven loop is still the
+truth fraction is given. The simulator's truth gives two (:mod:`pipeline.simulate.truth`): the
+share driven between the first and the last GPS fix (``observed_fraction``, what any matcher can
+know of; the headline scores) and the share driven at all (``fraction``; ``whole_drive``). Repeated segments (loops) count once: a driven loop is still the
 same road.
 """
 
@@ -72,7 +74,8 @@ def score_trip(matched: list[str], truth: list[str], lengths: Mapping[str, float
     return out
 
 
-def evaluate_frames(matched: pd.DataFrame, truth: pd.DataFrame, lengths: Mapping[str, float]) -> dict:
+def evaluate_frames(matched: pd.DataFrame, truth: pd.DataFrame, lengths: Mapping[str, float],
+                    fraction_col: str = "fraction") -> dict:
     """Score every trip present in ``truth``.
 
     Parameters
@@ -83,6 +86,8 @@ def evaluate_frames(matched: pd.DataFrame, truth: pd.DataFrame, lengths: Mapping
         ``vehicle_id, trip_id, seq, segment_id`` (optionally ``fraction``).
     lengths : mapping
         segment_id -> length (m).
+    fraction_col : str
+        The truth column holding each true segment's driven share (all 1 when absent).
 
     Returns
     -------
@@ -95,7 +100,7 @@ def evaluate_frames(matched: pd.DataFrame, truth: pd.DataFrame, lengths: Mapping
         mrows = mg.get(key)
         m_ids = [] if mrows is None else mrows["segment_id"].tolist()
         m_fr = None if mrows is None else mrows["fraction"].fillna(1.0).tolist()
-        t_fr = g["fraction"].tolist() if "fraction" in g else None
+        t_fr = g[fraction_col].fillna(1.0).tolist() if fraction_col in g else None
         t_dr = g["dist_m"].tolist() if "dist_m" in g else None
         s = score_trip(m_ids, g["segment_id"].tolist(), lengths, m_fr, t_fr, t_dr)
         per.append({"vehicle_id": key[0], "trip_id": key[1], **s})
@@ -156,9 +161,16 @@ def evaluate_db(con, truth_path, vehicle: str | None = None) -> dict:
     con : duckdb.DuckDBPyConnection
     truth_path : path
         Parquet with ``trip_id, seq, segment_id`` (and ``t_enter, t_exit`` for pairing by time;
-        optionally ``vehicle_id``), or a folder holding ``segments.parquet``.
+        optionally ``vehicle_id``, ``fraction``, ``observed_fraction``, ``dist_m``), or a folder
+        holding ``segments.parquet``.
     vehicle : str, optional
         The vehicle the truth belongs to when it has no ``vehicle_id`` column.
+
+    Returns
+    -------
+    dict
+        As :func:`evaluate_frames`, scored with ``observed_fraction`` when the truth has it (then
+        with ``whole_drive``: the same scores with ``fraction``).
     """
     truth = _truth_frame(truth_path)
     if "vehicle_id" not in truth:
@@ -185,5 +197,14 @@ def evaluate_db(con, truth_path, vehicle: str | None = None) -> dict:
     truth["trip_id"] = [m[1] for m in mapped]
     matched = con.execute("SELECT vehicle_id, trip_id, segment_id, fraction FROM matched_segments").df()
     lengths = dict(con.execute("SELECT segment_id, length_m FROM segments").fetchall())
-    keep = ["vehicle_id", "trip_id", "seq", "segment_id"] + [c for c in ("fraction", "dist_m") if c in truth]
-    return evaluate_frames(matched, truth[keep], lengths)
+    keep = ["vehicle_id", "trip_id", "seq", "segment_id"] + [
+        c for c in ("fraction", "observed_fraction", "dist_m") if c in truth]
+    if "observed_fraction" not in truth:
+        return evaluate_frames(matched, truth[keep], lengths)
+    # The simulator's truth knows what the GPS saw: score against that, and report the whole
+    # drive too (it also counts what the car drove before the first and after the last fix).
+    out = evaluate_frames(matched, truth[keep], lengths, fraction_col="observed_fraction")
+    full = evaluate_frames(matched, truth[keep], lengths, fraction_col="fraction")
+    out["truth"] = "observed_fraction"
+    out["whole_drive"] = {k: full[k] for k in ("precision", "recall", "rmf", "median_precision", "median_recall")}
+    return out
