@@ -76,7 +76,8 @@ def dublin_simulated(db: Path, trips: int) -> list[dict]:
     rows = []
     for s, g in CONFIGS:
         out = WORK / f"sim_{s:g}s_{g:g}m_{trips}trips"
-        if not (out / "truth" / "segments.parquet").exists():
+        truth = out / "truth" / "segments.parquet"
+        if not truth.exists() or truth.stat().st_mtime < db.stat().st_mtime:  # none yet, or of an older network
             kerb("simulate", "drives", "--vehicle", "dub", "--out", str(out), "--trips", str(trips),
                  "--sampling-s", str(s), "--gps-sigma-m", str(g), "--seed", "1", "--no-pedestrians",
                  "--one-off-share", "0.5", db=db)
@@ -88,15 +89,44 @@ def dublin_simulated(db: Path, trips: int) -> list[dict]:
         ev = json.loads(kerb("match-eval", "--truth", str(out / "truth" / "segments.parquet"),
                              "--vehicle", "dub", "--json", db=work).stdout)
         work.unlink()
+        whole = ev.get("whole_drive", {})
         rows.append({"sampling_s": s, "sigma_m": g, "trips": ev["n_trips"], "fixes": m["points"],
                      "precision": ev.get("precision"), "recall": ev.get("recall"), "rmf": ev.get("rmf"),
-                     "recall_driven": ev.get("recall_driven"),
+                     "recall_driven": ev.get("recall_driven"), "truth": ev.get("truth", "fraction"),
                      "median_precision": ev.get("median_precision"), "median_recall": ev.get("median_recall"),
+                     "whole_drive": whole, "truth_pairs": _truth_pairs(db, out / "truth" / "segments.parquet"),
                      "status": m["status"]})
         print(f"  {s:>4g} s / {g:>2g} m  trips {ev['n_trips']:>3}  precision {ev.get('precision', 0):.4f}  "
               f"recall {ev.get('recall', 0):.4f} (driven m {ev.get('recall_driven', 0):.4f})  "
               f"RMF {ev.get('rmf', 0):.4f}  status {m['status']}", flush=True)
+        if whole:
+            print(f"                 whole drive (incl. before the first / after the last fix): precision "
+                  f"{whole['precision']:.4f}  recall {whole['recall']:.4f}", flush=True)
+        tp = rows[-1]["truth_pairs"]
+        print(f"                 truth pairs not in segment_successors: {tp['not_successors']} of {tp['pairs']} "
+              f"({tp['share']:.4f}; U-turns {tp['uturns']})", flush=True)
     return rows
+
+
+def _truth_pairs(db: Path, truth: Path) -> dict:
+    """Consecutive truth segments (runs without a segment skipped) not in segment_successors."""
+    import duckdb
+
+    con = duckdb.connect(str(db), read_only=True)
+    try:
+        succ = set(con.execute("SELECT segment_id, next_segment_id FROM segment_successors").fetchall())
+        rev = dict(con.execute("SELECT segment_id, reverse_segment_id FROM segments").fetchall())
+    finally:
+        con.close()
+    n = bad = uturns = 0
+    for _, g in pd.read_parquet(truth).sort_values(["trip_id", "seq"]).groupby("trip_id"):
+        ids = [x for x in g["segment_id"] if isinstance(x, str)]
+        for a, b in zip(ids, ids[1:]):
+            n += 1
+            if (a, b) not in succ:
+                bad += 1
+                uturns += rev.get(a) == b
+    return {"pairs": n, "not_successors": bad, "uturns": uturns, "share": bad / n if n else 0.0}
 
 
 # -- 2. Kubicka ---------------------------------------------------------------------------
