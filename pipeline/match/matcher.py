@@ -11,6 +11,7 @@ import math
 from typing import Protocol
 
 import numpy as np
+from pyproj import Transformer
 
 from pipeline.constructs.match import MatchParams, TripMatch
 from pipeline.match.candidates import find_candidates
@@ -69,6 +70,13 @@ class HmmMatcher:
         self.router = Router(net, uturn_penalty_m=self.params.uturn_penalty_m)
         self._grid_args = (net.xy, net.geom_length, net.length, *net.grid.kernel_args())
         self._router_args = self.router.kernel_args()
+
+    def warm_up(self) -> None:
+        """Load (or compile) every kernel by matching two fixes on the first segment."""
+        net = self.net
+        xy = net.xy[np.minimum([0, 1], len(net.xy) - 1)]
+        lon, lat = Transformer.from_crs(net.crs, "EPSG:4326", always_xy=True).transform(xy[:, 0], xy[:, 1])
+        self.match("warm-up", "warm-up", np.array([0.0, 1.0]), lon, lat)
 
     # -- one trip -----------------------------------------------------------------------
     def match(self, vehicle_id, trip_id, t, lon, lat, sigma_m=None) -> TripMatch:

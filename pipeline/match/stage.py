@@ -7,10 +7,15 @@ file: the stage reads the network once, ships the picklable :class:`MatchNetwork
 worker (``scatter(broadcast=True)``), and each worker builds one matcher per network and
 reuses it. Results come back in submission order and this process, the single writer,
 stores them, so the tables are identical whatever the number of workers.
+
+Start-up is kept small and timed apart (``startup_s``): local workers are forked from this
+process after it has built its matcher, and each worker warms up before the batches are
+sent; batches are ~20 k fixes, so the per-task cost of Dask (~1 ms) is far below the work.
 """
 
 from __future__ import annotations
 
+import sys
 import time
 from collections import Counter
 
@@ -18,6 +23,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.constructs.match import MatchParams, TripMatch
+from pipeline.dask_pool import check_workers, client_for
 from pipeline.db import stage_run
 from pipeline.errors import KerbError
 from pipeline.match.compact import MatchNetwork
@@ -55,6 +61,25 @@ def match_batch(batch: list, net: MatchNetwork, params: MatchParams) -> list[Tri
     return [m.match(v, tid, t, lon, lat, sigma_m=sig) for v, tid, t, lon, lat, sig in batch]
 
 
+def _match_batch_cpu(batch: list, net: MatchNetwork, params: MatchParams) -> tuple[float, list[TripMatch]]:
+    """:func:`match_batch` and the CPU seconds it took (this thread only: the same figure on a
+    worker and in-process, whatever else the machine runs)."""
+    c0 = time.thread_time()
+    res = match_batch(batch, net, params)
+    return time.thread_time() - c0, res
+
+
+def warm_up(net: MatchNetwork, params: MatchParams) -> float:
+    """Build this process's matcher and load its compiled kernels; returns the seconds taken.
+
+    Run once per process before the batches (on every Dask worker), so that the time spent
+    matching is not mixed with per-process start-up (imports, numba's cache, the grid).
+    """
+    t0 = time.perf_counter()
+    _matcher(net, params).warm_up()
+    return time.perf_counter() - t0
+
+
 def vehicle_sigmas(net: MatchNetwork, fixes: pd.DataFrame) -> dict[str, float]:
     """GPS sigma per vehicle, pooled over all its fixes (one receiver per car).
 
@@ -85,40 +110,52 @@ def _batches(fixes: pd.DataFrame, trips: list[tuple[str, str]], sigmas: dict) ->
     return out
 
 
-def _run_batches(batches, net, params, workers: int, scheduler: str | None) -> tuple[list[TripMatch], float]:
-    """Results in batch order and the seconds spent matching (cluster start-up excluded)."""
-    if not batches and scheduler is None:
-        return [], 0.0
-    if scheduler is None and workers <= 1:
-        res = []
-        t0 = time.perf_counter()
-        for b in track(batches, "matching", total=len(batches)):
-            res.extend(match_batch(b, net, params))
-        return res, time.perf_counter() - t0
-    from dask.distributed import Client, LocalCluster
+def _run_batches(batches, net, params, workers: int, scheduler: str | None):
+    """Results in batch order, and the wall seconds spent matching, the start-up seconds and
+    the CPU seconds of all batches together.
 
-    cluster = None
-    try:
-        if scheduler is not None:
-            try:
-                client = Client(scheduler, timeout="5s")
-            except (OSError, ValueError, TypeError) as e:
-                raise KerbError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler ({e})") from None
-        else:
-            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                   dashboard_address=None, silence_logs=40)
-            client = Client(cluster)
-        with client:
-            t0 = time.perf_counter()
-            net_f = client.scatter(net, broadcast=True)
-            futs = [client.submit(match_batch, b, net_f, params, pure=False) for b in batches]
-            res = []
-            for f in track(futs, "matching", total=len(futs)):
-                res.extend(f.result())
-            return res, time.perf_counter() - t0
-    finally:
-        if cluster is not None:
-            cluster.close()
+    Start-up (cluster, worker imports, one matcher per worker) is timed apart from matching:
+    with the compiled matcher a worker's start-up costs as much as matching ~10^5 fixes.
+    """
+    if not batches and scheduler is None:
+        return [], 0.0, 0.0, 0.0
+    t0 = time.perf_counter()
+    if scheduler is None:
+        warm_up(net, params)  # used right here, or inherited by the forked local workers
+    if scheduler is None and workers <= 1:
+        t1 = time.perf_counter()
+        res, cpu = [], 0.0
+        for b in track(batches, "matching", total=len(batches)):
+            c, r = _match_batch_cpu(b, net, params)
+            res.extend(r)
+            cpu += c
+        return res, time.perf_counter() - t1, t1 - t0, cpu
+    import dask
+
+    # Processes, not threads: the per-trip Python around the kernels holds the GIL.
+    # Forked (on Linux), not spawned: a spawned worker re-imports numpy, pandas, numba and the
+    # kernels (~2 s a worker on a busy machine, as long as matching 10^5 fixes); a forked one
+    # starts with them loaded and with this process's matcher (built above). Workers never
+    # touch the DuckDB file and leave via os._exit. No statistical profiler in the workers:
+    # it samples every thread every 10 ms.
+    method = "fork" if sys.platform == "linux" else "spawn"
+    with dask.config.set({"distributed.worker.multiprocessing-method": method,
+                          "distributed.worker.profile.enabled": False}), \
+            client_for(workers, scheduler) as client:
+        # The network goes to every worker once; each builds (or, forked, already has) its
+        # matcher before the clock for matching starts.
+        net_f = client.scatter(net, broadcast=True)
+        addrs = list(client.scheduler_info()["workers"])
+        client.gather([client.submit(warm_up, net_f, params, workers=[a], allow_other_workers=False,
+                                     pure=False) for a in addrs])
+        t1 = time.perf_counter()
+        futs = [client.submit(_match_batch_cpu, b, net_f, params, pure=False) for b in batches]
+        res, cpu = [], 0.0
+        for f in track(futs, "matching", total=len(futs)):
+            c, r = f.result()
+            res.extend(r)
+            cpu += c
+        return res, time.perf_counter() - t1, t1 - t0, cpu
 
 
 def _frames(results: list[TripMatch], net: MatchNetwork, run_id: int):
@@ -155,15 +192,16 @@ def match_trips(con, vehicle: str | None = None, workers: int = 1, scheduler: st
     Returns
     -------
     dict
-        ``trips``, ``status`` counts, ``segments`` written, ``points``, ``points_per_s`` ...
+        ``trips``, ``status`` counts, ``segments`` written, ``points``, ``wall_s`` (whole stage),
+        ``startup_s`` (matcher build, and for Dask the cluster and its workers), ``match_s``
+        (wall seconds matching), ``match_cpu_s`` (CPU seconds of all batches), ``points_per_s``.
 
     Raises
     ------
     KerbError
         No network, bad ``workers``, unreachable scheduler, unknown vehicle.
     """
-    if workers < 1:
-        raise KerbError(f"--workers {workers}: must be at least 1")
+    check_workers(workers)
     params = params or MatchParams()
     net = MatchNetwork.from_db(con)
     where, args = "NOT coalesce(matched, FALSE)", []
@@ -187,7 +225,7 @@ def match_trips(con, vehicle: str | None = None, workers: int = 1, scheduler: st
         batches = _batches(fixes, trips, sigmas)
         # Also with nothing to match: a wrong --scheduler is reported every time, not only
         # on nights with new trips.
-        results, match_s = _run_batches(batches, net, params, workers, scheduler)
+        results, match_s, startup_s, cpu_s = _run_batches(batches, net, params, workers, scheduler)
         seg, q = _frames(results, net, rec.run_id)
         con.execute("DELETE FROM match_quality WHERE (vehicle_id, trip_id) NOT IN "
                     "(SELECT vehicle_id, trip_id FROM trips)")
@@ -221,6 +259,8 @@ def match_trips(con, vehicle: str | None = None, workers: int = 1, scheduler: st
         "workers": workers if scheduler is None else None,
         "scheduler": scheduler,
         "wall_s": round(wall, 3),
+        "startup_s": round(startup_s, 3),
         "match_s": round(match_s, 3),
+        "match_cpu_s": round(cpu_s, 3),
         "points_per_s": round(len(fixes) / wall, 1) if wall > 0 else None,
     }
