@@ -18,6 +18,8 @@ def mine_cmd(
     min_fraction: float = typer.Option(0.5, "--min-fraction", help="Trim end segments covered less than this."),
     flow_edgedata: Path = typer.Option(None, "--flow-edgedata", help="SUMO edgeData XML of vehicle counts for f_s."),
     evaluate: bool = typer.Option(False, "--evaluate", help="Also score both route models on the newest 25 % of trips."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Dask worker processes (vehicles are mined in parallel); 1 = serial."),
+    scheduler: str = typer.Option(None, "--scheduler", help="Address of an existing Dask scheduler (tcp://host:8786)."),
 ) -> None:
     """Routes, Markov transitions, segment energy stats and flows from the matched trips."""
     from pipeline.db import connect
@@ -25,7 +27,7 @@ def mine_cmd(
 
     con = connect(db_path())
     res = mine(con, vehicle=vehicle, capacity=capacity, order=order, min_fraction=min_fraction,
-               flow_edgedata=flow_edgedata)
+               flow_edgedata=flow_edgedata, workers=workers, scheduler=scheduler)
     if evaluate:
         from pipeline.mine.evaluate import evaluate_vehicle
         from pipeline.mine.stage import vehicles_with_trips

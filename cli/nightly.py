@@ -13,7 +13,7 @@ from cli.common import db_path, emit
 @app.command("nightly")
 def nightly(
     config: Path = typer.Option(Path("kerb.toml"), "--config", help="The batch configuration (see kerb.example.toml)."),
-    workers: int = typer.Option(1, "--workers", min=1, help="Dask workers for the stages that distribute (map matching); 1 = serial."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Dask workers for the stages that distribute (match, mine, plan; one local cluster for the batch); 1 = serial."),
     scheduler: str = typer.Option(None, "--scheduler", help="Address of an existing Dask scheduler (tcp://host:8786)."),
 ) -> None:
     """One incremental batch: ingest new files, match, mine, plan, validate a sample, export what changed."""

@@ -46,14 +46,16 @@ def solve(instance: Path = typer.Argument(..., help="Instance JSON (format in IN
 @app.command("plan")
 def plan(vehicle: Optional[str] = typer.Option(None, help="Vehicle id (default: every vehicle with routes)."),
          problem: str = typer.Option("expected", help="expected (Problem 1) | robust (2) | flow (3)."),
-         energy: str = typer.Option("mean", help="mean (Average-Forecast) | max (Max-Forecast).")) -> None:
+         energy: str = typer.Option("mean", help="mean (Average-Forecast) | max (Max-Forecast)."),
+         workers: int = typer.Option(1, "--workers", min=1, help="Dask worker processes for the origin batches; 1 = serial."),
+         scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Address of an existing Dask scheduler (tcp://host:8786).")) -> None:
     """Precompute schedules for every origin segment x hour."""
     from pipeline.db import connect
     from pipeline.plan.stage import plan as run_plan
 
     con = connect(db_path())
     try:
-        emit(run_plan(con, vehicle, problem, energy), _show_plan)
+        emit(run_plan(con, vehicle, problem, energy, workers=workers, scheduler=scheduler), _show_plan)
     finally:
         con.close()
 

@@ -18,7 +18,7 @@ from pipeline.nightly.lineage import sidecar_path
 from pipeline.nightly.state import table_checksums
 
 
-def _write_trips(con, folder, seeds, day: int) -> list:
+def _write_trips(con, folder, seeds, day: int, vehicle: str = "car1") -> list:
     from pipeline.match.compact import MatchNetwork
     from pipeline.match.synthetic import make_trace
 
@@ -32,7 +32,7 @@ def _write_trips(con, folder, seeds, day: int) -> list:
         tr = make_trace(net, seed, length_m=1500.0)
         start = 100 + day + k / 24
         for i, (la, lo) in enumerate(zip(tr.lat, tr.lon)):
-            lines.append(f"{start:.6f},car1,{day}_{k},{i * 1000},{la:.7f},{lo:.7f},{30 + i % 20},"
+            lines.append(f"{start:.6f},{vehicle},{day}_{k},{i * 1000},{la:.7f},{lo:.7f},{30 + i % 20},"
                          f"0,{20 + (i * 7) % 30:.1f},{60 - i * 0.01:.2f},300.0")
     path.write_text("\n".join(lines) + "\n")
     return path

@@ -5,16 +5,32 @@ Per vehicle: the bounded route store (``routes``), the Markov transitions of ord
 relative flows (``segment_flow``, source ``fleet``). Every table is recomputed from
 ``matched_segments`` / ``can_signals`` in one stage run, so a rerun gives the same rows and
 a killed run leaves the previous result in place.
+
+Parallelism (Dask, see :mod:`pipeline.dask_pool`): vehicles are independent. With
+``workers > 1`` or ``scheduler`` this process reads each vehicle's matched segments and
+decoded signals (Arrow tables) and ships them with the network's segments to a worker;
+the worker loads them into a private in-memory DuckDB with the same schema and runs the
+very same per-vehicle code (:func:`mine_vehicle`), then returns that vehicle's ``routes``,
+``transitions`` and ``segment_energy`` rows, which this process writes in vehicle order.
+The tables are the same as mining serially (tested: checksums of 1 vs 2 workers and of
+serial vs Dask).
 """
 
 from __future__ import annotations
 
+import time
+
 import duckdb
 
-from pipeline.db import stage_run
+from pipeline.dask_pool import check_workers, client_for, from_wire, map_ordered, to_wire
+from pipeline.db import ensure_schema, stage_run
 from pipeline.errors import KerbError
 from pipeline.mine import energy, flow, markov, routes
 from pipeline.progress import track
+
+#: Tables mine_vehicle reads (its vehicle's rows) and writes.
+_READS = ("matched_segments", "can_signals")
+_WRITES = ("routes", "transitions", "segment_energy")
 
 
 def vehicles_with_trips(con: duckdb.DuckDBPyConnection) -> list[str]:
@@ -22,8 +38,63 @@ def vehicles_with_trips(con: duckdb.DuckDBPyConnection) -> list[str]:
     return [r[0] for r in con.execute("SELECT DISTINCT vehicle_id FROM matched_segments ORDER BY 1").fetchall()]
 
 
+def mine_vehicle(con: duckdb.DuckDBPyConnection, v: str, capacity: int, order: int, min_fraction: float) -> dict:
+    """Replace one vehicle's routes, transitions and segment energy (inside the caller's transaction)."""
+    trips = list(routes.driven_trips(con, v, min_fraction))
+    store = routes.build_store(trips, capacity)
+    model = markov.MarkovModel(markov.count_transitions((t.segments for t in trips), order), order)
+    return {
+        "trips": len(trips),
+        "routes": routes.write_routes(con, v, store),
+        "routes_evicted": store.evicted,
+        "transitions": markov.write_transitions(con, v, model),
+        "routes_bytes": markov.storage_bytes(routes=store.as_tuples()),
+        "markov_bytes": markov.storage_bytes(transitions=model.rows()),
+        "energy": energy.segment_energy(con, v),
+    }
+
+
+def _vehicle_inputs(con: duckdb.DuckDBPyConnection, v: str) -> tuple:
+    """(vehicle, {table: Arrow rows of v}) — what a worker needs besides the segments."""
+    return v, {t: to_wire(con.execute(f"SELECT * FROM {t} WHERE vehicle_id = ?", [v]).to_arrow_table())
+               for t in _READS}
+
+
+def mine_on_worker(task: tuple, segments, capacity: int, order: int, min_fraction: float) -> tuple:
+    """Run :func:`mine_vehicle` on a worker, against a private in-memory copy of its inputs.
+
+    Returns
+    -------
+    (dict, dict)
+        The facts, and ``{table: Arrow rows}`` of the tables written.
+    """
+    v, tables = task
+    con = duckdb.connect(":memory:")
+    try:
+        ensure_schema(con)
+        for name, rows in dict(tables, segments=segments).items():
+            con.register("_kerb_in", from_wire(rows))
+            con.execute(f"INSERT INTO {name} BY NAME SELECT * FROM _kerb_in")
+            con.unregister("_kerb_in")
+        facts = mine_vehicle(con, v, capacity, order, min_fraction)
+        return facts, {t: to_wire(con.execute(f"SELECT * FROM {t}").to_arrow_table()) for t in _WRITES}
+    finally:
+        con.close()
+
+
+def _store(con: duckdb.DuckDBPyConnection, v: str, rows: dict) -> None:
+    for t in _WRITES:
+        con.execute(f"DELETE FROM {t} WHERE vehicle_id = ?", [v])
+        table = from_wire(rows[t])
+        if table.num_rows:
+            con.register("_kerb_out", table)
+            con.execute(f"INSERT INTO {t} BY NAME SELECT * FROM _kerb_out")
+            con.unregister("_kerb_out")
+
+
 def mine(con: duckdb.DuckDBPyConnection, vehicle: str | None = None, capacity: int = routes.DEFAULT_CAPACITY,
-         order: int = 1, min_fraction: float = routes.DEFAULT_MIN_FRACTION, flow_edgedata=None) -> dict:
+         order: int = 1, min_fraction: float = routes.DEFAULT_MIN_FRACTION, flow_edgedata=None,
+         vehicles: list[str] | None = None, workers: int = 1, scheduler: str | None = None) -> dict:
     """Mine routes, transitions, segment energy and fleet flows.
 
     Parameters
@@ -40,38 +111,53 @@ def mine(con: duckdb.DuckDBPyConnection, vehicle: str | None = None, capacity: i
     flow_edgedata : path, optional
         SUMO edgeData XML of vehicle counts: relative flows from it (source ``edgedata``)
         take precedence over the fleet's own counts.
+    vehicles : list of str, optional
+        Only these vehicles (the nightly's changed ones); overrides ``vehicle``.
+    workers : int
+        > 1: vehicles are mined on a Dask LocalCluster of this many processes.
+    scheduler : str, optional
+        Address of an existing Dask scheduler (overrides ``workers``).
 
     Returns
     -------
     dict
         vehicles, trips, routes, routes_evicted, transitions, storage bytes of both models,
-        energy and flow facts.
+        energy and flow facts, workers/scheduler and ``mine_s`` (time in the per-vehicle work).
     """
     if capacity < 1:
         raise KerbError(f"--capacity must be at least 1 (got {capacity})")
     if order < 1:
         raise KerbError(f"--order must be at least 1 (got {order})")
+    check_workers(workers)
     known = vehicles_with_trips(con)
-    if vehicle is not None and vehicle not in known:
-        raise KerbError(f"vehicle {vehicle!r} has no matched trips (run `kerb match` first)")
-    todo = [vehicle] if vehicle else known
+    todo = list(vehicles) if vehicles is not None else [vehicle] if vehicle else known
+    for v in todo:
+        if v not in known:
+            raise KerbError(f"vehicle {v!r} has no matched trips (run `kerb match` first)")
     out = {"vehicles": len(todo), "trips": 0, "routes": 0, "routes_evicted": 0, "transitions": 0,
            "routes_bytes": 0, "markov_bytes": 0, "energy": {}}
-    params = {"vehicle": vehicle, "capacity": capacity, "order": order, "min_fraction": min_fraction,
-              "flow_edgedata": str(flow_edgedata) if flow_edgedata else None}
+    params = {"vehicle": vehicle, "vehicles": vehicles, "capacity": capacity, "order": order,
+              "min_fraction": min_fraction, "flow_edgedata": str(flow_edgedata) if flow_edgedata else None,
+              "workers": workers, "scheduler": scheduler}
     sumo_flow = flow.edgedata_counts(con, flow_edgedata) if flow_edgedata else None
-    with stage_run(con, "mine", params) as rec:
-        for v in track(todo, "mining vehicles"):
-            trips = list(routes.driven_trips(con, v, min_fraction))
-            store = routes.build_store(trips, capacity)
-            model = markov.MarkovModel(markov.count_transitions((t.segments for t in trips), order), order)
-            out["trips"] += len(trips)
-            out["routes"] += routes.write_routes(con, v, store)
-            out["routes_evicted"] += store.evicted
-            out["transitions"] += markov.write_transitions(con, v, model)
-            out["routes_bytes"] += markov.storage_bytes(routes=store.as_tuples())
-            out["markov_bytes"] += markov.storage_bytes(transitions=model.rows())
-            out["energy"][v] = energy.segment_energy(con, v)
+    with client_for(workers, scheduler) as client, stage_run(con, "mine", params) as rec:
+        if client is None:
+            t0 = time.perf_counter()
+            results = [(v, mine_vehicle(con, v, capacity, order, min_fraction)) for v in track(todo, "mining vehicles")]
+            out["mine_s"] = round(time.perf_counter() - t0, 3)
+        else:
+            segs = to_wire(con.execute("SELECT * FROM segments").to_arrow_table())
+            res, secs = map_ordered(client, mine_on_worker, (_vehicle_inputs(con, v) for v in todo), capacity, order,
+                                    min_fraction, desc="mining vehicles", broadcast=(segs,), total=len(todo))
+            results = []
+            for v, (facts, rows) in zip(todo, res):
+                _store(con, v, rows)
+                results.append((v, facts))
+            out["mine_s"] = round(secs, 3)
+        for v, facts in results:
+            for k in ("trips", "routes", "routes_evicted", "transitions", "routes_bytes", "markov_bytes"):
+                out[k] += facts[k]
+            out["energy"][v] = facts["energy"]
         if sumo_flow is not None:
             counts, unknown = sumo_flow
             out["flow_edgedata_rows"] = flow.write_flow(con, flow.relative(counts), "edgedata")
@@ -81,4 +167,5 @@ def mine(con: duckdb.DuckDBPyConnection, vehicle: str | None = None, capacity: i
         rec.rows_out = out["routes"] + out["transitions"] + out["flow_rows"] + sum(
             e["segments_observed"] + e["segments_model"] for e in out["energy"].values())
         rec.message = f"{out['vehicles']} vehicles, {out['routes']} routes, {out['transitions']} transitions"
+    out["workers"], out["scheduler"] = (workers if scheduler is None else None), scheduler
     return out

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 from pipeline import progress
+from pipeline.dask_pool import SharedCluster
 from pipeline.db import connect, snapshot_path, stage_run
 from pipeline.nightly import stages
 from pipeline.nightly.config import KINDS, NightlyConfig, load_config
@@ -38,12 +39,12 @@ def _vehicle_fp(con, tables, vehicle: str) -> dict:
             else rows_fingerprint(con, t) for t in tables}
 
 
-def _record(con, step: str, items: list[tuple[str, str]], vehicle_for_lineage: str | None = None,
+def _record(con, step: str, items: list[tuple[str, str]], vehicles_for_lineage: list[str] = (),
             osm_sha: str | None = None) -> None:
     """Record completed steps (and plan lineage) in one small transaction of our own."""
     with stage_run(con, f"nightly.{step}", {"scopes": [s for s, _ in items]}) as rec:
-        if vehicle_for_lineage is not None:
-            rec.rows_out += record_plan_lineage(con, vehicle_for_lineage, osm_sha)
+        for v in vehicles_for_lineage:
+            rec.rows_out += record_plan_lineage(con, v, osm_sha)
         for scope, fp in items:
             set_state(con, step, scope, fp, rec.run_id)
 
@@ -57,6 +58,11 @@ class _Batch:
         self.summary: dict = {"config": str(cfg.path), "db": str(db_path), "steps": {}}
         self.hashes = FileHashes(self.con)
         self.osm_sha = None
+        self.cluster = SharedCluster(workers, scheduler)
+
+    def address(self) -> str | None:
+        """The Dask scheduler every distributing stage uses (a local cluster starts on first use)."""
+        return self.cluster.address()
 
     def committed(self) -> None:
         """After a stage commit: publish a snapshot for readers when that is cheap."""
@@ -168,15 +174,41 @@ class _Batch:
             self.note("match", "no unmatched trips")
             return
         progress.step(f"nightly: matching {n} trip(s)")
-        self.note("match", stages.match(self.con, self.workers, self.scheduler))
+        self.note("match", stages.match(self.con, self.workers, self.address()))
         self.committed()
 
     # -- mine / plan / validate / export, per vehicle -------------------------------------------
     def _density_fp(self) -> str:
         return rows_fingerprint(self.con, "pedestrian_density")
 
+    def _batched(self, step: str, todo: list[tuple[str, str]], run) -> dict:
+        """Run ``run(vehicles)`` for all changed vehicles at once (one stage run, one cluster use).
+
+        Bad input of one vehicle must not hold back the others: when the batch fails with a
+        KerbError, each vehicle is retried on its own and only the failing ones are reported.
+        Returns vehicle -> result of the vehicles that completed (their state is recorded).
+        """
+        from pipeline.errors import KerbError
+
+        vids = [v for v, _ in todo]
+        try:
+            res = run(vids)
+            done = {v: res for v in vids}
+        except KerbError:
+            done = {}
+            for v in vids:
+                r = self.guard(step, v, run, [v])
+                if r is not None:
+                    done[v] = r
+        if done:
+            _record(self.con, step, [(v, fp) for v, fp in todo if v in done],
+                    **({"vehicles_for_lineage": [v for v in vids if v in done], "osm_sha": self.osm_sha}
+                       if step == "plan" else {}))
+            self.committed()
+        return done
+
     def mine(self) -> list[str]:
-        changed, out = [], {}
+        todo = []
         net = rows_fingerprint(self.con, "segments")
         for v in self.cfg.vehicles:
             vid = v.vehicle_id
@@ -185,18 +217,18 @@ class _Batch:
                 continue
             if not self.con.execute("SELECT count(*) FROM matched_segments WHERE vehicle_id = ?", [vid]).fetchone()[0]:
                 continue  # nothing matched yet for this vehicle: nothing to mine
-            progress.step(f"nightly: mining {vid}")
-            out[vid] = self.guard("mine", vid, stages.mine, self.con, vid, self.workers, self.scheduler)
-            if out[vid] is None:
-                continue
-            _record(self.con, "mine", [(vid, fp)])
-            self.committed()
-            changed.append(vid)
-        self.note("mine", out or "unchanged")
-        return changed
+            todo.append((vid, fp))
+        if not todo:
+            self.note("mine", "unchanged")
+            return []
+        progress.step(f"nightly: mining {len(todo)} vehicle(s)")
+        done = self._batched("mine", todo, lambda vids: stages.mine(self.con, vids, self.workers, self.address()))
+        self.note("mine", {v: r["energy"].get(v, {}) if isinstance(r.get("energy"), dict) else r
+                           for v, r in done.items()} | ({"batch": next(iter(done.values()))} if done else {}))
+        return list(done)
 
     def plan(self) -> list[str]:
-        cfg, changed, out = self.cfg, [], {}
+        cfg, todo = self.cfg, []
         for v in cfg.vehicles:
             vid = v.vehicle_id
             fp = combine(_vehicle_fp(self.con, PLAN_INPUTS, vid), self._density_fp(), cfg.problems,
@@ -205,16 +237,18 @@ class _Batch:
                 continue
             if not self.con.execute("SELECT count(*) FROM routes WHERE vehicle_id = ?", [vid]).fetchone()[0]:
                 continue  # not mined yet (no trips): nothing to plan
-            progress.step(f"nightly: planning {vid} ({', '.join(cfg.problems)})")
-            out[vid] = {p: self.guard("plan", vid, stages.plan, self.con, vid, p, cfg, self.workers, self.scheduler)
-                        for p in cfg.problems}
-            if any(v is None for v in out[vid].values()):
-                continue
-            _record(self.con, "plan", [(vid, fp)], vehicle_for_lineage=vid, osm_sha=self.osm_sha)
-            self.committed()
-            changed.append(vid)
-        self.note("plan", out or "unchanged")
-        return changed
+            todo.append((vid, fp))
+        if not todo:
+            self.note("plan", "unchanged")
+            return []
+        progress.step(f"nightly: planning {len(todo)} vehicle(s) ({', '.join(cfg.problems)})")
+
+        def run(vids):
+            return {p: stages.plan(self.con, vids, p, cfg, self.workers, self.address()) for p in cfg.problems}
+
+        done = self._batched("plan", todo, run)
+        self.note("plan", {v: {p: (r[p].get("vehicles") or {}).get(v, r[p]) for p in r} for v, r in done.items()})
+        return list(done)
 
     def validate(self) -> None:
         cfg = self.cfg
@@ -318,6 +352,7 @@ def run_nightly(config_path: str | os.PathLike, db_path: str | os.PathLike, work
         b.summary["export_dir"] = str(cfg.export_dir)
         b.summary["report_dir"] = str(cfg.report_dir)
     finally:
+        b.cluster.close()
         b.con.close()
     b.summary["wall_s"] = round(time.perf_counter() - t0, 3)
     return b.summary

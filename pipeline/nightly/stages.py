@@ -99,16 +99,16 @@ def match(con, workers: int, scheduler: str | None) -> dict:
     return _jsonable(_call(fn, con, vehicle=None, workers=workers, scheduler=scheduler))
 
 
-def mine(con, vehicle: str, workers: int, scheduler: str | None) -> dict:
-    """Re-mine one vehicle: routes, transitions, segment energy, flows."""
+def mine(con, vehicles: list[str], workers: int, scheduler: str | None) -> dict:
+    """Re-mine these vehicles (one stage run): routes, transitions, segment energy, flows."""
     fn = _need("mine", [("pipeline.mine.stage", "mine"), ("pipeline.mine", "mine")])
-    return _jsonable(_call(fn, con, vehicle=vehicle, workers=workers, scheduler=scheduler))
+    return _jsonable(_call(fn, con, vehicles=vehicles, workers=workers, scheduler=scheduler))
 
 
-def plan(con, vehicle: str, problem: str, cfg, workers: int, scheduler: str | None) -> dict:
-    """Re-plan one vehicle's schedules for one problem."""
+def plan(con, vehicles: list[str], problem: str, cfg, workers: int, scheduler: str | None) -> dict:
+    """Re-plan these vehicles' schedules for one problem (one stage run)."""
     fn = _need("plan", [("pipeline.plan.stage", "plan"), ("pipeline.plan", "plan")])
-    return _jsonable(_call(fn, con, vehicle=vehicle, problem=problem, energy=cfg.energy_statistic,
+    return _jsonable(_call(fn, con, vehicles=vehicles, problem=problem, energy=cfg.energy_statistic,
                            workers=workers, scheduler=scheduler))
 
 

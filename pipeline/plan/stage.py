@@ -1,17 +1,26 @@
 """The plan stage: tables ``routes``/``segment_energy``/``pedestrian_density``/``segment_flow``
--> ``schedules`` (every origin segment × hour of each vehicle), and the ``schedule show`` query."""
+-> ``schedules`` (every origin segment × hour of each vehicle), and the ``schedule show`` query.
+
+Parallelism (Dask, see :mod:`pipeline.dask_pool`): every origin segment is solved on its own,
+so with ``workers > 1`` or ``scheduler`` this process reads each vehicle's inputs, cuts its
+origins into batches of :data:`ORIGIN_BATCH` (a batch is the same :class:`PlanInputs` with
+only those origins), maps :func:`compute_schedule` over the batches and joins them back in
+origin order; the rows are the same as planning serially.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 
 import numpy as np
 
 from pipeline.constructs.instance import PROBLEMS, ScheduleTable
+from pipeline.dask_pool import check_workers, client_for, map_ordered
 from pipeline.db import stage_run
 from pipeline.errors import KerbError
-from pipeline.plan.inputs import HOURS, load_inputs
+from pipeline.plan.inputs import HOURS, PlanInputs, load_inputs
 from pipeline.plan.schedule import compute_schedule, origin_arrays, x_closed_form
 
 
@@ -47,7 +56,49 @@ def _points(a: float, c: float) -> list[list[float]]:
     return [[0.0, 0.0]] + ([[float(a), 0.0]] if a > 0 else []) + [[float(a + c), 1.0]]
 
 
-def plan(con, vehicle: str | None = None, problem: str = "expected", energy: str = "mean") -> dict:
+#: Origin segments per Dask task.
+ORIGIN_BATCH = 256
+
+
+def origin_batches(inp: PlanInputs, size: int = ORIGIN_BATCH) -> list[PlanInputs]:
+    """``inp`` cut into parts of at most ``size`` origins (same arrays; only ``by_segment`` differs)."""
+    origins = list(inp.by_segment)
+    return [dataclasses.replace(inp, by_segment={o: inp.by_segment[o] for o in origins[i:i + size]})
+            for i in range(0, len(origins), size)] or [inp]
+
+
+def plan_on_worker(part: PlanInputs, problem: str) -> ScheduleTable:
+    """One batch of origins (runs on a worker)."""
+    return compute_schedule(part, problem, progress=False)
+
+
+def join_tables(parts: list[ScheduleTable]) -> ScheduleTable:
+    """The batches of one vehicle as one table, origins in batch order."""
+    first = parts[0]
+    return dataclasses.replace(
+        first, origins=[o for t in parts for o in t.origins], a=np.concatenate([t.a for t in parts]),
+        c=np.concatenate([t.c for t in parts]), own_energy=np.concatenate([t.own_energy for t in parts]),
+        density_missing=np.concatenate([t.density_missing for t in parts]))
+
+
+def _tables(con, vehicles: list[str], problem: str, energy: str, client):
+    """(vehicle, inputs, table, seconds) per vehicle, serially or on the cluster."""
+    if client is None:
+        for v in vehicles:
+            t0 = time.perf_counter()
+            inp = load_inputs(con, v, energy)
+            yield v, inp, compute_schedule(inp, problem), time.perf_counter() - t0
+        return
+    inputs = {v: load_inputs(con, v, energy) for v in vehicles}
+    tasks = [(v, part) for v in vehicles for part in origin_batches(inputs[v])]
+    res, secs = map_ordered(client, plan_on_worker, [p for _, p in tasks], problem, desc=f"plan ({problem})")
+    for v in vehicles:
+        parts = [t for (tv, _), t in zip(tasks, res) if tv == v]
+        yield v, inputs[v], join_tables(parts), secs / max(len(vehicles), 1)
+
+
+def plan(con, vehicle: str | None = None, problem: str = "expected", energy: str = "mean",
+         vehicles: list[str] | None = None, workers: int = 1, scheduler: str | None = None) -> dict:
     """Compute and store the schedules of one vehicle (default: every vehicle with routes).
 
     Parameters
@@ -56,6 +107,12 @@ def plan(con, vehicle: str | None = None, problem: str = "expected", energy: str
     vehicle : str, optional
     problem : {"expected", "robust", "flow"}
     energy : {"mean", "max"}
+    vehicles : list of str, optional
+        These vehicles (the nightly's changed ones); overrides ``vehicle``.
+    workers : int
+        > 1: origin batches are solved on a Dask LocalCluster of this many processes.
+    scheduler : str, optional
+        Address of an existing Dask scheduler (overrides ``workers``).
 
     Returns
     -------
@@ -63,18 +120,20 @@ def plan(con, vehicle: str | None = None, problem: str = "expected", energy: str
         Per-vehicle counts, gaps filled (missing density/flow/energy) and wall time.
     """
     _check_problem(problem)
-    if vehicle is None:
+    check_workers(workers)
+    if vehicles is not None:
+        vehicles = list(vehicles)
+    elif vehicle is None:
         vehicles = [v for (v,) in con.execute("SELECT DISTINCT vehicle_id FROM routes ORDER BY 1").fetchall()]
         if not vehicles:
             raise KerbError("table 'routes' is empty: run `kerb mine` first")
     else:
         vehicles = [vehicle]
     out = {"problem": problem, "energy": energy, "vehicles": {}, "rows": 0}
-    with stage_run(con, "plan", {"vehicle": vehicle, "problem": problem, "energy": energy}) as rec:
-        for v in vehicles:
-            t0 = time.perf_counter()
-            inp = load_inputs(con, v, energy)
-            table = compute_schedule(inp, problem)
+    params = {"vehicle": vehicle, "vehicles": vehicles if vehicle is None else None, "problem": problem,
+              "energy": energy, "workers": workers, "scheduler": scheduler}
+    with client_for(workers, scheduler) as client, stage_run(con, "plan", params) as rec:
+        for v, inp, table, secs in _tables(con, vehicles, problem, energy, client):
             df = schedule_frame(table)
             con.execute("DELETE FROM schedules WHERE vehicle_id = ? AND problem = ?", [v, problem])
             con.register("_sched_df", df)
@@ -88,9 +147,9 @@ def plan(con, vehicle: str | None = None, problem: str = "expected", energy: str
             rec.rows_in += len(inp.routes)
             rec.rows_out += len(df)
             out["rows"] += len(df)
-            out["vehicles"][v] = dict(table.lineage, origins=len(table.origins), rows=len(df),
-                                      seconds=round(time.perf_counter() - t0, 3))
+            out["vehicles"][v] = dict(table.lineage, origins=len(table.origins), rows=len(df), seconds=round(secs, 3))
         rec.message = f"{len(vehicles)} vehicle(s), {problem}, {energy}: {out['rows']} rows"
+    out["workers"], out["scheduler"] = (workers if scheduler is None else None), scheduler
     return out
 
 

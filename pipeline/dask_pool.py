@@ -1,0 +1,162 @@
+"""Dask plumbing shared by the stages that distribute (mine, plan; the nightly's shared cluster).
+
+Pattern (the one :mod:`pipeline.match.stage` introduced): this process is the single DuckDB
+writer. It reads each task's inputs, maps a pure function over them on a Dask cluster (worker
+*processes*; workers never open the database file), collects the results in submission order
+and writes them itself, so the tables do not depend on the number of workers.
+
+- ``workers == 1`` and no scheduler: no Dask at all, the function runs in this process.
+- ``workers > 1``: a ``LocalCluster`` of that many single-threaded worker processes.
+- ``scheduler="tcp://host:8786"``: an existing cluster (``workers`` is then ignored).
+
+:class:`SharedCluster` lets a batch (the nightly) start one local cluster lazily and hand its
+address to every stage as ``scheduler``, instead of each stage starting its own.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+from contextlib import contextmanager
+
+from pipeline.errors import KerbError
+from pipeline.progress import track
+
+
+def check_workers(workers: int) -> None:
+    """KerbError for a worker count below 1."""
+    if workers < 1:
+        raise KerbError(f"--workers {workers}: must be at least 1")
+
+
+def local_cluster(workers: int):
+    """A LocalCluster of ``workers`` single-threaded worker processes, quiet and without dashboard."""
+    from dask.distributed import LocalCluster
+
+    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                        silence_logs=40)
+
+
+@contextmanager
+def client_for(workers: int, scheduler: str | None):
+    """A Dask client (None: run serially in this process).
+
+    Raises
+    ------
+    KerbError
+        ``workers < 1`` or a scheduler that cannot be reached.
+    """
+    check_workers(workers)
+    if scheduler is None and workers <= 1:
+        yield None
+        return
+    from dask.distributed import Client
+
+    cluster = None
+    try:
+        if scheduler is not None:
+            try:
+                client = Client(scheduler, timeout="5s")
+            except (OSError, ValueError, TypeError) as e:
+                raise KerbError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler ({e})") from None
+        else:
+            cluster = local_cluster(workers)
+            client = Client(cluster)
+        with client:
+            yield client
+    finally:
+        if cluster is not None:
+            cluster.close()
+
+
+def map_ordered(client, fn: Callable, items: Iterable, *args, desc: str = "tasks", broadcast: tuple = (),
+                total: int | None = None) -> tuple[list, float]:
+    """``[fn(item, *broadcast, *args) for item in items]`` on the cluster, in order.
+
+    Parameters
+    ----------
+    client : dask.distributed.Client or None
+        None: serial, in this process.
+    fn : callable
+        A picklable, pure function (module level).
+    items : iterable
+        One task each.
+    *args
+        Small extra arguments passed with every task.
+    desc : str
+        Progress label.
+    broadcast : tuple
+        Big shared arguments: scattered once to every worker, passed before ``args``.
+    total : int, optional
+        Number of items (for the progress bar when ``items`` has no length).
+
+    Returns
+    -------
+    (list, float)
+        The results in item order, and the seconds spent computing them.
+    """
+    t0 = time.perf_counter()
+    if client is None:
+        out = [fn(it, *broadcast, *args) for it in track(items, desc, total=total)]
+        return out, time.perf_counter() - t0
+    shared = [client.scatter(b, broadcast=True) for b in broadcast]
+    futs = [client.submit(fn, it, *shared, *args, pure=False) for it in items]
+    out = [f.result() for f in track(futs, desc, total=len(futs))]
+    return out, time.perf_counter() - t0
+
+
+class SharedCluster:
+    """One Dask cluster for a whole batch, started on first use.
+
+    Parameters
+    ----------
+    workers : int
+        > 1: a local cluster of this many processes when first needed.
+    scheduler : str, optional
+        An existing scheduler: used as it is, nothing is started.
+    """
+
+    def __init__(self, workers: int, scheduler: str | None):
+        check_workers(workers)
+        self.workers, self.scheduler = workers, scheduler
+        self._cluster = None
+
+    def address(self) -> str | None:
+        """Scheduler address for the stages (None: serial)."""
+        if self.scheduler is not None:
+            return self.scheduler
+        if self.workers <= 1:
+            return None
+        if self._cluster is None:
+            self._cluster = local_cluster(self.workers)
+        return self._cluster.scheduler_address
+
+    def close(self) -> None:
+        """Stop the local cluster if one was started."""
+        if self._cluster is not None:
+            self._cluster.close()
+            self._cluster = None
+
+
+def to_wire(table) -> bytes:
+    """An Arrow table as IPC stream bytes (for shipping to / from workers)."""
+    import pyarrow as pa
+
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, table.schema) as w:
+        w.write_table(table)
+    return sink.getvalue().to_pybytes()
+
+
+def from_wire(data: bytes):
+    """The Arrow table of :func:`to_wire`, in freshly allocated (64-byte aligned) memory.
+
+    Buffers that arrive through Dask's serialisation can sit at odd offsets; Arrow's scan
+    (used by DuckDB to read a registered table) then warns about every one.
+    """
+    import numpy as np
+    import pyarrow as pa
+
+    buf = pa.allocate_buffer(len(data))
+    np.frombuffer(buf, dtype=np.uint8)[:] = np.frombuffer(data, dtype=np.uint8)
+    return pa.ipc.open_stream(buf).read_all()

@@ -1,0 +1,125 @@
+"""Mine and plan on Dask: the same tables as the serial path (issue #9).
+
+Two vehicles with synthetic traces (GPS + HV-battery signals) on the real Helsinki network:
+the whole nightly with 1 worker (serial, no Dask) and with 2 workers (one local cluster shared
+by match, mine and plan) must give identical table checksums; ``mine`` / ``plan`` against an
+existing scheduler (``scheduler=ADDR``) with small origin batches must equal the serial rows.
+"""
+
+from __future__ import annotations
+
+import shutil
+
+import duckdb
+import pytest
+
+from pipeline.db import connect
+from pipeline.errors import KerbError
+from pipeline.nightly.batch import run_nightly
+from pipeline.nightly.state import table_checksums
+from tests.test_nightly_batch import _write_trips
+
+
+def _sums(db) -> dict:
+    con = duckdb.connect(str(db), read_only=True)
+    try:
+        return table_checksums(con)
+    finally:
+        con.close()
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory, helsinki_network, helsinki_pbf):
+    root = tmp_path_factory.mktemp("nightly_dask")
+    con = connect(helsinki_network, read_only=True)
+    for v, seeds in (("car1", [1, 2, 3]), ("car2", [4, 5, 6, 7])):
+        _write_trips(con, root / "inbox" / v, seeds, day=1, vehicle=v)
+    con.close()
+    cfg = root / "kerb.toml"
+    cfg.write_text(f'''[network]
+osm = "{helsinki_pbf}"
+[[vehicles]]
+id = "car1"
+inbox = "inbox/car1"
+gps = ["*.csv"]
+[[vehicles]]
+id = "car2"
+inbox = "inbox/car2"
+gps = ["*.csv"]
+[plan]
+problems = ["expected", "robust"]
+[validate]
+trips = 0
+[export]
+folder = "exports"
+''')
+    out = {}
+    for tag, workers in (("w1", 1), ("w2", 2)):
+        db = root / f"{tag}.duckdb"
+        shutil.copyfile(helsinki_network, db)
+        out[tag] = (db, run_nightly(cfg, db, workers=workers))
+    return out
+
+
+def test_nightly_one_and_two_workers_identical_tables(fleet):
+    (db1, r1), (db2, r2) = fleet["w1"], fleet["w2"]
+    assert not r1.get("errors") and not r2.get("errors")
+    assert set(r2["steps"]["mine"]) >= {"car1", "car2"} and set(r2["steps"]["plan"]) == {"car1", "car2"}
+    s1, s2 = _sums(db1), _sums(db2)
+    for t in ("matched_segments", "routes", "transitions", "segment_energy", "segment_flow", "schedules"):
+        assert not s1[t].startswith("0:"), f"{t} is empty: the comparison would prove nothing"
+    assert s1 == s2, [t for t in s1 if s1[t] != s2.get(t)]
+
+
+@pytest.fixture(scope="module")
+def scheduler():
+    from dask.distributed import LocalCluster
+
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=40)
+    yield cluster.scheduler_address
+    cluster.close()
+
+
+def test_mine_and_plan_on_an_existing_scheduler_equal_serial(fleet, scheduler, tmp_path, monkeypatch):
+    from pipeline.mine.stage import mine
+    from pipeline.plan import stage as plan_stage
+
+    monkeypatch.setattr(plan_stage, "ORIGIN_BATCH", 7)  # many batches per vehicle, joined in order
+    src = fleet["w1"][0]
+    dbs = []
+    for tag in ("serial", "dask"):
+        dbs.append(tmp_path / f"{tag}.duckdb")
+        shutil.copyfile(src, dbs[-1])
+    serial, dask = connect(dbs[0]), connect(dbs[1])
+    try:
+        a = mine(serial, order=2)
+        b = mine(dask, order=2, scheduler=scheduler)
+        assert (a["routes"], a["transitions"], a["trips"]) == (b["routes"], b["transitions"], b["trips"]) and a["routes"]
+        for problem in ("expected", "robust", "flow"):
+            pa = plan_stage.plan(serial, problem=problem)
+            pb = plan_stage.plan(dask, problem=problem, scheduler=scheduler)
+            assert pa["rows"] == pb["rows"] > 0
+            assert max(v["origins"] for v in pb["vehicles"].values()) > 7
+        sa, sb = table_checksums(serial), table_checksums(dask)
+    finally:
+        serial.close()
+        dask.close()
+    assert sa == sb, [t for t in sa if sa[t] != sb.get(t)]
+
+
+def test_unreachable_scheduler_is_one_error(fleet, tmp_path):
+    from pipeline.mine.stage import mine
+    from pipeline.plan.stage import plan
+
+    db = tmp_path / "x.duckdb"
+    shutil.copyfile(fleet["w1"][0], db)
+    con = connect(db)
+    try:
+        with pytest.raises(KerbError, match="--scheduler tcp://127.0.0.1:9: cannot connect"):
+            mine(con, scheduler="tcp://127.0.0.1:9")
+        with pytest.raises(KerbError, match="--scheduler"):
+            plan(con, scheduler="tcp://127.0.0.1:9")
+        with pytest.raises(KerbError, match="--workers 0"):
+            mine(con, workers=0)
+    finally:
+        con.close()
