@@ -23,7 +23,6 @@ import numpy as np
 import pandas as pd
 
 from pipeline.constructs.match import MatchParams, TripMatch
-from pipeline.dask_pool import check_workers, client_for
 from pipeline.db import stage_run
 from pipeline.errors import KerbError
 from pipeline.match.compact import MatchNetwork
@@ -131,6 +130,7 @@ def _run_batches(batches, net, params, workers: int, scheduler: str | None):
             cpu += c
         return res, time.perf_counter() - t1, t1 - t0, cpu
     import dask
+    from dask.distributed import Client, LocalCluster
 
     # Processes, not threads: the per-trip Python around the kernels holds the GIL.
     # Forked (on Linux), not spawned: a spawned worker re-imports numpy, pandas, numba and the
@@ -139,23 +139,37 @@ def _run_batches(batches, net, params, workers: int, scheduler: str | None):
     # touch the DuckDB file and leave via os._exit. No statistical profiler in the workers:
     # it samples every thread every 10 ms.
     method = "fork" if sys.platform == "linux" else "spawn"
-    with dask.config.set({"distributed.worker.multiprocessing-method": method,
-                          "distributed.worker.profile.enabled": False}), \
-            client_for(workers, scheduler) as client:
-        # The network goes to every worker once; each builds (or, forked, already has) its
-        # matcher before the clock for matching starts.
-        net_f = client.scatter(net, broadcast=True)
-        addrs = list(client.scheduler_info()["workers"])
-        client.gather([client.submit(warm_up, net_f, params, workers=[a], allow_other_workers=False,
-                                     pure=False) for a in addrs])
-        t1 = time.perf_counter()
-        futs = [client.submit(_match_batch_cpu, b, net_f, params, pure=False) for b in batches]
-        res, cpu = [], 0.0
-        for f in track(futs, "matching", total=len(futs)):
-            c, r = f.result()
-            res.extend(r)
-            cpu += c
-        return res, time.perf_counter() - t1, t1 - t0, cpu
+    cluster = None
+    try:
+        if scheduler is not None:
+            try:
+                client = Client(scheduler, timeout="5s")
+            except (OSError, ValueError, TypeError) as e:
+                raise KerbError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler ({e})") from None
+        else:
+            with dask.config.set({"distributed.worker.multiprocessing-method": method,
+                                  "distributed.worker.profile.enabled": False}):
+                cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                       dashboard_address=None, silence_logs=40)
+            client = Client(cluster)
+        with client:
+            # The network goes to every worker once; each builds (or, forked, already has)
+            # its matcher before the clock for matching starts.
+            net_f = client.scatter(net, broadcast=True)
+            addrs = list(client.scheduler_info()["workers"])
+            client.gather([client.submit(warm_up, net_f, params, workers=[a], allow_other_workers=False,
+                                         pure=False) for a in addrs])
+            t1 = time.perf_counter()
+            futs = [client.submit(_match_batch_cpu, b, net_f, params, pure=False) for b in batches]
+            res, cpu = [], 0.0
+            for f in track(futs, "matching", total=len(futs)):
+                c, r = f.result()
+                res.extend(r)
+                cpu += c
+            return res, time.perf_counter() - t1, t1 - t0, cpu
+    finally:
+        if cluster is not None:
+            cluster.close()
 
 
 def _frames(results: list[TripMatch], net: MatchNetwork, run_id: int):
@@ -201,7 +215,8 @@ def match_trips(con, vehicle: str | None = None, workers: int = 1, scheduler: st
     KerbError
         No network, bad ``workers``, unreachable scheduler, unknown vehicle.
     """
-    check_workers(workers)
+    if workers < 1:
+        raise KerbError(f"--workers {workers}: must be at least 1")
     params = params or MatchParams()
     net = MatchNetwork.from_db(con)
     where, args = "NOT coalesce(matched, FALSE)", []
