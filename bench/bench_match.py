@@ -164,10 +164,16 @@ def peers_side_by_side(net, interval_s: float, sigma_m: float, n_traces: int, le
     have = available()
     traces = [make_trace(net, 1000 + i, 3000.0, interval_s, sigma_m) for i in range(n_traces)]
     lengths = dict(enumerate(net.length))
+    # kerb's per-network precompute, timed like fastmm's UBODT: the candidate grid, the router's
+    # arrays and loading the compiled kernels (numba's disk cache) on a two-fix trip.
+    net._grid = None
+    t0 = time.perf_counter()
     km = HmmMatcher(net)
-    km.match("warm", "up", traces[0].t, traces[0].lon, traces[0].lat)  # numba cache load
+    km.warm_up()
+    setup = {"kerb": time.perf_counter() - t0}
+    kerb_mb = (net.grid.nbytes + km.router.cache.nbytes) / 2**20
+    print(f"  kerb precompute: grid + router {setup['kerb']:.2f} s, {kerb_mb:.1f} MB in memory")
     runners = {"kerb": lambda tr: [(x[1], x[5]) for x in km.match("v", "t", tr.t, tr.lon, tr.lat).rows]}
-    setup = {"kerb": 0.0}
     if have["fastmm"]:
         fm = FastmmPeer(net, delta_m=max(1000.0, 40.0 * interval_s * 2))
         setup["fastmm"] = fm.precompute_s
@@ -181,15 +187,17 @@ def peers_side_by_side(net, interval_s: float, sigma_m: float, n_traces: int, le
         runners["leuvenmapmatching"] = lambda tr: [(s, 1.0) for s in lv.match(tr.x, tr.y, tr.t, sigma_m)]
     else:
         print("  leuvenmapmatching (+ rtree): not installed (pip install '.[bench]')")
-    acc = {k: {"seconds": 0.0, "fixes": 0, "scores": []} for k in runners}
-    for tr in traces:
-        for name, run in runners.items():
+    acc = {k: {"seconds": 0.0, "cpu": 0.0, "fixes": 0, "scores": []} for k in runners}
+    for i, tr in enumerate(traces):
+        # Alternate who goes first, so that neither always runs right after the other's cache use.
+        for name, run in (list(runners.items()) if i % 2 == 0 else list(runners.items())[::-1]):
             a = acc[name]
             if name == "leuvenmapmatching" and a["seconds"] > leuven_budget_s:
                 continue  # pure Python: a few traces give its rate; all would take hours
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             segs = run(tr)
             a["seconds"] += time.perf_counter() - t0
+            a["cpu"] += time.process_time() - c0
             a["fixes"] += len(tr.t)
             a["scores"].append(score_trip([s for s, _ in segs], tr.truth, lengths, [f for _, f in segs],
                                           tr.truth_fraction))
@@ -198,13 +206,19 @@ def peers_side_by_side(net, interval_s: float, sigma_m: float, n_traces: int, le
         sc = a["scores"]
         common, m_len, t_len = (sum(s[k] for s in sc) for k in ("common_m", "matched_m", "true_m"))
         out[name] = {"traces": len(sc), "fixes": a["fixes"], "fixes_per_s": a["fixes"] / a["seconds"],
+                     "fixes_per_cpu_s": a["fixes"] / a["cpu"] if a["cpu"] > 0 else None,
                      "setup_s": setup[name], "precision": common / m_len if m_len else 0.0,
                      "recall": common / t_len, "rmf": ((t_len - common) + (m_len - common)) / t_len}
         print(f"  {name:<18} {out[name]['fixes_per_s']:>9,.0f} fixes/s  precision {out[name]['precision']:.4f}  "
               f"recall {out[name]['recall']:.4f}  RMF {out[name]['rmf']:.4f}  ({len(sc)} traces, setup "
               f"{setup[name]:.1f} s)", flush=True)
+    out["kerb_memory_mb"] = kerb_mb
     if "fastmm" in out:
         out["kerb_vs_fastmm_throughput"] = out["kerb"]["fixes_per_s"] / out["fastmm"]["fixes_per_s"]
+        if out["fastmm"]["fixes_per_cpu_s"] and out["kerb"]["fixes_per_cpu_s"]:
+            out["kerb_vs_fastmm_cpu"] = out["kerb"]["fixes_per_cpu_s"] / out["fastmm"]["fixes_per_cpu_s"]
+        print(f"  kerb / fastmm: {out['kerb_vs_fastmm_throughput']:.2f}x wall, "
+              f"{out.get('kerb_vs_fastmm_cpu', float('nan')):.2f}x CPU time")
         out["fastmm_delta_m"] = fm.delta_m
         out["fastmm_ubodt_mb"] = fm.ubodt_mb
     return out
@@ -229,7 +243,7 @@ def _insert_traces(db: Path, net, traces, extra=()) -> None:
     con.close()
 
 
-def stage_runs(db: Path, net, n_traces: int) -> dict:
+def stage_runs(db: Path, net, n_traces: int, rounds: int = 3) -> dict:
     from pipeline.db import connect
     from pipeline.match.synthetic import make_trace
 
@@ -241,35 +255,50 @@ def stage_runs(db: Path, net, n_traces: int) -> dict:
            (np.where(np.arange(len(good.t)) % 3 == 0, good.lon + 0.03, good.lon), good.lat,
             good.t + 3e7),                                            # every 3rd fix 2 km away
            (good.lon[0] + 0.01 * np.cumsum(far), good.lat[0] + 0 * far, good.t[0] + 4e7 + 5 * np.arange(30))]
-    out, tables = {}, []
-    for workers in (1, 2):
-        work = WORK / f"stage_{workers}.duckdb"
-        shutil.copyfile(db, work)
-        _insert_traces(work, net, traces, bad)
-        cp = kerb("match", "--workers", str(workers), "--json", db=work)
-        r = json.loads(cp.stdout)
-        out[f"workers_{workers}"] = {"wall_s": r["wall_s"], "match_s": r["match_s"],
-                                     "fixes_per_s": r["points_per_s"], "status": r["status"]}
-        con = connect(work, read_only=True)
-        tables.append(con.execute("SELECT * FROM matched_segments ORDER BY ALL").df())
-        if workers == 1:
-            q = con.execute("SELECT trip_id, status, n_fixes, n_matched, n_pieces, message FROM match_quality "
-                            "WHERE trip_id >= ? ORDER BY trip_id", [f"b{n_traces:04d}"]).df()
-            out["bad_input"] = q.to_dict("records")
-            out["good_trips_matched"] = int(con.execute(
-                "SELECT count(*) FROM match_quality WHERE trip_id < ? AND status = 'ok'",
-                [f"b{n_traces:04d}"]).fetchone()[0])
-        con.close()
-        work.unlink()
-        print(f"  kerb match --workers {workers}: stage {r['wall_s']:.1f} s ({r['points_per_s']:,.0f} fixes/s, incl. "
-              f"Dask start-up), matching {r['match_s']:.1f} s, {r['points']} fixes, status {r['status']}",
-              flush=True)
-    out["identical"] = bool(tables[0].equals(tables[1]))
-    out["speedup"] = out["workers_1"]["wall_s"] / out["workers_2"]["wall_s"]
-    out["speedup_matching"] = out["workers_1"]["match_s"] / out["workers_2"]["match_s"]
-    print(f"  1 vs 2 workers identical: {out['identical']}, speed-up {out['speedup']:.2f}x whole stage, "
-          f"{out['speedup_matching']:.2f}x matching part (cluster start-up excluded; load average "
-          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
+    base = WORK / "stage_base.duckdb"
+    shutil.copyfile(db, base)
+    _insert_traces(base, net, traces, bad)
+    out, tables, runs = {}, [], {1: [], 2: []}
+    # 1 and 2 workers alternately, `rounds` times: the machine is shared, so single runs of
+    # each would mostly measure who else was busy at the time.
+    for rnd in range(rounds):
+        for workers in (1, 2):
+            work = WORK / f"stage_{workers}.duckdb"
+            shutil.copyfile(base, work)
+            cp = kerb("match", "--workers", str(workers), "--json", db=work)
+            r = json.loads(cp.stdout)
+            runs[workers].append({k: r[k] for k in ("wall_s", "startup_s", "match_s", "match_cpu_s",
+                                                    "points_per_s", "status")})
+            con = connect(work, read_only=True)
+            tables.append(con.execute("SELECT * FROM matched_segments ORDER BY ALL").df())
+            if workers == 1 and rnd == 0:
+                q = con.execute("SELECT trip_id, status, n_fixes, n_matched, n_pieces, message FROM match_quality "
+                                "WHERE trip_id >= ? ORDER BY trip_id", [f"b{n_traces:04d}"]).df()
+                out["bad_input"] = q.to_dict("records")
+                out["good_trips_matched"] = int(con.execute(
+                    "SELECT count(*) FROM match_quality WHERE trip_id < ? AND status = 'ok'",
+                    [f"b{n_traces:04d}"]).fetchone()[0])
+            con.close()
+            work.unlink()
+            print(f"  round {rnd + 1}: kerb match --workers {workers}: stage {r['wall_s']:.2f} s "
+                  f"(start-up {r['startup_s']:.2f} s, matching {r['match_s']:.2f} s wall / "
+                  f"{r['match_cpu_s']:.2f} s CPU), {r['points']} fixes, load average {os.getloadavg()[0]:.1f}",
+                  flush=True)
+    base.unlink()
+    for w in (1, 2):
+        out[f"workers_{w}"] = {"runs": runs[w], **{k: float(np.median([x[k] for x in runs[w]]))
+                                                   for k in ("wall_s", "startup_s", "match_s", "match_cpu_s")}}
+    out["fixes"] = int(r["points"])
+    out["identical"] = bool(all(tables[0].equals(t) for t in tables[1:]))
+    ratio = lambda k: [a[k] / b[k] for a, b in zip(runs[1], runs[2])]  # noqa: E731
+    out["speedup"] = float(np.median(ratio("wall_s")))
+    out["speedup_matching"] = float(np.median(ratio("match_s")))
+    out["cpu_ratio_2_vs_1"] = out["workers_2"]["match_cpu_s"] / out["workers_1"]["match_cpu_s"]
+    print(f"  1 vs 2 workers identical ({len(tables)} runs): {out['identical']}; median speed-up "
+          f"{out['speedup']:.2f}x whole stage, {out['speedup_matching']:.2f}x matching part (start-up "
+          f"{out['workers_2']['startup_s']:.2f} s excluded); CPU seconds of matching, 2 vs 1 workers: "
+          f"{out['cpu_ratio_2_vs_1']:.2f}x (1.0 = no Dask overhead); {os.cpu_count()} cores, load average "
+          f"{os.getloadavg()[0]:.1f}")
     print("  bad input:")
     for row in out["bad_input"]:
         print(f"    {row['trip_id']}: {row['status']:<14} {row['n_matched']}/{row['n_fixes']} fixes  {row['message']}")
@@ -296,21 +325,29 @@ def peak_rss(db: Path, net, n_traces: int) -> dict:
         "from pipeline.match.matcher import HmmMatcher\n"
         "r0 = hwm()\n"
         f"con = duckdb.connect({str(db)!r}, read_only=True); net = MatchNetwork.from_db(con); con.close()\n"
-        f"z = np.load({str(f)!r}); m = HmmMatcher(net); n = 0\n"
+        "import time; t0 = time.perf_counter()\n"
+        f"z = np.load({str(f)!r}); m = HmmMatcher(net); m.warm_up(); n = 0\n"
+        "setup = time.perf_counter() - t0\n"
         "r1 = hwm()\n"
         f"for i in range({n_traces}):\n"
         "    t, lon, lat = z[f't_{i}'], z[f'lon_{i}'], z[f'lat_{i}']\n"
         "    m.match('v', 't', t, lon, lat); n += len(t)\n"
-        "print(n, r0, r1, hwm())\n"
+        "print(n, r0, r1, hwm(), setup)\n"
     )
     cp = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
     f.unlink()
-    n, r0, r1, peak = (int(v) for v in cp.stdout.split())
+    *ints, setup = cp.stdout.split()
+    n, r0, r1, peak = (int(v) for v in ints)
     out = {"fixes": n, "rss_after_imports_mb": r0 / 1024, "rss_network_loaded_mb": r1 / 1024,
-           "peak_rss_mb": peak / 1024}
+           "peak_rss_mb": peak / 1024, "cold_setup_s": float(setup)}
     print(f"  peak RSS {out['peak_rss_mb']:.0f} MB matching {n} fixes on {net.n} segments "
-          f"(after imports {out['rss_after_imports_mb']:.0f} MB, network loaded {out['rss_network_loaded_mb']:.0f} MB)")
+          f"(after imports {out['rss_after_imports_mb']:.0f} MB, network loaded {out['rss_network_loaded_mb']:.0f} MB); "
+          f"matcher set-up in a fresh process (grid, router, loading the compiled kernels) {out['cold_setup_s']:.2f} s")
     return out
+
+
+class _Skipped(Exception):
+    """A part left out by KERB_BENCH_MATCH_PARTS."""
 
 
 def main() -> None:
@@ -319,6 +356,8 @@ def main() -> None:
     results: dict = {"peers": available(), "load_avg_start": os.getloadavg()}
     print(f"peers installed: {results['peers']}   load average {os.getloadavg()[0]:.1f}", flush=True)
     quick = os.environ.get("KERB_BENCH_QUICK") == "1"
+    # KERB_BENCH_MATCH_PARTS=3,4,5 runs only those parts (and merges them into the JSON).
+    parts = set(os.environ.get("KERB_BENCH_MATCH_PARTS", "1,2,3,4,5").replace(" ", "").split(","))
     if DUBLIN.exists():
         db = network_db(DUBLIN, "dublin", sumo=True)
         city = "Dublin"
@@ -332,12 +371,18 @@ def main() -> None:
     results["network"] = {"city": city, "segments": net.n}
     print(f"\n[1] accuracy vs the simulator's ground truth ({city}, SUMO drives)", flush=True)
     try:
+        if "1" not in parts:
+            raise _Skipped
         results["simulated"] = dublin_simulated(db, trips=8 if quick else 30)
+    except _Skipped:
+        print("  skipped (KERB_BENCH_MATCH_PARTS)")
     except Exception as e:  # the simulator is another stage: report, go on with the rest
         results["simulated"] = {"error": f"{type(e).__name__}: {e}"}
         print(f"  simulator run failed: {e}")
     print("\n[2] Kubicka benchmark (20 real tracks, own networks)", flush=True)
-    if KUBICKA.exists():
+    if "2" not in parts:
+        print("  skipped (KERB_BENCH_MATCH_PARTS)")
+    elif KUBICKA.exists():
         results["kubicka"] = kubicka()
         k = results["kubicka"]
         print(f"  median precision {k['median_precision']:.4f}  recall {k['median_recall']:.4f}  "
@@ -345,18 +390,23 @@ def main() -> None:
     else:
         print(f"  skipped: {KUBICKA} is absent")
     print(f"\n[3] kerb vs peers, same {city} network and traces, one core", flush=True)
-    results["throughput"] = {}
-    for s, g in ((1.0, 5.0), (5.0, 10.0)):
+    for s, g in ((1.0, 5.0), (5.0, 10.0)) if "3" in parts else ():
+        results.setdefault("throughput", {})
         print(f"  -- {s:g} s / {g:g} m")
         results["throughput"][f"{s:g}s_{g:g}m"] = peers_side_by_side(
             net, s, g, n_traces=8 if quick else 40, leuven_budget_s=20 if quick else 60)
     print("\n[4+6] kerb match: 1 vs 2 Dask workers; bad input", flush=True)
-    results["stage"] = stage_runs(db, net, n_traces=8 if quick else 1500)
+    if "4" in parts:
+        results["stage"] = stage_runs(db, net, n_traces=8 if quick else 3000, rounds=1 if quick else 3)
     print(f"\n[5] memory while matching {city}", flush=True)
-    results["memory"] = peak_rss(db, net, n_traces=10 if quick else 60)
+    if "5" in parts:
+        results["memory"] = peak_rss(db, net, n_traces=10 if quick else 60)
     results["load_avg_end"] = os.getloadavg()
     OUT.mkdir(exist_ok=True)
-    (OUT / "bench_match.json").write_text(json.dumps(results, indent=2, default=str))
+    f = OUT / "bench_match.json"
+    if parts != {"1", "2", "3", "4", "5"} and f.exists():
+        results = {**json.loads(f.read_text()), **results, "parts_rerun": sorted(parts)}
+    f.write_text(json.dumps(results, indent=2, default=str))
     print(f"\nresults: {OUT / 'bench_match.json'}")
 
 
