@@ -146,3 +146,23 @@ def test_first_and_last_segment_shares():
     runs = segment_runs(steps, {}, 1.0, {}, {"s": 100.0}, geometry, observed=(t[1], t[-2]))
     assert runs["fraction"].iloc[0] == pytest.approx(0.5, abs=0.01)  # 20 .. 70 m
     assert runs["observed_fraction"].iloc[0] == pytest.approx(0.2, abs=0.01)  # fixes at 40 .. 60 m
+
+
+def test_segments_driven_before_leaving_the_network_are_put_back():
+    # a, then c (a's successor, no SUMO lane of its own), then the car leaves the network onto a
+    # road the segment graph lacks (steps without segment) and joins b far away.
+    m = 1 / 111_320.0
+    line = {"a": [(0, 0), (100, 0)], "c": [(100, 0), (140, 0)], "e": [(140, 0), (140, 100)],
+            "b": [(300, 0), (400, 0)]}
+    geometry = {s: LineString([(x * m, y * m) for x, y in c]) for s, c in line.items()}
+    lengths = {s: g.length / m for s, g in geometry.items()}
+    succ = {"a": {"c"}, "c": {"e"}}
+    path = [(10 * k, 0) for k in range(11)] + [(100 + 10 * k, 0) for k in range(1, 21)] + \
+        [(300 + 10 * k, 0) for k in range(1, 11)]
+    lon = np.array([p[0] * m for p in path])
+    lat = np.array([p[1] * m for p in path])
+    segs = ["a"] * 11 + [None] * 20 + ["b"] * 10
+    runs = segment_runs(_trip(lon, lat, segs), {}, 1.0, succ, lengths, geometry)
+    ids = runs["segment_id"].tolist()
+    assert ids[:2] == ["a", "c"] and pd.isna(ids[2]) and ids[3] == "b"  # e goes north: not driven
+    assert (runs["t_enter"].to_numpy()[1:] == runs["t_exit"].to_numpy()[:-1]).all()

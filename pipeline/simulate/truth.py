@@ -148,6 +148,18 @@ class _Track:
         geom = self.geometry.get(segment)
         return None if geom is None else shapely.LineString(self._xy(shapely.get_coordinates(geom)))
 
+    def fit(self, segment: str, path) -> tuple[float, float]:
+        """Mean and largest distance (m) from points every ~2 m along ``segment`` to ``path``."""
+        line = self._line(segment)
+        if line is None:
+            return np.inf, np.inf
+        d = shapely.distance(self._samples(line), path)
+        return float(np.mean(d)), float(np.max(d))
+
+    @staticmethod
+    def _samples(line):
+        return shapely.line_interpolate_point(line, np.linspace(0.0, line.length, max(2, int(np.ceil(line.length / 2.0)) + 1)))
+
     def cost(self, a: str, chain: list[str], b: str, path) -> float:
         """How far (m) the route a -> chain -> b and the car's ``path`` lie apart.
 
@@ -158,8 +170,7 @@ class _Track:
         lines = [self._line(s) for s in chain]
         if any(x is None for x in lines):
             return np.inf
-        pts = [shapely.line_interpolate_point(x, np.linspace(0.0, x.length, max(2, int(np.ceil(x.length / 2.0)) + 1)))
-               for x in lines]
+        pts = [self._samples(x) for x in lines]
         there = float(np.mean(shapely.distance(np.concatenate(pts), path)))
         route = shapely.union_all([x for x in [self._line(a), *lines, self._line(b)] if x is not None])
         back = float(np.mean(shapely.distance(shapely.points(shapely.get_coordinates(path)), route)))
@@ -231,6 +242,31 @@ def _chains(successors: dict, lengths: dict, a: str, b: str, max_m: float) -> li
     return found
 
 
+#: Largest mean distance (m) between a segment and the car's positions for the car to have
+#: driven it where SUMO puts the car on no segment.
+FOLLOW_M = 3.0
+
+
+def _stepless(like: dict, segment: str, t) -> dict:
+    """A put-back segment: no step, no amounts, entered and left at ``t``."""
+    return {**{k: np.nan for k in like}, "trip_id": like["trip_id"], "segment_id": segment,
+            "t_enter": t, "t_exit": t, "n_steps": 0, "ev_steps": 0}
+
+
+def _follow(successors: dict, a: str, track: _Track, path) -> list[str]:
+    """Successors of ``a`` (up to :data:`MAX_SKIPPED` in a row) that lie along the car's ``path``."""
+    out: list[str] = []
+    cur = a
+    while len(out) < MAX_SKIPPED:
+        fits = [(track.fit(s, path), s) for s in sorted(successors.get(cur, ())) if s not in out and s != a]
+        fits = [(f[0], s) for f, s in fits if f[0] <= FOLLOW_M and f[1] <= 2 * FOLLOW_M]
+        if not fits:
+            break
+        cur = min(fits)[1]
+        out.append(cur)
+    return out
+
+
 def _insert_skipped(runs: pd.DataFrame, successors: dict, lengths: dict, track: _Track | None) -> pd.DataFrame:
     rows = runs.to_dict("records")
     out: list[dict] = []
@@ -241,7 +277,7 @@ def _insert_skipped(runs: pd.DataFrame, successors: dict, lengths: dict, track: 
             out.append(r)
             continue
         if last is not None and b not in successors.get(last[1], ()):
-            j, a = last
+            j, a, at = last
             # the chain lies along what the car drove while it was booked to a, the gap and b
             budget = float(np.nansum([rows[k]["dist_m"] for k in range(j, i + 1)])) + CHAIN_SLACK_M
             cands = _chains(successors, lengths, a, b, budget)
@@ -251,11 +287,14 @@ def _insert_skipped(runs: pd.DataFrame, successors: dict, lengths: dict, track: 
                     cands.sort(key=lambda c: (round(track.cost(a, c[1], b, path), 1), c[0], c[1]))
                 else:
                     cands.sort(key=lambda c: (c[0], c[1]))
-                for s in cands[0][1]:
-                    out.append({**{k: np.nan for k in r}, "trip_id": r["trip_id"], "segment_id": s,
-                                "t_enter": r["t_enter"], "t_exit": r["t_enter"], "n_steps": 0, "ev_steps": 0})
+                out.extend(_stepless(r, s, r["t_enter"]) for s in cands[0][1])
+            elif track is not None and i > j + 1:
+                # the car left the segment network (a SUMO road the network does not have): put
+                # back the segments it still drove on before it left
+                follow = _follow(successors, a, track, track.path(j + 1, i - 1))
+                out[at + 1: at + 1] = [_stepless(rows[j], s, rows[j]["t_exit"]) for s in follow]
         out.append(r)
-        last = (i, b)
+        last = (i, b, len(out) - 1)
     df = pd.DataFrame(out, columns=runs.columns)
     df["n_steps"] = df["n_steps"].astype("int64")
     df["ev_steps"] = df["ev_steps"].astype("int64")
