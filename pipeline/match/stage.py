@@ -92,13 +92,24 @@ def vehicle_sigmas(net: MatchNetwork, fixes: pd.DataFrame) -> dict[str, float]:
 
 
 def _batches(fixes: pd.DataFrame, trips: list[tuple[str, str]], sigmas: dict) -> list[list]:
-    groups = {k: g for k, g in fixes.groupby(["vehicle_id", "trip_id"], sort=False)}
+    """Trips in ``trips`` order, cut into batches of about :data:`BATCH_POINTS` fixes.
+
+    ``fixes`` is sorted by (vehicle, trip, time), so each trip is one run of rows: slicing
+    three arrays at the run boundaries is ~10x cheaper than a pandas groupby (a serial step
+    that every worker count pays).
+    """
+    v = fixes["vehicle_id"].to_numpy(dtype=object)
+    tr = fixes["trip_id"].to_numpy(dtype=object)
+    t, lon, lat = (fixes[c].to_numpy(np.float64) for c in ("t", "lon", "lat"))
+    cut = np.flatnonzero((v[1:] != v[:-1]) | (tr[1:] != tr[:-1])) + 1
+    lo = np.r_[0, cut] if len(v) else np.zeros(0, np.int64)
+    hi = np.r_[cut, len(v)] if len(v) else np.zeros(0, np.int64)
+    runs = {(v[a], tr[a]): (a, b) for a, b in zip(lo.tolist(), hi.tolist())}
     out, cur, n = [], [], 0
     empty = np.zeros(0)
     for key in trips:
-        g = groups.get(key)
-        arrs = (empty, empty, empty) if g is None else (
-            g["t"].to_numpy(np.float64), g["lon"].to_numpy(np.float64), g["lat"].to_numpy(np.float64))
+        r = runs.get(key)
+        arrs = (empty, empty, empty) if r is None else (t[r[0]:r[1]], lon[r[0]:r[1]], lat[r[0]:r[1]])
         cur.append((key[0], key[1], *arrs, sigmas.get(key[0])))
         n += len(arrs[0])
         if n >= BATCH_POINTS:
