@@ -158,6 +158,35 @@ def test_bad_trips_get_a_status_and_others_still_match(helsinki_network_copy, ne
     con.close()
 
 
+def test_grid_candidates_equal_brute_force(net):
+    """The grid search finds exactly the segments a full scan finds: same set within the
+    radius, same order (distance, then index), same distances and offsets (shapely)."""
+    import shapely
+
+    from pipeline.match.candidates import find_candidates
+
+    rng = np.random.default_rng(3)
+    v = net.xy[rng.integers(len(net.xy), size=150)]
+    pts = np.vstack([v + rng.normal(0, 20, v.shape), v])  # near roads and exactly on vertices
+    radius, k = 45.0, 6
+    ptr, seg, off, dist = find_candidates(net, pts, radius, k)
+    lines = net.lines
+    for p, (x, y) in enumerate(pts):
+        d_all = shapely.distance(lines, shapely.Point(x, y))
+        near = np.flatnonzero(d_all <= radius)
+        ref = near[np.lexsort((near, np.round(d_all[near], 9)))][:k]
+        got = seg[ptr[p]:ptr[p + 1]]
+        assert list(got) == list(ref), p
+        np.testing.assert_allclose(dist[ptr[p]:ptr[p + 1]], d_all[ref], atol=1e-6)
+        along = shapely.line_locate_point(lines[ref], shapely.Point(x, y))
+        scale = net.length[ref] / np.maximum(net.geom_length[ref], 1e-9)
+        np.testing.assert_allclose(off[ptr[p]:ptr[p + 1]], np.minimum(along * scale, net.length[ref]), atol=1e-4)
+    # Far from every road: no candidate; NaN: no candidate, no crash.
+    far = np.array([[net.xy[:, 0].max() + 5000.0, net.xy[:, 1].max() + 5000.0], [np.nan, np.nan]])
+    ptr, seg, _, _ = find_candidates(net, far, radius, k)
+    assert list(ptr) == [0, 0, 0] and len(seg) == 0
+
+
 def test_dask_two_workers_identical_to_in_process(helsinki_network_copy, net, tmp_path):
     import shutil
 
@@ -179,6 +208,8 @@ def test_dask_two_workers_identical_to_in_process(helsinki_network_copy, net, tm
             con = connect(db)
             r = stage.match_trips(con, workers=workers)
             assert r["matched"] == 6
+            # Start-up is reported apart from matching; CPU seconds cover every batch.
+            assert r["startup_s"] >= 0 and r["match_s"] > 0 and r["match_cpu_s"] > 0
             tables.append(con.execute("SELECT * FROM matched_segments ORDER BY ALL").df())
             con.close()
     finally:
