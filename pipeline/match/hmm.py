@@ -55,13 +55,13 @@ def collapse_stationary(x, y, radius):
 
 @nb.njit(cache=True)
 def _link(a0, a1, b0, b1, dgc, bound, beta, reverse_tol, cseg, coff, score, back, rdist, stay,
-          targets, length, succ_ptr, succ_idx, rev, uturn_pen, dist, pred, seen, done, tmark, stamp,
-          heap_d, heap_v, cache):
+          targets, targets_d, length, succ_ptr, succ_idx, rev, uturn_pen, dist, pred, seen, done, tmark,
+          stamp, heap_d, heap_v, cache):
     """Best transitions from layer ``a0:a1`` into layer ``b0:b1``; True if any exists."""
     nt = min(b1 - b0, len(targets))
     for j in range(nt):
         targets[j] = cseg[b0 + j]
-    dd = np.empty(b1 - b0)  # D(sa -> sb) of the current source, looked up once per pair
+    dd = targets_d  # D(sa -> sb) of the current source, looked up once per pair
     # No beam pruning: with a small beta (0.5 m on 1 Hz data) the true path can trail a wrong
     # one by > 100 nats for a while (Kubicka track 16 lost 7 % precision with a 100-nat beam).
     for a in range(a0, a1):
@@ -165,7 +165,11 @@ def viterbi(ptr, cseg, coff, cdist, fx, fy, ft, sigma, beta, bound_factor, bound
         clay[ptr[p]:ptr[p + 1]] = p
     emis = -0.5 * (cdist / sigma) ** 2
     score[ptr[0]:ptr[1]] = emis[ptr[0]:ptr[1]]
-    targets = np.empty(64, np.int32)
+    width = 1
+    for p in range(P):
+        width = max(width, ptr[p + 1] - ptr[p])
+    targets = np.empty(min(width, 64), np.int32)
+    targets_d = np.empty(width)
     prev = 0
     q = 1
     while q < P:
@@ -176,7 +180,7 @@ def viterbi(ptr, cseg, coff, cdist, fx, fy, ft, sigma, beta, bound_factor, bound
             dgc = math.hypot(fx[q] - fx[prev], fy[q] - fy[prev])
             if dgc <= breakage_m and dgc <= max_speed * max(dt, 1.0) + bound_slack:
                 linked = _link(a0, a1, b0, b1, dgc, dgc * bound_factor + bound_slack, beta,
-                               reverse_tol, cseg, coff, score, back, rdist, stay, targets,
+                               reverse_tol, cseg, coff, score, back, rdist, stay, targets, targets_d,
                                length, succ_ptr, succ_idx, rev, uturn_pen, dist, pred, seen,
                                done, tmark, stamp, heap_d, heap_v, cache)
         if linked:
