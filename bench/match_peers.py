@@ -9,6 +9,8 @@ Settings follow the peers' documentation: fastmm needs ``reverse_tolerance`` (~2
 data or it loops around blocks; it precomputes an upper-bounded origin-destination table
 (UBODT, ``delta`` metres), timed separately. leuvenmapmatching uses its DistanceMatcher with
 an rtree index (else it scans the whole map for every fix).
+
+:func:`side_by_side` runs all three on the same traces and scores them with one scorer.
 """
 
 from __future__ import annotations
@@ -145,3 +147,77 @@ class LeuvenPeer:
                 out.append(s)
         return out
 
+
+def side_by_side(net, interval_s: float, sigma_m: float, n_traces: int, leuven_budget_s: float) -> dict:
+    """Throughput (fixes/s, one core, wall and CPU) and accuracy of kerb, fastmm and
+    leuvenmapmatching on the same ``n_traces`` synthetic traces of ``net``.
+
+    Every matcher gets each trace in turn (who goes first alternates), so machine load hits
+    all alike; per-network precomputes (kerb's grid and kernels, fastmm's UBODT) are timed
+    apart as ``setup_s``.
+    """
+    from pipeline.match.evaluate import score_trip
+    from pipeline.match.matcher import HmmMatcher
+    from pipeline.match.synthetic import make_trace
+
+    have = available()
+    traces = [make_trace(net, 1000 + i, 3000.0, interval_s, sigma_m) for i in range(n_traces)]
+    lengths = dict(enumerate(net.length))
+    # kerb's per-network precompute, timed like fastmm's UBODT: the candidate grid, the router's
+    # arrays and loading the compiled kernels (numba's disk cache) on a two-fix trip.
+    net._grid = None
+    t0 = time.perf_counter()
+    km = HmmMatcher(net)
+    km.warm_up()
+    setup = {"kerb": time.perf_counter() - t0}
+    kerb_mb = (net.grid.nbytes + km.router.cache.nbytes) / 2**20
+    print(f"  kerb precompute: grid + router {setup['kerb']:.2f} s, {kerb_mb:.1f} MB in memory")
+    runners = {"kerb": lambda tr: [(x[1], x[5]) for x in km.match("v", "t", tr.t, tr.lon, tr.lat).rows]}
+    if have["fastmm"]:
+        fm = FastmmPeer(net, delta_m=max(1000.0, 40.0 * interval_s * 2))
+        setup["fastmm"] = fm.precompute_s
+        print(f"  fastmm UBODT: delta {fm.delta_m:g} m, {fm.precompute_s:.1f} s, {fm.ubodt_mb:.0f} MB on disk")
+        runners["fastmm"] = lambda tr: [(s, 1.0) for s in fm.match(tr.x, tr.y, tr.t, sigma_m)]
+    else:
+        print("  fastmm: not installed (pip install '.[bench]')")
+    if have["leuvenmapmatching"] and have["rtree"]:
+        lv = LeuvenPeer(net)
+        setup["leuvenmapmatching"] = lv.precompute_s
+        runners["leuvenmapmatching"] = lambda tr: [(s, 1.0) for s in lv.match(tr.x, tr.y, tr.t, sigma_m)]
+    else:
+        print("  leuvenmapmatching (+ rtree): not installed (pip install '.[bench]')")
+    acc = {k: {"seconds": 0.0, "cpu": 0.0, "fixes": 0, "scores": []} for k in runners}
+    for i, tr in enumerate(traces):
+        # Alternate who goes first, so that neither always runs right after the other's cache use.
+        for name, run in (list(runners.items()) if i % 2 == 0 else list(runners.items())[::-1]):
+            a = acc[name]
+            if name == "leuvenmapmatching" and a["seconds"] > leuven_budget_s:
+                continue  # pure Python: a few traces give its rate; all would take hours
+            c0, t0 = time.process_time(), time.perf_counter()
+            segs = run(tr)
+            a["seconds"] += time.perf_counter() - t0
+            a["cpu"] += time.process_time() - c0
+            a["fixes"] += len(tr.t)
+            a["scores"].append(score_trip([s for s, _ in segs], tr.truth, lengths, [f for _, f in segs],
+                                          tr.truth_fraction))
+    out = {}
+    for name, a in acc.items():
+        sc = a["scores"]
+        common, m_len, t_len = (sum(s[k] for s in sc) for k in ("common_m", "matched_m", "true_m"))
+        out[name] = {"traces": len(sc), "fixes": a["fixes"], "fixes_per_s": a["fixes"] / a["seconds"],
+                     "fixes_per_cpu_s": a["fixes"] / a["cpu"] if a["cpu"] > 0 else None,
+                     "setup_s": setup[name], "precision": common / m_len if m_len else 0.0,
+                     "recall": common / t_len, "rmf": ((t_len - common) + (m_len - common)) / t_len}
+        print(f"  {name:<18} {out[name]['fixes_per_s']:>9,.0f} fixes/s ({out[name]['fixes_per_cpu_s'] or 0:>9,.0f} per CPU s)  precision {out[name]['precision']:.4f}  "
+              f"recall {out[name]['recall']:.4f}  RMF {out[name]['rmf']:.4f}  ({len(sc)} traces, setup "
+              f"{setup[name]:.1f} s)", flush=True)
+    out["kerb_memory_mb"] = kerb_mb
+    if "fastmm" in out:
+        out["kerb_vs_fastmm_throughput"] = out["kerb"]["fixes_per_s"] / out["fastmm"]["fixes_per_s"]
+        if out["fastmm"]["fixes_per_cpu_s"] and out["kerb"]["fixes_per_cpu_s"]:
+            out["kerb_vs_fastmm_cpu"] = out["kerb"]["fixes_per_cpu_s"] / out["fastmm"]["fixes_per_cpu_s"]
+        print(f"  kerb / fastmm: {out['kerb_vs_fastmm_throughput']:.2f}x wall, "
+              f"{out.get('kerb_vs_fastmm_cpu', float('nan')):.2f}x CPU time")
+        out["fastmm_delta_m"] = fm.delta_m
+        out["fastmm_ubodt_mb"] = fm.ubodt_mb
+    return out
