@@ -98,7 +98,7 @@ class HmmMatcher:
             res.message = "coordinates outside the network's projection"
             return res
         sigma = sigma_m if sigma_m is not None else p.sigma_m
-        code, sigma, beta, radius, rows, n_pieces, matched, n_out, d = match_kernel(
+        code, sigma, beta, radius, rows, n_pieces, matched, n_out, mean_d, mean_like = match_kernel(
             np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]), t, _nan(sigma),
             _nan(p.collapse_m), _nan(p.radius_m), _nan(p.beta_m), _nan(p.reverse_tol_m), p.k,
             self.BETA0, self.MIN_BETA_SAMPLES, self.SIGMA_SEARCH_M, p.bound_factor, p.bound_slack_m,
@@ -110,12 +110,12 @@ class HmmMatcher:
             res.message = f"no road within {radius:.0f} m of any fix"
             return res
         res.beta_m = beta
-        self._result(res, rows, n_pieces, matched, n_out, d, sigma)
+        self._result(res, rows, n_pieces, matched, n_out, mean_d, mean_like)
         return res
 
     # -- helpers ------------------------------------------------------------------------
 
-    def _result(self, res, rows, n_pieces, matched, n_out, d, sigma):
+    def _result(self, res, rows, n_pieces, matched, n_out, mean_d, mean_like):
         seg, te, tx, piece, frac, cnt = (a.tolist() for a in rows)
         res.rows = list(zip(range(len(seg)), seg, te, tx, piece, frac, cnt))
         res.n_pieces = n_pieces
@@ -124,8 +124,8 @@ class HmmMatcher:
             res.status = "unmatched"
             res.message = "no two consecutive fixes could be linked by a route"
             return
-        res.mean_dist_m = float(d.mean())
-        res.score = float(matched / res.n_fixes * np.mean(np.exp(-0.5 * (d / sigma) ** 2)))
+        res.mean_dist_m = mean_d
+        res.score = matched / res.n_fixes * mean_like
         res.status = "ok" if n_pieces == 1 else "split"
         notes = []
         if n_pieces > 1:

@@ -79,8 +79,9 @@ def match_kernel(x, y, t, sigma, collapse_m, radius_m, beta_m, reverse_tol_m, k,
         ``(segment, t_enter, t_exit, piece, fraction, n_fixes)`` per driven segment.
     n_pieces, n_matched, n_skipped : int
         Pieces, original fixes in pieces, outlier fixes skipped.
-    d_matched : numpy.ndarray
-        Fix-to-road distance of every kept fix in a piece (for the quality score).
+    mean_dist, mean_like : float
+        Mean fix-to-road distance and mean ``exp(-0.5 (d / sigma)^2)`` over the kept fixes
+        in pieces (for the quality score).
     """
     n = len(t)
     if not math.isnan(collapse_m):
@@ -123,7 +124,7 @@ def match_kernel(x, y, t, sigma, collapse_m, radius_m, beta_m, reverse_tol_m, k,
     e_f = np.zeros(0)
     if len(kf) == 0:
         return (NO_CANDIDATES, sigma, np.nan, radius, (e_seg, e_f, e_f, e_seg, e_f, e_seg),
-                0, 0, 0, e_f)
+                0, 0, 0, np.nan, 0.0)
     # Fixes without candidates drop out of the HMM (their neighbours are linked directly).
     ptr_k = np.zeros(len(kf) + 1, np.int64)
     ptr_k[1:] = np.cumsum(counts[kf])
@@ -174,7 +175,16 @@ def match_kernel(x, y, t, sigma, collapse_m, radius_m, beta_m, reverse_tol_m, k,
         matched += nf.sum()
         piece += 1
     rows = (_cat_i(o_seg), _cat_f(o_te), _cat_f(o_tx), _cat_i(o_piece), _cat_f(o_fr), _cat_i(o_cnt))
-    return OK, sigma, beta, radius, rows, piece, matched, int((choice < 0).sum()), _cat_f(d_parts)
+    # Quality inputs: mean fix-to-road distance and mean emission likelihood ratio of the
+    # kept fixes in pieces (here: a dozen numpy calls on small arrays cost ~25 µs a trip).
+    d = _cat_f(d_parts)
+    d_sum = 0.0
+    like = 0.0
+    for i in range(len(d)):
+        d_sum += d[i]
+        like += math.exp(-0.5 * (d[i] / sigma) ** 2)
+    nd = max(len(d), 1)
+    return OK, sigma, beta, radius, rows, piece, matched, int((choice < 0).sum()), d_sum / nd, like / nd
 
 
 @nb.njit(cache=True)
