@@ -137,3 +137,49 @@ def test_rav4_real_log(tmp_path, tmp_db):
     assert np.all(c[:, 3] == 1) and np.nanmin(c[:, 2]) > 500  # highway: engine on, RPM plausible
     assert con.execute("SELECT count(*) FROM can_signals WHERE trip_id IS NULL").fetchone()[0] == 0
     con.close()
+
+
+def _table(con, sql):
+    return sorted(con.execute(sql).fetchall(), key=repr)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_batch_ingest_writes_what_file_by_file_writes(tmp_path, tmp_db, bus, workers):
+    """The nightly's batch path: same rows as `kerb ingest can` file by file; a broken file is
+    reported and left for the next run; a rerun adds nothing."""
+    from pipeline.ingest.can_batch import ingest_can_batch
+
+    dbc, smap, db = bus
+    logs = []
+    for k, (t0, n_s, extra) in enumerate([(T0, 40, ["junk line"]), (T0 + 30, 40, []),   # 10 s overlap
+                                          (T0 + 4000, 20, ["(1714561700.0) can0 200#01"])]):
+        logs.append(write_candump(tmp_path / f"d{k}.log", can_messages(db, n_s=n_s, t0=t0,
+                                                                     ignition_off_after=n_s - 5), extra))
+    broken = tmp_path / "broken.log.gz"
+    broken.write_bytes(b"\x1f\x8bnot gzip at all")
+    t, lat, lon, _ = drive(4100)
+    gps = write_csv(tmp_path / "g.csv", t, lat, lon)
+    cons = {}
+    for mode in ("files", "batch"):
+        c = connect(tmp_path / f"{mode}.duckdb")
+        ingest_gps(c, [gps], vehicle="car")
+        if mode == "files":
+            for f in logs:
+                ingest_can(c, [f], vehicle="car", dbc=dbc, signals=smap)
+        else:
+            out = ingest_can_batch(c, logs + [broken], "car", dbc, smap, workers=workers)
+            assert out["files_ingested"] == 3 and len(out["errors"]) == 1 and "broken.log.gz" in out["errors"][0]
+            assert out["signal_rows_overlapping"] == 10 and out["frames_failed"] == 1
+            again = ingest_can_batch(c, logs, "car", dbc, smap)
+            assert again["files_skipped_as_already_ingested"] == 3 and again["files_ingested"] == 0
+        cons[mode] = c
+    a, b = cons["files"], cons["batch"]
+    for sql in ("SELECT * FROM can_signals",
+                "SELECT source_path, row_number, reason, raw FROM quarantine",
+                "SELECT sha256, path, kind, vehicle_id, rows_ok, rows_bad FROM ingested_files",
+                "SELECT vehicle_id, trip_id, t_start, t_end, n_points, short FROM trips"):
+        assert _table(a, sql) == _table(b, sql), sql
+    assert b.execute("SELECT count(*) FROM trips").fetchone()[0] >= 2  # the ignition-off split happened
+    assert b.execute("SELECT count(*) FROM ingested_files WHERE path LIKE '%broken%'").fetchone()[0] == 0
+    a.close()
+    b.close()

@@ -196,14 +196,35 @@ def _empty() -> dict:
             "dlc": np.zeros(0, np.int16), "data": np.zeros((0, 8), np.uint8)}
 
 
+def _distinct_rows(m: np.ndarray) -> tuple[list[bytes], np.ndarray]:
+    """Distinct rows of a (n, w) byte matrix and each row's index among them.
+
+    A log has one or two channels: peel them off one at a time (linear) instead of sorting
+    n strings; many distinct values fall back to np.unique.
+    """
+    code = np.full(len(m), -1, dtype=np.int64)
+    names: list[bytes] = []
+    left = np.arange(len(m))
+    while len(left) and len(names) < 8:
+        first = m[left[0]]
+        same = (m[left] == first).all(axis=1)
+        code[left[same]] = len(names)
+        names.append(bytes(first).rstrip(b"\0"))
+        left = left[~same]
+    if len(left):
+        rest, inv = np.unique(np.ascontiguousarray(m[left]).view(f"S{m.shape[1]}").ravel(), return_inverse=True)
+        code[left] = len(names) + inv
+        names += [bytes(b) for b in rest.tolist()]
+    return names, code
+
+
 def _concat(parts: list[dict]) -> FrameArrays:
     if not parts:
         parts = [_empty()]
     cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    chan_b = np.ascontiguousarray(cat["chan"]).view(f"S{_CH_W}").ravel()
-    names, code = np.unique(chan_b, return_inverse=True)
+    names, code = _distinct_rows(cat["chan"])
     channels = []
-    for b in names.tolist():
+    for b in names:
         s = b.decode("ascii")
         channels.append(str(int(s)) if s.isdigit() else s)  # python-can: a digit channel is an int
     err = cat["err"]

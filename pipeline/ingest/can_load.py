@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.constructs.ingest import FileResult
 from pipeline.errors import KerbError
-from pipeline.ingest.can import decode_frames, failure_rows, load_dbc, read_frames
+from pipeline.ingest.can import Decoded, decode_frames, failure_rows, load_dbc, read_frames
 from pipeline.ingest.files import quarantine
 from pipeline.ingest.resample import grid_window, insert_grid, to_grid
 from pipeline.ingest.run import ingest_files
@@ -58,25 +59,50 @@ def ingest_can(con, paths, vehicle: str, dbc, signals=None, gap_s: float = GAP_S
     return out
 
 
-def load_can_file(con, source, sha: str, run_id, vehicle: str, db, smap) -> FileResult:
-    """Decode one log and write its grid rows and quarantine rows (caller's transaction)."""
+@dataclass
+class DecodedFile:
+    """One decoded log, ready to write: its 1 Hz grid, quarantine rows and counts."""
+
+    path: str
+    grid: object            # pandas.DataFrame (resample.to_grid layout), scale applied
+    quarantine: list
+    counts: Decoded
+    rows_bad: int
+
+
+def decode_can_file(source, db, smap) -> DecodedFile:
+    """Read and decode one log (pure: touches no database, so it can run on a Dask worker)."""
     name = str(source)
     bad: list = []
     dec = decode_frames(read_frames(source, None, bad), db, smap)
     step(f"{Path(name).name}: {dec.frames_read} frames, {dec.frames_decoded} decoded, "
          f"{dec.frames_unknown} unknown id, {dec.frames_failed} failed")
-    rows = bad + failure_rows(dec, db)
-    quarantine(con, name, rows, sha, run_id)
     grid = to_grid(dec.samples, max_gap_s=MAX_GAP_S)
     for q, f in smap.scale.items():
         grid[q] = grid[q] * f
-    inserted, overlapping = insert_grid(con, grid, vehicle, sha, "can")
-    rows_bad = dec.frames_failed + sum(1 for r in bad)
+    dec.samples = {}  # not needed any more (and big to ship back)
+    return DecodedFile(name, grid, bad + failure_rows(dec, db), dec, dec.frames_failed + len(bad))
+
+
+def write_can_file(con, d: DecodedFile, sha: str, run_id, vehicle: str, grid_rows: tuple | None = None) -> FileResult:
+    """Write one decoded log's grid rows and quarantine rows (caller's transaction).
+
+    ``grid_rows``: (inserted, overlapping) when the caller already inserted the grid
+    (:mod:`pipeline.ingest.can_batch` inserts a whole group at once).
+    """
+    quarantine(con, d.path, d.quarantine, sha, run_id)
+    inserted, overlapping = grid_rows if grid_rows is not None else insert_grid(con, d.grid, vehicle, sha, "can")
+    c = d.counts
     return FileResult(
-        path=name, sha256=sha, kind="can", rows_ok=dec.frames_decoded, rows_bad=rows_bad, vehicles=[vehicle],
-        windows=grid_window(grid, vehicle),
-        extra={"frames_read": dec.frames_read, "frames_decoded": dec.frames_decoded,
-               "frames_unknown": dec.frames_unknown, "frames_failed": dec.frames_failed,
-               "frames_other_channel": dec.frames_other_channel, "signal_rows": inserted,
+        path=d.path, sha256=sha, kind="can", rows_ok=c.frames_decoded, rows_bad=d.rows_bad, vehicles=[vehicle],
+        windows=grid_window(d.grid, vehicle),
+        extra={"frames_read": c.frames_read, "frames_decoded": c.frames_decoded,
+               "frames_unknown": c.frames_unknown, "frames_failed": c.frames_failed,
+               "frames_other_channel": c.frames_other_channel, "signal_rows": inserted,
                "signal_rows_overlapping": overlapping},
     )
+
+
+def load_can_file(con, source, sha: str, run_id, vehicle: str, db, smap) -> FileResult:
+    """Decode one log and write its grid rows and quarantine rows (caller's transaction)."""
+    return write_can_file(con, decode_can_file(source, db, smap), sha, run_id, vehicle)

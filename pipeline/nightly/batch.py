@@ -138,10 +138,18 @@ class _Batch:
                     continue
                 any_new = True
                 progress.step(f"nightly: ingest {kind} {v.vehicle_id}: {len(new)} new file(s)")
-                # File by file: a broken file is reported and retried next time, the others go on.
+                # A broken file is reported and retried next time, the others go on.
                 agg: dict = {}
-                for f in new:
-                    r = self.guard("ingest", f"{v.vehicle_id}/{kind} {f.name}", stages.ingest, con, kind, [f], v)
+                if kind == "can" and v.dbc:  # all logs at once: parallel decoding, one re-split per group
+                    results = [self.guard("ingest", f"{v.vehicle_id}/can", stages.ingest_can_batch, con, new, v,
+                                          self.workers, self.address())]
+                    for e in (results[0] or {}).get("errors", []):
+                        self.summary.setdefault("errors", []).append(f"ingest {v.vehicle_id}/can: {e}")
+                        progress.step(f"nightly: ingest {v.vehicle_id}/can failed: {e}")
+                else:  # file by file
+                    results = [self.guard("ingest", f"{v.vehicle_id}/{kind} {f.name}", stages.ingest, con, kind, [f], v)
+                               for f in new]
+                for r in results:
                     for k, val in (r or {}).items():
                         if isinstance(val, (int, float)) and not isinstance(val, bool):
                             agg[k] = agg.get(k, 0) + val

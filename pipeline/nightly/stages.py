@@ -85,6 +85,14 @@ def ingest(con, kind: str, files: list[Path], inbox) -> dict:
                            dbc=inbox.dbc, signals=inbox.signals, pids=inbox.pids))
 
 
+def ingest_can_batch(con, files: list[Path], inbox, workers: int, scheduler: str | None) -> dict:
+    """Ingest a vehicle's new CAN logs together (decoded in parallel, few transactions)."""
+    fn = _need("ingest can (batch)", [("pipeline.ingest.can_batch", "ingest_can_batch")])
+    out = _call(fn, con, [str(f) for f in files], vehicle=inbox.vehicle_id, dbc=inbox.dbc, signals=inbox.signals,
+                workers=workers, scheduler=scheduler)
+    return dict(_jsonable(out), errors=list(out.get("errors", [])))
+
+
 def ingest_density(con, path: Path, locations: Path | None) -> dict:
     """Ingest one pedestrian-density file."""
     fn = _need("ingest density", [("pipeline.mine.density", "ingest_density"), ("pipeline.mine", "ingest_density"),

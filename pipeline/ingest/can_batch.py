@@ -1,0 +1,178 @@
+"""CAN ingest for many files at once (the nightly's path): decode in parallel, write in few transactions.
+
+``kerb ingest can`` writes file by file (:func:`pipeline.ingest.run.ingest_files`), and each
+file re-splits the vehicle's trips. For a vehicle-year that is hundreds of daily logs, and
+the per-file database work (transaction, re-split) costs more than decoding. Here:
+
+1. every new log is decoded on its own (:func:`pipeline.ingest.can_load.decode_can_file`,
+   pure), serially or on Dask workers, results in file order;
+2. the decoded files are written in one stage run (or groups of :data:`FILES_PER_TRANSACTION`):
+   per file its quarantine rows, grid rows and ``ingested_files`` row exactly as the
+   file-by-file path writes them, then **one** trip re-split over the group's time window.
+   Rows are the same as file by file, except ``trips.split_reason``: a trip that follows a
+   gap is labelled ``gap`` where the per-file windows called it ``start``.
+
+A kill leaves whole groups in or out (each file is marked ingested in the transaction of its
+rows), so the next run decodes only what is missing. A file that cannot be read is reported
+in ``errors`` and not marked, so the next run tries it again; the others go on. With Dask,
+workers read the log, DBC and signal-map files themselves (a remote cluster must see the
+same paths).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pipeline.dask_pool import client_for, map_ordered
+from pipeline.db import stage_run
+from pipeline.errors import KerbError
+from pipeline.ingest.can import load_dbc
+from pipeline.ingest.can_load import decode_can_file, write_can_file
+from pipeline.ingest.files import file_sha256, is_ingested, record_file
+from pipeline.ingest.resample import derive
+from pipeline.ingest.signals import load_signal_map
+from pipeline.ingest.trips import GAP_S, resplit_trips
+
+#: Logs written per transaction (a group is one commit and one trip re-split); None = all of
+#: the call's logs in one. The re-split labels a trip's ``split_reason`` from what lies inside
+#: its window ('start' for the window's first trip), so fixed group boundaries would make the
+#: labels depend on where a killed batch stopped; one group per call keeps reruns identical.
+FILES_PER_TRANSACTION: int | None = None
+
+_COUNTS = ("frames_read", "frames_decoded", "frames_unknown", "frames_failed", "frames_other_channel",
+           "signal_rows", "signal_rows_overlapping")
+_BUS: dict = {}
+#: can_signals columns a grid row fills (trip_id comes from the re-split).
+GRID_COLUMNS = ("vehicle_id", "t", "speed_kmh", "engine_running", "hv_current_a", "hv_voltage_v", "soc_pct",
+                "fuel_rate_lph", "hv_power_kw", "ev_mode", "file_sha256", "rpm", "ignition_on", "source")
+
+
+def _bus(dbc: str, signals: str | None):
+    """(DBC, signal map) loaded once per process."""
+    key = (dbc, signals)
+    if key not in _BUS:
+        _BUS.clear()
+        db = load_dbc(dbc)
+        _BUS[key] = (db, load_signal_map(signals, db))
+    return _BUS[key]
+
+
+def decode_task(path: str, dbc: str, signals: str | None):
+    """Decode one log (on a worker): the DecodedFile, or the error text of a bad file."""
+    db, smap = _bus(dbc, signals)
+    try:
+        return decode_can_file(path, db, smap)
+    except KerbError as e:
+        return str(e)
+
+
+def _insert_grids(con, group: list, vehicle: str) -> list[tuple[int, int]]:
+    """All grid rows of a group in one INSERT; (inserted, overlapping) per file.
+
+    The same rows as :func:`pipeline.ingest.resample.insert_grid` file by file (a second the
+    vehicle already has, in the table or in an earlier file of the group, is skipped), but
+    one anti-join against ``can_signals`` instead of one per file: that join scans the
+    table, so file by file it grows with the fleet's whole CAN history.
+    """
+    frames = [d.grid.assign(_file=k, file_sha256=sha) for k, (_, sha, d) in enumerate(group) if not d.grid.empty]
+    if not frames:
+        return [(0, 0)] * len(group)
+    df = pd.concat(frames, ignore_index=True)
+    sizes = df.groupby("_file").size()
+    df = df.drop_duplicates("t_s", keep="first")  # an earlier file's second wins, as file by file
+    t_us = (df["t_s"].to_numpy(np.int64) * 1_000_000)
+    have = con.execute("SELECT epoch_us(t) FROM can_signals WHERE vehicle_id = ? AND epoch_us(t) BETWEEN ? AND ?",
+                       [vehicle, int(t_us.min()), int(t_us.max())]).fetchnumpy()
+    df = df[~np.isin(t_us, next(iter(have.values())))]
+    kept = df.groupby("_file").size()
+    df = derive(df.drop(columns="_file").reset_index(drop=True))
+    df["t"] = pd.to_datetime(df["t_s"], unit="s", utc=True).dt.as_unit("us")
+    df["vehicle_id"] = vehicle
+    df["source"] = "can"
+    con.register("_kerb_grid", df[list(GRID_COLUMNS)])
+    try:
+        con.execute(f"INSERT INTO can_signals ({', '.join(GRID_COLUMNS)}) SELECT * FROM _kerb_grid")
+    finally:
+        con.unregister("_kerb_grid")
+    return [(int(kept.get(k, 0)), int(sizes.get(k, 0) - kept.get(k, 0))) for k in range(len(group))]
+
+
+def ingest_can_batch(con, paths, vehicle: str, dbc, signals=None, gap_s: float = GAP_S, workers: int = 1,
+                     scheduler: str | None = None) -> dict:
+    """Ingest many CAN logs of one vehicle (see the module docstring).
+
+    Parameters
+    ----------
+    con : duckdb.DuckDBPyConnection
+    paths : list of path
+    vehicle : str
+    dbc, signals : path
+        DBC and signal map (as for ``kerb ingest can``).
+    gap_s : float
+        Trip gap for the re-split.
+    workers, scheduler
+        Dask for the decoding (see :mod:`pipeline.dask_pool`).
+
+    Returns
+    -------
+    dict
+        The counts of ``kerb ingest can`` plus ``errors`` (one line per file not ingested).
+    """
+    if not vehicle:
+        raise KerbError("--vehicle is required for CAN logs")
+    dbc, signals = str(dbc), (str(signals) if signals else None)
+    _bus(dbc, signals)  # a bad DBC or map is one error for the whole call
+    out = {"files": len(paths), "files_ingested": 0, "files_skipped_as_already_ingested": 0, "rows_ok": 0,
+           "rows_bad": 0, **{k: 0 for k in _COUNTS}, "errors": []}
+    todo, seen = [], set()
+    for p in map(Path, paths):
+        if not p.is_file():
+            out["errors"].append(f"{p}: {'file not found' if not p.exists() else 'not a regular file'}")
+            continue
+        sha = file_sha256(p)
+        if sha in seen or is_ingested(con, sha, "can"):
+            out["files_skipped_as_already_ingested"] += 1
+            continue
+        seen.add(sha)
+        todo.append((p, sha))
+    if not todo:
+        return out
+    con.execute("SET enable_progress_bar = false")
+    with client_for(workers, scheduler) as client:
+        decoded, _ = map_ordered(client, decode_task, [str(p) for p, _ in todo], dbc, signals,
+                                 desc=f"decoding CAN {vehicle}")
+    good = []
+    for (p, sha), d in zip(todo, decoded):
+        if isinstance(d, str):
+            out["errors"].append(d)
+        else:
+            good.append((p, sha, d))
+    params = {"vehicle": vehicle, "dbc": dbc, "signals": signals, "workers": workers, "scheduler": scheduler}
+    size = FILES_PER_TRANSACTION or max(len(good), 1)
+    for i in range(0, len(good), size):
+        group = good[i:i + size]
+        with stage_run(con, "ingest.can", dict(params, files=[str(p) for p, _, _ in group])) as rec:
+            lo, hi = None, None
+            inserted = _insert_grids(con, group, vehicle)
+            for (p, sha, d), (n_in, n_over) in zip(group, inserted):
+                fr = write_can_file(con, d, sha, rec.run_id, vehicle, grid_rows=(n_in, n_over))
+                record_file(con, sha, p, "can", vehicle, fr.rows_ok, fr.rows_bad, rec.run_id)
+                rec.rows_in += fr.rows_ok + fr.rows_bad
+                rec.rows_out += fr.rows_ok
+                out["files_ingested"] += 1
+                out["rows_ok"] += fr.rows_ok
+                out["rows_bad"] += fr.rows_bad
+                for k in _COUNTS:
+                    out[k] += fr.extra.get(k, 0)
+                if vehicle in fr.windows:
+                    a, b = fr.windows[vehicle]
+                    lo, hi = (a, b) if lo is None else (min(lo, a), max(hi, b))
+            if lo is not None:  # ignition events and trip ids of the new signal rows
+                resplit_trips(con, [vehicle], gap_s=gap_s, windows={vehicle: (lo, hi)})
+            rec.message = f"{len(group)} CAN log(s) of {vehicle}: {rec.rows_out} frames decoded"
+    out["workers"] = workers if scheduler is None else None
+    return out
+
