@@ -190,10 +190,25 @@ def test_allowance_measures_the_wait_before_and_the_head_of_a_traversal(tmp_path
     excess = [np.append(e[1:], e[-1])[j] - dist[j] / dist[-1] * e[-1] for j in range(len(t))]
     assert al.of("A") == pytest.approx(wait_kwh + max(excess))
     assert al.of("A") > wait_kwh + 0.005  # the start from the light is front-loaded
-    # B: no wait in front, steady cruising: only the one-step overhang of the head.
-    assert al.of("B") == pytest.approx(8.0 / 3600.0, rel=1e-6)
-    assert al.of("unknown") == al.default_kwh == max(al.of("A"), al.of("B"))
+    # B: steady cruising, only the one-step overhang of the head; the wait allowance is the
+    # longest wait seen in front of any segment (B's own 0 s says little about the next time).
+    assert al.of("B") == pytest.approx(wait_kwh + 8.0 / 3600.0, rel=1e-6)
+    assert al.of("unknown") == al.default_kwh == pytest.approx(al.of("A"))
     assert realisation_allowance(con, "v", set()).of("A") == 0.0
+    # Passed MIN_PASSES times without a stop in front, B needs no wait reserve; A still does.
+    rows, ms = [], []
+    for k in range(1, 4):
+        t1 = t0 + pd.Timedelta(hours=k)
+        rows += [("v", t1 + pd.Timedelta(seconds=j), 50.0, False, 8.0) for j in range(12)]
+        ms.append((f"T{k + 1}", "B", t1 + pd.Timedelta(seconds=1), t1 + pd.Timedelta(seconds=11)))
+    con.executemany("INSERT INTO can_signals (vehicle_id, t, speed_kmh, engine_running, hv_power_kw) "
+                    "VALUES (?, ?, ?, ?, ?)", rows)
+    con.executemany("INSERT INTO matched_segments (vehicle_id, trip_id, seq, segment_id, t_enter, t_exit) "
+                    "VALUES ('v', ?, 0, ?, ?, ?)", ms)
+    al3 = realisation_allowance(con, "v", {"T2", "T3", "T4"})
+    assert al3.of("B") == pytest.approx(8.0 / 3600.0, rel=1e-6) and al3.stop_segments == 0
+    al4 = realisation_allowance(con, "v", {"T1", "T2", "T3", "T4"})
+    assert al4.of("B") == pytest.approx(8.0 / 3600.0, rel=1e-6) and al4.of("A") == pytest.approx(al.of("A"))
 
 
 def test_missing_or_nan_max_energy_never_reaches_a_plan():

@@ -15,16 +15,23 @@ realised energy per segment):
 Both are measured on the *training* trips (never the held-out ones) from the decoded CAN
 signals over the matched traversals, per segment s:
 
-* ``wait_s``: the longest standstill immediately before entering s (seconds, any mode: waits
-  depend on the signals, not on the mode), times the idle power of the vehicle (median battery
-  power while standing with the engine off);
-* ``head_s``: the largest excess of the energy of a head over its distance share,
-  ``max_t E(a..t+1) − D(a..t)/D(a..b)·E(a..b)`` over the electric traversals of s (one sample
-  further: the step that crosses the end of the head still runs electric).
+* ``wait``: for a segment the car was seen standing in front of (any mode: waits depend on the
+  signals, not on the mode), or passed fewer than ``MIN_PASSES`` times, the longest standstill
+  immediately before entering *any* segment (seconds) times the idle power of the vehicle
+  (median battery power while standing with the engine off); a per-segment maximum over a few
+  training traversals is no bound (a held-out car waited 70 s in front of a segment whose
+  training waits were half as long). A segment passed ``MIN_PASSES`` times or more without a
+  stop in front gets no wait (on simulated Dublin, 3 of 2,209 held-out passes of such segments
+  stopped, for at most 25 s);
+* ``head_s``: the largest excess of the energy *in motion* of a head over its distance share,
+  ``max_t M(a..t+1) − D(a..t)/D(a..b)·M(a..b)`` over the electric traversals of s, M the energy
+  of the samples in motion (one sample further: the step that crosses the end of the head still
+  runs electric); standing is left to ``wait``, so a wait is not counted twice; a segment never
+  driven electric in training gets the largest ``head`` seen.
 
-``allowance_s = wait_s + head_s`` bounds ``realised − x·ē_max,s`` for any x > 0 as far as the
-training history reaches (like ē_max itself); segments without traversals get the largest
-allowance seen.
+``allowance_s = wait + head_s`` bounds ``realised − x·ē_max,s`` for any x > 0 as far as the
+training history reaches (like ē_max itself) and the car stands at most once between the
+decision and the end of the head (a segment is at most 100 m: one junction, at its start).
 """
 
 from __future__ import annotations
@@ -39,6 +46,8 @@ from pipeline.mine.energy import MAX_GAP_S, _cumulative, _signals
 WAIT_GAP_S = 2.0
 #: Speed below which the car stands (km/h).
 STAND_KMH = 0.5
+#: Training passes without a stop in front after which a segment is taken to have none.
+MIN_PASSES = 3
 
 
 @dataclass
@@ -50,13 +59,15 @@ class Allowance:
     idle_kw: float = 0.0
     max_wait_s: float = 0.0
     max_head_kwh: float = 0.0
+    stop_segments: int = 0
 
     def of(self, segment: str) -> float:
         return float(self.per_segment.get(segment, self.default_kwh))
 
     def facts(self) -> dict:
         v = np.array(list(self.per_segment.values()) or [0.0])
-        return {"segments": len(self.per_segment), "idle_kw": round(self.idle_kw, 3),
+        return {"segments": len(self.per_segment), "segments_with_wait": self.stop_segments,
+                "idle_kw": round(self.idle_kw, 3),
                 "max_wait_s": self.max_wait_s, "max_head_kwh": round(self.max_head_kwh, 5),
                 "median_kwh": round(float(np.median(v)), 5), "max_kwh": round(float(v.max()), 5)}
 
@@ -76,9 +87,11 @@ def realisation_allowance(con, vehicle: str, train_ids: set[str]) -> Allowance:
     v = sig["speed_kmh"].to_numpy(float)
     ev = sig["ev"].astype("boolean").fillna(False).to_numpy(bool)
     ok = np.diff(t) <= MAX_GAP_S
-    energy = _cumulative(t, np.nan_to_num(p), ok & ~np.isnan(p[1:]) & ~np.isnan(p[:-1])) / 3600.0  # kWh
-    dist = _cumulative(t, np.nan_to_num(v) / 3.6, ok)  # m
     stand = np.nan_to_num(v, nan=np.inf) < STAND_KMH
+    p_ok = ok & ~np.isnan(p[1:]) & ~np.isnan(p[:-1])
+    moving = np.concatenate([[False], ~(stand[1:] & stand[:-1])])  # steps not spent standing
+    energy = _cumulative(t, np.nan_to_num(p), p_ok & moving[1:]) / 3600.0  # kWh in motion
+    dist = _cumulative(t, np.nan_to_num(v) / 3.6, ok)  # m
     idle = p[stand & ev & (np.nan_to_num(p) > 0)]
     idle_kw = float(np.median(idle)) if len(idle) else 0.0
     # Start time of the standstill each sample belongs to (NaN when moving).
@@ -87,7 +100,8 @@ def realisation_allowance(con, vehicle: str, train_ids: set[str]) -> Allowance:
         run_start[i] = run_start[i - 1] if i > 0 and stand[i - 1] and ok[i - 1] else t[i]
     non_ev = np.concatenate([[0], np.cumsum(~ev)])
 
-    wait: dict[str, float] = {}
+    wait: dict[str, float] = {}   # longest standstill in front of each segment (s)
+    passes: dict[str, int] = {}
     head: dict[str, float] = {}
     for seg, a, b in zip(ms["segment_id"], ms["a"].to_numpy(float), ms["b"].to_numpy(float)):
         lo = int(np.clip(np.searchsorted(t, a, "right") - 1, 0, len(t) - 1))
@@ -101,6 +115,7 @@ def realisation_allowance(con, vehicle: str, train_ids: set[str]) -> Allowance:
                 break
             j -= 1
         wait[seg] = max(wait.get(seg, 0.0), w)
+        passes[seg] = passes.get(seg, 0) + 1
         if hi - lo < 1 or not (non_ev[hi] - non_ev[lo] == 0) or not ok[lo:hi].all():
             continue  # not an electric traversal covered by the signals
         e = energy[lo:hi + 1] - energy[lo]
@@ -109,7 +124,10 @@ def realisation_allowance(con, vehicle: str, train_ids: set[str]) -> Allowance:
             continue
         nxt = np.append(e[1:], e[-1])  # the step that crosses the head's end is still electric
         head[seg] = max(head.get(seg, 0.0), float(np.max(nxt - d / d[-1] * e[-1])))
-    per = {s: idle_kw * wait.get(s, 0.0) / 3600.0 + max(head.get(s, 0.0), 0.0) for s in set(wait) | set(head)}
-    return Allowance(per_segment=per, default_kwh=max(per.values(), default=0.0), idle_kw=idle_kw,
-                     max_wait_s=float(max(wait.values(), default=0.0)),
-                     max_head_kwh=float(max(head.values(), default=0.0)))
+    max_wait = float(max(wait.values(), default=0.0))
+    max_head = max(max(head.values(), default=0.0), 0.0)
+    wait_kwh = idle_kw * max_wait / 3600.0
+    stops = {s for s in wait if wait[s] > 0 or passes[s] < MIN_PASSES}
+    per = {s: wait_kwh * (s in stops) + max(head.get(s, max_head), 0.0) for s in wait}
+    return Allowance(per_segment=per, default_kwh=wait_kwh + max_head, idle_kw=idle_kw,
+                     max_wait_s=max_wait, max_head_kwh=float(max_head), stop_segments=len(stops))

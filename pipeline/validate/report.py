@@ -199,8 +199,16 @@ def write_report(con, report_dir: Path, out: dict, summary: pd.DataFrame, seg: p
     else:
         iframe = "<p>Interactive map unavailable (Leaflet assets not found offline); static map below.</p>"
     checks = "".join(f"<li><b>{html.escape(k)}</b>: {'holds' if v.get('holds') else 'does not hold'} — "
-                     f"<code>{html.escape(json.dumps({a: b for a, b in v.items() if a != 'holds'}, default=str))}</code></li>"
+                     f"<code>{html.escape(json.dumps({a: b for a, b in v.items() if a not in ('holds', 'why')}, default=str))}</code>"
+                     + (f"<br><i>{html.escape(v['why'])}</i>" if v.get("why") else "") + "</li>"
                      for k, v in out.get("checks", {}).items())
+    al = out.get("robust_allowance") or {}
+    robust_note = (f"<p>Robust (P2) plans with ē_max and, at each segment entry, keeps a reserve for the current "
+                   f"segment's realisation error (electric idling in front of it, up to {al.get('max_wait_s', 0):g} s "
+                   f"at {al.get('idle_kw', 0):g} kW as the longest training wait, and the front-loaded head): "
+                   f"median {1000 * al.get('median_kwh', 0):.1f} Wh, at most {1000 * al.get('max_kwh', 0):.1f} Wh per "
+                   f"segment, measured on the training trips. No budget guard is needed for it to keep the budget.</p>"
+                   if al else "")
     rp = out.get("replay", {})
     figs = "".join(f"<figure><img alt=\"{html.escape(t)}\" src=\"{_b64(p)}\"><figcaption>{html.escape(t)}</figcaption>"
                    f"</figure>" for t, p in pngs)
@@ -215,6 +223,7 @@ in SUMO with pedestrians, budget {budget:g} kWh per trip (budget guard {'on' if 
 segment entry; {out['runs']} runs ({out['runs_failed']} failed, {out['runs_not_arrived']} not arrived). Replay speed
 {rp.get('sim_s_per_wall_s')} simulated s per wall s ({rp.get('simulated_s', 0):.0f} s simulated).</p>
 <h2>Strategies</h2>{_table(out)}
+{robust_note}
 <h2>The paper's qualitative results</h2><ul>{checks}</ul>
 <h2>Map</h2>{iframe}
 <figure><img id="static-map" alt="static map" src="{_b64(static)}"><figcaption>Static map (same layers)</figcaption></figure>

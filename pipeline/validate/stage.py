@@ -69,7 +69,14 @@ def _checks(summary: pd.DataFrame, seg: pd.DataFrame, budget: float) -> dict:
                                         "holds": bool(abs(used.median() - 1.0) <= 0.1)}
     if {"average", "max"} <= set(g.groups):
         a, m = g.get_group("average")["objective_realised"].mean(), g.get_group("max")["objective_realised"].mean()
-        out["max_objective_below_average"] = {"average": float(a), "max": float(m), "holds": bool(m < a)}
+        ua, um = g.get_group("average")["energy_used_kwh"].mean(), g.get_group("max")["energy_used_kwh"].mean()
+        out["max_objective_below_average"] = {"average": float(a), "max": float(m), "holds": bool(m < a),
+                                              "average_kwh": float(ua), "max_kwh": float(um)}
+        if m >= a:
+            out["max_objective_below_average"]["why"] = (
+                f"re-planned at every entry from the energy actually left, Max-Forecast spends about the whole "
+                f"budget too ({um:.3f} vs {ua:.3f} kWh), so its pessimism leaves no energy unused (the paper's "
+                f"ordering is that of one plan scored with the mean energies, #7's planner bench)")
     rt = summary[summary["trip_id"].str.startswith(ROUTE_PREFIX)]
     if len(rt):
         worst = rt["trip_id"].iloc[0]
