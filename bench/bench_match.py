@@ -174,6 +174,25 @@ def _insert_traces(db: Path, net, traces, extra=()) -> None:
     con.close()
 
 
+def _spin(seconds: float) -> int:
+    """Loop iterations done in ``seconds`` of wall time (pure CPU, no memory traffic)."""
+    t0, n = time.perf_counter(), 0
+    while time.perf_counter() - t0 < seconds:
+        n += 1
+    return n
+
+
+def cpu_ceiling(seconds: float = 1.5) -> float:
+    """Work 2 processes get done in parallel relative to 1 process, right now (2.0 = two free
+    cores). On a shared machine this bounds any 2-worker speed-up."""
+    import multiprocessing as mp
+
+    one = _spin(seconds)
+    with mp.get_context("fork").Pool(2) as pool:
+        two = sum(pool.map(_spin, [seconds, seconds]))
+    return two / one
+
+
 def stage_runs(db: Path, net, n_traces: int, rounds: int = 3) -> dict:
     from pipeline.db import connect
     from pipeline.match.synthetic import make_trace
@@ -192,7 +211,10 @@ def stage_runs(db: Path, net, n_traces: int, rounds: int = 3) -> dict:
     out, tables, runs = {}, [], {1: [], 2: []}
     # 1 and 2 workers alternately, `rounds` times: the machine is shared, so single runs of
     # each would mostly measure who else was busy at the time.
+    ceilings = []
     for rnd in range(rounds):
+        ceilings.append(cpu_ceiling())
+        print(f"  round {rnd + 1}: 2 spinning processes do {ceilings[-1]:.2f}x the work of 1 (2.00 = two free cores)")
         for workers in (1, 2):
             work = WORK / f"stage_{workers}.duckdb"
             shutil.copyfile(base, work)
@@ -225,10 +247,13 @@ def stage_runs(db: Path, net, n_traces: int, rounds: int = 3) -> dict:
     out["speedup"] = float(np.median(ratio("wall_s")))
     out["speedup_matching"] = float(np.median(ratio("match_s")))
     out["cpu_ratio_2_vs_1"] = out["workers_2"]["match_cpu_s"] / out["workers_1"]["match_cpu_s"]
+    out["cpu_ceiling_2_vs_1"] = ceilings
+    out["cpu_ceiling_median"] = float(np.median(ceilings))
     print(f"  1 vs 2 workers identical ({len(tables)} runs): {out['identical']}; median speed-up "
           f"{out['speedup']:.2f}x whole stage, {out['speedup_matching']:.2f}x matching part (start-up "
           f"{out['workers_2']['startup_s']:.2f} s excluded); CPU seconds of matching, 2 vs 1 workers: "
-          f"{out['cpu_ratio_2_vs_1']:.2f}x (1.0 = no Dask overhead); {os.cpu_count()} cores, load average "
+          f"{out['cpu_ratio_2_vs_1']:.2f}x (1.0 = no Dask overhead); ceiling of the machine meanwhile "
+          f"{out['cpu_ceiling_median']:.2f}x (spinning processes); {os.cpu_count()} cores, load average "
           f"{os.getloadavg()[0]:.1f}")
     print("  bad input:")
     for row in out["bad_input"]:
