@@ -158,6 +158,14 @@ def test_bad_trips_get_a_status_and_others_still_match(helsinki_network_copy, ne
     con.close()
 
 
+def test_kernel_cache_stamp_is_stable():
+    """Importing the matcher stamped the kernel sources; unchanged sources drop nothing (no
+    recompiling on every start), so only an edit of a kernel module invalidates numba's cache."""
+    from pipeline.match import trip
+
+    assert trip.drop_stale_kernel_caches() is False
+
+
 def test_grid_candidates_equal_brute_force(net):
     """The grid search finds exactly the segments a full scan finds: same set within the
     radius, same order (distance, then index), same distances and offsets (shapely)."""

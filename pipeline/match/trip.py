@@ -14,10 +14,43 @@ decoded residuals and a second decoding when it differs clearly; route and times
 
 from __future__ import annotations
 
+import hashlib
 import math
+from pathlib import Path
 
 import numba as nb
 import numpy as np
+
+#: Modules whose compiled kernels call each other (numba caches each function's machine code
+#: with its callees' inlined, but checks only its own file's time stamp).
+KERNEL_MODULES = ("candidates", "hmm", "routing", "times", "trip")
+
+
+def drop_stale_kernel_caches() -> bool:
+    """Delete numba's on-disk caches of :data:`KERNEL_MODULES` when any of their sources changed.
+
+    Without this, editing e.g. ``hmm.viterbi`` would leave :func:`match_kernel` (cached from
+    ``trip.py``, whose time stamp did not change) running the old Viterbi. Returns True when
+    caches were dropped (the next call recompiles, ~30 s once).
+    """
+    here = Path(__file__).resolve().parent
+    cache = here / "__pycache__"
+    try:
+        digest = hashlib.sha256(b"".join((here / f"{m}.py").read_bytes() for m in KERNEL_MODULES)).hexdigest()
+        stamp = cache / "kernels.sha256"
+        if stamp.exists() and stamp.read_text() == digest:
+            return False
+        for f in cache.glob("*.nb[ic]"):
+            if f.name.split(".", 1)[0] in KERNEL_MODULES:
+                f.unlink(missing_ok=True)
+        cache.mkdir(exist_ok=True)
+        stamp.write_text(digest)
+        return True
+    except OSError:  # read-only install: numba falls back to its user cache; nothing to do here
+        return False
+
+
+drop_stale_kernel_caches()
 
 from pipeline.match.candidates import candidates_kernel
 from pipeline.match.hmm import collapse_stationary, estimate_beta, estimate_sigma, viterbi
