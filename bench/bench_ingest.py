@@ -112,12 +112,42 @@ def bench_can(tmp: Path) -> dict:
     }
 
 
+def bench_can_vector(tmp: Path) -> dict:
+    """kerb's numpy parse + vectorised decode vs python-can + cantools frame by frame (same output)."""
+    sys.path.insert(0, str(REPO))
+    import cantools
+
+    from tests.ingest_fixtures import TEST_DBC, TEST_MAP, can_messages, write_candump
+
+    dbc = tmp / "v.dbc"
+    dbc.write_text(TEST_DBC)
+    smap = tmp / "v.toml"
+    smap.write_text(TEST_MAP)
+    log = write_candump(tmp / "vector.log", can_messages(cantools.database.load_file(str(dbc)), n_s=10_000))
+    code = ("import json,time\nfrom pipeline.ingest.can import load_dbc, read_frames, decode_frames, iter_frames\n"
+            "from pipeline.ingest.signals import load_signal_map\nfrom tests.test_ingest_can_vector import reference_decode\n"
+            f"db=load_dbc({str(dbc)!r}); sm=load_signal_map({str(smap)!r}, db)\n"
+            "t=time.perf_counter(); c=time.process_time()\n"
+            f"d=decode_frames(read_frames({str(log)!r}, None, []), db, sm) if MODE == 'kerb' else "
+            f"reference_decode(iter_frames({str(log)!r}, None, []), db, sm)\n"
+            "print(json.dumps({'s': time.perf_counter()-t, 'cpu': time.process_time()-c, 'n': d.frames_read,"
+            " 'dec': d.frames_decoded, 'samples': sum(len(t) for t, _ in d.samples.values())}))")
+    kerb, _ = _child("MODE='kerb'\n" + code)
+    ref, _ = _child("MODE='ref'\n" + code)
+    assert (kerb["n"], kerb["dec"], kerb["samples"]) == (ref["n"], ref["dec"], ref["samples"])
+    return {"frames": kerb["n"], "frames_decoded": kerb["dec"],
+            "kerb_frames_per_s": round(kerb["n"] / kerb["s"]), "kerb_frames_per_cpu_s": round(kerb["n"] / kerb["cpu"]),
+            "python_can_cantools_frames_per_s": round(ref["n"] / ref["s"]),
+            "python_can_cantools_frames_per_cpu_s": round(ref["n"] / ref["cpu"]),
+            "speedup_cpu": round(ref["cpu"] / kerb["cpu"], 1)}
+
+
 def main() -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="kerb_bench_ingest_") as d:
         tmp = Path(d)
-        res = {"gps_csv": bench_gps(tmp), "can_decode": bench_can(tmp)}
-    g, c = res["gps_csv"], res["can_decode"]
+        res = {"gps_csv": bench_gps(tmp), "can_decode": bench_can(tmp), "can_vector": bench_can_vector(tmp)}
+    g, c, v = res["gps_csv"], res["can_decode"], res["can_vector"]
     print(f"GPS CSV ingest: {g['rows']:,} rows ({g['file_mb']} MB) in {g['kerb_s']} s = {g['kerb_rows_per_s']:,} rows/s, "
           f"peak RSS {g['kerb_peak_rss_mb']} MB; ok {g['kerb_rows_ok']:,}, bad {g['kerb_rows_bad']}, trips {g['kerb_trips']}")
     print(f"  peers (parse only): duckdb read_csv {g['duckdb_read_csv_rows_per_s']:,} rows/s "
@@ -126,6 +156,9 @@ def main() -> None:
     print(f"CAN decode ({c['log']}): {c['frames_read']:,} frames read, {c['frames_decoded']:,} decoded, "
           f"{c['frames_unknown']:,} unknown in {c['kerb_s']} s = {c['kerb_frames_per_s']:,} frames/s "
           f"(python-can read alone {c['python_can_read_only_frames_per_s']:,} frames/s, kerb x{c['ratio_kerb_vs_python_can_read']})")
+    print(f"CAN parse + decode ({v['frames']:,} frames, read + decode only): kerb {v['kerb_frames_per_s']:,} frames/s "
+          f"({v['kerb_frames_per_cpu_s']:,}/CPU-s) vs python-can + cantools per frame {v['python_can_cantools_frames_per_s']:,} "
+          f"frames/s ({v['python_can_cantools_frames_per_cpu_s']:,}/CPU-s): x{v['speedup_cpu']} CPU")
     (OUT / "bench_ingest.json").write_text(json.dumps(res, indent=2) + "\n")
 
 

@@ -140,7 +140,10 @@ def mine(con: duckdb.DuckDBPyConnection, vehicle: str | None = None, capacity: i
               "min_fraction": min_fraction, "flow_edgedata": str(flow_edgedata) if flow_edgedata else None,
               "workers": workers, "scheduler": scheduler}
     sumo_flow = flow.edgedata_counts(con, flow_edgedata) if flow_edgedata else None
-    with client_for(workers, scheduler) as client, stage_run(con, "mine", params) as rec:
+    # One vehicle: nothing to spread, and shipping its rows costs more than mining them here.
+    serial = len(todo) <= 1
+    with client_for(1 if serial else workers, None if serial else scheduler) as client, \
+            stage_run(con, "mine", params) as rec:
         if client is None:
             t0 = time.perf_counter()
             results = [(v, mine_vehicle(con, v, capacity, order, min_fraction)) for v in track(todo, "mining vehicles")]
