@@ -88,7 +88,7 @@ class HmmMatcher:
         t = np.ascontiguousarray(t, np.float64)
         n = len(t)
         res = TripMatch(vehicle_id=vehicle_id, trip_id=trip_id, status="ok", n_fixes=n)
-        if n < p.min_fixes:
+        if n < max(p.min_fixes, 1):  # the kernel needs at least one fix
             res.status = "too_few_fixes"
             res.message = f"{n} fix(es); at least {p.min_fixes} needed"
             return res
