@@ -26,6 +26,10 @@ def _human(r: dict) -> None:
     for t in r["table"]:
         s = t["strategy"]
         print(f"{s:<12} {t['energy_used_kwh']:8.4f} {t['overruns']:8d} {pct(red.get(s)):>22} {pct(redd.get(s)):>22}")
+    cuts = {k: n for k, n in r.get("guard_cuts", {}).items() if n}
+    if cuts:
+        print("budget guard acted: " + ", ".join(f"{k} {n} trip(s), {r['guard_cut_ev_m'].get(k, 0):.0f} EV m cut"
+                                                 for k, n in cuts.items()))
     for k, v in r["checks"].items():
         print(f"  {k}: {'holds' if v['holds'] else 'does not hold'}")
     if r.get("report"):
@@ -41,7 +45,8 @@ def validate_cmd(
     seed: int = typer.Option(0, "--seed", help="SUMO / walker seed."),
     strategies: Optional[str] = typer.Option(None, "--strategies", help="Comma-separated subset (default all)."),
     walker_cap: int = typer.Option(150, "--walker-cap", help="Most walkers added per run."),
-    guard: bool = typer.Option(False, "--guard/--no-guard", help="Budget guard: petrol once the budget is spent, whatever the plan."),
+    guard: bool = typer.Option(False, "--guard/--no-guard", help="Budget guard for every strategy: petrol once the budget is spent, whatever the plan."),
+    robust_net: bool = typer.Option(True, "--robust-net/--no-robust-net", help="The budget guard for Robust alone, as a safety net under its reserve (reported when it acts)."),
     rerender: bool = typer.Option(False, "--rerender", help="Only write the report again from the stored tables (needs --report)."),
 ) -> None:
     """SUMO replay of held-out trips with pedestrians and per-segment re-planning; strategies compared."""
@@ -61,7 +66,7 @@ def validate_cmd(
             emit(res, _human)
             return
         res = validate(con, vehicle=vehicle, trips=trips, report_dir=report, budget_kwh=budget_kwh, seed=seed,
-                       strategies=names, walker_cap=walker_cap, guard=guard)
+                       strategies=names, walker_cap=walker_cap, guard=guard, robust_net=robust_net)
     finally:
         con.close()
     emit(res, _human)

@@ -31,7 +31,9 @@ CREATE TABLE IF NOT EXISTS validation (
     error                VARCHAR,
     guard_cut            BOOLEAN,     -- the budget guard switched to petrol (the plan would have overrun)
     guard_cut_t          DOUBLE,      -- when (simulation s)
+    guard_cut_ev_m       DOUBLE,      -- planned EV metres it turned to petrol
     PRIMARY KEY (vehicle_id, trip_id, strategy)
 );
 ALTER TABLE validation ADD COLUMN IF NOT EXISTS guard_cut BOOLEAN;
 ALTER TABLE validation ADD COLUMN IF NOT EXISTS guard_cut_t DOUBLE;
+ALTER TABLE validation ADD COLUMN IF NOT EXISTS guard_cut_ev_m DOUBLE;

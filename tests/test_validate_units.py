@@ -116,6 +116,13 @@ def test_segment_table_folds_pieces_and_books_exposure():
     assert a["exposure_nox_density"] == 200.0 and a["exposure_nox_sumo"] == 6.0
     s = run_summary(run, seg, 0.005)
     assert s["overrun"] and s["clean_air"] == pytest.approx(60.0) and s["energy_used_kwh"] == pytest.approx(0.01)
+    assert s["guard_cut_ev_m"] == 0.0
+    # A guard cut at t = 1.5: A was planned 60 % electric over its 30 m (18 m) and drove 20 m.
+    run.guard_cut, run.guard_cut_t = True, 1.5
+    assert run_summary(run, seg, 0.005)["guard_cut_ev_m"] == 0.0
+    run.decisions[0]["x"] = 1.0
+    seg = segment_table(run, lambda s, h: {"A": 100.0, "B": 10.0}[s], persons)
+    assert run_summary(run, seg, 0.005)["guard_cut_ev_m"] == pytest.approx(10.0)
 
 
 def test_chromium_helper_sees_console_errors(tmp_path):

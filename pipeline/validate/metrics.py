@@ -94,8 +94,17 @@ def run_summary(run: Run, seg: pd.DataFrame, budget_kwh: float) -> dict:
         "replans": len(run.decisions), "walkers": int(run.walkers),
         "arrived": bool(run.arrived), "teleported": bool(run.teleported),
         "wall_s": float(run.wall_s), "error": run.error, "guard_cut": bool(run.guard_cut),
-        "guard_cut_t": run.guard_cut_t,
+        "guard_cut_t": run.guard_cut_t, "guard_cut_ev_m": _guard_cut_ev_m(run, seg),
     }
+
+
+def _guard_cut_ev_m(run: Run, seg: pd.DataFrame) -> float:
+    """How much the budget guard took away: planned electric metres (x·metres driven) not driven
+    electric on the segments from the cut on (0 when it did not act)."""
+    if run.guard_cut_t is None or not len(seg):
+        return 0.0
+    after = seg[seg["t_exit"] >= run.guard_cut_t]
+    return float((after["x"] * after["length_m"] - after["ev_m"]).clip(lower=0).sum())
 
 
 def reductions(summary: pd.DataFrame, against: str, column: str = "exposure_nox_density") -> pd.DataFrame:
@@ -127,6 +136,7 @@ def strategy_table(summary: pd.DataFrame) -> pd.DataFrame:
         "energy_used_p95_kwh": g["energy_used_kwh"].quantile(0.95),
         "overruns": g["overrun"].sum().astype(int), "max_overrun_kwh": g["overrun_kwh"].max(),
         "guard_cuts": g["guard_cut"].sum().astype(int),
+        "guard_cut_ev_m": g["guard_cut_ev_m"].sum() if "guard_cut_ev_m" in summary else 0.0,
         "clean_air": g["clean_air"].mean(), "clean_air_realised": g["clean_air_realised"].mean(),
         "nox_g": g["nox_g"].mean(), "co2_g": g["co2_g"].mean(), "pmx_g": g["pmx_g"].mean(),
         "exposure_nox_density": g["exposure_nox_density"].mean(),

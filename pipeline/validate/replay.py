@@ -19,13 +19,15 @@ Pedestrians. Before each run, walkers are added next to the route (origins withi
 the segments of each SUMO edge) and walk to an edge 200-1200 m away (the same rule as the
 simulator's pedestrian day, :mod:`pipeline.simulate.pedestrians`); SUMO's ``edgeData`` with
 ``detectPersons="walk"`` per minute then says how many were on each edge when the car passed.
+A trip's walks are drawn and routed once and the same walks are added before each of its
+strategies (routing a walk costs ~10 ms on Dublin; it was most of the replay's time).
 """
 
 from __future__ import annotations
 
 import bisect
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -255,15 +257,17 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
                 decide: Callable, *, budget_kwh: float, seed: int, work_dir: Path,
                 density_of: Callable[[str, int], float], walker_weight: Callable[[str, int], float],
                 walker_scale: float = 1.0, walker_cap: int = 150, capacity_kwh: float = 4.4,
-                guard: bool = False, progress: Callable | None = None) -> tuple[list[Run], pd.DataFrame, dict]:
+                guard: bool | Collection[str] = False,
+                progress: Callable | None = None) -> tuple[list[Run], pd.DataFrame, dict]:
     """Drive every (trip, strategy) in one libsumo simulation.
 
     Parameters
     ----------
     decide : callable
         ``(strategy, trip, segment, prefix, energy_left_kwh) -> x`` (the online planner).
-    guard : bool
-        Budget guard: once the energy used plus the last step's would reach the budget, the
+    guard : bool or collection of str
+        Budget guard (for every strategy, or for the strategies named): once the energy used
+        plus the last step's would reach the budget, the
         rest of the trip is petrol whatever the plan says (a car in charge-sustaining mode).
     density_of : callable
         ``(segment, hour) -> persons/hour`` (for the number of walkers).
@@ -306,7 +310,8 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
                 n_w = walkers.add(walks)
                 for _ in range(30):  # let the new walkers spread out before the car comes
                     sim.step()
-                runs.append(_one_run(sim, t, trip, name, index, decide, budget_kwh, capacity_kwh, vtype, n_w, guard))
+                guarded = guard if isinstance(guard, bool) else name in guard
+                runs.append(_one_run(sim, t, trip, name, index, decide, budget_kwh, capacity_kwh, vtype, n_w, guarded))
                 if progress is not None:
                     progress()
         facts["walkers_added"] = walkers.n_added

@@ -143,6 +143,18 @@ def _table(out: dict) -> str:
     return f"<table>{head}{''.join(rows)}</table>"
 
 
+def _net_note(out: dict) -> str:
+    """What the budget guard did to Robust (its safety net, or the all-strategy guard)."""
+    if not (out.get("robust_net") or out.get("guard")):
+        return "No budget guard ran: Robust kept the budget by its plan alone where it shows no overruns."
+    n = out.get("guard_cuts", {}).get("robust", 0)
+    m = out.get("guard_cut_ev_m", {}).get("robust", 0.0)
+    if not n:
+        return "The budget guard under it never had to act."
+    return (f"The budget guard under it acted on {n} of {out.get('held_out_trips')} trips, turning "
+            f"{m:.0f} planned electric metres to petrol.")
+
+
 def write_report(con, report_dir: Path, out: dict, summary: pd.DataFrame, seg: pd.DataFrame, pdata, trips,
                  budget: float) -> Path:
     """Write the figures and ``report.html`` into ``report_dir``; returns the page's path."""
@@ -207,8 +219,7 @@ def write_report(con, report_dir: Path, out: dict, summary: pd.DataFrame, seg: p
                    f"segment's realisation error (electric idling in front of it, up to {al.get('max_wait_s', 0):g} s "
                    f"at {al.get('idle_kw', 0):g} kW as the longest training wait, and the front-loaded head): "
                    f"median {1000 * al.get('median_kwh', 0):.1f} Wh, at most {1000 * al.get('max_kwh', 0):.1f} Wh per "
-                   f"segment, measured on the training trips. No budget guard is needed for it to keep the budget.</p>"
-                   if al else "")
+                   f"segment, measured on the training trips. {_net_note(out)}</p>" if al else "")
     rp = out.get("replay", {})
     figs = "".join(f"<figure><img alt=\"{html.escape(t)}\" src=\"{_b64(p)}\"><figcaption>{html.escape(t)}</figcaption>"
                    f"</figure>" for t, p in pngs)
@@ -219,7 +230,7 @@ td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}} td:first-child{{
 figure{{margin:1em 0}} img{{max-width:100%}} figcaption{{font-size:13px;color:#444}}</style></head>
 <body><h1>kerb validation: vehicle {html.escape(out['vehicle'])}</h1>
 <p>{out['held_out_trips']} held-out trips (newest; planner trained on {out['training_trips']} older trips) replayed
-in SUMO with pedestrians, budget {budget:g} kWh per trip (budget guard {'on' if out.get('guard') else 'off'}), {len(out['strategies'])} strategies re-planning at every
+in SUMO with pedestrians, budget {budget:g} kWh per trip (budget guard for every strategy {'on' if out.get('guard') else 'off'}; Robust's safety net {'on' if out.get('robust_net') else 'off'}), {len(out['strategies'])} strategies re-planning at every
 segment entry; {out['runs']} runs ({out['runs_failed']} failed, {out['runs_not_arrived']} not arrived). Replay speed
 {rp.get('sim_s_per_wall_s')} simulated s per wall s ({rp.get('simulated_s', 0):.0f} s simulated).</p>
 <h2>Strategies</h2>{_table(out)}

@@ -93,7 +93,8 @@ def _checks(summary: pd.DataFrame, seg: pd.DataFrame, budget: float) -> dict:
 
 def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str | Path | None = None,
              budget_kwh: float = 0.22, seed: int = 0, strategies: list[str] | None = None,
-             walker_scale: float = 1.0, walker_cap: int = 150, guard: bool = False) -> dict:
+             walker_scale: float = 1.0, walker_cap: int = 150, guard: bool = False,
+             robust_net: bool = True) -> dict:
     """Replay held-out trips under the strategies and store the comparison.
 
     Parameters
@@ -115,8 +116,12 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
     walker_scale, walker_cap : float, int
         Walkers added per run = scale × persons present on the route at the trip's hour, at most cap.
     guard : bool
-        Budget guard (petrol once the budget is spent, whatever the plan); off = the plans as
-        they are, so that overruns show how well each strategy keeps its budget by itself.
+        Budget guard for every strategy (petrol once the budget is spent, whatever the plan); off
+        = the plans as they are, so that overruns show how well each strategy keeps its budget
+        by itself.
+    robust_net : bool
+        The same guard for Robust alone, as a final safety net under its reserve (how often it
+        acted, and the planned EV metres it cut, are reported: ``guard_cuts``).
 
     Returns
     -------
@@ -164,7 +169,7 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
         return decide_fraction(name, pdata, Context(seg, prefix, left, trip.hour, rest))
 
     params = {"vehicle": v, "trips": trips, "budget_kwh": budget_kwh, "seed": seed, "strategies": names,
-              "walker_scale": walker_scale, "walker_cap": walker_cap, "guard": guard}
+              "walker_scale": walker_scale, "walker_cap": walker_cap, "guard": guard, "robust_net": robust_net}
     with stage_run(con, "validate", params) as rec:
         w0 = time.perf_counter()
         with tempfile.TemporaryDirectory(prefix="kerb_validate_") as tmp:
@@ -175,7 +180,8 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
             runs, persons, facts = replay_runs(
                 net, todo + routes, names, index, decide, budget_kwh=budget_kwh, seed=seed, work_dir=Path(tmp),
                 density_of=density_of, walker_weight=walker_weight, walker_scale=walker_scale,
-                walker_cap=walker_cap, guard=guard, progress=lambda: next(bar, None))
+                walker_cap=walker_cap, guard=True if guard else ({"robust"} if robust_net else False),
+                progress=lambda: next(bar, None))
         wall = time.perf_counter() - w0
         segs = [segment_table(r, density_of, persons) for r in runs]
         seg = pd.concat([s for s in segs if len(s)], ignore_index=True) if any(len(s) for s in segs) else segs[0]
@@ -183,6 +189,7 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
         _write(con, rec.run_id, v, summary, seg)
         out = {
             "vehicle": v, "budget_kwh": budget_kwh, "seed": seed, "strategies": names, "guard": guard,
+            "robust_net": robust_net and not guard,
             "training_trips": len({p.trip_id for p in train}), "held_out_trips": len(todo),
             "skipped_trips": skipped, "route_replays": [t.trip_id for t in routes],
             "robust_allowance": pdata.allowance.facts() if pdata.allowance is not None else None,
@@ -213,6 +220,8 @@ def summarise(summary: pd.DataFrame, seg: pd.DataFrame, names: list[str], budget
         "overruns": {k: int(g["overrun"].sum()) for k, g in held_sum.groupby("strategy")},
         "guard_cuts": {k: int(g["guard_cut"].fillna(False).astype(bool).sum()) if "guard_cut" in g else 0
                        for k, g in held_sum.groupby("strategy")},
+        "guard_cut_ev_m": {k: round(float(g["guard_cut_ev_m"].fillna(0.0).sum()), 1) if "guard_cut_ev_m" in g else 0.0
+                           for k, g in held_sum.groupby("strategy")},
         "table": _records(strategy_table(held_sum)),
         "checks": _checks(summary, seg, budget_kwh),
         "replay": {"simulated_s": sim_s, "drive_wall_s": round(drive_wall, 2),
