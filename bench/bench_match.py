@@ -346,11 +346,13 @@ def main() -> None:
     else:
         print(f"  skipped: {KUBICKA} is absent")
     print(f"\n[3] kerb vs peers, same {city} network and traces, one core", flush=True)
-    for s, g in ((1.0, 5.0), (5.0, 10.0)) if "3" in parts else ():
+    # ~15 k fixes per setting (60 traces at 1 s, 300 at 5 s): with 40 traces at 5 s kerb's whole
+    # run took ~30 ms, so one scheduler hiccup of the shared machine halved its rate.
+    for s, g, n in ((1.0, 5.0, 60), (5.0, 10.0, 300)) if "3" in parts else ():
         results.setdefault("throughput", {})
         print(f"  -- {s:g} s / {g:g} m")
         results["throughput"][f"{s:g}s_{g:g}m"] = side_by_side(
-            net, s, g, n_traces=8 if quick else 40, leuven_budget_s=20 if quick else 60)
+            net, s, g, n_traces=8 if quick else n, leuven_budget_s=20 if quick else 60)
     print("\n[4+6] kerb match: 1 vs 2 Dask workers; bad input", flush=True)
     if "4" in parts:
         results["stage"] = stage_runs(db, net, n_traces=8 if quick else 3000, rounds=1 if quick else 3)

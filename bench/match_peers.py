@@ -186,7 +186,7 @@ def side_by_side(net, interval_s: float, sigma_m: float, n_traces: int, leuven_b
         runners["leuvenmapmatching"] = lambda tr: [(s, 1.0) for s in lv.match(tr.x, tr.y, tr.t, sigma_m)]
     else:
         print("  leuvenmapmatching (+ rtree): not installed (pip install '.[bench]')")
-    acc = {k: {"seconds": 0.0, "cpu": 0.0, "fixes": 0, "scores": []} for k in runners}
+    acc = {k: {"seconds": 0.0, "cpu": 0.0, "fixes": 0, "failed": 0, "scores": []} for k in runners}
     for i, tr in enumerate(traces):
         # Alternate who goes first, so that neither always runs right after the other's cache use.
         for name, run in (list(runners.items()) if i % 2 == 0 else list(runners.items())[::-1]):
@@ -194,7 +194,11 @@ def side_by_side(net, interval_s: float, sigma_m: float, n_traces: int, leuven_b
             if name == "leuvenmapmatching" and a["seconds"] > leuven_budget_s:
                 continue  # pure Python: a few traces give its rate; all would take hours
             c0, t0 = time.process_time(), time.perf_counter()
-            segs = run(tr)
+            try:
+                segs = run(tr)
+            except Exception:  # a peer's own crash (leuvenmapmatching: KeyError in its index)
+                segs = []  # scored as nothing matched, and counted
+                a["failed"] += 1
             a["seconds"] += time.perf_counter() - t0
             a["cpu"] += time.process_time() - c0
             a["fixes"] += len(tr.t)
@@ -204,13 +208,13 @@ def side_by_side(net, interval_s: float, sigma_m: float, n_traces: int, leuven_b
     for name, a in acc.items():
         sc = a["scores"]
         common, m_len, t_len = (sum(s[k] for s in sc) for k in ("common_m", "matched_m", "true_m"))
-        out[name] = {"traces": len(sc), "fixes": a["fixes"], "fixes_per_s": a["fixes"] / a["seconds"],
+        out[name] = {"traces": len(sc), "failed": a["failed"], "fixes": a["fixes"], "fixes_per_s": a["fixes"] / a["seconds"],
                      "fixes_per_cpu_s": a["fixes"] / a["cpu"] if a["cpu"] > 0 else None,
                      "setup_s": setup[name], "precision": common / m_len if m_len else 0.0,
                      "recall": common / t_len, "rmf": ((t_len - common) + (m_len - common)) / t_len}
         print(f"  {name:<18} {out[name]['fixes_per_s']:>9,.0f} fixes/s ({out[name]['fixes_per_cpu_s'] or 0:>9,.0f} per CPU s)  precision {out[name]['precision']:.4f}  "
-              f"recall {out[name]['recall']:.4f}  RMF {out[name]['rmf']:.4f}  ({len(sc)} traces, setup "
-              f"{setup[name]:.1f} s)", flush=True)
+              f"recall {out[name]['recall']:.4f}  RMF {out[name]['rmf']:.4f}  ({len(sc)} traces, {a['failed']} "
+              f"crashed, setup {setup[name]:.1f} s)", flush=True)
     out["kerb_memory_mb"] = kerb_mb
     if "fastmm" in out:
         out["kerb_vs_fastmm_throughput"] = out["kerb"]["fixes_per_s"] / out["fastmm"]["fixes_per_s"]
