@@ -13,8 +13,8 @@ Figures (also in ``bench/out/bench_validate.json``):
 * with ``KERB_BENCH_VALIDATE_RUN=1``: the whole validation as ONE ``kerb validate`` call on a
   copy of that database (all strategies, ``KERB_BENCH_VALIDATE_TRIPS`` held-out trips, default
   50, budget 0.22 kWh, ``--report bench/out/validate_report``): wall time of the call, replay
-  speed with and without start-up (SUMO start, walker routing), overruns per strategy (and how
-  often Robust's reserve was all that stood between it and an overrun: the guard is off),
+  speed with and without start-up (SUMO start, walker routing), overruns per strategy (only
+  Robust has a budget guard under it, its safety net: how often it acted, EV metres it cut),
   exposure reductions and the four qualitative checks.
 
 Session 1's Dublin set-up (simulated driver #4 on ``dublin.osm.pbf``, real footfall): the
@@ -180,6 +180,7 @@ def summarise_run(r: dict, wall: float) -> dict:
         "sim_s_per_wall_s_call": round(rp["simulated_s"] / wall, 1),
         "sumo_start_s": overhead, "walker_routing_s": rp.get("walker_routing_s"),
         "stage_wall_s": rp["stage_wall_s"], "overruns": r["overruns"], "guard": r["guard"],
+        "robust_net": r.get("robust_net"), "guard_cuts": r.get("guard_cuts"), "guard_cut_ev_m": r.get("guard_cut_ev_m"),
         "robust_allowance": r.get("robust_allowance"),
         "reduction_vs_none_opt": {x["strategy"]: [x["median"], x["q25"], x["q75"]] for x in r["reduction_vs_none_opt"]},
         "reduction_vs_depleting": {x["strategy"]: [x["median"], x["q25"], x["q75"]] for x in r["reduction_vs_depleting"]},

@@ -28,8 +28,9 @@ def _human(r: dict) -> None:
         print(f"{s:<12} {t['energy_used_kwh']:8.4f} {t['overruns']:8d} {pct(red.get(s)):>22} {pct(redd.get(s)):>22}")
     cuts = {k: n for k, n in r.get("guard_cuts", {}).items() if n}
     if cuts:
-        print("budget guard acted: " + ", ".join(f"{k} {n} trip(s), {r['guard_cut_ev_m'].get(k, 0):.0f} EV m cut"
-                                                 for k, n in cuts.items()))
+        print("budget guard tripped: " + ", ".join(
+            f"{k} {n} trip(s), EV metres lost on {r['guard_cuts_with_ev_lost'].get(k, 0)} ({r['guard_cut_ev_m'].get(k, 0):.0f} m)"
+            for k, n in cuts.items()))
     for k, v in r["checks"].items():
         print(f"  {k}: {'holds' if v['holds'] else 'does not hold'}")
     if r.get("report"):

@@ -267,7 +267,7 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
         ``(strategy, trip, segment, prefix, energy_left_kwh) -> x`` (the online planner).
     guard : bool or collection of str
         Budget guard (for every strategy, or for the strategies named): once the energy used
-        plus the last step's would reach the budget, the
+        plus the largest step's so far would reach the budget, the
         rest of the trip is petrol whatever the plan says (a car in charge-sustaining mode).
     density_of : callable
         ``(segment, hour) -> persons/hour`` (for the number of walkers).
@@ -371,8 +371,9 @@ def _one_run(sim, t, trip: HeldOutTrip, name: str, index: FractionIndex, decide,
         if cut["at"] is not None:
             return True
         now, used = sim.time, used_kwh()
-        if now != cut["t"]:  # once per step: remember the last step's energy
-            cut["step"], cut["used"], cut["t"] = max(0.0, used - cut["used"]), used, now
+        if now != cut["t"]:  # once per step: the largest step's energy of the run so far (the next
+            # step may cost more than the last one: a start from a light after idling)
+            cut["step"], cut["used"], cut["t"] = max(cut["step"], used - cut["used"]), used, now
         if used + cut["step"] >= budget_kwh:
             cut["at"] = now
             return True

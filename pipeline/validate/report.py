@@ -151,8 +151,10 @@ def _net_note(out: dict) -> str:
     m = out.get("guard_cut_ev_m", {}).get("robust", 0.0)
     if not n:
         return "The budget guard under it never had to act."
-    return (f"The budget guard under it acted on {n} of {out.get('held_out_trips')} trips, turning "
-            f"{m:.0f} planned electric metres to petrol.")
+    k = out.get("guard_cuts_with_ev_lost", {}).get("robust", n)
+    return (f"The budget guard under it (petrol once the energy used is within the run's largest step of "
+            f"the budget) tripped on {n} of {out.get('held_out_trips')} trips and turned planned electric "
+            f"metres to petrol on {k} of them, {m:.0f} m in all.")
 
 
 def write_report(con, report_dir: Path, out: dict, summary: pd.DataFrame, seg: pd.DataFrame, pdata, trips,

@@ -222,6 +222,9 @@ def summarise(summary: pd.DataFrame, seg: pd.DataFrame, names: list[str], budget
                        for k, g in held_sum.groupby("strategy")},
         "guard_cut_ev_m": {k: round(float(g["guard_cut_ev_m"].fillna(0.0).sum()), 1) if "guard_cut_ev_m" in g else 0.0
                            for k, g in held_sum.groupby("strategy")},
+        # trips where the tripped guard actually turned planned electric metres to petrol
+        "guard_cuts_with_ev_lost": {k: int((g["guard_cut_ev_m"].fillna(0.0) > 0.5).sum()) if "guard_cut_ev_m" in g
+                                    else 0 for k, g in held_sum.groupby("strategy")},
         "table": _records(strategy_table(held_sum)),
         "checks": _checks(summary, seg, budget_kwh),
         "replay": {"simulated_s": sim_s, "drive_wall_s": round(drive_wall, 2),
@@ -255,6 +258,8 @@ def rerender_report(con, report_dir: str | Path, vehicle: str | None = None) -> 
     budget = float(p["budget_kwh"])
     names = [s for s in STRATEGIES if s in set(summary["strategy"])]
     out = {"vehicle": v, "budget_kwh": budget, "seed": p.get("seed"), "strategies": names, "guard": p.get("guard", False),
+           "robust_net": bool(p.get("robust_net", False)) and not p.get("guard", False),
+           "robust_allowance": pdata.allowance.facts() if pdata.allowance is not None else None,
            "training_trips": len({q.trip_id for q in train}), "held_out_trips": len(todo), "skipped_trips": skipped,
            "route_replays": sorted(set(t for t in summary["trip_id"] if t.startswith(ROUTE_PREFIX))),
            **summarise(summary, seg, names, budget)}
