@@ -43,13 +43,20 @@ def record_plan_lineage(con: duckdb.DuckDBPyConnection, vehicle: str, osm_sha256
     files = [(sha, kind) for sha, kind, _ in input_files(con, vehicle)]
     if osm_sha256:
         files.append((osm_sha256, "osm"))
-    n = 0
-    for run_id in schedule_runs(con, vehicle):
-        for sha, kind in files:
-            n += con.execute(
-                "INSERT OR IGNORE INTO lineage (run_id, vehicle_id, input_sha256, input_kind) VALUES (?, ?, ?, ?)",
-                [run_id, vehicle, sha, kind]).fetchone()[0]
-    return n
+    runs = schedule_runs(con, vehicle)
+    if not runs or not files:
+        return 0
+    import pandas as pd
+
+    # One statement for all (run, file) pairs: a fleet's vehicle has hundreds of daily files.
+    rows = pd.DataFrame([(r, vehicle, sha, kind) for r in runs for sha, kind in files],
+                        columns=["run_id", "vehicle_id", "input_sha256", "input_kind"]).drop_duplicates()
+    con.register("_kerb_lineage", rows)
+    try:
+        return int(con.execute("INSERT OR IGNORE INTO lineage (run_id, vehicle_id, input_sha256, input_kind) "
+                               "SELECT run_id, vehicle_id, input_sha256, input_kind FROM _kerb_lineage").fetchone()[0])
+    finally:
+        con.unregister("_kerb_lineage")
 
 
 def lineage_of_run(con: duckdb.DuckDBPyConnection, run_id: int) -> list[dict]:
