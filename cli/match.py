@@ -28,6 +28,7 @@ def match(
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Address of a running Dask scheduler."),
     sigma_m: Optional[float] = typer.Option(None, "--sigma-m", help="GPS sigma (m); default: estimated per trip."),
     beta_m: Optional[float] = typer.Option(None, "--beta-m", help="Transition beta (m); default: estimated per trip."),
+    candidates: Optional[int] = typer.Option(None, "--candidates", help="Candidates kept per fix (default: MatchParams.k)."),
 ) -> None:
     """HMM map matching of all unmatched trips into matched_segments and match_quality."""
     from pipeline.constructs.match import MatchParams
@@ -35,13 +36,14 @@ def match(
     from pipeline.errors import KerbError
     from pipeline.match.stage import match_trips
 
-    for name, v in (("--sigma-m", sigma_m), ("--beta-m", beta_m)):
+    for name, v in (("--sigma-m", sigma_m), ("--beta-m", beta_m), ("--candidates", candidates)):
         if v is not None and not v > 0:
             raise KerbError(f"{name} {v}: must be > 0")
     con = connect(db_path())
     try:
         r = match_trips(con, vehicle=vehicle, workers=workers, scheduler=scheduler,
-                        params=MatchParams(sigma_m=sigma_m, beta_m=beta_m))
+                        params=MatchParams(sigma_m=sigma_m, beta_m=beta_m,
+                                           **({} if candidates is None else {"k": candidates})))
     finally:
         con.close()
     emit(r, _show_match)

@@ -250,6 +250,8 @@ def test_cli_match_and_eval(helsinki_network_copy, net, tmp_path):
     assert cp.returncode == 2 and "truth file not found" in cp.stderr and "Traceback" not in cp.stderr
     cp = run_kerb("match", "--workers", "0", db=helsinki_network_copy)
     assert cp.returncode == 2 and "--workers" in cp.stderr
+    cp = run_kerb("match", "--candidates", "0", db=helsinki_network_copy)
+    assert cp.returncode == 2 and "--candidates 0" in cp.stderr and "Traceback" not in cp.stderr
     cp = run_kerb("match", "--scheduler", "tcp://127.0.0.1:9", db=helsinki_network_copy)
     assert cp.returncode == 2 and "--scheduler tcp://127.0.0.1:9" in cp.stderr and "Traceback" not in cp.stderr
 

@@ -18,7 +18,10 @@ class MatchParams:
     radius_m : float, optional
         Candidate search radius; default ``max(35, 5 sigma)``.
     k : int
-        Candidates kept per fix.
+        Candidates kept per fix. 12, not 8: both directions of a two-way road are separate
+        candidates, so 8 held about 4 roads, and at Dublin's joined junctions the true short
+        connector fell out (simulated 5 s / 10 m: precision 0.987 -> 0.990; 16 gives the same
+        as 12). Still 1.7-1.9x fastmm's fixes/s (bench match, part 3).
     collapse_m : float, optional
         Fixes closer than this to the last kept fix are collapsed (stationary / crawling);
         default ``min(sigma, 10)`` with a given sigma, else 5 m (collapsing comes first).
@@ -44,7 +47,7 @@ class MatchParams:
     sigma_m: float | None = None
     beta_m: float | None = None
     radius_m: float | None = None
-    k: int = 8
+    k: int = 12
     collapse_m: float | None = None
     reverse_tol_m: float | None = None
     bound_factor: float = 1.5
