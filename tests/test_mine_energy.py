@@ -123,3 +123,21 @@ def test_flow_from_sumo_edgedata_takes_precedence(tmp_db, tmp_path):
     f = {s: (v, src) for s, v, src in con.execute("SELECT segment_id, flow, source FROM segment_flow WHERE hour = 8").fetchall()}
     # y: overlap-weighted (40*10 + 10*50) / 50 = 18 vehicles; x: 30; mean 24.
     assert f == {"x": (pytest.approx(30 / 24), "edgedata"), "y": (pytest.approx(18 / 24), "edgedata")}
+
+
+def test_model_max_is_finite_when_an_observed_segment_regenerates(tmp_db):
+    """A downhill segment with mean energy <= 0 once made the median max/mean ratio NaN, so every
+    model row got max_kwh NaN (Robust's LP failed on it, None-Opt went all electric)."""
+    con = connect(tmp_db)
+    trips = [(["a", "b", "c", "d", "e", "f"], {
+        "a": (p, True, None), "b": (-6.0, True, 300.0), "c": (5.0, False, 300.0),
+        "d": (p, True, 300.0), "e": (1.5 * p, True, 300.0), "f": (p, True, 300.0, 0.4)})
+        for p in (8.0, 10.0, 12.0)]
+    build(con, trips)
+    mine(con)
+    rows = {r[0]: r[1:] for r in con.execute(
+        "SELECT segment_id, mean_kwh, max_kwh, source FROM segment_energy").fetchall()}
+    assert rows["b"][0] < 0 and rows["b"][2] == "observed"  # regenerating
+    for s in ("c", "f"):
+        mean, mx, src = rows[s]
+        assert src == "model" and np.isfinite(mx) and mx >= mean >= 0
