@@ -7,6 +7,13 @@ model or the pedestrian density changed -> validate a sample (when the validate 
 one recorded in ``nightly_state`` and is skipped when they are equal, so a batch with no new
 files only hashes what changed on disk and finishes in seconds.
 
+Scale-out: with ``--workers N`` (or ``--scheduler ADDR``) one Dask cluster is started on first
+use and shared by every distributing step (:class:`pipeline.dask_pool.SharedCluster`): CAN
+decoding (a vehicle's new logs in one :func:`pipeline.ingest.can_batch.ingest_can_batch`
+call), matching, mining and planning (all changed vehicles in one stage run each). Results
+do not depend on the number of workers for ingest, mine and plan (tested); matching is the
+match stage's own contract.
+
 Crash safety comes from the stages (each commits its rows and its ``runs`` row in one
 transaction; a file is marked ingested in the transaction of its rows) plus the order used
 here: a step's state is recorded *after* the step committed, so a kill in between only makes
