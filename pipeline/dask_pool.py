@@ -15,6 +15,7 @@ address to every stage as ``scheduler``, instead of each stage starting its own.
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable, Iterable
 from contextlib import contextmanager
@@ -29,17 +30,34 @@ def check_workers(workers: int) -> None:
         raise KerbError(f"--workers {workers}: must be at least 1")
 
 
-def local_cluster(workers: int):
-    """A LocalCluster of ``workers`` single-threaded worker processes, quiet and without dashboard."""
+def local_cluster(workers: int, fork: bool = False):
+    """A LocalCluster of ``workers`` single-threaded worker processes, quiet and without dashboard.
+
+    Parameters
+    ----------
+    workers : int
+    fork : bool
+        Fork the workers from this process (Linux) instead of spawning them: a forked worker
+        starts with this process's imports and warm objects (the matcher's compiled kernels),
+        a spawned one re-imports numpy, pandas and numba first (~2 s a worker on a busy
+        machine). Workers must never touch this process's DuckDB connection.
+    """
+    import dask
     from dask.distributed import LocalCluster
 
-    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                        silence_logs=40)
+    method = "fork" if fork and sys.platform == "linux" else "spawn"
+    # No statistical profiler in the workers: it samples every thread every 10 ms.
+    with dask.config.set({"distributed.worker.multiprocessing-method": method,
+                          "distributed.worker.profile.enabled": False}):
+        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                            silence_logs=40)
 
 
 @contextmanager
-def client_for(workers: int, scheduler: str | None):
+def client_for(workers: int, scheduler: str | None, fork: bool = False):
     """A Dask client (None: run serially in this process).
+
+    ``fork``: a local cluster's workers are forked (see :func:`local_cluster`).
 
     Raises
     ------
@@ -60,7 +78,7 @@ def client_for(workers: int, scheduler: str | None):
             except (OSError, ValueError, TypeError) as e:
                 raise KerbError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler ({e})") from None
         else:
-            cluster = local_cluster(workers)
+            cluster = local_cluster(workers, fork=fork)
             client = Client(cluster)
         with client:
             yield client

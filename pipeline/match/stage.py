@@ -15,7 +15,6 @@ sent; batches are ~20 k fixes, so the per-task cost of Dask (~1 ms) is far below
 
 from __future__ import annotations
 
-import sys
 import time
 from collections import Counter
 
@@ -23,6 +22,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.constructs.match import MatchParams, TripMatch
+from pipeline.dask_pool import check_workers, client_for
 from pipeline.db import stage_run
 from pipeline.errors import KerbError
 from pipeline.match.compact import MatchNetwork
@@ -140,47 +140,23 @@ def _run_batches(batches, net, params, workers: int, scheduler: str | None):
             res.extend(r)
             cpu += c
         return res, time.perf_counter() - t1, t1 - t0, cpu
-    import dask
-    from dask.distributed import Client, LocalCluster
-
-    # Processes, not threads: the per-trip Python around the kernels holds the GIL.
-    # Forked (on Linux), not spawned: a spawned worker re-imports numpy, pandas, numba and the
-    # kernels (~2 s a worker on a busy machine, as long as matching 10^5 fixes); a forked one
-    # starts with them loaded and with this process's matcher (built above). Workers never
-    # touch the DuckDB file and leave via os._exit. No statistical profiler in the workers:
-    # it samples every thread every 10 ms.
-    method = "fork" if sys.platform == "linux" else "spawn"
-    cluster = None
-    try:
-        if scheduler is not None:
-            try:
-                client = Client(scheduler, timeout="5s")
-            except (OSError, ValueError, TypeError) as e:
-                raise KerbError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler ({e})") from None
-        else:
-            with dask.config.set({"distributed.worker.multiprocessing-method": method,
-                                  "distributed.worker.profile.enabled": False}):
-                cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                       dashboard_address=None, silence_logs=40)
-            client = Client(cluster)
-        with client:
-            # The network goes to every worker once; each builds (or, forked, already has)
-            # its matcher before the clock for matching starts.
-            net_f = client.scatter(net, broadcast=True)
-            addrs = list(client.scheduler_info()["workers"])
-            client.gather([client.submit(warm_up, net_f, params, workers=[a], allow_other_workers=False,
-                                         pure=False) for a in addrs])
-            t1 = time.perf_counter()
-            futs = [client.submit(_match_batch_cpu, b, net_f, params, pure=False) for b in batches]
-            res, cpu = [], 0.0
-            for f in track(futs, "matching", total=len(futs)):
-                c, r = f.result()
-                res.extend(r)
-                cpu += c
-            return res, time.perf_counter() - t1, t1 - t0, cpu
-    finally:
-        if cluster is not None:
-            cluster.close()
+    # Processes, not threads: the per-trip Python around the kernels holds the GIL. Forked
+    # workers start with this process's matcher (built above) and kernels loaded.
+    with client_for(workers, scheduler, fork=True) as client:
+        # The network goes to every worker once; each builds (or, forked, already has)
+        # its matcher before the clock for matching starts.
+        net_f = client.scatter(net, broadcast=True)
+        addrs = list(client.scheduler_info()["workers"])
+        client.gather([client.submit(warm_up, net_f, params, workers=[a], allow_other_workers=False,
+                                     pure=False) for a in addrs])
+        t1 = time.perf_counter()
+        futs = [client.submit(_match_batch_cpu, b, net_f, params, pure=False) for b in batches]
+        res, cpu = [], 0.0
+        for f in track(futs, "matching", total=len(futs)):
+            c, r = f.result()
+            res.extend(r)
+            cpu += c
+        return res, time.perf_counter() - t1, t1 - t0, cpu
 
 
 def _frames(results: list[TripMatch], net: MatchNetwork, run_id: int):
@@ -226,8 +202,7 @@ def match_trips(con, vehicle: str | None = None, workers: int = 1, scheduler: st
     KerbError
         No network, bad ``workers``, unreachable scheduler, unknown vehicle.
     """
-    if workers < 1:
-        raise KerbError(f"--workers {workers}: must be at least 1")
+    check_workers(workers)
     params = params or MatchParams()
     net = MatchNetwork.from_db(con)
     where, args = "NOT coalesce(matched, FALSE)", []
