@@ -23,16 +23,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-import pandas as pd
-
 from pipeline.dask_pool import client_for, map_ordered
 from pipeline.db import stage_run
 from pipeline.errors import KerbError
 from pipeline.ingest.can import load_dbc
 from pipeline.ingest.can_load import decode_can_file, write_can_file
 from pipeline.ingest.files import file_sha256, is_ingested, record_file
-from pipeline.ingest.resample import derive
+from pipeline.ingest.resample import insert_grids
 from pipeline.ingest.signals import load_signal_map
 from pipeline.ingest.trips import GAP_S, resplit_trips
 
@@ -45,9 +42,6 @@ FILES_PER_TRANSACTION: int | None = None
 _COUNTS = ("frames_read", "frames_decoded", "frames_unknown", "frames_failed", "frames_other_channel",
            "signal_rows", "signal_rows_overlapping")
 _BUS: dict = {}
-#: can_signals columns a grid row fills (trip_id comes from the re-split).
-GRID_COLUMNS = ("vehicle_id", "t", "speed_kmh", "engine_running", "hv_current_a", "hv_voltage_v", "soc_pct",
-                "fuel_rate_lph", "hv_power_kw", "ev_mode", "file_sha256", "rpm", "ignition_on", "source")
 
 
 def _bus(dbc: str, signals: str | None):
@@ -67,37 +61,6 @@ def decode_task(path: str, dbc: str, signals: str | None):
         return decode_can_file(path, db, smap)
     except KerbError as e:
         return str(e)
-
-
-def _insert_grids(con, group: list, vehicle: str) -> list[tuple[int, int]]:
-    """All grid rows of a group in one INSERT; (inserted, overlapping) per file.
-
-    The same rows as :func:`pipeline.ingest.resample.insert_grid` file by file (a second the
-    vehicle already has, in the table or in an earlier file of the group, is skipped), but
-    one anti-join against ``can_signals`` instead of one per file: that join scans the
-    table, so file by file it grows with the fleet's whole CAN history.
-    """
-    frames = [d.grid.assign(_file=k, file_sha256=sha) for k, (_, sha, d) in enumerate(group) if not d.grid.empty]
-    if not frames:
-        return [(0, 0)] * len(group)
-    df = pd.concat(frames, ignore_index=True)
-    sizes = df.groupby("_file").size()
-    df = df.drop_duplicates("t_s", keep="first")  # an earlier file's second wins, as file by file
-    t_us = (df["t_s"].to_numpy(np.int64) * 1_000_000)
-    have = con.execute("SELECT epoch_us(t) FROM can_signals WHERE vehicle_id = ? AND epoch_us(t) BETWEEN ? AND ?",
-                       [vehicle, int(t_us.min()), int(t_us.max())]).fetchnumpy()
-    df = df[~np.isin(t_us, next(iter(have.values())))]
-    kept = df.groupby("_file").size()
-    df = derive(df.drop(columns="_file").reset_index(drop=True))
-    df["t"] = pd.to_datetime(df["t_s"], unit="s", utc=True).dt.as_unit("us")
-    df["vehicle_id"] = vehicle
-    df["source"] = "can"
-    con.register("_kerb_grid", df[list(GRID_COLUMNS)])
-    try:
-        con.execute(f"INSERT INTO can_signals ({', '.join(GRID_COLUMNS)}) SELECT * FROM _kerb_grid")
-    finally:
-        con.unregister("_kerb_grid")
-    return [(int(kept.get(k, 0)), int(sizes.get(k, 0) - kept.get(k, 0))) for k in range(len(group))]
 
 
 def ingest_can_batch(con, paths, vehicle: str, dbc, signals=None, gap_s: float = GAP_S, workers: int = 1,
@@ -156,7 +119,7 @@ def ingest_can_batch(con, paths, vehicle: str, dbc, signals=None, gap_s: float =
         group = good[i:i + size]
         with stage_run(con, "ingest.can", dict(params, files=[str(p) for p, _, _ in group])) as rec:
             lo, hi = None, None
-            inserted = _insert_grids(con, group, vehicle)
+            inserted = insert_grids(con, [(d.grid, sha) for _, sha, d in group], vehicle, "can")
             for (p, sha, d), (n_in, n_over) in zip(group, inserted):
                 fr = write_can_file(con, d, sha, rec.run_id, vehicle, grid_rows=(n_in, n_over))
                 record_file(con, sha, p, "can", vehicle, fr.rows_ok, fr.rows_bad, rec.run_id)

@@ -112,30 +112,57 @@ def grid_window(df: pd.DataFrame, vehicle_id: str) -> dict:
     return {vehicle_id: (int(df["t_s"].min()) * 1_000_000, int(df["t_s"].max()) * 1_000_000)}
 
 
+#: can_signals columns a grid row fills (trip_id comes from the trip re-split).
+GRID_COLUMNS = ("vehicle_id", "t", "speed_kmh", "engine_running", "hv_current_a", "hv_voltage_v", "soc_pct",
+                "fuel_rate_lph", "hv_power_kw", "ev_mode", "file_sha256", "rpm", "ignition_on", "source")
+
+
+def insert_grids(con, frames: list[tuple[pd.DataFrame, str]], vehicle_id: str, source: str) -> list[tuple[int, int]]:
+    """Insert the grid rows of several files of one vehicle into ``can_signals`` in one INSERT.
+
+    A second the vehicle already has (in the table, or in an earlier file of ``frames``) is
+    skipped, exactly as inserting file by file would. The check is one range query on this
+    vehicle's seconds, not an anti-join per file: that join scans the table, so file by file
+    it grew with the fleet's whole CAN history.
+
+    Parameters
+    ----------
+    frames : list of (DataFrame, str)
+        Each file's grid rows (``t_s`` and quantities) and its sha256.
+
+    Returns
+    -------
+    list of (inserted, overlapping)
+        Per file, in order.
+    """
+    parts = [df.assign(_file=k, file_sha256=sha) for k, (df, sha) in enumerate(frames) if not df.empty]
+    if not parts:
+        return [(0, 0)] * len(frames)
+    df = pd.concat(parts, ignore_index=True)
+    sizes = df.groupby("_file").size()
+    df = df.drop_duplicates("t_s", keep="first")  # an earlier file's second wins, as file by file
+    t_us = df["t_s"].to_numpy(np.int64) * 1_000_000
+    have = con.execute("SELECT epoch_us(t) FROM can_signals WHERE vehicle_id = ? AND epoch_us(t) BETWEEN ? AND ?",
+                       [vehicle_id, int(t_us.min()), int(t_us.max())]).fetchnumpy()
+    df = df[~np.isin(t_us, next(iter(have.values())))]
+    kept = df.groupby("_file").size()
+    df = derive(df.drop(columns="_file").reset_index(drop=True))
+    df["t"] = pd.to_datetime(df["t_s"], unit="s", utc=True).dt.as_unit("us")
+    df["vehicle_id"] = vehicle_id
+    df["source"] = source
+    con.register("_kerb_grid", df[list(GRID_COLUMNS)])
+    try:
+        con.execute(f"INSERT INTO can_signals ({', '.join(GRID_COLUMNS)}) SELECT * FROM _kerb_grid")
+    finally:
+        con.unregister("_kerb_grid")
+    return [(int(kept.get(k, 0)), int(sizes.get(k, 0) - kept.get(k, 0))) for k in range(len(frames))]
+
+
 def insert_grid(con, df: pd.DataFrame, vehicle_id: str, file_sha256: str, source: str) -> tuple[int, int]:
-    """Insert grid rows into ``can_signals``, skipping seconds this vehicle already has.
+    """Insert one file's grid rows into ``can_signals`` (see :func:`insert_grids`).
 
     Returns
     -------
     (inserted, overlapping) : tuple of int
     """
-    if df.empty:
-        return 0, 0
-    df = derive(df.copy())
-    df["t"] = pd.to_datetime(df["t_s"], unit="s", utc=True).dt.as_unit("us")
-    df["vehicle_id"] = vehicle_id
-    df["file_sha256"] = file_sha256
-    df["source"] = source
-    cols = ["vehicle_id", "t", "speed_kmh", "engine_running", "hv_current_a", "hv_voltage_v", "soc_pct",
-            "fuel_rate_lph", "hv_power_kw", "ev_mode", "file_sha256", "rpm", "ignition_on", "source"]
-    con.register("_kerb_grid", df[cols])
-    try:
-        before = con.execute("SELECT count(*) FROM can_signals WHERE vehicle_id = ?", [vehicle_id]).fetchone()[0]
-        con.execute(
-            f"INSERT INTO can_signals ({', '.join(cols)}) SELECT {', '.join('g.' + c for c in cols)} FROM _kerb_grid g "
-            "WHERE NOT EXISTS (SELECT 1 FROM can_signals c WHERE c.vehicle_id = g.vehicle_id AND c.t = g.t)"
-        )
-        after = con.execute("SELECT count(*) FROM can_signals WHERE vehicle_id = ?", [vehicle_id]).fetchone()[0]
-    finally:
-        con.unregister("_kerb_grid")
-    return after - before, len(df) - (after - before)
+    return insert_grids(con, [(df, file_sha256)], vehicle_id, source)[0]
