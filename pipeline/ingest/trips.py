@@ -116,15 +116,19 @@ def resplit_trips(con, vehicles, gap_s: float = GAP_S, min_points: int = MIN_POI
               AND gps_points.trip_id IS DISTINCT FROM m.trip_id
             """
         )
+        # The constant bounds let DuckDB skip the row groups outside all windows (zone maps);
+        # without them this update scanned the fleet's whole CAN history for every file.
+        w_lo, w_hi = con.execute("SELECT min(lo), max(hi) FROM _kerb_win").fetchone()
         con.execute(
             """
             UPDATE can_signals SET trip_id = (
                 SELECT k.trip_id FROM _kerb_trips k
                 WHERE k.vehicle_id = can_signals.vehicle_id AND can_signals.t BETWEEN k.t_start AND k.t_end
                 LIMIT 1)
-            WHERE EXISTS (SELECT 1 FROM _kerb_win w WHERE w.vehicle_id = can_signals.vehicle_id
+            WHERE can_signals.t BETWEEN ? AND ?
+              AND EXISTS (SELECT 1 FROM _kerb_win w WHERE w.vehicle_id = can_signals.vehicle_id
                           AND can_signals.t BETWEEN w.lo AND w.hi)
-            """
+            """, [w_lo, w_hi]
         )
         con.execute(
             """
