@@ -133,7 +133,7 @@ def _design(L_km: np.ndarray, v: np.ndarray, cls: pd.Series, classes: list[str])
     return np.column_stack(cols).astype(float)
 
 
-def _median_ratio(num: pd.Series, den: pd.Series) -> float:
+def median_ratio(num: pd.Series, den: pd.Series) -> float:
     """Median of num/den over the rows where both are finite and den > 0 (1.0 if none).
 
     A plain median over the ratio column is NaN as soon as one segment has a zero mean
@@ -190,8 +190,8 @@ def model_stats(con: duckdb.DuckDBPyConnection, trav: pd.DataFrame, observed: pd
         info["features"] = ["length_km"]
     Lt, vt, ct = feats(todo)
     est = np.clip(_design(Lt, vt, ct, classes) @ beta, 0.0, None)
-    ratio_max = _median_ratio(obs["max_kwh"], obs["mean_kwh"])
-    ratio_p90 = _median_ratio(obs["p90_kwh"], obs["mean_kwh"])
+    ratio_max = median_ratio(obs["max_kwh"], obs["mean_kwh"])
+    ratio_p90 = median_ratio(obs["p90_kwh"], obs["mean_kwh"])
     out = pd.DataFrame({
         "segment_id": todo, "n": 0, "mean_kwh": est,
         "max_kwh": est * max(ratio_max, 1.0), "p90_kwh": est * max(ratio_p90, 1.0), "std_kwh": np.nan,

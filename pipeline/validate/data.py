@@ -107,13 +107,14 @@ def plan_data(con, vehicle: str, train) -> PlanData:
 
 
 def _repair_max(e_mean: dict[str, float], e_max: dict[str, float]) -> dict[str, float]:
-    """ē_max with its gaps filled: a missing or NaN ē_max (the mining model's rows get NaN when
-    a segment in its fit has a zero mean) becomes ē_mean × the median max/mean ratio of the
-    segments that have both (at least 1). Left as NaN it would poison every plan whose
-    forecast contains the segment (a NaN cost makes the LP fail, and None-Opt's
-    ``min(1, E / NaN)`` is 1: all electric)."""
-    both = [e_max[s] / m for s, m in e_mean.items() if m > 0 and np.isfinite(e_max.get(s, np.nan))]
-    ratio = max(float(np.median(both)), 1.0) if both else 1.0
+    """ē_max with its gaps filled: a missing or NaN ē_max becomes ē_mean x the median max/mean
+    ratio of the segments that have both (at least 1), the rule the mining model uses for its
+    own estimates. The model no longer writes NaN, but a table mined before that fix still
+    holds it, and a NaN would poison every plan whose forecast contains the segment (a NaN cost
+    makes the LP fail, and None-Opt's ``min(1, E / NaN)`` is 1: all electric)."""
+    segs = list(e_mean)
+    ratio = max(energy_mod.median_ratio(pd.Series([e_max.get(s, np.nan) for s in segs], dtype=float),
+                                        pd.Series([e_mean[s] for s in segs], dtype=float)), 1.0)
     out = {s: v for s, v in e_max.items() if np.isfinite(v)}
     for s, m in e_mean.items():
         if s not in out:
