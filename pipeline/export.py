@@ -1,7 +1,9 @@
-"""Export stage: a vehicle's schedules -> one self-describing, checksummed, compact file.
+"""Export stage: a vehicle's schedules -> one self-describing, signed, compact file.
 
-Layout and loader in :mod:`pipeline.vehicle` (standard library only). The file is written to
-a temporary name beside the target and renamed, so a reader never sees half a file.
+The container (signed header, version, expiry, safe write) is :mod:`pipeline.carfile`'s, the
+payload loader :mod:`pipeline.vehicle`. The file goes to a ``mkstemp`` name beside the target
+and is renamed, so a reader never sees half a file; the target must be an older export (never
+the database, a device, a FIFO, a symlink or a file kerb did not write).
 """
 
 from __future__ import annotations
@@ -10,7 +12,6 @@ import hashlib
 import json
 import os
 import struct
-import zlib
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -18,7 +19,8 @@ import numpy as np
 
 from pipeline.db import stage_run, table_exists
 from pipeline.errors import KerbError
-from pipeline.vehicle import MAGIC, SCHEMA_VERSION, header_digest
+from pipeline import carfile
+from pipeline.safeio import check_id, check_target
 
 HOURS = 24
 
@@ -54,10 +56,32 @@ def _payload(rows: list) -> tuple[bytes, str, int]:
         raise KerbError(f"schedules incomplete: {int((~seen).sum())} origin×hour rows missing (rerun `kerb plan`)")
     index = json.dumps({"origins": origins, "hours": HOURS, "kind": kind}, separators=(",", ":")).encode()
     body = struct.pack("<I", len(index)) + index + arrays
-    return zlib.compress(body, 9), kind, len(origins)
+    return body, kind, len(origins)
 
 
-def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | None = None) -> dict:
+def _db_files(con) -> list[str]:
+    """The database file(s) behind ``con`` (never to be replaced by an export)."""
+    out = []
+    for (path,) in con.execute("SELECT path FROM duckdb_databases() WHERE path IS NOT NULL").fetchall():
+        out += [path, path + ".wal"]
+    return out
+
+
+def _next_version(con, vehicle: str, out: Path) -> int:
+    """One more than both the stored version and the version of the file being replaced."""
+    row = con.execute("SELECT export_version FROM export_versions WHERE vehicle_id = ?", [vehicle]).fetchone()
+    v = (row[0] if row else 0) + 1
+    try:  # a file written by a run whose commit was lost must not get its version reused
+        f, _ = carfile.open_regular(out)
+        with f:
+            v = max(v, carfile.read_header(f, out)["version"] + 1)
+    except (carfile.ScheduleFileError, carfile.UnsafePathError):
+        pass
+    return v
+
+
+def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | None = None, key=None,
+                   valid_days: float = 30.0) -> dict:
     """Write the schedule file of ``vehicle``.
 
     Parameters
@@ -67,12 +91,23 @@ def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | Non
     out : path
     problem : str, optional
         Needed only when the vehicle has schedules for more than one problem.
+    key : path or Ed25519PrivateKey, optional
+        The signing key (``kerb keys init``); unsigned when None (the car refuses such a file).
+    valid_days : float
+        The file's expiry, in days from now.
 
     Returns
     -------
     dict
-        Path, size in bytes, origins, problem, fingerprint, payload SHA-256.
+        Path, size in bytes, origins, problem, fingerprint, payload SHA-256, version, key id.
     """
+    check_id(vehicle, "--vehicle")
+    protect = _db_files(con)
+    check_target(out, protect, owned_magic=carfile.MAGIC)
+    if key is not None and not hasattr(key, "sign"):
+        from pipeline.keys import load_private_key
+
+        key = load_private_key(key)
     probs = [p for (p,) in con.execute(
         "SELECT DISTINCT problem FROM schedules WHERE vehicle_id = ? ORDER BY 1", [vehicle]).fetchall()]
     if not probs:
@@ -90,28 +125,22 @@ def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | Non
             "WHERE vehicle_id = ? AND problem = ?", [vehicle, problem]).fetchall()
         energy = con.execute("SELECT any_value(energy) FROM schedules WHERE vehicle_id = ? AND problem = ?",
                              [vehicle, problem]).fetchone()[0]
-        payload, kind, n_origins = _payload(rows)
-        header = {
-            "format": "kerb-vehicle-schedule", "schema_version": SCHEMA_VERSION, "vehicle_id": vehicle,
-            "network_fingerprint": network_fingerprint(con), "problem": problem, "energy": energy or "mean",
-            "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"), "hours": HOURS,
-            "n_origins": n_origins, "kind": kind, "compression": "zlib", "payload_bytes": len(payload),
-            "payload_sha256": hashlib.sha256(payload).hexdigest(),
+        body, kind, n_origins = _payload(rows)
+        version = _next_version(con, vehicle, out)
+        fields = {
+            "vehicle_id": vehicle, "network_fingerprint": network_fingerprint(con), "problem": problem,
+            "energy": energy or "mean", "n_origins": n_origins, "kind": kind, "version": version,
             "x_formula": "x = 1 if c <= 0 else clamp((E - a) / c, 0, 1)",
         }
-        header["header_sha256"] = header_digest(header)
-        data = MAGIC + json.dumps(header, sort_keys=True, separators=(",", ":")).encode() + b"\n" + payload
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-        try:
-            tmp.write_bytes(data)
-            os.replace(tmp, out)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
+        data = carfile.build(fields, body, key, valid_days)
+        header = json.loads(data[len(carfile.MAGIC):data.index(b"\n", len(carfile.MAGIC))])
+        con.execute("INSERT OR REPLACE INTO export_versions (vehicle_id, export_version, key_id, exported_at) "
+                    "VALUES (?, ?, ?, ?)", [vehicle, version, header["key_id"], datetime.now(timezone.utc)])
+        carfile.write(out, data, protect)
         rec.rows_in = len(rows)
         rec.rows_out = 1
         rec.message = f"{out}: {len(data)} bytes, {n_origins} origins"
     return {"path": str(out), "bytes": len(data), "vehicle": vehicle, "problem": problem, "origins": n_origins,
             "rows": len(rows), "network_fingerprint": header["network_fingerprint"],
-            "payload_sha256": header["payload_sha256"]}
+            "payload_sha256": header["payload_sha256"], "version": version, "key_id": header["key_id"],
+            "signed": header["key_id"] is not None, "expires_at": header["expires_at"]}

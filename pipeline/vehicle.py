@@ -1,10 +1,9 @@
 """What the car runs: load an exported schedule file, verify it, answer x(segment, E, hour).
 
-Standard library only (this module may be copied onto the vehicle alone). File layout:
-
-    line 1   ``KERB-SCHEDULE``                      (magic)
-    line 2   header: one line of JSON               (self-describing, see ``HEADER_KEYS``)
-    rest     payload: zlib-compressed bytes         (``payload_bytes`` long, ``payload_sha256``)
+Standard library plus ``cryptography`` (with :mod:`pipeline.carfile`, :mod:`pipeline.keys` and
+:mod:`pipeline.safeio` this module may be copied onto the vehicle alone). The container (magic,
+signed JSON header, capped zlib payload, version/expiry/vehicle/network checks) is
+:mod:`pipeline.carfile`'s; this module parses the payload.
 
 Decompressed payload: a 4-byte little-endian length, that many bytes of JSON index
 (``{"origins": [...], "hours": 24, "kind": "closed_form"}``), then packed little-endian
@@ -14,33 +13,14 @@ the car's EV fraction is ``x = 1 if c <= 0 else clamp((E - a) / c, 0, 1)``.
 
 from __future__ import annotations
 
-import hashlib
 import json
+import math
 import sys
 import time
-import zlib
 from array import array
 
-try:  # inside kerb the CLI turns this into one error line; on the car it is a plain Exception
-    from pipeline.errors import KerbError as _Base
-except ImportError:  # pragma: no cover
-    _Base = Exception
-
-MAGIC = b"KERB-SCHEDULE\n"
-SCHEMA_VERSION = 1
-HEADER_KEYS = ("format", "schema_version", "vehicle_id", "network_fingerprint", "problem", "energy",
-               "created_at", "hours", "n_origins", "kind", "compression", "payload_bytes", "payload_sha256",
-               "header_sha256")
-
-
-class ScheduleFileError(_Base):
-    """The file is not a valid kerb schedule (truncated, altered, wrong version)."""
-
-
-def header_digest(header: dict) -> str:
-    """SHA-256 of the header's canonical JSON without its own ``header_sha256`` field."""
-    h = {k: v for k, v in header.items() if k != "header_sha256"}
-    return hashlib.sha256(json.dumps(h, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+from pipeline import carfile
+from pipeline.carfile import HEADER_KEYS, MAGIC, SCHEMA_VERSION, ScheduleFileError, header_digest  # noqa: F401
 
 
 def _arr(code: str, buf: memoryview, n: int, off: int) -> tuple[array, int]:
@@ -54,6 +34,25 @@ def _arr(code: str, buf: memoryview, n: int, off: int) -> tuple[array, int]:
     return a, off + size
 
 
+def _check_index(index, header: dict, path) -> tuple[list, int, str]:
+    """The payload index's origins, hours and kind, checked against the header."""
+    if not isinstance(index, dict):
+        raise ScheduleFileError(f"{path}: malformed payload index (not an object)")
+    origins, H, kind = index.get("origins"), index.get("hours"), index.get("kind")
+    if not isinstance(origins, list) or not all(isinstance(o, str) for o in origins):
+        raise ScheduleFileError(f"{path}: malformed payload index (origins must be a list of strings)")
+    if len(set(origins)) != len(origins):
+        raise ScheduleFileError(f"{path}: malformed payload index (an origin appears twice)")
+    if len(origins) != header["n_origins"]:
+        raise ScheduleFileError(f"{path}: payload has {len(origins)} origins, header says n_origins = "
+                                f"{header['n_origins']}")
+    if isinstance(H, bool) or H != header["hours"]:
+        raise ScheduleFileError(f"{path}: payload hours {H!r} differ from the header's {header['hours']}")
+    if kind != header["kind"]:
+        raise ScheduleFileError(f"{path}: payload kind {kind!r} differs from the header's {header['kind']!r}")
+    return origins, H, kind
+
+
 class VehicleSchedule:
     """A verified schedule file in memory; :meth:`x` answers in about a microsecond."""
 
@@ -64,57 +63,38 @@ class VehicleSchedule:
         self._t = table
 
     @classmethod
-    def load(cls, path) -> "VehicleSchedule":
-        """Read and verify a file; raises :class:`ScheduleFileError` saying what is wrong."""
+    def load(cls, path, public_key=None, state: dict | None = None, vehicle_id: str | None = None,
+             network_fingerprint: str | None = None, now=None) -> "VehicleSchedule":
+        """Read and verify a file; raises :class:`ScheduleFileError` saying what is wrong.
+
+        ``public_key`` (the car's provisioned Ed25519 key) makes the signature, key id and
+        expiry checked; ``state`` / ``vehicle_id`` / ``network_fingerprint`` bind the file to
+        this car (see :func:`pipeline.carfile.read`). Without a key only the digests are
+        checked: kerb re-reading its own exports; the car always passes its key.
+        """
+        header, body = carfile.read(path, public_key, vehicle_id, network_fingerprint, state, now)
         try:
-            with open(path, "rb") as fh:
-                raw = fh.read()
-        except OSError as e:
-            raise ScheduleFileError(f"{path}: cannot read: {e.strerror or e}") from None
-        if not raw.startswith(MAGIC):
-            raise ScheduleFileError(f"{path}: not a kerb schedule file (bad magic line)")
-        nl = raw.find(b"\n", len(MAGIC))
-        if nl < 0:
-            raise ScheduleFileError(f"{path}: truncated: header line incomplete")
-        try:
-            header = json.loads(raw[len(MAGIC):nl])
-            if not isinstance(header, dict):
-                raise ValueError("not an object")
-        except ValueError as e:
-            raise ScheduleFileError(f"{path}: header is not valid JSON ({e})") from None
-        missing = [k for k in HEADER_KEYS if k not in header]
-        if missing:
-            raise ScheduleFileError(f"{path}: header lacks {', '.join(missing)}")
-        if header.get("schema_version") != SCHEMA_VERSION:
-            raise ScheduleFileError(f"{path}: schema_version {header.get('schema_version')!r} not supported "
-                                    f"(this loader reads {SCHEMA_VERSION})")
-        if header_digest(header) != header["header_sha256"]:
-            raise ScheduleFileError(f"{path}: header altered (header_sha256 does not match)")
-        payload = raw[nl + 1:]
-        want = int(header["payload_bytes"])
-        if len(payload) < want:
-            raise ScheduleFileError(f"{path}: truncated: payload has {len(payload)} of {want} bytes")
-        if len(payload) > want:
-            raise ScheduleFileError(f"{path}: {len(payload) - want} unexpected bytes after the payload")
-        if hashlib.sha256(payload).hexdigest() != header["payload_sha256"]:
-            raise ScheduleFileError(f"{path}: payload altered or corrupted (SHA-256 mismatch)")
-        try:
-            body = memoryview(zlib.decompress(payload))
-        except zlib.error as e:
-            raise ScheduleFileError(f"{path}: payload does not decompress ({e})") from None
-        return cls._parse(header, body, path)
+            return cls._parse(header, memoryview(body), path)
+        except ScheduleFileError:
+            raise
+        except (ValueError, KeyError, TypeError, IndexError, AttributeError, RecursionError, OverflowError) as e:
+            raise ScheduleFileError(f"{path}: malformed payload index ({type(e).__name__}: {str(e)[:80]})") from None
 
     @classmethod
     def _parse(cls, header: dict, body: memoryview, path) -> "VehicleSchedule":
         n = int.from_bytes(body[:4], "little")
+        if len(body) < 4 or 4 + n > len(body):
+            raise ScheduleFileError(f"{path}: malformed payload index (length {n} beyond the payload)")
         index = json.loads(bytes(body[4:4 + n]))
-        origins, H, kind = index["origins"], int(index["hours"]), index["kind"]
+        origins, H, kind = _check_index(index, header, path)
         off = 4 + n
         m = len(origins) * H
         if kind != "closed_form":
             raise ScheduleFileError(f"{path}: unknown payload kind {kind!r}")
         a, off = _arr("d", body, m, off)
         c, off = _arr("d", body, m, off)
+        if not all(map(math.isfinite, a)) or not all(map(math.isfinite, c)):
+            raise ScheduleFileError(f"{path}: payload holds NaN or infinite energies")
         table = {s: tuple((a[o * H + h], c[o * H + h]) for h in range(H)) for o, s in enumerate(origins)}
         if off != len(body):
             raise ScheduleFileError(f"{path}: payload longer than its index says")
@@ -141,6 +121,8 @@ class VehicleSchedule:
             raise ScheduleFileError(f"hour must be 0..{self.hours - 1}, got {hour!r}") from None
         if hour < 0:
             raise ScheduleFileError(f"hour must be 0..{self.hours - 1}, got {hour!r}")
+        if not isinstance(remaining_kwh, (int, float)) or not math.isfinite(remaining_kwh):
+            raise ScheduleFileError(f"remaining energy must be a finite number of kWh, got {remaining_kwh!r}")
         a, c = entry
         if c <= 0:
             return 1.0
@@ -148,6 +130,6 @@ class VehicleSchedule:
         return 0.0 if v <= 0.0 else (1.0 if v >= 1.0 else v)
 
 
-def load(path) -> VehicleSchedule:
+def load(path, public_key=None, **kw) -> VehicleSchedule:
     """Shorthand for :meth:`VehicleSchedule.load`."""
-    return VehicleSchedule.load(path)
+    return VehicleSchedule.load(path, public_key, **kw)

@@ -18,17 +18,22 @@ from tests.test_plan_schedule import fill_tables
 def exported(tmp_path_factory):
     from pipeline.db import connect
     from pipeline.export import export_vehicle
+    from pipeline.keys import init_keys
     from pipeline.plan.stage import plan
 
     d = tmp_path_factory.mktemp("export")
+    keys = init_keys(d / "keys")
     db = d / "kerb.duckdb"
     con = connect(db)
     fill_tables(con)
     con.execute("INSERT INTO network_meta VALUES ('fingerprint', 'osm:test-1')")
     plan(con, "v1", "expected")
     plan(con, "v1", "robust")
-    files = {p: export_vehicle(con, "v1", d / f"v1.{p}.kerb", p) for p in ("expected", "robust")}
+    files = {p: export_vehicle(con, "v1", d / f"v1.{p}.kerb", p, key=keys["private_key"])
+             for p in ("expected", "robust")}
     con.close()
+    for info in files.values():
+        info["pub"] = keys["public_key"]
     return db, files
 
 
@@ -65,14 +70,15 @@ def test_export_needs_problem_when_several(exported, kerb, tmp_path):
     assert json.loads(cp.stdout)["bytes"] == (tmp_path / "x.kerb").stat().st_size
 
 
-def _lookup(kerb, path, *extra):
-    return kerb("vehicle", "lookup", str(path), "--segment", "s1", "--remaining-kwh", "0.02", "--hour", "9", *extra)
+def _lookup(kerb, path, pub, *extra):
+    return kerb("vehicle", "lookup", str(path), "--public-key", str(pub), "--segment", "s1", "--remaining-kwh",
+                "0.02", "--hour", "9", *extra)
 
 
 def test_cli_lookup_and_refusals(exported, kerb, tmp_path):
     _, files = exported
-    good = files["expected"]["path"]
-    cp = _lookup(kerb, good, "--json")
+    good, pub = files["expected"]["path"], files["expected"]["pub"]
+    cp = _lookup(kerb, good, pub, "--json")
     assert cp.returncode == 0, cp.stderr
     assert 0.0 <= json.loads(cp.stdout)["x"] <= 1.0
     raw = open(good, "rb").read()
@@ -85,10 +91,10 @@ def test_cli_lookup_and_refusals(exported, kerb, tmp_path):
     for word, blob in cases.items():
         p = tmp_path / "bad.kerb"
         p.write_bytes(blob)
-        cp = _lookup(kerb, p)
+        cp = _lookup(kerb, p, pub)
         assert cp.returncode == 2, word
         assert word in cp.stderr and "Traceback" not in cp.stderr, (word, cp.stderr)
-    cp = kerb("vehicle", "lookup", good, "--segment", "zz", "--remaining-kwh", "0.1", "--hour", "1")
+    cp = kerb("vehicle", "lookup", good, "--public-key", pub, "--segment", "zz", "--remaining-kwh", "0.1", "--hour", "1")
     assert cp.returncode == 2 and "zz" in cp.stderr
 
 
@@ -98,6 +104,7 @@ def test_lookup_imports_nothing_heavy(exported):
         "import sys\n"
         "from cli.main import main\n"
         f"sys.argv = ['kerb', 'vehicle', 'lookup', {files['robust']['path']!r}, '--segment', 's2',"
+        f" '--public-key', {files['robust']['pub']!r},"
         " '--remaining-kwh', '0.03', '--hour', '4']\n"
         "try:\n    main()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
         "heavy = [m for m in ('numpy', 'pandas', 'duckdb', 'highspy', 'scipy', 'pipeline.plan', 'pipeline.db')"
@@ -116,3 +123,11 @@ def test_vehicle_module_is_stdlib_only():
     mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     mods |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
     assert mods <= set(sys.stdlib_module_names) | {"__future__", "pipeline"}, mods
+    for name in ("carfile", "keys", "safeio"):  # what the car copies with it: stdlib + cryptography
+        tree = ast.parse((REPO / "pipeline" / f"{name}.py").read_text())
+        mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        mods |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+        assert {m.split(".")[0] for m in mods} <= set(sys.stdlib_module_names) | {"__future__", "pipeline",
+                                                                                "cryptography"}, mods
+        assert {m for m in mods if m.startswith("pipeline")} <= {"pipeline.carfile", "pipeline.keys",
+                                                                 "pipeline.safeio", "pipeline.errors"}, mods

@@ -100,6 +100,10 @@ def check_osm_path(path: Path) -> None:
         raise InputFileError(path, f"unsupported file type (expected one of {', '.join(SUFFIXES)})")
 
 
+#: Shortest allowed segment split length (metres).
+MIN_SEGMENT_M = 5.0
+
+
 def check_build_args(osm_path, max_segment_m) -> tuple[Path, float]:
     """Cheap checks of ``kerb network build`` arguments, before anything is parsed.
 
@@ -117,8 +121,9 @@ def check_build_args(osm_path, max_segment_m) -> tuple[Path, float]:
         max_m = float(max_segment_m)
     except (TypeError, ValueError):
         raise KerbError(f"--max-segment-m: not a number: {max_segment_m!r}") from None
-    if not math.isfinite(max_m) or max_m <= 0:
-        raise KerbError(f"--max-segment-m: must be a positive length in metres, got {max_segment_m}")
+    if not math.isfinite(max_m) or max_m < MIN_SEGMENT_M:
+        # Shorter parts than a car's length only multiply rows (1e-300 would make ~1e300 of them).
+        raise KerbError(f"--max-segment-m: must be a length of at least {MIN_SEGMENT_M:g} m, got {max_segment_m}")
     path = Path(osm_path)
     check_osm_path(path)
     return path, max_m

@@ -298,12 +298,12 @@ class _Batch:
                 scope = f"{vid}/{problem}"
                 fp = combine(net, rows_fingerprint(con, "schedules", "vehicle_id = ? AND problem = ?", [vid, problem]))
                 path = cfg.export_dir / f"{vid}.{problem}.kerb"
-                if get_state(con, "export", scope) == fp and stages.export_ok(path):
+                if get_state(con, "export", scope) == fp and stages.export_ok(path, cfg):
                     continue
                 if not con.execute("SELECT count(*) FROM schedules WHERE vehicle_id = ? AND problem = ?",
                                    [vid, problem]).fetchone()[0]:
                     continue
-                res = self.guard("export", scope, stages.export, con, vid, problem, path)
+                res = self.guard("export", scope, stages.export, con, vid, problem, path, cfg)
                 if res is None:
                     continue
                 sha = self.hashes.sha256(path)

@@ -35,6 +35,11 @@ Layout (see ``kerb.example.toml`` at the repository root)::
 
     [export]
     folder = "exports"
+    key = "keys/kerb-signing.key" # optional: sign the exports (kerb keys init); the car refuses unsigned files
+    valid_days = 30               # expiry of each export on the car
+
+    [ingest]
+    max_decompressed_mb = 2048    # per-file cap on the bytes read after decompression
 """
 
 from __future__ import annotations
@@ -51,6 +56,8 @@ from pipeline.errors import KerbError
 KINDS = ("gps", "can", "obd")
 PROBLEMS = ("expected", "robust", "flow")
 STATISTICS = ("mean", "max")
+#: A kerb.toml is a few kB; anything over this is not one.
+MAX_CONFIG_BYTES = 1024 * 1024
 
 
 @dataclass(frozen=True)
@@ -103,6 +110,9 @@ class NightlyConfig:
     report_dir: Path
     export_dir: Path
     build_sumo: bool = True
+    export_key: Path | None = None
+    export_valid_days: float = 30.0
+    max_decompressed_bytes: int | None = None
     extra: dict = field(default_factory=dict)
 
     def vehicle(self, vehicle_id: str) -> VehicleInbox:
@@ -227,22 +237,28 @@ def load_config(path: str | os.PathLike) -> NightlyConfig:
         Missing file, TOML syntax error, or a key that is missing, of the wrong type, out of
         range, or pointing at a file/folder that does not exist (the message names the key).
     """
+    from pipeline.safeio import read_small
+
     cfg_path = Path(path)
-    try:
-        raw = tomllib.loads(cfg_path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise KerbError(f"{cfg_path}: config file not found (copy kerb.example.toml to start)") from None
-    except (OSError, UnicodeDecodeError) as e:
+    if not os.path.lexists(cfg_path):
+        raise KerbError(f"{cfg_path}: config file not found (copy kerb.example.toml to start)")
+    try:  # a regular file of bounded size: /dev/zero or a FIFO is refused unread
+        raw = tomllib.loads(read_small(cfg_path, MAX_CONFIG_BYTES, "config file").decode("utf-8"))
+    except UnicodeDecodeError as e:
         raise KerbError(f"{cfg_path}: cannot read config: {e}") from None
     except tomllib.TOMLDecodeError as e:
         raise KerbError(f"{cfg_path}: not valid TOML: {e}") from None
     top = _Reader(cfg_path, raw, "")
-    top.unknown({"network", "vehicles", "density", "plan", "validate", "export"})
+    top.unknown({"network", "vehicles", "density", "plan", "validate", "export", "ingest"})
 
     net = _Reader(cfg_path, _table(top, "network"), "network")
     net.unknown({"osm", "max_segment_m", "build_sumo"})
     osm = net.path("osm")
     max_seg = net.number("max_segment_m", default=100.0, positive=True)
+    from pipeline.network.osm import MIN_SEGMENT_M
+
+    if max_seg < MIN_SEGMENT_M:
+        raise net._err("max_segment_m", f"must be at least {MIN_SEGMENT_M:g} m, got {max_seg:g}")
     build_sumo = net.get("build_sumo", bool, default=True)
 
     vt = raw.get("vehicles")
@@ -288,8 +304,20 @@ def load_config(path: str | os.PathLike) -> NightlyConfig:
     report = val.path("report", default="reports", must_exist=None)
 
     exp = _Reader(cfg_path, _table(top, "export"), "export")
-    exp.unknown({"folder"})
+    exp.unknown({"folder", "key", "valid_days"})
     export_dir = exp.path("folder", default="exports", must_exist=None)
+    for key, p in (("folder", export_dir), ("report", report)):
+        if p.exists() and not p.is_dir():
+            raise (exp if key == "folder" else val)._err(key, f"'{p}' exists and is not a folder")
+    export_key = exp.path("key", default=None)
+    valid_days = exp.number("valid_days", default=30.0, positive=True)
+    if valid_days > 3660:
+        raise exp._err("valid_days", f"must be <= 3660, got {valid_days}")
+
+    ing = _Reader(cfg_path, _table(top, "ingest"), "ingest")
+    ing.unknown({"max_decompressed_mb"})
+    cap_mb = ing.number("max_decompressed_mb", default=2048.0, positive=True)
 
     return NightlyConfig(cfg_path, osm, max_seg, vehicles, tuple(density), tuple(dict.fromkeys(problems)),
-                         budget, stat, trips, report, export_dir, build_sumo)
+                         budget, stat, trips, report, export_dir, build_sumo, export_key, valid_days,
+                         int(cap_mb * 1024 * 1024))

@@ -140,21 +140,35 @@ _EXPORT = [("pipeline.export", "export_vehicle")]
 _LOAD = [("pipeline.vehicle", "load")]
 
 
-def export(con, vehicle: str, problem: str, out: Path) -> dict:
-    """Write the vehicle's schedule table for ``problem`` to ``out`` (the stage writes tmp + rename)."""
+def export(con, vehicle: str, problem: str, out: Path, cfg=None) -> dict:
+    """Write the vehicle's schedule table for ``problem`` to ``out`` (signed with ``[export] key``)."""
     fn = _need("export", _EXPORT)
-    return _jsonable(_call(fn, con, vehicle=vehicle, out=out, problem=problem))
+    key = getattr(cfg, "export_key", None)
+    return _jsonable(_call(fn, con, vehicle=vehicle, out=out, problem=problem, key=key,
+                           valid_days=getattr(cfg, "export_valid_days", 30.0)))
 
 
-def export_ok(path: Path) -> bool:
-    """True when ``path`` exists and the vehicle-side loader accepts it (hash and schema check)."""
+def export_ok(path: Path, cfg=None) -> bool:
+    """True when ``path`` exists, the vehicle-side loader accepts it (digests, schema), it is signed
+    with the configured key (if any) and less than half of its validity has passed."""
     if not Path(path).is_file():
         return False
     load = _find(_LOAD)
     if load is None:
         return True
     try:
-        load(Path(path))
+        sched = load(Path(path))
     except Exception:  # any refusal (tampered, truncated, wrong schema) means: write it again
         return False
-    return True
+    hd = getattr(sched, "header", None)
+    if not isinstance(hd, dict) or "expires_at" not in hd:
+        return True
+    from datetime import datetime, timezone
+
+    from pipeline.keys import key_id, load_private_key
+
+    key = getattr(cfg, "export_key", None)
+    if key is not None and hd.get("key_id") != key_id(load_private_key(key).public_key()):
+        return False
+    made, ends = datetime.fromisoformat(hd["created_at"]), datetime.fromisoformat(hd["expires_at"])
+    return datetime.now(timezone.utc) < made + (ends - made) / 2
