@@ -17,7 +17,7 @@ from cli.common import db_path, emit
 
 @app.command("export")
 def export(vehicle: str = typer.Option(..., help="Vehicle id."),
-           out: Path = typer.Option(..., help="Output file."),
+           out: str = typer.Option(..., help="Output file (a new file or an older kerb export)."),
            problem: Optional[str] = typer.Option(None, help="Needed when several problems were planned."),
            key: Optional[Path] = typer.Option(None, help="Ed25519 signing key (kerb keys init); the car refuses unsigned files."),
            valid_days: float = typer.Option(30.0, help="Days until the file expires on the car.")) -> None:
