@@ -67,6 +67,10 @@ def predict_cmd(
     con = connect(db_path(), read_only=True)
     pre = [s.strip() for s in prefix.split(",") if s.strip()] if prefix else None
     res = predict(con, vehicle, segment, prefix=pre, model=model)
+    if not res["probabilities"]:  # like `kerb schedule show`: an unknown segment is an error, not an empty answer
+        from pipeline.errors import KerbError
+
+        raise KerbError(res["message"])
 
     def human(r):
         print(f"vehicle {r['vehicle']} on {r['segment']} ({r['model']} model): {r['message']}")

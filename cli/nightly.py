@@ -27,6 +27,8 @@ def nightly(
         print(f"snapshot  {r['snapshot']}")
         print(f"exports   {r['export_dir']}")
         print(f"wall      {r['wall_s']} s")
+        for w in r.get("warnings", []):
+            print(f"warning   {w}")
         for e in r.get("errors", []):
             print(f"error     {e}")
 

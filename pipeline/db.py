@@ -73,6 +73,18 @@ def ensure_schema(con: duckdb.DuckDBPyConnection) -> None:
         con.execute(f.read_text())
 
 
+def _lock_wait_s() -> float:
+    """``KERB_LOCK_WAIT_S`` (default 30): seconds a writer waits for the database lock."""
+    raw = os.environ.get("KERB_LOCK_WAIT_S", "30")
+    try:
+        v = float(raw)
+    except ValueError:
+        v = float("nan")
+    if not (0 <= v <= 86400):
+        raise KerbError(f"KERB_LOCK_WAIT_S: must be a number of seconds in 0..86400, got {raw[:40]!r}")
+    return v
+
+
 def connect(db_path: str | os.PathLike | None = None, read_only: bool = False) -> duckdb.DuckDBPyConnection:
     """Open the kerb database.
 
@@ -102,7 +114,7 @@ def connect(db_path: str | os.PathLike | None = None, read_only: bool = False) -
         path.parent.mkdir(parents=True, exist_ok=True)
     # A writer waits briefly for readers to let go (they hold the file for well under a
     # second); a reader blocked by a writer answers from the last published snapshot.
-    deadline = time.monotonic() + float(os.environ.get("KERB_LOCK_WAIT_S", "30"))
+    deadline = time.monotonic() + _lock_wait_s()
     while True:
         try:
             con = duckdb.connect(str(path), read_only=read_only)

@@ -12,7 +12,6 @@ quarantines the rest as one row.
 
 from __future__ import annotations
 
-import gzip
 import io
 import re
 from collections.abc import Iterator
@@ -26,7 +25,11 @@ from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest.can_candump import parse_candump
 from pipeline.ingest.can_decode import FrameArrays, decode_arrays, frames_from_messages
 from pipeline.ingest.signals import SignalMap
-from pipeline.ingest.textio import Source, source_name
+from pipeline.ingest.textio import Source, open_binary, source_name
+
+#: Largest candump log (decompressed) parsed whole by the numpy path; larger ones stream
+#: through python-can, so memory stays bounded whatever the file.
+FAST_PATH_MAX_BYTES = 64 * 1024 ** 2
 
 READERS = {".log": can.CanutilsLogReader, ".asc": can.ASCReader, ".blf": can.BLFReader, ".trc": can.TRCReader}
 
@@ -92,14 +95,11 @@ def iter_frames(source: Source, fmt: str | None, bad: list) -> Iterator[can.Mess
     """
     name = source_name(source)
     fmt = fmt or can_format(name)
-    own = isinstance(source, (str, Path))
-    try:
-        raw = open(source, "rb") if own else source
-    except OSError as e:
-        raise InputFileError(name, f"cannot open: {e.strerror or e}") from None
-    head = raw.read(2)
-    raw.seek(0)
-    binary = gzip.GzipFile(fileobj=raw) if head == b"\x1f\x8b" else raw
+    with open_binary(source, lines=fmt != ".blf") as binary:  # capped size and line length
+        yield from _iter_open(binary, name, fmt, bad)
+
+
+def _iter_open(binary, name: str, fmt: str, bad: list) -> Iterator[can.Message]:
     n = 0
     try:
         if fmt == ".blf":
@@ -127,9 +127,6 @@ def iter_frames(source: Source, fmt: str | None, bad: list) -> Iterator[can.Mess
         if n == 0 and not bad:
             raise InputFileError(name, f"not a readable {fmt} CAN log: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
         bad.append((n + 1, f"log unreadable from frame {n + 1} on: {type(e).__name__}: {str(e)[:200]}", None))
-    finally:
-        if own:
-            raw.close()
 
 
 @dataclass
@@ -155,12 +152,7 @@ def read_frames(source: Source, fmt: str | None, bad: list) -> FrameArrays:
     name = source_name(source)
     fmt = fmt or can_format(name)
     if fmt == ".log":
-        raw = _read_all(source, name)
-        if raw[:2] == b"\x1f\x8b":
-            try:
-                raw = gzip.decompress(raw)
-            except (OSError, EOFError, ValueError):  # python-can's path reports it exactly
-                raw = None
+        raw = _read_head(source, FAST_PATH_MAX_BYTES)
         if raw is not None:
             fast_bad: list = []
             fa = parse_candump(raw, fast_bad)
@@ -170,16 +162,23 @@ def read_frames(source: Source, fmt: str | None, bad: list) -> FrameArrays:
     return frames_from_messages(iter_frames(source, fmt, bad))
 
 
-def _read_all(source: Source, name: str) -> bytes:
-    if isinstance(source, (str, Path)):
-        try:
-            with open(source, "rb") as f:
-                return f.read()
-        except OSError as e:
-            raise InputFileError(name, f"cannot open: {e.strerror or e}") from None
-    raw = source.read()
-    source.seek(0)
-    return raw
+def _read_head(source: Source, cap: int) -> bytes | None:
+    """The whole (decompressed, line-capped) log if it is at most ``cap`` bytes, else None.
+
+    None also for a gzip stream that breaks: python-can's path reports it exactly.
+    """
+    pos = None if isinstance(source, (str, Path)) else source.tell()
+    try:
+        with open_binary(source) as f:
+            raw = f.read(cap + 1)
+    except InputFileError as e:
+        if "cannot read after" not in str(e):
+            raise
+        raw = None
+    finally:
+        if pos is not None:
+            source.seek(pos)
+    return raw if raw is not None and len(raw) <= cap else None
 
 
 def decode_frames(frames, db, smap: SignalMap) -> Decoded:

@@ -86,6 +86,9 @@ def ingest_can_batch(con, paths, vehicle: str, dbc, signals=None, gap_s: float =
     """
     if not vehicle:
         raise KerbError("--vehicle is required for CAN logs")
+    from pipeline.safeio import check_id
+
+    check_id(vehicle, "--vehicle")
     dbc, signals = str(dbc), (str(signals) if signals else None)
     _bus(dbc, signals)  # a bad DBC or map is one error for the whole call
     out = {"files": len(paths), "files_ingested": 0, "files_skipped_as_already_ingested": 0, "rows_ok": 0,

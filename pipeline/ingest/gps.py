@@ -18,7 +18,9 @@ import pandas as pd
 
 from pipeline.constructs.ingest import RawChunk
 from pipeline.errors import InputFileError, KerbError
-from pipeline.ingest.textio import CHUNK_ROWS, Source, head_bytes, norm_name, open_binary, sniff_delimiter, source_name
+from pipeline.ingest import textio
+from pipeline.ingest.textio import (CHUNK_ROWS, OVERLONG, Source, check_header_width, head_bytes, norm_name, open_binary,
+                                    sniff_delimiter, source_name)
 
 FORMATS = ("csv", "gpx", "parquet", "fcd", "ved")
 
@@ -141,6 +143,8 @@ def read_csv(source: Source, columns: dict | None = None, chunk_rows: int = CHUN
             first = fb.readline()
         except (OSError, EOFError) as e:
             raise InputFileError(name, f"cannot read: {e}") from None
+        if first.startswith(OVERLONG):
+            raise InputFileError(name, f"header line longer than {textio.LIMITS.max_line_bytes} bytes; not a GPS CSV")
         line = first.decode("utf-8-sig", errors="replace").rstrip("\r\n")
         if not line.strip():
             raise InputFileError(name, "empty file (no header line)")
@@ -149,20 +153,26 @@ def read_csv(source: Source, columns: dict | None = None, chunk_rows: int = CHUN
             header = next(csv.reader([line.replace("\r", "").replace("\x00", "")], delimiter=delim))
         except (csv.Error, StopIteration) as e:
             raise InputFileError(name, f"unreadable header line: {e}") from None
+        check_header_width(name, len(header))
         cols = resolve_columns(header, columns, name)
         width = len(header)
         names = [f"c{i}" for i in range(width)]
         invalid: dict[int, tuple[str, str]] = {}
 
         def on_invalid(row):
-            invalid[row.number] = (f"expected {width} fields, found {row.actual_columns}", row.text[:1000])
+            if row.text.startswith(OVERLONG.decode()):
+                invalid[row.number] = (f"line longer than {textio.LIMITS.max_line_bytes} bytes (not read)", row.text)
+            else:
+                invalid[row.number] = (f"expected {width} fields, found {row.actual_columns}", row.text[:1000])
             return "skip"
 
         try:
             reader = pacsv.open_csv(
                 fb,
+                # a block holds at least one whole (capped) line: a long line is one quarantined row
                 read_options=pacsv.ReadOptions(column_names=names, use_threads=False,
-                                               block_size=max(256, min(1 << 23, chunk_rows * 48))),
+                                               block_size=max(textio.LIMITS.max_line_bytes + 4096,
+                                                              min(1 << 23, chunk_rows * 48))),
                 parse_options=pacsv.ParseOptions(delimiter=delim, invalid_row_handler=on_invalid,
                                                  ignore_empty_lines=False, newlines_in_values=True),
                 convert_options=pacsv.ConvertOptions(column_types={c: pa.binary() for c in names},
@@ -237,6 +247,10 @@ def _batch_to_chunk(batch, numbers: np.ndarray, bad: list, cols: dict[str, int],
                     raw=raw, bad=bad)
 
 
+#: GPX is parsed as one document (gpxpy): its size is capped well below the streaming formats'.
+GPX_MAX_BYTES = 128 * 1024 ** 2
+
+
 def read_gpx(source: Source) -> Iterator[RawChunk]:
     """GPX 1.0/1.1 through gpxpy: track points, then route points (speed in m/s)."""
     import gpxpy
@@ -244,10 +258,10 @@ def read_gpx(source: Source) -> Iterator[RawChunk]:
 
     name = source_name(source)
     try:
-        if isinstance(source, io.IOBase):
-            text = source.read()
-        else:
-            text = Path(source).read_bytes()
+        with open_binary(source, lines=False) as f:  # a DOM parser: the whole file, so a smaller cap
+            text = f.read(GPX_MAX_BYTES + 1)
+        if len(text) > GPX_MAX_BYTES:
+            raise InputFileError(name, f"GPX over {GPX_MAX_BYTES} bytes (split it, or convert it to CSV)")
         gpx = gpxpy.parse(text.decode("utf-8", errors="replace") if isinstance(text, bytes) else text)
     except (gpxpy.gpx.GPXException, ValueError, TypeError, AttributeError, KeyError, IndexError) as e:
         raise InputFileError(name, f"not a readable GPX file: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None

@@ -8,17 +8,34 @@ rerun skips what is already in (same SHA-256 = same file, whatever its name).
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 from typing import Callable
 
 from pipeline.constructs.ingest import FileResult
 from pipeline.db import stage_run
-from pipeline.errors import InputFileError
+from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest.files import file_sha256, is_ingested, record_file
 from pipeline.progress import step
 
 #: DuckDB memory cap while ingesting (env KERB_INGEST_MEMORY_LIMIT); bigger files spill to disk.
 INGEST_MEMORY_LIMIT = "1GB"
+#: What a memory size may look like (DuckDB's own units); nothing else reaches the SET statement.
+_SIZE = re.compile(r"(\d{1,6}(?:\.\d{1,3})?) ?(B|[KMGT]i?B)", re.IGNORECASE)
+
+
+def memory_limit(raw: str) -> str:
+    """A DuckDB memory size checked to be only digits and a unit (e.g. ``1GB``, ``512 MiB``).
+
+    Raises
+    ------
+    KerbError
+        Anything else: the value is about to be part of an SQL statement.
+    """
+    m = _SIZE.fullmatch(raw.strip())
+    if not m:
+        raise KerbError(f"KERB_INGEST_MEMORY_LIMIT: not a memory size like 1GB or 512MiB: {raw[:40]!r}")
+    return f"{m.group(1)}{m.group(2)}"
 
 #: load(con, path, sha256, run_id) -> FileResult (without the ingested_files row).
 Loader = Callable[..., FileResult]
@@ -47,6 +64,10 @@ def ingest_files(con, paths, kind: str, load: Loader, params: dict | None = None
         ``files``, ``files_ingested``, ``files_skipped_as_already_ingested``, ``rows_ok``,
         ``rows_bad``, the sums of every numeric ``extra`` entry, ``per_file``.
     """
+    if vehicle_id is not None:
+        from pipeline.safeio import check_id
+
+        check_id(vehicle_id, "--vehicle")
     out = {"files": 0, "files_ingested": 0, "files_skipped_as_already_ingested": 0,
            "rows_ok": 0, "rows_bad": 0}
     per_file = []
@@ -55,8 +76,9 @@ def ingest_files(con, paths, kind: str, load: Loader, params: dict | None = None
     con.execute("SET enable_progress_bar = false")
     # A file is one transaction, so its sorts/joins/updates must spill rather than grow with
     # the file: cap DuckDB's memory for the ingest (restored afterwards).
-    old_limit = con.execute("SELECT current_setting('memory_limit')").fetchone()[0]
-    con.execute(f"SET memory_limit = '{os.environ.get('KERB_INGEST_MEMORY_LIMIT', INGEST_MEMORY_LIMIT)}'")
+    limit = memory_limit(os.environ.get("KERB_INGEST_MEMORY_LIMIT", INGEST_MEMORY_LIMIT))
+    old_limit = memory_limit(con.execute("SELECT current_setting('memory_limit')").fetchone()[0])
+    con.execute(f"SET memory_limit = '{limit}'")  # SET takes no parameters; both values are checked sizes
     try:
         return _ingest_each(con, paths, kind, load, params, vehicle_id, out, per_file, sums)
     finally:

@@ -1,9 +1,20 @@
-"""Reading input files as streams: gzip sniffing and chunked, row-numbered CSV.
+"""Reading input files as streams: gzip sniffing, hard caps, and chunked, row-numbered CSV.
 
 Readers take a path or an open binary file object (``io.BytesIO`` works), so they can be
 fuzzed in memory. CSV is read with the standard ``csv`` module rather than a bulk parser
 because every row must keep its line number and a malformed row must come out as a
 quarantine row, not be skipped or abort the file.
+
+Every byte a reader sees comes through :class:`CappedStream` (via :func:`open_binary`), so
+no input can take the machine down, whatever the reader does with it:
+
+* at most :attr:`Limits.max_decompressed_bytes` per file after decompression (a gzip bomb
+  ends in one error line; ``[ingest] max_decompressed_mb`` in ``kerb.toml``);
+* no line longer than :attr:`Limits.max_line_bytes`: such a line is replaced by
+  :data:`OVERLONG` (the reader quarantines that one line and goes on), so a file without a
+  newline never becomes one huge string;
+* CSV headers of more than :attr:`Limits.max_columns` columns are refused, longer records
+  quarantined.
 """
 
 from __future__ import annotations
@@ -14,6 +25,7 @@ import io
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from pipeline.errors import InputFileError
@@ -22,6 +34,103 @@ Source = str | os.PathLike | io.IOBase
 
 #: Rows per chunk: bounds memory whatever the file size.
 CHUNK_ROWS = 100_000
+
+#: What a reader sees instead of a line over the cap (no reader parses it as data).
+OVERLONG = b"#kerb: line longer than the line cap, not read"
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Caps on what one input file may make a reader hold (see the module docstring)."""
+
+    max_decompressed_bytes: int = 2 * 1024 ** 3
+    max_line_bytes: int = 1024 ** 2
+    max_columns: int = 4096
+
+
+LIMITS = Limits()
+
+
+@contextmanager
+def limits(**changes):
+    """Change :data:`LIMITS` for the block (the nightly applies ``[ingest]`` of kerb.toml)."""
+    global LIMITS
+    old = LIMITS
+    LIMITS = replace(old, **{k: int(v) for k, v in changes.items() if v is not None})
+    try:
+        yield LIMITS
+    finally:
+        LIMITS = old
+
+
+class CappedStream(io.RawIOBase):
+    """A binary stream passing ``inner`` through with the caps of :class:`Limits`.
+
+    ``lines=True`` (text formats): only whole lines are handed on; a line growing past the
+    line cap is dropped up to its newline and :data:`OVERLONG` is handed on in its place.
+    The bytes held back never exceed the line cap plus one read block.
+    """
+
+    BLOCK = 256 * 1024
+
+    def __init__(self, inner, name: str, lines: bool, lim: Limits | None = None):
+        self.inner, self.name, self.lines = inner, name, lines
+        self.lim = lim or LIMITS
+        self.total = 0          # bytes read from inner (decompressed)
+        self.out = b""          # ready to hand on
+        self.tail = b""         # an incomplete line (lines=True)
+        self.skipping = False   # inside an overlong line, dropping bytes up to its newline
+        self.eof = False
+        self.overlong = 0
+
+    def readable(self) -> bool:
+        return True
+
+    def _fill(self) -> None:
+        try:
+            block = self.inner.read(self.BLOCK)
+        except (OSError, EOFError, gzip.BadGzipFile) as e:
+            raise InputFileError(self.name, f"cannot read after {self.total} bytes: {e}") from None
+        if not block:
+            self.eof = True
+            if self.lines and self.tail and not self.skipping:
+                self.out += self.tail
+            self.tail = b""
+            return
+        self.total += len(block)
+        if self.total > self.lim.max_decompressed_bytes:
+            raise InputFileError(self.name, f"more than {self.lim.max_decompressed_bytes} bytes after decompression "
+                                            "(the per-file cap, [ingest] max_decompressed_mb); not ingested")
+        if not self.lines:
+            self.out += block
+            return
+        if self.skipping:
+            nl = block.find(b"\n")
+            if nl < 0:
+                return
+            self.skipping = False
+            block = block[nl + 1:]
+        data = self.tail + block
+        last = data.rfind(b"\n")
+        head, self.tail = (b"", data) if last < 0 else (data[:last + 1], data[last + 1:])
+        if head:  # block <= line cap: only the line crossing blocks can be over the cap
+            first = head.find(b"\n")
+            if first > self.lim.max_line_bytes:
+                head = OVERLONG + head[first:]
+                self.overlong += 1
+        if len(self.tail) > self.lim.max_line_bytes:
+            self.tail, self.skipping = b"", True
+            self.overlong += 1
+            head += OVERLONG + b"\n"
+        self.out += head
+
+    def readinto(self, b) -> int:
+        while not self.out and not self.eof:
+            self._fill()
+        n = min(len(b), len(self.out))
+        b[:n] = self.out[:n]
+        self.out = self.out[n:]
+        return n
 
 
 def source_name(source: Source) -> str:
@@ -32,18 +141,26 @@ def source_name(source: Source) -> str:
 
 
 @contextmanager
-def open_binary(source: Source) -> Iterator[io.BufferedIOBase]:
-    """Open a path or pass through a binary file object, gunzipping when it starts with the gzip magic."""
+def open_binary(source: Source, lines: bool = True) -> Iterator[io.BufferedIOBase]:
+    """Open a path (regular files only) or pass through a binary file object, gunzipping when it
+    starts with the gzip magic; the stream handed out is capped (:class:`CappedStream`).
+
+    ``lines=False`` for binary or XML formats: the size cap only, no line cap.
+    """
     own = isinstance(source, (str, os.PathLike))
-    try:
-        f = open(source, "rb") if own else source
-    except FileNotFoundError:
-        raise InputFileError(source, "file not found") from None
-    except OSError as e:
-        raise InputFileError(source, f"cannot open: {e.strerror or e}") from None
+    if own:
+        from pipeline.safeio import UnsafePathError, open_regular
+
+        try:
+            f, _ = open_regular(source, "input file")
+        except UnsafePathError as e:
+            raise InputFileError(source, str(e).split(": ", 1)[-1]) from None
+    else:
+        f = source
     try:
         head = f.peek(2)[:2] if hasattr(f, "peek") else _peek(f, 2)
-        yield gzip.GzipFile(fileobj=f) if head == b"\x1f\x8b" else f
+        inner = gzip.GzipFile(fileobj=f) if head == b"\x1f\x8b" else f
+        yield io.BufferedReader(CappedStream(inner, source_name(source), lines), buffer_size=1 << 16)
     finally:
         if own:
             f.close()
@@ -95,6 +212,7 @@ def iter_csv_rows(source: Source) -> Iterator[tuple[int, list[str] | None, str |
             yield from text
 
         reader = csv.reader(lines(), delimiter=delim)
+        marker = OVERLONG.decode()
         while True:
             try:
                 fields = next(reader)
@@ -106,6 +224,12 @@ def iter_csv_rows(source: Source) -> Iterator[tuple[int, list[str] | None, str |
             except (OSError, EOFError) as e:
                 raise InputFileError(source_name(source), f"read failed after line {reader.line_num}: {e}") from None
             if not fields or (len(fields) == 1 and fields[0].strip() == ""):
+                continue
+            if fields[0].startswith(marker):
+                yield reader.line_num, None, f"line longer than {LIMITS.max_line_bytes} bytes (not read)"
+                continue
+            if len(fields) > LIMITS.max_columns:
+                yield reader.line_num, None, f"{len(fields)} fields (at most {LIMITS.max_columns})"
                 continue
             yield reader.line_num, fields, None
 
@@ -120,6 +244,12 @@ def csv_with_header(source: Source) -> tuple[list[str], Iterator[tuple[int, list
     if header is None:
         raise InputFileError(source_name(source), f"unreadable header: {err}")
     return header, rows
+
+
+def check_header_width(name: str, n_columns: int) -> None:
+    """Refuse a header with more columns than :attr:`Limits.max_columns` (a file, not a row, problem)."""
+    if n_columns > LIMITS.max_columns:
+        raise InputFileError(name, f"header has {n_columns} columns (at most {LIMITS.max_columns}); not a data file")
 
 
 def norm_name(name: str) -> str:

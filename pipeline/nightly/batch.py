@@ -28,6 +28,7 @@ from pathlib import Path
 
 from pipeline import progress
 from pipeline.dask_pool import SharedCluster
+from pipeline.ingest.textio import limits
 from pipeline.db import connect, snapshot_path, stage_run
 from pipeline.nightly import stages
 from pipeline.nightly.config import KINDS, NightlyConfig, load_config
@@ -163,7 +164,9 @@ class _Batch:
                 done[f"{v.vehicle_id}/{kind}"] = agg
                 self.committed()
         density_new = []
-        for src in cfg.density:
+        for i, src in enumerate(cfg.density):
+            if not src.files():  # a glob that matches nothing is said, not silently skipped
+                self.summary.setdefault("warnings", []).append(f"density[{i}]: no file matches {src.pattern}")
             for f in src.files():
                 sha = self.hashes.sha256(f)
                 if (sha, "density") not in already:
@@ -351,7 +354,8 @@ def run_nightly(config_path: str | os.PathLike, db_path: str | os.PathLike, work
     try:
         clean_stale(b.db_path)
         b.network()
-        b.ingest()
+        with limits(max_decompressed_bytes=cfg.max_decompressed_bytes):  # [ingest] of kerb.toml
+            b.ingest()
         b.match()
         b.mine()
         b.plan()

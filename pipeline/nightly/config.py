@@ -202,6 +202,12 @@ def _vehicle(cfg_path: Path, t, i: int) -> VehicleInbox:
     vid = r.get("id", str).strip()
     if not vid:
         raise r._err("id", "must not be empty")
+    from pipeline.safeio import UnsafePathError, check_id
+
+    try:
+        check_id(vid, "id")
+    except UnsafePathError as e:
+        raise r._err("id", str(e)) from None
     folders = []
     for j, f in enumerate(r.strings("inbox")):
         p = Path(f).expanduser()
@@ -283,6 +289,9 @@ def load_config(path: str | os.PathLike) -> NightlyConfig:
         r.unknown({"path", "locations"})
         pat = r.get("path", str)
         pat = pat if os.path.isabs(pat) else str(cfg_path.parent / pat)
+        if not _glob.has_magic(pat) and not os.path.isfile(pat):  # a plain path must name a file
+            what = "is a folder, not a file" if os.path.isdir(pat) else "does not exist"
+            raise r._err("path", f"'{r.table['path']}' {what} ({pat})")
         density.append(DensitySource(pat, r.path("locations", default=None)))
 
     plan = _Reader(cfg_path, _table(top, "plan"), "plan")

@@ -9,11 +9,18 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
 from pipeline.constructs.instance import PROBLEMS, FleetGroup, Instance, Route, SegmentData
 from pipeline.errors import KerbError
+
+#: Largest magnitude accepted for any number (energies, counts, pedestrians, caps): beyond it
+#: products in the LP overflow to inf and the solver's "optimal" means nothing.
+MAX_VALUE = 1e12
+#: An instance file is JSON of at most this many bytes (read before parsing, regular files only).
+MAX_INSTANCE_BYTES = 64 * 1024 ** 2
 
 _TOP_KEYS = {"problem", "budget_kwh", "origin", "routes", "segments", "green_zones", "fleet", "pollutant_caps"}
 
@@ -31,6 +38,8 @@ class _Ctx:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
             self.fail(where, f"must be a finite number, got {json.dumps(v)[:40]}")
         v = float(v)
+        if abs(v) > MAX_VALUE:
+            self.fail(where, f"must be at most {MAX_VALUE:g} in magnitude, got {v:g}")
         if minimum is not None and (v < minimum or (strict and v == minimum)):
             self.fail(where, f"must be {'>' if strict else '>='} {minimum:g}, got {v:g}")
         return v
@@ -174,19 +183,29 @@ def parse_instance(data: Any, source: str = "instance") -> Instance:
     )
 
 
+def _bounded_int(s: str) -> int:
+    if len(s) > 20:
+        raise ValueError(f"integer of {len(s)} digits (at most 20)")
+    return int(s)
+
+
 def load_instance(path: str | Path) -> Instance:
     """Read an instance file; every failure is a :class:`KerbError` naming the file (and field)."""
+    from pipeline.safeio import read_small
+
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise KerbError(f"{p}: no such file") from None
-    except (OSError, UnicodeDecodeError) as e:
+    if not os.path.lexists(p):
+        raise KerbError(f"{p}: no such file")
+    try:  # regular files only, size capped: /dev/zero or a FIFO is refused unread
+        text = read_small(p, MAX_INSTANCE_BYTES, "instance file").decode("utf-8")
+    except UnicodeDecodeError as e:
         raise KerbError(f"{p}: cannot read: {e}") from None
     try:
-        data = json.loads(text)
+        data = json.loads(text, parse_int=_bounded_int)
     except json.JSONDecodeError as e:
         raise KerbError(f"{p}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
     except RecursionError:
         raise KerbError(f"{p}: not valid JSON: nested too deeply") from None
+    except ValueError as e:  # an integer literal too long to be a value
+        raise KerbError(f"{p}: not valid JSON: {e}") from None
     return parse_instance(data, str(p))

@@ -10,6 +10,8 @@ origin order; the rows are the same as planning serially.
 
 from __future__ import annotations
 
+import math
+
 import dataclasses
 import json
 import time
@@ -162,6 +164,8 @@ def schedule_show(con, vehicle: str, segment: str, budget: float, hour: int,
     """
     if not 0 <= hour < HOURS:
         raise KerbError(f"--hour must be 0..23, got {hour}")
+    if not math.isfinite(budget):
+        raise KerbError(f"--budget-kwh must be a finite number of kWh, got {budget}")
     q = "SELECT problem, a_kwh, e_kwh, breakpoints, energy, density_missing FROM schedules " \
         "WHERE vehicle_id = ? AND origin_segment_id = ? AND hour = ?"
     args = [vehicle, segment, hour]
