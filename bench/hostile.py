@@ -176,10 +176,12 @@ def write_wide_header(path: Path, columns: int = 1_000_000) -> Path:
 
 
 def write_long_line(path: Path, good: bytes, line_bytes: int) -> Path:
-    """``good`` (a valid file's text) with one line of ``line_bytes`` bytes inserted after its header."""
-    head, rest = good.split(b"\n", 1)
+    """``good`` (a valid file's text) with one line of ``line_bytes`` bytes in the middle of its rows
+    (after the header and the first half of the rows: line ``2 + n_rows // 2``)."""
+    lines = good.rstrip(b"\n").split(b"\n")
+    k = 1 + (len(lines) - 1) // 2
     with open(path, "wb") as f:
-        f.write(head + b"\n" + rest)
+        f.write(b"\n".join(lines[:k]) + b"\n")
         f.write(b"9" * line_bytes + b"\n")
-        f.write(rest)
+        f.write(b"\n".join(lines[k:]) + b"\n")
     return path

@@ -36,7 +36,7 @@ Source = str | os.PathLike | io.IOBase
 CHUNK_ROWS = 100_000
 
 #: What a reader sees instead of a line over the cap (no reader parses it as data).
-OVERLONG = b"#kerb: line longer than the line cap, not read"
+OVERLONG = b"#kerb: line longer than the line cap - not read"  # no delimiter in it: one field
 
 
 @dataclass(frozen=True)
@@ -88,7 +88,8 @@ class CappedStream(io.RawIOBase):
 
     def _fill(self) -> None:
         try:
-            block = self.inner.read(self.BLOCK)
+            # a block is never longer than the line cap, so only the line crossing blocks can be over it
+            block = self.inner.read(min(self.BLOCK, self.lim.max_line_bytes))
         except (OSError, EOFError, gzip.BadGzipFile) as e:
             raise InputFileError(self.name, f"cannot read after {self.total} bytes: {e}") from None
         if not block:
@@ -113,7 +114,7 @@ class CappedStream(io.RawIOBase):
         data = self.tail + block
         last = data.rfind(b"\n")
         head, self.tail = (b"", data) if last < 0 else (data[:last + 1], data[last + 1:])
-        if head:  # block <= line cap: only the line crossing blocks can be over the cap
+        if head:
             first = head.find(b"\n")
             if first > self.lim.max_line_bytes:
                 head = OVERLONG + head[first:]
