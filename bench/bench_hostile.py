@@ -1,0 +1,227 @@
+"""Hostile inputs, measured: the figures of issue "signed, bounded, rollback-proof schedule files".
+
+* ``kerb vehicle lookup`` on a forged-but-rechecksummed file, a file signed with another key,
+  an older version (against ``--state``), an expired file and a file for another vehicle:
+  exit code and the one-line reason of each.
+* A fuzz of the loader: ``KERB_FUZZ_N`` (default 5000) mutated and re-digested files loaded
+  with the car's key: accepted (must be 0), refused, tracebacks (must be 0).
+* Peak RSS (``/usr/bin/time -v``, each command in its own process) of ``kerb vehicle lookup``,
+  ``kerb solve`` and ``kerb nightly --config`` on ``/dev/zero``, and of ``kerb ingest gps|can|obd``
+  on a gzip bomb (2 MB that inflates to ``KERB_BOMB_GB`` GB without a newline), a 10^6-column
+  header and a 50 MB line: each must stay <= 1 GB and end in an error line or a quarantine row.
+* ``kerb export --out`` at the database, at a FIFO and at a planted symlink: refused, nothing replaced.
+* Lookup cost with the verification counted apart: load with signature check vs without,
+  the signature check alone, and the per-query time (verification happens once per load).
+
+Run: ``python -m bench hostile`` (writes ``bench/out/bench_hostile.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+OUT = REPO / "bench" / "out"
+KERB = [sys.executable, "-m", "cli.main"]
+GB = 1024 ** 3
+
+
+def _run(args: list[str], timeout: float = 900) -> dict:
+    """One kerb command under /usr/bin/time -v: exit code, last stderr line, peak RSS (MB), wall s."""
+    t0 = time.perf_counter()
+    cp = subprocess.run(["/usr/bin/time", "-v", *KERB, *args], capture_output=True, text=True, cwd=REPO,
+                        timeout=timeout, env=dict(os.environ, KERB_PROGRESS="0"))
+    rss = re.search(r"Maximum resident set size \(kbytes\): (\d+)", cp.stderr)
+    lines = [ln for ln in cp.stderr.splitlines() if ln.strip() and not ln.startswith("\t")
+             and "Command exited with non-zero status" not in ln]
+    last = lines[-1] if lines else (cp.stdout.strip().splitlines() or [""])[-1]
+    return {"exit": cp.returncode, "line": last[:200],
+            "traceback": "Traceback" in cp.stderr, "peak_rss_mb": round(int(rss.group(1)) / 1024, 1) if rss else None,
+            "wall_s": round(time.perf_counter() - t0, 2)}
+
+
+def _refusals(d: Path, keys: dict) -> dict:
+    from bench.hostile import forge_all_electric, sample_export
+    from pipeline.keys import init_keys, load_private_key
+
+    sk = load_private_key(keys["private_key"])
+    other = load_private_key(init_keys(d / "other")["private_key"])
+    good = sample_export(d, key=sk, version=3)
+    files = {"forged (re-checksummed)": d / "forged.kerb", "other key": sample_export(d, key=other, name="ok.kerb"),
+             "older version": sample_export(d, key=sk, version=2, name="old.kerb"),
+             "expired": sample_export(d, key=sk, version=4, now=datetime.now(timezone.utc) - timedelta(days=31),
+                                      name="exp.kerb"),
+             "other vehicle": sample_export(d, key=sk, vehicle="car2", version=5)}
+    files["forged (re-checksummed)"].write_bytes(forge_all_electric(good.read_bytes()))
+    state = d / "car.state"
+    base = ["--public-key", keys["public_key"], "--state", str(state), "--segment", "s1", "--remaining-kwh", "0.01",
+            "--hour", "8"]
+    out = {"accept v3 (sets state)": _run(["vehicle", "lookup", str(good), *base])}
+    for name, f in files.items():
+        out[name] = _run(["vehicle", "lookup", str(f), *base])
+    return out
+
+
+def _ingest_inputs(d: Path) -> dict:
+    from bench.hostile import write_gzip_bomb, write_long_line, write_wide_header
+
+    bomb_gb = float(os.environ.get("KERB_BOMB_GB", "2.5"))
+    good_gps = "time,lat,lon\n" + "".join(f"{1714557600 + i},60.17{i:03d},24.94{i:03d}\n" for i in range(200))
+    good_obd = "timestamp,ecu,pid,response\n" + "".join(f"{1714557600 + i},7E0,010D,41 0D 32\n" for i in range(200))
+    good_can = "".join(f"({1714557600 + i / 10:.6f}) can0 100#0102030405060708\n" for i in range(200))
+    return {
+        "gps": {"gzip bomb": write_gzip_bomb(d / "bomb.csv.gz", int(bomb_gb * GB), b"time,lat,lon\n"),
+                "10^6-column header": write_wide_header(d / "wide.csv"),
+                "50 MB line": write_long_line(d / "long.csv", good_gps.encode(), 50 << 20)},
+        "obd": {"gzip bomb": write_gzip_bomb(d / "bomb_obd.csv.gz", int(bomb_gb * GB), b"timestamp,ecu,pid,response\n"),
+                "10^6-column header": write_wide_header(d / "wide_obd.csv"),
+                "50 MB line": write_long_line(d / "long_obd.csv", good_obd.encode(), 50 << 20)},
+        "can": {"gzip bomb": write_gzip_bomb(d / "bomb.log.gz", int(bomb_gb * GB)),
+                "10^6-column header": write_wide_header(d / "wide.log"),
+                "50 MB line": write_long_line(d / "long.log", b"(0.0) can0 100#00\n" + good_can.encode(), 50 << 20)},
+    }
+
+
+def _ingest(d: Path) -> dict:
+    from tests.ingest_fixtures import TEST_DBC, TEST_MAP
+
+    dbc, smap = d / "t.dbc", d / "m.toml"
+    dbc.write_text(TEST_DBC)
+    smap.write_text(TEST_MAP)
+    out = {}
+    for kind, files in _ingest_inputs(d).items():
+        for what, f in files.items():
+            db = d / f"ingest_{kind}_{f.name}.duckdb"
+            extra = ["--dbc", str(dbc), "--signals", str(smap)] if kind == "can" else []
+            r = _run(["--db", str(db), "--json", "ingest", kind, str(f), "--vehicle", "car", *extra])
+            if r["exit"] == 0:  # the result is in the quarantine table: say what it holds
+                import duckdb
+
+                con = duckdb.connect(str(db), read_only=True)
+                q = con.execute("SELECT count(*), any_value(reason) FROM quarantine").fetchone()
+                ok = con.execute("SELECT sum(rows_ok) FROM ingested_files").fetchone()[0]
+                con.close()
+                r["line"] = f"ingested: {ok} rows ok, {q[0]} quarantined ({q[1]})"
+            out[f"ingest {kind} / {what}"] = r
+    return out
+
+
+def _dev_zero(d: Path, keys: dict) -> dict:
+    if not os.path.exists("/dev/zero"):
+        return {}
+    return {
+        "vehicle lookup /dev/zero": _run(["vehicle", "lookup", "/dev/zero", "--public-key", keys["public_key"],
+                                          "--segment", "s1", "--remaining-kwh", "1"]),
+        "solve /dev/zero": _run(["solve", "/dev/zero"]),
+        "nightly --config /dev/zero": _run(["--db", str(d / "n.duckdb"), "nightly", "--config", "/dev/zero"]),
+    }
+
+
+def _export_out(d: Path, keys: dict) -> dict:
+    from pipeline.db import connect
+    from pipeline.plan.stage import plan
+    from tests.test_plan_schedule import fill_tables
+
+    db = d / "exp.duckdb"
+    con = connect(db)
+    fill_tables(con)
+    plan(con, "v1", "expected")
+    con.close()
+    fifo, victim, link = d / "out.fifo", d / "victim.txt", d / "link.kerb"
+    os.mkfifo(fifo)
+    victim.write_text("precious\n")
+    link.symlink_to(victim)
+    before = (db.stat().st_size, db.stat().st_mtime_ns)
+    out = {}
+    for name, target in (("the database", db), ("a FIFO", fifo), ("a planted symlink", link)):
+        r = _run(["--db", str(db), "export", "--vehicle", "v1", "--out", str(target), "--key", keys["private_key"]])
+        out[f"export --out {name}"] = r
+    out["nothing replaced"] = bool(fifo.is_fifo() and link.is_symlink() and victim.read_text() == "precious\n"
+                                   and (db.stat().st_size, db.stat().st_mtime_ns) == before)
+    return out
+
+
+def _lookup_time(d: Path, keys: dict) -> dict:
+    import random
+
+    from pipeline import carfile
+    from pipeline.keys import load_private_key, load_public_key
+    from pipeline.vehicle import VehicleSchedule
+    from bench.hostile import sample_export
+
+    pk = load_public_key(keys["public_key"])
+    f = sample_export(d, key=load_private_key(keys["private_key"]), n_origins=2000, name="big.kerb")
+
+    def best(fn, n=20):
+        ts = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        return min(ts)
+
+    with open(f, "rb") as fh:
+        h = carfile.read_header(fh, f)
+    signed = carfile._signed_bytes(h)
+    import base64
+
+    sig = base64.b64decode(h["signature"])
+    s = VehicleSchedule.load(f, pk)
+    rng = random.Random(0)
+    qs = [(f"s{rng.randrange(2000)}", rng.uniform(0, 0.1), rng.randrange(24)) for _ in range(100_000)]
+    t0 = time.perf_counter()
+    for seg, e, hr in qs:
+        s.x(seg, e, hr)
+    per_q = (time.perf_counter() - t0) / len(qs)
+    return {"file_bytes": f.stat().st_size, "origins": 2000,
+            "load_verified_ms": round(best(lambda: VehicleSchedule.load(f, pk)) * 1e3, 2),
+            "load_unverified_ms": round(best(lambda: VehicleSchedule.load(f)) * 1e3, 2),
+            "signature_check_ms": round(best(lambda: pk.verify(sig, signed), 200) * 1e3, 3),
+            "query_us": round(per_q * 1e6, 3), "verifications_per_load": 1, "verifications_per_query": 0}
+
+
+def main() -> None:
+    from bench.hostile import fuzz_loader, sample_export
+    from pipeline.keys import init_keys, load_private_key, load_public_key
+
+    res: dict = {}
+    with tempfile.TemporaryDirectory(prefix="kerb-hostile-") as tmp:
+        d = Path(tmp)
+        keys = init_keys(d / "keys")
+        res["refusals"] = _refusals(d, keys)
+        n = int(os.environ.get("KERB_FUZZ_N", "5000"))
+        data = sample_export(d, key=load_private_key(keys["private_key"]), n_origins=3, name="fz.kerb").read_bytes()
+        t0 = time.perf_counter()
+        fz = fuzz_loader(data, load_public_key(keys["public_key"]), d, n, seed=2026)
+        fz["seconds"] = round(time.perf_counter() - t0, 1)
+        fz["top_reasons"] = dict(sorted(fz.pop("reasons").items(), key=lambda kv: -kv[1])[:12])
+        res["fuzz"] = fz
+        res["dev_zero"] = _dev_zero(d, keys)
+        res["export_out"] = _export_out(d, keys)
+        res["lookup_time"] = _lookup_time(d, keys)
+        res["ingest"] = _ingest(d)
+    for section, rows in res.items():
+        print(f"\n-- {section}")
+        for k, v in rows.items():
+            if isinstance(v, dict) and "exit" in v:
+                print(f"  {k:<34} exit {v['exit']}  peak {v['peak_rss_mb']} MB  {v['wall_s']} s  "
+                      f"{'TRACEBACK ' if v['traceback'] else ''}{v['line']}")
+            else:
+                print(f"  {k:<34} {v}")
+    rss = [v["peak_rss_mb"] for s in ("dev_zero", "ingest") for v in res[s].values() if v.get("peak_rss_mb")]
+    print(f"\nmax peak RSS of the hostile runs: {max(rss) if rss else '?'} MB (goal <= 1024 MB); fuzz: "
+          f"{res['fuzz']['accepted']} accepted, {res['fuzz']['tracebacks']} tracebacks of {res['fuzz']['files']}")
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / "bench_hostile.json").write_text(json.dumps(res, indent=2, default=str))
+
+
+if __name__ == "__main__":
+    main()
