@@ -41,6 +41,10 @@ def write_config(root: Path, osm: Path, vehicle: str = "demo1", validate_trips: 
     """Write ``root/kerb.toml`` for one simulated vehicle whose inbox is ``root/inbox/<vehicle>``."""
     inbox = root / "inbox" / vehicle
     inbox.mkdir(parents=True, exist_ok=True)
+    from pipeline.keys import KEY_NAME, init_keys
+
+    if not (root / "keys" / KEY_NAME).exists():  # the exports are signed; the car gets keys/kerb-signing.pub
+        init_keys(root / "keys")
     text = f"""# Written by `make demo` (pipeline/nightly/demo.py); see kerb.example.toml for every option.
 [network]
 osm = {json.dumps(str(osm))}
@@ -68,6 +72,7 @@ report = "reports"
 
 [export]
 folder = "exports"
+key = "keys/{KEY_NAME}"
 """
     cfg = root / "kerb.toml"
     cfg.write_text(text)

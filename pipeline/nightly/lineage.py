@@ -75,12 +75,8 @@ def sidecar_path(export_path: str | os.PathLike) -> Path:
 
 def write_sidecar(export_path: str | os.PathLike, payload: dict) -> Path:
     """Write the lineage sidecar of an export atomically (temporary name, fsync, rename)."""
+    from pipeline.safeio import write_atomic
+
     dst = sidecar_path(export_path)
-    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(payload, f, indent=2, sort_keys=True, default=str)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, dst)
-    return dst
+    data = (json.dumps(payload, indent=2, sort_keys=True, default=str) + "\n").encode()
+    return write_atomic(dst, data, owned_magic=b"{")  # mkstemp + rename, never through a symlink

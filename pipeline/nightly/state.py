@@ -27,6 +27,9 @@ from pipeline.ingest.files import file_sha256
 VOLATILE_COLUMNS = frozenset({
     "run_id", "schedule_run_id", "ingested_at", "created_at", "updated_at", "exported_at",
     "started_at", "ended_at", "mtime_ns", "export_sha256", "wall_s",
+    # how many times a file was exported (a kill before the nightly's bookkeeping commit makes one
+    # more) and the id of a key made afresh by every `make demo`
+    "export_version", "key_id",
 })
 #: Rows that carry a wall-clock time in key/value tables (left out of checksums).
 VOLATILE_ROWS = {"network_meta": "key NOT IN ('built_at')"}

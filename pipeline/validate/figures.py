@@ -23,9 +23,15 @@ _COLOURS = {"none_opt": "#7f7f7f", "average": "#1f77b4", "max": "#ff7f0e", "robu
 
 
 def _save(fig, path: Path) -> Path:
+    import io
+
+    from pipeline.safeio import write_atomic
+
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=90, format="png")
     plt.close(fig)
+    write_atomic(path, buf.getvalue(), owned_magic=b"\x89PNG")  # no symlink followed, no foreign file replaced
     return path
 
 

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from pipeline.safeio import write_atomic
 from pipeline.validate import figures as fig
 from pipeline.validate.stage import ROUTE_PREFIX
 from pipeline.validate.strategies import STRATEGIES, sweep_budgets
@@ -207,7 +208,7 @@ def write_report(con, report_dir: Path, out: dict, summary: pd.DataFrame, seg: p
     assets = leaflet_assets()
     if assets is not None:
         page = offline_folium_html(folium_map(lines, dens, net), assets)
-        (report_dir / "map.html").write_text(page)
+        write_atomic(report_dir / "map.html", page.encode(), owned_magic=page.encode()[:9])
         iframe = (f'<iframe id="map" title="map" style="width:100%;height:520px;border:1px solid #ccc" '
                   f'srcdoc="{html.escape(page, quote=True)}"></iframe>')
     else:
@@ -244,5 +245,6 @@ segment entry; {out['runs']} runs ({out['runs_failed']} failed, {out['runs_not_a
 </body></html>
 """
     path = report_dir / "report.html"
-    path.write_text(doc)
+    # never through a planted symlink, never over a FIFO/device or a file kerb did not write
+    write_atomic(path, doc.encode(), owned_magic=b"<!DOCTYPE html>")
     return path
