@@ -79,10 +79,11 @@ def test_candump_long_line_quarantined_both_paths(con, tmp_path):
     smap.write_text(TEST_MAP)
     msgs = can_messages(cantools.database.load_file(str(dbc)), n_s=5)
     f = write_candump(tmp_path / "bus.log", msgs)
-    f.write_bytes(f.read_bytes() + b"(1.0) can0 1" + b"0" * (100 << 10) + b"\n" + f.read_bytes()[:0])
+    f.write_bytes(f.read_bytes() + b"(1.0) can0 1" + b"0" * (100 << 10) + b"\n")
     with limits(**SMALL):
         out = ingest_can(con, [f], vehicle="car", dbc=dbc, signals=smap)
     assert out["frames_read"] == len(msgs) and out["rows_bad"] == 1
+    assert "line longer than 65536 bytes" in _quarantine(con)[0][1]
     f2 = tmp_path / "bus2.log"
     f2.write_bytes(f.read_bytes() + b"\n")  # another sha; through the streaming (python-can) path
     old = can_mod.FAST_PATH_MAX_BYTES

@@ -25,7 +25,7 @@ from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest.can_candump import parse_candump
 from pipeline.ingest.can_decode import FrameArrays, decode_arrays, frames_from_messages
 from pipeline.ingest.signals import SignalMap
-from pipeline.ingest.textio import Source, open_binary, source_name
+from pipeline.ingest.textio import Source, bad_line_reason, open_binary, source_name
 
 #: Largest candump log (decompressed) parsed whole by the numpy path; larger ones stream
 #: through python-can, so memory stays bounded whatever the file.
@@ -76,7 +76,7 @@ class _CandumpLines:
             if _CANDUMP.match(s):
                 yield s
             else:
-                self.bad.append((n, "not a candump frame line", s[:500]))
+                self.bad.append((n, bad_line_reason(s, "not a candump frame line"), s[:500]))
 
     def close(self):
         self.text.close()

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.ingest.can_decode import ERROR_FRAME, FrameArrays
+from pipeline.ingest.textio import bad_line_reason
 
 #: Lines parsed per numpy pass (bounds the temporary (lines x width) byte matrices).
 CHUNK_LINES = 1 << 18
@@ -138,7 +139,7 @@ def _chunk(buf, raw, starts, ends, first_line, rows_bad) -> dict:
             continue
         if _CANDUMP.match(s):
             raise _Slow()
-        rows_bad.append((first_line + i + 1, "not a candump frame line", s[:500]))
+        rows_bad.append((first_line + i + 1, bad_line_reason(s, "not a candump frame line"), s[:500]))
 
     g = np.flatnonzero(ok)
     ts, ts_w, dig, dot = ts[g], ts_w[g], dig[g], dot[g]

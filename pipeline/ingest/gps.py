@@ -19,8 +19,8 @@ import pandas as pd
 from pipeline.constructs.ingest import RawChunk
 from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest import textio
-from pipeline.ingest.textio import (CHUNK_ROWS, OVERLONG, Source, check_header_width, head_bytes, norm_name, open_binary,
-                                    sniff_delimiter, source_name)
+from pipeline.ingest.textio import (CHUNK_ROWS, OVERLONG, Source, bad_line_reason, check_header_width, head_bytes,
+                                    norm_name, open_binary, sniff_delimiter, source_name)
 
 FORMATS = ("csv", "gpx", "parquet", "fcd", "ved")
 
@@ -160,10 +160,8 @@ def read_csv(source: Source, columns: dict | None = None, chunk_rows: int = CHUN
         invalid: dict[int, tuple[str, str]] = {}
 
         def on_invalid(row):
-            if row.text.startswith(OVERLONG.decode()):
-                invalid[row.number] = (f"line longer than {textio.LIMITS.max_line_bytes} bytes (not read)", row.text)
-            else:
-                invalid[row.number] = (f"expected {width} fields, found {row.actual_columns}", row.text[:1000])
+            invalid[row.number] = (bad_line_reason(row.text, f"expected {width} fields, found {row.actual_columns}"),
+                                   row.text[:1000])
             return "skip"
 
         try:

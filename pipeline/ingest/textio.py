@@ -39,6 +39,11 @@ CHUNK_ROWS = 100_000
 OVERLONG = b"#kerb: line longer than the line cap - not read"  # no delimiter in it: one field
 
 
+def bad_line_reason(text: str, default: str) -> str:
+    """The quarantine reason of an unparsable line: says so when it was a line over the cap."""
+    return f"line longer than {LIMITS.max_line_bytes} bytes (not read)" if text.startswith(OVERLONG.decode()) else default
+
+
 @dataclass(frozen=True)
 class Limits:
     """Caps on what one input file may make a reader hold (see the module docstring)."""
@@ -227,7 +232,7 @@ def iter_csv_rows(source: Source) -> Iterator[tuple[int, list[str] | None, str |
             if not fields or (len(fields) == 1 and fields[0].strip() == ""):
                 continue
             if fields[0].startswith(marker):
-                yield reader.line_num, None, f"line longer than {LIMITS.max_line_bytes} bytes (not read)"
+                yield reader.line_num, None, bad_line_reason(fields[0], "")
                 continue
             if len(fields) > LIMITS.max_columns:
                 yield reader.line_num, None, f"{len(fields)} fields (at most {LIMITS.max_columns})"
