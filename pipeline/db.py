@@ -73,6 +73,14 @@ def ensure_schema(con: duckdb.DuckDBPyConnection) -> None:
         con.execute(f.read_text())
 
 
+def db_files(con) -> list[str]:
+    """The database file(s) behind ``con`` and their WAL: what no export or report may replace."""
+    out = []
+    for (path,) in con.execute("SELECT path FROM duckdb_databases() WHERE path IS NOT NULL").fetchall():
+        out += [path, path + ".wal"]
+    return out
+
+
 def _lock_wait_s() -> float:
     """``KERB_LOCK_WAIT_S`` (default 30): seconds a writer waits for the database lock."""
     raw = os.environ.get("KERB_LOCK_WAIT_S", "30")

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.db import stage_run, table_exists
+from pipeline.db import db_files, stage_run, table_exists
 from pipeline.errors import KerbError
 from pipeline import carfile
 from pipeline.safeio import check_id, check_target
@@ -59,14 +59,6 @@ def _payload(rows: list) -> tuple[bytes, str, int]:
     return body, kind, len(origins)
 
 
-def _db_files(con) -> list[str]:
-    """The database file(s) behind ``con`` (never to be replaced by an export)."""
-    out = []
-    for (path,) in con.execute("SELECT path FROM duckdb_databases() WHERE path IS NOT NULL").fetchall():
-        out += [path, path + ".wal"]
-    return out
-
-
 def _next_version(con, vehicle: str, out: Path) -> int:
     """One more than both the stored version and the version of the file being replaced."""
     row = con.execute("SELECT export_version FROM export_versions WHERE vehicle_id = ?", [vehicle]).fetchone()
@@ -102,7 +94,7 @@ def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | Non
         Path, size in bytes, origins, problem, fingerprint, payload SHA-256, version, key id.
     """
     check_id(vehicle, "--vehicle")
-    protect = _db_files(con)
+    protect = db_files(con)
     check_target(out, protect, owned_magic=carfile.MAGIC)
     if key is not None and not hasattr(key, "sign"):
         from pipeline.keys import load_private_key

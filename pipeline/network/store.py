@@ -150,13 +150,18 @@ def export_segments(con: duckdb.DuckDBPyConnection, out_path) -> dict:
     dict
         ``out, segments, bytes``.
     """
+    import io
+
+    from pipeline.safeio import write_atomic
+
     out = Path(out_path)
     gdf = segments_frame(con)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        gdf.to_parquet(out, index=False)
-    except OSError as e:
-        raise KerbError(f"{out}: cannot write ({e.strerror or e})") from None
+    buf = io.BytesIO()
+    gdf.to_parquet(buf, index=False)
+    # like the schedule export: never over the database, a device/FIFO, a symlink or a non-Parquet file
+    from pipeline.db import db_files
+
+    write_atomic(out, buf.getvalue(), protect=db_files(con), owned_magic=b"PAR1")
     return {"out": str(out), "segments": int(len(gdf)), "bytes": out.stat().st_size}
 
 
