@@ -14,7 +14,7 @@ from cli.apps import app
 from cli.common import STATE
 
 # Command modules register their commands on the groups in cli.apps when imported.
-from cli import network, ingest, simulate, match, mine, plan, validate, export, runs, nightly  # noqa: E402,F401
+from cli import network, ingest, simulate, match, mine, plan, validate, export, runs, nightly, vehicle_run  # noqa: E402,F401,E501
 
 
 def _lift_global_options(argv: list[str]) -> list[str]:

@@ -36,7 +36,7 @@ def network_fingerprint(con) -> str:
     return from_segments(con)
 
 
-def _payload(rows: list) -> tuple[bytes, str, int]:
+def _payload(rows: list, sections: dict[str, bytes] | None = None) -> tuple[bytes, str, int]:
     origins = sorted({r[0] for r in rows})
     pos = {s: k for k, s in enumerate(origins)}
     m = len(origins) * HOURS
@@ -52,8 +52,11 @@ def _payload(rows: list) -> tuple[bytes, str, int]:
     arrays = a.astype("<f8").tobytes() + c.astype("<f8").tobytes()
     if not seen.all():
         raise KerbError(f"schedules incomplete: {int((~seen).sum())} origin×hour rows missing (rerun `kerb plan`)")
-    index = json.dumps({"origins": origins, "hours": HOURS, "kind": kind}, separators=(",", ":")).encode()
-    body = struct.pack("<I", len(index)) + index + arrays
+    idx = {"origins": origins, "hours": HOURS, "kind": kind}
+    if sections:  # car-side sections (#18: geometry), appended after the arrays in this order
+        idx["sections"] = [[name, len(b)] for name, b in sections.items()]
+    index = json.dumps(idx, separators=(",", ":")).encode()
+    body = struct.pack("<I", len(index)) + index + arrays + b"".join((sections or {}).values())
     return zlib.compress(body, 9), kind, len(origins)
 
 
@@ -90,7 +93,11 @@ def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | Non
             "WHERE vehicle_id = ? AND problem = ?", [vehicle, problem]).fetchall()
         energy = con.execute("SELECT any_value(energy) FROM schedules WHERE vehicle_id = ? AND problem = ?",
                              [vehicle, problem]).fetchone()[0]
-        payload, kind, n_origins = _payload(rows)
+        # -- #18 hook: the geometry the car locates itself on (plan's segments + successors) --
+        from pipeline.car.geometry import encode as encode_geometry
+
+        geometry = encode_geometry(con, {r[0] for r in rows}) if table_exists(con, "segments") else None
+        payload, kind, n_origins = _payload(rows, {"geometry": geometry} if geometry else None)
         header = {
             "format": "kerb-vehicle-schedule", "schema_version": SCHEMA_VERSION, "vehicle_id": vehicle,
             "network_fingerprint": network_fingerprint(con), "problem": problem, "energy": energy or "mean",
@@ -114,4 +121,4 @@ def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | Non
         rec.message = f"{out}: {len(data)} bytes, {n_origins} origins"
     return {"path": str(out), "bytes": len(data), "vehicle": vehicle, "problem": problem, "origins": n_origins,
             "rows": len(rows), "network_fingerprint": header["network_fingerprint"],
-            "payload_sha256": header["payload_sha256"]}
+            "payload_sha256": header["payload_sha256"], "geometry_bytes": len(geometry or b"")}

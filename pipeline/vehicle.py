@@ -62,6 +62,7 @@ class VehicleSchedule:
         self.kind = kind
         self.hours = int(header["hours"])
         self._t = table
+        self.sections: dict[str, bytes] = {}   # name -> bytes of the payload's extra sections
 
     @classmethod
     def load(cls, path) -> "VehicleSchedule":
@@ -116,9 +117,16 @@ class VehicleSchedule:
         a, off = _arr("d", body, m, off)
         c, off = _arr("d", body, m, off)
         table = {s: tuple((a[o * H + h], c[o * H + h]) for h in range(H)) for o, s in enumerate(origins)}
+        sections = {}
+        for name, size in index.get("sections", []):  # car-side sections (#18: geometry)
+            if off + int(size) > len(body):
+                raise ScheduleFileError(f"{path}: payload shorter than its index says (section {name})")
+            sections[str(name)], off = bytes(body[off:off + int(size)]), off + int(size)
         if off != len(body):
             raise ScheduleFileError(f"{path}: payload longer than its index says")
-        return cls(header, table, kind)
+        sched = cls(header, table, kind)
+        sched.sections = sections
+        return sched
 
     def __contains__(self, segment: str) -> bool:
         return segment in self._t

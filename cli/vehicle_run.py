@@ -1,0 +1,72 @@
+"""``kerb vehicle run``: the car-side loop on the export alone (thin layer over pipeline.car).
+
+Imports no DuckDB, pandas or numpy: what runs here is what would run on the car.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from cli.apps import vehicle_app
+from cli.common import fail
+
+
+@vehicle_app.command("run")
+def run(file: Path = typer.Argument(..., help="Exported schedule file."),
+        public_key: Optional[Path] = typer.Option(None, "--public-key", help="The signing key's public half."),
+        state: Optional[Path] = typer.Option(None, help="The car's state file (last accepted export version)."),
+        gps: str = typer.Option(..., help="NMEA 0183, gpsd JSON or kerb GPS CSV: a file, '-', a FIFO, a serial "
+                                          "device or a pyserial URL (loop://, socket://127.0.0.1:PORT)."),
+        can: Optional[str] = typer.Option(None, help="candump log (file, '-' or FIFO) with the battery frames."),
+        dbc: Optional[Path] = typer.Option(None, help="DBC of the CAN bus."),
+        signals: Optional[Path] = typer.Option(None, help="Signal map (TOML) naming the DBC's signals."),
+        energy: Optional[str] = typer.Option(None, help="Plain energy feed: CSV t,energy_used_kwh (instead of CAN)."),
+        budget_kwh: Optional[float] = typer.Option(None, help="Trip budget when the export states none (kWh)."),
+        out: Optional[str] = typer.Option(None, help="'-' (stdout), unix:PATH or tcp:127.0.0.1:PORT."),
+        realtime: bool = typer.Option(False, help="Replay recorded files at their timestamps' pace."),
+        stale_gps_s: float = typer.Option(10.0, help="No fix for this long: hybrid, reason stale_gps."),
+        step_s: float = typer.Option(1.0, help="Look-ahead step: the GPS stream's fix interval (s)."),
+        ) -> None:
+    """The car-side loop: one JSON decision line per GPS fix (and per stale-GPS event)."""
+    from pipeline.car.loop import SinkError, open_sink
+    from pipeline.car.loop import run as run_loop
+    from pipeline.car.runtime import RuntimeConfig
+    from pipeline.car.session import open_session
+    from pipeline.car.streams import SourceError
+
+    if stale_gps_s <= 0 or step_s <= 0:
+        fail("--stale-gps-s and --step-s must be > 0")
+    if can and not dbc:
+        fail("--can needs --dbc (and usually --signals)")
+    try:
+        write = open_sink(out)
+    except SinkError as e:
+        fail(str(e))
+    try:
+        sess = open_session(file, gps, public_key=public_key, state=state, can=can, dbc=dbc, signals=signals,
+                            energy=energy, budget_kwh=budget_kwh,
+                            config=RuntimeConfig(stale_gps_s=stale_gps_s, step_s=step_s))
+    except SourceError as e:
+        fail(str(e))
+    for w in sess.warnings:
+        sys.stderr.write(f"kerb: warning: {w}\n")
+    try:
+        stats = run_loop(sess.runtime, sess.fixes, sess.readings, write, live=sess.live, realtime=realtime)
+    except (BrokenPipeError, ConnectionError) as e:
+        fail(f"the decision stream's reader went away ({e})", 3)
+    except KeyboardInterrupt:
+        raise
+    except Exception as e:  # a reader thread's failure: the decisions so far stand, say what broke
+        fail(f"input stream failed: {type(e).__name__}: {e}", 3)
+    g = sess.gps_stats
+    if g.skipped:
+        sys.stderr.write(f"kerb: warning: --gps {gps}: {g.skipped} line(s) skipped (first: {g.first_problem})\n")
+    if stats.fixes == 0:
+        fail(f"--gps {gps}: no usable fix ({g.format or 'empty stream'}"
+             f"{'; ' + g.first_problem if g.first_problem else ''})")
+    if sess.runtime.policy is None:
+        fail(f"{file}: {sess.runtime.error} (every decision was hybrid)")

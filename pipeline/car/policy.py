@@ -1,0 +1,117 @@
+"""The export as the runtime sees it: verified file -> plan, geometry and budget, behind one seam.
+
+The runtime never talks to :mod:`pipeline.vehicle` (or the signed container) directly: it asks a
+:class:`Policy` for ``decide(segment, remaining_kwh, hour, prefix)``, the trip budget and the
+geometry section. :func:`load_policy` is the one place that knows how the file is read and
+verified, so a new file layout (a trip-aware policy, a signed container) changes this module
+only.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from pipeline.car.geometry import Geometry, GeometryError, decode
+
+
+class PolicyError(Exception):
+    """The export cannot be used: the runtime answers ``hybrid`` (reason ``invalid_export``)."""
+
+
+@dataclass
+class Policy:
+    """A loaded export.
+
+    Attributes
+    ----------
+    schedule : object
+        The loaded schedule (``decide(segment, E, hour, prefix)`` or ``x(segment, E, hour)``).
+    geometry : Geometry
+    budget_kwh : float or None
+        EV energy for one trip (from the export's settings, else the one given to the loader).
+    header : dict
+    """
+
+    schedule: object
+    geometry: Geometry
+    budget_kwh: float | None
+    header: dict
+
+    def __post_init__(self):
+        self._trip_aware = callable(getattr(self.schedule, "decide", None))
+
+    def covers(self, segment: str) -> bool:
+        """True when the plan has an answer for ``segment`` (else it is a successor only)."""
+        try:
+            return segment in self.schedule
+        except TypeError:
+            return True
+
+    def decide(self, segment: str, remaining_kwh: float, hour: int, prefix: Sequence[str]) -> float:
+        """EV fraction in [0, 1] (raises for a segment the plan does not cover)."""
+        if self._trip_aware:
+            x = self.schedule.decide(segment, remaining_kwh, hour, list(prefix))
+        else:
+            x = self.schedule.x(segment, remaining_kwh, hour)
+        x = float(x)
+        if not math.isfinite(x):
+            raise PolicyError(f"the plan answered {x!r} on {segment}")
+        return 0.0 if x <= 0.0 else (1.0 if x >= 1.0 else x)
+
+
+def _budget(header: dict, schedule) -> float | None:
+    """The trip budget the export states (header ``budget_kwh`` or ``settings.budget_kwh``)."""
+    for src in (getattr(schedule, "settings", None), header.get("settings"), header):
+        if isinstance(src, dict) and src.get("budget_kwh") is not None:
+            return float(src["budget_kwh"])
+    return None
+
+
+def load_policy(path, public_key=None, state=None, budget_kwh: float | None = None) -> Policy:
+    """Read, verify and unpack an export for the runtime.
+
+    Parameters
+    ----------
+    path : path
+        The export file.
+    public_key : path, optional
+        The signing key's public half (verified by the signed container when it is present).
+    state : path, optional
+        The car's state file (last accepted version).
+    budget_kwh : float, optional
+        Used only when the export states no budget.
+
+    Raises
+    ------
+    PolicyError
+        Whatever makes the file unusable, in one line.
+    """
+    try:
+        sched = _load_schedule(path, public_key, state)
+    except PolicyError:
+        raise
+    except Exception as e:  # every loader error (and any bug in it) means "no usable plan"
+        raise PolicyError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
+    header = dict(getattr(sched, "header", {}) or {})
+    raw = (getattr(sched, "sections", None) or {}).get("geometry")
+    if not raw:
+        raise PolicyError(f"{path}: the export has no geometry section (re-export with this kerb)")
+    try:
+        geo = decode(raw)
+    except GeometryError as e:
+        raise PolicyError(f"{path}: {e}") from None
+    b = _budget(header, sched)
+    if b is None:
+        b = budget_kwh
+    if b is not None and not (math.isfinite(b) and b >= 0):
+        raise PolicyError(f"{path}: trip budget {b!r} is not a non-negative number")
+    return Policy(sched, geo, b, header)
+
+
+def _load_schedule(path, public_key, state):
+    """The one line that knows the file layout (swap here for the signed container)."""
+    from pipeline.vehicle import VehicleSchedule
+
+    return VehicleSchedule.load(path)
