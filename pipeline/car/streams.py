@@ -192,6 +192,7 @@ def _nmea(lines: Iterable[str], stats: StreamStats, offset: int) -> Iterator[Fix
 
     day: date | None = None
     seen_rmc = False
+    n_gga = 0
     last_t = None
     for n, line in enumerate(lines, start=offset + 1):
         s = line.strip()
@@ -212,7 +213,12 @@ def _nmea(lines: Iterable[str], stats: StreamStats, offset: int) -> Iterator[Fix
                     stats.skip(n, "RMC without a valid fix")
                     continue
                 spd = float(msg.spd_over_grnd) * KNOT_MS if msg.spd_over_grnd not in (None, "") else None
-            elif kind == "GGA" and not seen_rmc:  # GGA only when the receiver sends no RMC
+            elif kind == "GGA" and not seen_rmc:
+                # GGA (no date) only when the receiver sends no RMC: a receiver sending both sends
+                # an RMC within the first epochs, so the first two GGAs wait for it.
+                n_gga += 1
+                if n_gga <= 2:
+                    continue
                 if not msg.gps_qual or msg.timestamp is None:
                     stats.skip(n, "GGA without a fix")
                     continue

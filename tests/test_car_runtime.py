@@ -1,0 +1,248 @@
+"""The car runtime on a simulated Helsinki history (SUMO drives, kerb's GPS CSV + candump), planned
+and exported by the normal chain: segment choice against the simulator's truth, the decision
+stream's contract, the budget guard, and every fault answered ``hybrid`` with its reason."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import socket
+import threading
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from tests.car_fixtures import BUDGET, build_export
+from tests.conftest import run_kerb
+
+KEYS = {"t", "segment_id", "x", "mode", "energy_left_kwh", "reason"}
+
+
+@pytest.fixture(scope="module")
+def world(helsinki_network, tmp_path_factory):
+    w = build_export(helsinki_network, tmp_path_factory.mktemp("car"))
+    w["day"] = sorted((w["sim"] / "gps").glob("*.csv"))[0]
+    w["can"] = w["sim"] / "can" / (w["day"].stem + ".log")
+    return w
+
+
+def _run(world, gps_text: str | None = None, can_text: str | None = None, export=None, **kw):
+    """The runtime through the library (same wiring as the CLI), decisions as dicts."""
+    from pipeline.car.loop import run
+    from pipeline.car.session import open_session
+
+    gps_lines = io.StringIO(gps_text if gps_text is not None else world["day"].read_text())
+    can_lines = io.StringIO(can_text if can_text is not None else world["can"].read_text())
+    s = open_session(export or world["export"], "-", gps_lines=gps_lines, can_lines=can_lines,
+                     dbc=world["sim"] / "kerb_phev.dbc", signals=world["sim"] / "kerb_phev_signals.toml",
+                     budget_kwh=BUDGET, **kw)
+    out: list[dict] = []
+    run(s.runtime, s.fixes, s.readings, lambda line: out.append(json.loads(line)))
+    return out, s
+
+
+def _rows(world) -> list[dict]:
+    with open(world["day"]) as f:
+        return list(csv.DictReader(f))
+
+
+def _csv(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=["vehicle_id", "t", "lat", "lon", "speed_kmh"], lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    return buf.getvalue()
+
+
+def _true_segment_at(world, times: pd.Series) -> list:
+    truth = world["truth"]
+    out = []
+    for t in pd.to_datetime(times, unit="s", utc=True):
+        hit = truth[(truth["t_enter"] <= t) & (truth["t_exit"] >= t)]
+        out.append(set(hit["segment_id"]))
+    return out
+
+
+def test_cli_replay_contract_and_segment_choice(world, tmp_path):
+    cp = run_kerb("vehicle", "run", str(world["export"]), "--gps", str(world["day"]), "--can", str(world["can"]),
+                  "--dbc", str(world["sim"] / "kerb_phev.dbc"), "--signals", str(world["sim"] / "kerb_phev_signals.toml"),
+                  "--budget-kwh", str(BUDGET))
+    assert cp.returncode == 0, cp.stderr
+    rows = [json.loads(line) for line in cp.stdout.splitlines()]
+    fixes = _rows(world)
+    assert all(KEYS <= set(r) for r in rows)
+    assert all(r["mode"] in ("ev", "hybrid") for r in rows)
+    on_fix = [r for r in rows if r["reason"] != "stale_gps"]
+    assert len(on_fix) == len(fixes)  # one decision per fix
+    # Segment choice against the simulator's truth (the fix time inside a true segment's span).
+    truth = _true_segment_at(world, pd.Series([r["t"] for r in on_fix]))
+    judged = [(r["segment_id"], tr) for r, tr in zip(on_fix, truth) if tr]
+    share = sum(s in tr for s, tr in judged) / len(judged)
+    assert share >= 0.85, share
+    # EV only where the plan gives a fraction, and only while energy is left.
+    ev = [r for r in rows if r["mode"] == "ev"]
+    assert ev and all(r["energy_left_kwh"] > 0 for r in ev)
+    assert all(r["x"] > 0 for r in ev if r["reason"] == "plan")
+    assert {r["reason"] for r in ev} <= {"plan", "lookahead"}
+    # The day holds several trips: each one starts with the whole budget.
+    starts = [r for r, prev in zip(on_fix[1:], on_fix) if r["t"] - prev["t"] > 300]
+    assert starts and all(abs(r["energy_left_kwh"] - BUDGET) < 0.01 for r in starts)
+
+
+def test_budget_never_exceeded_in_closed_loop(world):
+    """The energy feed follows the runtime's own modes (EV draws, hybrid does not): used <= budget."""
+    from pipeline.car.runtime import CarRuntime
+    from pipeline.car.policy import load_policy
+    from pipeline.car.streams import Fix
+
+    pol = load_policy(world["export"], budget_kwh=BUDGET)
+    rt = CarRuntime(pol)
+    used, draw = 0.0, 0.004  # kWh per EV second: the budget lasts 55 s of EV driving
+    n_ev = 0
+    for r in _rows(world):
+        t = pd.Timestamp(r["t"]).timestamp()
+        rt.on_energy(t, used)
+        d = rt.on_fix(Fix(t, float(r["lat"]), float(r["lon"]), float(r["speed_kmh"]) / 3.6))
+        if d["mode"] == "ev":
+            used += draw
+            n_ev += 1
+        if d["reason"] == "budget_spent":
+            break
+    assert n_ev > 10 and used <= BUDGET + 1e-9
+    assert rt.spent
+
+
+def test_gps_gap_of_60_s_is_stale(world):
+    rows = _rows(world)
+    cut = [r for r in rows if not (60 < (pd.Timestamp(r["t"]) - pd.Timestamp(rows[0]["t"])).total_seconds() <= 120)]
+    out, _ = _run(world, _csv(cut))
+    stale = [d for d in out if d["reason"] == "stale_gps"]
+    assert len(stale) >= 1 and all(d["mode"] == "hybrid" for d in stale)
+    t0 = pd.Timestamp(rows[0]["t"]).timestamp()
+    assert abs(stale[0]["t"] - (t0 + 60 + 10)) < 1.5  # 10 s after the last fix before the gap
+    after = [d for d in out if d["t"] > t0 + 121][:30]
+    assert sum(d["segment_id"] is not None for d in after) >= 25  # re-located after the gap
+
+
+def test_fix_500_m_off_is_an_outlier(world):
+    rows = _rows(world)
+    k = 40
+    bad = dict(rows[k], lat=f"{float(rows[k]['lat']) + 500 / 111_320:.7f}")
+    out, _ = _run(world, _csv(rows[:k] + [bad] + rows[k + 1:]))
+    t_bad = pd.Timestamp(bad["t"]).timestamp()
+    d = next(d for d in out if abs(d["t"] - t_bad) < 1e-6 and d["reason"] != "stale_gps")
+    assert d["mode"] == "hybrid" and d["reason"] == "gps_outlier" and d["segment_id"] is None
+    nxt = next(d for d in out if d["t"] > t_bad)
+    assert nxt["segment_id"] is not None  # the track goes on where it was
+
+
+def test_car_off_the_plan_then_relocks(world):
+    """A detour 1.5 km east of every planned segment: off_plan there, back on the plan after."""
+    rows = _rows(world)
+    a, b = 60, 120
+    shifted = [dict(r, lon=f"{float(r['lon']) + 1500 / 55_500:.7f}") for r in rows[a:b]]
+    # Let the car drive there and back at a believable pace: stretch the time stamps.
+    out, _ = _run(world, _csv(rows[:a] + shifted + rows[b:]))
+    ts = [pd.Timestamp(r["t"]).timestamp() for r in rows]
+    mid = [d for d in out if ts[a + 5] <= d["t"] <= ts[b - 1]]
+    assert mid and all(d["mode"] == "hybrid" for d in mid)
+    assert sum(d["reason"] == "off_plan" for d in mid) >= 0.9 * len(mid)
+    back = [d for d in out if ts[b + 3] <= d["t"] <= ts[b + 20]]
+    assert sum(d["segment_id"] is not None and d["reason"] != "off_plan" for d in back) >= 0.8 * len(back)
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate"])
+def test_altered_or_truncated_export_is_hybrid(world, tmp_path, damage):
+    raw = bytearray(world["export"].read_bytes())
+    if damage == "flip":
+        raw[-10] ^= 0x40
+    else:
+        raw = raw[: len(raw) // 2]
+    bad = tmp_path / "bad.kerb"
+    bad.write_bytes(bytes(raw))
+    out, s = _run(world, export=bad)
+    assert out and all(d["mode"] == "hybrid" for d in out)
+    assert {d["reason"] for d in out} == {"invalid_export", "stale_gps"}  # stale: the gaps between trips
+    assert s.runtime.error and "bad.kerb" in s.runtime.error
+    cp = run_kerb("vehicle", "run", str(bad), "--gps", str(world["day"]), "--budget-kwh", "0.22")
+    assert cp.returncode != 0 and cp.stderr.count("\n") <= 3 and "Traceback" not in cp.stderr
+    assert "bad.kerb" in cp.stderr.splitlines()[-1]
+    lines = [json.loads(x) for x in cp.stdout.splitlines()]
+    assert lines and {d["reason"] for d in lines} == {"invalid_export", "stale_gps"}
+
+
+def test_can_bus_without_the_battery_signal(world):
+    text = world["can"].read_text()
+    no_batt = "".join(line for line in text.splitlines(keepends=True) if " 3B0#" not in line)
+    assert len(no_batt) < len(text)
+    out, _ = _run(world, can_text=no_batt)
+    assert out and all(d["mode"] == "hybrid" for d in out)
+    assert {d["reason"] for d in out if d["segment_id"] is not None and d["reason"] != "off_plan"} == {"no_battery_signal"}
+
+
+def test_dbc_without_battery_signal_real_rav4(world, tmp_path):
+    """The real comma2k19 RAV4 DBC has no HV-battery signals: the runtime says so and stays hybrid."""
+    from tests.conftest import shared_path
+
+    dbc = shared_path("data", "can", "toyota_new_mc_pt.dbc")
+    toml = tmp_path / "rav4.toml"
+    toml.write_text('[signals]\nspeed_kmh = "SPEED.SPEED"\n')
+    from pipeline.car.loop import run
+    from pipeline.car.session import open_session
+
+    s = open_session(world["export"], "-", gps_lines=io.StringIO(world["day"].read_text()),
+                     can_lines=io.StringIO(""), dbc=dbc, signals=toml, budget_kwh=BUDGET)
+    out = []
+    run(s.runtime, s.fixes, s.readings, lambda line: out.append(json.loads(line)))
+    assert "hv_current_a" in s.runtime.energy_missing
+    assert out and all(d["mode"] == "hybrid" for d in out)
+    assert "no_battery_signal" in {d["reason"] for d in out}
+
+
+def test_nmea_on_stdin_and_decisions_to_a_unix_socket(world, tmp_path):
+    """The same trip as NMEA sentences on stdin (a live stream: arrival order, wall clock) with a plain
+    energy feed; decisions to a unix socket the test listens on."""
+    from pipeline.car.streams import nmea_lines
+
+    rows = _rows(world)[:120]
+    nmea = "".join(nmea_lines((pd.Timestamp(r["t"]).timestamp(), float(r["lat"]), float(r["lon"]),
+                               float(r["speed_kmh"]) / 3.6) for r in rows))
+    path = tmp_path / "decisions.sock"
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    srv.bind(str(path))
+    srv.listen(1)
+    got = bytearray()
+
+    def serve():
+        conn, _ = srv.accept()
+        with conn:
+            while chunk := conn.recv(65536):
+                got.extend(chunk)
+
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    energy = tmp_path / "energy.csv"
+    energy.write_text("t,energy_used_kwh\n" + "".join(f"{pd.Timestamp(r['t']).timestamp()},{i * 0.0005}\n"
+                                                      for i, r in enumerate(rows)))
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO
+
+    cp = subprocess.run([sys.executable, "-m", "cli.main", "vehicle", "run", str(world["export"]), "--gps", "-",
+                         "--energy", str(energy), "--budget-kwh", "0.22", "--out", f"unix:{path}"],
+                        input=nmea, capture_output=True, text=True, cwd=REPO, timeout=120)
+    th.join(10)
+    srv.close()
+    assert cp.returncode == 0, cp.stderr
+    dec = [json.loads(x) for x in got.decode().splitlines()]
+    assert len(dec) == len(rows)
+    assert sum(d["segment_id"] is not None for d in dec) >= 0.9 * len(dec)
+    assert all(KEYS <= set(d) for d in dec)
+
+
+def test_output_refuses_a_non_loopback_address(world):
+    cp = run_kerb("vehicle", "run", str(world["export"]), "--gps", str(world["day"]), "--out", "tcp:192.0.2.1:9")
+    assert cp.returncode != 0 and "loopback" in cp.stderr and "Traceback" not in cp.stderr
