@@ -17,7 +17,7 @@ from cli.common import fail
 
 @vehicle_app.command("run")
 def run(file: Path = typer.Argument(..., help="Exported schedule file."),
-        public_key: Optional[Path] = typer.Option(None, "--public-key", help="The signing key's public half."),
+        public_key: Path = typer.Option(..., "--public-key", help="The car's provisioned public key (kerb-signing.pub)."),
         state: Optional[Path] = typer.Option(None, help="The car's state file (last accepted export version)."),
         gps: str = typer.Option(..., help="NMEA 0183, gpsd JSON or kerb GPS CSV: a file, '-', a FIFO, a serial "
                                           "device or a pyserial URL (loop://, socket://127.0.0.1:PORT)."),

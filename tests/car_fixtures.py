@@ -22,6 +22,7 @@ def build_export(network_db: Path, tmp: Path, trips: int = 6, seed: int = 5) -> 
     """Simulate, plan and export; returns paths (db, export, sim folder) and the truth frames."""
     from pipeline.db import connect
     from pipeline.export import export_vehicle
+    from pipeline.keys import init_keys
     from pipeline.mine.stage import mine
     from pipeline.plan.stage import plan
     from pipeline.simulate.run import DriveConfig, simulate_from_db
@@ -54,8 +55,9 @@ def build_export(network_db: Path, tmp: Path, trips: int = 6, seed: int = 5) -> 
         con.executemany("INSERT INTO pedestrian_density VALUES (?, ?, ?, 'test')",
                         [(s, h, float(rng.lognormal(4.0, 1.0))) for s in segs for h in range(24)])
         plan(con, VEHICLE, "expected")
-        out = export_vehicle(con, VEHICLE, tmp / f"{VEHICLE}.kerb")
+        keys = init_keys(tmp / "keys")
+        out = export_vehicle(con, VEHICLE, tmp / f"{VEHICLE}.kerb", key=keys["private_key"])
     finally:
         con.close()
-    return {"db": db, "export": Path(out["path"]), "export_info": out, "sim": tmp / "sim", "truth": truth,
+    return {"db": db, "export": Path(out["path"]), "export_info": out, "public_key": Path(keys["public_key"]), "sim": tmp / "sim", "truth": truth,
             "trips": pd.read_parquet(tmp / "sim" / "truth" / "trips.parquet")}

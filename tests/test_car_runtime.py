@@ -35,6 +35,7 @@ def _run(world, gps_text: str | None = None, can_text: str | None = None, export
 
     gps_lines = io.StringIO(gps_text if gps_text is not None else world["day"].read_text())
     can_lines = io.StringIO(can_text if can_text is not None else world["can"].read_text())
+    kw.setdefault("public_key", world["public_key"])
     s = open_session(export or world["export"], "-", gps_lines=gps_lines, can_lines=can_lines,
                      dbc=world["sim"] / "kerb_phev.dbc", signals=world["sim"] / "kerb_phev_signals.toml",
                      budget_kwh=BUDGET, **kw)
@@ -66,7 +67,8 @@ def _true_segment_at(world, times: pd.Series) -> list:
 
 
 def test_cli_replay_contract_and_segment_choice(world, tmp_path):
-    cp = run_kerb("vehicle", "run", str(world["export"]), "--gps", str(world["day"]), "--can", str(world["can"]),
+    cp = run_kerb("vehicle", "run", str(world["export"]), "--public-key", str(world["public_key"]),
+                  "--gps", str(world["day"]), "--can", str(world["can"]),
                   "--dbc", str(world["sim"] / "kerb_phev.dbc"), "--signals", str(world["sim"] / "kerb_phev_signals.toml"),
                   "--budget-kwh", str(BUDGET))
     assert cp.returncode == 0, cp.stderr
@@ -97,7 +99,7 @@ def test_budget_never_exceeded_in_closed_loop(world):
     from pipeline.car.policy import load_policy
     from pipeline.car.streams import Fix
 
-    pol = load_policy(world["export"], budget_kwh=BUDGET)
+    pol = load_policy(world["export"], world["public_key"], budget_kwh=BUDGET)
     rt = CarRuntime(pol)
     used, draw = 0.0, 0.004  # kWh per EV second: the budget lasts 55 s of EV driving
     n_ev = 0
@@ -166,11 +168,62 @@ def test_altered_or_truncated_export_is_hybrid(world, tmp_path, damage):
     assert out and all(d["mode"] == "hybrid" for d in out)
     assert {d["reason"] for d in out} == {"invalid_export", "stale_gps"}  # stale: the gaps between trips
     assert s.runtime.error and "bad.kerb" in s.runtime.error
-    cp = run_kerb("vehicle", "run", str(bad), "--gps", str(world["day"]), "--budget-kwh", "0.22")
+    cp = run_kerb("vehicle", "run", str(bad), "--public-key", str(world["public_key"]), "--gps", str(world["day"]),
+                  "--budget-kwh", "0.22")
     assert cp.returncode != 0 and cp.stderr.count("\n") <= 3 and "Traceback" not in cp.stderr
     assert "bad.kerb" in cp.stderr.splitlines()[-1]
     lines = [json.loads(x) for x in cp.stdout.splitlines()]
     assert lines and {d["reason"] for d in lines} == {"invalid_export", "stale_gps"}
+
+
+def _signed_export(world, tmp_path, name: str, **kw) -> Path:
+    """Another export of the same vehicle (``key``, ``valid_days`` as ``kerb export``)."""
+    from pipeline.db import connect
+    from pipeline.export import export_vehicle
+
+    con = connect(world["db"])
+    try:
+        return Path(export_vehicle(con, "car1", tmp_path / name, "expected", **kw)["path"])
+    finally:
+        con.close()
+
+
+def test_forged_foreign_key_expired_and_rolled_back_exports_are_hybrid(world, tmp_path):
+    """h-14's container refuses them; the runtime answers hybrid/invalid_export with the reason."""
+    import json as js
+
+    from pipeline.keys import init_keys
+
+    # Forged: every threshold edited, digests recomputed, the old signature kept.
+    raw = world["export"].read_bytes()
+    nl = raw.index(b"\n", 14)
+    hdr = js.loads(raw[14:nl])
+    hdr["vehicle_id"] = "someone-else"
+    from pipeline.carfile import header_digest
+
+    hdr["header_sha256"] = header_digest(hdr)
+    forged = tmp_path / "forged.kerb"
+    forged.write_bytes(raw[:14] + js.dumps(hdr, sort_keys=True, separators=(",", ":")).encode() + raw[nl:])
+    other = init_keys(tmp_path / "other")
+    foreign = _signed_export(world, tmp_path, "foreign.kerb", key=other["private_key"])
+    unsigned = _signed_export(world, tmp_path, "unsigned.kerb")
+    expired = _signed_export(world, tmp_path, "expired.kerb", key=str(world["public_key"]).replace(
+        "kerb-signing.pub", "kerb-signing.key"), valid_days=1e-9)
+    gps = "\n".join(world["day"].read_text().splitlines()[:40]) + "\n"
+    for f, why in ((forged, "signature"), (foreign, "another key"), (unsigned, "unsigned"), (expired, "expired")):
+        out, s = _run(world, gps, export=f)
+        # (stale_gps: the day's CAN log goes on after these 40 fixes)
+        assert out and {d["reason"] for d in out} == {"invalid_export", "stale_gps"}, f
+        assert all(d["mode"] == "hybrid" for d in out)
+        assert why in s.runtime.error, (f, s.runtime.error)
+    # Rollback: the car accepts a newer export (state file moves forward), then refuses the old one.
+    state = tmp_path / "car-state.json"
+    newer = _signed_export(world, tmp_path, "newer.kerb", key=str(world["public_key"]).replace(
+        "kerb-signing.pub", "kerb-signing.key"))
+    out, _ = _run(world, gps, export=newer, state=state)
+    assert "invalid_export" not in {d["reason"] for d in out} and state.exists()
+    out, s = _run(world, gps, state=state)
+    assert {d["reason"] for d in out} == {"invalid_export", "stale_gps"} and "older" in s.runtime.error
 
 
 def test_can_bus_without_the_battery_signal(world):
@@ -193,7 +246,8 @@ def test_dbc_without_battery_signal_real_rav4(world, tmp_path):
     from pipeline.car.session import open_session
 
     s = open_session(world["export"], "-", gps_lines=io.StringIO(world["day"].read_text()),
-                     can_lines=io.StringIO(""), dbc=dbc, signals=toml, budget_kwh=BUDGET)
+                     can_lines=io.StringIO(""), dbc=dbc, signals=toml, budget_kwh=BUDGET,
+                     public_key=world["public_key"])
     out = []
     run(s.runtime, s.fixes, s.readings, lambda line: out.append(json.loads(line)))
     assert "hv_current_a" in s.runtime.energy_missing
@@ -231,7 +285,8 @@ def test_nmea_on_stdin_and_decisions_to_a_unix_socket(world, tmp_path):
 
     from tests.conftest import REPO
 
-    cp = subprocess.run([sys.executable, "-m", "cli.main", "vehicle", "run", str(world["export"]), "--gps", "-",
+    cp = subprocess.run([sys.executable, "-m", "cli.main", "vehicle", "run", str(world["export"]),
+                         "--public-key", str(world["public_key"]), "--gps", "-",
                          "--energy", str(energy), "--budget-kwh", "0.22", "--out", f"unix:{path}"],
                         input=nmea, capture_output=True, text=True, cwd=REPO, timeout=120)
     th.join(10)
@@ -244,5 +299,6 @@ def test_nmea_on_stdin_and_decisions_to_a_unix_socket(world, tmp_path):
 
 
 def test_output_refuses_a_non_loopback_address(world):
-    cp = run_kerb("vehicle", "run", str(world["export"]), "--gps", str(world["day"]), "--out", "tcp:192.0.2.1:9")
+    cp = run_kerb("vehicle", "run", str(world["export"]), "--public-key", str(world["public_key"]),
+                  "--gps", str(world["day"]), "--out", "tcp:192.0.2.1:9")
     assert cp.returncode != 0 and "loopback" in cp.stderr and "Traceback" not in cp.stderr

@@ -77,9 +77,12 @@ def load_policy(path, public_key=None, state=None, budget_kwh: float | None = No
     path : path
         The export file.
     public_key : path, optional
-        The signing key's public half (verified by the signed container when it is present).
+        The signing key's public half: signature, key id and expiry are checked. Without it only
+        the file's digests are (kerb re-reading its own exports, e.g. in a benchmark); the car
+        (``kerb vehicle run``) always passes one.
     state : path, optional
-        The car's state file (last accepted version).
+        The car's state file: an export older than the last accepted one is refused; an
+        accepted one moves the state forward.
     budget_kwh : float, optional
         Used only when the export states no budget.
 
@@ -111,7 +114,15 @@ def load_policy(path, public_key=None, state=None, budget_kwh: float | None = No
 
 
 def _load_schedule(path, public_key, state):
-    """The one line that knows the file layout (swap here for the signed container)."""
+    """The one place that knows the file layout: the signed container of :mod:`pipeline.carfile`
+    read by :mod:`pipeline.vehicle` (signature, key id, expiry, version against the state)."""
+    from pipeline.carfile import load_state, save_state
+    from pipeline.keys import load_public_key
     from pipeline.vehicle import VehicleSchedule
 
-    return VehicleSchedule.load(path)
+    key = load_public_key(public_key) if public_key is not None else None
+    st = load_state(state) if state is not None else {}
+    sched = VehicleSchedule.load(path, key, state=st)
+    if state is not None and st.get("version") != sched.header["version"]:
+        save_state(state, sched.header)  # accepted: older files are refused from now on
+    return sched
