@@ -1,4 +1,4 @@
-"""What the car runs: load an exported schedule file, verify it, answer x(segment, E, hour).
+"""What the car runs: load an exported schedule file, verify it, answer the EV fraction x.
 
 Standard library only (this module may be copied onto the vehicle alone). File layout:
 
@@ -6,20 +6,35 @@ Standard library only (this module may be copied onto the vehicle alone). File l
     line 2   header: one line of JSON               (self-describing, see ``HEADER_KEYS``)
     rest     payload: zlib-compressed bytes         (``payload_bytes`` long, ``payload_sha256``)
 
-Decompressed payload: a 4-byte little-endian length, that many bytes of JSON index
-(``{"origins": [...], "hours": 24, "kind": "closed_form"}``), then packed little-endian
-float64 arrays ``a[O*H]`` and ``c[O*H]`` (row-major: origin, then hour). For every problem
-the car's EV fraction is ``x = 1 if c <= 0 else clamp((E - a) / c, 0, 1)``.
+Decompressed payload: a 4-byte little-endian length, that many bytes of JSON index, then packed
+little-endian arrays. The header's and the index's ``kind`` says which payload follows:
+
+``closed_form`` (Problems 1-3 as planned by ``kerb plan``, blind to the prefix)
+    index ``{"origins": [...], "hours": 24, "kind": "closed_form"}``; float64 ``a[O*H]``,
+    ``c[O*H]`` (row-major: origin, then hour); ``x = 1 if c <= 0 else clamp((E - a)/c, 0, 1)``.
+
+``trie_policy`` (the adaptive budget-safe policy, :mod:`pipeline.plan.policy`; the default)
+    index ``{"kind": "trie_policy", "hours": H, "segments": [...], "nodes": N, "fallback": M,
+    "quantum_kwh": q}``; then ``node_seg`` uint32[N] (index into ``segments``), ``node_up``
+    uint32[N] (n - parent, n + 1 for a first segment), ``node_cost`` float32[N] (c_n kWh),
+    ``node_a`` uint16[N*H] (threshold a_n in units of q, 65535 = never electric), and the Markov
+    fallback ``fb_seg`` uint32[M], ``fb_cost`` float32[M], ``fb_a`` uint16[M*H]. The car keeps
+    the segments driven since ignition (the *prefix*); while the prefix is a path of the stored
+    routes' trie the node's threshold answers, once it leaves them the current segment's fallback
+    threshold does; ``x = 1 if c <= 0 else clamp((E - a)/c, 0, 1)``, which never plans more than
+    the energy left (``x·c <= E - a`` and ``a >= 0``).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import operator
 import sys
 import time
 import zlib
 from array import array
+from typing import NamedTuple
 
 try:  # inside kerb the CLI turns this into one error line; on the car it is a plain Exception
     from pipeline.errors import KerbError as _Base
@@ -33,8 +48,45 @@ HEADER_KEYS = ("format", "schema_version", "vehicle_id", "network_fingerprint", 
                "header_sha256")
 
 
+#: uint16 threshold code of "never electric" in ``trie_policy`` payloads.
+NEVER = 65535
+#: Payload kinds this loader reads.
+KINDS = ("closed_form", "trie_policy")
+
+
 class ScheduleFileError(_Base):
     """The file is not a valid kerb schedule (truncated, altered, wrong version)."""
+
+
+class Decision(NamedTuple):
+    """One answer of :meth:`VehicleSchedule.decision`.
+
+    Attributes
+    ----------
+    x : float
+        EV fraction of the segment being entered, in [0, 1].
+    source : str
+        ``"route"`` (trie node of the stored routes), ``"markov"`` (off the stored routes: the
+        Markov fallback of the segment), ``"origin"`` (a ``closed_form`` file's origin table),
+        ``"unknown"`` (nothing known of the segment: x = 0, the budget is kept) or ``"empty"``
+        (no energy left).
+    threshold_kwh : float or None
+        a: the energy kept for what may follow (inf = never electric here).
+    cost_kwh : float or None
+        c: the planned (conservative) energy of the whole segment in EV mode.
+    """
+
+    x: float
+    source: str
+    threshold_kwh: float | None = None
+    cost_kwh: float | None = None
+
+
+def _clamp(remaining_kwh: float, a: float, c: float) -> float:
+    if c <= 0:
+        return 1.0
+    v = (remaining_kwh - a) / c
+    return 0.0 if v <= 0.0 else (1.0 if v >= 1.0 else v)
 
 
 def header_digest(header: dict) -> str:
@@ -43,8 +95,12 @@ def header_digest(header: dict) -> str:
     return hashlib.sha256(json.dumps(h, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
+#: array type codes of the payload's fixed-size integers (``I`` is 4 bytes on every usual ABI)
+_CODES = {"I": "I" if array("I").itemsize == 4 else "L", "H": "H", "f": "f", "d": "d"}
+
+
 def _arr(code: str, buf: memoryview, n: int, off: int) -> tuple[array, int]:
-    a = array(code)
+    a = array(_CODES[code])
     size = a.itemsize * n
     if off + size > len(buf):
         raise ScheduleFileError("payload shorter than its index says")
@@ -106,46 +162,141 @@ class VehicleSchedule:
 
     @classmethod
     def _parse(cls, header: dict, body: memoryview, path) -> "VehicleSchedule":
-        n = int.from_bytes(body[:4], "little")
-        index = json.loads(bytes(body[4:4 + n]))
-        origins, H, kind = index["origins"], int(index["hours"]), index["kind"]
+        try:
+            n = int.from_bytes(body[:4], "little")
+            index = json.loads(bytes(body[4:4 + n]))
+            kind, H = index["kind"], int(index["hours"])
+        except (ValueError, KeyError, TypeError) as e:
+            raise ScheduleFileError(f"{path}: payload index unreadable ({e})") from None
+        if kind not in KINDS or kind != header.get("kind"):
+            raise ScheduleFileError(f"{path}: unknown payload kind {kind!r} (header says {header.get('kind')!r})")
         off = 4 + n
-        m = len(origins) * H
-        if kind != "closed_form":
-            raise ScheduleFileError(f"{path}: unknown payload kind {kind!r}")
-        a, off = _arr("d", body, m, off)
-        c, off = _arr("d", body, m, off)
-        table = {s: tuple((a[o * H + h], c[o * H + h]) for h in range(H)) for o, s in enumerate(origins)}
+        if kind == "closed_form":
+            origins = index["origins"]
+            m = len(origins) * H
+            a, off = _arr("d", body, m, off)
+            c, off = _arr("d", body, m, off)
+            table = {s: tuple((a[o * H + h], c[o * H + h]) for h in range(H)) for o, s in enumerate(origins)}
+        else:
+            table, off = cls._parse_policy(index, body, off, H, path)
         if off != len(body):
             raise ScheduleFileError(f"{path}: payload longer than its index says")
         return cls(header, table, kind)
 
-    def __contains__(self, segment: str) -> bool:
-        return segment in self._t
+    @staticmethod
+    def _parse_policy(index: dict, body: memoryview, off: int, H: int, path) -> tuple[dict, int]:
+        segs, N, M = index["segments"], int(index["nodes"]), int(index["fallback"])
+        seg, off = _arr("I", body, N, off)
+        up, off = _arr("I", body, N, off)
+        cost, off = _arr("f", body, N, off)
+        a, off = _arr("H", body, N * H, off)
+        fseg, off = _arr("I", body, M, off)
+        fcost, off = _arr("f", body, M, off)
+        fa, off = _arr("H", body, M * H, off)
+        if any(i >= len(segs) for i in seg) or any(i >= len(segs) for i in fseg):
+            raise ScheduleFileError(f"{path}: payload names a segment outside its table")
+        child: dict[tuple[int, str], int] = {}
+        for k in range(N):
+            parent = k - up[k]
+            if parent < -1:
+                raise ScheduleFileError(f"{path}: trie node {k} has a parent before the first node")
+            child[(parent, segs[seg[k]])] = k
+        fallback = {segs[fseg[j]]: j for j in range(M)}
+        return {"child": child, "cost": cost, "a": a, "fb": fallback, "fb_cost": fcost, "fb_a": fa,
+                "q": float(index["quantum_kwh"]), "H": H, "segments": set(segs)}, off
 
-    def x(self, segment: str, remaining_kwh: float, hour: int | None = None) -> float:
-        """EV fraction on ``segment`` with ``remaining_kwh`` left, at ``hour`` (default: now, local).
+    def __contains__(self, segment: str) -> bool:
+        if self.kind == "closed_form":
+            return segment in self._t
+        return segment in self._t["fb"] or (-1, segment) in self._t["child"]
+
+    def _hour(self, hour: int | None) -> int:
+        if hour is None:
+            return time.localtime().tm_hour
+        try:
+            h = operator.index(hour)
+        except TypeError:
+            h = -1
+        if isinstance(hour, bool) or not 0 <= h < self.hours:
+            raise ScheduleFileError(f"hour must be 0..{self.hours - 1}, got {hour!r}")
+        return h
+
+    def decision(self, segment: str, remaining_kwh: float, hour: int | None = None,
+                 prefix=None) -> Decision:
+        """The EV fraction of ``segment`` and where it came from (see :class:`Decision`).
+
+        Parameters
+        ----------
+        segment : str
+            The segment the car is entering.
+        remaining_kwh : float
+            EV energy left of the trip's budget (kWh).
+        hour : int, optional
+            Hour of day 0..23 (default: now, local time).
+        prefix : sequence of str, optional
+            The segments driven since ignition, ending with ``segment`` (default: ``[segment]``,
+            as if the trip started here). Only ``trie_policy`` files use it.
+
+        Returns
+        -------
+        Decision
 
         Raises
         ------
         ScheduleFileError
-            Unknown segment (no stored route passes it) or hour out of range.
+            Hour out of range, a prefix not ending with ``segment``, or (``closed_form``
+            files, whose table is the contract there) a segment no stored route passes.
         """
-        if hour is None:
-            hour = time.localtime().tm_hour
-        try:
-            entry = self._t[segment][hour]
-        except KeyError:
-            raise ScheduleFileError(f"segment {segment!r} is not in the schedule (no stored route passes it)") from None
-        except (IndexError, TypeError):
-            raise ScheduleFileError(f"hour must be 0..{self.hours - 1}, got {hour!r}") from None
-        if hour < 0:
-            raise ScheduleFileError(f"hour must be 0..{self.hours - 1}, got {hour!r}")
-        a, c = entry
-        if c <= 0:
-            return 1.0
-        v = (remaining_kwh - a) / c
-        return 0.0 if v <= 0.0 else (1.0 if v >= 1.0 else v)
+        h = self._hour(hour)
+        if prefix is None:
+            prefix = (segment,)
+        elif not prefix or prefix[-1] != segment:
+            raise ScheduleFileError(f"prefix must end with the segment {segment!r}")
+        t = self._t
+        if self.kind == "closed_form":
+            try:
+                a, c = t[segment][h]
+            except KeyError:
+                raise ScheduleFileError(f"segment {segment!r} is not in the schedule "
+                                        "(no stored route passes it)") from None
+            return Decision(_clamp(remaining_kwh, a, c) if remaining_kwh > 0 else 0.0, "origin", a, c)
+        child, node = t["child"], -1
+        for s in prefix:
+            node = child.get((node, s))
+            if node is None:
+                break
+        if node is not None:
+            code, c, source = t["a"][node * t["H"] + h], t["cost"][node], "route"
+        else:
+            j = t["fb"].get(segment)
+            if j is None:
+                return Decision(0.0, "unknown")
+            code, c, source = t["fb_a"][j * t["H"] + h], t["fb_cost"][j], "markov"
+        if code == NEVER:
+            return Decision(0.0, source, float("inf"), c)
+        a = code * t["q"]
+        if remaining_kwh <= 0:
+            return Decision(0.0, "empty", a, c)
+        return Decision(_clamp(remaining_kwh, a, c), source, a, c)
+
+    def decide(self, segment: str, remaining_kwh: float, hour: int | None = None, prefix=None) -> float:
+        """EV fraction x of ``segment`` with ``remaining_kwh`` left, ``prefix`` driven since
+        ignition, at ``hour``: :meth:`decision`'s ``x`` (the car's call at every segment entry)."""
+        return self.decision(segment, remaining_kwh, hour, prefix).x
+
+    def x(self, segment: str, remaining_kwh: float, hour: int | None = None) -> float:
+        """EV fraction on ``segment`` with ``remaining_kwh`` left, at ``hour`` (default: now, local),
+        as if the trip started on ``segment`` (``prefix = [segment]``).
+
+        Raises
+        ------
+        ScheduleFileError
+            Unknown segment (nothing in the file knows it) or hour out of range.
+        """
+        d = self.decision(segment, remaining_kwh, hour)
+        if d.source == "unknown":
+            raise ScheduleFileError(f"segment {segment!r} is not in the schedule (no stored route passes it)")
+        return d.x
 
 
 def load(path) -> VehicleSchedule:

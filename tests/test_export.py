@@ -56,13 +56,18 @@ def test_roundtrip_matches_table(exported):
     con.close()
 
 
-def test_export_needs_problem_when_several(exported, kerb, tmp_path):
+def test_export_default_is_the_policy_and_problems_choose_schedules(exported, kerb, tmp_path):
     db, _ = exported
-    cp = kerb("export", "--vehicle", "v1", "--out", str(tmp_path / "x.kerb"), db=db)
-    assert cp.returncode == 2 and "--problem" in cp.stderr
+    cp = kerb("export", "--vehicle", "v1", "--out", str(tmp_path / "p.kerb"), "--json", db=db)
+    assert cp.returncode == 0, cp.stderr
+    res = json.loads(cp.stdout)
+    assert res["problem"] == "policy" and res["kind"] == "trie_policy"
+    assert res["bytes"] == (tmp_path / "p.kerb").stat().st_size
     cp = kerb("export", "--vehicle", "v1", "--out", str(tmp_path / "x.kerb"), "--problem", "expected", "--json", db=db)
     assert cp.returncode == 0, cp.stderr
     assert json.loads(cp.stdout)["bytes"] == (tmp_path / "x.kerb").stat().st_size
+    cp = kerb("export", "--vehicle", "v1", "--out", str(tmp_path / "y.kerb"), "--problem", "flow", db=db)
+    assert cp.returncode == 2 and "flow" in cp.stderr and "Traceback" not in cp.stderr
 
 
 def _lookup(kerb, path, *extra):

@@ -219,12 +219,16 @@ def test_allowance_measures_the_wait_before_and_the_head_of_a_traversal(tmp_path
 
 
 def test_missing_or_nan_max_energy_never_reaches_a_plan():
-    from pipeline.validate.data import _repair_max
+    import pandas as pd
+
+    from pipeline.plan.knowledge import _energy_tables
 
     # B's mined ē_max is NaN, C has none: both become ē_mean x the median max/mean ratio (1.5).
-    e_mean = {"A": 0.02, "B": 0.01, "C": 0.04, "D": 0.01}
-    got = _repair_max(e_mean, {"A": 0.03, "B": float("nan"), "D": 0.015})
+    en = pd.DataFrame({"segment_id": ["A", "B", "C", "D"], "mean_kwh": [0.02, 0.01, 0.04, 0.01],
+                       "max_kwh": [0.03, float("nan"), None, 0.015]})
+    _, got, fallback, ratio = _energy_tables(en)
     assert got == pytest.approx({"A": 0.03, "B": 0.015, "C": 0.06, "D": 0.015})
+    assert ratio == pytest.approx(1.5) and fallback == pytest.approx(0.015)
     d = PlanData(routes=ROUTES, e_mean=E, e_max={**{s: 1.5 * v for s, v in E.items()}, "r5": float("nan")},
                  density={s: np.full(24, v) for s, v in D.items()}, fallback_kwh=0.02)
     assert np.isfinite(d.energy(["r5", "nowhere"], "max")).all()

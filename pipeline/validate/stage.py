@@ -28,7 +28,7 @@ from pipeline.progress import step
 from pipeline.validate import data as vdata
 from pipeline.validate.metrics import reductions, run_summary, segment_table, strategy_table
 from pipeline.validate.replay import FractionIndex, HeldOutTrip, replay_runs
-from pipeline.validate.strategies import STRATEGIES, Context, decide_fraction
+from pipeline.validate.strategies import STRATEGIES, Context, decide_fraction, ship
 
 #: Stored routes replayed under Average-Forecast and Robust (Problem 2 figures).
 ROUTE_REPLAYS = 4
@@ -153,6 +153,7 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
         return float(ew[e][h]) if e in ew else 0.0
 
     first_pos: dict[str, dict[str, int]] = {}
+    car: dict = {}  # "shipped": the export of the training knowledge, loaded as the car loads it
 
     def decide(name, trip, seg, prefix, left):
         rest = None
@@ -166,13 +167,15 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
             else:
                 last = max((pos[s] for s in prefix if s in pos), default=-1)
                 rest = [seg] + trip.segments[last + 1:]
-        return decide_fraction(name, pdata, Context(seg, prefix, left, trip.hour, rest))
+        return decide_fraction(name, pdata, Context(seg, prefix, left, trip.hour, rest, car.get("file")))
 
     params = {"vehicle": v, "trips": trips, "budget_kwh": budget_kwh, "seed": seed, "strategies": names,
               "walker_scale": walker_scale, "walker_cap": walker_cap, "guard": guard, "robust_net": robust_net}
     with stage_run(con, "validate", params) as rec:
         w0 = time.perf_counter()
         with tempfile.TemporaryDirectory(prefix="kerb_validate_") as tmp:
+            if "shipped" in names:
+                car["file"], car["facts"] = ship(con, pdata, tmp)
             n_runs = len(todo) * len(names) + sum(len(t.strategies) for t in routes)
             from pipeline.progress import track
 
@@ -193,6 +196,7 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
             "training_trips": len({p.trip_id for p in train}), "held_out_trips": len(todo),
             "skipped_trips": skipped, "route_replays": [t.trip_id for t in routes],
             "robust_allowance": pdata.allowance.facts() if pdata.allowance is not None else None,
+            "shipped_export": car.get("facts"),
             **summarise(summary, seg, names, budget_kwh),
         }
         out["replay"] = {**facts, **out["replay"], "stage_wall_s": round(wall, 2)}

@@ -8,6 +8,11 @@ with the mining stage's back-off to the longest tail some route contains,
 budget (from SUMO's electricity output) and the densities of the trip's hour, and keep only
 x of the current segment.
 
+- ``shipped`` — the headline: the file ``kerb export`` writes (the adaptive budget-safe policy,
+  :mod:`pipeline.plan.policy`), planned from the training knowledge only, written to a temporary
+  file once per validation run (:func:`ship`) and read back through :mod:`pipeline.vehicle` at
+  every segment entry exactly as on the car: ``decide(segment, energy left, trip hour, prefix
+  since ignition)``.
 - ``none_opt`` — the paper's benchmark "None-Opt": no optimisation, the budget spread over the
   predicted remaining route in proportion to the maximum observed ē_s, i.e. one common
   fraction x = E_left / Σ p_s ē_max,s (capped at 1).
@@ -42,11 +47,12 @@ import numpy as np
 
 from pipeline.mine.probability import RouteIndex
 from pipeline.plan.knapsack import solve_knapsack
+from pipeline.plan.knowledge import PlanKnowledge as PlanData  # noqa: F401  (the one planner input)
 from pipeline.plan.problems import RobustLP
-from pipeline.validate.allowance import Allowance
 
 #: Strategy names in report order, with their labels (the paper's names where it has them).
 STRATEGIES = {
+    "shipped": "Shipped (export, as on the car)",
     "none_opt": "None-Opt",
     "average": "Average-Forecast (P1)",
     "max": "Max-Forecast (P1)",
@@ -55,54 +61,6 @@ STRATEGIES = {
     "depleting": "Charge-depleting",
     "oracle": "Oracle (P1, true route)",
 }
-
-
-@dataclass
-class PlanData:
-    """What the online planner knows: the training route store, ē_s and hourly d_s, f_s.
-
-    Attributes
-    ----------
-    routes : list of (route_id, segments, count)
-        Route store built from the training trips only (never the held-out ones).
-    e_mean, e_max : dict
-        Segment -> kWh in EV mode; a segment without an estimate gets ``fallback_kwh``.
-    density, flow : dict
-        Segment -> array of 24 hourly values (persons / relative flow); missing = 0 / 1.
-    allowance : Allowance, optional
-        Per-segment realisation allowance (Robust's reserve); none = 0.
-    """
-
-    routes: list[tuple[str, tuple[str, ...], float]]
-    e_mean: dict[str, float]
-    e_max: dict[str, float]
-    density: dict[str, np.ndarray]
-    flow: dict[str, np.ndarray] = field(default_factory=dict)
-    fallback_kwh: float = 0.02
-    allowance: Allowance | None = None
-    _index: RouteIndex | None = field(default=None, repr=False)
-
-    @property
-    def index(self) -> RouteIndex:
-        """The route store indexed by segment (built once)."""
-        if self._index is None:
-            self._index = RouteIndex(self.routes)
-        return self._index
-
-    def energy(self, segs: Sequence[str], kind: str = "mean") -> np.ndarray:
-        table = self.e_max if kind == "max" else self.e_mean
-        e = np.array([float(table.get(s, self.fallback_kwh)) for s in segs])
-        return np.clip(np.where(np.isfinite(e), e, self.fallback_kwh), 0.0, None)  # never NaN into a plan
-
-    def reserve(self, segment: str) -> float:
-        """Robust's reserve for the realisation error of ``segment`` (kWh)."""
-        return self.allowance.of(segment) if self.allowance is not None else 0.0
-
-    def d(self, segs: Sequence[str], hour: int) -> np.ndarray:
-        return np.array([float(self.density[s][hour]) if s in self.density else 0.0 for s in segs])
-
-    def f(self, segs: Sequence[str], hour: int) -> np.ndarray:
-        return np.array([float(self.flow[s][hour]) if s in self.flow else 1.0 for s in segs])
 
 
 @dataclass
@@ -161,6 +119,25 @@ class Context:
     energy_left_kwh: float       # budget minus EV energy used so far
     hour: int
     true_rest: list[str] | None = None   # oracle only: the true segments from here on
+    car: object = None                   # shipped only: the loaded pipeline.vehicle.VehicleSchedule
+
+
+def ship(con, data: PlanData, work_dir, **policy_options):
+    """The export of ``data`` written to ``work_dir`` and loaded back as the car loads it.
+
+    Returns
+    -------
+    (pipeline.vehicle.VehicleSchedule, dict)
+        The loaded file and :func:`pipeline.export.export_knowledge`'s facts (size, nodes...).
+    """
+    from pathlib import Path
+
+    from pipeline.export import export_knowledge
+    from pipeline.vehicle import VehicleSchedule
+
+    path = Path(work_dir) / f"{data.vehicle or 'vehicle'}.shipped.kerb"
+    facts = export_knowledge(con, data, path, **policy_options)
+    return VehicleSchedule.load(path), facts
 
 
 def decide_fraction(name: str, data: PlanData, ctx: Context) -> float:
@@ -169,6 +146,10 @@ def decide_fraction(name: str, data: PlanData, ctx: Context) -> float:
     if left <= 0:
         return 0.0
     seg = ctx.segment
+    if name == "shipped":
+        if ctx.car is None:
+            raise ValueError("strategy 'shipped' needs the loaded export (Context.car, see ship())")
+        return ctx.car.decide(seg, left, ctx.hour, ctx.prefix)
     if name == "depleting":
         e = float(data.energy([seg])[0])
         return 1.0 if e <= 0 else min(1.0, left / e)

@@ -1,0 +1,291 @@
+"""The adaptive budget-safe policy the car runs (the shipped default).
+
+Two parts, both solved by the same Bellman recursion (:mod:`pipeline.plan.bellman`):
+
+* **on the stored routes** — the trie of the routes from their first segment: a node is the
+  prefix driven since ignition, P(child | node) comes from the route counts and a route ending
+  at the node is a terminal child of value 0. The exact policy gives one threshold a_n per node
+  and hour: x = clamp((E − a_n)/c_n, 0, 1).
+* **off them** — when the prefix leaves the trie, the first-order Markov model of the driver's
+  turns (table ``transitions``): the chain unrolled :data:`MARKOV_DEPTH` segments deep, the same
+  recursion on an energy grid (:func:`markov_thresholds`), one threshold per (segment, hour).
+
+The cost c_n is conservative: ē_max (or ē_mean × ``cost_scale``) of the segment's EV energy, and
+every threshold is at least the segment's realisation reserve r_n (the allowance Robust keeps,
+:mod:`pipeline.validate.allowance`): when x > 0, x·c_n + r_n <= E, so a segment never spends more
+than the energy left while its realised cost stays within x·c_n + r_n. Re-planning at the next
+entry from the energy actually left releases whatever was not used.
+
+The weight w_n is pluggable (:data:`pipeline.plan.knowledge.WEIGHTS`): by default the paper's
+d_s(hour)·ē_s.
+
+Thresholds are quantised *upwards* to a grid of ``quantum_kwh`` (stored as uint16, 65535 =
+never electric) and costs rounded up to float32 here, in the planner, so the file the car reads
+holds exactly these numbers and the car's x equals the planner's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.plan.bellman import solve_tree
+from pipeline.plan.knowledge import HOURS, WEIGHTS, PlanKnowledge
+
+#: Depth of the Markov chain unrolled for the fallback (segments ahead).
+MARKOV_DEPTH = 40
+#: Energy grid of the fallback DP: points and top (kWh).
+MARKOV_GRID = 161
+MARKOV_TOP_KWH = 0.8
+#: uint16 code of "never electric" (threshold beyond the grid).
+NEVER = 65535
+
+
+@dataclass
+class Trie:
+    """The stored routes as a prefix tree (a parent always before its children)."""
+
+    seg: list[str] = field(default_factory=list)
+    parent: list[int] = field(default_factory=list)
+    count: list[float] = field(default_factory=list)
+    end: list[float] = field(default_factory=list)
+    child: dict[tuple[int, str], int] = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, routes) -> "Trie":
+        """Trie of (route_id, segments, count) rows."""
+        t = cls()
+        for _, segs, c in routes:
+            if c <= 0 or not segs:
+                continue
+            node = -1
+            for s in segs:
+                nxt = t.child.get((node, s))
+                if nxt is None:
+                    nxt = t.child[(node, s)] = len(t.seg)
+                    t.seg.append(s)
+                    t.parent.append(node)
+                    t.count.append(0.0)
+                    t.end.append(0.0)
+                t.count[nxt] += c
+                node = nxt
+            t.end[node] += c
+        return t
+
+    def prob(self) -> np.ndarray:
+        """P(n | parent(n)) from the counts (root children: share of all routes)."""
+        cnt = np.asarray(self.count, float)
+        total = cnt[[k for k, p in enumerate(self.parent) if p < 0]].sum()
+        par = np.asarray(self.parent)
+        base = np.where(par >= 0, cnt[np.maximum(par, 0)], total)
+        return np.divide(cnt, base, out=np.zeros_like(cnt), where=base > 0)
+
+    def walk(self, prefix) -> int | None:
+        """Node of ``prefix`` (segments since ignition), None when it leaves the trie."""
+        node = -1
+        for s in prefix:
+            node = self.child.get((node, s))
+            if node is None:
+                return None
+        return node
+
+
+@dataclass
+class Policy:
+    """The planned policy: what :mod:`pipeline.export` writes and :mod:`pipeline.vehicle` reads.
+
+    Attributes
+    ----------
+    trie : Trie
+    cost : ndarray (N,)
+        c_n, float32-exact (rounded up).
+    a_code : ndarray (N, 24) uint16
+        Thresholds in units of ``quantum_kwh`` (rounded up); :data:`NEVER` = never electric.
+    fb_segments : list of str
+        Segments with a Markov fallback threshold.
+    fb_cost, fb_code : ndarray
+        The same for the fallback, (M,) and (M, 24).
+    quantum_kwh : float
+    a_exact, fb_exact : ndarray
+        The unquantised thresholds (for the tests and the bench).
+    params : dict
+        How it was made (cost, weight, reserve, grid).
+    """
+
+    trie: Trie
+    cost: np.ndarray
+    a_code: np.ndarray
+    fb_segments: list[str]
+    fb_cost: np.ndarray
+    fb_code: np.ndarray
+    quantum_kwh: float
+    a_exact: np.ndarray
+    fb_exact: np.ndarray
+    params: dict = field(default_factory=dict)
+
+    def threshold(self, code) -> np.ndarray:
+        """kWh of uint16 codes (inf for :data:`NEVER`), as the car computes them."""
+        code = np.asarray(code)
+        return np.where(code == NEVER, np.inf, code.astype(float) * self.quantum_kwh)
+
+
+def _f32_up(v: np.ndarray) -> np.ndarray:
+    """float32 values >= v (so a cost never shrinks in the file)."""
+    f = np.asarray(v, dtype=np.float32)
+    low = f.astype(float) < np.asarray(v, float)
+    f[low] = np.nextafter(f[low], np.float32(np.inf))
+    return f.astype(float)
+
+
+def _quantise(a: np.ndarray, q: float) -> np.ndarray:
+    code = np.ceil(np.asarray(a, float) / q - 1e-12)
+    code = np.where(np.isfinite(code), code, NEVER)
+    return np.clip(code, 0, NEVER).astype(np.uint16)
+
+
+def segment_costs(k: PlanKnowledge, segs, cost: str = "max", cost_scale: float = 1.0,
+                  reserve_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """(c_n, r_n) of ``segs``: the conservative EV energy and the realisation reserve."""
+    c = k.energy(segs, "max" if cost == "max" else "mean") * cost_scale
+    r = np.array([k.reserve(s) for s in segs]) * reserve_scale
+    return c, r
+
+
+def markov_thresholds(succ: dict[str, dict[str, float]], segs: list[str], cost: np.ndarray,
+                      weight: np.ndarray, depth: int = MARKOV_DEPTH, grid: int = MARKOV_GRID,
+                      top_kwh: float = MARKOV_TOP_KWH) -> np.ndarray:
+    """Thresholds a_s of the Bellman policy on the Markov chain unrolled ``depth`` steps.
+
+    V_0 = 0; V_k(s, ·) = sup-convolution of G = Σ_t P(t | s)·V_{k−1}(t, ·) with the piece
+    (w_s/c_s, c_s), each V kept as its values on ``grid`` energies in [0, top]: a concave
+    piecewise-linear lower bound of the exact value (the chord of a concave function), so the
+    thresholds are those of a slightly pessimistic future; a_s >= 0 keeps them budget-safe.
+
+    Parameters
+    ----------
+    succ : dict
+        segment -> {next segment: probability} (``''`` = the trip ends, value 0).
+    segs : list of str
+        The chain's states; ``cost``, ``weight`` aligned with them, weight (H, M).
+
+    Returns
+    -------
+    ndarray (H, M)
+        Thresholds (kWh); inf where even the top of the grid leaves G steeper than w/c.
+    """
+    import scipy.sparse as sp
+
+    m = len(segs)
+    idx = {s: i for i, s in enumerate(segs)}
+    rows, cols, vals = [], [], []
+    for s, nxt in succ.items():
+        if s not in idx:
+            continue
+        for t, p in nxt.items():
+            if t in idx:
+                rows.append(idx[s])
+                cols.append(idx[t])
+                vals.append(p)
+    P = sp.csr_matrix((vals, (rows, cols)), shape=(m, m))
+    e = np.linspace(0.0, top_kwh, grid)
+    step = e[1] - e[0]
+    weight = np.atleast_2d(weight)
+    out = np.full(weight.shape, np.inf)
+    c = np.asarray(cost, float)
+    for h in range(weight.shape[0]):
+        r = np.divide(weight[h], c, out=np.zeros(m), where=c > 0)
+        V = np.zeros((m, grid))
+        a = np.zeros(m)
+        for _ in range(depth):
+            G = P @ V
+            slope = np.diff(G, axis=1) / step              # (m, grid-1), non-increasing
+            steep = slope >= r[:, None] - 1e-15
+            n_steep = steep.sum(axis=1)
+            a = np.where(n_steep >= grid - 1, np.inf, n_steep * step)
+            # V(E) = G(min(E, a)) + r·clip(E − a, 0, c) + [G(E − c) − G(a)] beyond a + c
+            a_g = np.minimum(a, top_kwh)
+            G_a = _interp_rows(G, a_g / step)
+            y = np.clip(e[None, :] - a_g[:, None], 0.0, c[:, None])
+            head = np.where(e[None, :] <= a_g[:, None], G, G_a[:, None] + r[:, None] * y)
+            shifted = _interp_rows(G, np.maximum(e[None, :] - c[:, None], 0.0) / step)
+            beyond = e[None, :] >= (a_g + c)[:, None]
+            V = np.where(beyond, shifted + (r * c)[:, None], head)
+            zero = c <= 0
+            if zero.any():
+                V[zero] = G[zero] + weight[h][zero, None]
+                a[zero] = 0.0
+        out[h] = a
+    return out
+
+
+def _interp_rows(G: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """Row-wise linear interpolation of G at fractional grid positions (1-D per row or 2-D)."""
+    n = G.shape[1]
+    pos = np.clip(pos, 0.0, n - 1)
+    lo = np.minimum(np.floor(pos).astype(np.int64), n - 2)
+    fr = pos - lo
+    rows = np.arange(G.shape[0]).reshape((-1,) + (1,) * (pos.ndim - 1))
+    return G[rows, lo] * (1 - fr) + G[rows, lo + 1] * fr
+
+
+def build_policy(k: PlanKnowledge, weight: str = "ev_energy", cost: str = "max", cost_scale: float = 1.0,
+                 reserve_scale: float = 1.0, quantum_kwh: float | None = None,
+                 markov_depth: int = MARKOV_DEPTH) -> Policy:
+    """Plan the adaptive policy of one vehicle: every trie node and fallback segment × 24 hours.
+
+    Parameters
+    ----------
+    k : PlanKnowledge
+    weight : str
+        Name in :data:`pipeline.plan.knowledge.WEIGHTS` (w_n).
+    cost : {"max", "mean"}
+        c_n = ē_max (default) or ē_mean, times ``cost_scale``.
+    reserve_scale : float
+        Multiplies the realisation reserve r_n (the threshold floor).
+    quantum_kwh : float, optional
+        Threshold grid; default: the smallest of 1e-5 kWh steps that fits uint16.
+
+    Returns
+    -------
+    Policy
+    """
+    if weight not in WEIGHTS:
+        raise ValueError(f"unknown weight {weight!r} (known: {', '.join(WEIGHTS)})")
+    wfun = WEIGHTS[weight]
+    trie = Trie.of(k.routes)
+    c, r = segment_costs(k, trie.seg, cost, cost_scale, reserve_scale)
+    c = _f32_up(c)
+    prob = trie.prob()
+    a = np.zeros((len(trie.seg), HOURS))
+    done: dict[bytes, np.ndarray] = {}
+    for h in range(HOURS):
+        w = wfun(k, trie.seg, h)
+        key = w.tobytes()
+        if key not in done:
+            done[key], _ = solve_tree(trie.parent, prob, c, w)
+        a[:, h] = done[key]
+    a = np.maximum(a, r[:, None])
+    fb_segs, fb_c, fb_a = [], np.zeros(0), np.zeros((0, HOURS))
+    succ = _successors(k)
+    if succ:
+        fb_segs = sorted(succ)
+        fb_c, fb_r = segment_costs(k, fb_segs, cost, cost_scale, reserve_scale)
+        fb_c = _f32_up(fb_c)
+        W = np.array([wfun(k, fb_segs, h) for h in range(HOURS)])
+        fb_a = np.maximum(markov_thresholds(succ, fb_segs, fb_c, W, depth=markov_depth).T, fb_r[:, None])
+    finite = np.concatenate([a[np.isfinite(a)], fb_a[np.isfinite(fb_a)], [0.0]])
+    q = quantum_kwh or max(1e-5, float(np.ceil(finite.max() / (NEVER - 1) / 1e-5)) * 1e-5)
+    params = {"weight": weight, "cost": cost, "cost_scale": cost_scale, "reserve_scale": reserve_scale,
+              "markov_depth": markov_depth, "markov_grid": MARKOV_GRID, "markov_top_kwh": MARKOV_TOP_KWH}
+    return Policy(trie=trie, cost=c, a_code=_quantise(a, q), fb_segments=fb_segs, fb_cost=fb_c,
+                  fb_code=_quantise(fb_a, q), quantum_kwh=q, a_exact=a, fb_exact=fb_a, params=params)
+
+
+def _successors(k: PlanKnowledge) -> dict[str, dict[str, float]]:
+    """First-order next-segment distributions of the Markov model (``''`` = trip ends)."""
+    m = k.markov
+    if m is None:
+        return {}
+    froms = sorted({a for (ctx, a, _), n in m.counts.items() if not ctx and n > 0})
+    return {a: m.next_distribution([a]) for a in froms}
