@@ -68,8 +68,8 @@ class Decision(NamedTuple):
     source : str
         ``"route"`` (trie node of the stored routes), ``"markov"`` (off the stored routes: the
         Markov fallback of the segment), ``"origin"`` (a ``closed_form`` file's origin table),
-        ``"unknown"`` (nothing known of the segment: x = 0, the budget is kept) or ``"empty"``
-        (no energy left).
+        or ``"unknown"`` (nothing known of the segment: x = 0, the budget is kept). With no energy
+        left x is 0 whatever the source.
     threshold_kwh : float or None
         a: the energy kept for what may follow (inf = never electric here).
     cost_kwh : float or None
@@ -275,9 +275,7 @@ class VehicleSchedule:
         if code == NEVER:
             return Decision(0.0, source, float("inf"), c)
         a = code * t["q"]
-        if remaining_kwh <= 0:
-            return Decision(0.0, "empty", a, c)
-        return Decision(_clamp(remaining_kwh, a, c), source, a, c)
+        return Decision(_clamp(remaining_kwh, a, c) if remaining_kwh > 0 else 0.0, source, a, c)
 
     def decide(self, segment: str, remaining_kwh: float, hour: int | None = None, prefix=None) -> float:
         """EV fraction x of ``segment`` with ``remaining_kwh`` left, ``prefix`` driven since

@@ -40,6 +40,10 @@ MARKOV_GRID = 161
 MARKOV_TOP_KWH = 0.8
 #: uint16 code of "never electric" (threshold beyond the grid).
 NEVER = 65535
+#: Smallest planned segment cost (kWh): a segment whose ē is 0 (regenerating downhill) would
+#: otherwise be "free" (x = 1 whatever the energy left) although executing it still costs up to
+#: its reserve; with a tiny cost its threshold (>= the reserve) still applies.
+COST_FLOOR_KWH = 1e-6
 
 
 @dataclass
@@ -147,7 +151,7 @@ def _quantise(a: np.ndarray, q: float) -> np.ndarray:
 def segment_costs(k: PlanKnowledge, segs, cost: str = "max", cost_scale: float = 1.0,
                   reserve_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """(c_n, r_n) of ``segs``: the conservative EV energy and the realisation reserve."""
-    c = k.energy(segs, "max" if cost == "max" else "mean") * cost_scale
+    c = np.maximum(k.energy(segs, "max" if cost == "max" else "mean") * cost_scale, COST_FLOOR_KWH)
     r = np.array([k.reserve(s) for s in segs]) * reserve_scale
     return c, r
 

@@ -1,0 +1,131 @@
+"""The exported adaptive policy as the car reads it: the car's x equals the planner's over trie
+nodes, hours and energies; off the stored routes the Markov fallback answers; the old ``x()``
+API and ``kerb vehicle lookup --prefix``."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tests.test_plan_schedule import fill_tables
+
+TRANSITIONS = [("s1", "s2", 8), ("s2", "s3", 5), ("s2", "s5", 5), ("s3", "s4", 5), ("s4", "", 5), ("s5", "s7", 2),
+               ("s5", "", 3), ("s6", "s2", 2), ("s7", "", 2), ("s8", "s2", 1)]
+
+
+@pytest.fixture(scope="module")
+def shipped(tmp_path_factory):
+    from pipeline.db import connect
+    from pipeline.export import export_knowledge, export_vehicle
+    from pipeline.plan.knowledge import from_tables
+    from pipeline.plan.policy import build_policy
+
+    d = tmp_path_factory.mktemp("policy")
+    db = d / "kerb.duckdb"
+    con = connect(db)
+    fill_tables(con)
+    con.executemany("INSERT INTO transitions (vehicle_id, context, from_segment_id, to_segment_id, count) "
+                    "VALUES ('v1', [], ?, ?, ?)", TRANSITIONS)
+    con.execute("INSERT INTO segment_energy VALUES ('v1', 's8', 3, 0.0, 0.0, NULL, NULL, 'test')")
+    know = from_tables(con, "v1")
+    pol = build_policy(know)
+    info = export_vehicle(con, "v1", d / "v1.kerb")
+    same = export_knowledge(con, know, d / "again.kerb")
+    con.close()
+    return db, info, pol, know, same
+
+
+def _planner_x(pol, a_code, c, E):
+    """The planner's x from its own (quantised) numbers."""
+    if a_code == 65535:
+        return 0.0
+    return min(max((E - a_code * pol.quantum_kwh) / c, 0.0), 1.0) if E > 0 else 0.0
+
+
+def test_car_x_equals_planner_over_nodes_hours_energies(shipped):
+    from pipeline.vehicle import VehicleSchedule
+
+    _, info, pol, _, same = shipped
+    car = VehicleSchedule.load(info["path"])
+    assert car.kind == "trie_policy" and car.header["kind"] == "trie_policy"
+    assert info["payload_sha256"] == same["payload_sha256"]  # export and validation write the same file
+    energies = np.concatenate([[-0.01, 0.0], np.linspace(0.0005, 0.25, 40)])
+    trie, checked = pol.trie, 0
+    for n in range(len(trie.seg)):
+        path, j = [], n
+        while j >= 0:
+            path.append(trie.seg[j])
+            j = trie.parent[j]
+        path = path[::-1]
+        for h in range(24):
+            for E in energies:
+                d = car.decision(path[-1], float(E), h, path)
+                assert d.source == "route"
+                want = _planner_x(pol, int(pol.a_code[n, h]), float(pol.cost[n]), float(E))
+                assert d.x == want
+                # within the quantum of the exact DP threshold, and never above it (rounded up)
+                exact = min(max((E - pol.a_exact[n, h]) / pol.cost[n], 0.0), 1.0) if E > 0 else 0.0
+                assert exact - pol.quantum_kwh / pol.cost[n] - 1e-12 <= d.x <= exact + 1e-12
+                assert d.x * d.cost_kwh <= max(E, 0.0) + 1e-15
+                checked += 1
+    assert checked == len(trie.seg) * 24 * len(energies)
+
+
+def test_off_the_stored_routes_the_markov_fallback_answers(shipped):
+    from pipeline.vehicle import VehicleSchedule
+
+    _, info, pol, know, _ = shipped
+    car = VehicleSchedule.load(info["path"])
+    assert set(pol.fb_segments) == {a for a, _, _ in TRANSITIONS}
+    # s8 -> s2 was driven but no stored route starts with s8: the prefix leaves the trie at once
+    for h in (0, 9, 17):
+        for E in (0.0, 0.01, 0.05, 0.2):
+            for prefix in (["s8"], ["s8", "s2"], ["s1", "s3"]):
+                d = car.decision(prefix[-1], E, h, prefix)
+                assert d.source == "markov", prefix
+                j = pol.fb_segments.index(prefix[-1])
+                assert d.x == _planner_x(pol, int(pol.fb_code[j, h]), float(pol.fb_cost[j]), E)
+                assert d.x * d.cost_kwh <= E + 1e-15
+    # the fallback threshold is the DP's on the chain: with plenty of energy the last segment of
+    # every continuation (s7 ends every trip it is on) is driven electric when it is worth anything
+    j = pol.fb_segments.index("s7")
+    assert pol.fb_exact[j, 9] == pytest.approx(know.reserve("s7"))
+    assert car.decision("zz", 0.1, 9, ["s1", "zz"]) == (0.0, "unknown", None, None)
+
+
+def test_old_x_api_is_the_prefix_of_one(shipped):
+    from pipeline.vehicle import ScheduleFileError, VehicleSchedule
+
+    _, info, _, _, _ = shipped
+    car = VehicleSchedule.load(info["path"])
+    for s in ("s1", "s2", "s6", "s8"):
+        for E in (0.0, 0.02, 0.3):
+            assert car.x(s, E, 9) == car.decide(s, E, 9, [s]) == car.decide(s, E, 9)
+    with pytest.raises(ScheduleFileError, match="zz"):
+        car.x("zz", 0.1, 9)
+    with pytest.raises(ScheduleFileError, match="hour"):
+        car.x("s1", 0.1, 24)
+    with pytest.raises(ScheduleFileError, match="prefix"):
+        car.decide("s2", 0.1, 9, ["s1"])
+
+
+def test_lookup_cli_with_prefix(shipped, kerb):
+    from pipeline.vehicle import VehicleSchedule
+
+    _, info, _, _, _ = shipped
+    car = VehicleSchedule.load(info["path"])
+    base = ("vehicle", "lookup", info["path"], "--remaining-kwh", "0.08", "--hour", "9")
+    cp = kerb(*base, "--segment", "s5", "--prefix", "s1,s2,s5", "--json")
+    assert cp.returncode == 0, cp.stderr
+    r = json.loads(cp.stdout)
+    assert r["source"] == "route" and r["prefix"] == ["s1", "s2", "s5"] and r["kind"] == "trie_policy"
+    assert r["x"] == car.decide("s5", 0.08, 9, ["s1", "s2", "s5"])
+    cp = kerb(*base, "--segment", "s5", "--prefix", "s8,s2,s5", "--json")
+    assert cp.returncode == 0 and json.loads(cp.stdout)["source"] == "markov"
+    cp = kerb(*base, "--segment", "s5", "--prefix", "s1,s2")
+    assert cp.returncode == 2 and "--prefix" in cp.stderr and "Traceback" not in cp.stderr
+    assert len(cp.stderr.strip().splitlines()) == 1
+    cp = kerb(*base, "--segment", "s2", "--json")  # no prefix: the old contract
+    assert cp.returncode == 0 and json.loads(cp.stdout)["x"] == car.x("s2", 0.08, 9)
