@@ -14,7 +14,17 @@ Figures (also in ``bench/out/bench_plan.json``):
   parametric HiGHS solves (sampled, extrapolated);
 * export file size per vehicle;
 * ``VehicleSchedule.x`` µs per query in process (goal <= 5 µs) against the peer that has no
-  table: re-solving Problem 1 in HiGHS on the car (model prebuilt, only the budget changed).
+  table: re-solving Problem 1 in HiGHS on the car (model prebuilt, only the budget changed);
+* the adaptive policy (the default export, :mod:`pipeline.plan.policy`): planning wall time for
+  every trie node and Markov-fallback segment x 24 h (goal <= 10 s on 2 cores), export size
+  (goal <= 256 kB), and the car's decision time per segment entry replaying the stored routes and
+  trips leaving them: the whole prefix walked each time (goal <= 1 ms pure Python) and the
+  incremental :class:`pipeline.vehicle.Trip` (one table lookup per entry, goal <= 5 µs).
+
+The network: ``KERB_BENCH_NETWORK_DB``, else ``data/kerb.duckdb``, else the Dublin network the
+validation bench builds (``bench/out/val_dublin_network.duckdb``), else a synthetic grid. The
+Markov model of the policy's fallback is counted from the store's routes (each driven ``count``
+times).
 """
 
 from __future__ import annotations
@@ -35,7 +45,8 @@ def _network(rng: random.Random) -> tuple[dict[str, list[str]], dict[str, float]
     """Successor lists and lengths from a real network DB if available, else a synthetic grid."""
     from pipeline.db import connect
 
-    for cand in (os.environ.get("KERB_BENCH_NETWORK_DB"), "data/kerb.duckdb"):
+    for cand in (os.environ.get("KERB_BENCH_NETWORK_DB"), "data/kerb.duckdb",
+                 str(HERE / "out" / "val_dublin_network.duckdb")):
         if not cand or not Path(cand).exists():
             continue
         try:  # read-only: falls back to the writer's snapshot while another process holds the file
@@ -278,9 +289,68 @@ def main() -> None:
         out["highs_resolve_us"] = round(peer, 1)
         print(f"vehicle lookup: {us:.2f} us per query in process (goal <= 5 us; file load {out['load_ms']:.0f} ms); "
               f"peer (HiGHS re-solve on the car, {len(idx)} columns): {peer:.0f} us -> {peer / us:.0f}x")
+        out["policy"] = policy_figures(con, Path(tmp), routes)
         con.close()
     (HERE / "out").mkdir(exist_ok=True)
     (HERE / "out" / "bench_plan.json").write_text(json.dumps(out, indent=2))
+
+
+def policy_figures(con, tmp: Path, routes) -> dict:
+    """Plan, export and drive the adaptive policy of the bench vehicle (see the module docstring)."""
+    from pipeline.export import export_vehicle
+    from pipeline.mine.markov import MarkovModel, count_transitions, write_transitions
+    from pipeline.plan.knowledge import from_tables
+    from pipeline.plan.policy import build_policy
+    from pipeline.vehicle import VehicleSchedule
+
+    seqs = [p for _, p, c in routes for _ in range(int(c))]
+    write_transitions(con, "bench", MarkovModel(count_transitions(seqs, 1), 1))
+    t = time.perf_counter()
+    know = from_tables(con, "bench")
+    t_know = time.perf_counter() - t
+    t = time.perf_counter()
+    pol = build_policy(know)
+    t_plan = time.perf_counter() - t
+    path = tmp / "bench.policy.kerb"
+    t = time.perf_counter()
+    ex = export_vehicle(con, "bench", path)
+    t_export = time.perf_counter() - t
+    sched = VehicleSchedule.load(path)
+    fig = {"trie_nodes": len(pol.trie.seg), "fallback_segments": len(pol.fb_segments), "hours": 24,
+           "knowledge_s": round(t_know, 3), "plan_s": round(t_plan, 3), "export_stage_s": round(t_export, 3),
+           "export_bytes": ex["bytes"], "quantum_kwh": pol.quantum_kwh}
+    print(f"adaptive policy: {len(pol.trie.seg)} trie nodes + {len(pol.fb_segments)} fallback segments x 24 h "
+          f"planned in {t_plan:.2f} s (goal <= 10 s; knowledge read {t_know:.2f} s, whole export stage "
+          f"{t_export:.2f} s)")
+    print(f"  export: {ex['bytes'] / 1024:.1f} KiB for {len(routes)} routes (goal <= 256 kB = 250 KiB), "
+          f"thresholds quantised to {pol.quantum_kwh * 1e3:.3g} Wh")
+    rng = random.Random(4)
+    trips = []
+    for _, segs, _ in routes:  # on the stored routes, and half of them leaving at a random point
+        segs = list(segs)
+        trips.append(segs)
+        k = rng.randrange(1, len(segs))
+        off = [s for s in pol.fb_segments if s not in segs[:k]]
+        trips.append(segs[:k] + rng.sample(off, 20))
+    entries = sum(len(tr) for tr in trips)
+    hours = [rng.randrange(24) for _ in trips]
+    t = time.perf_counter()
+    for tr, h in zip(trips, hours):
+        for k in range(len(tr)):
+            sched.decide(tr[k], 0.22 - 0.001 * k, h, tr[:k + 1])
+    walk_us = (time.perf_counter() - t) / entries * 1e6
+    t = time.perf_counter()
+    for tr, h in zip(trips, hours):
+        trip = sched.trip()
+        for k, s in enumerate(tr):
+            trip.enter(s, 0.22 - 0.001 * k, h)
+    step_us = (time.perf_counter() - t) / entries * 1e6
+    fig.update({"decision_entries": entries, "decide_whole_prefix_us": round(walk_us, 2),
+                "trip_enter_us": round(step_us, 3)})
+    print(f"  car decision per segment entry ({entries} entries, {len(trips)} trips, half leaving the routes): "
+          f"{walk_us:.1f} us walking the whole prefix (goal <= 1000 us), {step_us:.2f} us with Trip.enter "
+          f"(one lookup, goal <= 5 us)")
+    return fig
 
 
 if __name__ == "__main__":

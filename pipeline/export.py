@@ -83,7 +83,9 @@ def policy_payload(policy) -> tuple[bytes, str, int]:
     ij = json.dumps(index, separators=(",", ":")).encode()
     arrays = b"".join([
         np.array([pos[s] for s in trie.seg], dtype="<u4").tobytes(), up.astype("<u4").tobytes(),
-        policy.cost.astype("<f4").tobytes(), policy.a_code.astype("<u2").tobytes(),
+        policy.cost.astype("<f4").tobytes(),
+        np.minimum(np.round(np.asarray(trie.count, float)), 2**32 - 1).astype("<u4").tobytes(),
+        policy.a_code.astype("<u2").tobytes(),
         np.array([pos[s] for s in policy.fb_segments], dtype="<u4").tobytes(),
         policy.fb_cost.astype("<f4").tobytes(), policy.fb_code.astype("<u2").tobytes()])
     return zlib.compress(struct.pack("<I", len(ij)) + ij + arrays, 9), "trie_policy", len(segments)

@@ -17,12 +17,15 @@ little-endian arrays. The header's and the index's ``kind`` says which payload f
     index ``{"kind": "trie_policy", "hours": H, "segments": [...], "nodes": N, "fallback": M,
     "quantum_kwh": q}``; then ``node_seg`` uint32[N] (index into ``segments``), ``node_up``
     uint32[N] (n - parent, n + 1 for a first segment), ``node_cost`` float32[N] (c_n kWh),
-    ``node_a`` uint16[N*H] (threshold a_n in units of q, 65535 = never electric), and the Markov
+    ``node_count`` uint32[N] (routes driven through the node), ``node_a`` uint16[N*H] (threshold a_n in units of q, 65535 = never electric), and the Markov
     fallback ``fb_seg`` uint32[M], ``fb_cost`` float32[M], ``fb_a`` uint16[M*H]. The car keeps
-    the segments driven since ignition (the *prefix*); while the prefix is a path of the stored
-    routes' trie the node's threshold answers, once it leaves them the current segment's fallback
-    threshold does; ``x = 1 if c <= 0 else clamp((E - a)/c, 0, 1)``, which never plans more than
-    the energy left (``x·c <= E - a`` and ``a >= 0``).
+    the segments driven since ignition (the *prefix*) and its trie node: entering a segment, the
+    node moves to its child of that segment; where there is none (the driver left the stored
+    route, or started mid-route) it re-anchors on the node of that segment whose path agrees
+    with the longest tail of the prefix (the route store's back-off), and where no stored route
+    passes the segment the segment's Markov fallback threshold answers. Then
+    ``x = 1 if c <= 0 else clamp((E - a)/c, 0, 1)``, which never plans more than the energy left
+    (``x·c <= E - a`` and ``a >= 0``).
 """
 
 from __future__ import annotations
@@ -50,6 +53,8 @@ HEADER_KEYS = ("format", "schema_version", "vehicle_id", "network_fingerprint", 
 
 #: uint16 threshold code of "never electric" in ``trie_policy`` payloads.
 NEVER = 65535
+#: Longest tail of the prefix compared when the car re-anchors on the trie (segments).
+ANCHOR_DEPTH = 64
 #: Payload kinds this loader reads.
 KINDS = ("closed_form", "trie_policy")
 
@@ -114,6 +119,7 @@ class VehicleSchedule:
     """A verified schedule file in memory; :meth:`x` answers in about a microsecond."""
 
     def __init__(self, header: dict, table: dict, kind: str):
+        self._last = None  # (prefix, node) of the last decision: the next entry costs one step
         self.header = header
         self.kind = kind
         self.hours = int(header["hours"])
@@ -189,6 +195,7 @@ class VehicleSchedule:
         seg, off = _arr("I", body, N, off)
         up, off = _arr("I", body, N, off)
         cost, off = _arr("f", body, N, off)
+        count, off = _arr("I", body, N, off)
         a, off = _arr("H", body, N * H, off)
         fseg, off = _arr("I", body, M, off)
         fcost, off = _arr("f", body, M, off)
@@ -196,14 +203,19 @@ class VehicleSchedule:
         if any(i >= len(segs) for i in seg) or any(i >= len(segs) for i in fseg):
             raise ScheduleFileError(f"{path}: payload names a segment outside its table")
         child: dict[tuple[int, str], int] = {}
+        parent = [k - up[k] for k in range(N)]
+        names = [segs[i] for i in seg]
+        at: dict[str, list[int]] = {}
         for k in range(N):
-            parent = k - up[k]
-            if parent < -1:
+            if parent[k] < -1:
                 raise ScheduleFileError(f"{path}: trie node {k} has a parent before the first node")
-            child[(parent, segs[seg[k]])] = k
+            child[(parent[k], names[k])] = k
+            at.setdefault(names[k], []).append(k)
+        for nodes in at.values():  # anchoring prefers the most driven node
+            nodes.sort(key=lambda k: (-count[k], k))
         fallback = {segs[fseg[j]]: j for j in range(M)}
-        return {"child": child, "cost": cost, "a": a, "fb": fallback, "fb_cost": fcost, "fb_a": fa,
-                "q": float(index["quantum_kwh"]), "H": H, "segments": set(segs)}, off
+        return {"child": child, "parent": parent, "name": names, "at": at, "cost": cost, "a": a,
+                "fb": fallback, "fb_cost": fcost, "fb_a": fa, "q": float(index["quantum_kwh"]), "H": H}, off
 
     def __contains__(self, segment: str) -> bool:
         if self.kind == "closed_form":
@@ -260,11 +272,48 @@ class VehicleSchedule:
                 raise ScheduleFileError(f"segment {segment!r} is not in the schedule "
                                         "(no stored route passes it)") from None
             return Decision(_clamp(remaining_kwh, a, c) if remaining_kwh > 0 else 0.0, "origin", a, c)
-        child, node = t["child"], -1
-        for s in prefix:
-            node = child.get((node, s))
-            if node is None:
-                break
+        prefix = list(prefix)
+        last = self._last
+        if last is not None and len(last[0]) == len(prefix) - 1 and last[0] == prefix[:-1]:
+            node = self._step(last[1], prefix, len(prefix) - 1)  # the car's usual call: one more segment
+        else:
+            node = -1
+            for k in range(len(prefix)):
+                node = self._step(node, prefix, k)
+        self._last = (prefix, node)
+        return self._answer(node, segment, remaining_kwh, h)
+
+    def _step(self, node: int | None, prefix, k: int) -> int | None:
+        """Trie node after entering ``prefix[k]`` from ``node``: its child, else the anchor."""
+        if node is not None:
+            nxt = self._t["child"].get((node, prefix[k]))
+            if nxt is not None:
+                return nxt
+        return self._anchor(prefix, k)
+
+    def _anchor(self, prefix, k: int) -> int | None:
+        """Where ``prefix[:k + 1]`` left the trie: the node of ``prefix[k]`` whose path agrees
+        with the longest tail of the prefix (up to :data:`ANCHOR_DEPTH` segments; ties: the most
+        driven), as the route store's back-off does; None when no stored route passes it."""
+        t = self._t
+        cands = t["at"].get(prefix[k])
+        if not cands:
+            return None
+        parent, name = t["parent"], t["name"]
+        best, best_m = None, 0
+        for c in cands:
+            m, j, i = 1, parent[c], k - 1
+            while j >= 0 and i >= 0 and m < ANCHOR_DEPTH and name[j] == prefix[i]:
+                m, j, i = m + 1, parent[j], i - 1
+            if m > best_m:
+                best, best_m = c, m
+                if m >= ANCHOR_DEPTH or m > k:
+                    break
+        return best
+
+    def _answer(self, node: int | None, segment: str, remaining_kwh: float, h: int) -> Decision:
+        """The decision at trie ``node`` (None: off the stored routes, the fallback of ``segment``)."""
+        t = self._t
         if node is not None:
             code, c, source = t["a"][node * t["H"] + h], t["cost"][node], "route"
         else:
@@ -276,6 +325,10 @@ class VehicleSchedule:
             return Decision(0.0, source, float("inf"), c)
         a = code * t["q"]
         return Decision(_clamp(remaining_kwh, a, c) if remaining_kwh > 0 else 0.0, source, a, c)
+
+    def trip(self) -> "Trip":
+        """A new trip from ignition: :meth:`Trip.enter` at every segment entry (O(1) per entry)."""
+        return Trip(self)
 
     def decide(self, segment: str, remaining_kwh: float, hour: int | None = None, prefix=None) -> float:
         """EV fraction x of ``segment`` with ``remaining_kwh`` left, ``prefix`` driven since
@@ -295,6 +348,37 @@ class VehicleSchedule:
         if d.source == "unknown":
             raise ScheduleFileError(f"segment {segment!r} is not in the schedule (no stored route passes it)")
         return d.x
+
+
+class Trip:
+    """One trip since ignition: the car's state between segment entries.
+
+    Equivalent to calling :meth:`VehicleSchedule.decision` with the whole prefix each time, but
+    it keeps the trie node of the prefix driven so far, so an entry costs one lookup.
+
+    Examples
+    --------
+    >>> trip = schedule.trip()                        # doctest: +SKIP
+    >>> trip.enter("s1", remaining_kwh=0.22, hour=8)  # doctest: +SKIP
+    Decision(x=0.0, source='route', threshold_kwh=0.0598, cost_kwh=0.0536)
+    """
+
+    def __init__(self, schedule: VehicleSchedule):
+        self.schedule = schedule
+        self.prefix: list[str] = []
+        self._node: int | None = -1
+
+    def enter(self, segment: str, remaining_kwh: float, hour: int | None = None) -> Decision:
+        """The car enters ``segment`` with ``remaining_kwh`` of the budget left: its decision.
+        Entering the segment it is already on (a repeated call) does not extend the prefix."""
+        sched = self.schedule
+        if not self.prefix or self.prefix[-1] != segment:
+            self.prefix.append(segment)
+            if sched.kind == "trie_policy":
+                self._node = sched._step(self._node, self.prefix, len(self.prefix) - 1)
+        if sched.kind != "trie_policy":
+            return sched.decision(segment, remaining_kwh, hour, self.prefix)
+        return sched._answer(self._node, segment, remaining_kwh, sched._hour(hour))
 
 
 def load(path) -> VehicleSchedule:

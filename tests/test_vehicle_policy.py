@@ -73,25 +73,41 @@ def test_car_x_equals_planner_over_nodes_hours_energies(shipped):
     assert checked == len(trie.seg) * 24 * len(energies)
 
 
-def test_off_the_stored_routes_the_markov_fallback_answers(shipped):
+def _node(pol, path):
+    return pol.trie.walk(path)
+
+
+def test_off_the_stored_routes_reanchor_then_the_markov_fallback(shipped):
     from pipeline.vehicle import VehicleSchedule
 
     _, info, pol, know, _ = shipped
     car = VehicleSchedule.load(info["path"])
     assert set(pol.fb_segments) == {a for a, _, _ in TRANSITIONS}
-    # s8 -> s2 was driven but no stored route starts with s8: the prefix leaves the trie at once
+    # left the stored route (or started mid-route): the node of the segment agreeing with the
+    # longest tail of the prefix, the most driven one on a tie
+    anchors = {("s8", "s2"): ["s1", "s2"], ("s1", "s3"): ["s1", "s2", "s3"],
+               ("s6", "s2", "s3"): ["s1", "s2", "s3"], ("s6", "s2", "s3", "s4"): ["s1", "s2", "s3", "s4"],
+               ("s9", "s5", "s7"): ["s6", "s2", "s5", "s7"]}
     for h in (0, 9, 17):
         for E in (0.0, 0.01, 0.05, 0.2):
-            for prefix in (["s8"], ["s8", "s2"], ["s1", "s3"]):
-                d = car.decision(prefix[-1], E, h, prefix)
+            for prefix, path in anchors.items():
+                d = car.decision(prefix[-1], E, h, list(prefix))
+                n = _node(pol, path)
+                assert d.source == "route", prefix
+                assert d.x == _planner_x(pol, int(pol.a_code[n, h]), float(pol.cost[n]), E)
+            # s8 is on no stored route (driven once, s8 -> s2): the Markov fallback answers
+            for prefix in (["s8"], ["s1", "s8"]):
+                d = car.decision("s8", E, h, prefix)
                 assert d.source == "markov", prefix
-                j = pol.fb_segments.index(prefix[-1])
+                j = pol.fb_segments.index("s8")
                 assert d.x == _planner_x(pol, int(pol.fb_code[j, h]), float(pol.fb_cost[j]), E)
                 assert d.x * d.cost_kwh <= E + 1e-15
-    # the fallback threshold is the DP's on the chain: with plenty of energy the last segment of
-    # every continuation (s7 ends every trip it is on) is driven electric when it is worth anything
+    # the fallback threshold is the DP's on the chain: s7 ends every trip it is on, so nothing
+    # ahead needs energy and its threshold is its reserve (0 here: no traversal signals)
     j = pol.fb_segments.index("s7")
     assert pol.fb_exact[j, 9] == pytest.approx(know.reserve("s7"))
+    # s1 leads to s2 (and on), which are worth keeping energy for at hour 9
+    assert pol.fb_exact[pol.fb_segments.index("s1"), 9] > 0
     assert car.decision("zz", 0.1, 9, ["s1", "zz"]) == (0.0, "unknown", None, None)
 
 
@@ -122,10 +138,26 @@ def test_lookup_cli_with_prefix(shipped, kerb):
     r = json.loads(cp.stdout)
     assert r["source"] == "route" and r["prefix"] == ["s1", "s2", "s5"] and r["kind"] == "trie_policy"
     assert r["x"] == car.decide("s5", 0.08, 9, ["s1", "s2", "s5"])
-    cp = kerb(*base, "--segment", "s5", "--prefix", "s8,s2,s5", "--json")
+    cp = kerb(*base, "--segment", "s8", "--prefix", "s1,s8", "--json")
     assert cp.returncode == 0 and json.loads(cp.stdout)["source"] == "markov"
     cp = kerb(*base, "--segment", "s5", "--prefix", "s1,s2")
     assert cp.returncode == 2 and "--prefix" in cp.stderr and "Traceback" not in cp.stderr
     assert len(cp.stderr.strip().splitlines()) == 1
     cp = kerb(*base, "--segment", "s2", "--json")  # no prefix: the old contract
     assert cp.returncode == 0 and json.loads(cp.stdout)["x"] == car.x("s2", 0.08, 9)
+
+
+def test_trip_cursor_equals_the_whole_prefix(shipped):
+    from pipeline.vehicle import VehicleSchedule
+
+    _, info, _, _, _ = shipped
+    car = VehicleSchedule.load(info["path"])
+    for drive in (["s1", "s2", "s3", "s4"], ["s6", "s2", "s5", "s7"], ["s1", "s2", "s2", "s5", "s7"],
+                  ["s8", "s2", "s5"], ["s1", "s3", "s4"], ["zz", "s2"], ["s6", "s2", "s3", "s4"], ["s8", "s8", "s1"]):
+        trip, seen = car.trip(), []
+        for k, s in enumerate(drive):
+            if not seen or seen[-1] != s:
+                seen.append(s)
+            E = 0.12 - 0.02 * k
+            assert trip.enter(s, E, 9) == car.decision(s, E, 9, seen), (drive, k)
+        assert trip.prefix == seen
