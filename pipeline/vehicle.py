@@ -1,30 +1,94 @@
-"""What the car runs: load an exported schedule file, verify it, answer x(segment, E, hour).
+"""What the car runs: load an exported schedule file, verify it, answer the EV fraction x.
 
 Standard library plus ``cryptography`` (with :mod:`pipeline.carfile`, :mod:`pipeline.keys` and
 :mod:`pipeline.safeio` this module may be copied onto the vehicle alone). The container (magic,
 signed JSON header, capped zlib payload, version/expiry/vehicle/network checks) is
 :mod:`pipeline.carfile`'s; this module parses the payload.
 
-Decompressed payload: a 4-byte little-endian length, that many bytes of JSON index
-(``{"origins": [...], "hours": 24, "kind": "closed_form"}``), then packed little-endian
-float64 arrays ``a[O*H]`` and ``c[O*H]`` (row-major: origin, then hour). For every problem
-the car's EV fraction is ``x = 1 if c <= 0 else clamp((E - a) / c, 0, 1)``.
+Decompressed payload: a 4-byte little-endian length, that many bytes of JSON index, then packed
+little-endian arrays. The header's and the index's ``kind`` says which payload follows:
+
+``closed_form`` (Problems 1-3 as planned by ``kerb plan``, blind to the prefix)
+    index ``{"origins": [...], "hours": 24, "kind": "closed_form"}``; float64 ``a[O*H]``,
+    ``c[O*H]`` (row-major: origin, then hour); ``x = 1 if c <= 0 else clamp((E - a)/c, 0, 1)``.
+
+``trie_policy`` (the adaptive budget-safe policy, :mod:`pipeline.plan.policy`; the default)
+    index ``{"kind": "trie_policy", "hours": H, "segments": [...], "nodes": N, "fallback": M,
+    "quantum_kwh": q}``; then ``node_seg`` uint32[N] (index into ``segments``), ``node_up``
+    uint32[N] (n - parent, n + 1 for a first segment), ``node_cost`` float32[N] (c_n kWh),
+    ``node_count`` uint32[N] (routes driven through the node), ``node_a`` uint16[N*H] (threshold a_n in units of q, 65535 = never electric), and the Markov
+    fallback ``fb_seg`` uint32[M], ``fb_cost`` float32[M], ``fb_a`` uint16[M*H]. The car keeps
+    the segments driven since ignition (the *prefix*) and its trie node: entering a segment, the
+    node moves to its child of that segment; where there is none (the driver left the stored
+    route, or started mid-route) it re-anchors on the node of that segment whose path agrees
+    with the longest tail of the prefix (the route store's back-off), and where no stored route
+    passes the segment the segment's Markov fallback threshold answers. Then
+    ``x = 1 if c <= 0 else clamp((E - a)/c, 0, 1)``, which never plans more than the energy left
+    (``x·c <= E - a`` and ``a >= 0``).
+
+Either kind may be followed by named sections (index ``"sections": [[name, bytes], ...]``,
+in that order after the arrays): ``geometry`` is the car runtime's map (:mod:`pipeline.car.geometry`).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import operator
 import sys
 import time
 from array import array
+from typing import NamedTuple
 
 from pipeline import carfile
 from pipeline.carfile import HEADER_KEYS, MAGIC, SCHEMA_VERSION, ScheduleFileError, header_digest  # noqa: F401
 
 
+#: uint16 threshold code of "never electric" in ``trie_policy`` payloads.
+NEVER = 65535
+#: Longest tail of the prefix compared when the car re-anchors on the trie (segments).
+ANCHOR_DEPTH = 64
+#: Payload kinds this loader reads.
+KINDS = ("closed_form", "trie_policy")
+
+
+class Decision(NamedTuple):
+    """One answer of :meth:`VehicleSchedule.decision`.
+
+    Attributes
+    ----------
+    x : float
+        EV fraction of the segment being entered, in [0, 1].
+    source : str
+        ``"route"`` (trie node of the stored routes), ``"markov"`` (off the stored routes: the
+        Markov fallback of the segment), ``"origin"`` (a ``closed_form`` file's origin table),
+        or ``"unknown"`` (nothing known of the segment: x = 0, the budget is kept). With no energy
+        left x is 0 whatever the source.
+    threshold_kwh : float or None
+        a: the energy kept for what may follow (inf = never electric here).
+    cost_kwh : float or None
+        c: the planned (conservative) energy of the whole segment in EV mode.
+    """
+
+    x: float
+    source: str
+    threshold_kwh: float | None = None
+    cost_kwh: float | None = None
+
+
+def _clamp(remaining_kwh: float, a: float, c: float) -> float:
+    if c <= 0:
+        return 1.0
+    v = (remaining_kwh - a) / c
+    return 0.0 if v <= 0.0 else (1.0 if v >= 1.0 else v)
+
+
+#: array type codes of the payload's fixed-size integers (``I`` is 4 bytes on every usual ABI)
+_CODES = {"I": "I" if array("I").itemsize == 4 else "L", "H": "H", "f": "f", "d": "d"}
+
+
 def _arr(code: str, buf: memoryview, n: int, off: int) -> tuple[array, int]:
-    a = array(code)
+    a = array(_CODES[code])
     size = a.itemsize * n
     if off + size > len(buf):
         raise ScheduleFileError("payload shorter than its index says")
@@ -69,6 +133,7 @@ class VehicleSchedule:
     """A verified schedule file in memory; :meth:`x` answers in about a microsecond."""
 
     def __init__(self, header: dict, table: dict, kind: str):
+        self._last = None  # (prefix, node) of the last decision: the next entry costs one step
         self.header = header
         self.kind = kind
         self.hours = int(header["hours"])
@@ -99,16 +164,25 @@ class VehicleSchedule:
         if len(body) < 4 or 4 + n > len(body):
             raise ScheduleFileError(f"{path}: malformed payload index (length {n} beyond the payload)")
         index = json.loads(bytes(body[4:4 + n]))
-        origins, H, kind = _check_index(index, header, path)
+        if not isinstance(index, dict):
+            raise ScheduleFileError(f"{path}: malformed payload index (not an object)")
+        kind = index.get("kind")
+        if kind not in KINDS or kind != header.get("kind"):
+            raise ScheduleFileError(f"{path}: unknown payload kind {kind!r} (header says {header.get('kind')!r})")
         off = 4 + n
-        m = len(origins) * H
-        if kind != "closed_form":
-            raise ScheduleFileError(f"{path}: unknown payload kind {kind!r}")
-        a, off = _arr("d", body, m, off)
-        c, off = _arr("d", body, m, off)
-        if not all(map(math.isfinite, a)) or not all(map(math.isfinite, c)):
-            raise ScheduleFileError(f"{path}: payload holds NaN or infinite energies")
-        table = {s: tuple((a[o * H + h], c[o * H + h]) for h in range(H)) for o, s in enumerate(origins)}
+        if kind == "closed_form":
+            origins, H, kind = _check_index(index, header, path)
+            m = len(origins) * H
+            a, off = _arr("d", body, m, off)
+            c, off = _arr("d", body, m, off)
+            if not all(map(math.isfinite, a)) or not all(map(math.isfinite, c)):
+                raise ScheduleFileError(f"{path}: payload holds NaN or infinite energies")
+            table = {s: tuple((a[o * H + h], c[o * H + h]) for h in range(H)) for o, s in enumerate(origins)}
+        else:
+            H = index.get("hours")
+            if isinstance(H, bool) or H != header["hours"]:
+                raise ScheduleFileError(f"{path}: payload hours {H!r} differ from the header's {header['hours']}")
+            table, off = cls._parse_policy(index, body, off, H, path)
         sections, off = _sections(index, body, off, path)
         if off != len(body):
             raise ScheduleFileError(f"{path}: payload longer than its index says")
@@ -116,34 +190,196 @@ class VehicleSchedule:
         sched.sections = sections
         return sched
 
-    def __contains__(self, segment: str) -> bool:
-        return segment in self._t
+    @staticmethod
+    def _parse_policy(index: dict, body: memoryview, off: int, H: int, path) -> tuple[dict, int]:
+        segs, N, M = index["segments"], int(index["nodes"]), int(index["fallback"])
+        seg, off = _arr("I", body, N, off)
+        up, off = _arr("I", body, N, off)
+        cost, off = _arr("f", body, N, off)
+        count, off = _arr("I", body, N, off)
+        a, off = _arr("H", body, N * H, off)
+        fseg, off = _arr("I", body, M, off)
+        fcost, off = _arr("f", body, M, off)
+        fa, off = _arr("H", body, M * H, off)
+        if any(i >= len(segs) for i in seg) or any(i >= len(segs) for i in fseg):
+            raise ScheduleFileError(f"{path}: payload names a segment outside its table")
+        child: dict[tuple[int, str], int] = {}
+        parent = [k - up[k] for k in range(N)]
+        names = [segs[i] for i in seg]
+        at: dict[str, list[int]] = {}
+        for k in range(N):
+            if parent[k] < -1:
+                raise ScheduleFileError(f"{path}: trie node {k} has a parent before the first node")
+            child[(parent[k], names[k])] = k
+            at.setdefault(names[k], []).append(k)
+        for nodes in at.values():  # anchoring prefers the most driven node
+            nodes.sort(key=lambda k: (-count[k], k))
+        fallback = {segs[fseg[j]]: j for j in range(M)}
+        return {"child": child, "parent": parent, "name": names, "at": at, "cost": cost, "a": a,
+                "fb": fallback, "fb_cost": fcost, "fb_a": fa, "q": float(index["quantum_kwh"]), "H": H}, off
 
-    def x(self, segment: str, remaining_kwh: float, hour: int | None = None) -> float:
-        """EV fraction on ``segment`` with ``remaining_kwh`` left, at ``hour`` (default: now, local).
+    def __contains__(self, segment: str) -> bool:
+        if self.kind == "closed_form":
+            return segment in self._t
+        return segment in self._t["fb"] or (-1, segment) in self._t["child"]
+
+    def _hour(self, hour: int | None) -> int:
+        if hour is None:
+            return time.localtime().tm_hour
+        try:
+            h = operator.index(hour)
+        except TypeError:
+            h = -1
+        if isinstance(hour, bool) or not 0 <= h < self.hours:
+            raise ScheduleFileError(f"hour must be 0..{self.hours - 1}, got {hour!r}")
+        return h
+
+    def decision(self, segment: str, remaining_kwh: float, hour: int | None = None,
+                 prefix=None) -> Decision:
+        """The EV fraction of ``segment`` and where it came from (see :class:`Decision`).
+
+        Parameters
+        ----------
+        segment : str
+            The segment the car is entering.
+        remaining_kwh : float
+            EV energy left of the trip's budget (kWh).
+        hour : int, optional
+            Hour of day 0..23 (default: now, local time).
+        prefix : sequence of str, optional
+            The segments driven since ignition, ending with ``segment`` (default: ``[segment]``,
+            as if the trip started here). Only ``trie_policy`` files use it.
+
+        Returns
+        -------
+        Decision
 
         Raises
         ------
         ScheduleFileError
-            Unknown segment (no stored route passes it) or hour out of range.
+            Hour out of range, a prefix not ending with ``segment``, or (``closed_form``
+            files, whose table is the contract there) a segment no stored route passes.
         """
-        if hour is None:
-            hour = time.localtime().tm_hour
-        try:
-            entry = self._t[segment][hour]
-        except KeyError:
-            raise ScheduleFileError(f"segment {segment!r} is not in the schedule (no stored route passes it)") from None
-        except (IndexError, TypeError):
-            raise ScheduleFileError(f"hour must be 0..{self.hours - 1}, got {hour!r}") from None
-        if hour < 0:
-            raise ScheduleFileError(f"hour must be 0..{self.hours - 1}, got {hour!r}")
-        if not isinstance(remaining_kwh, (int, float)) or not math.isfinite(remaining_kwh):
-            raise ScheduleFileError(f"remaining energy must be a finite number of kWh, got {remaining_kwh!r}")
-        a, c = entry
-        if c <= 0:
-            return 1.0
-        v = (remaining_kwh - a) / c
-        return 0.0 if v <= 0.0 else (1.0 if v >= 1.0 else v)
+        h = self._hour(hour)
+        if prefix is None:
+            prefix = (segment,)
+        elif not prefix or prefix[-1] != segment:
+            raise ScheduleFileError(f"prefix must end with the segment {segment!r}")
+        t = self._t
+        if self.kind == "closed_form":
+            try:
+                a, c = t[segment][h]
+            except KeyError:
+                raise ScheduleFileError(f"segment {segment!r} is not in the schedule "
+                                        "(no stored route passes it)") from None
+            return Decision(_clamp(remaining_kwh, a, c) if remaining_kwh > 0 else 0.0, "origin", a, c)
+        prefix = list(prefix)
+        last = self._last
+        if last is not None and len(last[0]) == len(prefix) - 1 and last[0] == prefix[:-1]:
+            node = self._step(last[1], prefix, len(prefix) - 1)  # the car's usual call: one more segment
+        else:
+            node = -1
+            for k in range(len(prefix)):
+                node = self._step(node, prefix, k)
+        self._last = (prefix, node)
+        return self._answer(node, segment, remaining_kwh, h)
+
+    def _step(self, node: int | None, prefix, k: int) -> int | None:
+        """Trie node after entering ``prefix[k]`` from ``node``: its child, else the anchor."""
+        if node is not None:
+            nxt = self._t["child"].get((node, prefix[k]))
+            if nxt is not None:
+                return nxt
+        return self._anchor(prefix, k)
+
+    def _anchor(self, prefix, k: int) -> int | None:
+        """Where ``prefix[:k + 1]`` left the trie: the node of ``prefix[k]`` whose path agrees
+        with the longest tail of the prefix (up to :data:`ANCHOR_DEPTH` segments; ties: the most
+        driven), as the route store's back-off does; None when no stored route passes it."""
+        t = self._t
+        cands = t["at"].get(prefix[k])
+        if not cands:
+            return None
+        parent, name = t["parent"], t["name"]
+        best, best_m = None, 0
+        for c in cands:
+            m, j, i = 1, parent[c], k - 1
+            while j >= 0 and i >= 0 and m < ANCHOR_DEPTH and name[j] == prefix[i]:
+                m, j, i = m + 1, parent[j], i - 1
+            if m > best_m:
+                best, best_m = c, m
+                if m >= ANCHOR_DEPTH or m > k:
+                    break
+        return best
+
+    def _answer(self, node: int | None, segment: str, remaining_kwh: float, h: int) -> Decision:
+        """The decision at trie ``node`` (None: off the stored routes, the fallback of ``segment``)."""
+        t = self._t
+        if node is not None:
+            code, c, source = t["a"][node * t["H"] + h], t["cost"][node], "route"
+        else:
+            j = t["fb"].get(segment)
+            if j is None:
+                return Decision(0.0, "unknown")
+            code, c, source = t["fb_a"][j * t["H"] + h], t["fb_cost"][j], "markov"
+        if code == NEVER:
+            return Decision(0.0, source, float("inf"), c)
+        a = code * t["q"]
+        return Decision(_clamp(remaining_kwh, a, c) if remaining_kwh > 0 else 0.0, source, a, c)
+
+    def trip(self) -> "Trip":
+        """A new trip from ignition: :meth:`Trip.enter` at every segment entry (O(1) per entry)."""
+        return Trip(self)
+
+    def decide(self, segment: str, remaining_kwh: float, hour: int | None = None, prefix=None) -> float:
+        """EV fraction x of ``segment`` with ``remaining_kwh`` left, ``prefix`` driven since
+        ignition, at ``hour``: :meth:`decision`'s ``x`` (the car's call at every segment entry)."""
+        return self.decision(segment, remaining_kwh, hour, prefix).x
+
+    def x(self, segment: str, remaining_kwh: float, hour: int | None = None) -> float:
+        """EV fraction on ``segment`` with ``remaining_kwh`` left, at ``hour`` (default: now, local),
+        as if the trip started on ``segment`` (``prefix = [segment]``).
+
+        Raises
+        ------
+        ScheduleFileError
+            Unknown segment (nothing in the file knows it) or hour out of range.
+        """
+        d = self.decision(segment, remaining_kwh, hour)
+        if d.source == "unknown":
+            raise ScheduleFileError(f"segment {segment!r} is not in the schedule (no stored route passes it)")
+        return d.x
+
+
+class Trip:
+    """One trip since ignition: the car's state between segment entries.
+
+    Equivalent to calling :meth:`VehicleSchedule.decision` with the whole prefix each time, but
+    it keeps the trie node of the prefix driven so far, so an entry costs one lookup.
+
+    Examples
+    --------
+    >>> trip = schedule.trip()                        # doctest: +SKIP
+    >>> trip.enter("s1", remaining_kwh=0.22, hour=8)  # doctest: +SKIP
+    Decision(x=0.0, source='route', threshold_kwh=0.0598, cost_kwh=0.0536)
+    """
+
+    def __init__(self, schedule: VehicleSchedule):
+        self.schedule = schedule
+        self.prefix: list[str] = []
+        self._node: int | None = -1
+
+    def enter(self, segment: str, remaining_kwh: float, hour: int | None = None) -> Decision:
+        """The car enters ``segment`` with ``remaining_kwh`` of the budget left: its decision.
+        Entering the segment it is already on (a repeated call) does not extend the prefix."""
+        sched = self.schedule
+        if not self.prefix or self.prefix[-1] != segment:
+            self.prefix.append(segment)
+            if sched.kind == "trie_policy":
+                self._node = sched._step(self._node, self.prefix, len(self.prefix) - 1)
+        if sched.kind != "trie_policy":
+            return sched.decision(segment, remaining_kwh, hour, self.prefix)
+        return sched._answer(self._node, segment, remaining_kwh, sched._hour(hour))
 
 
 def load(path, public_key=None, **kw) -> VehicleSchedule:
