@@ -261,6 +261,9 @@ class VehicleSchedule:
             files, whose table is the contract there) a segment no stored route passes.
         """
         h = self._hour(hour)
+        if isinstance(remaining_kwh, bool) or not isinstance(remaining_kwh, (int, float)) \
+                or not math.isfinite(remaining_kwh):
+            raise ScheduleFileError(f"remaining energy must be a finite number of kWh, got {remaining_kwh!r}")
         if prefix is None:
             prefix = (segment,)
         elif not prefix or prefix[-1] != segment:

@@ -31,7 +31,11 @@ def shipped(tmp_path_factory):
     con.execute("INSERT INTO segment_energy VALUES ('v1', 's8', 3, 0.0, 0.0, NULL, NULL, 'test')")
     know = from_tables(con, "v1")
     pol = build_policy(know)
-    info = export_vehicle(con, "v1", d / "v1.kerb")
+    from pipeline.keys import init_keys
+
+    keys = init_keys(d / "keys")  # the car's lookup verifies the signature (h-14)
+    info = export_vehicle(con, "v1", d / "v1.kerb", key=keys["private_key"])
+    info["public_key"] = keys["public_key"]
     same = export_knowledge(con, know, d / "again.kerb")
     con.close()
     return db, info, pol, know, same
@@ -132,7 +136,8 @@ def test_lookup_cli_with_prefix(shipped, kerb):
 
     _, info, _, _, _ = shipped
     car = VehicleSchedule.load(info["path"])
-    base = ("vehicle", "lookup", info["path"], "--remaining-kwh", "0.08", "--hour", "9")
+    base = ("vehicle", "lookup", info["path"], "--public-key", info["public_key"], "--remaining-kwh", "0.08",
+            "--hour", "9")
     cp = kerb(*base, "--segment", "s5", "--prefix", "s1,s2,s5", "--json")
     assert cp.returncode == 0, cp.stderr
     r = json.loads(cp.stdout)

@@ -16,6 +16,11 @@ from dataclasses import dataclass
 from pipeline.car.geometry import Geometry, GeometryError, decode
 
 
+#: Trip budget when neither the export nor the caller states one (kWh): ``kerb validate``'s
+#: default, the paper's 5 % of a 4.4 kWh pack.
+DEFAULT_BUDGET_KWH = 0.22
+
+
 class PolicyError(Exception):
     """The export cannot be used: the runtime answers ``hybrid`` (reason ``invalid_export``)."""
 
@@ -41,13 +46,19 @@ class Policy:
 
     def __post_init__(self):
         self._trip_aware = callable(getattr(self.schedule, "decide", None))
+        self._covers: dict[str, bool] = {}
 
     def covers(self, segment: str) -> bool:
         """True when the plan has an answer for ``segment`` (else it is a successor only)."""
-        try:
-            return segment in self.schedule
-        except TypeError:
-            return True
+        hit = self._covers.get(segment)
+        if hit is None:
+            decision = getattr(self.schedule, "decision", None)
+            if decision is not None:  # the trip-aware file knows nodes and fallbacks: ask it
+                hit = decision(segment, 1.0, 12, [segment]).source != "unknown"
+            else:
+                hit = segment in self.schedule
+            self._covers[segment] = hit
+        return hit
 
     def decide(self, segment: str, remaining_kwh: float, hour: int, prefix: Sequence[str]) -> float:
         """EV fraction in [0, 1] (raises for a segment the plan does not cover)."""
@@ -84,7 +95,7 @@ def load_policy(path, public_key=None, state=None, budget_kwh: float | None = No
         The car's state file: an export older than the last accepted one is refused; an
         accepted one moves the state forward.
     budget_kwh : float, optional
-        Used only when the export states no budget.
+        Used only when the export states no budget (default :data:`DEFAULT_BUDGET_KWH`).
 
     Raises
     ------
@@ -107,7 +118,7 @@ def load_policy(path, public_key=None, state=None, budget_kwh: float | None = No
         raise PolicyError(f"{path}: {e}") from None
     b = _budget(header, sched)
     if b is None:
-        b = budget_kwh
+        b = DEFAULT_BUDGET_KWH if budget_kwh is None else budget_kwh
     if b is not None and not (math.isfinite(b) and b >= 0):
         raise PolicyError(f"{path}: trip budget {b!r} is not a non-negative number")
     return Policy(sched, geo, b, header)
