@@ -82,7 +82,8 @@ def _geometry(con, segments) -> dict[str, bytes] | None:
         return None
     from pipeline.car.geometry import encode as encode_geometry
 
-    return {"geometry": encode_geometry(con, segments)}
+    section = encode_geometry(con, segments)
+    return {"geometry": section} if section else None
 
 
 #: ``--problem`` of the adaptive policy (the default export).

@@ -272,6 +272,7 @@ def encode(con, segment_ids, quantum_m: float = 0.5, with_successors: bool = Tru
     Returns
     -------
     bytes
+        Empty when none of the segments has a geometry (nothing for the car to locate itself on).
     """
     import shapely  # server side only: the car needs nothing but decode()
 
@@ -286,6 +287,9 @@ def encode(con, segment_ids, quantum_m: float = 0.5, with_successors: bool = Tru
     rows = con.execute("SELECT segment_id, geometry FROM segments WHERE segment_id IN (SELECT unnest(?::VARCHAR[])) "
                        "ORDER BY segment_id", [ids]).fetchall()
     all_succ = con.execute(succ_sql, [ids]).fetchall()
+    rows = [r for r in rows if r[1] is not None]  # a table without geometry (a synthetic network)
+    if not rows:
+        return b""
     order = [r[0] for r in rows]
     geoms = shapely.from_wkb([bytes(r[1]) for r in rows])
     lines = [[(float(x), float(y)) for x, y in shapely.get_coordinates(g)] for g in geoms]
