@@ -87,6 +87,7 @@ class OnlineMatcher:
                 for gx in range(int(math.floor(min(x0, x1) / c)), int(math.floor(max(x0, x1) / c)) + 1):
                     for gy in range(int(math.floor(min(y0, y1) / c)), int(math.floor(max(y0, y1) / c)) + 1):
                         self._grid.setdefault((gx, gy), []).append(piece)
+        self.seq = -1  # fixes matched so far (never reset: ``lagged_seq`` refers to it)
         self.reset()
 
     # -- state ---------------------------------------------------------------------------
@@ -96,7 +97,6 @@ class OnlineMatcher:
         self._hist: deque = deque(maxlen=self.lag)           # per step: (segments, backpointers)
         self._last: tuple[float, float, float] | None = None  # (t, x, y) of the last accepted fix
         self._outliers = 0
-        self.seq = -1
 
     # -- candidates ----------------------------------------------------------------------
     def candidates(self, x: float, y: float) -> list[tuple[float, int, float]]:
