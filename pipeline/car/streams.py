@@ -116,10 +116,10 @@ def _serial_lines(src: str, baud: int, url: bool) -> Iterator[str]:
         port = serial.serial_for_url(src, baudrate=baud, timeout=1.0) if url else serial.Serial(src, baud, timeout=1.0)
     except (serial.SerialException, ValueError) as e:
         raise SourceError(f"{src}: cannot open serial port: {e}") from None
-    return _port_lines(port)
+    return port_lines(port)
 
 
-def _port_lines(port) -> Iterator[str]:
+def port_lines(port) -> Iterator[str]:
     """Lines from an open pyserial port; stops when the port closes or returns EOF."""
     import serial
 
