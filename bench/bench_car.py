@@ -175,12 +175,38 @@ def kubicka(n_tracks: int | None = None) -> dict | None:
 
 # -- 2. Dublin: the whole runtime on simulated drives ------------------------------------------
 
+def plan_from_truth(con, vehicle: str, train: pd.DataFrame, segments: list[str], seed: int) -> None:
+    """The planner's tables from a simulated history's truth: its segment sequences as matched
+    trips, mined routes and transitions, the truth's EV energies as ``segment_energy`` (a
+    length-based estimate where a segment was never driven electric, as the mining model does)
+    and lognormal pedestrian densities on ``segments``."""
+    from pipeline.mine.stage import mine
+
+    ms = train[["trip_id", "seq", "segment_id", "t_enter", "t_exit"]].assign(vehicle_id=vehicle)
+    con.register("_ms", ms)
+    con.execute("INSERT INTO matched_segments (vehicle_id, trip_id, seq, segment_id, t_enter, t_exit) "
+                "SELECT vehicle_id, trip_id, seq, segment_id, t_enter, t_exit FROM _ms")
+    con.unregister("_ms")
+    mine(con, vehicle)
+    lengths = dict(con.execute("SELECT segment_id, length_m FROM segments").fetchall())
+    ev = train.dropna(subset=["ev_kwh"]).groupby("segment_id")["ev_kwh"].agg(["size", "mean", "max"])
+    rows = [(s, int(r["size"]), float(r["mean"]), float(r["max"])) for s, r in ev.iterrows()]
+    per_m = float(np.median([m / max(lengths[s], 1.0) for s, _, m, _ in rows]))
+    for s in set(train["segment_id"]) - set(ev.index):
+        rows.append((s, 0, per_m * lengths[s], 1.3 * per_m * lengths[s]))
+    con.execute("DELETE FROM segment_energy WHERE vehicle_id = ?", [vehicle])
+    con.executemany("INSERT INTO segment_energy VALUES (?, ?, ?, ?, ?, NULL, NULL, 'bench')",
+                    [(vehicle, *r) for r in rows])
+    rng = np.random.default_rng(seed)
+    con.executemany("INSERT INTO pedestrian_density VALUES (?, ?, ?, 'bench')",
+                    [(s, h, float(rng.lognormal(4.0, 1.0))) for s in segments for h in range(24)])
+
+
 def dublin_world(work: Path, trips: int = 40, held_out: int = 12, seed: int = 11) -> dict:
     """Network (reused when ``work`` has one), a simulated driver, the export of the training trips."""
     from pipeline.db import connect
     from pipeline.export import export_vehicle
     from pipeline.keys import init_keys
-    from pipeline.mine.stage import mine
     from pipeline.network import build_network
     from pipeline.simulate.run import DriveConfig, simulate_from_db
 
@@ -193,6 +219,11 @@ def dublin_world(work: Path, trips: int = 40, held_out: int = 12, seed: int = 11
         finally:
             con.close()
     run = work / f"seed{seed}"
+    done = run / "world.json"
+    if done.exists():  # a history simulated by an earlier run with the same parameters
+        meta = json.loads(done.read_text())
+        if meta["trips"] == trips and meta["held_out"] == held_out:
+            return _world(run, meta)
     if run.exists():
         shutil.rmtree(run)
     run.mkdir()
@@ -206,31 +237,23 @@ def dublin_world(work: Path, trips: int = 40, held_out: int = 12, seed: int = 11
         truth = pd.read_parquet(run / "sim" / "truth" / "segments.parquet").dropna(subset=["segment_id"])
         truth["seq"] = truth.groupby("trip_id").cumcount()
         tinfo = pd.read_parquet(run / "sim" / "truth" / "trips.parquet").sort_values("t_start")
-        test_ids = list(tinfo["trip_id"].iloc[-held_out:])
-        train = truth[~truth["trip_id"].isin(test_ids)]
-        ms = train[["trip_id", "seq", "segment_id", "t_enter", "t_exit"]].assign(vehicle_id="dub1")
-        con.register("_ms", ms)
-        con.execute("INSERT INTO matched_segments (vehicle_id, trip_id, seq, segment_id, t_enter, t_exit) "
-                    "SELECT vehicle_id, trip_id, seq, segment_id, t_enter, t_exit FROM _ms")
-        mine(con, "dub1")
-        lengths = dict(con.execute("SELECT segment_id, length_m FROM segments").fetchall())
-        ev = train.dropna(subset=["ev_kwh"]).groupby("segment_id")["ev_kwh"].agg(["size", "mean", "max"])
-        rows = [(s, int(r["size"]), float(r["mean"]), float(r["max"])) for s, r in ev.iterrows()]
-        per_m = float(np.median([m / max(lengths[s], 1.0) for s, _, m, _ in rows]))
-        for s in set(train["segment_id"]) - set(ev.index):
-            rows.append((s, 0, per_m * lengths[s], 1.3 * per_m * lengths[s]))
-        con.execute("DELETE FROM segment_energy WHERE vehicle_id = 'dub1'")
-        con.executemany("INSERT INTO segment_energy VALUES ('dub1', ?, ?, ?, ?, NULL, NULL, 'bench')", rows)
-        rng = np.random.default_rng(seed)
-        segs = sorted(set(truth["segment_id"]))
-        con.executemany("INSERT INTO pedestrian_density VALUES (?, ?, ?, 'bench')",
-                        [(s, h, float(rng.lognormal(4.0, 1.0))) for s in segs for h in range(24)])
+        test_ids = [str(t) for t in tinfo["trip_id"].iloc[-held_out:]]
+        plan_from_truth(con, "dub1", truth[~truth["trip_id"].isin(test_ids)], sorted(set(truth["segment_id"])), seed)
         keys = init_keys(run / "keys")
         info = export_vehicle(con, "dub1", run / "dub1.kerb", key=keys["private_key"])
     finally:
         con.close()
-    return {"run": run, "export": Path(info["path"]), "info": info, "public_key": keys["public_key"],
-            "truth": truth, "trips": tinfo, "test_ids": test_ids, "steps": pd.read_parquet(run / "sim" / "truth" / "steps.parquet")}
+    meta = {"trips": trips, "held_out": held_out, "info": info, "public_key": keys["public_key"], "test_ids": test_ids}
+    done.write_text(json.dumps(meta, default=str))
+    return _world(run, meta)
+
+
+def _world(run: Path, meta: dict) -> dict:
+    truth = pd.read_parquet(run / "sim" / "truth" / "segments.parquet").dropna(subset=["segment_id"])
+    truth["seq"] = truth.groupby("trip_id").cumcount()
+    return {"run": run, "export": Path(meta["info"]["path"]), "info": meta["info"], "public_key": meta["public_key"],
+            "truth": truth, "trips": pd.read_parquet(run / "sim" / "truth" / "trips.parquet").sort_values("t_start"),
+            "test_ids": meta["test_ids"], "steps": pd.read_parquet(run / "sim" / "truth" / "steps.parquet")}
 
 
 def _trip_streams(world: dict, trip) -> tuple[str, str]:
@@ -249,7 +272,7 @@ def shipped_reference(sched, truth_trip: pd.DataFrame, steps: pd.DataFrame, hour
     with the true prefix and the true energy left (budget minus the pack energy drawn before entry)."""
     st = steps.sort_values("t")
     cum = np.cumsum(st["elec_wh"].to_numpy()) / 1000.0
-    ts = st["t"].to_numpy()
+    ts = pd.to_datetime(st["t"], utc=True).astype("int64").to_numpy() / 1e9
     out, prefix = {}, []
     for _, r in truth_trip.sort_values("seq").iterrows():
         seg = r["segment_id"]
