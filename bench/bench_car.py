@@ -272,7 +272,7 @@ def shipped_reference(sched, truth_trip: pd.DataFrame, steps: pd.DataFrame, hour
     with the true prefix and the true energy left (budget minus the pack energy drawn before entry)."""
     st = steps.sort_values("t")
     cum = np.cumsum(st["elec_wh"].to_numpy()) / 1000.0
-    ts = pd.to_datetime(st["t"], utc=True).astype("int64").to_numpy() / 1e9
+    ts = (pd.to_datetime(st["t"], utc=True) - pd.Timestamp(0, tz="UTC")).dt.total_seconds().to_numpy()
     out, prefix = {}, []
     for _, r in truth_trip.sort_values("seq").iterrows():
         seg = r["segment_id"]

@@ -137,6 +137,33 @@ class OnlineMatcher:
                         heapq.heappush(heap, (nd, c))
         return dist
 
+    def path(self, a: int, b: int, limit: float = 500.0) -> list[int] | None:
+        """Segments strictly between ``a`` and ``b`` on the shortest route (None: no route within ``limit``)."""
+        if b in self.succ[a]:
+            return []
+        prev: dict[int, int] = {}
+        seen: set[int] = set()
+        heap = [(0.0, c, a) for c in self.succ[a]]
+        heapq.heapify(heap)
+        while heap and len(seen) < self.max_expand:
+            d, c, p = heapq.heappop(heap)
+            if c in seen:
+                continue
+            seen.add(c)
+            prev[c] = p
+            if c == b:
+                out = []
+                while prev[c] != a:
+                    c = prev[c]
+                    out.append(c)
+                return out[::-1]
+            nd = d + self.length[c]
+            if nd <= limit:
+                for e in self.succ[c]:
+                    if e not in seen:
+                        heapq.heappush(heap, (nd, e, c))
+        return None
+
     # -- one fix -------------------------------------------------------------------------
     def step(self, t: float, x: float, y: float) -> MatchStep:
         """Feed one fix (local metres); the answer for it."""

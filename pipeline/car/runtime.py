@@ -158,7 +158,15 @@ class CarRuntime:
             return self._out(t, None, None, "hybrid", "gps_outlier" if step.status == "outlier" else "off_plan")
         seg = geo.ids[step.segment]
         if not self.prefix or self.prefix[-1] != seg:
-            self.prefix.append(seg)
+            if len(self.prefix) >= 2 and self.prefix[-2] == seg:
+                # The filter's head went back (A, B, A): B was a wrong guess, not a segment driven.
+                self.prefix.pop()
+            else:
+                last = geo.index.get(self.prefix[-1]) if self.prefix else None
+                gap = self.matcher.path(last, step.segment) if last is not None else None
+                # Segments passed between two fixes are driven too (the trip-aware plan walks them).
+                self.prefix.extend(geo.ids[i] for i in gap or ())
+                self.prefix.append(seg)
         if not self.policy.covers(seg):
             return self._out(t, seg, None, "hybrid", "off_plan")
         left = self._left()
