@@ -1,9 +1,20 @@
-"""Export stage: a vehicle's schedules -> one self-describing, signed, compact file.
+"""Export stage: a vehicle's policy -> one self-describing, signed, compact file.
 
-The container (signed header, version, expiry, safe write) is :mod:`pipeline.carfile`'s, the
-payload loader :mod:`pipeline.vehicle`. The file goes to a ``mkstemp`` name beside the target
-and is renamed, so a reader never sees half a file; the target must be an older export (never
-the database, a device, a FIFO, a symlink or a file kerb did not write).
+Two payload kinds (layout and loader in :mod:`pipeline.vehicle`):
+
+* ``trie_policy`` (``--problem policy``, the default): the adaptive budget-safe policy of
+  :mod:`pipeline.plan.policy`, planned here from the vehicle's tables by the planner's one
+  builder (:func:`pipeline.plan.knowledge.from_tables`); the same function
+  (:func:`export_knowledge`) writes the file that ``kerb validate`` replays as ``shipped``;
+* ``closed_form`` (``--problem expected|robust|flow``): the ``schedules`` rows of ``kerb plan``.
+
+Both carry the car's ``geometry`` section (#18, :mod:`pipeline.car.geometry`): the segments the
+policy knows plus their successors, for the car's own map matching.
+
+The container (signed header, version, expiry, safe write) is :mod:`pipeline.carfile`'s. The
+file goes to a ``mkstemp`` name beside the target and is renamed, so a reader never sees half a
+file; the target must be an older export (never the database, a device, a FIFO, a symlink or a
+file kerb did not write).
 """
 
 from __future__ import annotations
@@ -38,7 +49,7 @@ def network_fingerprint(con) -> str:
     return from_segments(con)
 
 
-def _payload(rows: list) -> tuple[bytes, str, int]:
+def _payload(rows: list, sections: dict[str, bytes] | None = None) -> tuple[bytes, str, int]:
     origins = sorted({r[0] for r in rows})
     pos = {s: k for k, s in enumerate(origins)}
     m = len(origins) * HOURS
@@ -54,9 +65,102 @@ def _payload(rows: list) -> tuple[bytes, str, int]:
     arrays = a.astype("<f8").tobytes() + c.astype("<f8").tobytes()
     if not seen.all():
         raise KerbError(f"schedules incomplete: {int((~seen).sum())} origin×hour rows missing (rerun `kerb plan`)")
-    index = json.dumps({"origins": origins, "hours": HOURS, "kind": kind}, separators=(",", ":")).encode()
-    body = struct.pack("<I", len(index)) + index + arrays
-    return body, kind, len(origins)
+    return _body({"origins": origins, "hours": HOURS, "kind": kind}, arrays, sections), kind, len(origins)
+
+
+def _body(index: dict, arrays: bytes, sections: dict[str, bytes] | None) -> bytes:
+    """Uncompressed payload: index length, index JSON, the kind's arrays, then the named sections."""
+    if sections:  # car-side sections (#18: geometry), appended after the arrays in this order
+        index = dict(index, sections=[[name, len(b)] for name, b in sections.items()])
+    ij = json.dumps(index, separators=(",", ":")).encode()
+    return struct.pack("<I", len(ij)) + ij + arrays + b"".join((sections or {}).values())
+
+
+def _geometry(con, segments) -> dict[str, bytes] | None:
+    """#18 hook: the geometry section of the segments a policy covers (+ successors)."""
+    if not table_exists(con, "segments"):
+        return None
+    from pipeline.car.geometry import encode as encode_geometry
+
+    section = encode_geometry(con, segments)
+    return {"geometry": section} if section else None
+
+
+#: ``--problem`` of the adaptive policy (the default export).
+POLICY = "policy"
+
+
+def policy_payload(policy, sections: dict[str, bytes] | None = None) -> tuple[bytes, str, int]:
+    """The uncompressed ``trie_policy`` payload of a :class:`pipeline.plan.policy.Policy`, its kind
+    and the number of segments it knows."""
+    trie = policy.trie
+    segments = sorted(set(trie.seg) | set(policy.fb_segments))
+    pos = {s: k for k, s in enumerate(segments)}
+    n, m = len(trie.seg), len(policy.fb_segments)
+    node = np.arange(n)
+    up = np.where(np.asarray(trie.parent, dtype=np.int64) < 0, node + 1, node - np.asarray(trie.parent))
+    index = {"kind": "trie_policy", "hours": HOURS, "segments": segments, "nodes": n, "fallback": m,
+             "quantum_kwh": policy.quantum_kwh}
+    arrays = b"".join([
+        np.array([pos[s] for s in trie.seg], dtype="<u4").tobytes(), up.astype("<u4").tobytes(),
+        policy.cost.astype("<f4").tobytes(),
+        np.minimum(np.round(np.asarray(trie.count, float)), 2**32 - 1).astype("<u4").tobytes(),
+        policy.a_code.astype("<u2").tobytes(),
+        np.array([pos[s] for s in policy.fb_segments], dtype="<u4").tobytes(),
+        policy.fb_cost.astype("<f4").tobytes(), policy.fb_code.astype("<u2").tobytes()])
+    return _body(index, arrays, sections), "trie_policy", len(segments)
+
+
+def policy_segments(policy) -> list[str]:
+    """Every segment a policy answers for (trie nodes and Markov fallback)."""
+    return sorted(set(policy.trie.seg) | set(policy.fb_segments))
+
+
+def export_knowledge(con, knowledge, out: str | os.PathLike, key=None, valid_days: float = 30.0,
+                     version: int = 1, protect=(), **policy_options) -> dict:
+    """Plan the adaptive policy from ``knowledge`` and write it to ``out`` (``trie_policy``).
+
+    Parameters
+    ----------
+    con : duckdb.DuckDBPyConnection
+        For the network fingerprint and the geometry.
+    knowledge : pipeline.plan.knowledge.PlanKnowledge
+    out : path
+    key : Ed25519PrivateKey, optional
+        Unsigned when None (``kerb validate`` re-reads its own file without a key).
+    valid_days : float
+    version : int
+        The file's version (``export_vehicle`` passes the vehicle's next one).
+    protect : sequence of str
+        Paths the write must never replace (the database).
+    **policy_options
+        Passed to :func:`pipeline.plan.policy.build_policy` (weight, cost, reserve_scale...).
+
+    Returns
+    -------
+    dict
+        Path, bytes, trie nodes, fallback segments, threshold quantum, the policy's parameters.
+    """
+    from pipeline.plan.policy import build_policy
+
+    pol = build_policy(knowledge, **policy_options)
+    sections = _geometry(con, policy_segments(pol))
+    body, kind, n_seg = policy_payload(pol, sections)
+    fields = {"vehicle_id": knowledge.vehicle, "network_fingerprint": network_fingerprint(con), "problem": POLICY,
+              "energy": pol.params["cost"], "n_origins": n_seg, "kind": kind, "version": version,
+              "x_formula": "x = 1 if c <= 0 else clamp((E - a) / c, 0, 1)",
+              "n_nodes": len(pol.trie.seg), "n_fallback": len(pol.fb_segments), "policy": pol.params,
+              "quantum_kwh": pol.quantum_kwh}
+    data = carfile.build(fields, body, key, valid_days)
+    header = json.loads(data[len(carfile.MAGIC):data.index(b"\n", len(carfile.MAGIC))])
+    carfile.write(out, data, protect)
+    return {"path": str(out), "bytes": len(data), "vehicle": knowledge.vehicle, "problem": POLICY, "kind": kind,
+            "segments": n_seg, "nodes": len(pol.trie.seg), "fallback_segments": len(pol.fb_segments),
+            "quantum_kwh": pol.quantum_kwh, "policy": pol.params, "payload_bytes": header["payload_bytes"],
+            "network_fingerprint": header["network_fingerprint"], "payload_sha256": header["payload_sha256"],
+            "version": version, "key_id": header["key_id"], "signed": header["key_id"] is not None,
+            "expires_at": header["expires_at"],
+            "geometry_bytes": len((sections or {}).get("geometry", b""))}
 
 
 def _next_version(con, vehicle: str, out: Path) -> int:
@@ -82,7 +186,8 @@ def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | Non
     vehicle : str
     out : path
     problem : str, optional
-        Needed only when the vehicle has schedules for more than one problem.
+        ``policy`` (default): the adaptive policy planned from the vehicle's tables;
+        ``expected``/``robust``/``flow``: the ``schedules`` rows ``kerb plan`` stored.
     key : path or Ed25519PrivateKey, optional
         The signing key (``kerb keys init``); unsigned when None (the car refuses such a file).
     valid_days : float
@@ -100,15 +205,22 @@ def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | Non
         from pipeline.keys import load_private_key
 
         key = load_private_key(key)
+    if problem is None or problem == POLICY:
+        from pipeline.plan.knowledge import from_tables
+
+        with stage_run(con, "export", {"vehicle": vehicle, "problem": POLICY, "out": str(out)}) as rec:
+            version = _next_version(con, vehicle, Path(out))
+            res = export_knowledge(con, from_tables(con, vehicle), out, key, valid_days, version, protect)
+            con.execute("INSERT OR REPLACE INTO export_versions (vehicle_id, export_version, key_id, exported_at) "
+                        "VALUES (?, ?, ?, ?)", [vehicle, version, res["key_id"], datetime.now(timezone.utc)])
+            rec.rows_in, rec.rows_out = res["nodes"] + res["fallback_segments"], 1
+            rec.message = f"{out}: {res['bytes']} bytes, {res['nodes']} trie nodes, {res['fallback_segments']} fallback"
+        return res
     probs = [p for (p,) in con.execute(
         "SELECT DISTINCT problem FROM schedules WHERE vehicle_id = ? ORDER BY 1", [vehicle]).fetchall()]
     if not probs:
         raise KerbError(f"vehicle {vehicle!r}: no schedules (run `kerb plan --vehicle {vehicle}` first)")
-    if problem is None:
-        if len(probs) > 1:
-            raise KerbError(f"vehicle {vehicle!r} has schedules for {', '.join(probs)}: choose one with --problem")
-        problem = probs[0]
-    elif problem not in probs:
+    if problem not in probs:
         raise KerbError(f"vehicle {vehicle!r}: no schedules for problem {problem!r} (have {', '.join(probs)})")
     out = Path(out)
     with stage_run(con, "export", {"vehicle": vehicle, "problem": problem, "out": str(out)}) as rec:
@@ -117,7 +229,8 @@ def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | Non
             "WHERE vehicle_id = ? AND problem = ?", [vehicle, problem]).fetchall()
         energy = con.execute("SELECT any_value(energy) FROM schedules WHERE vehicle_id = ? AND problem = ?",
                              [vehicle, problem]).fetchone()[0]
-        body, kind, n_origins = _payload(rows)
+        sections = _geometry(con, {r[0] for r in rows})
+        body, kind, n_origins = _payload(rows, sections)
         version = _next_version(con, vehicle, out)
         fields = {
             "vehicle_id": vehicle, "network_fingerprint": network_fingerprint(con), "problem": problem,
@@ -135,4 +248,5 @@ def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | Non
     return {"path": str(out), "bytes": len(data), "vehicle": vehicle, "problem": problem, "origins": n_origins,
             "rows": len(rows), "network_fingerprint": header["network_fingerprint"],
             "payload_sha256": header["payload_sha256"], "version": version, "key_id": header["key_id"],
-            "signed": header["key_id"] is not None, "expires_at": header["expires_at"]}
+            "signed": header["key_id"] is not None, "expires_at": header["expires_at"],
+            "geometry_bytes": len((sections or {}).get("geometry", b""))}
