@@ -12,7 +12,8 @@ import pytest
 from tests.test_plan_schedule import fill_tables
 
 TRANSITIONS = [("s1", "s2", 8), ("s2", "s3", 5), ("s2", "s5", 5), ("s3", "s4", 5), ("s4", "", 5), ("s5", "s7", 2),
-               ("s5", "", 3), ("s6", "s2", 2), ("s7", "", 2), ("s8", "s2", 1)]
+               ("s5", "", 3), ("s6", "s2", 2), ("s7", "", 2), ("s8", "s2", 1), ("s8", "s6", 1), ("s9", "s8", 3),
+               ("s9", "", 1)]
 
 
 @pytest.fixture(scope="module")
@@ -29,6 +30,8 @@ def shipped(tmp_path_factory):
     con.executemany("INSERT INTO transitions (vehicle_id, context, from_segment_id, to_segment_id, count) "
                     "VALUES ('v1', [], ?, ?, ?)", TRANSITIONS)
     con.execute("INSERT INTO segment_energy VALUES ('v1', 's8', 3, 0.0, 0.0, NULL, NULL, 'test')")
+    con.executemany("INSERT INTO pedestrian_density VALUES (?, ?, ?, 'test')",
+                    [(s, h, 50.0 + h) for s in ("s8", "s9") for h in range(24)])
     know = from_tables(con, "v1")
     pol = build_policy(know)
     info = export_vehicle(con, "v1", d / "v1.kerb")
@@ -82,7 +85,8 @@ def test_off_the_stored_routes_reanchor_then_the_markov_fallback(shipped):
 
     _, info, pol, know, _ = shipped
     car = VehicleSchedule.load(info["path"])
-    assert set(pol.fb_segments) == {a for a, _, _ in TRANSITIONS}
+    # only the segments no stored route passes need a fallback (elsewhere the car re-anchors)
+    assert pol.fb_segments == ["s8", "s9"]
     # left the stored route (or started mid-route): the node of the segment agreeing with the
     # longest tail of the prefix, the most driven one on a tie
     anchors = {("s8", "s2"): ["s1", "s2"], ("s1", "s3"): ["s1", "s2", "s3"],
@@ -102,12 +106,35 @@ def test_off_the_stored_routes_reanchor_then_the_markov_fallback(shipped):
                 j = pol.fb_segments.index("s8")
                 assert d.x == _planner_x(pol, int(pol.fb_code[j, h]), float(pol.fb_cost[j]), E)
                 assert d.x * d.cost_kwh <= E + 1e-15
-    # the fallback threshold is the DP's on the chain: s7 ends every trip it is on, so nothing
-    # ahead needs energy and its threshold is its reserve (0 here: no traversal signals)
-    j = pol.fb_segments.index("s7")
-    assert pol.fb_exact[j, 9] == pytest.approx(know.reserve("s7"))
-    # s1 leads to s2 (and on), which are worth keeping energy for at hour 9
-    assert pol.fb_exact[pol.fb_segments.index("s1"), 9] > 0
+    # the fallback threshold is the Bellman DP's on the chain unrolled (here acyclic, so the
+    # unrolled tree is finite): the same as the exact trie DP on that tree, within the grid step
+    from pipeline.plan.bellman import solve_tree
+    from pipeline.plan.policy import MARKOV_GRID, MARKOV_TOP_KWH, segment_costs
+
+    succ = {}
+    for a_, b_, n_ in TRANSITIONS:
+        succ.setdefault(a_, {})[b_] = succ.get(a_, {}).get(b_, 0) + n_
+    parent, prob, segs = [], [], []
+
+    def unroll(s, up, p):
+        k = len(segs)
+        parent.append(up)
+        prob.append(p)
+        segs.append(s)
+        tot = sum(succ[s].values())
+        for t, n_ in succ[s].items():
+            if t:
+                unroll(t, k, n_ / tot)
+
+    unroll("s9", -1, 1.0)
+    cost, _ = segment_costs(know, segs)
+    cost = np.asarray(cost, dtype=np.float32).astype(float)
+    step = MARKOV_TOP_KWH / (MARKOV_GRID - 1)
+    for h in (0, 9, 17):
+        a_tree, _ = solve_tree(parent, prob, cost, know.d(segs, h) * know.energy(segs))
+        j = pol.fb_segments.index("s9")
+        assert a_tree[0] > 2 * step  # something ahead worth keeping energy for
+        assert abs(pol.fb_exact[j, h] - max(a_tree[0], know.reserve("s9"))) <= 2 * step + 1e-9
     assert car.decision("zz", 0.1, 9, ["s1", "zz"]) == (0.0, "unknown", None, None)
 
 

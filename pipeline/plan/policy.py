@@ -272,18 +272,38 @@ def build_policy(k: PlanKnowledge, weight: str = "ev_energy", cost: str = "max",
     a = np.maximum(a, r[:, None])
     fb_segs, fb_c, fb_a = [], np.zeros(0), np.zeros((0, HOURS))
     succ = _successors(k)
-    if succ:
-        fb_segs = sorted(succ)
-        fb_c, fb_r = segment_costs(k, fb_segs, cost, cost_scale, reserve_scale)
-        fb_c = _f32_up(fb_c)
-        W = np.array([wfun(k, fb_segs, h) for h in range(HOURS)])
-        fb_a = np.maximum(markov_thresholds(succ, fb_segs, fb_c, W, depth=markov_depth).T, fb_r[:, None])
+    # The car re-anchors on the trie wherever a stored route passes the segment, so the fallback
+    # is needed (and stored) only for the other segments; the chain is solved over what they reach.
+    sources = sorted(set(succ) - set(trie.seg))
+    if sources:
+        states = _reachable(succ, sources, markov_depth)
+        st_c, st_r = segment_costs(k, states, cost, cost_scale, reserve_scale)
+        st_c = _f32_up(st_c)
+        W = np.array([wfun(k, states, h) for h in range(HOURS)])
+        st_a = np.maximum(markov_thresholds(succ, states, st_c, W, depth=markov_depth).T, st_r[:, None])
+        n_src = len(sources)  # _reachable lists them first
+        fb_segs, fb_c, fb_a = sources, st_c[:n_src], st_a[:n_src]
     finite = np.concatenate([a[np.isfinite(a)], fb_a[np.isfinite(fb_a)], [0.0]])
     q = quantum_kwh or max(1e-5, float(np.ceil(finite.max() / (NEVER - 1) / 1e-5)) * 1e-5)
     params = {"weight": weight, "cost": cost, "cost_scale": cost_scale, "reserve_scale": reserve_scale,
               "markov_depth": markov_depth, "markov_grid": MARKOV_GRID, "markov_top_kwh": MARKOV_TOP_KWH}
     return Policy(trie=trie, cost=c, a_code=_quantise(a, q), fb_segments=fb_segs, fb_cost=fb_c,
                   fb_code=_quantise(fb_a, q), quantum_kwh=q, a_exact=a, fb_exact=fb_a, params=params)
+
+
+def _reachable(succ: dict[str, dict[str, float]], sources: list[str], depth: int) -> list[str]:
+    """``sources`` first, then every segment the chain reaches from them within ``depth`` steps."""
+    seen = dict.fromkeys(sources)
+    frontier = list(sources)
+    for _ in range(depth):
+        nxt = []
+        for s in frontier:
+            for t in succ.get(s, {}):
+                if t and t not in seen:
+                    seen[t] = None
+                    nxt.append(t)
+        frontier = nxt
+    return list(seen)
 
 
 def _successors(k: PlanKnowledge) -> dict[str, dict[str, float]]:
