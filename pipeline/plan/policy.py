@@ -10,10 +10,10 @@ Two parts, both solved by the same Bellman recursion (:mod:`pipeline.plan.bellma
   turns (table ``transitions``): the chain unrolled :data:`MARKOV_DEPTH` segments deep, the same
   recursion on an energy grid (:func:`markov_thresholds`), one threshold per (segment, hour).
 
-The cost c_n is conservative: ē_max (or ē_mean × ``cost_scale``) of the segment's EV energy, and
-every threshold is at least the segment's realisation reserve r_n (the allowance Robust keeps,
-:mod:`pipeline.validate.allowance`): when x > 0, x·c_n + r_n <= E, so a segment never spends more
-than the energy left while its realised cost stays within x·c_n + r_n. Re-planning at the next
+The cost c_n is conservative: ē_max (or ē_mean × ``cost_scale``) of the segment's EV energy plus
+its realisation reserve r_n (the allowance Robust keeps, :mod:`pipeline.validate.allowance`), and
+every threshold is at least r_n: when x > 0, x·c_n + r_n <= E, so a segment never spends more than
+the energy left while its realised cost stays within x·ē_max + r_n. Re-planning at the next
 entry from the energy actually left releases whatever was not used.
 
 The weight w_n is pluggable (:data:`pipeline.plan.knowledge.WEIGHTS`): by default the paper's
@@ -38,6 +38,15 @@ MARKOV_DEPTH = 40
 #: Energy grid of the fallback DP: points and top (kWh).
 MARKOV_GRID = 161
 MARKOV_TOP_KWH = 0.8
+#: Energy never planned (kWh), added to every threshold: realised costs beyond x·ē_max + r_n on
+#: the last segments of a trip (simulated Dublin: up to 7 Wh on 2 of 5 held-out trips without it).
+MARGIN_KWH = 0.005
+#: Threshold codes the largest finite threshold is spread over (a quantum of max/4000: the car's
+#: x is within quantum/c_n of the plan's, about 1 % for a 0.2 kWh threshold, and the file stays
+#: small: the codes are most of it).
+QUANTUM_CODES = 4000
+#: Share of the realisation reserve counted in the planned cost c_n (see :func:`segment_costs`).
+RESERVE_SHARE = 1.0
 #: uint16 code of "never electric" (threshold beyond the grid).
 NEVER = 65535
 #: Smallest planned segment cost (kWh): a segment whose ē is 0 (regenerating downhill) would
@@ -149,10 +158,17 @@ def _quantise(a: np.ndarray, q: float) -> np.ndarray:
 
 
 def segment_costs(k: PlanKnowledge, segs, cost: str = "max", cost_scale: float = 1.0,
-                  reserve_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """(c_n, r_n) of ``segs``: the conservative EV energy and the realisation reserve."""
-    c = np.maximum(k.energy(segs, "max" if cost == "max" else "mean") * cost_scale, COST_FLOOR_KWH)
-    r = np.array([k.reserve(s) for s in segs]) * reserve_scale
+                  reserve_scale: float = 1.0, reserve_share: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(c_n, r_n) of ``segs``: the conservative cost c_n = ē_max (or ē_mean) x ``cost_scale`` +
+    ``reserve_share`` x r_n, and the realisation reserve r_n.
+
+    The reserve is part of the cost so that the plan sees what driving a segment electric really
+    ties up (a segment with a long wait in front costs its idling too); it is also the floor of
+    the segment's threshold (see :func:`build_policy`)."""
+    share = RESERVE_SHARE if reserve_share is None else reserve_share
+    r = np.array([k.reserve(s) for s in segs], dtype=float) * reserve_scale
+    e = k.energy(segs, "max" if cost == "max" else "mean") * cost_scale
+    c = np.maximum(e + share * r, COST_FLOOR_KWH)
     return c, r
 
 
@@ -235,7 +251,8 @@ def _interp_rows(G: np.ndarray, pos: np.ndarray) -> np.ndarray:
 
 def build_policy(k: PlanKnowledge, weight: str = "ev_energy", cost: str = "max", cost_scale: float = 1.0,
                  reserve_scale: float = 1.0, quantum_kwh: float | None = None,
-                 markov_depth: int = MARKOV_DEPTH) -> Policy:
+                 markov_depth: int = MARKOV_DEPTH, margin_kwh: float = MARGIN_KWH,
+                 reserve_share: float = RESERVE_SHARE, workers: int = 1) -> Policy:
     """Plan the adaptive policy of one vehicle: every trie node and fallback segment × 24 hours.
 
     Parameters
@@ -246,9 +263,18 @@ def build_policy(k: PlanKnowledge, weight: str = "ev_energy", cost: str = "max",
     cost : {"max", "mean"}
         c_n = ē_max (default) or ē_mean, times ``cost_scale``.
     reserve_scale : float
-        Multiplies the realisation reserve r_n (the threshold floor).
+        Multiplies the realisation reserve r_n (part of c_n, and the threshold floor).
+    reserve_share : float
+        Share of r_n in c_n (1: the plan counts the whole reserve as spent; the floor a_n >= r_n
+        keeps the car budget-safe whatever the share).
+    workers : int
+        Processes the 24 hours of the trie DP are spread over (forked; 1 = here).
+    margin_kwh : float
+        Energy the policy never plans to spend (added to every threshold): a guard against
+        realised costs beyond x·c_n on the last segments of a trip.
     quantum_kwh : float, optional
-        Threshold grid; default: the smallest of 1e-5 kWh steps that fits uint16.
+        Threshold grid; default: the largest finite threshold / :data:`QUANTUM_CODES`, rounded
+        up to 1e-5 kWh.
 
     Returns
     -------
@@ -258,18 +284,12 @@ def build_policy(k: PlanKnowledge, weight: str = "ev_energy", cost: str = "max",
         raise ValueError(f"unknown weight {weight!r} (known: {', '.join(WEIGHTS)})")
     wfun = WEIGHTS[weight]
     trie = Trie.of(k.routes)
-    c, r = segment_costs(k, trie.seg, cost, cost_scale, reserve_scale)
+    c, r = segment_costs(k, trie.seg, cost, cost_scale, reserve_scale, reserve_share)
     c = _f32_up(c)
     prob = trie.prob()
-    a = np.zeros((len(trie.seg), HOURS))
-    done: dict[bytes, np.ndarray] = {}
-    for h in range(HOURS):
-        w = wfun(k, trie.seg, h)
-        key = w.tobytes()
-        if key not in done:
-            done[key], _ = solve_tree(trie.parent, prob, c, w)
-        a[:, h] = done[key]
-    a = np.maximum(a, r[:, None])
+    W = np.array([wfun(k, trie.seg, h) for h in range(HOURS)])
+    a = _trie_thresholds(trie, prob, c, W, workers)
+    a = np.maximum(a, r[:, None]) + margin_kwh
     fb_segs, fb_c, fb_a = [], np.zeros(0), np.zeros((0, HOURS))
     succ = _successors(k)
     # The car re-anchors on the trie wherever a stored route passes the segment, so the fallback
@@ -277,18 +297,47 @@ def build_policy(k: PlanKnowledge, weight: str = "ev_energy", cost: str = "max",
     sources = sorted(set(succ) - set(trie.seg))
     if sources:
         states = _reachable(succ, sources, markov_depth)
-        st_c, st_r = segment_costs(k, states, cost, cost_scale, reserve_scale)
+        st_c, st_r = segment_costs(k, states, cost, cost_scale, reserve_scale, reserve_share)
         st_c = _f32_up(st_c)
         W = np.array([wfun(k, states, h) for h in range(HOURS)])
-        st_a = np.maximum(markov_thresholds(succ, states, st_c, W, depth=markov_depth).T, st_r[:, None])
+        st_a = np.maximum(markov_thresholds(succ, states, st_c, W, depth=markov_depth).T, st_r[:, None]) + margin_kwh
         n_src = len(sources)  # _reachable lists them first
         fb_segs, fb_c, fb_a = sources, st_c[:n_src], st_a[:n_src]
     finite = np.concatenate([a[np.isfinite(a)], fb_a[np.isfinite(fb_a)], [0.0]])
-    q = quantum_kwh or max(1e-5, float(np.ceil(finite.max() / (NEVER - 1) / 1e-5)) * 1e-5)
+    q = quantum_kwh or max(1e-5, float(np.ceil(finite.max() / QUANTUM_CODES / 1e-5)) * 1e-5)
     params = {"weight": weight, "cost": cost, "cost_scale": cost_scale, "reserve_scale": reserve_scale,
+              "margin_kwh": margin_kwh, "reserve_share": reserve_share,
               "markov_depth": markov_depth, "markov_grid": MARKOV_GRID, "markov_top_kwh": MARKOV_TOP_KWH}
     return Policy(trie=trie, cost=c, a_code=_quantise(a, q), fb_segments=fb_segs, fb_cost=fb_c,
                   fb_code=_quantise(fb_a, q), quantum_kwh=q, a_exact=a, fb_exact=fb_a, params=params)
+
+
+def _solve_hours(args) -> list[np.ndarray]:
+    parent, prob, cost, weights = args
+    return [solve_tree(parent, prob, cost, w)[0] for w in weights]
+
+
+def _trie_thresholds(trie: Trie, prob: np.ndarray, cost: np.ndarray, W: np.ndarray, workers: int) -> np.ndarray:
+    """a (N, H): the exact DP of every distinct hour (hours with equal weights solved once)."""
+    keys = {}
+    for h in range(W.shape[0]):
+        keys.setdefault(W[h].tobytes(), []).append(h)
+    distinct = [hs[0] for hs in keys.values()]
+    if workers > 1 and len(distinct) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        chunks = [distinct[i::workers] for i in range(workers)]
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as ex:
+            parts = list(ex.map(_solve_hours, [(trie.parent, prob, cost, W[ch]) for ch in chunks]))
+        solved = {h: a for ch, part in zip(chunks, parts) for h, a in zip(ch, part)}
+    else:
+        solved = dict(zip(distinct, _solve_hours((trie.parent, prob, cost, W[distinct]))))
+    a = np.zeros((len(trie.seg), W.shape[0]))
+    for hs in keys.values():
+        for h in hs:
+            a[:, h] = solved[hs[0]]
+    return a
 
 
 def _reachable(succ: dict[str, dict[str, float]], sources: list[str], depth: int) -> list[str]:
