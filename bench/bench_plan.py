@@ -289,13 +289,13 @@ def main() -> None:
         out["highs_resolve_us"] = round(peer, 1)
         print(f"vehicle lookup: {us:.2f} us per query in process (goal <= 5 us; file load {out['load_ms']:.0f} ms); "
               f"peer (HiGHS re-solve on the car, {len(idx)} columns): {peer:.0f} us -> {peer / us:.0f}x")
-        out["policy"] = policy_figures(con, Path(tmp), routes)
+        out["policy"] = policy_figures(con, Path(tmp), routes, sorted(length))
         con.close()
     (HERE / "out").mkdir(exist_ok=True)
     (HERE / "out" / "bench_plan.json").write_text(json.dumps(out, indent=2))
 
 
-def policy_figures(con, tmp: Path, routes) -> dict:
+def policy_figures(con, tmp: Path, routes, network: list[str]) -> dict:
     """Plan, export and drive the adaptive policy of the bench vehicle (see the module docstring)."""
     from pipeline.export import export_vehicle
     from pipeline.mine.markov import MarkovModel, count_transitions, write_transitions
@@ -311,27 +311,32 @@ def policy_figures(con, tmp: Path, routes) -> dict:
     t = time.perf_counter()
     pol = build_policy(know)
     t_plan = time.perf_counter() - t
+    t = time.perf_counter()
+    build_policy(know, workers=2)
+    t_plan2 = time.perf_counter() - t
     path = tmp / "bench.policy.kerb"
     t = time.perf_counter()
     ex = export_vehicle(con, "bench", path)
     t_export = time.perf_counter() - t
     sched = VehicleSchedule.load(path)
     fig = {"trie_nodes": len(pol.trie.seg), "fallback_segments": len(pol.fb_segments), "hours": 24,
-           "knowledge_s": round(t_know, 3), "plan_s": round(t_plan, 3), "export_stage_s": round(t_export, 3),
+           "knowledge_s": round(t_know, 3), "plan_s": round(t_plan, 3), "plan_2_workers_s": round(t_plan2, 3),
+           "export_stage_s": round(t_export, 3),
            "export_bytes": ex["bytes"], "quantum_kwh": pol.quantum_kwh}
     print(f"adaptive policy: {len(pol.trie.seg)} trie nodes + {len(pol.fb_segments)} fallback segments x 24 h "
-          f"planned in {t_plan:.2f} s (goal <= 10 s; knowledge read {t_know:.2f} s, whole export stage "
-          f"{t_export:.2f} s)")
+          f"planned in {t_plan:.2f} s, {t_plan2:.2f} s on 2 processes (goal <= 10 s on 2 cores; knowledge read "
+          f"{t_know:.2f} s, whole export stage {t_export:.2f} s)")
     print(f"  export: {ex['bytes'] / 1024:.1f} KiB for {len(routes)} routes (goal <= 256 kB = 250 KiB), "
           f"thresholds quantised to {pol.quantum_kwh * 1e3:.3g} Wh")
     rng = random.Random(4)
     trips = []
-    for _, segs, _ in routes:  # on the stored routes, and half of them leaving at a random point
+    stored = {s for _, segs, _ in routes for s in segs}
+    elsewhere = [s for s in network if s not in stored]
+    for _, segs, _ in routes:  # on the stored routes, and each leaving them at a random point too
         segs = list(segs)
         trips.append(segs)
         k = rng.randrange(1, len(segs))
-        off = [s for s in pol.fb_segments if s not in segs[:k]]
-        trips.append(segs[:k] + rng.sample(off, 20))
+        trips.append(segs[:k] + rng.sample(elsewhere, 10) + segs[k:])  # away, then back on the route
     entries = sum(len(tr) for tr in trips)
     hours = [rng.randrange(24) for _ in trips]
     t = time.perf_counter()

@@ -188,3 +188,11 @@ def test_trip_cursor_equals_the_whole_prefix(shipped):
             E = 0.12 - 0.02 * k
             assert trip.enter(s, E, 9) == car.decision(s, E, 9, seen), (drive, k)
         assert trip.prefix == seen
+
+
+def test_hours_on_two_processes_plan_the_same(shipped):
+    from pipeline.plan.policy import build_policy
+
+    _, _, pol, know, _ = shipped
+    two = build_policy(know, workers=2)
+    assert np.array_equal(two.a_exact, pol.a_exact) and np.array_equal(two.a_code, pol.a_code)

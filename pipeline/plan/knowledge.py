@@ -142,8 +142,10 @@ def _hourly(con, table: str, column: str) -> tuple[dict[str, np.ndarray], dict[s
     rows = con.execute(f"SELECT segment_id, hour, {column} FROM {table} "
                        f"WHERE hour BETWEEN 0 AND {HOURS - 1} AND {column} IS NOT NULL").fetchall()
     for s, h, v in rows:
-        out.setdefault(s, np.full(HOURS, fill))[int(h)] = max(float(v), 0.0)
-        known.setdefault(s, np.zeros(HOURS, bool))[int(h)] = True
+        if s not in out:
+            out[s], known[s] = np.full(HOURS, fill), np.zeros(HOURS, bool)
+        out[s][h] = max(float(v), 0.0)
+        known[s][h] = True
     return out, known
 
 
