@@ -14,10 +14,14 @@ last piece). Then
 * G_n is a probability mix of the children's functions: its pieces end at the union of their
   breakpoints, the slope of each is the P-weighted sum of the children's slopes there;
 * V(n, ·) is the sup-convolution of G_n with the single piece (w_n/c_n, c_n): the piece is
-  merged into G_n's sorted list. Its energy is spent once every piece of G_n with a slope of at
-  least w_n/c_n is funded (ties go to the future), so the optimal x is
+  merged into G_n's sorted list. Its energy is spent once every piece of G_n with a slope above
+  w_n/c_n is funded, so the optimal x is
 
-      x_n(E) = clamp((E − a_n) / c_n, 0, 1),   a_n = Σ lengths of G_n's pieces with slope ≥ w_n/c_n,
+      x_n(E) = clamp((E − a_n) / c_n, 0, 1),   a_n = Σ lengths of G_n's pieces with slope > w_n/c_n.
+
+  Ties are spent now rather than later (both are optimal in the model; energy kept for a tie is
+  what a trip ends with unused, and a segment worth nothing (w = 0) gets what no valuable segment
+  ahead needs),
 
   one threshold per node (and per hour, whose densities change w). A segment that costs
   nothing (c_n = 0) is driven electric (x = 1) and adds w_n to the constant.
@@ -29,7 +33,7 @@ the value against the scenario-tree LP with non-anticipativity constraints solve
 
 from __future__ import annotations
 
-from bisect import bisect_right
+from bisect import bisect_left
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -40,7 +44,7 @@ import numpy as np
 class Pieces:
     """A concave non-decreasing piecewise-linear function on E >= 0.
 
-    ``keys`` are the negated slopes in increasing order (so :func:`bisect.bisect_right` finds a
+    ``keys`` are the negated slopes in increasing order (so :func:`bisect.bisect_left` finds a
     slope's place), ``lens`` the piece lengths (kWh), ``const`` the value at E = 0.
     """
 
@@ -140,7 +144,7 @@ def solve_tree(parent: Sequence[int], prob: Sequence[float], cost: Sequence[floa
             g.const += w
         else:
             r = w / c
-            pos = bisect_right(g.keys, -r)
+            pos = bisect_left(g.keys, -r)
             a[n] = float(sum(g.lens[:pos]))
             g.keys.insert(pos, -r)
             g.lens.insert(pos, c)

@@ -220,7 +220,7 @@ def markov_thresholds(succ: dict[str, dict[str, float]], segs: list[str], cost: 
         for _ in range(depth):
             G = P @ V
             slope = np.diff(G, axis=1) / step              # (m, grid-1), non-increasing
-            steep = slope >= r[:, None] - 1e-15
+            steep = slope > r[:, None] + 1e-12 * np.abs(r[:, None])  # ties: spent now (as in the trie DP)
             n_steep = steep.sum(axis=1)
             a = np.where(n_steep >= grid - 1, np.inf, n_steep * step)
             # V(E) = G(min(E, a)) + r·clip(E − a, 0, c) + [G(E − c) − G(a)] beyond a + c
