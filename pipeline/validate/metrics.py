@@ -142,3 +142,38 @@ def strategy_table(summary: pd.DataFrame) -> pd.DataFrame:
         "exposure_nox_density": g["exposure_nox_density"].mean(),
         "exposure_nox_sumo": g["exposure_nox_sumo"].mean(), "ev_share_m": g["ev_share_m"].mean(),
     }).reset_index()
+
+
+def hindsight_share(summary: pd.DataFrame, against: str, bound: str = "hindsight",
+                    column: str = "exposure_nox_density") -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The share of the hindsight bound's exposure reduction each strategy captures.
+
+    Per trip: (ref − strategy) / (ref − bound) with ref the exposure under ``against``; 1 = as
+    good as the bound, 0 = no better than the reference, < 0 = worse. Trips where the bound
+    gains nothing over the reference (ref − bound ≤ 0) are left out and counted.
+
+    Returns
+    -------
+    stats : DataFrame
+        Per strategy: trips, trips_without_gain, median, q25, q75, min.
+    per_trip : DataFrame
+        trip_id, strategy, share.
+    """
+    ref = summary[summary["strategy"] == against].set_index("trip_id")[column]
+    top = summary[summary["strategy"] == bound].set_index("trip_id")[column].reindex(ref.index)
+    gain = ref - top
+    ok = gain > 0
+    rows, per = [], []
+    for name, g in summary.groupby("strategy", sort=False):
+        v = g.set_index("trip_id")[column].reindex(ref.index)
+        m = ok & v.notna()
+        share = (ref[m] - v[m]) / gain[m]
+        per.append(pd.DataFrame({"trip_id": share.index, "strategy": name, "share": share.to_numpy()}))
+        rows.append({"strategy": name, "against": against, "trips": int(m.sum()),
+                     "trips_without_gain": int((~ok).sum()),
+                     "median": float(share.median()) if len(share) else float("nan"),
+                     "q25": float(share.quantile(0.25)) if len(share) else float("nan"),
+                     "q75": float(share.quantile(0.75)) if len(share) else float("nan"),
+                     "min": float(share.min()) if len(share) else float("nan")})
+    per_trip = pd.concat(per, ignore_index=True) if per else pd.DataFrame(columns=["trip_id", "strategy", "share"])
+    return pd.DataFrame(rows), per_trip

@@ -258,7 +258,8 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
                 density_of: Callable[[str, int], float], walker_weight: Callable[[str, int], float],
                 walker_scale: float = 1.0, walker_cap: int = 150, capacity_kwh: float = 4.4,
                 guard: bool | Collection[str] = False,
-                progress: Callable | None = None) -> tuple[list[Run], pd.DataFrame, dict]:
+                progress: Callable | None = None,
+                on_run: Callable[[Run], None] | None = None) -> tuple[list[Run], pd.DataFrame, dict]:
     """Drive every (trip, strategy) in one libsumo simulation.
 
     Parameters
@@ -273,6 +274,9 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
         ``(segment, hour) -> persons/hour`` (for the number of walkers).
     walker_weight : callable
         ``(sumo_edge, hour) -> weight`` of a walker starting there.
+    on_run : callable, optional
+        Called with every finished :class:`Run` before the next one starts (a later run of
+        the same trip may depend on it: the hindsight bound's replay).
 
     Returns
     -------
@@ -312,6 +316,8 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
                     sim.step()
                 guarded = guard if isinstance(guard, bool) else name in guard
                 runs.append(_one_run(sim, t, trip, name, index, decide, budget_kwh, capacity_kwh, vtype, n_w, guarded))
+                if on_run is not None:
+                    on_run(runs[-1])
                 if progress is not None:
                     progress()
         facts["walkers_added"] = walkers.n_added

@@ -26,9 +26,14 @@ from pipeline.errors import KerbError
 from pipeline.network import sumo_net_path, sumo_route_for_segments
 from pipeline.progress import step
 from pipeline.validate import data as vdata
-from pipeline.validate.metrics import reductions, run_summary, segment_table, strategy_table
+from pipeline.validate import hindsight as hs
+from pipeline.validate.metrics import hindsight_share, reductions, run_summary, segment_table, strategy_table
 from pipeline.validate.replay import FractionIndex, HeldOutTrip, replay_runs
 from pipeline.validate.strategies import STRATEGIES, Context, decide_fraction
+
+#: Every name ``--strategies`` accepts: the policies, and the hindsight bound (three more runs
+#: per trip, :mod:`pipeline.validate.hindsight`).
+KNOWN = [*STRATEGIES, hs.BOUND]
 
 #: Stored routes replayed under Average-Forecast and Robust (Problem 2 figures).
 ROUTE_REPLAYS = 4
@@ -112,7 +117,9 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
     seed : int
         SUMO and walker seed (same seed, same runs).
     strategies : list of str, optional
-        Subset of :data:`pipeline.validate.strategies.STRATEGIES` (default all).
+        Subset of :data:`pipeline.validate.strategies.STRATEGIES` and ``hindsight`` (default
+        all): ``hindsight`` drives every held-out trip all electric and all petrol and stores the
+        bound (:mod:`pipeline.validate.hindsight`) and its replayed x.
     walker_scale, walker_cap : float, int
         Walkers added per run = scale × persons present on the route at the trip's hour, at most cap.
     guard : bool
@@ -131,10 +138,12 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
     """
     if budget_kwh <= 0:
         raise KerbError(f"--budget-kwh {budget_kwh}: must be > 0")
-    names = list(strategies or STRATEGIES)
-    bad = [s for s in names if s not in STRATEGIES]
+    asked = list(strategies or KNOWN)
+    bad = [s for s in asked if s not in KNOWN]
     if bad:
-        raise KerbError(f"unknown strategy {bad[0]!r} (known: {', '.join(STRATEGIES)})")
+        raise KerbError(f"unknown strategy {bad[0]!r} (known: {', '.join(KNOWN)})")
+    names = [s for s in asked if s in STRATEGIES]
+    bound = hs.BOUND in asked
     v = vdata.pick_vehicle(con, vehicle)
     net = sumo_net_path(con)
     train, held = vdata.split_trips(con, v, trips)
@@ -154,7 +163,12 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
 
     first_pos: dict[str, dict[str, int]] = {}
 
+    hind = hs.HindsightRuns(budget_kwh, density_of) if bound else None
+    run_names = [hs.EV_RUN, hs.PETROL_RUN, *names, hs.REPLAY_RUN] if bound else names
+
     def decide(name, trip, seg, prefix, left):
+        if name in hs.RUNS:
+            return hind.decide(name, trip, seg, prefix)
         rest = None
         if name == "oracle":
             # The true rest of the route: from seg in the matched sequence; a segment SUMO drives
@@ -168,24 +182,32 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
                 rest = [seg] + trip.segments[last + 1:]
         return decide_fraction(name, pdata, Context(seg, prefix, left, trip.hour, rest))
 
-    params = {"vehicle": v, "trips": trips, "budget_kwh": budget_kwh, "seed": seed, "strategies": names,
+    params = {"vehicle": v, "trips": trips, "budget_kwh": budget_kwh, "seed": seed, "strategies": asked,
               "walker_scale": walker_scale, "walker_cap": walker_cap, "guard": guard, "robust_net": robust_net}
     with stage_run(con, "validate", params) as rec:
         w0 = time.perf_counter()
         with tempfile.TemporaryDirectory(prefix="kerb_validate_") as tmp:
-            n_runs = len(todo) * len(names) + sum(len(t.strategies) for t in routes)
+            n_runs = len(todo) * len(run_names) + sum(len(t.strategies) for t in routes)
             from pipeline.progress import track
 
             bar = iter(track(range(n_runs), "replaying", total=n_runs))
+            # The guard never runs under the bound's runs (they are the extremes, and its x).
             runs, persons, facts = replay_runs(
-                net, todo + routes, names, index, decide, budget_kwh=budget_kwh, seed=seed, work_dir=Path(tmp),
+                net, todo + routes, run_names, index, decide, budget_kwh=budget_kwh, seed=seed, work_dir=Path(tmp),
                 density_of=density_of, walker_weight=walker_weight, walker_scale=walker_scale,
-                walker_cap=walker_cap, guard=True if guard else ({"robust"} if robust_net else False),
-                progress=lambda: next(bar, None))
+                walker_cap=walker_cap, guard=set(names) if guard else ({"robust"} if robust_net else False),
+                progress=lambda: next(bar, None), on_run=hind.on_run if hind is not None else None)
         wall = time.perf_counter() - w0
         segs = [segment_table(r, density_of, persons) for r in runs]
+        if bound:
+            rows, frames = hs.bound_rows(runs, segs, budget_kwh)
+            names = [*names, hs.BOUND, hs.REPLAY_RUN, hs.EV_RUN, hs.PETROL_RUN]
+        else:
+            rows, frames = [], []
         seg = pd.concat([s for s in segs if len(s)], ignore_index=True) if any(len(s) for s in segs) else segs[0]
-        summary = pd.DataFrame([run_summary(r, s, budget_kwh) for r, s in zip(runs, segs)])
+        summary = pd.DataFrame([run_summary(r, s, budget_kwh) for r, s in zip(runs, segs)] + rows)
+        if frames:
+            seg = pd.concat([seg, *frames], ignore_index=True)
         _write(con, rec.run_id, v, summary, seg)
         out = {
             "vehicle": v, "budget_kwh": budget_kwh, "seed": seed, "strategies": names, "guard": guard,
@@ -210,6 +232,9 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
 def summarise(summary: pd.DataFrame, seg: pd.DataFrame, names: list[str], budget_kwh: float) -> dict:
     """Counts, reductions, overruns, the strategy table, the checks and the replay speed."""
     held_sum = summary[~summary["trip_id"].str.startswith(ROUTE_PREFIX)]
+    # The bound's two extreme runs are inputs of the bound, not strategies (all electric
+    # overruns by design): kept in the tables, left out of the comparison.
+    held_sum = held_sum[~held_sum["strategy"].isin((hs.EV_RUN, hs.PETROL_RUN))]
     sim_s = float(summary["duration_s"].sum())
     drive_wall = float(summary["wall_s"].sum())
     return {
@@ -217,6 +242,15 @@ def summarise(summary: pd.DataFrame, seg: pd.DataFrame, names: list[str], budget
         "runs_not_arrived": int((~summary["arrived"].astype(bool)).sum()),
         "reduction_vs_none_opt": _records(reductions(held_sum, "none_opt")) if "none_opt" in names else [],
         "reduction_vs_depleting": _records(reductions(held_sum, "depleting")) if "depleting" in names else [],
+        # the share of the hindsight bound's reduction each strategy captures, per reference
+        **{f"hindsight_share_vs_{ref}": _records(hindsight_share(held_sum, ref)[0])
+           for ref in ("none_opt", "depleting") if ref in names and hs.BOUND in names},
+        "budget_used": {k: {"median": float(g["energy_used_kwh"].median() / budget_kwh),
+                            "q25": float(g["energy_used_kwh"].quantile(0.25) / budget_kwh),
+                            "q75": float(g["energy_used_kwh"].quantile(0.75) / budget_kwh),
+                            "max_overrun_wh": 1000.0 * float(g["overrun_kwh"].max()),
+                            "over_1wh": int((g["overrun_kwh"] > 1e-3).sum())}
+                        for k, g in held_sum.groupby("strategy")},
         "overruns": {k: int(g["overrun"].sum()) for k, g in held_sum.groupby("strategy")},
         "guard_cuts": {k: int(g["guard_cut"].fillna(False).astype(bool).sum()) if "guard_cut" in g else 0
                        for k, g in held_sum.groupby("strategy")},
@@ -256,7 +290,7 @@ def rerender_report(con, report_dir: str | Path, vehicle: str | None = None) -> 
     todo, skipped = vdata.held_out_trips(con, held)
     pdata = vdata.plan_data(con, v, train)
     budget = float(p["budget_kwh"])
-    names = [s for s in STRATEGIES if s in set(summary["strategy"])]
+    names = [s for s in [*KNOWN, *hs.RUNS] if s in set(summary["strategy"])]
     out = {"vehicle": v, "budget_kwh": budget, "seed": p.get("seed"), "strategies": names, "guard": p.get("guard", False),
            "robust_net": bool(p.get("robust_net", False)) and not p.get("guard", False),
            "robust_allowance": pdata.allowance.facts() if pdata.allowance is not None else None,

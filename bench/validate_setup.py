@@ -1,0 +1,135 @@
+"""The Dublin validation set-up, built from the repository alone (seeded, cached).
+
+One history = one simulated driver on ``../shared/data/dublin/dublin.osm.pbf``, built with the
+pipeline's own CLI steps, each in its own process (libsumo runs one simulation per process):
+
+1. ``kerb network build dublin.osm.pbf`` (once for every history: ``val_dublin_network.duckdb``,
+   copied as the start of each history's database; its SUMO net stays beside the original);
+2. ``kerb simulate drives --vehicle car4 --trips N --seed S --no-pedestrians`` (validation adds
+   its own walkers; the pedestrian day of the simulator is not needed);
+3. ``kerb ingest gps``, ``kerb ingest can`` (the simulator's DBC and signal map), ``kerb ingest
+   density`` with the real footfall counts and the counter locations;
+4. ``kerb match``, ``kerb mine``.
+
+The database is written to a temporary name and renamed when the last step has finished, so a
+killed build never leaves a half-built database behind that a later run would take as done.
+``python -m bench.validate_setup [--seed S] [--trips N] [--days D]`` builds one and prints its path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+OUT = REPO / "bench" / "out"
+SHARED = REPO.parent / "shared" / "data" / "dublin"
+DUBLIN = SHARED / "dublin.osm.pbf"
+FOOTFALL = SHARED / "footfall_2023_hourly.csv"
+LOCATIONS = SHARED / "footfall_counter_locations.csv"
+VEHICLE = "car4"
+
+#: The two histories of issue #10: (seed, trips, days, held-out trips).
+HEADLINE = (4, 160, 60, 50)
+SECOND = (11, 40, 15, 5)
+
+
+def _kerb(db: Path, *args: str, log: Path | None = None) -> dict:
+    """One ``kerb`` CLI call in its own process; its JSON answer."""
+    cmd = [sys.executable, "-m", "cli.main", "--db", str(db), "--json", *args]
+    t0 = time.perf_counter()
+    cp = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=dict(os.environ, KERB_PROGRESS="0"))
+    if log is not None:
+        with log.open("a") as f:
+            f.write(f"{' '.join(args[:2])}: rc {cp.returncode}, {time.perf_counter() - t0:.1f} s\n")
+    if cp.returncode != 0:
+        tail = cp.stderr.strip().splitlines()[-1:] or [f"exit {cp.returncode}"]
+        raise RuntimeError(f"kerb {' '.join(args[:2])} failed: {tail[0]}")
+    return json.loads(cp.stdout) if cp.stdout.strip() else {}
+
+
+def history_path(seed: int, trips: int) -> Path:
+    """Where the history of ``seed`` / ``trips`` is cached."""
+    return OUT / f"val_dublin_seed{seed}_t{trips}.duckdb"
+
+
+def network_db() -> Path:
+    """The built Dublin network (cached; every history starts from a copy of it)."""
+    db = OUT / "val_dublin_network.duckdb"
+    if not db.exists():
+        if not DUBLIN.exists():
+            raise FileNotFoundError(f"{DUBLIN}: the Dublin extract (../shared) is needed for the validation set-up")
+        OUT.mkdir(parents=True, exist_ok=True)
+        tmp = db.with_name(db.stem + ".building.duckdb")
+        tmp.unlink(missing_ok=True)
+        _kerb(tmp, "network", "build", str(DUBLIN))
+        # The SUMO net lives beside the database that built it; keep that folder by its final
+        # name and let the stored path point there.
+        from pipeline.db import artefact_dir, connect
+
+        final_dir = artefact_dir(db)
+        shutil.rmtree(final_dir, ignore_errors=True)
+        os.replace(artefact_dir(tmp), final_dir)
+        con = connect(tmp)
+        try:
+            con.execute("UPDATE network_meta SET value = replace(value, ?, ?) WHERE key = 'sumo_net'",
+                        [str(artefact_dir(tmp)), str(final_dir)])
+            con.execute("CHECKPOINT")
+        finally:
+            con.close()
+        os.replace(tmp, db)
+    return db
+
+
+def build_history(seed: int, trips: int, days: int, vehicle: str = VEHICLE, workers: int = 1) -> tuple[Path, dict]:
+    """Build (or find) the seeded history's database; ``(path, facts)`` where facts say whether
+    it was cached and how long each step took."""
+    db = history_path(seed, trips)
+    if db.exists():
+        return db, {"cached": True}
+    net = network_db()
+    work = OUT / f"val_dublin_seed{seed}_t{trips}.work"
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    tmp = work / "building.duckdb"
+    shutil.copyfile(net, tmp)
+    log = work / "steps.log"
+    sim = work / "sim"
+    facts: dict = {"cached": False, "seed": seed, "trips": trips, "days": days, "vehicle": vehicle}
+    t0 = time.perf_counter()
+    s = _kerb(tmp, "simulate", "drives", "--vehicle", vehicle, "--out", str(sim), "--trips", str(trips),
+              "--days", str(days), "--seed", str(seed), "--no-pedestrians", log=log)
+    facts["simulated_trips"] = s.get("trips")
+    gps = sorted(str(p) for p in (sim / "gps").glob("*.csv"))
+    can = sorted(str(p) for p in (sim / "can").glob("*.log*"))
+    _kerb(tmp, "ingest", "gps", *gps, "--vehicle", vehicle, log=log)
+    _kerb(tmp, "ingest", "can", *can, "--vehicle", vehicle, "--dbc", str(sim / "kerb_phev.dbc"),
+          "--signals", str(sim / "kerb_phev_signals.toml"), log=log)
+    _kerb(tmp, "ingest", "density", str(FOOTFALL), "--locations", str(LOCATIONS), log=log)
+    _kerb(tmp, "match", "--workers", str(workers), log=log)
+    _kerb(tmp, "mine", "--workers", str(workers), log=log)
+    facts["build_wall_s"] = round(time.perf_counter() - t0, 1)
+    (work / "facts.json").write_text(json.dumps(facts, indent=1))
+    os.replace(tmp, db)
+    return db, facts
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m bench.validate_setup", description=__doc__.splitlines()[0])
+    ap.add_argument("--seed", type=int, default=HEADLINE[0])
+    ap.add_argument("--trips", type=int, default=HEADLINE[1])
+    ap.add_argument("--days", type=int, default=HEADLINE[2])
+    ap.add_argument("--workers", type=int, default=1)
+    a = ap.parse_args(argv)
+    db, facts = build_history(a.seed, a.trips, a.days, workers=a.workers)
+    print(json.dumps({"db": str(db), **facts}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,189 @@
+"""The hindsight bound: the best any policy could have done on a held-out trip.
+
+Every held-out trip is driven twice more, in the same simulation as the strategies and with the
+same walkers: all electric (``all_ev``: x = 1 on every segment, no guard) and all petrol
+(``all_petrol``: x = 0). Per traversal s of the true route (in driving order, a segment driven
+twice is two traversals) the pair gives
+
+* the realised EV energy e_s (kWh, all-electric run) and petrol-mode energy e_s^P (≈ 0),
+* the petrol exhaust (NOx mg) and the exposure it causes, w_s = NOx_s · d_s (the planner's model
+  of the pavement, the report's headline column ``exposure_nox_density``); electric-mode
+  exposure w_s^E (0 for NOx).
+
+The bound is the continuous knapsack on the true route with those realised figures:
+
+    max Σ x_s (w_s − w_s^E)   s.t.   Σ e_s^P + Σ x_s (e_s − e_s^P) ≤ B,   0 ≤ x_s ≤ 1,
+
+solved exactly by Dantzig's greedy (:func:`pipeline.plan.knapsack.solve_knapsack`; traversals
+that give energy back are taken whole first, they add budget). Its row in ``validation``
+(strategy ``hindsight``) is the **computed optimum**: each traversal's figures are the x-weighted
+mix of its all-electric and all-petrol figures — the ceiling of every policy that chooses one
+electric share per traversal, in the linear model that a share x of a segment avoids a share x
+of its exhaust and costs a share x of its energy. A policy executes x as an electric head
+(first x·L metres), where the costs are not spread evenly (the head after a junction holds the
+acceleration), so the bound's x is also *replayed* (strategy ``hindsight_replay``): the distance
+between the two rows is the execution loss of the bound itself, reported beside it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from pipeline.plan.knapsack import solve_knapsack
+
+#: The bound's row, and the three runs per trip it needs (driven in this order).
+BOUND = "hindsight"
+EV_RUN, PETROL_RUN, REPLAY_RUN = "all_ev", "all_petrol", "hindsight_replay"
+RUNS = (EV_RUN, PETROL_RUN, REPLAY_RUN)
+LABELS = {BOUND: "Hindsight bound (true route, realised energy and exhaust)",
+          REPLAY_RUN: "Hindsight x, replayed", EV_RUN: "All electric", PETROL_RUN: "All petrol"}
+
+#: Columns mixed by x between the all-petrol and the all-electric traversal.
+MIXED = ("length_m", "elec_kwh", "co2_mg", "nox_mg", "pmx_mg", "exposure_nox_density", "exposure_nox_sumo",
+         "persons_sumo")
+
+
+@dataclass
+class Bound:
+    """The solved bound of one trip: traversals (aligned), x per traversal, energy and exposure."""
+
+    trip_id: str
+    trav: pd.DataFrame
+    x: np.ndarray
+    energy_kwh: float
+    exposure: float
+    avoided: float
+
+    def x_of(self, segment: str, occurrence: int) -> float:
+        """x of the ``occurrence``-th traversal (0-based) of ``segment``."""
+        m = (self.trav["segment_id"].to_numpy() == segment) & (self.trav["occ"].to_numpy() == occurrence)
+        if not m.any():
+            m = self.trav["segment_id"].to_numpy() == segment
+        return float(self.x[np.flatnonzero(m)[0]]) if m.any() else 0.0
+
+
+def align(ev: pd.DataFrame, petrol: pd.DataFrame) -> pd.DataFrame:
+    """Traversals of the same trip driven all electric and all petrol, matched by (segment,
+    occurrence): the two runs drive the same route, but a segment the SUMO route passes twice
+    is two traversals; one seen in only one of the runs (a teleport) is left out."""
+    def occ(df):
+        df = df.reset_index(drop=True).copy()
+        df["occ"] = df.groupby("segment_id").cumcount()
+        return df
+
+    e, p = occ(ev), occ(petrol)
+    keep = ["segment_id", "occ", "seq", *MIXED, "density"]
+    m = p[keep].merge(e[["segment_id", "occ", *MIXED]], on=["segment_id", "occ"], suffixes=("_p", "_e"))
+    return m.sort_values("seq").reset_index(drop=True)
+
+
+def solve(trip_id: str, trav: pd.DataFrame, budget_kwh: float, column: str = "exposure_nox_density") -> Bound:
+    """The exact bound on aligned traversals (:func:`align`) for ``budget_kwh``.
+
+    Parameters
+    ----------
+    column : str
+        The exposure column maximised (``exposure_nox_density`` or ``exposure_nox_sumo``).
+    """
+    base_e = float(trav["elec_kwh_p"].sum())
+    cost = (trav["elec_kwh_e"] - trav["elec_kwh_p"]).to_numpy(float)
+    gain = (trav[f"{column}_p"] - trav[f"{column}_e"]).to_numpy(float)
+    # Energy-returning traversals (cost < 0) are taken whole first: they add budget. One that
+    # also loses exposure (gain < 0) becomes, with y = 1 − x, an ordinary item of cost −cost and
+    # gain −gain competing with the rest (standard knapsack reduction); cost > 0 with gain ≤ 0
+    # is never worth it. The rest is Dantzig's greedy on gain per kWh.
+    neg = cost < 0
+    x = np.where(neg, 1.0, 0.0)
+    room = budget_kwh - base_e - float(cost[neg].sum())
+    c_item = np.where(neg, -cost, cost)
+    g_item = np.where(neg, -gain, gain)
+    item = (c_item > 0) & (g_item > 0)
+    free = (cost == 0) & (gain > 0)
+    x[free] = 1.0
+    if item.any() and room > 0:
+        res = solve_knapsack(c_item[item], g_item[item] / c_item[item], room)
+        take = np.clip(res.x, 0.0, 1.0)
+        idx = np.flatnonzero(item)
+        x[idx] = np.where(neg[idx], 1.0 - take, take)
+    energy = base_e + float(cost @ x)
+    total = float(trav[f"{column}_p"].sum())
+    avoided = float(gain @ x)
+    return Bound(trip_id, trav, x, energy, total - avoided, avoided)
+
+
+def bound_segments(b: Bound) -> pd.DataFrame:
+    """The bound as ``validation_segments`` rows: each traversal's figures mixed by its x."""
+    t = b.trav
+    x = b.x
+    out = pd.DataFrame({"seq": t["seq"].to_numpy(), "segment_id": t["segment_id"].to_numpy()})
+    for c in MIXED:
+        out[c] = (1.0 - x) * t[f"{c}_p"].to_numpy(float) + x * t[f"{c}_e"].to_numpy(float)
+    out["ev_m"] = x * t["length_m_e"].to_numpy(float)
+    out["ev_s"] = np.nan
+    out["t_enter"] = np.nan
+    out["t_exit"] = np.nan
+    out["x"] = x
+    out["density"] = t["density"].to_numpy(float)
+    out["energy_used_kwh"] = out["elec_kwh"].cumsum()
+    return out
+
+
+class HindsightRuns:
+    """The bound's runs during a replay: what the three runs decide, and the bound solved as
+    soon as a trip's all-electric and all-petrol runs are done (its ``hindsight_replay`` run
+    comes after them in the same trip)."""
+
+    def __init__(self, budget_kwh: float, density_of):
+        self.budget_kwh = budget_kwh
+        self.density_of = density_of
+        self.runs: dict[tuple[str, str], object] = {}
+        self.bounds: dict[str, Bound] = {}
+
+    def decide(self, name: str, trip, seg: str, prefix: list[str]) -> float:
+        if name == EV_RUN:
+            return 1.0
+        if name == PETROL_RUN:
+            return 0.0
+        b = self.bounds.get(trip.trip_id)
+        return 0.0 if b is None else b.x_of(seg, max(prefix.count(seg) - 1, 0))
+
+    def on_run(self, run) -> None:
+        from pipeline.validate.metrics import segment_table
+
+        if run.strategy not in (EV_RUN, PETROL_RUN):
+            return
+        self.runs[(run.trip_id, run.strategy)] = run
+        ev, pe = self.runs.get((run.trip_id, EV_RUN)), self.runs.get((run.trip_id, PETROL_RUN))
+        if ev is not None and pe is not None and ev.error is None and pe.error is None:
+            empty = pd.DataFrame(columns=["sumo_edge_id", "minute", "persons_present"])
+            trav = align(segment_table(ev, self.density_of, empty), segment_table(pe, self.density_of, empty))
+            if len(trav):
+                self.bounds[run.trip_id] = solve(run.trip_id, trav, self.budget_kwh)
+
+
+def bound_rows(runs: list, segs: list[pd.DataFrame], budget_kwh: float) -> tuple[list[dict], list[pd.DataFrame]]:
+    """The ``hindsight`` rows (one per trip whose two extreme runs finished) from the final
+    segment tables (with SUMO's walker counts): ``(validation rows, validation_segments frames)``."""
+    from pipeline.validate.metrics import run_summary
+    from pipeline.validate.replay import Run
+
+    by = {(r.trip_id, r.strategy): (r, s) for r, s in zip(runs, segs)}
+    rows, frames = [], []
+    for (tid, name), (ev, seg_e) in by.items():
+        if name != EV_RUN or (tid, PETROL_RUN) not in by:
+            continue
+        pe, seg_p = by[(tid, PETROL_RUN)]
+        if ev.error or pe.error or not len(seg_e) or not len(seg_p):
+            continue
+        b = solve(tid, align(seg_e, seg_p), budget_kwh)
+        seg = bound_segments(b)
+        seg.insert(0, "strategy", BOUND)
+        seg.insert(0, "trip_id", tid)
+        run = Run(tid, BOUND, ev.hour, pd.DataFrame(), [], ev.arrived and pe.arrived, ev.teleported or pe.teleported,
+                  0.0, pe.sim_s, pe.walkers)
+        rows.append(run_summary(run, seg, budget_kwh))
+        frames.append(seg)
+    return rows, frames

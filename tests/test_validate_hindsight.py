@@ -1,0 +1,92 @@
+"""The hindsight bound's solver and the share-of-bound metric, without SUMO (the replayed bound
+is checked in tests/test_validate.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline.validate import hindsight as hs
+
+
+def _trav(rng: np.random.Generator, n: int) -> pd.DataFrame:
+    """Aligned traversals as :func:`hindsight.align` returns them, with realistic spreads: some
+    traversals regenerate (negative EV energy), some have no pedestrians, petrol mode spends a
+    little electricity too."""
+    e = rng.uniform(0.0, 0.05, n)
+    e[rng.random(n) < 0.1] *= -0.3
+    nox = rng.uniform(0.0, 40.0, n)
+    dens = np.where(rng.random(n) < 0.2, 0.0, rng.lognormal(4.0, 1.0, n))
+    d = {"segment_id": [f"s{k % max(n - 3, 1)}" for k in range(n)], "seq": np.arange(n), "density": dens}
+    d["occ"] = pd.Series(d["segment_id"]).groupby(d["segment_id"]).cumcount().to_numpy()
+    for c in hs.MIXED:
+        d[f"{c}_p"] = rng.uniform(0, 1, n)
+        d[f"{c}_e"] = rng.uniform(0, 1, n)
+    d["elec_kwh_e"], d["elec_kwh_p"] = e, rng.uniform(0.0, 0.002, n)
+    d["exposure_nox_density_p"], d["exposure_nox_density_e"] = nox * dens, np.zeros(n)
+    return pd.DataFrame(d)
+
+
+def _highs(trav: pd.DataFrame, budget: float) -> float:
+    """The same bound as an LP in HiGHS: max Σ x (w_p − w_e) s.t. Σ e_p + Σ x (e_e − e_p) ≤ B."""
+    from pipeline.plan.problems import SparseLP
+
+    gain = (trav["exposure_nox_density_p"] - trav["exposure_nox_density_e"]).to_numpy()
+    cost = (trav["elec_kwh_e"] - trav["elec_kwh_p"]).to_numpy()
+    n = len(trav)
+    lp = SparseLP(gain, np.zeros(n), np.ones(n), [(np.arange(n), cost)], np.array([-np.inf]),
+                  np.array([budget - trav["elec_kwh_p"].sum()]))
+    status, x, obj = lp.solve()
+    assert status == "optimal"
+    return obj
+
+
+def test_bound_equals_highs_lp():
+    rng = np.random.default_rng(7)
+    worst = 0.0
+    for k in range(200):
+        trav = _trav(rng, int(rng.integers(3, 60)))
+        base = float(trav["elec_kwh_p"].sum())  # all petrol must fit (else no x is feasible)
+        budget = base + float(rng.uniform(0.0, 0.6 * max(trav["elec_kwh_e"].clip(lower=0).sum(), 1e-3)))
+        b = hs.solve("t", trav, budget)
+        ref = _highs(trav, budget)
+        worst = max(worst, abs(b.avoided - ref) / max(abs(ref), 1.0))
+        assert b.energy_kwh <= budget + 1e-9 or b.avoided == 0.0
+        assert b.exposure == pytest.approx(trav["exposure_nox_density_p"].sum() - b.avoided)
+        assert ((b.x >= 0) & (b.x <= 1)).all()
+    assert worst < 1e-7, worst
+
+
+def test_bound_takes_regenerating_traversals_and_spends_the_budget():
+    trav = _trav(np.random.default_rng(1), 30)
+    trav.loc[3, "elec_kwh_e"] = -0.01
+    trav.loc[3, "exposure_nox_density_p"] = 5.0
+    b = hs.solve("t", trav, 0.05)
+    assert b.x[3] == 1.0
+    # more EV energy on the route than the budget: the bound spends all of it
+    assert b.energy_kwh == pytest.approx(0.05, abs=1e-12)
+    seg = hs.bound_segments(b)
+    assert seg["elec_kwh"].sum() == pytest.approx(b.energy_kwh)
+    assert seg["exposure_nox_density"].sum() == pytest.approx(b.exposure)
+    # the x of a segment driven twice is found by its occurrence
+    twice = trav[trav["occ"] == 1]
+    if len(twice):
+        r = twice.iloc[0]
+        assert b.x_of(r["segment_id"], 1) == b.x[int(r.name)]
+
+
+def test_hindsight_share():
+    from pipeline.validate.metrics import hindsight_share
+
+    rows = []
+    for tid, (ref, top, pol) in {"a": (100.0, 40.0, 70.0), "b": (50.0, 50.0, 50.0), "c": (80.0, 20.0, 90.0)}.items():
+        rows += [{"trip_id": tid, "strategy": "none_opt", "exposure_nox_density": ref},
+                 {"trip_id": tid, "strategy": "hindsight", "exposure_nox_density": top},
+                 {"trip_id": tid, "strategy": "shipped", "exposure_nox_density": pol}]
+    stats, per = hindsight_share(pd.DataFrame(rows), "none_opt")
+    s = stats.set_index("strategy")
+    assert s.loc["hindsight", "median"] == 1.0 and s.loc["none_opt", "median"] == 0.0
+    assert s.loc["shipped", "trips"] == 2 and s.loc["shipped", "trips_without_gain"] == 1
+    got = per[per["strategy"] == "shipped"].set_index("trip_id")["share"]
+    assert got["a"] == pytest.approx(0.5) and got["c"] == pytest.approx(-1.0 / 6.0)
