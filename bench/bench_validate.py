@@ -17,10 +17,16 @@ Figures (also in ``bench/out/bench_validate.json``):
   Robust has a budget guard under it, its safety net: how often it acted, EV metres it cut),
   exposure reductions and the four qualitative checks.
 
-Session 1's Dublin set-up (simulated driver #4 on ``dublin.osm.pbf``, real footfall): the
-chain in ``/tmp/val_work/chain.sh`` (simulate 160 trips, ingest GPS/CAN/density, match, mine)
-into ``/tmp/val_dublin.duckdb``; ``KERB_BENCH_VALIDATE_DB=/tmp/val_dublin.duckdb
-KERB_BENCH_VALIDATE_RUN=1 python -m bench validate``.
+The Dublin set-up is built from the repository (:mod:`bench.validate_setup`): when
+``KERB_BENCH_VALIDATE_DB`` is not given, ``python -m bench validate`` builds (or finds, cached
+under ``bench/out/val_dublin_seed<S>_t<N>.duckdb``) the seeded history — simulated driver
+``car4`` on ``../shared/data/dublin/dublin.osm.pbf``, GPS/CAN/real footfall density with the
+counter locations ingested, matched and mined — and runs the whole validation on it.
+``KERB_BENCH_VALIDATE_HISTORY=second`` picks the second, independently seeded history (seed 11,
+40 trips over 15 days, 5 held out) instead of the headline one (seed 4, 160 trips over 60 days,
+50 held out); ``KERB_BENCH_VALIDATE_SEED`` / ``KERB_BENCH_VALIDATE_HISTORY_TRIPS`` /
+``KERB_BENCH_VALIDATE_TRIPS`` override seed, simulated trips and held-out trips. The validated
+copy is kept as ``..._validated.duckdb`` beside it (the report and the breakdown read it).
 """
 
 from __future__ import annotations
@@ -143,8 +149,9 @@ def peer_drive(db: Path) -> dict | None:
     return out
 
 
-def full_run(db: Path) -> dict | None:
-    """One ``kerb validate`` call over the held-out trips on a copy of ``db`` (see the docstring)."""
+def full_run(db: Path, trips: int = 50, copy: Path | None = None, report: Path | None = None) -> dict | None:
+    """One ``kerb validate`` call over the held-out trips on a copy of ``db`` (see the docstring);
+    the copy is ``copy`` when given (kept), else a temporary file."""
     import shutil
     import subprocess
     import sys
@@ -152,12 +159,11 @@ def full_run(db: Path) -> dict | None:
 
     if not db.exists():
         return None
-    trips = os.environ.get("KERB_BENCH_VALIDATE_TRIPS", "50")
-    report = HERE / "out" / "validate_report"
+    report = report or HERE / "out" / "validate_report"
     with tempfile.TemporaryDirectory(prefix="kerb_bench_validate_") as tmp:
-        copy = Path(tmp) / "kerb.duckdb"
+        copy = copy or Path(tmp) / "kerb.duckdb"
         shutil.copyfile(db, copy)
-        cmd = [sys.executable, "-m", "cli.main", "--db", str(copy), "--json", "validate", "--trips", trips,
+        cmd = [sys.executable, "-m", "cli.main", "--db", str(copy), "--json", "validate", "--trips", str(trips),
                "--budget-kwh", "0.22", "--report", str(report)]
         t0 = time.perf_counter()
         cp = subprocess.run(cmd, capture_output=True, text=True, cwd=HERE.parent)
@@ -165,7 +171,25 @@ def full_run(db: Path) -> dict | None:
     if cp.returncode != 0:
         print(f"(kerb validate failed: {cp.stderr.strip().splitlines()[-1:]})")
         return None
+    (report / "validate.json").write_text(cp.stdout)
     return summarise_run(json.loads(cp.stdout), wall)
+
+
+def history() -> tuple[Path, int, bool]:
+    """The database to validate, the held-out trips, and whether it is a built history
+    (``KERB_BENCH_VALIDATE_DB`` not given)."""
+    from bench import validate_setup as vs
+
+    trips_env = os.environ.get("KERB_BENCH_VALIDATE_TRIPS")
+    if os.environ.get("KERB_BENCH_VALIDATE_DB"):
+        return Path(os.environ["KERB_BENCH_VALIDATE_DB"]), int(trips_env or 50), False
+    seed, n, days, held = vs.SECOND if os.environ.get("KERB_BENCH_VALIDATE_HISTORY") == "second" else vs.HEADLINE
+    seed = int(os.environ.get("KERB_BENCH_VALIDATE_SEED", seed))
+    n = int(os.environ.get("KERB_BENCH_VALIDATE_HISTORY_TRIPS", n))
+    db, facts = vs.build_history(seed, n, days)
+    how = "cached" if facts.get("cached") else f"built in {facts['build_wall_s']} s"
+    print(f"validation history: {db} ({how})")
+    return db, int(trips_env or held), True
 
 
 def summarise_run(r: dict, wall: float) -> dict:
@@ -189,16 +213,17 @@ def summarise_run(r: dict, wall: float) -> dict:
 
 
 def main() -> None:
-    db = Path(os.environ.get("KERB_BENCH_VALIDATE_DB", "data/kerb.duckdb"))
-    res = {"decision_us": decision_speed()}
+    db, held, built = history()
+    res = {"history": str(db), "decision_us": decision_speed()}
     print("µs per segment-entry decision:", res["decision_us"])
     res["replay_from_table"] = replay_speed(db)
     print(f"replay speed from {db} (simulated s per wall s):", res["replay_from_table"])
     res["drive_peer"] = peer_drive(db)
     print("one route, simulated s per wall s:", res["drive_peer"])
     (HERE / "out").mkdir(exist_ok=True)
-    if os.environ.get("KERB_BENCH_VALIDATE_RUN") == "1":
-        res["full_run"] = full_run(db)
+    if built or os.environ.get("KERB_BENCH_VALIDATE_RUN") == "1":
+        keep = db.with_name(db.stem + "_validated.duckdb") if built else None
+        res["full_run"] = full_run(db, held, keep, HERE / "out" / f"validate_report_{db.stem}" if built else None)
         print("one kerb validate call:", json.dumps(res["full_run"], indent=1))
     (HERE / "out" / "bench_validate.json").write_text(json.dumps(res, indent=2))
 
