@@ -1,7 +1,8 @@
 """The mine stage: from matched trips and decoded signals to everything the planner reads.
 
 Per vehicle: the bounded route store (``routes``), the Markov transitions of order k
-(``transitions``) and the electric energy statistics (``segment_energy``); for the fleet:
+(``transitions``), the electric energy statistics (``segment_energy``) and the petrol-mode
+exhaust of the segments (``segment_exhaust``, :mod:`pipeline.mine.exhaust`); for the fleet:
 relative flows (``segment_flow``, source ``fleet``). Every table is recomputed from
 ``matched_segments`` / ``can_signals`` in one stage run, so a rerun gives the same rows and
 a killed run leaves the previous result in place.
@@ -25,12 +26,12 @@ import duckdb
 from pipeline.dask_pool import check_workers, client_for, from_wire, map_ordered, to_wire
 from pipeline.db import ensure_schema, stage_run
 from pipeline.errors import KerbError
-from pipeline.mine import energy, flow, markov, routes
+from pipeline.mine import energy, exhaust, flow, markov, routes
 from pipeline.progress import track
 
 #: Tables mine_vehicle reads (its vehicle's rows) and writes.
 _READS = ("matched_segments", "can_signals")
-_WRITES = ("routes", "transitions", "segment_energy")
+_WRITES = ("routes", "transitions", "segment_energy", "segment_exhaust")
 
 
 def vehicles_with_trips(con: duckdb.DuckDBPyConnection) -> list[str]:
@@ -51,6 +52,7 @@ def mine_vehicle(con: duckdb.DuckDBPyConnection, v: str, capacity: int, order: i
         "routes_bytes": markov.storage_bytes(routes=store.as_tuples()),
         "markov_bytes": markov.storage_bytes(transitions=model.rows()),
         "energy": energy.segment_energy(con, v),
+        "exhaust": exhaust.segment_exhaust(con, v),
     }
 
 
@@ -161,6 +163,7 @@ def mine(con: duckdb.DuckDBPyConnection, vehicle: str | None = None, capacity: i
             for k in ("trips", "routes", "routes_evicted", "transitions", "routes_bytes", "markov_bytes"):
                 out[k] += facts[k]
             out["energy"][v] = facts["energy"]
+            out.setdefault("exhaust", {})[v] = facts["exhaust"]
         if sumo_flow is not None:
             counts, unknown = sumo_flow
             out["flow_edgedata_rows"] = flow.write_flow(con, flow.relative(counts), "edgedata")
