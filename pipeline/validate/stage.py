@@ -29,7 +29,7 @@ from pipeline.validate import data as vdata
 from pipeline.validate import hindsight as hs
 from pipeline.validate.metrics import hindsight_share, reductions, run_summary, segment_table, strategy_table
 from pipeline.validate.replay import FractionIndex, HeldOutTrip, replay_runs
-from pipeline.validate.strategies import STRATEGIES, Context, decide_fraction
+from pipeline.validate.strategies import STRATEGIES, Context, decide_fraction, ship
 
 #: Every name ``--strategies`` accepts: the policies, and the hindsight bound (three more runs
 #: per trip, :mod:`pipeline.validate.hindsight`).
@@ -162,6 +162,7 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
         return float(ew[e][h]) if e in ew else 0.0
 
     first_pos: dict[str, dict[str, int]] = {}
+    car: dict = {}  # "shipped": the export of the training knowledge, loaded as the car loads it
 
     hind = hs.HindsightRuns(budget_kwh, density_of) if bound else None
     run_names = [hs.EV_RUN, hs.PETROL_RUN, *names, hs.REPLAY_RUN] if bound else names
@@ -180,13 +181,15 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
             else:
                 last = max((pos[s] for s in prefix if s in pos), default=-1)
                 rest = [seg] + trip.segments[last + 1:]
-        return decide_fraction(name, pdata, Context(seg, prefix, left, trip.hour, rest))
+        return decide_fraction(name, pdata, Context(seg, prefix, left, trip.hour, rest, car.get("file")))
 
     params = {"vehicle": v, "trips": trips, "budget_kwh": budget_kwh, "seed": seed, "strategies": asked,
               "walker_scale": walker_scale, "walker_cap": walker_cap, "guard": guard, "robust_net": robust_net}
     with stage_run(con, "validate", params) as rec:
         w0 = time.perf_counter()
         with tempfile.TemporaryDirectory(prefix="kerb_validate_") as tmp:
+            if "shipped" in names:
+                car["file"], car["facts"] = ship(con, pdata, tmp)
             n_runs = len(todo) * len(run_names) + sum(len(t.strategies) for t in routes)
             from pipeline.progress import track
 
@@ -215,6 +218,7 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
             "training_trips": len({p.trip_id for p in train}), "held_out_trips": len(todo),
             "skipped_trips": skipped, "route_replays": [t.trip_id for t in routes],
             "robust_allowance": pdata.allowance.facts() if pdata.allowance is not None else None,
+            "shipped_export": car.get("facts"),
             **summarise(summary, seg, names, budget_kwh),
         }
         out["replay"] = {**facts, **out["replay"], "stage_wall_s": round(wall, 2)}
