@@ -31,6 +31,10 @@ def _human(r: dict) -> None:
         print("budget guard tripped: " + ", ".join(
             f"{k} {n} trip(s), EV metres lost on {r['guard_cuts_with_ev_lost'].get(k, 0)} ({r['guard_cut_ev_m'].get(k, 0):.0f} m)"
             for k, n in cuts.items()))
+    share = {x["strategy"]: x for x in r.get("hindsight_share_vs_none_opt", [])}
+    if share:
+        print("share of the hindsight bound's reduction captured (vs None-Opt, median [IQR]): " + ", ".join(
+            f"{k} {pct(v)}" for k, v in share.items()))
     for k, v in r["checks"].items():
         print(f"  {k}: {'holds' if v['holds'] else 'does not hold'}")
     if r.get("report"):
@@ -48,6 +52,7 @@ def validate_cmd(
     walker_cap: int = typer.Option(150, "--walker-cap", help="Most walkers added per run."),
     guard: bool = typer.Option(False, "--guard/--no-guard", help="Budget guard for every strategy: petrol once the budget is spent, whatever the plan."),
     robust_net: bool = typer.Option(True, "--robust-net/--no-robust-net", help="The budget guard for Robust alone, as a safety net under its reserve (reported when it acts)."),
+    weight: str = typer.Option("ev_energy", "--weight", help="The shipped policy's weight w_s: ev_energy (d_s x EV energy, the paper's) or exhaust (d_s x petrol NOx, segment_exhaust)."),
     rerender: bool = typer.Option(False, "--rerender", help="Only write the report again from the stored tables (needs --report)."),
 ) -> None:
     """SUMO replay of held-out trips with pedestrians and per-segment re-planning; strategies compared."""
@@ -67,7 +72,7 @@ def validate_cmd(
             emit(res, _human)
             return
         res = validate(con, vehicle=vehicle, trips=trips, report_dir=report, budget_kwh=budget_kwh, seed=seed,
-                       strategies=names, walker_cap=walker_cap, guard=guard, robust_net=robust_net)
+                       strategies=names, walker_cap=walker_cap, guard=guard, robust_net=robust_net, weight=weight)
     finally:
         con.close()
     emit(res, _human)

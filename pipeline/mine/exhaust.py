@@ -192,3 +192,13 @@ def exhaust_of(con: duckdb.DuckDBPyConnection, vehicle: str) -> dict[str, float]
     return {s: float(v) for s, v in con.execute(
         "SELECT segment_id, nox_mg FROM segment_exhaust WHERE vehicle_id = ? AND nox_mg IS NOT NULL",
         [vehicle]).fetchall()}
+
+
+def exhaust_from_trips(con: duckdb.DuckDBPyConnection, vehicle: str, trip_ids) -> dict[str, float]:
+    """NOx (mg) per petrol traversal from the petrol traversals of ``trip_ids`` only (validation's
+    training trips: a held-out trip never informs its own weight); {} without decoded signals."""
+    trav = traversal_exhaust(con, vehicle)
+    if trav.empty:
+        return {}
+    df = exhaust_stats(con, vehicle, trav[trav["trip_id"].isin(set(trip_ids))])
+    return {s: float(v) for s, v in zip(df["segment_id"], df["nox_mg"]) if np.isfinite(v)}

@@ -66,6 +66,8 @@ class PlanKnowledge:
     markov: object = None
     vehicle: str = ""
     density_known: dict[str, np.ndarray] = field(default_factory=dict)
+    #: Segment -> NOx (mg) of one petrol traversal (``segment_exhaust``; :meth:`nox` fills gaps).
+    exhaust: dict[str, float] = field(default_factory=dict)
     _index: RouteIndex | None = field(default=None, repr=False)
 
     @property
@@ -88,6 +90,19 @@ class PlanKnowledge:
         """The realisation reserve of ``segment`` (kWh): what executing a share x > 0 of it can
         cost beyond x·ē_max (:mod:`pipeline.validate.allowance`)."""
         return self.allowance.of(segment) if self.allowance is not None else 0.0
+
+    def nox(self, segs: Sequence[str]) -> np.ndarray:
+        """Petrol-mode NOx (mg) of ``segs``; a segment without one gets its ē_mean × the median
+        NOx/ē_mean ratio of the segments that have both (so, where the exhaust is unknown, the
+        weight falls back to the paper's ē proxy, scaled)."""
+        e = self.energy(segs, "mean")
+        if not self.exhaust:
+            return e
+        known = [s for s in self.exhaust if s in self.e_mean]
+        ratio = energy_mod.median_ratio(pd.Series([self.exhaust[s] for s in known], dtype=float),
+                                        pd.Series([self.e_mean[s] for s in known], dtype=float))
+        out = np.array([float(self.exhaust.get(s, np.nan)) for s in segs], dtype=float)
+        return np.clip(np.where(np.isfinite(out), out, e * ratio), 0.0, None)
 
     def d(self, segs: Sequence[str], hour: int) -> np.ndarray:
         """Pedestrians d_s at ``hour`` (0 where unknown)."""
@@ -116,6 +131,8 @@ class PlanKnowledge:
 WEIGHTS: dict[str, Callable[[PlanKnowledge, Sequence[str], int], np.ndarray]] = {
     # the paper's: pedestrians x EV energy (EV energy as a stand-in for the exhaust avoided)
     "ev_energy": lambda k, segs, hour: k.d(segs, hour) * k.energy(segs, "mean"),
+    # what is avoided: pedestrians x the segment's petrol-mode NOx (pipeline.mine.exhaust)
+    "exhaust": lambda k, segs, hour: k.d(segs, hour) * k.nox(segs),
 }
 
 
@@ -147,7 +164,8 @@ def _hourly(con, table: str, column: str) -> tuple[dict[str, np.ndarray], dict[s
     return out, known
 
 
-def build(con, vehicle: str, routes, energy: pd.DataFrame, allowance=None, markov=None) -> PlanKnowledge:
+def build(con, vehicle: str, routes, energy: pd.DataFrame, allowance=None, markov=None,
+          exhaust: dict[str, float] | None = None) -> PlanKnowledge:
     """The one builder: routes, an energy frame (``segment_id, mean_kwh, max_kwh``), the city's
     hourly densities and flows, an allowance and a Markov model -> :class:`PlanKnowledge`."""
     routes = [(str(r), tuple(s), float(c)) for r, s, c in routes if c > 0]
@@ -162,7 +180,8 @@ def build(con, vehicle: str, routes, energy: pd.DataFrame, allowance=None, marko
     dens, dk = _hourly(con, "pedestrian_density", "persons")
     flow, _ = _hourly(con, "segment_flow", "flow")
     return PlanKnowledge(routes=routes, e_mean=e_mean, e_max=e_max, density=dens, flow=flow, fallback_kwh=fallback,
-                         allowance=allowance, max_ratio=ratio, markov=markov, vehicle=vehicle, density_known=dk)
+                         allowance=allowance, max_ratio=ratio, markov=markov, vehicle=vehicle, density_known=dk,
+                         exhaust=dict(exhaust or {}))
 
 
 def from_tables(con, vehicle: str, with_allowance: bool = True) -> PlanKnowledge:
@@ -186,7 +205,9 @@ def from_tables(con, vehicle: str, with_allowance: bool = True) -> PlanKnowledge
         ids = {t for (t,) in con.execute("SELECT DISTINCT trip_id FROM matched_segments WHERE vehicle_id = ?",
                                          [vehicle]).fetchall()}
         allowance = realisation_allowance(con, vehicle, ids) if ids else None
-    return build(con, vehicle, rows, en, allowance, markov)
+    from pipeline.mine.exhaust import exhaust_of
+
+    return build(con, vehicle, rows, en, allowance, markov, exhaust_of(con, vehicle))
 
 
 def from_trips(con, vehicle: str, train) -> PlanKnowledge:
@@ -215,4 +236,7 @@ def from_trips(con, vehicle: str, train) -> PlanKnowledge:
     if en.empty:
         raise KerbError(f"vehicle {vehicle!r}: no electric traversals in the training trips (ē_s unknown)")
     markov = MarkovModel(count_transitions((p.segments for p in train), 1), 1)
-    return build(con, vehicle, routes, en, realisation_allowance(con, vehicle, train_ids), markov)
+    from pipeline.mine.exhaust import exhaust_from_trips
+
+    return build(con, vehicle, routes, en, realisation_allowance(con, vehicle, train_ids), markov,
+                 exhaust_from_trips(con, vehicle, train_ids))

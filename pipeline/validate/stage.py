@@ -99,7 +99,7 @@ def _checks(summary: pd.DataFrame, seg: pd.DataFrame, budget: float) -> dict:
 def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str | Path | None = None,
              budget_kwh: float = 0.22, seed: int = 0, strategies: list[str] | None = None,
              walker_scale: float = 1.0, walker_cap: int = 150, guard: bool = False,
-             robust_net: bool = True) -> dict:
+             robust_net: bool = True, weight: str = "ev_energy") -> dict:
     """Replay held-out trips under the strategies and store the comparison.
 
     Parameters
@@ -129,6 +129,9 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
     robust_net : bool
         The same guard for Robust alone, as a final safety net under its reserve (how often it
         acted, and the planned EV metres it cut, are reported: ``guard_cuts``).
+    weight : str
+        The shipped policy's weight (:data:`pipeline.plan.knowledge.WEIGHTS`: ``ev_energy``,
+        the paper's d_s·ē_s, or ``exhaust``, d_s × the segment's petrol NOx).
 
     Returns
     -------
@@ -143,6 +146,10 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
     if bad:
         raise KerbError(f"unknown strategy {bad[0]!r} (known: {', '.join(KNOWN)})")
     names = [s for s in asked if s in STRATEGIES]
+    from pipeline.plan.knowledge import WEIGHTS
+
+    if weight not in WEIGHTS:
+        raise KerbError(f"--weight {weight!r}: unknown (known: {', '.join(WEIGHTS)})")
     bound = hs.BOUND in asked
     v = vdata.pick_vehicle(con, vehicle)
     net = sumo_net_path(con)
@@ -184,12 +191,13 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
         return decide_fraction(name, pdata, Context(seg, prefix, left, trip.hour, rest, car.get("file")))
 
     params = {"vehicle": v, "trips": trips, "budget_kwh": budget_kwh, "seed": seed, "strategies": asked,
-              "walker_scale": walker_scale, "walker_cap": walker_cap, "guard": guard, "robust_net": robust_net}
+              "walker_scale": walker_scale, "walker_cap": walker_cap, "guard": guard, "robust_net": robust_net,
+              "weight": weight}
     with stage_run(con, "validate", params) as rec:
         w0 = time.perf_counter()
         with tempfile.TemporaryDirectory(prefix="kerb_validate_") as tmp:
             if "shipped" in names:
-                car["file"], car["facts"] = ship(con, pdata, tmp)
+                car["file"], car["facts"] = ship(con, pdata, tmp, weight=weight)
             n_runs = len(todo) * len(run_names) + sum(len(t.strategies) for t in routes)
             from pipeline.progress import track
 
