@@ -80,6 +80,30 @@ def align(ev: pd.DataFrame, petrol: pd.DataFrame) -> pd.DataFrame:
     return m.sort_values("seq").reset_index(drop=True)
 
 
+def knapsack_x(cost: np.ndarray, gain: np.ndarray, room: float) -> np.ndarray:
+    """Exact ``argmax Σ x·gain  s.t.  Σ x·cost ≤ room, 0 ≤ x ≤ 1`` (costs and gains of any sign).
+
+    Energy-returning items (cost < 0) are taken whole first: they add room. One that also
+    loses (gain < 0) becomes, with y = 1 − x, an ordinary item of cost −cost and gain −gain
+    competing with the rest (the standard knapsack reduction); cost ≥ 0 with gain ≤ 0 is never
+    worth it, cost = 0 with gain > 0 always. The rest is Dantzig's greedy on gain per kWh
+    (:func:`pipeline.plan.knapsack.solve_knapsack`).
+    """
+    cost, gain = np.asarray(cost, float), np.asarray(gain, float)
+    neg = cost < 0
+    x = np.where(neg, 1.0, 0.0)
+    room = room - float(cost[neg].sum())
+    c_item = np.where(neg, -cost, cost)
+    g_item = np.where(neg, -gain, gain)
+    item = (c_item > 0) & (g_item > 0)
+    x[(cost == 0) & (gain > 0)] = 1.0
+    if item.any() and room > 0:
+        take = np.clip(solve_knapsack(c_item[item], g_item[item] / c_item[item], room).x, 0.0, 1.0)
+        idx = np.flatnonzero(item)
+        x[idx] = np.where(neg[idx], 1.0 - take, take)
+    return x
+
+
 def solve(trip_id: str, trav: pd.DataFrame, budget_kwh: float, column: str = "exposure_nox_density") -> Bound:
     """The exact bound on aligned traversals (:func:`align`) for ``budget_kwh``.
 
@@ -91,23 +115,7 @@ def solve(trip_id: str, trav: pd.DataFrame, budget_kwh: float, column: str = "ex
     base_e = float(trav["elec_kwh_p"].sum())
     cost = (trav["elec_kwh_e"] - trav["elec_kwh_p"]).to_numpy(float)
     gain = (trav[f"{column}_p"] - trav[f"{column}_e"]).to_numpy(float)
-    # Energy-returning traversals (cost < 0) are taken whole first: they add budget. One that
-    # also loses exposure (gain < 0) becomes, with y = 1 − x, an ordinary item of cost −cost and
-    # gain −gain competing with the rest (standard knapsack reduction); cost > 0 with gain ≤ 0
-    # is never worth it. The rest is Dantzig's greedy on gain per kWh.
-    neg = cost < 0
-    x = np.where(neg, 1.0, 0.0)
-    room = budget_kwh - base_e - float(cost[neg].sum())
-    c_item = np.where(neg, -cost, cost)
-    g_item = np.where(neg, -gain, gain)
-    item = (c_item > 0) & (g_item > 0)
-    free = (cost == 0) & (gain > 0)
-    x[free] = 1.0
-    if item.any() and room > 0:
-        res = solve_knapsack(c_item[item], g_item[item] / c_item[item], room)
-        take = np.clip(res.x, 0.0, 1.0)
-        idx = np.flatnonzero(item)
-        x[idx] = np.where(neg[idx], 1.0 - take, take)
+    x = knapsack_x(cost, gain, budget_kwh - base_e)
     energy = base_e + float(cost @ x)
     total = float(trav[f"{column}_p"].sum())
     avoided = float(gain @ x)

@@ -123,6 +123,7 @@ def folium_map(lines, dens, net):
 def _table(out: dict) -> str:
     red = {r["strategy"]: r for r in out.get("reduction_vs_none_opt", [])}
     redd = {r["strategy"]: r for r in out.get("reduction_vs_depleting", [])}
+    share = {r["strategy"]: r for r in out.get("hindsight_share_vs_none_opt", [])}
 
     def pct(r):
         if not r or r.get("median") is None:
@@ -131,7 +132,8 @@ def _table(out: dict) -> str:
 
     head = ("<tr><th>strategy</th><th>trips</th><th>EV kWh (mean)</th><th>overruns</th><th>max overrun kWh</th><th>guard cuts</th>"
             "<th>clean-air Σd·x</th><th>NOx g</th><th>CO2 g</th><th>exposure NOx×d</th><th>exposure NOx×walkers</th>"
-            "<th>reduction vs None-Opt (median [IQR])</th><th>vs charge-depleting</th></tr>")
+            "<th>reduction vs None-Opt (median [IQR])</th><th>vs charge-depleting</th>"
+            "<th>share of the hindsight bound's reduction (median [IQR])</th></tr>")
     rows = []
     for r in out["table"]:
         s = r["strategy"]
@@ -139,7 +141,7 @@ def _table(out: dict) -> str:
                     f"<td>{r['energy_used_kwh']:.4f}</td><td>{r['overruns']}</td><td>{r['max_overrun_kwh']:.4f}</td><td>{r.get('guard_cuts', '–')}</td>"
                     f"<td>{r['clean_air']:.1f}</td><td>{r['nox_g']:.3f}</td><td>{r['co2_g']:.1f}</td>"
                     f"<td>{r['exposure_nox_density']:.0f}</td><td>{r['exposure_nox_sumo']:.1f}</td>"
-                    f"<td>{pct(red.get(s))}</td><td>{pct(redd.get(s))}</td></tr>")
+                    f"<td>{pct(red.get(s))}</td><td>{pct(redd.get(s))}</td><td>{pct(share.get(s))}</td></tr>")
     return f"<table>{head}{''.join(rows)}</table>"
 
 
@@ -155,6 +157,12 @@ def _net_note(out: dict) -> str:
     return (f"The budget guard under it (petrol once the energy used is within the run's largest step of "
             f"the budget) tripped on {n} of {out.get('held_out_trips')} trips and turned planned electric "
             f"metres to petrol on {k} of them, {m:.0f} m in all.")
+
+
+def split_html(out: dict) -> str:
+    from pipeline.validate.breakdown import report_html
+
+    return report_html(out)
 
 
 def write_report(con, report_dir: Path, out: dict, summary: pd.DataFrame, seg: pd.DataFrame, pdata, trips,
@@ -201,6 +209,11 @@ def write_report(con, report_dir: Path, out: dict, summary: pd.DataFrame, seg: p
             pngs.append((f"Exposure (NOx × d_s) reduction per trip against {label}", fig.reduction_box(
                 held, ref, "exposure_nox_density", report_dir / f"reduction_vs_{ref}.png",
                 f"Pedestrian exposure reduction vs {label} ({held['trip_id'].nunique()} held-out trips)")))
+    if out.get("breakdown"):  # the distance to the hindsight bound, split (pipeline/validate/breakdown.py)
+        from pipeline.validate.breakdown import figure as split_figure
+
+        pngs.append(("Where the distance to the hindsight bound goes",
+                     split_figure(out["breakdown"], report_dir / "hindsight_split.png")))
     lines, dens, net = _map_layers(con, seg, pdata, hour)
     static = fig.static_map(lines, dens, net, report_dir / "map.png",
                             f"EV fraction (Average-Forecast) over pedestrian density at {hour}:00")
@@ -237,6 +250,7 @@ segment entry; {out['runs']} runs ({out['runs_failed']} failed, {out['runs_not_a
 {rp.get('sim_s_per_wall_s')} simulated s per wall s ({rp.get('simulated_s', 0):.0f} s simulated).</p>
 <h2>Strategies</h2>{_table(out)}
 {robust_note}
+{split_html(out)}
 <h2>The paper's qualitative results</h2><ul>{checks}</ul>
 <h2>Map</h2>{iframe}
 <figure><img id="static-map" alt="static map" src="{_b64(static)}"><figcaption>Static map (same layers)</figcaption></figure>

@@ -230,6 +230,8 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
             **summarise(summary, seg, names, budget_kwh),
         }
         out["replay"] = {**facts, **out["replay"], "stage_wall_s": round(wall, 2)}
+        if bound:
+            out["breakdown"], out["breakdown_trips"] = _split(summary, seg, pdata, budget_kwh, weight)
         rec.rows_in = len(todo)
         rec.rows_out = len(summary) + len(seg)
         rec.message = (f"{len(todo)} held-out trips x {len(names)} strategies, "
@@ -309,8 +311,20 @@ def rerender_report(con, report_dir: str | Path, vehicle: str | None = None) -> 
            "training_trips": len({q.trip_id for q in train}), "held_out_trips": len(todo), "skipped_trips": skipped,
            "route_replays": sorted(set(t for t in summary["trip_id"] if t.startswith(ROUTE_PREFIX))),
            **summarise(summary, seg, names, budget)}
+    if hs.BOUND in names:
+        out["breakdown"], out["breakdown_trips"] = _split(summary, seg, pdata, budget, p.get("weight", "ev_energy"))
     out["report"] = str(write_report(con, Path(report_dir), out, summary, seg, pdata, todo, budget))
     return out
+
+
+def _split(summary: pd.DataFrame, seg: pd.DataFrame, pdata, budget_kwh: float, weight: str) -> tuple[list, list]:
+    """Where the distance to the hindsight bound goes (:mod:`pipeline.validate.breakdown`),
+    per strategy and per trip, on the held-out trips."""
+    from pipeline.validate.breakdown import breakdown
+
+    held = ~summary["trip_id"].str.startswith(ROUTE_PREFIX)
+    per, table = breakdown(summary[held], seg[~seg["trip_id"].str.startswith(ROUTE_PREFIX)], pdata, budget_kwh, weight)
+    return _records(table), _records(per)
 
 
 def _records(df: pd.DataFrame) -> list[dict]:
