@@ -65,6 +65,8 @@ def decision_speed() -> dict:
     out = {}
     r0 = routes[0][1]
     for name in STRATEGIES:
+        if name == "shipped":  # the car's file, not a planner here (its decision time: the vehicle bench)
+            continue
         n, t0 = 0, time.perf_counter()
         for k in range(0, 40, 2):  # entries along the most frequent route
             decide_fraction(name, data, Context(r0[k], list(r0[: k + 1]), 0.22, 12, list(r0[k:])))

@@ -77,7 +77,9 @@ def test_every_strategy_replayed_and_stored(validated):
     con = connect(db, read_only=True)
     rows = con.execute("SELECT strategy, count(*) FROM validation WHERE trip_id NOT LIKE 'route:%' "
                        "GROUP BY 1").fetchall()
-    assert dict(rows) == {s: 3 for s in STRATEGIES}
+    from pipeline.validate import hindsight as hs
+
+    assert dict(rows) == {s: 3 for s in [*STRATEGIES, hs.BOUND, *hs.RUNS]}
     # Per-segment rows add up to the per-run energy.
     chk = con.execute("""SELECT max(abs(v.energy_used_kwh - s.e)) FROM validation v JOIN
         (SELECT trip_id, strategy, sum(elec_kwh) e FROM validation_segments GROUP BY 1, 2) s USING (trip_id, strategy)""").fetchone()[0]
@@ -155,3 +157,36 @@ def test_bad_input(validated, tmp_path):
     assert cp.returncode == 2 and "budget" in cp.stderr and "Traceback" not in cp.stderr
     cp = run_kerb("validate", "--vehicle", "nobody", db=db)
     assert cp.returncode == 2 and "nobody" in cp.stderr
+
+
+def test_hindsight_bound_is_the_ceiling(validated):
+    """The bound (true route, realised energies and exhaust) spends at most the budget and no
+    strategy's exposure is below it on the same trip — in the realised linear model every plan
+    is feasible for it, so it is exact there (the breakdown's E_3 >= E_H), and the replays too."""
+    from pipeline.db import connect
+
+    db, res = validated
+    con = connect(db, read_only=True)
+    v = con.execute("SELECT trip_id, strategy, energy_used_kwh, exposure_nox_density FROM validation "
+                    "WHERE trip_id NOT LIKE 'route:%'").df()
+    top = v[v["strategy"] == "hindsight"].set_index("trip_id")
+    assert len(top) == 3 and (top["energy_used_kwh"] <= BUDGET + 1e-9).all()
+    pol = v[~v["strategy"].isin(["hindsight", "all_ev", "all_petrol"])]
+    for r in pol.itertuples():
+        assert r.exposure_nox_density >= top.loc[r.trip_id, "exposure_nox_density"] - 1e-6, (r.trip_id, r.strategy)
+    per = pd.DataFrame(res["breakdown_trips"])
+    assert len(per) and (per["E_3"] >= per["E_H"] - 1e-6).all()
+
+
+def test_split_adds_up(validated):
+    """Share of the bound captured + the four parts = 1 on every trip; the table's means too."""
+    from pipeline.validate.breakdown import PARTS
+
+    _, res = validated
+    per = pd.DataFrame(res["breakdown_trips"])
+    assert (per["share"] + per[list(PARTS)].sum(axis=1)).sub(1.0).abs().max() < 1e-9
+    assert np.allclose((per["gap"] / per["ref_gain"]), per[list(PARTS)].sum(axis=1))
+    for r in res["breakdown"]:
+        assert r["share_mean"] + sum(r[f"{p}_mean"] for p in PARTS) == pytest.approx(1.0)
+    shares = {r["strategy"]: r for r in res["hindsight_share_vs_none_opt"]}
+    assert shares["hindsight"]["median"] == pytest.approx(1.0) and shares["none_opt"]["median"] == 0.0
