@@ -211,7 +211,53 @@ def summarise_run(r: dict, wall: float) -> dict:
         "reduction_vs_none_opt": {x["strategy"]: [x["median"], x["q25"], x["q75"]] for x in r["reduction_vs_none_opt"]},
         "reduction_vs_depleting": {x["strategy"]: [x["median"], x["q25"], x["q75"]] for x in r["reduction_vs_depleting"]},
         "checks": {k: v.get("holds") for k, v in r["checks"].items()}, "report": r.get("report"),
+        "side_by_side": side_by_side(r), "exceptions": exceptions(r), "breakdown": r.get("breakdown"),
+        "shipped_export": {k: v for k, v in (r.get("shipped_export") or {}).items() if k != "path"},
     }
+
+
+def side_by_side(r: dict) -> list[dict]:
+    """Per strategy: overruns > 1 Wh, budget used, reductions and share of hindsight captured."""
+    def triple(key, s):
+        x = next((x for x in r.get(key, []) if x["strategy"] == s), None)
+        return None if x is None else [x["median"], x["q25"], x["q75"]]
+
+    out = []
+    for s, u in r.get("budget_used", {}).items():
+        out.append({"strategy": s, "over_1wh": u["over_1wh"], "max_overrun_wh": round(u["max_overrun_wh"], 2),
+                    "budget_used_median": u["median"], "vs_none_opt": triple("reduction_vs_none_opt", s),
+                    "vs_depleting": triple("reduction_vs_depleting", s),
+                    "share_vs_none_opt": triple("hindsight_share_vs_none_opt", s),
+                    "share_vs_depleting": triple("hindsight_share_vs_depleting", s)})
+    return out
+
+
+def exceptions(r: dict, name: str = "shipped") -> list[dict]:
+    """Trips where ``name`` is worse than None-Opt or charge-depleting, each with its split."""
+    per = r.get("breakdown_trips") or []
+    by = {(x["trip_id"], x["strategy"]): x for x in per}
+    out = []
+    for (tid, s), x in by.items():
+        if s != name:
+            continue
+        worse = [ref for ref in ("none_opt", "depleting") if (tid, ref) in by and x["E_S"] > by[(tid, ref)]["E_S"]]
+        if worse:
+            out.append({"trip_id": tid, "worse_than": worse, "share": x["share"],
+                        **{k: x[k] for k in ("energy_realisation", "what_is_avoided", "route_forecast", "execution",
+                                             "density_model")}})
+    return out
+
+
+def print_side_by_side(rows: list[dict]) -> None:
+    def pct(t):
+        return "-" if not t or t[0] is None else f"{100 * t[0]:6.1f}% [{100 * t[1]:.0f},{100 * t[2]:.0f}]"
+
+    print(f"{'strategy':<17}{'>1Wh':>5}{'max Wh':>8}{'used':>7}{'vs None-Opt':>20}{'vs depleting':>20}"
+          f"{'share (None-Opt)':>20}{'share (depl.)':>20}")
+    for x in rows:
+        print(f"{x['strategy']:<17}{x['over_1wh']:>5}{x['max_overrun_wh']:>8.1f}{100 * x['budget_used_median']:>6.1f}%"
+              f"{pct(x['vs_none_opt']):>20}{pct(x['vs_depleting']):>20}{pct(x['share_vs_none_opt']):>20}"
+              f"{pct(x['share_vs_depleting']):>20}")
 
 
 def main() -> None:
@@ -227,7 +273,10 @@ def main() -> None:
         keep = db.with_name(db.stem + "_validated.duckdb") if built else None
         res["full_run"] = full_run(db, held, keep, HERE / "out" / f"validate_report_{db.stem}" if built else None)
         print("one kerb validate call:", json.dumps(res["full_run"], indent=1))
-    (HERE / "out" / "bench_validate.json").write_text(json.dumps(res, indent=2))
+        if res["full_run"]:
+            print_side_by_side(res["full_run"]["side_by_side"])
+    name = f"bench_validate_{db.stem}.json" if built else "bench_validate.json"
+    (HERE / "out" / name).write_text(json.dumps(res, indent=2))
 
 
 if __name__ == "__main__":
