@@ -22,6 +22,7 @@ w_s = d_s × NOx_s (instead of d_s × ē_s) reads :func:`exhaust_of`.
 
 from __future__ import annotations
 
+import os
 import subprocess
 import tempfile
 from pathlib import Path
@@ -48,8 +49,6 @@ def emission_rates(speed_ms: np.ndarray, accel_ms2: np.ndarray, emission_class: 
     computed by SUMO's ``emissionsDrivingCycle``."""
     from pipeline.sumo.phev import PHEV_ICE_CLASS
     from pipeline.sumo.sim import sumo_binary, sumo_home
-
-    import os
 
     n = len(speed_ms)
     if n == 0:
