@@ -97,7 +97,8 @@ def test_budget_and_fractions(validated):
     # With the budget guard no strategy spends more than a step's energy over the budget, and
     # Robust (P2, max ē) stays within it; charge-depleting spends it (the guard ends it).
     assert res["overruns"]["robust"] == 0
-    assert all(r["max_overrun_kwh"] < 0.005 for r in res["table"])
+    # (the hindsight bound's replayed x runs unguarded: its overrun is the bound's execution loss)
+    assert all(r["max_overrun_kwh"] < 0.005 for r in res["table"] if r["strategy"] != "hindsight_replay")
     dep = v[v["strategy"] == "depleting"]["energy_used_kwh"]
     assert (dep > 0.8 * BUDGET).all() and res["guard_cuts"]["depleting"] >= 1
     # Planned fractions are fractions, and an x in (0, 1) shows up as part-electric metres.
