@@ -9,19 +9,20 @@ the budget is spent the rest is petrol (a car whose battery is empty):
 ====================  ==============================================================  =========
 rung                  the plan                                                          exposure
 ====================  ==============================================================  =========
-hindsight             true route, realised energies, realised exhaust (the bound)        E_H
+hindsight             the bound: true route, realised energies and exhaust, by pieces    E_H
+per segment           the same with one electric share per traversal                     E_H'
 realised exhaust      true route, the planner's predicted ē_s, realised exhaust          E_1
 planner's weight      true route, predicted ē_s, the planner's weight w_s                E_2
 strategy's x, linear  the x the strategy chose at each entry, on the true traversals     E_3
 strategy, replayed    the strategy's replay in SUMO                                       E_S
 ====================  ==============================================================  =========
 
-so that E_S − E_H = (E_1 − E_H) **energy realisation** (ē_s instead of what the trip cost)
+so that E_S − E_H = (E_1 − E_H') **energy realisation** (ē_s instead of what the trip cost)
 + (E_2 − E_1) **what is avoided** (the planner's weight instead of the trip's exhaust × d_s)
 + (E_3 − E_2) **route forecast** (not knowing the route: off the stored routes, the forecast's
-spread and the budget-safety reserve it implies) + (E_S − E_3) **execution** (idling, the
-electric head first, mode switching and the other runs' traffic: the replay against the linear
-model of its own x). The parts add up to the total exactly (a telescoping sum) and are reported
+spread and the budget-safety reserve it implies) + (E_S − E_3) + (E_H' − E_H) **execution**
+(idling, the electric head first rather than the best pieces, mode switching and the other
+runs' traffic: the replay against the linear model of its own x). The parts add up to the total exactly (a telescoping sum) and are reported
 in points of the bound's reduction over None-Opt, (E − E_H) / (E_none_opt − E_H), so that
 share captured + Σ parts = 1. The **density model** — d_s against the walkers SUMO counted — is
 the share captured on walker-counted exposure minus that on d_s (a separate column: it compares
@@ -115,7 +116,11 @@ def breakdown(summary: pd.DataFrame, seg: pd.DataFrame, knowledge, budget_kwh: f
         hour = int(summary.loc[summary["trip_id"] == tid, "hour"].iloc[0])
         segs = list(trav["segment_id"])
         lad = trip_ladder(trav, budget_kwh, knowledge.energy(segs, "mean"), WEIGHTS[weight](knowledge, segs, hour))
-        e_h = lad["rung"]["hindsight"]
+        # The bound itself (on pieces) where it was stored; the per-traversal optimum is the
+        # ladder's first rung, and the difference is where in a segment the electric metres go.
+        e_seg = lad["rung"]["hindsight"]
+        row_h = summary[(summary["trip_id"] == tid) & (summary["strategy"] == hs.BOUND)]
+        e_h = float(row_h[COLUMN].iloc[0]) if len(row_h) else e_seg
         ref_gain = float(ref.loc[tid, COLUMN]) - e_h
         if ref_gain <= 0:
             continue
@@ -129,13 +134,13 @@ def breakdown(summary: pd.DataFrame, seg: pd.DataFrame, knowledge, budget_kwh: f
             x3 = _policy_x(trav, gs.sort_values("seq"))
             e_3 = lad["total"] - evaluate(x3, lad["cost"], lad["gain"], lad["room"])[0]
             r = lad["rung"]
-            parts = {"energy_realisation": r["realised_exhaust"] - e_h,
+            parts = {"energy_realisation": r["realised_exhaust"] - e_seg,
                      "what_is_avoided": r["planner_weight"] - r["realised_exhaust"],
-                     "route_forecast": e_3 - r["planner_weight"], "execution": e_s - e_3}
+                     "route_forecast": e_3 - r["planner_weight"], "execution": (e_s - e_3) + (e_seg - e_h)}
             share = (float(ref.loc[tid, COLUMN]) - e_s) / ref_gain
             ws = walk.get((tid, name))
             rows.append({"trip_id": tid, "strategy": name, "gap": e_s - e_h, "ref_gain": ref_gain, "share": share,
-                         "E_H": e_h, "E_1": r["realised_exhaust"], "E_2": r["planner_weight"], "E_3": e_3, "E_S": e_s,
+                         "E_H": e_h, "E_H_segment": e_seg, "E_1": r["realised_exhaust"], "E_2": r["planner_weight"], "E_3": e_3, "E_S": e_s,
                          **{k: v / ref_gain for k, v in parts.items()},
                          "density_model": (ws - share) if ws is not None and np.isfinite(ws) else np.nan})
     per = pd.DataFrame(rows)

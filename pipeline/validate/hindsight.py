@@ -10,19 +10,25 @@ twice is two traversals) the pair gives
   of the pavement, the report's headline column ``exposure_nox_density``); electric-mode
   exposure w_s^E (0 for NOx).
 
-The bound is the continuous knapsack on the true route with those realised figures:
+The bound is the continuous knapsack on the true route with those realised figures, per
+**piece**: every traversal is cut into :data:`PIECES` equal-length pieces (by the distance
+driven into it, from the runs' per-second steps), so the bound may put the electric metres where
+in a segment they avoid the most (the head after a junction holds the acceleration and most of
+the NOx) — a policy that drives a share x of a segment as its head is one of its choices:
 
     max Σ x_s (w_s − w_s^E)   s.t.   Σ e_s^P + Σ x_s (e_s − e_s^P) ≤ B,   0 ≤ x_s ≤ 1,
 
 solved exactly by Dantzig's greedy (:func:`pipeline.plan.knapsack.solve_knapsack`; traversals
 that give energy back are taken whole first, they add budget). Its row in ``validation``
-(strategy ``hindsight``) is the **computed optimum**: each traversal's figures are the x-weighted
-mix of its all-electric and all-petrol figures — the ceiling of every policy that chooses one
-electric share per traversal, in the linear model that a share x of a segment avoids a share x
-of its exhaust and costs a share x of its energy. A policy executes x as an electric head
-(first x·L metres), where the costs are not spread evenly (the head after a junction holds the
-acceleration), so the bound's x is also *replayed* (strategy ``hindsight_replay``): the distance
-between the two rows is the execution loss of the bound itself, reported beside it.
+(strategy ``hindsight``) is the **computed optimum**: each piece's figures are the x-weighted mix
+of its all-electric and all-petrol figures, summed per traversal (x per traversal = the
+electric share of its length) — the ceiling of every policy in the linear model that a share x
+of a piece avoids a share x of its exhaust and costs a share x of its energy. The replays are
+not exactly that model (mode switches, the electric idling of a stop, the other runs' walkers
+and traffic). The optimum with one electric share per traversal (the same knapsack on whole
+traversals, which a policy driving heads can execute) is also *replayed* (strategy
+``hindsight_replay``): the distance between the rows is the execution loss of a plan made with
+hindsight, reported beside it.
 """
 
 from __future__ import annotations
@@ -39,7 +45,10 @@ BOUND = "hindsight"
 EV_RUN, PETROL_RUN, REPLAY_RUN = "all_ev", "all_petrol", "hindsight_replay"
 RUNS = (EV_RUN, PETROL_RUN, REPLAY_RUN)
 LABELS = {BOUND: "Hindsight bound (true route, realised energy and exhaust)",
-          REPLAY_RUN: "Hindsight x, replayed", EV_RUN: "All electric", PETROL_RUN: "All petrol"}
+          REPLAY_RUN: "Hindsight per-segment x, replayed", EV_RUN: "All electric", PETROL_RUN: "All petrol"}
+
+#: Each traversal is cut into this many equal-length pieces for the bound (see the module doc).
+PIECES = 10
 
 #: Columns mixed by x between the all-petrol and the all-electric traversal.
 MIXED = ("length_m", "elec_kwh", "co2_mg", "nox_mg", "pmx_mg", "exposure_nox_density", "exposure_nox_sumo",
@@ -63,6 +72,45 @@ class Bound:
         if not m.any():
             m = self.trav["segment_id"].to_numpy() == segment
         return float(self.x[np.flatnonzero(m)[0]]) if m.any() else 0.0
+
+
+def pieces(run, density_of, k: int = PIECES) -> pd.DataFrame:
+    """A run's steps folded into ``k`` equal-length pieces per traversal (by the distance driven
+    into it): segment_id, seq (traversal number), piece, length_m, elec_kwh, nox_mg,
+    exposure_nox_density (NOx × d_s of the trip's hour)."""
+    from pipeline.validate.replay import base_segment
+
+    st = run.steps
+    cols = ["segment_id", "seq", "piece", "length_m", "elec_kwh", "nox_mg", "exposure_nox_density"]
+    if st is None or st.empty:
+        return pd.DataFrame(columns=cols)
+    st = st.assign(seg=[base_segment(x) for x in st["segment_id"]])
+    st = st[st["seg"].notna()].copy()
+    st["trav"] = (st["seg"] != st["seg"].shift()).cumsum() - 1
+    st["dist"] = st["speed_ms"].astype(float)
+    cum = st.groupby("trav")["dist"].cumsum() - st["dist"] / 2.0  # a step's middle
+    tot = st.groupby("trav")["dist"].transform("sum").where(lambda v: v > 0, 1.0)
+    st["piece"] = np.minimum((cum / tot * k).astype(int), k - 1)
+    g = st.groupby(["trav", "piece"], sort=True)
+    out = pd.DataFrame({"segment_id": g["seg"].first(), "length_m": g["dist"].sum(),
+                        "elec_kwh": g["elec_wh"].sum() / 1000.0, "nox_mg": g["nox_mg"].sum()}).reset_index()
+    out = out.rename(columns={"trav": "seq"})
+    out["exposure_nox_density"] = out["nox_mg"] * np.array([density_of(x, run.hour) for x in out["segment_id"]])
+    return out[cols]
+
+
+def align_pieces(ev: pd.DataFrame, petrol: pd.DataFrame) -> pd.DataFrame:
+    """Pieces (:func:`pieces`) of the all-electric and all-petrol runs matched by (segment,
+    occurrence, piece); columns ``<c>_e`` / ``<c>_p``."""
+    def occ(df):
+        first = df.drop_duplicates("seq")[["seq", "segment_id"]]
+        first = first.assign(occ=first.groupby("segment_id").cumcount())
+        return df.merge(first[["seq", "occ"]], on="seq")
+
+    cols = ["length_m", "elec_kwh", "nox_mg", "exposure_nox_density"]
+    m = occ(petrol).merge(occ(ev)[["segment_id", "occ", "piece", *cols]], on=["segment_id", "occ", "piece"],
+                          suffixes=("_p", "_e"))
+    return m.sort_values(["seq", "piece"]).reset_index(drop=True)
 
 
 def align(ev: pd.DataFrame, petrol: pd.DataFrame) -> pd.DataFrame:
@@ -139,6 +187,42 @@ def bound_segments(b: Bound) -> pd.DataFrame:
     return out
 
 
+EXACT = ("elec_kwh", "nox_mg", "exposure_nox_density")
+
+
+def piece_bound(trip_id: str, ev_run, pe_run, seg_e: pd.DataFrame, seg_p: pd.DataFrame, density_of,
+                budget_kwh: float) -> tuple[Bound, pd.DataFrame]:
+    """The bound solved on pieces (:data:`PIECES` per traversal), reported per traversal.
+
+    Returns
+    -------
+    (Bound, DataFrame)
+        The bound per traversal (x = the electric share of its length; energy and exposure the
+        pieces' exact sums) and its ``validation_segments`` rows.
+    """
+    trav = align(seg_e, seg_p)
+    pc = align_pieces(pieces(ev_run, density_of), pieces(pe_run, density_of))
+    if not len(pc) or not len(trav):
+        b = solve(trip_id, trav, budget_kwh)
+        return b, bound_segments(b)
+    bp = solve(trip_id, pc, budget_kwh)
+    pc = pc.assign(x=bp.x, w=bp.x * pc["length_m_e"])
+    for c in EXACT:
+        pc[c] = (1.0 - bp.x) * pc[f"{c}_p"] + bp.x * pc[f"{c}_e"]
+    agg = pc.groupby(["segment_id", "occ"]).agg(w=("w", "sum"), L=("length_m_e", "sum"), x_max=("x", "max"),
+                                                **{c: (c, "sum") for c in EXACT})
+    agg["x"] = np.where(agg["L"] > 0, agg["w"] / agg["L"].where(agg["L"] > 0, 1.0), agg["x_max"])
+    key = pd.MultiIndex.from_arrays([trav["segment_id"], trav["occ"]])
+    x = agg["x"].reindex(key).fillna(0.0).to_numpy()
+    b = Bound(trip_id, trav, x, bp.energy_kwh, bp.exposure, bp.avoided)
+    seg = bound_segments(b)
+    for c in EXACT:  # the pieces' exact sums where a traversal has pieces
+        exact = agg[c].reindex(key).to_numpy()
+        seg[c] = np.where(np.isfinite(exact), exact, seg[c].to_numpy())
+    seg["energy_used_kwh"] = seg["elec_kwh"].cumsum()
+    return b, seg
+
+
 class HindsightRuns:
     """The bound's runs during a replay: what the three runs decide, and the bound solved as
     soon as a trip's all-electric and all-petrol runs are done (its ``hindsight_replay`` run
@@ -167,12 +251,14 @@ class HindsightRuns:
         ev, pe = self.runs.get((run.trip_id, EV_RUN)), self.runs.get((run.trip_id, PETROL_RUN))
         if ev is not None and pe is not None and ev.error is None and pe.error is None:
             empty = pd.DataFrame(columns=["sumo_edge_id", "minute", "persons_present"])
-            trav = align(segment_table(ev, self.density_of, empty), segment_table(pe, self.density_of, empty))
-            if len(trav):
+            seg_e, seg_p = segment_table(ev, self.density_of, empty), segment_table(pe, self.density_of, empty)
+            trav = align(seg_e, seg_p) if len(seg_e) and len(seg_p) else seg_e.iloc[:0]
+            if len(trav):  # the replay drives the per-traversal optimum (a head per segment can)
                 self.bounds[run.trip_id] = solve(run.trip_id, trav, self.budget_kwh)
 
 
-def bound_rows(runs: list, segs: list[pd.DataFrame], budget_kwh: float) -> tuple[list[dict], list[pd.DataFrame]]:
+def bound_rows(runs: list, segs: list[pd.DataFrame], budget_kwh: float,
+               density_of) -> tuple[list[dict], list[pd.DataFrame]]:
     """The ``hindsight`` rows (one per trip whose two extreme runs finished) from the final
     segment tables (with SUMO's walker counts): ``(validation rows, validation_segments frames)``."""
     from pipeline.validate.metrics import run_summary
@@ -186,8 +272,7 @@ def bound_rows(runs: list, segs: list[pd.DataFrame], budget_kwh: float) -> tuple
         pe, seg_p = by[(tid, PETROL_RUN)]
         if ev.error or pe.error or not len(seg_e) or not len(seg_p):
             continue
-        b = solve(tid, align(seg_e, seg_p), budget_kwh)
-        seg = bound_segments(b)
+        _, seg = piece_bound(tid, ev, pe, seg_e, seg_p, density_of, budget_kwh)
         seg.insert(0, "strategy", BOUND)
         seg.insert(0, "trip_id", tid)
         run = Run(tid, BOUND, ev.hour, pd.DataFrame(), [], ev.arrived and pe.arrived, ev.teleported or pe.teleported,

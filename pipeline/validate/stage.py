@@ -211,7 +211,7 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
         wall = time.perf_counter() - w0
         segs = [segment_table(r, density_of, persons) for r in runs]
         if bound:
-            rows, frames = hs.bound_rows(runs, segs, budget_kwh)
+            rows, frames = hs.bound_rows(runs, segs, budget_kwh, density_of)
             names = [*names, hs.BOUND, hs.REPLAY_RUN, hs.EV_RUN, hs.PETROL_RUN]
         else:
             rows, frames = [], []
