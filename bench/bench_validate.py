@@ -279,5 +279,34 @@ def main() -> None:
     (HERE / "out" / name).write_text(json.dumps(res, indent=2))
 
 
+def replace_bound(source: Path, target: Path) -> int:
+    """Copy the hindsight rows (the bound, its replay and the two extreme runs) of the validate
+    run in ``source`` over those of ``target`` (same history, same held-out trips and seed: the
+    walkers of a trip are drawn per trip, whatever the strategies); returns the rows copied.
+    Then ``kerb --db target validate --rerender --report DIR`` recomputes every figure."""
+    import duckdb
+
+    from pipeline.validate import hindsight as hs
+
+    names = (hs.BOUND, *hs.RUNS)
+    con = duckdb.connect(str(target))
+    try:
+        con.execute(f"ATTACH '{source}' AS src (READ_ONLY)")
+        n = 0
+        for t in ("validation", "validation_segments"):
+            con.execute(f"DELETE FROM {t} WHERE strategy IN {names}")
+            n += con.execute(f"INSERT INTO {t} SELECT * FROM src.{t} WHERE strategy IN {names} "
+                             "AND trip_id NOT LIKE 'route:%'").fetchone()[0]
+        con.execute("DETACH src")
+    finally:
+        con.close()
+    return n
+
+
 if __name__ == "__main__":
-    main()
+    import sys
+
+    if sys.argv[1:2] == ["replace-bound"]:  # python -m bench.bench_validate replace-bound SRC DST
+        print(replace_bound(Path(sys.argv[2]), Path(sys.argv[3])), "rows copied")
+    else:
+        main()
