@@ -90,3 +90,30 @@ def test_hindsight_share():
     assert s.loc["shipped", "trips"] == 2 and s.loc["shipped", "trips_without_gain"] == 1
     got = per[per["strategy"] == "shipped"].set_index("trip_id")["share"]
     assert got["a"] == pytest.approx(0.5) and got["c"] == pytest.approx(-1.0 / 6.0)
+
+
+def test_pieces_keep_the_totals_and_put_the_head_first():
+    """A run's steps folded into pieces: per traversal the pieces add up to its steps, and the
+    piece number follows the distance driven into it (the NOx of a start lands in piece 0)."""
+    from pipeline.validate.replay import Run
+
+    rows = []
+    t = 0
+    for seg, n in (("a", 12), ("b", 7), ("a", 5)):
+        for k in range(n):
+            rows.append({"t": float(t), "segment_id": seg if k % 3 else seg + "#petrol", "speed_ms": 10.0,
+                         "elec_wh": 1.0 + k, "nox_mg": 5.0 if k == 0 else 0.1})
+            t += 1
+    run = Run("t", "all_petrol", 8, pd.DataFrame(rows), [], True, False, 0.0, float(t))
+    pc = hs.pieces(run, lambda s, h: {"a": 2.0, "b": 3.0}[s], k=4)
+    st = pd.DataFrame(rows)
+    assert pc["elec_kwh"].sum() == pytest.approx(st["elec_wh"].sum() / 1000.0)
+    assert pc["nox_mg"].sum() == pytest.approx(st["nox_mg"].sum())
+    assert list(pc.drop_duplicates("seq")["segment_id"]) == ["a", "b", "a"]
+    assert (pc.groupby("seq")["piece"].min() == 0).all() and pc["piece"].max() == 3
+    heads = pc[pc["piece"] == 0].set_index("seq")["nox_mg"]
+    assert (heads >= 5.0).all()
+    assert pc.loc[pc["segment_id"] == "b", "exposure_nox_density"].sum() == pytest.approx(
+        3.0 * pc.loc[pc["segment_id"] == "b", "nox_mg"].sum())
+    al = hs.align_pieces(pc, pc)
+    assert len(al) == len(pc) and (al["occ"].max() == 1)
