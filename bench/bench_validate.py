@@ -17,10 +17,16 @@ Figures (also in ``bench/out/bench_validate.json``):
   Robust has a budget guard under it, its safety net: how often it acted, EV metres it cut),
   exposure reductions and the four qualitative checks.
 
-Session 1's Dublin set-up (simulated driver #4 on ``dublin.osm.pbf``, real footfall): the
-chain in ``/tmp/val_work/chain.sh`` (simulate 160 trips, ingest GPS/CAN/density, match, mine)
-into ``/tmp/val_dublin.duckdb``; ``KERB_BENCH_VALIDATE_DB=/tmp/val_dublin.duckdb
-KERB_BENCH_VALIDATE_RUN=1 python -m bench validate``.
+The Dublin set-up is built from the repository (:mod:`bench.validate_setup`): when
+``KERB_BENCH_VALIDATE_DB`` is not given, ``python -m bench validate`` builds (or finds, cached
+under ``bench/out/val_dublin_seed<S>_t<N>.duckdb``) the seeded history — simulated driver
+``car4`` on ``../shared/data/dublin/dublin.osm.pbf``, GPS/CAN/real footfall density with the
+counter locations ingested, matched and mined — and runs the whole validation on it.
+``KERB_BENCH_VALIDATE_HISTORY=second`` picks the second, independently seeded history (seed 11,
+40 trips over 15 days, 5 held out) instead of the headline one (seed 4, 160 trips over 60 days,
+50 held out); ``KERB_BENCH_VALIDATE_SEED`` / ``KERB_BENCH_VALIDATE_HISTORY_TRIPS`` /
+``KERB_BENCH_VALIDATE_TRIPS`` override seed, simulated trips and held-out trips. The validated
+copy is kept as ``..._validated.duckdb`` beside it (the report and the breakdown read it).
 """
 
 from __future__ import annotations
@@ -59,6 +65,8 @@ def decision_speed() -> dict:
     out = {}
     r0 = routes[0][1]
     for name in STRATEGIES:
+        if name == "shipped":  # the car's file, not a planner here (its decision time: the vehicle bench)
+            continue
         n, t0 = 0, time.perf_counter()
         for k in range(0, 40, 2):  # entries along the most frequent route
             decide_fraction(name, data, Context(r0[k], list(r0[: k + 1]), 0.22, 12, list(r0[k:])))
@@ -143,8 +151,9 @@ def peer_drive(db: Path) -> dict | None:
     return out
 
 
-def full_run(db: Path) -> dict | None:
-    """One ``kerb validate`` call over the held-out trips on a copy of ``db`` (see the docstring)."""
+def full_run(db: Path, trips: int = 50, copy: Path | None = None, report: Path | None = None) -> dict | None:
+    """One ``kerb validate`` call over the held-out trips on a copy of ``db`` (see the docstring);
+    the copy is ``copy`` when given (kept), else a temporary file."""
     import shutil
     import subprocess
     import sys
@@ -152,12 +161,11 @@ def full_run(db: Path) -> dict | None:
 
     if not db.exists():
         return None
-    trips = os.environ.get("KERB_BENCH_VALIDATE_TRIPS", "50")
-    report = HERE / "out" / "validate_report"
+    report = report or HERE / "out" / "validate_report"
     with tempfile.TemporaryDirectory(prefix="kerb_bench_validate_") as tmp:
-        copy = Path(tmp) / "kerb.duckdb"
+        copy = copy or Path(tmp) / "kerb.duckdb"
         shutil.copyfile(db, copy)
-        cmd = [sys.executable, "-m", "cli.main", "--db", str(copy), "--json", "validate", "--trips", trips,
+        cmd = [sys.executable, "-m", "cli.main", "--db", str(copy), "--json", "validate", "--trips", str(trips),
                "--budget-kwh", "0.22", "--report", str(report)]
         t0 = time.perf_counter()
         cp = subprocess.run(cmd, capture_output=True, text=True, cwd=HERE.parent)
@@ -165,7 +173,25 @@ def full_run(db: Path) -> dict | None:
     if cp.returncode != 0:
         print(f"(kerb validate failed: {cp.stderr.strip().splitlines()[-1:]})")
         return None
+    (report / "validate.json").write_text(cp.stdout)
     return summarise_run(json.loads(cp.stdout), wall)
+
+
+def history() -> tuple[Path, int, bool]:
+    """The database to validate, the held-out trips, and whether it is a built history
+    (``KERB_BENCH_VALIDATE_DB`` not given)."""
+    from bench import validate_setup as vs
+
+    trips_env = os.environ.get("KERB_BENCH_VALIDATE_TRIPS")
+    if os.environ.get("KERB_BENCH_VALIDATE_DB"):
+        return Path(os.environ["KERB_BENCH_VALIDATE_DB"]), int(trips_env or 50), False
+    seed, n, days, held = vs.SECOND if os.environ.get("KERB_BENCH_VALIDATE_HISTORY") == "second" else vs.HEADLINE
+    seed = int(os.environ.get("KERB_BENCH_VALIDATE_SEED", seed))
+    n = int(os.environ.get("KERB_BENCH_VALIDATE_HISTORY_TRIPS", n))
+    db, facts = vs.build_history(seed, n, days)
+    how = "cached" if facts.get("cached") else f"built in {facts['build_wall_s']} s"
+    print(f"validation history: {db} ({how})")
+    return db, int(trips_env or held), True
 
 
 def summarise_run(r: dict, wall: float) -> dict:
@@ -185,23 +211,102 @@ def summarise_run(r: dict, wall: float) -> dict:
         "reduction_vs_none_opt": {x["strategy"]: [x["median"], x["q25"], x["q75"]] for x in r["reduction_vs_none_opt"]},
         "reduction_vs_depleting": {x["strategy"]: [x["median"], x["q25"], x["q75"]] for x in r["reduction_vs_depleting"]},
         "checks": {k: v.get("holds") for k, v in r["checks"].items()}, "report": r.get("report"),
+        "side_by_side": side_by_side(r), "exceptions": exceptions(r), "breakdown": r.get("breakdown"),
+        "shipped_export": {k: v for k, v in (r.get("shipped_export") or {}).items() if k != "path"},
     }
 
 
+def side_by_side(r: dict) -> list[dict]:
+    """Per strategy: overruns > 1 Wh, budget used, reductions and share of hindsight captured."""
+    def triple(key, s):
+        x = next((x for x in r.get(key, []) if x["strategy"] == s), None)
+        return None if x is None else [x["median"], x["q25"], x["q75"]]
+
+    out = []
+    for s, u in r.get("budget_used", {}).items():
+        out.append({"strategy": s, "over_1wh": u["over_1wh"], "max_overrun_wh": round(u["max_overrun_wh"], 2),
+                    "budget_used_median": u["median"], "vs_none_opt": triple("reduction_vs_none_opt", s),
+                    "vs_depleting": triple("reduction_vs_depleting", s),
+                    "share_vs_none_opt": triple("hindsight_share_vs_none_opt", s),
+                    "share_vs_depleting": triple("hindsight_share_vs_depleting", s)})
+    return out
+
+
+def exceptions(r: dict, name: str = "shipped") -> list[dict]:
+    """Trips where ``name`` is worse than None-Opt or charge-depleting, each with its split."""
+    per = r.get("breakdown_trips") or []
+    by = {(x["trip_id"], x["strategy"]): x for x in per}
+    out = []
+    for (tid, s), x in by.items():
+        if s != name:
+            continue
+        worse = [ref for ref in ("none_opt", "depleting") if (tid, ref) in by and x["E_S"] > by[(tid, ref)]["E_S"]]
+        if worse:
+            out.append({"trip_id": tid, "worse_than": worse, "share": x["share"],
+                        **{k: x[k] for k in ("energy_realisation", "what_is_avoided", "route_forecast", "execution",
+                                             "density_model")}})
+    return out
+
+
+def print_side_by_side(rows: list[dict]) -> None:
+    def pct(t):
+        return "-" if not t or t[0] is None else f"{100 * t[0]:6.1f}% [{100 * t[1]:.0f},{100 * t[2]:.0f}]"
+
+    print(f"{'strategy':<17}{'>1Wh':>5}{'max Wh':>8}{'used':>7}{'vs None-Opt':>20}{'vs depleting':>20}"
+          f"{'share (None-Opt)':>20}{'share (depl.)':>20}")
+    for x in rows:
+        print(f"{x['strategy']:<17}{x['over_1wh']:>5}{x['max_overrun_wh']:>8.1f}{100 * x['budget_used_median']:>6.1f}%"
+              f"{pct(x['vs_none_opt']):>20}{pct(x['vs_depleting']):>20}{pct(x['share_vs_none_opt']):>20}"
+              f"{pct(x['share_vs_depleting']):>20}")
+
+
 def main() -> None:
-    db = Path(os.environ.get("KERB_BENCH_VALIDATE_DB", "data/kerb.duckdb"))
-    res = {"decision_us": decision_speed()}
+    db, held, built = history()
+    res = {"history": str(db), "decision_us": decision_speed()}
     print("µs per segment-entry decision:", res["decision_us"])
     res["replay_from_table"] = replay_speed(db)
     print(f"replay speed from {db} (simulated s per wall s):", res["replay_from_table"])
     res["drive_peer"] = peer_drive(db)
     print("one route, simulated s per wall s:", res["drive_peer"])
     (HERE / "out").mkdir(exist_ok=True)
-    if os.environ.get("KERB_BENCH_VALIDATE_RUN") == "1":
-        res["full_run"] = full_run(db)
+    if built or os.environ.get("KERB_BENCH_VALIDATE_RUN") == "1":
+        keep = db.with_name(db.stem + "_validated.duckdb") if built else None
+        res["full_run"] = full_run(db, held, keep, HERE / "out" / f"validate_report_{db.stem}" if built else None)
         print("one kerb validate call:", json.dumps(res["full_run"], indent=1))
-    (HERE / "out" / "bench_validate.json").write_text(json.dumps(res, indent=2))
+        if res["full_run"]:
+            print_side_by_side(res["full_run"]["side_by_side"])
+    name = f"bench_validate_{db.stem}.json" if built else "bench_validate.json"
+    (HERE / "out" / name).write_text(json.dumps(res, indent=2))
+
+
+def replace_bound(source: Path, target: Path) -> int:
+    """Copy the hindsight rows (the bound, its replay and the two extreme runs) of the validate
+    run in ``source`` over those of ``target`` (same history, same held-out trips and seed: the
+    walkers of a trip are drawn per trip, whatever the strategies); returns the rows copied.
+    Then ``kerb --db target validate --rerender --report DIR`` recomputes every figure."""
+    import duckdb
+
+    from pipeline.validate import hindsight as hs
+
+    names = (hs.BOUND, *hs.RUNS)
+    con = duckdb.connect(str(target))
+    try:
+        con.execute(f"ATTACH '{source}' AS src (READ_ONLY)")
+        n = 0
+        for t in ("validation", "validation_segments"):
+            con.execute(f"DELETE FROM {t} WHERE strategy IN {names}")
+            n += con.execute(f"INSERT INTO {t} SELECT * FROM src.{t} WHERE strategy IN {names} "
+                             "AND trip_id NOT LIKE 'route:%'").fetchone()[0]
+        con.execute("DETACH src")
+    finally:
+        con.close()
+    return n
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    if sys.argv[1:2] == ["replace-bound"]:  # python -m bench.bench_validate replace-bound SRC DST
+        print(replace_bound(Path(sys.argv[2]), Path(sys.argv[3])), "rows copied")
+    else:
+        main()
