@@ -88,3 +88,55 @@ def ingest_obd_cmd(
     from pipeline.ingest.obd_load import ingest_obd
 
     _run(ingest_obd, files, vehicle=vehicle, pids=pids, signals=signals, gap_s=gap_s)
+
+
+@ingest_app.command("density")
+def ingest_density_cmd(
+    file: Optional[Path] = typer.Argument(None, help="Footfall CSV, segment_id,hour,persons CSV, or SUMO edgeData XML (not with --from-osm)."),
+    locations: Optional[Path] = typer.Option(None, "--locations", help="Counter locations CSV (footfall layout)."),
+    fmt: Optional[str] = typer.Option(None, "--format", help="footfall | csv | edgedata (default: detected)."),
+    sigma_m: float = typer.Option(150.0, "--sigma-m", help="Footfall: Gaussian distance-decay sigma (m)."),
+    cutoff_m: float = typer.Option(450.0, "--cutoff-m", help="Footfall: no spreading beyond this distance (m)."),
+    from_osm: bool = typer.Option(False, "--from-osm", help="No counts: the OpenStreetMap proxy (shops, stops, footways... near each segment)."),
+    osm: Optional[Path] = typer.Option(None, "--osm", help="With --from-osm: OSM file to read places from (default: the one the network was built from)."),
+    profile: Optional[Path] = typer.Option(None, "--profile", help="With --from-osm: day-profile JSON (default: the shipped Dublin fit)."),
+) -> None:
+    """Pedestrian counts (or the OSM proxy) into pedestrian_density (d_s per segment and hour)."""
+    from pipeline.db import connect
+    from pipeline.errors import KerbError
+
+    if from_osm and file is not None:
+        raise KerbError(f"give either FILE ({file}) or --from-osm, not both")
+    if not from_osm and file is None:
+        raise KerbError("missing FILE (a counts file), or use --from-osm for the OpenStreetMap proxy")
+    if not from_osm and (osm or profile):
+        raise KerbError("--osm and --profile only go with --from-osm")
+    con = connect(db_path())
+    try:
+        if from_osm:
+            from pipeline.mine.density_osm import ingest_osm_density
+
+            res = ingest_osm_density(con, osm, profile)
+        else:
+            from pipeline.mine.density import ingest_density
+
+            res = ingest_density(con, file, locations=locations, fmt=fmt, sigma_m=sigma_m, cutoff_m=cutoff_m)
+    finally:
+        con.close()
+    name = osm or ("OSM places" if from_osm else file)
+
+    def human(r):
+        if r["files_skipped_as_already_ingested"]:
+            print(f"{name}: already ingested, skipped")
+            return
+        if r["format"] == "osm":
+            print(f"{name} (OSM proxy): {r['rows_ok']} places, {r['segments_with_places']} of {r['segments']} "
+                  f"segments near one; peak {r['peak_persons']} persons/h; profile {r['profile']}")
+            return
+        print(f"{name} ({r['format']}): {r['rows_ok']} readings, {r['rows_bad']} quarantined, "
+              f"{r['segments']} segments with a density")
+        for k in ("counters_without_location", "locations_without_counts", "counters_off_network", "unknown_edges"):
+            if r.get(k):
+                print(f"  {k.replace('_', ' ')}: {', '.join(map(str, r[k]))}")
+
+    emit(res, human)

@@ -10,6 +10,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import typer
+
 from cli.apps import app
 from cli.common import STATE
 
@@ -60,12 +62,18 @@ def main(argv: list[str] | None = None) -> None:
 
 
 @app.callback()
-def _root() -> None:
-    """kerb: decide where a plug-in hybrid drives electric so that its exhaust reaches the fewest people.
+def _root(
+    db: Path = typer.Option(Path("data/kerb.duckdb"), "--db", envvar="KERB_DB", show_envvar=True,
+                            help="The DuckDB database (also after the subcommand)."),
+    json: bool = typer.Option(False, "--json", help="Machine-readable output (also after the subcommand)."),
+) -> None:
+    """Decide where a plug-in hybrid drives electric so that its exhaust reaches the fewest people.
 
-    Global options (before or after the subcommand): --db PATH (default data/kerb.duckdb, env
-    KERB_DB) and --json (machine-readable output).
+    Start with `kerb network build CITY.osm.pbf`, then `kerb nightly --config kerb.toml`
+    (see README.md).
     """
+    # Both are lifted out of argv by _lift_global_options before typer parses it (so they
+    # work after the subcommand too); declared here so that --help lists them.
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""CLI commands of the mine stage (thin layer over pipeline.mine): mine, predict, ingest density."""
+"""CLI commands of the mine stage (thin layer over pipeline.mine): mine, predict (ingest density: cli.ingest)."""
 
 from __future__ import annotations
 
@@ -74,33 +74,5 @@ def predict_cmd(
             print(f"  {p:8.4f}  {s}")
         if len(r["probabilities"]) > top:
             print(f"  ... {len(r['probabilities']) - top} more (--json for all)")
-
-    emit(res, human)
-
-
-@ingest_app.command("density")
-def ingest_density_cmd(
-    file: Path = typer.Argument(..., help="Footfall CSV, segment_id,hour,persons CSV, or SUMO edgeData XML."),
-    locations: Path = typer.Option(None, "--locations", help="Counter locations CSV (footfall layout)."),
-    fmt: str = typer.Option(None, "--format", help="footfall | csv | edgedata (default: detected)."),
-    sigma_m: float = typer.Option(150.0, "--sigma-m", help="Footfall: Gaussian distance-decay sigma (m)."),
-    cutoff_m: float = typer.Option(450.0, "--cutoff-m", help="Footfall: no spreading beyond this distance (m)."),
-) -> None:
-    """Pedestrian counts into pedestrian_density (d_s per segment and hour)."""
-    from pipeline.db import connect
-    from pipeline.mine.density import ingest_density
-
-    con = connect(db_path())
-    res = ingest_density(con, file, locations=locations, fmt=fmt, sigma_m=sigma_m, cutoff_m=cutoff_m)
-
-    def human(r):
-        if r["files_skipped_as_already_ingested"]:
-            print(f"{file}: already ingested, skipped")
-            return
-        print(f"{file} ({r['format']}): {r['rows_ok']} readings, {r['rows_bad']} quarantined, "
-              f"{r['segments']} segments with a density")
-        for k in ("counters_without_location", "locations_without_counts", "counters_off_network", "unknown_edges"):
-            if r.get(k):
-                print(f"  {k.replace('_', ' ')}: {', '.join(map(str, r[k]))}")
 
     emit(res, human)

@@ -1,4 +1,9 @@
-"""``kerb runs``: the run log."""
+"""``kerb runs``: the run log.
+
+By default the columns fit an 80-column terminal (run, stage, start, seconds, status, rows
+in/out, each cell on one line); ``--wide`` adds the end time and the run's message and
+parameters, ``--json`` prints every field.
+"""
 
 from __future__ import annotations
 
@@ -7,34 +12,54 @@ import typer
 from cli.apps import app
 from cli.common import db_path, emit
 
+COLUMNS = ["run_id", "stage", "started_at", "ended_at", "status", "rows_in", "rows_out", "params", "message"]
+
+
+def _seconds(r: dict) -> str:
+    if r["started_at"] is None or r["ended_at"] is None:
+        return ""
+    return f"{(r['ended_at'] - r['started_at']).total_seconds():.1f}"
+
+
+def render(rows: list[dict], wide: bool = False, width: int | None = None) -> None:
+    """Print the run log as a table (short columns unless ``wide``)."""
+    from rich import box
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1))
+    for name, justify in (("run", "right"), ("stage", "left"), ("start", "left"), ("s", "right"),
+                          ("status", "left"), ("in", "right"), ("out", "right")):
+        t.add_column(name, justify=justify, no_wrap=True, overflow="ellipsis")
+    if wide:
+        t.add_column("end", no_wrap=True)
+        t.add_column("message", overflow="fold")
+        t.add_column("params", overflow="fold")
+    for r in rows:
+        cells = [str(r["run_id"]), r["stage"], str(r["started_at"])[5:19], _seconds(r), r["status"],
+                 str(r["rows_in"] if r["rows_in"] is not None else ""), str(r["rows_out"] if r["rows_out"] is not None else "")]
+        if wide:
+            cells += [str(r["ended_at"] or "")[5:19], r["message"] or "", r["params"] or ""]
+        t.add_row(*cells)
+    Console(width=width).print(t)
+
 
 @app.command("runs")
 def runs(
     stage: str = typer.Option(None, help="Only runs of this stage."),
     limit: int = typer.Option(50, help="How many of the newest runs."),
+    wide: bool = typer.Option(False, "--wide", help="Also the end time, message and parameters (wider than 80 columns)."),
 ) -> None:
-    """The run log: stage, start, end, status, rows in/out."""
+    """The run log: stage, start, seconds, status, rows in/out (--wide / --json: everything)."""
     from pipeline.db import connect
 
     con = connect(db_path(), read_only=True)
-    q = "SELECT run_id, stage, started_at, ended_at, status, rows_in, rows_out, params, message FROM runs"
+    q = f"SELECT {', '.join(COLUMNS)} FROM runs"
     args: list = []
     if stage:
         q += " WHERE stage = ?"
         args.append(stage)
     q += " ORDER BY run_id DESC LIMIT ?"
     args.append(limit)
-    cols = ["run_id", "stage", "started_at", "ended_at", "status", "rows_in", "rows_out", "params", "message"]
-    rows = [dict(zip(cols, r)) for r in con.execute(q, args).fetchall()]
-
-    def human(rs):
-        from rich.console import Console
-        from rich.table import Table
-
-        t = Table("run", "stage", "start", "end", "status", "in", "out", "message")
-        for r in rs:
-            t.add_row(str(r["run_id"]), r["stage"], str(r["started_at"])[:19], str(r["ended_at"] or "")[:19],
-                      r["status"], str(r["rows_in"]), str(r["rows_out"]), (r["message"] or "")[:60])
-        Console().print(t)
-
-    emit(rows, human)
+    rows = [dict(zip(COLUMNS, r)) for r in con.execute(q, args).fetchall()]
+    emit(rows, lambda rs: render(rs, wide))
