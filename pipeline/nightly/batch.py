@@ -171,7 +171,8 @@ class _Batch:
         if density_new:
             any_new = True
             progress.step(f"nightly: ingest density: {len(density_new)} new file(s)")
-            res = [self.guard("ingest", f"density {f.name}", stages.ingest_density, con, f, src.locations)
+            res = [self.guard("ingest", f"density {f.name}", stages.ingest_density, con, f, src.locations,
+                              src.osm is not None)
                    for f, src in density_new]
             res = [r for r in res if r is not None]
             if any(r.get("files", 1) for r in res if isinstance(r, dict)):

@@ -24,9 +24,14 @@ Layout (see ``kerb.example.toml`` at the repository root)::
     path = "peds/*.xml"           # glob; SUMO edgeData XML, footfall CSV, segment_id,hour,persons
     locations = "counters.csv"    # optional (footfall layout)
 
+    [[density]]
+    osm = true                    # no counters: the OpenStreetMap proxy (or osm = "other.osm.pbf")
+
     [plan]
     problems = ["expected"]       # expected | robust | flow
-    budget_kwh = 1.0              # budget used by validation
+    budget_kwh = 0.22             # budget used by validation (default: budget_share x battery_kwh)
+    battery_kwh = 4.4             # usable pack (2015 Prius Plug-in)
+    budget_share = 0.05           # the paper's 5 % of the pack
     energy_statistic = "mean"     # mean | max
 
     [validate]
@@ -51,6 +56,9 @@ from pipeline.errors import KerbError
 KINDS = ("gps", "can", "obd")
 PROBLEMS = ("expected", "robust", "flow")
 STATISTICS = ("mean", "max")
+#: The paper's battery (2015 Prius Plug-in, kWh) and budget share: 5 % of 4.4 kWh = 0.22 kWh.
+DEFAULT_BATTERY_KWH = 4.4
+DEFAULT_BUDGET_SHARE = 0.05
 
 
 @dataclass(frozen=True)
@@ -77,13 +85,17 @@ class VehicleInbox:
 
 @dataclass(frozen=True)
 class DensitySource:
-    """Pedestrian counts: a glob of files and, for the footfall layout, counter locations."""
+    """Pedestrian counts: a glob of files and, for the footfall layout, counter locations; or
+    the OpenStreetMap proxy (``osm``: the OSM file its places are read from)."""
 
     pattern: str
     locations: Path | None = None
+    osm: Path | None = None
 
     def files(self) -> list[Path]:
-        """Matching files, sorted."""
+        """Matching files, sorted (the OSM file for the proxy)."""
+        if self.osm is not None:
+            return [self.osm] if self.osm.is_file() else []
         return sorted(Path(p) for p in _glob.glob(self.pattern, recursive=True) if os.path.isfile(p))
 
 
@@ -264,18 +276,35 @@ def load_config(path: str | os.PathLike) -> NightlyConfig:
         if not isinstance(t, dict):
             raise KerbError(f"{cfg_path}: density[{i}]: expected a table, got {type(t).__name__}")
         r = _Reader(cfg_path, t, f"density[{i}]")
-        r.unknown({"path", "locations"})
+        r.unknown({"path", "locations", "osm"})
+        if "osm" in t:
+            # The OSM proxy: osm = true (the network's own OSM file) or osm = "other.osm.pbf".
+            v = r.get("osm", (bool, str))
+            if "path" in t or "locations" in t:
+                raise r._err("osm", "the OSM proxy takes no path/locations (one [[density]] table per source)")
+            if v is False:
+                continue
+            src = osm if v is True else r.path("osm")
+            density.append(DensitySource(str(src), None, src))
+            continue
         pat = r.get("path", str)
         pat = pat if os.path.isabs(pat) else str(cfg_path.parent / pat)
         density.append(DensitySource(pat, r.path("locations", default=None)))
 
     plan = _Reader(cfg_path, _table(top, "plan"), "plan")
-    plan.unknown({"problems", "budget_kwh", "energy_statistic"})
+    plan.unknown({"problems", "budget_kwh", "battery_kwh", "budget_share", "energy_statistic"})
     problems = plan.strings("problems", default=("expected",))
     for i, p in enumerate(problems):
         if p not in PROBLEMS:
             raise plan._err(f"problems[{i}]", f"unknown problem '{p}' (one of {', '.join(PROBLEMS)})")
-    budget = plan.number("budget_kwh", default=1.0, lo=0.0)
+    # The paper's budget: 5 % of the 4.4 kWh pack = 0.22 kWh, or a share of the configured pack.
+    battery = plan.number("battery_kwh", default=DEFAULT_BATTERY_KWH, positive=True)
+    share = plan.number("budget_share", default=None, positive=True)
+    if share is not None and share > 1:
+        raise plan._err("budget_share", f"a share of the pack is at most 1, got {share}")
+    if share is not None and "budget_kwh" in plan.table:
+        raise plan._err("budget_share", "give budget_kwh or budget_share, not both")
+    budget = plan.number("budget_kwh", default=round(battery * (share or DEFAULT_BUDGET_SHARE), 6), lo=0.0)
     stat = plan.get("energy_statistic", str, default="mean")
     if stat not in STATISTICS:
         raise plan._err("energy_statistic", f"unknown statistic '{stat}' (one of {', '.join(STATISTICS)})")

@@ -93,8 +93,12 @@ def ingest_can_batch(con, files: list[Path], inbox, workers: int, scheduler: str
     return dict(_jsonable(out), errors=list(out.get("errors", [])))
 
 
-def ingest_density(con, path: Path, locations: Path | None) -> dict:
-    """Ingest one pedestrian-density file."""
+def ingest_density(con, path: Path, locations: Path | None, osm: bool = False) -> dict:
+    """Ingest one pedestrian-density file (``osm``: the OpenStreetMap proxy from that OSM file)."""
+    if osm:
+        from pipeline.mine.density_osm import ingest_osm_density
+
+        return _jsonable(ingest_osm_density(con, Path(path)))
     fn = _need("ingest density", [("pipeline.mine.density", "ingest_density"), ("pipeline.mine", "ingest_density"),
                                   ("pipeline.ingest", "ingest_density")])
     return _jsonable(_call(fn, con, Path(path), locations=locations))

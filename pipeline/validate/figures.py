@@ -19,7 +19,8 @@ import pandas as pd  # noqa: E402
 from pipeline.validate.strategies import STRATEGIES  # noqa: E402
 
 _COLOURS = {"none_opt": "#7f7f7f", "average": "#1f77b4", "max": "#ff7f0e", "robust": "#2ca02c",
-            "flow": "#9467bd", "depleting": "#d62728", "oracle": "#17becf"}
+            "flow": "#9467bd", "depleting": "#d62728", "oracle": "#17becf", "shipped": "#000000",
+            "hindsight": "#8c564b"}
 
 
 def _save(fig, path: Path) -> Path:
@@ -31,16 +32,45 @@ def _save(fig, path: Path) -> Path:
 
 def density_vs_ev(segs: list[str], density: np.ndarray, mean_x: np.ndarray, path: Path, n_budgets: int,
                   budget: float) -> Path:
-    """NewResult1: normalised density and mean EV fraction per segment over ``n_budgets`` budgets."""
+    """NewResult1: mean EV fraction per segment over ``n_budgets`` budgets (bars, left axis)
+    and the pedestrian density d_s (line, right axis, persons/h): a line drawn over the bars
+    stays visible wherever the bars are tall, which a second set of bars did not."""
     fig, ax = plt.subplots(figsize=(8, 3.6))
     k = np.arange(len(segs))
-    dn = density / density.max() if len(density) and density.max() > 0 else density
-    ax.bar(k - 0.2, dn, 0.4, label="normalised pedestrian density d_s", color="#bbbbbb")
-    ax.bar(k + 0.2, mean_x, 0.4, label=f"mean EV fraction x_s ({n_budgets} budgets in [0, {budget:g}] kWh)",
-           color=_COLOURS["average"])
+    ax.bar(k, mean_x, 0.8, label=f"mean EV fraction x_s ({n_budgets} budgets in [0, {budget:g}] kWh)",
+           color=_COLOURS["average"], alpha=0.8)
+    ax.set_ylim(0, 1.05)
     ax.set_xlabel("segment (in order along the routes from the origin)")
-    ax.set_ylabel("normalised value")
+    ax.set_ylabel("mean EV fraction x_s (0-1)")
+    ax2 = ax.twinx()
+    ax2.plot(k, density, color="#d62728", marker="o", ms=3, lw=1.2, label="pedestrian density d_s")
+    ax2.set_ylabel("pedestrian density d_s (persons/h)", color="#d62728")
+    ax2.set_ylim(0, max(float(np.max(density)) if len(density) else 0.0, 1e-9) * 1.1)
     ax.set_title("Density vs duration of electric mode (Problem 1)")
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="upper right")
+    return _save(fig, path)
+
+
+def per_trip_exposure(summary: pd.DataFrame, names: list[str], labels: dict[str, str], path: Path,
+                      title: str) -> Path | None:
+    """Exposure (Σ NOx mg × d_s) per held-out trip, one bar per strategy in ``names``; None
+    when no strategy has a non-zero exposure on any trip (nothing to draw)."""
+    piv = summary.pivot_table(index="trip_id", columns="strategy", values="exposure_nox_density", aggfunc="first")
+    names = [n for n in names if n in piv.columns]
+    if not names or not (piv[names].fillna(0.0).to_numpy() > 0).any():
+        return None
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    k = np.arange(len(piv))
+    w = 0.8 / len(names)
+    for j, name in enumerate(names):
+        ax.bar(k - 0.4 + w * (j + 0.5), piv[name].fillna(0.0).to_numpy() / 1000.0, w, label=labels.get(name, name),
+               color=_COLOURS.get(name, None))
+    ax.set_xticks(k, [str(i + 1) for i in k], fontsize=8)
+    ax.set_xlabel("held-out trip (oldest to newest)")
+    ax.set_ylabel("exposure: NOx (g) × d_s (persons/h)")
+    ax.set_title(title)
     ax.legend(fontsize=8)
     return _save(fig, path)
 
@@ -74,7 +104,7 @@ def cumulative(seg: pd.DataFrame, trip_id: str, names: list[str], column: str, p
             continue
         ax.plot(np.arange(1, len(s) + 1), s[column].cumsum().to_numpy(), label=STRATEGIES.get(name, name),
                 color=_COLOURS.get(name))
-    ax.set_xlabel("segments driven")
+    ax.set_xlabel("segments driven (count)")
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.legend(fontsize=8)
@@ -92,27 +122,29 @@ def route_bars(summary: pd.DataFrame, path: Path, labels: dict[str, str]) -> Pat
             vals = np.append(rt[name].to_numpy(), rt[name].mean())
             ax.bar(k + off, vals, 0.4, label=STRATEGIES[name], color=_COLOURS[name])
     ax.set_xticks(k, [labels[i] for i in rt.index] + ["mean"], fontsize=8)
-    ax.set_ylabel("clean-air factor Σ d_s x_s")
+    ax.set_ylabel("clean-air factor Σ d_s x_s (persons/h)")
     ax.set_title("Expected (P1) vs robust (P2) energy constraint on the stored routes")
     ax.legend(fontsize=8)
     return _save(fig, path)
 
 
-def reduction_box(summary: pd.DataFrame, against: str, column: str, path: Path, title: str) -> Path:
-    """Per-trip exposure reduction of every strategy against one reference (box plot)."""
+def reduction_box(summary: pd.DataFrame, against: str, column: str, path: Path, title: str) -> Path | None:
+    """Per-trip exposure reduction of every strategy against one reference (box plot); None
+    when the reference's exposure is 0 on every trip (no reduction is defined: no empty frame)."""
     ref = summary[summary["strategy"] == against].set_index("trip_id")[column]
     data, names = [], []
-    for name in STRATEGIES:
+    for name in list(STRATEGIES) + [s for s in dict.fromkeys(summary["strategy"]) if s not in STRATEGIES]:
         if name == against or name not in set(summary["strategy"]):
             continue
         v = summary[summary["strategy"] == name].set_index("trip_id")[column].reindex(ref.index)
         ok = (ref > 0) & v.notna()
         data.append(100.0 * (1.0 - v[ok] / ref[ok]).to_numpy())
-        names.append(STRATEGIES[name].split(" (")[0])
+        names.append(STRATEGIES.get(name, name).split(" (")[0])
+    if not any(len(d) for d in data):
+        return None
     fig, ax = plt.subplots(figsize=(8, 3.6))
-    if data:
-        ax.boxplot(data, showfliers=True)
-        ax.set_xticks(np.arange(1, len(names) + 1), names, fontsize=8)
+    ax.boxplot(data, showfliers=True)
+    ax.set_xticks(np.arange(1, len(names) + 1), names, fontsize=8)
     ax.axhline(0.0, color="k", lw=0.8)
     ax.set_ylabel("exposure reduction per trip (%)")
     ax.set_title(title)
@@ -142,7 +174,7 @@ def static_map(lines: list[tuple[np.ndarray, float]], dens: list[tuple[np.ndarra
     pts = [c for c, _ in lines] or net
     if pts:
         ax.set_aspect(1.0 / np.cos(np.radians(float(np.concatenate(pts)[:, 1].mean()))))
-    ax.set_xlabel("longitude")
-    ax.set_ylabel("latitude (blue width: pedestrian density)")
+    ax.set_xlabel("longitude (°)")
+    ax.set_ylabel("latitude (°); blue width: d_s (persons/h)")
     ax.set_title(title)
     return _save(fig, path)

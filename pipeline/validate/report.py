@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 import re
 from pathlib import Path
 
@@ -23,6 +22,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.validate import figures as fig
+from pipeline.validate.headline import check_sentences, headline, pick_bound, pick_policy
 from pipeline.validate.stage import ROUTE_PREFIX
 from pipeline.validate.strategies import STRATEGIES, sweep_budgets
 
@@ -120,6 +120,15 @@ def folium_map(lines, dens, net):
     return m
 
 
+def _f(v, spec: str) -> str:
+    """A number for the table; a dash (never "nan") when there is none."""
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return "–"
+    return format(v, spec) if np.isfinite(v) else "–"
+
+
 def _table(out: dict) -> str:
     red = {r["strategy"]: r for r in out.get("reduction_vs_none_opt", [])}
     redd = {r["strategy"]: r for r in out.get("reduction_vs_depleting", [])}
@@ -136,9 +145,10 @@ def _table(out: dict) -> str:
     for r in out["table"]:
         s = r["strategy"]
         rows.append(f"<tr><td>{html.escape(STRATEGIES.get(s, s))}</td><td>{r['trips']}</td>"
-                    f"<td>{r['energy_used_kwh']:.4f}</td><td>{r['overruns']}</td><td>{r['max_overrun_kwh']:.4f}</td><td>{r.get('guard_cuts', '–')}</td>"
-                    f"<td>{r['clean_air']:.1f}</td><td>{r['nox_g']:.3f}</td><td>{r['co2_g']:.1f}</td>"
-                    f"<td>{r['exposure_nox_density']:.0f}</td><td>{r['exposure_nox_sumo']:.1f}</td>"
+                    f"<td>{_f(r['energy_used_kwh'], '.4f')}</td><td>{r['overruns']}</td><td>{_f(r['max_overrun_kwh'], '.4f')}</td>"
+                    f"<td>{r.get('guard_cuts', '–')}</td>"
+                    f"<td>{_f(r['clean_air'], '.1f')}</td><td>{_f(r['nox_g'], '.3f')}</td><td>{_f(r['co2_g'], '.1f')}</td>"
+                    f"<td>{_f(r['exposure_nox_density'], '.0f')}</td><td>{_f(r['exposure_nox_sumo'], '.1f')}</td>"
                     f"<td>{pct(red.get(s))}</td><td>{pct(redd.get(s))}</td></tr>")
     return f"<table>{head}{''.join(rows)}</table>"
 
@@ -157,6 +167,35 @@ def _net_note(out: dict) -> str:
             f"metres to petrol on {k} of them, {m:.0f} m in all.")
 
 
+def _figure(title: str, caption: str, png: Path | None) -> str:
+    """One figure with its title and a line saying what to look for (a sentence, not an empty
+    frame, when there was nothing to draw)."""
+    if png is None:
+        return (f"<figure><figcaption><b>{html.escape(title)}</b>: not drawn — the reference strategy's exposure "
+                f"was 0 on every trip (no exhaust where the model puts pedestrians), so there is no reduction "
+                f"to show.</figcaption></figure>")
+    return (f"<figure><img alt=\"{html.escape(title)}\" src=\"{_b64(png)}\"><figcaption><b>{html.escape(title)}"
+            f"</b>. {html.escape(caption)}</figcaption></figure>")
+
+
+def first_screen(report_dir: Path, held: pd.DataFrame, out: dict) -> tuple[str, str]:
+    """(the answer sentence, the HTML of the per-trip chart under it)."""
+    answer = headline(out)
+    pol, _ = pick_policy(out)
+    bound, _ = pick_bound(out)
+    names = list(dict.fromkeys(n for n in ("none_opt", "depleting", pol, bound) if n))
+    labels = {n: STRATEGIES.get(n, n).split(" (")[0] for n in names}
+    labels[pol] = labels[pol] + (" (shipped)" if pol == "shipped" else " (stand-in for shipped)")
+    png = fig.per_trip_exposure(held, names, labels, report_dir / "per_trip_exposure.png",
+                                "Pedestrian exposure to exhaust on every held-out trip")
+    if png is None:
+        return answer, ("<p>No per-trip chart: no strategy left exhaust where the model puts pedestrians on any "
+                        "held-out trip (every exposure is 0).</p>")
+    return answer, _figure("Exposure per held-out trip", f"Lower is better. Look for the {labels[pol]} bar "
+                           "below None-Opt and charge-depleting on each trip, and how close it comes to "
+                           f"{labels.get(bound, 'the bound')}.", png).replace("<figure>", '<figure id="per-trip">', 1)
+
+
 def write_report(con, report_dir: Path, out: dict, summary: pd.DataFrame, seg: pd.DataFrame, pdata, trips,
                  budget: float) -> Path:
     """Write the figures and ``report.html`` into ``report_dir``; returns the page's path."""
@@ -167,38 +206,46 @@ def write_report(con, report_dir: Path, out: dict, summary: pd.DataFrame, seg: p
     held = summary[~summary["trip_id"].str.startswith(ROUTE_PREFIX)]
     hours = [t.hour for t in trips] or [12]
     hour = int(np.bincount(hours).argmax())
-    pngs: list[tuple[str, Path]] = []
+    pngs: list[tuple[str, str, Path | None]] = []   # (title, what to look for, PNG)
     top = max(pdata.routes, key=lambda r: r[2])
     segs, mean_x = sweep_budgets(pdata, top[1][0], hour, budget, 1000)
     if segs:
         pngs.append(("NewResult1 — density vs EV duration, 1,000 budgets (origin of the most driven route, "
-                     f"{hour}:00)", fig.density_vs_ev(segs, pdata.d(segs, hour), mean_x,
-                                                        report_dir / "new_result1_density_vs_ev.png", 1000, budget)))
+                     f"{hour}:00)", "Look for tall blue bars under the peaks of the red line: the planner "
+                     "spends the battery where most people walk.",
+                     fig.density_vs_ev(segs, pdata.d(segs, hour), mean_x,
+                                       report_dir / "new_result1_density_vs_ev.png", 1000, budget)))
     ok = held[held["error"].isna() & held["arrived"]]
     cand = ok[ok["strategy"] == "average"].sort_values("clean_air", ascending=False)["trip_id"]
     if len(cand):
         tid = cand.iloc[0]
-        pngs.append((f"NewResult2 — SOC, trip {tid}", fig.soc_curves(
-            seg, tid, ["average", "max", "none_opt"], report_dir / "new_result2_soc.png", CAPACITY_KWH, budget,
-            f"State of charge on held-out trip {tid}")))
-        pngs.append(("NewResult3 — cumulative objective Σ d_s × EV kWh", fig.cumulative(
+        pngs.append((f"NewResult2 — SOC, trip {tid}", "Look for where each line reaches the dashed budget line: "
+                     "a strategy that gets there before the trip ends has nothing left for the busy streets after.",
+                     fig.soc_curves(seg, tid, ["average", "max", "none_opt"], report_dir / "new_result2_soc.png",
+                                    CAPACITY_KWH, budget, f"State of charge on held-out trip {tid}")))
+        pngs.append(("NewResult3 — cumulative objective Σ d_s × EV kWh", "Higher is better: the steeper a line "
+                     "climbs on dense segments, the more electric energy went where people are.", fig.cumulative(
             seg, tid, ["average", "max"], "objective", report_dir / "new_result3_objective.png",
             "cumulative objective (persons/h × kWh)", "Cumulative objective: Average- vs Max-Forecast")))
-        pngs.append(("NewResult4 — cumulative clean-air factor Σ d_s x_s", fig.cumulative(
+        pngs.append(("NewResult4 — cumulative clean-air factor Σ d_s x_s", "Higher is better; flat stretches are "
+                     "segments driven on petrol (or with nobody on the pavement).", fig.cumulative(
             seg, tid, list(STRATEGIES), "clean_air", report_dir / "new_result4_clean_air.png",
-            "cumulative clean-air factor", "Cumulative clean-air factor, all strategies")))
+            "cumulative clean-air factor (persons/h)", "Cumulative clean-air factor, all strategies")))
     routes = summary[summary["trip_id"].str.startswith(ROUTE_PREFIX)]
     if len(routes):
         worst = routes["trip_id"].iloc[0]
-        pngs.append((f"NewResult5 — SOC on the most energy-hungry stored route ({worst})", fig.soc_curves(
+        pngs.append((f"NewResult5 — SOC on the most energy-hungry stored route ({worst})", "Robust (P2) should end "
+                     "at or above the dashed budget line on every route; Average (P1) may cross it.", fig.soc_curves(
             seg, worst, ["average", "robust"], report_dir / "new_result5_robust_soc.png", CAPACITY_KWH, budget,
             "Expected (P1) vs robust (P2) constraint on the most energy-hungry route")))
         labels = {t: f"route {k + 1}" for k, t in enumerate(dict.fromkeys(routes["trip_id"]))}
-        pngs.append(("NewResult6 — clean-air factor per stored route, P1 vs P2",
+        pngs.append(("NewResult6 — clean-air factor per stored route, P1 vs P2", "The price of robustness: how "
+                     "much clean air P2 gives up on each route to never overrun.",
                      fig.route_bars(routes, report_dir / "new_result6_routes.png", labels)))
     for ref, label in (("none_opt", "None-Opt"), ("depleting", "charge-depleting")):
         if ref in set(held["strategy"]):
-            pngs.append((f"Exposure (NOx × d_s) reduction per trip against {label}", fig.reduction_box(
+            pngs.append((f"Exposure (NOx × d_s) reduction per trip against {label}", "Boxes above the zero line: "
+                         f"the strategy exposed fewer people to exhaust than {label} on most trips.", fig.reduction_box(
                 held, ref, "exposure_nox_density", report_dir / f"reduction_vs_{ref}.png",
                 f"Pedestrian exposure reduction vs {label} ({held['trip_id'].nunique()} held-out trips)")))
     lines, dens, net = _map_layers(con, seg, pdata, hour)
@@ -212,10 +259,8 @@ def write_report(con, report_dir: Path, out: dict, summary: pd.DataFrame, seg: p
                   f'srcdoc="{html.escape(page, quote=True)}"></iframe>')
     else:
         iframe = "<p>Interactive map unavailable (Leaflet assets not found offline); static map below.</p>"
-    checks = "".join(f"<li><b>{html.escape(k)}</b>: {'holds' if v.get('holds') else 'does not hold'} — "
-                     f"<code>{html.escape(json.dumps({a: b for a, b in v.items() if a not in ('holds', 'why')}, default=str))}</code>"
-                     + (f"<br><i>{html.escape(v['why'])}</i>" if v.get("why") else "") + "</li>"
-                     for k, v in out.get("checks", {}).items())
+    checks = "".join(f"<li><b>{'holds' if ok_ else 'does not hold'}</b> — {html.escape(text)}</li>"
+                     for _, ok_, text in check_sentences(out.get("checks", {})))
     al = out.get("robust_allowance") or {}
     robust_note = (f"<p>Robust (P2) plans with ē_max and, at each segment entry, keeps a reserve for the current "
                    f"segment's realisation error (electric idling in front of it, up to {al.get('max_wait_s', 0):g} s "
@@ -223,14 +268,18 @@ def write_report(con, report_dir: Path, out: dict, summary: pd.DataFrame, seg: p
                    f"median {1000 * al.get('median_kwh', 0):.1f} Wh, at most {1000 * al.get('max_kwh', 0):.1f} Wh per "
                    f"segment, measured on the training trips. {_net_note(out)}</p>" if al else "")
     rp = out.get("replay", {})
-    figs = "".join(f"<figure><img alt=\"{html.escape(t)}\" src=\"{_b64(p)}\"><figcaption>{html.escape(t)}</figcaption>"
-                   f"</figure>" for t, p in pngs)
+    figs = "".join(_figure(t, c, p) for t, c, p in pngs)
+    answer, first = first_screen(report_dir, held, out)
     doc = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>kerb validation — {html.escape(out['vehicle'])}</title>
 <style>body{{font-family:sans-serif;margin:1.5em;max-width:1200px}} table{{border-collapse:collapse;font-size:13px}}
 td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}} td:first-child{{text-align:left}}
-figure{{margin:1em 0}} img{{max-width:100%}} figcaption{{font-size:13px;color:#444}}</style></head>
+figure{{margin:1em 0}} img{{max-width:100%}} figcaption{{font-size:13px;color:#444}}
+.answer{{font-size:19px;line-height:1.4;max-width:60em;border-left:4px solid #1a9850;padding-left:.6em}}</style></head>
 <body><h1>kerb validation: vehicle {html.escape(out['vehicle'])}</h1>
+<p id="answer" class="answer">{html.escape(answer)}</p>
+{first}
+<h2>How this was measured</h2>
 <p>{out['held_out_trips']} held-out trips (newest; planner trained on {out['training_trips']} older trips) replayed
 in SUMO with pedestrians, budget {budget:g} kWh per trip (budget guard for every strategy {'on' if out.get('guard') else 'off'}; Robust's safety net {'on' if out.get('robust_net') else 'off'}), {len(out['strategies'])} strategies re-planning at every
 segment entry; {out['runs']} runs ({out['runs_failed']} failed, {out['runs_not_arrived']} not arrived). Replay speed
@@ -239,7 +288,7 @@ segment entry; {out['runs']} runs ({out['runs_failed']} failed, {out['runs_not_a
 {robust_note}
 <h2>The paper's qualitative results</h2><ul>{checks}</ul>
 <h2>Map</h2>{iframe}
-<figure><img id="static-map" alt="static map" src="{_b64(static)}"><figcaption>Static map (same layers)</figcaption></figure>
+<figure><img id="static-map" alt="static map" src="{_b64(static)}"><figcaption><b>Static map</b> (same layers). Look for green (electric) on the wide blue streets (many pedestrians) and red (petrol) on the thin ones.</figcaption></figure>
 <h2>Figures</h2>{figs}
 </body></html>
 """
