@@ -138,6 +138,39 @@ def build_demo(root: Path, db: Path, trips: int = 40, days: int = 14, validate_t
     return second
 
 
+def answer_and_table(db: Path) -> tuple[str, str]:
+    """The report's first sentence and the strategy table (text), from the stored validation."""
+    import duckdb
+
+    from pipeline.validate.headline import headline
+    from pipeline.validate.stage import ROUTE_PREFIX, summarise
+    from pipeline.validate.strategies import STRATEGIES
+
+    con = duckdb.connect(str(db), read_only=True)
+    try:
+        summary = con.execute("SELECT * FROM validation ORDER BY trip_id, strategy").df()
+        seg = con.execute("SELECT * FROM validation_segments ORDER BY trip_id, strategy, seq").df()
+    finally:
+        con.close()
+    if summary.empty:
+        return "No validation rows (the demo validated no trip).", ""
+    order = {k: i for i, k in enumerate(STRATEGIES)}
+    summary = summary.sort_values(["trip_id", "strategy"], key=lambda c: c.map(lambda v: order.get(v, len(order)))
+                                  if c.name == "strategy" else c, kind="stable")
+    names = list(dict.fromkeys(summary["strategy"]))
+    budget = float(summary["budget_kwh"].iloc[0])
+    out = {"held_out_trips": int(summary.loc[~summary["trip_id"].str.startswith(ROUTE_PREFIX), "trip_id"].nunique()),
+           "budget_kwh": budget, **summarise(summary, seg, names, budget)}
+    red = {r["strategy"]: r for r in out["reduction_vs_none_opt"]}
+    lines = [f"{'strategy':24s} {'trips':>5s} {'EV kWh':>7s} {'over':>4s} {'NOx g':>7s} {'exposure':>9s} {'vs None-Opt':>11s}"]
+    for r in out["table"]:
+        m = red.get(r["strategy"], {}).get("median")
+        lines.append(f"{STRATEGIES.get(r['strategy'], r['strategy'])[:24]:24s} {r['trips']:5d} {r['energy_used_kwh']:7.3f} "
+                     f"{r['overruns']:4d} {r['nox_g']:7.3f} {r['exposure_nox_density']:9.0f} "
+                     f"{'–' if m is None else f'{100 * m:.1f} %':>11s}")
+    return headline(out), "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of ``make demo``."""
     ap = argparse.ArgumentParser(prog="python -m pipeline.nightly.demo", description=__doc__.splitlines()[0])
@@ -154,10 +187,15 @@ def main(argv: list[str] | None = None) -> None:
     except KerbError as e:
         print(f"kerb: error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
+    sentence, table = answer_and_table(DEMO_DB)
+    print(sentence)
+    print()
+    print(table)
+    print()
     print(f"database   {DEMO_DB}   (query it: .venv/bin/kerb runs, kerb schedule show, kerb predict)")
     print(f"config     {out['config_path']}")
     print(f"exports    {out['export_dir']}")
-    print(f"report     {out['report_dir']}")
+    print(f"report     {Path(out['report_dir']) / 'report.html'}")
     for step, v in out["steps"].items():
         print(f"  {step:9s} {v if isinstance(v, str) else 'done'}")
 
