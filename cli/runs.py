@@ -21,8 +21,8 @@ def _seconds(r: dict) -> str:
     return f"{(r['ended_at'] - r['started_at']).total_seconds():.1f}"
 
 
-def render(rows: list[dict], wide: bool = False, width: int | None = None) -> None:
-    """Print the run log as a table (short columns unless ``wide``)."""
+def render(rows: list[dict], wide: bool = False, console=None) -> None:
+    """Print the run log as a table (short columns unless ``wide``) on ``console`` (default: stdout)."""
     from rich import box
     from rich.console import Console
     from rich.table import Table
@@ -41,7 +41,7 @@ def render(rows: list[dict], wide: bool = False, width: int | None = None) -> No
         if wide:
             cells += [str(r["ended_at"] or "")[5:19], r["message"] or "", r["params"] or ""]
         t.add_row(*cells)
-    Console(width=width).print(t)
+    (console or Console()).print(t)
 
 
 @app.command("runs")
