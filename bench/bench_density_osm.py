@@ -110,8 +110,20 @@ def run(write_profile: bool = False) -> dict:
         r = fit.plan_exposure(pdata, d, counters, 0.22, HOURS)
         planning[name] = {k: (round(r[k], 3) if isinstance(r.get(k), float) else r.get(k)) for k in keep}
     route_segs = {s for _, segs, _ in pdata.routes for s in segs}
+    # Segment level: the proxy against the counters' kernel-spread density (the planner's d_s
+    # from counters) on every segment the counters reach, and on the vehicle's route segments.
+    from scipy.stats import spearmanr
+
+    def seg_rho(segs):
+        segs = sorted(s for s in segs if s in counters and s in proxy)
+        a = np.concatenate([proxy[s] for s in segs]) if segs else np.zeros(0)
+        b = np.concatenate([counters[s] for s in segs]) if segs else np.zeros(0)
+        return round(float(spearmanr(a, b).statistic), 3) if len(segs) > 2 else None
+
+    segment_level = {"all_counter_segments_x_hours": seg_rho(counters), "segments": len(counters),
+                     "route_counter_segments_x_hours": seg_rho(route_segs)}
     out = {"places": {k: int((places["kind"] == k).sum()) for k in dosm.KINDS}, "segments": len(feats),
-           "correlation": facts, "planning": planning, "routes": len(pdata.routes),
+           "correlation": facts, "planning": planning, "segment_level": segment_level, "routes": len(pdata.routes),
            "route_segments": len(route_segs), "route_segments_with_counter_density": len(route_segs & set(counters)),
            "budget_kwh": 0.22, "hours": f"{HOURS.start}-{HOURS.stop - 1}",
            "seconds": {"prepare": round(t_prep, 1), "places_and_features": round(t_feat, 1)}}
@@ -132,6 +144,9 @@ def main(argv: list[str] | None = None) -> None:
     print(f"Spearman between counters (daily totals): in sample {c['spearman_counters_in_sample']}, held out "
           f"{c['spearman_counters_held_out']}; within a counter over its hours (median, held out) "
           f"{c['spearman_within_counter_hours_held_out']}")
+    sl = out["segment_level"]
+    print(f"Spearman vs the counters' kernel-spread d_s, segments x hours: all {sl['segments']} segments the counters "
+          f"reach {sl['all_counter_segments_x_hours']}, the vehicle's route segments {sl['route_counter_segments_x_hours']}")
     print(f"planning (vehicle dub1, {out['routes']} routes, {out['route_segments_with_counter_density']} of "
           f"{out['route_segments']} route segments have a counter density, {out['budget_kwh']} kWh, hours {out['hours']}):")
     for k, r in p.items():

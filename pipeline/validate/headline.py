@@ -103,10 +103,13 @@ def headline(out: dict) -> str:
     bound, bnote = pick_bound(out)
     e_ref, e_pol = _mean_exposure(out, "none_opt"), _mean_exposure(out, pol)
     e_bnd = _mean_exposure(out, bound) if bound else None
-    if None not in (e_ref, e_pol, e_bnd) and e_ref - e_bnd > 0:
+    if None not in (e_ref, e_pol, e_bnd) and e_ref - e_bnd > 0 and e_bnd <= e_pol:
         share = (e_ref - e_pol) / (e_ref - e_bnd)
         sentence += (f"; that is {_pct(share)} of the reduction {_label(bound)} reaches "
                      f"(mean exposure {e_pol:.0f} vs {e_bnd:.0f}, None-Opt {e_ref:.0f})")
+    elif None not in (e_ref, e_pol, e_bnd):
+        sentence += (f"; {_label(bound)} is no bound on this run: its mean exposure {e_bnd:.0f} is not below "
+                     f"the policy's {e_pol:.0f} (None-Opt {e_ref:.0f}), so no share of it is given")
     elif bound is None:
         sentence += "; no hindsight bound was run, so the share of it captured is not known yet"
     over, trips = int(row.get("overruns", 0) or 0), int(row.get("trips", 0) or 0)
