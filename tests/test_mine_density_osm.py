@@ -55,9 +55,16 @@ def test_osm_proxy_on_helsinki(helsinki_network_copy, helsinki_pbf, kerb):
     assert np.isfinite(d["persons"]).all() and (d["persons"] >= 0).all()
     by_hour = d.groupby("hour")["persons"].sum()
     assert by_hour[13] > 3 * by_hour[3], "the proxy must be shaped over the day"
-    # segments with many places near them are busier than those with none
+    # central Helsinki: every segment has places near it, but not equally many
     tot = d.groupby("segment_id")["persons"].sum()
-    assert r["segments_with_places"] < n_seg and tot.max() > 0 and tot.min() < 0.05 * tot.max()
+    assert 0 < r["segments_with_places"] <= n_seg and tot.min() < 0.3 * tot.max()
+    # the segment nearest the most shops is busier at 14 h than the median segment
+    con = connect(db, read_only=True)
+    feats = dosm.place_features(con, places)
+    con.close()
+    top = feats["shop"].idxmax()
+    at14 = d[d["hour"] == 14].set_index("segment_id")["persons"]
+    assert at14[top] > at14.median()
     again = json.loads(kerb("--json", "ingest", "density", "--from-osm", db=db).stdout)
     assert again["files_skipped_as_already_ingested"] == 1
 
@@ -99,7 +106,7 @@ def test_config_density_osm_and_budget_share(tmp_path):
     for bad, what in (("[[density]]\nosm = true\npath = 'x.csv'\n", "no path"),
                       ("[plan]\nbudget_share = 0.1\nbudget_kwh = 0.3\n", "not both"),
                       ("[plan]\nbudget_share = 2.0\n", "at most 1"),
-                      ("[[density]]\nosm = 3\n", "density[0].osm")):
+                      ("[[density]]\nosm = 3\n", r"density\[0\]\.osm: expected bool")):
         cfg.write_text(base + bad)
         with pytest.raises(KerbError, match=what):
             load_config(cfg)
