@@ -8,7 +8,12 @@ import math
 import re
 from datetime import datetime, timedelta
 
-from pipeline.validate.headline import check_sentences, headline
+from pipeline.validate.headline import check_sentences
+from pipeline.validate.headline import headline as _headline
+
+
+def headline(out):
+    return _headline(out).replace("\u00a0", " ")
 
 
 def test_help_reads_like_click(kerb):
@@ -65,7 +70,7 @@ def _out(strategies: dict[str, float], overruns: int = 0, ref_zero: bool = False
 def test_headline_uses_shipped_and_hindsight_when_present():
     s = headline(_out({"none_opt": 1000.0, "depleting": 800.0, "average": 500.0, "shipped": 600.0,
                        "hindsight": 200.0, "oracle": 300.0}))
-    assert "shipped policy" in s and "hindsight bound" in s and "stands in" not in s
+    assert "shipped policy" in s and "hindsight bound" in s and "standing in" not in s
     assert "40 % against None-Opt" in s and "25 % against charge-depleting" in s
     assert "50 % of the reduction" in s          # (1000 - 600) / (1000 - 200)
     assert "kept the 0.22 kWh budget on all 10 trips" in s
@@ -74,7 +79,7 @@ def test_headline_uses_shipped_and_hindsight_when_present():
 def test_headline_falls_back_and_says_which():
     s = headline(_out({"none_opt": 1000.0, "depleting": 900.0, "average": 400.0, "robust": 700.0, "oracle": 100.0},
                       overruns=2))
-    assert "Average-Forecast (P1), the best planning strategy" in s and "stands in" in s
+    assert "Average-Forecast (P1) (standing in for the shipped policy" in s
     assert "oracle" in s and "67 % of the reduction" in s      # (1000 - 400) / (1000 - 100)
     assert "overran the 0.22 kWh budget on 2 of 10 trips" in s
     nobound = headline(_out({"none_opt": 1000.0, "depleting": 900.0, "average": 400.0, "oracle": 990.0}))
@@ -94,7 +99,7 @@ def test_checks_read_as_sentences_without_nan_or_dicts():
                                                "average_clean_air": 53.0, "robust_clean_air": 52.0, "holds": True},
         "something_new": {"a_value": 0.25, "other": math.nan, "holds": True},
     }
-    out = check_sentences(checks)
+    out = [(n, h, t.replace("\u00a0", " ")) for n, h, t in check_sentences(checks)]
     assert [h for _, h, _ in out] == [False, False, False, True, True]
     for _, _, text in out:
         assert "nan" not in text.lower() and "{" not in text and text.endswith(".")

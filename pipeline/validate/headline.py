@@ -38,7 +38,7 @@ def _num(v) -> float | None:
 
 def _pct(v) -> str:
     v = _num(v)
-    return "n/a" if v is None else f"{100 * v:.0f} %"
+    return "n/a" if v is None else f"{100 * v:.0f}\u00a0%"   # no line break inside "22 %"
 
 
 def _medians(out: dict, key: str) -> dict[str, dict]:
@@ -83,33 +83,38 @@ def headline(out: dict) -> str:
     row = next((r for r in out.get("table", []) if r["strategy"] == pol), None)
     if row is None:
         return f"No validated trips to report on ({n} held-out trips replayed)."
-    parts, zero = [], []
+    who = _label(pol) if note is None else f"{_label(pol)} (standing in for the shipped policy, not validated yet)"
+    meds, iqrs, zero = [], [], []
     for key, ref in (("reduction_vs_none_opt", "None-Opt"), ("reduction_vs_depleting", "charge-depleting")):
         r = _medians(out, key).get(pol)
         if r is None:
             zero.append(ref)
         else:
-            parts.append(f"by {_pct(r['median'])} against {ref} (median of {r['trips']} trips, "
-                         f"IQR {_pct(r['q25'])} to {_pct(r['q75'])})")
-    if parts:
-        sentence = (f"On {n} held-out trips, {_label(pol)} cut pedestrian exposure to exhaust (NOx × d_s) "
-                    + " and ".join(parts))
+            meds.append(f"{_pct(r['median'])} against {ref}")
+            iqrs.append(f"{_pct(r['q25'])} to {_pct(r['q75'])}")
+    if meds:
+        sentence = (f"On {n} held-out trips, {who} cut pedestrian exposure to exhaust by {' and '.join(meds)} "
+                    f"(per-trip medians; IQR {' and '.join(iqrs)})")
         if zero:
-            sentence += f" (against {zero[0]} it cannot be measured: its exposure was 0 on every trip)"
+            sentence += f", against {zero[0]} it cannot be measured (its exposure was 0 on every trip)"
     else:
-        sentence = (f"On {n} held-out trips the exposure reduction of {_label(pol)} cannot be measured: "
+        sentence = (f"On {n} held-out trips the exposure reduction of {who} cannot be measured: "
                     f"{' and '.join(zero)} left no exhaust where the model puts pedestrians on any trip "
-                    f"(exposure 0 everywhere: the budget covers the trips, or no pedestrians are on their streets)")
+                    f"(the budget covers the trips, or nobody walks on their streets)")
     bound, bnote = pick_bound(out)
+    bname = _label(bound) if bound is None or bnote is None else (
+        f"the {STRATEGIES.get(bound, bound).split(' (')[0].lower()} (true route, forecast energies; standing in for "
+        f"the hindsight bound)")
     e_ref, e_pol = _mean_exposure(out, "none_opt"), _mean_exposure(out, pol)
     e_bnd = _mean_exposure(out, bound) if bound else None
+    g = lambda e: f"{e / 1000:.1f}"  # noqa: E731 - mg NOx x persons/h -> g
     if None not in (e_ref, e_pol, e_bnd) and e_ref - e_bnd > 0 and e_bnd <= e_pol:
         share = (e_ref - e_pol) / (e_ref - e_bnd)
-        sentence += (f"; that is {_pct(share)} of the reduction {_label(bound)} reaches "
-                     f"(mean exposure {e_pol:.0f} vs {e_bnd:.0f}, None-Opt {e_ref:.0f})")
+        sentence += (f"; that is {_pct(share)} of the reduction {bname} reaches (mean exposure {g(e_pol)} vs "
+                     f"{g(e_bnd)} g NOx × persons/h, None-Opt {g(e_ref)})")
     elif None not in (e_ref, e_pol, e_bnd):
-        sentence += (f"; {_label(bound)} is no bound on this run: its mean exposure {e_bnd:.0f} is not below "
-                     f"the policy's {e_pol:.0f} (None-Opt {e_ref:.0f}), so no share of it is given")
+        sentence += (f"; {bname} is no bound on this run (mean exposure {g(e_bnd)} g NOx × persons/h, not below "
+                     f"the policy's {g(e_pol)}), so no share of it is given")
     elif bound is None:
         sentence += "; no hindsight bound was run, so the share of it captured is not known yet"
     over, trips = int(row.get("overruns", 0) or 0), int(row.get("trips", 0) or 0)
@@ -119,8 +124,7 @@ def headline(out: dict) -> str:
                      f"(by at most {1000 * (_num(row.get('max_overrun_kwh')) or 0):.1f} Wh).")
     else:
         sentence += f"; it kept the {budget:g} kWh budget on all {trips} trips."
-    notes = [x for x in (note, bnote) if x]
-    return sentence + (f" ({'; '.join(notes)}.)" if notes else "")
+    return sentence
 
 
 def check_sentences(checks: dict) -> list[tuple[str, bool, str]]:
