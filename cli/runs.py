@@ -1,8 +1,8 @@
 """``kerb runs``: the run log.
 
-By default the columns fit an 80-column terminal (run, stage, start, seconds, status, rows
-in/out, each cell on one line); ``--wide`` adds the end time and the run's message and
-parameters, ``--json`` prints every field.
+By default the columns fit an 80-column terminal (run, stage, start, end (time of day),
+status, rows in/out, each cell on one line); ``--wide`` adds the duration and the run's message
+and parameters, ``--json`` prints every field.
 """
 
 from __future__ import annotations
@@ -28,18 +28,18 @@ def render(rows: list[dict], wide: bool = False, console=None) -> None:
     from rich.table import Table
 
     t = Table(box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1))
-    for name, justify in (("run", "right"), ("stage", "left"), ("start", "left"), ("s", "right"),
+    for name, justify in (("run", "right"), ("stage", "left"), ("start", "left"), ("end", "left"),
                           ("status", "left"), ("in", "right"), ("out", "right")):
         t.add_column(name, justify=justify, no_wrap=True, overflow="ellipsis")
     if wide:
-        t.add_column("end", no_wrap=True)
+        t.add_column("s", justify="right", no_wrap=True)
         t.add_column("message", overflow="fold")
         t.add_column("params", overflow="fold")
     for r in rows:
-        cells = [str(r["run_id"]), r["stage"], str(r["started_at"])[5:19], _seconds(r), r["status"],
+        cells = [str(r["run_id"]), r["stage"], str(r["started_at"])[5:19], str(r["ended_at"] or "")[11:19], r["status"],
                  str(r["rows_in"] if r["rows_in"] is not None else ""), str(r["rows_out"] if r["rows_out"] is not None else "")]
         if wide:
-            cells += [str(r["ended_at"] or "")[5:19], r["message"] or "", r["params"] or ""]
+            cells += [_seconds(r), r["message"] or "", r["params"] or ""]
         t.add_row(*cells)
     (console or Console()).print(t)
 
@@ -48,9 +48,9 @@ def render(rows: list[dict], wide: bool = False, console=None) -> None:
 def runs(
     stage: str = typer.Option(None, help="Only runs of this stage."),
     limit: int = typer.Option(50, help="How many of the newest runs."),
-    wide: bool = typer.Option(False, "--wide", help="Also the end time, message and parameters (wider than 80 columns)."),
+    wide: bool = typer.Option(False, "--wide", help="Also the duration, message and parameters (wider than 80 columns)."),
 ) -> None:
-    """The run log: stage, start, seconds, status, rows in/out (--wide / --json: everything)."""
+    """The run log: stage, start, end, status, rows in/out (--wide / --json: everything)."""
     from pipeline.db import connect
 
     con = connect(db_path(), read_only=True)

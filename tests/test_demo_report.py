@@ -27,12 +27,9 @@ def test_demo_report_opens_with_the_answer(tmp_path):
     root, db = tmp_path / "demo", tmp_path / "kerb.duckdb"
     # 2 x VALIDATE_TRIPS trips: the newest half is held out (the demo itself simulates 40).
     out = build_demo(root, db, trips=2 * VALIDATE_TRIPS, days=6)
-    con = duckdb.connect(str(db), read_only=True)
-    try:
+    with duckdb.connect(str(db), read_only=True) as con:
         v = con.execute("SELECT * FROM validation WHERE trip_id NOT LIKE 'route:%'").df()
         src = con.execute("SELECT DISTINCT source FROM pedestrian_density").fetchall()
-    finally:
-        con.close()
     assert src == [("osm",)], "the demo's d_s is the OpenStreetMap proxy"
     assert v["trip_id"].nunique() >= 10
     assert (v["budget_kwh"] == pytest.approx(0.22)).all()

@@ -43,12 +43,12 @@ def test_runs_fit_80_columns_and_wide_shows_more():
     lines = [ln for ln in text.splitlines() if ln.strip()]
     assert max(len(ln) for ln in lines) <= 80
     assert len(lines) == 2 + len(rows), "one line per run: no cell wraps"
-    assert "nightly.validate" in text and "7654321" in text and "37.5" in text
+    assert "nightly.validate" in text and "7654321" in text and "08:00:37" in text
     assert "fingerprint" not in text
     wide = Console(width=200, record=True, file=io.StringIO())
     runs_cli.render(rows, wide=True, console=wide)
     wtext = wide.export_text()
-    assert "fingerprint" in wtext and "a long message" in wtext
+    assert "fingerprint" in wtext and "a long message" in wtext and "37.5" in wtext
 
 
 def _out(strategies: dict[str, float], overruns: int = 0, ref_zero: bool = False) -> dict:
