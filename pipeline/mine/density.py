@@ -18,6 +18,9 @@ of day 0-23; the footfall input also fills ``pedestrian_density_week``, hour of 
   along each edge, carried to segments by ``segment_sumo`` (:mod:`pipeline.mine.edgedata`).
 * ``csv`` — ``segment_id,hour,persons``.
 
+A city without counts gets the OpenStreetMap proxy instead (:mod:`pipeline.mine.density_osm`,
+``kerb ingest density --from-osm``): places near each segment shaped over the day.
+
 Bad input never becomes a silent zero: unknown counter names, locations without counts,
 non-numeric or negative counts, segments that do not exist and out-of-range hours are
 quarantined with a reason (good rows go on) and reported in the result.
