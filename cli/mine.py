@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from cli.apps import app, ingest_app
+from cli.apps import app
 from cli.common import db_path, emit
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from pipeline.db import connect
@@ -171,3 +172,22 @@ def test_density_csv_and_edgedata(helsinki_network_copy, tmp_path, kerb):
     assert got == pytest.approx({8: 36.0, 9: 20.0})
     bad = kerb("ingest", "density", str(tmp_path / "missing.csv"), db=helsinki_network_copy)
     assert bad.returncode == 2 and "missing.csv" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_dublin_counters_against_the_osm_proxy(dublin_network):
+    """On the real Dublin extract and counters: every counter placed on the network gets
+    features and a mean day, and the held-out rank correlation is computed (and positive)."""
+    from pipeline.mine import density_osm as dosm
+    from pipeline.mine import density_osm_fit as fit
+    from tests.conftest import shared_path
+
+    d = shared_path("data", "dublin")
+    con = connect(dublin_network, read_only=True)
+    feats = dosm.place_features(con, dosm.read_places(d / "dublin.osm.pbf"))
+    cd = fit.counter_data(con, d / "footfall_2023_hourly.csv", d / "footfall_counter_locations.csv", feats, 100.0)
+    con.close()
+    assert len(cd.counters) >= 10 and cd.features.shape == (len(cd.counters), len(dosm.KINDS))
+    assert (cd.features.sum(axis=1) > 0).all()
+    ev = fit.evaluate(cd)
+    assert 0.0 < ev["spearman_cells_held_out"] <= ev["spearman_cells_in_sample"] + 0.05
+    assert all(np.isfinite(v) for k, v in ev.items() if k.startswith("spearman"))

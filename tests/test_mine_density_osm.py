@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import pandas as pd
 import pytest
 
 from pipeline.db import connect
@@ -145,24 +144,3 @@ def test_plan_exposure_scores_both_plans_on_the_scoring_density():
     assert good["reduction_plan_on_counters"] > 0.5
     assert bad["reduction_plan_on_proxy"] < good["reduction_plan_on_counters"]
     assert bad["share_of_counter_plan_reduction"] < 0.5
-
-
-def test_dublin_counters_against_the_proxy(tmp_path):
-    """On the real Dublin extract and counters: every counter placed on the network gets
-    features and a mean day, and the held-out rank correlation is computed (and positive)."""
-    from tests.conftest import shared_path
-
-    d = shared_path("data", "dublin")
-    from pipeline.network import build_network
-
-    db = tmp_path / "kerb.duckdb"
-    con = connect(db)
-    build_network(con, d / "dublin.osm.pbf", build_sumo=False)
-    feats = dosm.place_features(con, dosm.read_places(d / "dublin.osm.pbf"))
-    cd = fit.counter_data(con, d / "footfall_2023_hourly.csv", d / "footfall_counter_locations.csv", feats, 100.0)
-    con.close()
-    assert len(cd.counters) >= 10 and cd.features.shape == (len(cd.counters), len(dosm.KINDS))
-    assert (cd.features.sum(axis=1) > 0).all()
-    ev = fit.evaluate(cd)
-    assert 0.0 < ev["spearman_cells_held_out"] <= ev["spearman_cells_in_sample"] + 0.05
-    assert isinstance(pd.Series(ev).drop("profile").astype(float).sum(), float)
