@@ -78,7 +78,7 @@ def inbox(tmp_path_factory):
     from pipeline.nightly.demo import helsinki_pbf, simulate_inbox, write_config
 
     root = tmp_path_factory.mktemp("kill")
-    cfg = write_config(root / "work", helsinki_pbf(), "car1", validate_trips=0)
+    cfg = write_config(root / "work", helsinki_pbf(), "car1", validate_trips=0, density="edgedata")
     template = root / "template.duckdb"
     run_nightly(cfg, template)                      # builds the network; the inbox is empty
     sim_dir = root / "sim"
