@@ -38,7 +38,7 @@ def test_demo_report_opens_with_the_answer(tmp_path):
     assert (per["exposure_nox_sumo"] > 0).sum() >= len(per) - 1, "SUMO's walkers are where the car drives"
     assert per["exposure_nox_density"].round(3).nunique() == len(per), "strategies differ"
 
-    page = root / "reports" / "report.html"
+    page = root / "reports" / "demo1" / "report.html"
     text = page.read_text()
     body = re.sub(r'src="data:image/png;base64,[^"]*"', "", text.split("<iframe", 1)[0])
     answer = html.unescape(re.search(r'<p id="answer"[^>]*>(.*?)</p>', body, re.S).group(1))

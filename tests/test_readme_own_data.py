@@ -81,7 +81,7 @@ def test_readme_commands_run_literally(tmp_path, helsinki_pbf):
     assert cp.returncode == 0, f"README commands failed:\n{cp.stdout[-2000:]}\n{cp.stderr[-3000:]}"
 
     export = work / "exports" / "car1.expected.kerb"
-    assert export.exists() and (work / "reports" / "report.html").exists()
+    assert export.exists() and (work / "reports" / "car1" / "report.html").exists()
     con = duckdb.connect(str(work / "data" / "kerb.duckdb"), read_only=True)
     try:
         src = con.execute("SELECT source, count(*), max(persons) FROM pedestrian_density GROUP BY source").fetchall()

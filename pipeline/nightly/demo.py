@@ -195,7 +195,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"database   {DEMO_DB}   (query it: .venv/bin/kerb runs, kerb schedule show, kerb predict)")
     print(f"config     {out['config_path']}")
     print(f"exports    {out['export_dir']}")
-    print(f"report     {Path(out['report_dir']) / 'report.html'}")
+    print(f"report     {Path(out['report_dir']) / 'demo1' / 'report.html'}")
     for step, v in out["steps"].items():
         print(f"  {step:9s} {v if isinstance(v, str) else 'done'}")
 
