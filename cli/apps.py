@@ -25,7 +25,7 @@ def _click_style_type(self, ctx) -> str | None:
 
 #: typer's type labels -> click's metavars.
 _CLICK_NAMES = {"str": "TEXT", "int": "INTEGER", "float": "FLOAT", "path": "PATH", "file": "PATH",
-                "directory": "DIR", "bool": "BOOLEAN"}
+                "directory": "DIR", "bool": "BOOLEAN", "int range": "INTEGER RANGE", "float range": "FLOAT RANGE"}
 
 
 def _click_usage_name(self) -> str:
