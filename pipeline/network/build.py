@@ -18,7 +18,9 @@ from pipeline.constructs.network import PreparedNetwork
 from pipeline.db import artefact_dir, stage_run
 from pipeline.errors import InputFileError
 from pipeline.network.osm import check_build_args, convert_osm
-from pipeline.network.segments import segment_graph_edges
+from pipeline.network.edges import edges_from_graph
+from pipeline.network.fastgraph import drive_edges
+from pipeline.network.segments import segment_edges
 from pipeline.network.store import db_file, network_info, write_network
 from pipeline.progress import step
 
@@ -42,7 +44,25 @@ def _osmnx_graph(drive_xml: Path, source: Path):
     return G
 
 
-def prepare_network(osm_path, max_segment_m: float = 100.0, build_sumo: bool = True) -> PreparedNetwork:
+def drive_graph(ex, source: Path, graph: str = "arrays"):
+    """The simplified drivable graph of a converted extract as an :class:`EdgeTable`.
+
+    ``graph="arrays"`` builds it with :func:`pipeline.network.fastgraph.drive_edges`;
+    ``graph="osmnx"`` with ``osmnx.graph_from_xml`` on ``ex.drive_xml`` (the reference the first
+    is tested against; needs ``convert_osm(..., drive_xml=True)``).
+    """
+    if graph == "osmnx":
+        return edges_from_graph(_osmnx_graph(ex.drive_xml, source))
+    if graph != "arrays":
+        raise ValueError(f"graph: 'arrays' or 'osmnx', got {graph!r}")
+    E = drive_edges(ex.drive_ways, ex.way_tags, ex.node_lonlat)
+    if len(E) == 0:
+        raise InputFileError(source, "no drivable road in the extract (the graph has no edges)")
+    return E
+
+
+def prepare_network(osm_path, max_segment_m: float = 100.0, build_sumo: bool = True,
+                    graph: str = "arrays") -> PreparedNetwork:
     """Compute a network from an OSM file without touching any database.
 
     Parameters
@@ -54,6 +74,8 @@ def prepare_network(osm_path, max_segment_m: float = 100.0, build_sumo: bool = T
         ``ceil(length / max_segment_m)`` equal parts.
     build_sumo : bool
         Also build the SUMO net (netconvert) and the segment <-> SUMO edge mapping.
+    graph : {"arrays", "osmnx"}
+        Who builds the simplified graph (:func:`drive_graph`); both give the same tables.
 
     Returns
     -------
@@ -70,11 +92,11 @@ def prepare_network(osm_path, max_segment_m: float = 100.0, build_sumo: bool = T
     tmpd = Path(scratch.name)
     try:
         step(f"reading {src}")
-        ex = convert_osm(src, tmpd)
-        step(f"drivable graph from {ex.n_drivable_ways:,} drivable ways (osmnx)")
-        G = _osmnx_graph(ex.drive_xml, src)
-        step(f"cutting {G.number_of_edges():,} edges into segments of at most {max_m:g} m")
-        seg, succ, crs, graph_len, osmnx_len = segment_graph_edges(G, max_m, ex.way_tags)
+        ex = convert_osm(src, tmpd, drive_xml=graph == "osmnx")
+        step(f"drivable graph from {ex.n_drivable_ways:,} drivable ways ({graph})")
+        E = drive_graph(ex, src, graph)
+        step(f"cutting {len(E):,} edges into segments of at most {max_m:g} m")
+        seg, succ, crs, graph_len, osmnx_len = segment_edges(E, max_m, ex.way_tags)
         mapping = net_tmp = None
         if build_sumo:
             import sumolib
@@ -105,6 +127,8 @@ def prepare_network(osm_path, max_segment_m: float = 100.0, build_sumo: bool = T
         "clipped_ways": ex.n_clipped_ways,
     }
     params = {"osm_path": str(src), "max_segment_m": max_m, "build_sumo": build_sumo}
+    if graph != "arrays":
+        params["graph"] = graph
     return PreparedNetwork(seg, succ, mapping, meta, net_tmp, params, scratch)
 
 

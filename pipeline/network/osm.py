@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.errors import InputFileError, KerbError
@@ -63,22 +63,30 @@ class OsmExtract:
     ----------
     full_xml : Path
         Every node/way/relation of the input as OSM XML (netconvert's input).
-    drive_xml : Path
-        Drivable ways and the nodes they use, as OSM XML (osmnx's input).
-    n_nodes, n_ways, n_drivable_ways : int
-        Counts read from the input.
+    drive_xml : Path or None
+        Drivable ways and the nodes they use, as OSM XML (osmnx's input); only when asked for.
+    n_nodes, n_ways, n_drivable_ways, n_clipped_ways : int
+        Counts read from the input (clipped: drivable ways cut to the nodes inside the file).
     sha256 : str
         SHA-256 of the input file's bytes.
+    way_tags : dict
+        Drivable way id -> tags.
+    drive_ways : list of (int, list of int)
+        Drivable ways in file order: way id and node refs (cut to nodes present in the file).
+    node_lonlat : dict
+        Node id -> (lon, lat) of every node the drivable ways use.
     """
 
     full_xml: Path
-    drive_xml: Path
+    drive_xml: Path | None
     n_nodes: int
     n_ways: int
     n_drivable_ways: int
     n_clipped_ways: int
     sha256: str
     way_tags: dict[int, dict[str, str]]
+    drive_ways: list[tuple[int, list[int]]] = field(default_factory=list)
+    node_lonlat: dict[int, tuple[float, float]] = field(default_factory=dict)
 
 
 def check_osm_path(path: Path) -> None:
@@ -124,15 +132,17 @@ def check_build_args(osm_path, max_segment_m) -> tuple[Path, float]:
     return path, max_m
 
 
-def convert_osm(path: Path, workdir: Path) -> OsmExtract:
-    """Read any supported OSM file and write the full and the drivable OSM XML copies.
+def convert_osm(path: Path, workdir: Path, drive_xml: bool = False) -> OsmExtract:
+    """Read any supported OSM file: the full OSM XML copy, the drivable ways and their nodes.
 
     Parameters
     ----------
     path : Path
         ``.osm``, ``.osm.gz``, ``.osm.bz2`` or ``.osm.pbf``.
     workdir : Path
-        Scratch folder for the two XML files.
+        Scratch folder for the XML files.
+    drive_xml : bool
+        Also write the drivable ways and their nodes as OSM XML (osmnx's input).
 
     Returns
     -------
@@ -149,22 +159,27 @@ def convert_osm(path: Path, workdir: Path) -> OsmExtract:
 
     check_osm_path(path)
     full_xml = workdir / "full.osm"
-    drive_xml = workdir / "drive.osm"
-    n_nodes = n_ways = 0
-    node_ids: set[int] = set()
     drive_ways: list[tuple[int, list[int], dict[str, str]]] = []
+    present: dict[int, tuple[float, float]] = {}
     try:
+        # The copy runs inside libosmium (no Python object per OSM object); counting its lines
+        # is how many nodes and ways the input holds (one element per line in libosmium's XML).
         with osmium.SimpleWriter(str(full_xml), overwrite=True) as writer:
-            for obj in osmium.FileProcessor(str(path)):
-                writer.add(obj)
-                if obj.is_node():
-                    n_nodes += 1
-                    node_ids.add(obj.id)
-                elif obj.is_way():
-                    n_ways += 1
-                    tags = {t.k: t.v for t in obj.tags}
-                    if is_drivable(tags):
-                        drive_ways.append((obj.id, [n.ref for n in obj.nodes], tags))
+            osmium.apply(str(path), writer)
+        n_nodes, n_ways = _count_elements(full_xml)
+        # Only ways tagged highway reach Python, with their nodes' locations looked up in C++.
+        ways = (osmium.FileProcessor(str(path), osmium.osm.NODE | osmium.osm.WAY).with_locations()
+                .with_filter(osmium.filter.EntityFilter(osmium.osm.WAY))
+                .with_filter(osmium.filter.KeyFilter("highway")))
+        for obj in ways:
+            tags = {t.k: t.v for t in obj.tags}
+            if is_drivable(tags):
+                refs = []
+                for n in obj.nodes:
+                    refs.append(n.ref)
+                    if n.location.valid():
+                        present[n.ref] = (n.location.lon, n.location.lat)
+                drive_ways.append((obj.id, refs, tags))
     except RuntimeError as e:
         first = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise InputFileError(path, f"not a readable OSM file ({first})") from None
@@ -173,21 +188,41 @@ def convert_osm(path: Path, workdir: Path) -> OsmExtract:
     if not drive_ways:
         raise InputFileError(path, f"no drivable road in the extract ({n_ways} ways, none a drivable highway)")
 
-    drive_ways, n_clipped = _clip_to_present_nodes(drive_ways, node_ids)
+    drive_ways, n_clipped = _clip_to_present_nodes(drive_ways, present)
     if not drive_ways:
         raise InputFileError(path, "no drivable road in the extract (every drivable way lacks its nodes)")
     needed = {ref for _, refs, _ in drive_ways for ref in refs}
-    with osmium.SimpleWriter(str(drive_xml), overwrite=True) as writer:
-        for node in osmium.FileProcessor(str(path), osmium.osm.NODE):
-            if node.id in needed:
+    drive_path = None
+    if drive_xml:
+        drive_path = workdir / "drive.osm"
+        with osmium.SimpleWriter(str(drive_path), overwrite=True) as writer:
+            nodes = osmium.FileProcessor(str(path), osmium.osm.NODE).with_filter(osmium.filter.IdFilter(needed))
+            for node in nodes:
                 writer.add(node)
-        for wid, refs, tags in drive_ways:
-            writer.add_way(mutable.Way(id=wid, nodes=refs, tags=tags))
-    return OsmExtract(full_xml, drive_xml, n_nodes, n_ways, len(drive_ways), n_clipped, file_sha256(path),
-                      {wid: tags for wid, _, tags in drive_ways})
+            for wid, refs, tags in drive_ways:
+                writer.add_way(mutable.Way(id=wid, nodes=refs, tags=tags))
+    return OsmExtract(full_xml, drive_path, n_nodes, n_ways, len(drive_ways), n_clipped, file_sha256(path),
+                      {wid: tags for wid, _, tags in drive_ways}, [(wid, refs) for wid, refs, _ in drive_ways],
+                      {r: present[r] for r in needed})
 
 
-def _clip_to_present_nodes(ways, node_ids):
+def _count_elements(xml: Path, chunk: int = 1 << 24) -> tuple[int, int]:
+    """Nodes and ways in a libosmium-written OSM XML file (each element starts its own line)."""
+    pats = (b"\n  <node ", b"\n  <way ")
+    counts = [0, 0]
+    keep = max(len(p) for p in pats) - 1
+    tail = b""
+    with open(xml, "rb") as f:
+        while block := f.read(chunk):
+            buf = tail + block
+            for k, p in enumerate(pats):
+                # A match lying wholly inside the carried tail was counted with the last block.
+                counts[k] += buf.count(p) - tail.count(p)
+            tail = buf[-keep:]
+    return counts[0], counts[1]
+
+
+def _clip_to_present_nodes(ways, present):
     """Cut each way to its longest run of nodes present in the file.
 
     Extracts clipped at a bounding box keep ways whose far ends reference nodes outside the
@@ -196,14 +231,14 @@ def _clip_to_present_nodes(ways, node_ids):
     """
     out, n_clipped = [], 0
     for wid, refs, tags in ways:
-        if all(r in node_ids for r in refs):
+        if all(r in present for r in refs):
             out.append((wid, refs, tags))
             continue
         n_clipped += 1
         best: list[int] = []
         run: list[int] = []
         for r in refs + [None]:
-            if r is not None and r in node_ids:
+            if r is not None and r in present:
                 run.append(r)
             else:
                 if len(run) > len(best):

@@ -31,8 +31,8 @@ import networkx as nx
 import numpy as np
 import pandas as pd
 import shapely
-from shapely.geometry import LineString
-from shapely.ops import substring
+
+from pipeline.network.edges import EdgeTable, edges_from_graph
 
 #: Coordinates are compared at 1e-7 degree (~1 cm), the precision of OSM itself.
 _COORD_DECIMALS = 7
@@ -56,31 +56,24 @@ def _apply(transformer, geoms):
     return shapely.transform(geoms, lambda xy: np.column_stack(transformer.transform(xy[:, 0], xy[:, 1])))
 
 
-def _way_ids(osmid) -> list[int]:
-    ids = osmid if isinstance(osmid, (list, tuple, set)) else [osmid]
-    return sorted({int(i) for i in ids})
-
-
-def _first(value):
-    """osmnx turns differing attributes of merged ways into lists; keep a stable single value."""
-    if isinstance(value, (list, tuple, set)):
-        vals = sorted(str(v) for v in value if v is not None)
-        return vals[0] if vals else None
-    return value
-
-
 def segment_graph_edges(G: nx.MultiDiGraph, max_segment_m: float, way_tags: dict[int, dict] | None = None):
-    """Cut every edge of ``G`` into equal parts and build the successor relation.
+    """:func:`segment_edges` of an osmnx graph (simplified, WGS84); same returns."""
+    return segment_edges(edges_from_graph(G), max_segment_m, way_tags)
+
+
+def segment_edges(E: EdgeTable, max_segment_m: float, way_tags: dict[int, dict] | None = None):
+    """Cut every edge into equal parts and build the successor relation.
 
     Parameters
     ----------
-    G : networkx.MultiDiGraph
-        osmnx graph (simplified, WGS84, node attrs ``x``/``y``, edge attrs ``osmid``, ...).
+    E : EdgeTable
+        The simplified directed graph (:mod:`pipeline.network.fastgraph` or
+        :func:`pipeline.network.edges.edges_from_graph`).
     max_segment_m : float
         Largest allowed segment length in metres (> 0).
     way_tags : dict, optional
         OSM way id -> tags; ``highway``/``name`` are taken from the edge's representative way
-        (the smallest id) when given, else from osmnx's aggregated attributes.
+        (the smallest id) when given, else from the graph's aggregated attributes.
 
     Returns
     -------
@@ -93,107 +86,180 @@ def segment_graph_edges(G: nx.MultiDiGraph, max_segment_m: float, way_tags: dict
     graph_length_m, osmnx_length_m : float
         The graph's total length: geodesic (WGS84) and osmnx's spherical ``length`` sum.
     """
-    way_tags = way_tags or {}
-    xs = [d["x"] for _, d in G.nodes(data=True)]
-    ys = [d["y"] for _, d in G.nodes(data=True)]
-    crs = utm_epsg(float(np.mean(xs)), float(np.mean(ys)))
-    fwd, inv = _transformers(crs)
+    from pyproj import Geod
 
-    edges = list(G.edges(keys=True, data=True))
-    geoms_ll = np.array(
-        [
-            d.get("geometry") or LineString([(G.nodes[u]["x"], G.nodes[u]["y"]), (G.nodes[v]["x"], G.nodes[v]["y"])])
-            for u, v, _, d in edges
-        ],
-        dtype=object,
-    )
-    geoms_m = _apply(fwd, geoms_ll)
+    way_tags = way_tags or {}
+    crs = utm_epsg(*E.center)
+    fwd, inv = _transformers(crs)
+    n_e, cs = len(E), E.coord_start
+    vert_edge = np.repeat(np.arange(n_e), np.diff(cs))
+    mx, my = fwd.transform(E.lon, E.lat)
+    geoms_m = shapely.linestrings(np.column_stack([mx, my]), indices=vert_edge)
     lengths = shapely.length(geoms_m)
     # The graph's own total, measured on the WGS84 ellipsoid. (osmnx's ``length`` attribute is a
     # haversine on a sphere of radius 6 371 009 m, which reads ~0.2 % short at 53-60 deg N; it is
     # reported beside it as ``osmnx_length_m``.)
-    from pyproj import Geod
+    inner = vert_edge[1:] == vert_edge[:-1]
+    _, _, d = Geod(ellps="WGS84").inv(E.lon[:-1][inner], E.lat[:-1][inner], E.lon[1:][inner], E.lat[1:][inner])
+    graph_length_m = float(np.sum(d))
+    osmnx_length_m = float(sum(E.osmnx_length_m.tolist()))
 
-    geod = Geod(ellps="WGS84")
-    graph_length_m = float(sum(geod.geometry_length(g) for g in geoms_ll))
-    osmnx_length_m = float(sum(float(d.get("length", 0.0)) for _, _, _, d in edges))
+    w0 = np.array([w[0] for w in E.ways], dtype=np.int64)
+    twin = _twins(E)
+    edge_ids = _edge_ids(E, w0)
 
-    # Edge identities: (way, u, v) plus a coordinate hash where that triple repeats.
-    coords_keys = [tuple(map(tuple, np.round(shapely.get_coordinates(g), _COORD_DECIMALS))) for g in geoms_ll]
-    ways = [_way_ids(d["osmid"]) for _, _, _, d in edges]
-    base = [f"{w[0]}:{u}-{v}" for w, (u, v, _, _) in zip(ways, edges)]
+    n_parts = np.maximum(1, np.ceil(lengths / max_segment_m - 1e-12)).astype(np.int64)
+    first = np.concatenate([[0], np.cumsum(n_parts)[:-1]])
+    seg_edge = np.repeat(np.arange(n_e), n_parts)
+    part = np.arange(len(seg_edge)) - first[seg_edge]
+    n = n_parts[seg_edge]
+    L = lengths[seg_edge]
+    a, b = L * part / n, L * (part + 1) / n
+    tags = [way_tags.get(int(w), {}) for w in w0]
+    highway = [t.get("highway") or h for t, h in zip(tags, E.highway)]
+    name = [t.get("name") or m for t, m in zip(tags, E.name)]
+    eids = np.array(edge_ids, dtype=object)[seg_edge]
+    sid = [f"{e}:{p}" for e, p in zip(eids, part.tolist())]
+    tw = twin[seg_edge]
+    rev_ok = (tw >= 0) & (n_parts[np.maximum(tw, 0)] == n)
+    rev = [f"{edge_ids[t]}:{k - 1 - p}" if ok else None
+           for ok, t, k, p in zip(rev_ok.tolist(), tw.tolist(), n.tolist(), part.tolist())]
+    seg = pd.DataFrame({
+        "segment_id": sid, "osm_way_id": w0[seg_edge], "from_node": E.u[seg_edge], "to_node": E.v[seg_edge],
+        "part": part, "n_parts": n, "highway": [highway[i] for i in seg_edge.tolist()],
+        "name": [name[i] for i in seg_edge.tolist()], "oneway": E.oneway[seg_edge], "reverse_segment_id": rev,
+        "osm_way_ids": [E.ways[i] for i in seg_edge.tolist()], "edge_offset_m": a, "edge_length_m": L,
+    })
+    pieces_m = _pieces(geoms_m, mx, my, cs, lengths, n_parts, first, seg_edge, a, b)
+    seg["length_m"] = shapely.length(pieces_m)
+    seg["geometry"] = shapely.to_wkb(_apply(inv, pieces_m))
+    successors = _successors(E, np.asarray(sid, dtype=object), first, n_parts, twin)
+    return seg, successors, crs, graph_length_m, osmnx_length_m
+
+
+def _twins(E: EdgeTable) -> np.ndarray:
+    """Reverse twin of each edge (-1: none): the edge over the same ways with reversed coordinates.
+
+    Coordinates are compared rounded to ``_COORD_DECIMALS``; among several matches the last in
+    table order wins, an edge never is its own twin.
+    """
+    rl, rb = np.round(E.lon, _COORD_DECIMALS), np.round(E.lat, _COORD_DECIMALS)
+    cs, nv = E.coord_start, np.diff(E.coord_start)
+    wcode = pd.factorize(pd.Series([tuple(w) for w in E.ways], dtype=object))[0]
+    idx = np.arange(len(E))
+    A = pd.DataFrame({"i": idx, "u": E.u, "v": E.v, "w": wcode, "nv": nv})
+    B = pd.DataFrame({"j": idx, "u": E.v, "v": E.u, "w": wcode, "nv": nv})
+    pairs = A.merge(B, on=["u", "v", "w", "nv"])
+    i, j = pairs["i"].to_numpy(), pairs["j"].to_numpy()
+    k = nv[i]
+    rep = np.repeat(np.arange(len(i)), k)
+    pos = np.arange(len(rep)) - np.repeat(np.cumsum(k) - k, k)
+    pi, pj = cs[i][rep] + pos, cs[j][rep] + (k[rep] - 1 - pos)
+    same = (rl[pi] == rl[pj]) & (rb[pi] == rb[pj])
+    ok = np.ones(len(i), dtype=bool)
+    np.logical_and.at(ok, rep, same)
+    twin = np.full(len(E), -1, dtype=np.int64)
+    np.maximum.at(twin, i[ok], j[ok])
+    twin[twin == idx] = -1
+    return twin
+
+
+def _edge_ids(E: EdgeTable, w0: np.ndarray) -> list[str]:
+    """``way:u-v`` per edge, with a coordinate hash where that triple repeats (see module doc)."""
+    base = [f"{w}:{u}-{v}" for w, u, v in zip(w0.tolist(), E.u.tolist(), E.v.tolist())]
     counts = defaultdict(int)
     for b in base:
         counts[b] += 1
-    edge_ids = [
-        b if counts[b] == 1 else f"{b}~{hashlib.sha1(repr(ck).encode()).hexdigest()[:8]}"
-        for b, ck in zip(base, coords_keys)
-    ]
-    if len(set(edge_ids)) != len(edge_ids):  # identical geometry twice: osmnx keeps true duplicates apart by key
+    ids = list(base)
+    for i, b in enumerate(base):
+        if counts[b] > 1:
+            s, e = E.coord_start[i], E.coord_start[i + 1]
+            ck = tuple(map(tuple, np.round(np.column_stack([E.lon[s:e], E.lat[s:e]]), _COORD_DECIMALS)))
+            ids[i] = f"{b}~{hashlib.sha1(repr(ck).encode()).hexdigest()[:8]}"
+    if len(set(ids)) != len(ids):  # identical geometry twice: osmnx keeps true duplicates apart by key
         seen = defaultdict(int)
         fixed = []
-        for eid in edge_ids:
+        for eid in ids:
             fixed.append(eid if seen[eid] == 0 else f"{eid}~{seen[eid]}")
             seen[eid] += 1
-        edge_ids = fixed
-
-    # Reverse twin of each edge: the edge over the same ways with the reversed coordinates.
-    by_shape = {(tuple(w), ck): i for i, (w, ck) in enumerate(zip(ways, coords_keys))}
-    twin = [by_shape.get((tuple(w), ck[::-1])) for w, ck in zip(ways, coords_keys)]
-    twin = [t if t is not None and t != i else None for i, t in enumerate(twin)]
-
-    n_parts = np.maximum(1, np.ceil(lengths / max_segment_m - 1e-12)).astype(int)
-    rows = []
-    pieces_m = []
-    for i, (u, v, _k, d) in enumerate(edges):
-        n, L, g = int(n_parts[i]), float(lengths[i]), geoms_m[i]
-        w = ways[i][0]
-        tags = way_tags.get(w, {})
-        highway = tags.get("highway") or _first(d.get("highway"))
-        name = tags.get("name") or _first(d.get("name"))
-        for p in range(n):
-            a, b = L * p / n, L * (p + 1) / n
-            pieces_m.append(substring(g, a, b) if n > 1 else g)
-            rows.append(
-                (
-                    f"{edge_ids[i]}:{p}", w, int(u), int(v), p, n, highway, name, bool(d.get("oneway", False)),
-                    None if twin[i] is None or n_parts[twin[i]] != n else f"{edge_ids[twin[i]]}:{n - 1 - p}",
-                    ways[i], a, L, i,
-                )
-            )
-    seg = pd.DataFrame(
-        rows,
-        columns=[
-            "segment_id", "osm_way_id", "from_node", "to_node", "part", "n_parts", "highway", "name",
-            "oneway", "reverse_segment_id", "osm_way_ids", "edge_offset_m", "edge_length_m", "_edge",
-        ],
-    )
-    pieces_m = np.array(pieces_m, dtype=object)
-    seg["length_m"] = shapely.length(pieces_m)
-    seg["geometry"] = shapely.to_wkb(_apply(inv, pieces_m))
-
-    successors = _successors(G, edges, edge_ids, twin, n_parts)
-    return seg.drop(columns="_edge"), successors, crs, graph_length_m, osmnx_length_m
+        ids = fixed
+    return ids
 
 
-def _successors(G, edges, edge_ids, twin, n_parts) -> pd.DataFrame:
+def _cumulative(mx, my, cs) -> np.ndarray:
+    """Distance from each edge's start to each vertex, summed vertex by vertex as ``substring`` does."""
+    nv = np.diff(cs)
+    step = np.sqrt((mx[1:] - mx[:-1]) ** 2 + (my[1:] - my[:-1]) ** 2)
+    cum = np.zeros(len(mx))
+    order = np.argsort(-nv, kind="stable")
+    neg = -nv[order]
+    # Column by column (k-th vertex of every edge at once): the same left-to-right sums per edge.
+    for k in range(1, int(nv.max()) if len(nv) else 0):
+        sel = cs[order[: np.searchsorted(neg, -k, side="left")]] + k
+        cum[sel] = cum[sel - 1] + step[sel - 1]
+    return cum
+
+
+def _pieces(geoms_m, mx, my, cs, lengths, n_parts, first, seg_edge, a, b) -> np.ndarray:
+    """Metric geometry of every segment: ``shapely.ops.substring(edge, a, b)`` for all at once.
+
+    A piece is its interpolated start, the edge's vertices strictly between ``a`` and ``b``
+    (by the distance along the edge), and its interpolated end.
+    """
+    pieces = geoms_m[seg_edge].copy()
+    multi = np.flatnonzero(n_parts[seg_edge] > 1)
+    if not len(multi):
+        return pieces
+    cum = _cumulative(mx, my, cs)
+    vert_edge = np.repeat(np.arange(len(n_parts)), np.diff(cs))
+    k = np.arange(len(mx)) - cs[vert_edge]
+    # Candidate interior vertices: not the last of their edge (substring never takes it), on cut edges.
+    cand = np.flatnonzero((k < np.diff(cs)[vert_edge] - 1) & (n_parts[vert_edge] > 1))
+    e, c = vert_edge[cand], cum[cand]
+    n, L = n_parts[e], lengths[e]
+    guess = np.clip(np.floor(c * n / np.where(L > 0, L, 1.0)).astype(np.int64), 0, n - 1)
+    piece = np.full(len(cand), -1, dtype=np.int64)
+    for off in (0, -1, 1):
+        p = np.clip(guess + off, 0, n - 1)
+        inside = (L * p / n < c) & (c < L * (p + 1) / n) & (piece < 0)
+        piece[inside] = first[e[inside]] + p[inside]
+    kept = piece >= 0
+    vx, vy, vp, vk = mx[cand][kept], my[cand][kept], piece[kept], k[cand][kept]
+    start = shapely.get_coordinates(shapely.line_interpolate_point(geoms_m[seg_edge[multi]], a[multi]))
+    end = shapely.get_coordinates(shapely.line_interpolate_point(geoms_m[seg_edge[multi]], b[multi]))
+    big = np.iinfo(np.int64).max
+    gx = np.concatenate([start[:, 0], vx, end[:, 0]])
+    gy = np.concatenate([start[:, 1], vy, end[:, 1]])
+    gp = np.concatenate([multi, vp, multi])
+    slot = np.concatenate([np.full(len(multi), -1), vk, np.full(len(multi), big)])
+    order = np.lexsort((slot, gp))
+    pieces[multi] = shapely.linestrings(np.column_stack([gx[order], gy[order]]),
+                                        indices=np.searchsorted(multi, gp[order]))
+    return pieces
+
+
+def _successors(E: EdgeTable, sid: np.ndarray, first, n_parts, twin) -> pd.DataFrame:
     """Which segment may follow which.
 
     Inside an edge, part ``p`` is followed by ``p + 1``. The last part of edge ``u -> v`` is
     followed by the first part of every edge leaving ``v`` except its reverse twin; the twin
     (a U-turn) is allowed only when it is the one way out of ``v`` (a dead end).
     """
-    index = {(u, v, k): i for i, (u, v, k, _) in enumerate(edges)}
-    out: list[tuple[str, str]] = []
-    for i, (u, v, _k, _d) in enumerate(edges):
-        n = int(n_parts[i])
-        for p in range(n - 1):
-            out.append((f"{edge_ids[i]}:{p}", f"{edge_ids[i]}:{p + 1}"))
-        nxt = [index[(v, w, k2)] for _, w, k2 in G.out_edges(v, keys=True)]
-        without_uturn = [j for j in nxt if j != twin[i]]
-        for j in without_uturn or nxt:
-            out.append((f"{edge_ids[i]}:{n - 1}", f"{edge_ids[j]}:0"))
-    return pd.DataFrame(out, columns=["segment_id", "next_segment_id"]).drop_duplicates(ignore_index=True)
+    n_seg = len(sid)
+    last = first + n_parts - 1
+    within = np.setdiff1d(np.arange(n_seg), last, assume_unique=True)
+    idx = np.arange(len(E))
+    pairs = pd.DataFrame({"i": idx, "node": E.v}).merge(pd.DataFrame({"j": idx, "node": E.u}), on="node")
+    i, j = pairs["i"].to_numpy(), pairs["j"].to_numpy()
+    is_twin = j == twin[i]
+    others = np.bincount(i[~is_twin], minlength=len(E))
+    keep = ~is_twin | (others[i] == 0)
+    i, j = i[keep], j[keep]
+    out = pd.DataFrame({
+        "segment_id": np.concatenate([sid[within], sid[last[i]]]),
+        "next_segment_id": np.concatenate([sid[within + 1], sid[first[j]]]),
+    })
+    return out.drop_duplicates(ignore_index=True)
 
 
 def independent_ways(seg: pd.DataFrame) -> list[int]:
