@@ -22,6 +22,8 @@ checks that it yields the same segments and successors as osmnx's graph.
 
 from __future__ import annotations
 
+from itertools import chain
+
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
@@ -112,27 +114,29 @@ def _one_way(tags) -> tuple[bool, bool]:
 
 
 def _way_edges(ways, way_tags, nodes):
-    """Directed edges (compact node indices, way index) in osmnx's insertion order."""
-    us, vs, ws = [], [], []
-    for k, (w, refs) in enumerate(ways):
-        r = np.searchsorted(nodes, np.asarray(refs, dtype=np.int64))
-        r = r[np.r_[True, r[1:] != r[:-1]]]  # osmnx drops repeated consecutive nodes
-        one, rev = _one_way(way_tags[w])
-        if rev:
-            r = r[::-1]
-        if len(r) < 2:
-            continue
-        fu, fv = r[:-1], r[1:]
-        if one:
-            us.append(fu), vs.append(fv)
-        else:
-            us += [fu, fv]
-            vs += [fv, fu]
-        ws.append(np.full(len(fu) * (1 if one else 2), k, dtype=np.int64))
-    if not us:
-        z = np.zeros(0, dtype=np.int64)
-        return z, z, z
-    return np.concatenate(us), np.concatenate(vs), np.concatenate(ws)
+    """Directed edges (compact node indices, way index) in osmnx's insertion order.
+
+    Way by way: its edges in node order (reversed for ``oneway=-1``), then, unless one-way,
+    the same edges turned around.
+    """
+    lens = np.fromiter((len(r) for _, r in ways), dtype=np.int64, count=len(ways))
+    flat = np.fromiter(chain.from_iterable(r for _, r in ways), dtype=np.int64, count=int(lens.sum()))
+    idx = np.searchsorted(nodes, flat)
+    wi = np.repeat(np.arange(len(ways)), lens)
+    flags = np.array([_one_way(way_tags[w]) for w, _ in ways], dtype=bool).reshape(-1, 2)
+    one, rev = flags[:, 0], flags[:, 1]
+    keep = np.r_[True, (idx[1:] != idx[:-1]) | (wi[1:] != wi[:-1])]  # osmnx drops repeated nodes
+    idx, wi = idx[keep], wi[keep]
+    pos = np.arange(len(idx))
+    idx = idx[np.lexsort((np.where(rev[wi], -pos, pos), wi))]
+    same = wi[1:] == wi[:-1]
+    fu, fv, fw = idx[:-1][same], idx[1:][same], wi[:-1][same]
+    two = ~one[fw]
+    k = np.arange(len(fu))
+    u, v, w = np.concatenate([fu, fv[two]]), np.concatenate([fv, fu[two]]), np.concatenate([fw, fw[two]])
+    back = np.concatenate([np.zeros(len(fu), dtype=np.int8), np.ones(int(two.sum()), dtype=np.int8)])
+    order = np.lexsort((np.concatenate([k, k[two]]), back, w))
+    return u[order], v[order], w[order]
 
 
 def _largest_component(eu, ev, n) -> np.ndarray:

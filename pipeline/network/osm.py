@@ -37,6 +37,9 @@ _DRIVE_EXCLUDE = {
     "service": re.compile("alley|driveway|emergency_access|parking|parking_aisle|private"),
 }
 
+#: Way tags the array graph reads: the drive filter's, osmnx's one-way rules, the segment name.
+_TAG_KEYS = (*_DRIVE_EXCLUDE, "oneway", "junction", "name")
+
 
 def is_drivable(tags: dict[str, str]) -> bool:
     """True when a way's tags pass osmnx's ``drive`` network filter.
@@ -70,11 +73,11 @@ class OsmExtract:
     sha256 : str
         SHA-256 of the input file's bytes.
     way_tags : dict
-        Drivable way id -> tags.
+        Drivable way id -> tags (all of them with ``drive_xml``, else those in ``_TAG_KEYS``).
     drive_ways : list of (int, list of int)
         Drivable ways in file order: way id and node refs (cut to nodes present in the file).
     node_lonlat : dict
-        Node id -> (lon, lat) of every node the drivable ways use.
+        Node id -> (lon, lat) of (at least) every node the drivable ways use.
     """
 
     full_xml: Path
@@ -172,14 +175,21 @@ def convert_osm(path: Path, workdir: Path, drive_xml: bool = False) -> OsmExtrac
                 .with_filter(osmium.filter.EntityFilter(osmium.osm.WAY))
                 .with_filter(osmium.filter.KeyFilter("highway")))
         for obj in ways:
-            tags = {t.k: t.v for t in obj.tags}
-            if is_drivable(tags):
-                refs = []
-                for n in obj.nodes:
-                    refs.append(n.ref)
-                    if n.location.valid():
-                        present[n.ref] = (n.location.lon, n.location.lat)
-                drive_ways.append((obj.id, refs, tags))
+            tg = obj.tags
+            # osmnx's XML path keeps every tag; the array path needs only the ones it reads.
+            tags = ({t.k: t.v for t in tg} if drive_xml
+                    else {k: v for k in _TAG_KEYS if (v := tg.get(k)) is not None})
+            if not is_drivable(tags):
+                continue
+            refs, complete = [], True
+            for n in obj.nodes:
+                refs.append(n.ref)
+                loc = n.location
+                if loc.valid():
+                    present[n.ref] = (loc.lon, loc.lat)
+                else:
+                    complete = False
+            drive_ways.append((obj.id, refs, tags, complete))
     except RuntimeError as e:
         first = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise InputFileError(path, f"not a readable OSM file ({first})") from None
@@ -191,9 +201,9 @@ def convert_osm(path: Path, workdir: Path, drive_xml: bool = False) -> OsmExtrac
     drive_ways, n_clipped = _clip_to_present_nodes(drive_ways, present)
     if not drive_ways:
         raise InputFileError(path, "no drivable road in the extract (every drivable way lacks its nodes)")
-    needed = {ref for _, refs, _ in drive_ways for ref in refs}
     drive_path = None
     if drive_xml:
+        needed = {ref for _, refs, _ in drive_ways for ref in refs}
         drive_path = workdir / "drive.osm"
         with osmium.SimpleWriter(str(drive_path), overwrite=True) as writer:
             nodes = osmium.FileProcessor(str(path), osmium.osm.NODE).with_filter(osmium.filter.IdFilter(needed))
@@ -203,7 +213,7 @@ def convert_osm(path: Path, workdir: Path, drive_xml: bool = False) -> OsmExtrac
                 writer.add_way(mutable.Way(id=wid, nodes=refs, tags=tags))
     return OsmExtract(full_xml, drive_path, n_nodes, n_ways, len(drive_ways), n_clipped, file_sha256(path),
                       {wid: tags for wid, _, tags in drive_ways}, [(wid, refs) for wid, refs, _ in drive_ways],
-                      {r: present[r] for r in needed})
+                      present)
 
 
 def _count_elements(xml: Path, chunk: int = 1 << 24) -> tuple[int, int]:
@@ -230,8 +240,8 @@ def _clip_to_present_nodes(ways, present):
     The longest run of consecutive present nodes is the part inside the extract.
     """
     out, n_clipped = [], 0
-    for wid, refs, tags in ways:
-        if all(r in present for r in refs):
+    for wid, refs, tags, complete in ways:
+        if complete:
             out.append((wid, refs, tags))
             continue
         n_clipped += 1

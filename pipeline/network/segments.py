@@ -262,6 +262,29 @@ def _successors(E: EdgeTable, sid: np.ndarray, first, n_parts, twin) -> pd.DataF
     return out.drop_duplicates(ignore_index=True)
 
 
+def tables_digest(seg: pd.DataFrame, succ: pd.DataFrame) -> str:
+    """SHA-256 (hex) of a ``segments`` frame (every column) and its successors, independent of row order.
+
+    Compares two builds of a network bit for bit (geometry as WKB, floats by ``repr``), e.g. the
+    array graph against osmnx's, or against a digest stored from an earlier version.
+    """
+    h = hashlib.sha256()
+    s = seg.sort_values("segment_id", kind="stable")
+    for col in sorted(s.columns):
+        h.update(col.encode())
+        for v in s[col]:
+            if isinstance(v, (bytes, bytearray)):
+                h.update(bytes(v))
+            elif isinstance(v, (list, tuple, np.ndarray)):
+                h.update(repr([int(x) for x in v]).encode())
+            else:
+                h.update(repr(v).encode())
+            h.update(b"\x1f")
+    for a, b in sorted(zip(succ["segment_id"], succ["next_segment_id"])):
+        h.update(f"{a}>{b}\n".encode())
+    return h.hexdigest()
+
+
 def independent_ways(seg: pd.DataFrame) -> list[int]:
     """Ways whose deletion from the OSM file must change no other segment's id.
 
