@@ -21,14 +21,14 @@ same paths).
 
 from __future__ import annotations
 
-from pathlib import Path
 
 from pipeline.dask_pool import client_for, map_ordered
 from pipeline.db import stage_run
 from pipeline.errors import KerbError
 from pipeline.ingest.can import load_dbc
 from pipeline.ingest.can_load import decode_can_file, write_can_file
-from pipeline.ingest.files import file_sha256, is_ingested, record_file
+from pipeline.ingest.files import record_file
+from pipeline.ingest.gps_batch import new_files
 from pipeline.ingest.resample import insert_grids
 from pipeline.ingest.signals import load_signal_map
 from pipeline.ingest.trips import GAP_S, resplit_trips
@@ -90,17 +90,7 @@ def ingest_can_batch(con, paths, vehicle: str, dbc, signals=None, gap_s: float =
     _bus(dbc, signals)  # a bad DBC or map is one error for the whole call
     out = {"files": len(paths), "files_ingested": 0, "files_skipped_as_already_ingested": 0, "rows_ok": 0,
            "rows_bad": 0, **{k: 0 for k in _COUNTS}, "errors": []}
-    todo, seen = [], set()
-    for p in map(Path, paths):
-        if not p.is_file():
-            out["errors"].append(f"{p}: {'file not found' if not p.exists() else 'not a regular file'}")
-            continue
-        sha = file_sha256(p)
-        if sha in seen or is_ingested(con, sha, "can"):
-            out["files_skipped_as_already_ingested"] += 1
-            continue
-        seen.add(sha)
-        todo.append((p, sha))
+    todo = new_files(con, paths, "can", out)
     if not todo:
         return out
     con.execute("SET enable_progress_bar = false")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import duckdb
@@ -112,6 +113,56 @@ def validate_chunk(chunk: RawChunk, validator: FixValidator, default_vehicle: st
     return t_us, lat, lon, speed, veh, reasons
 
 
+@dataclass
+class ChunkRows:
+    """One chunk read and checked, ready to write (:func:`parse_chunk`)."""
+
+    points: pd.DataFrame
+    bad: list
+    ok: int
+    vehicles: list
+    windows: dict
+    signals: pd.DataFrame | None
+
+
+def merge_windows(windows: dict, more: dict) -> None:
+    """Widen ``windows`` (vehicle -> (first, last) epoch microseconds) by ``more``."""
+    for v, (a, b) in more.items():
+        w = windows.get(v)
+        windows[v] = (a, b) if w is None else (min(w[0], a), max(w[1], b))
+
+
+def parse_chunk(chunk: RawChunk, validator: FixValidator, vehicle: str | None, name: str, sha: str) -> ChunkRows:
+    """Validate one chunk: its ``gps_points`` rows (in-chunk duplicates out), quarantine rows, VED signals.
+
+    Pure (no database); the validator carries the jump check across chunks of a file.
+    """
+    t_us, lat, lon, speed, veh, reasons = validate_chunk(chunk, validator, vehicle, name)
+    good = reasons == None  # noqa: E711
+    df = pd.DataFrame({
+        "vehicle_id": veh[good], "t": pd.to_datetime(t_us[good], unit="us", utc=True),
+        "lat": lat[good], "lon": lon[good], "speed_kmh": speed[good], "trip_id": None,
+        "file_sha256": sha, "row_number": chunk.row_number[good],
+        "source_trip": (chunk.source_trip[good] if chunk.source_trip is not None else None),
+        "_i": np.flatnonzero(good),
+    })
+    dup = df.duplicated(["vehicle_id", "t"], keep="first").to_numpy()
+    for i in df["_i"].to_numpy()[dup]:
+        reasons[i] = "duplicate fix (same vehicle and time as an earlier row of this file)"
+    good = reasons == None  # noqa: E711
+    rows = list(chunk.bad) + [(int(chunk.row_number[i]), reasons[i], chunk.raw(i)) for i in np.flatnonzero(~good)]
+    windows: dict = {}
+    sdf = None
+    if good.any():
+        span = pd.DataFrame({"v": veh[good], "t": t_us[good]}).groupby("v")["t"].agg(["min", "max"])
+        merge_windows(windows, {v: (int(a), int(b)) for v, (a, b) in span.iterrows()})
+        if chunk.signals is not None:
+            sig = chunk.signals.loc[good].reset_index(drop=True)
+            sdf = pd.DataFrame({"vehicle_id": veh[good], "t_s": t_us[good] / 1e6,
+                                **{c: (sig[c].to_numpy() if c in sig else np.nan) for c in _VED_SIGNALS}})
+    return ChunkRows(df.loc[~dup, _POINT_COLUMNS], rows, int(good.sum()), veh[good].tolist(), windows, sdf)
+
+
 def load_gps_file(con, source, sha: str, run_id: int | None, vehicle: str | None = None, fmt: str | None = None,
                   columns: dict | None = None, t0: str | None = None,
                   max_speed_mps: float = MAX_SPEED_MPS) -> FileResult:
@@ -126,40 +177,19 @@ def load_gps_file(con, source, sha: str, run_id: int | None, vehicle: str | None
                 + ", ".join(f"{c} DOUBLE" for c in _VED_SIGNALS) + ")")
     try:
         for chunk in track(read_gps(source, fmt, columns=columns, t0=t0), f"{Path(name).name}"):
-            t_us, lat, lon, speed, veh, reasons = validate_chunk(chunk, validator, vehicle, name)
-            good = reasons == None  # noqa: E711
-            df = pd.DataFrame({
-                "vehicle_id": veh[good], "t": pd.to_datetime(t_us[good], unit="us", utc=True),
-                "lat": lat[good], "lon": lon[good], "speed_kmh": speed[good], "trip_id": None,
-                "file_sha256": sha, "row_number": chunk.row_number[good],
-                "source_trip": (chunk.source_trip[good] if chunk.source_trip is not None else None),
-                "_i": np.flatnonzero(good),
-            })
-            dup = df.duplicated(["vehicle_id", "t"], keep="first").to_numpy()
-            for i in df["_i"].to_numpy()[dup]:
-                reasons[i] = "duplicate fix (same vehicle and time as an earlier row of this file)"
-            if (~dup).any():
+            cr = parse_chunk(chunk, validator, vehicle, name, sha)
+            if len(cr.points):
                 # from_df().insert_into: a registered frame scanned inside an open transaction stays
                 # alive until the commit; a relation's does not (memory stays flat over chunks).
-                con.from_df(df.loc[~dup, _POINT_COLUMNS]).insert_into("gps_points")
-            good = reasons == None  # noqa: E711
-            rows = list(chunk.bad) + [(int(chunk.row_number[i]), reasons[i], chunk.raw(i))
-                                      for i in np.flatnonzero(~good)]
-            quarantine(con, name, rows, sha, run_id)
-            ok += int(good.sum())
-            bad += len(rows)
-            vehicles.update(veh[good].tolist())
-            if good.any():
-                span = pd.DataFrame({"v": veh[good], "t": t_us[good]}).groupby("v")["t"].agg(["min", "max"])
-                for v, (a, b) in span.iterrows():
-                    w = windows.get(v)
-                    windows[v] = (int(a), int(b)) if w is None else (min(w[0], int(a)), max(w[1], int(b)))
-            if chunk.signals is not None and good.any():
+                con.from_df(cr.points).insert_into("gps_points")
+            quarantine(con, name, cr.bad, sha, run_id)
+            ok += cr.ok
+            bad += len(cr.bad)
+            vehicles.update(cr.vehicles)
+            merge_windows(windows, cr.windows)
+            if cr.signals is not None:
                 has_signals = True
-                sig = chunk.signals.loc[good].reset_index(drop=True)
-                sdf = pd.DataFrame({"vehicle_id": veh[good], "t_s": t_us[good] / 1e6,
-                                    **{c: (sig[c].to_numpy() if c in sig else np.nan) for c in _VED_SIGNALS}})
-                con.from_df(sdf).insert_into("_kerb_ved_sig")
+                con.from_df(cr.signals).insert_into("_kerb_ved_sig")
         n_dup = _drop_duplicates_of_earlier_fixes(con, name, sha, run_id)
         ok -= n_dup
         bad += n_dup

@@ -147,12 +147,13 @@ class _Batch:
                 progress.step(f"nightly: ingest {kind} {v.vehicle_id}: {len(new)} new file(s)")
                 # A broken file is reported and retried next time, the others go on.
                 agg: dict = {}
-                if kind == "can" and v.dbc:  # all logs at once: parallel decoding, one re-split per group
-                    results = [self.guard("ingest", f"{v.vehicle_id}/can", stages.ingest_can_batch, con, new, v,
+                batched = {"can": stages.ingest_can_batch if v.dbc else None, "gps": stages.ingest_gps_batch}
+                if batched.get(kind):  # all files at once: parallel parsing, one transaction and re-split
+                    results = [self.guard("ingest", f"{v.vehicle_id}/{kind}", batched[kind], con, new, v,
                                           self.workers, self.address())]
                     for e in (results[0] or {}).get("errors", []):
-                        self.summary.setdefault("errors", []).append(f"ingest {v.vehicle_id}/can: {e}")
-                        progress.step(f"nightly: ingest {v.vehicle_id}/can failed: {e}")
+                        self.summary.setdefault("errors", []).append(f"ingest {v.vehicle_id}/{kind}: {e}")
+                        progress.step(f"nightly: ingest {v.vehicle_id}/{kind} failed: {e}")
                 else:  # file by file
                     results = [self.guard("ingest", f"{v.vehicle_id}/{kind} {f.name}", stages.ingest, con, kind, [f], v)
                                for f in new]

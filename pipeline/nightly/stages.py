@@ -93,6 +93,13 @@ def ingest_can_batch(con, files: list[Path], inbox, workers: int, scheduler: str
     return dict(_jsonable(out), errors=list(out.get("errors", [])))
 
 
+def ingest_gps_batch(con, files: list[Path], inbox, workers: int, scheduler: str | None) -> dict:
+    """Ingest a vehicle's new GPS files together (parsed in parallel, one transaction)."""
+    fn = _need("ingest gps (batch)", [("pipeline.ingest.gps_batch", "ingest_gps_batch")])
+    out = _call(fn, con, [str(f) for f in files], vehicle=inbox.vehicle_id, workers=workers, scheduler=scheduler)
+    return dict(_jsonable(out), errors=list(out.get("errors", [])))
+
+
 def ingest_density(con, path: Path, locations: Path | None) -> dict:
     """Ingest one pedestrian-density file."""
     fn = _need("ingest density", [("pipeline.mine.density", "ingest_density"), ("pipeline.mine", "ingest_density"),
