@@ -16,7 +16,6 @@ from tests.test_nightly_config import GOOD, _write
 
 @pytest.mark.parametrize("edit, word", [
     (lambda t, p: (p / "out").write_text("a file"), "export.folder: '"),
-    (lambda t, p: t.replace('path = "peds/*.xml"', 'path = "peds/none.xml"'), "density[0].path: 'peds/none.xml' does not exist"),
     (lambda t, p: (p / "pedsdir").mkdir() or t.replace('path = "peds/*.xml"', 'path = "pedsdir"'), "is a folder"),
     (lambda t, p: t.replace('osm = "city.osm"', 'osm = "city.osm"\nmax_segment_m = 1e-300'), "at least 5 m"),
     (lambda t, p: t.replace('id = "car1"', 'id = "car\\n1"'), "control character"),
@@ -29,6 +28,30 @@ def test_config_problems_named(tmp_path, edit, word):
     cfg = _write(tmp_path, text if isinstance(text, str) else GOOD)
     with pytest.raises(KerbError, match=word.replace("[", r"\[").replace("]", r"\]")):
         load_config(cfg)
+
+
+def test_missing_density_file_is_said(tmp_path, helsinki_network, helsinki_pbf):
+    import shutil
+
+    from pipeline.nightly.batch import run_nightly
+
+    db = tmp_path / "k.duckdb"
+    shutil.copyfile(helsinki_network, db)
+    (tmp_path / "inbox").mkdir()
+    cfg = tmp_path / "kerb.toml"
+    cfg.write_text(f'''[network]
+osm = "{helsinki_pbf}"
+[[vehicles]]
+id = "car1"
+inbox = "inbox"
+gps = ["*.csv"]
+[[density]]
+path = "peds/counts.csv"
+[validate]
+trips = 0
+''')
+    out = run_nightly(cfg, db)
+    assert any("density[0]: no file matches" in w and "counts.csv" in w for w in out.get("warnings", [])), out
 
 
 def test_config_and_instance_never_read_from_fifo_or_huge_file(tmp_path):

@@ -289,9 +289,8 @@ def load_config(path: str | os.PathLike) -> NightlyConfig:
         r.unknown({"path", "locations"})
         pat = r.get("path", str)
         pat = pat if os.path.isabs(pat) else str(cfg_path.parent / pat)
-        if not _glob.has_magic(pat) and not os.path.isfile(pat):  # a plain path must name a file
-            what = "is a folder, not a file" if os.path.isdir(pat) else "does not exist"
-            raise r._err("path", f"'{r.table['path']}' {what} ({pat})")
+        if not _glob.has_magic(pat) and os.path.isdir(pat):  # a missing file is a warning of the batch
+            raise r._err("path", f"'{r.table['path']}' is a folder, not a file or a glob ({pat})")
         density.append(DensitySource(pat, r.path("locations", default=None)))
 
     plan = _Reader(cfg_path, _table(top, "plan"), "plan")
