@@ -174,31 +174,33 @@ def test_fuzz_loader_accepts_nothing_and_never_crashes(keys, tmp_path):
     assert mutate(data, random.Random(1)) != data
 
 
-def test_cli_lookup_refusals_state_and_keep_last_good(keys, kerb, tmp_path):
+def test_cli_lookup_refusals_state_and_keep_last_good(keys, kerb, capsys, tmp_path):
+    from tests.test_export_safety import _in_process
+
     pub = keys["a"]["public_key"]
     v2 = sample_export(tmp_path, key=keys["sk"], version=2)
     v1 = sample_export(tmp_path, key=keys["sk"], version=1)
     state = tmp_path / "car.state"
+    args = ["--public-key", pub, "--state", str(state), "--segment", "s1", "--remaining-kwh", "0.02", "--hour", "3"]
 
     def look(path, *extra):
-        return kerb("vehicle", "lookup", str(path), "--public-key", pub, "--state", str(state), "--segment", "s1",
-                    "--remaining-kwh", "0.02", "--hour", "3", *extra)
+        return _in_process(capsys, "vehicle", "lookup", str(path), *args, *extra)
 
-    cp = look(v2, "--json")
+    cp = kerb("vehicle", "lookup", str(v2), *args, "--json")  # the real command once, in its own process
     assert cp.returncode == 0, cp.stderr
     assert json.loads(cp.stdout)["version"] == 2 and json.loads(state.read_text())["version"] == 2
     before = state.read_bytes()
-    cp = look(v1)
-    assert cp.returncode == 2 and "rollback refused" in cp.stderr and cp.stderr.count("\n") == 1, cp.stderr
+    code, _, err = look(v1)
+    assert code == 2 and "rollback refused" in err and err.count("\n") == 1, err
     assert state.read_bytes() == before  # refused: the car keeps the last good file and state
-    assert look(v2).returncode == 0      # which still answers
-    for args, word in [(["--remaining-kwh", "nan"], "finite number"), (["--segment", "a\nb"], "control character"),
-                       (["--segment", ""], "non-empty"), (["--vehicle", "car9"], "this is 'car9'")]:
-        cp = look(v2, *args)
-        assert cp.returncode == 2 and word in cp.stderr and "Traceback" not in cp.stderr, (args, cp.stderr)
-    cp = kerb("vehicle", "lookup", str(v2), "--segment", "s1", "--remaining-kwh", "0.02")
-    assert cp.returncode == 2 and "--public-key" in cp.stderr
+    assert look(v2)[0] == 0              # which still answers
+    for extra, word in [(["--remaining-kwh", "nan"], "finite number"), (["--segment", "a\nb"], "control character"),
+                        (["--segment", ""], "non-empty"), (["--vehicle", "car9"], "this is 'car9'")]:
+        code, _, err = look(v2, *extra)
+        assert code == 2 and word in err, (extra, err)
+    code, _, err = _in_process(capsys, "vehicle", "lookup", str(v2), "--segment", "s1", "--remaining-kwh", "0.02")
+    assert code == 2 and "--public-key" in err
     fifo = tmp_path / "fifo"
     os.mkfifo(fifo)
-    cp = look(fifo)
-    assert cp.returncode == 2 and "FIFO" in cp.stderr
+    code, _, err = look(fifo)
+    assert code == 2 and "FIFO" in err
