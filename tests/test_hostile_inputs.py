@@ -37,19 +37,8 @@ def test_missing_density_file_is_said(tmp_path, helsinki_network, helsinki_pbf):
 
     db = tmp_path / "k.duckdb"
     shutil.copyfile(helsinki_network, db)
-    (tmp_path / "inbox").mkdir()
-    cfg = tmp_path / "kerb.toml"
-    cfg.write_text(f'''[network]
-osm = "{helsinki_pbf}"
-[[vehicles]]
-id = "car1"
-inbox = "inbox"
-gps = ["*.csv"]
-[[density]]
-path = "peds/counts.csv"
-[validate]
-trips = 0
-''')
+    cfg = _write(tmp_path, GOOD.replace('osm = "city.osm"', f'osm = "{helsinki_pbf}"')
+                 .replace('path = "peds/*.xml"', 'path = "peds/counts.csv"'))
     out = run_nightly(cfg, db)
     assert any("density[0]: no file matches" in w and "counts.csv" in w for w in out.get("warnings", [])), out
 
