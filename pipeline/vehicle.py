@@ -372,13 +372,19 @@ class Trip:
         """The car enters ``segment`` with ``remaining_kwh`` of the budget left: its decision.
         Entering the segment it is already on (a repeated call) does not extend the prefix."""
         sched = self.schedule
-        if not self.prefix or self.prefix[-1] != segment:
-            self.prefix.append(segment)
-            if sched.kind == "trie_policy":
-                self._node = sched._step(self._node, self.prefix, len(self.prefix) - 1)
         if sched.kind != "trie_policy":
+            if not self.prefix or self.prefix[-1] != segment:
+                self.prefix.append(segment)
             return sched.decision(segment, remaining_kwh, hour, self.prefix)
-        return sched._answer(self._node, segment, remaining_kwh, sched._hour(hour))
+        prefix = self.prefix
+        if not prefix or prefix[-1] != segment:
+            prefix.append(segment)
+            node = self._node
+            nxt = sched._t["child"].get((node, segment)) if node is not None else None
+            self._node = nxt if nxt is not None else sched._anchor(prefix, len(prefix) - 1)
+        # the hot path: a plain int hour in range needs no checking
+        h = hour if type(hour) is int and 0 <= hour < sched.hours else sched._hour(hour)
+        return sched._answer(self._node, segment, remaining_kwh, h)
 
 
 def load(path) -> VehicleSchedule:

@@ -39,8 +39,11 @@ MARKOV_DEPTH = 40
 MARKOV_GRID = 161
 MARKOV_TOP_KWH = 0.8
 #: Energy never planned (kWh), added to every threshold: realised costs beyond x·ē_max + r_n on
-#: the last segments of a trip (simulated Dublin: up to 7 Wh on 2 of 5 held-out trips without it).
-MARGIN_KWH = 0.005
+#: the last segments of a trip. Simulated Dublin (second history, 5 held-out trips): without it
+#: 2 trips overran by up to 7 Wh; with 5 Wh one still overran by 3.3 Wh, where the car idled
+#: 5.3 Wh electrically in front of a segment planned at x = 0.06 with 8 Wh left (a wait the
+#: training passes of that segment never showed, so its reserve has none).
+MARGIN_KWH = 0.010
 #: Threshold codes the largest finite threshold is spread over (a quantum of max/4000: the car's
 #: x is within quantum/c_n of the plan's, about 1 % for a 0.2 kWh threshold, and the file stays
 #: small: the codes are most of it).
