@@ -34,8 +34,9 @@ x of the current segment.
   (x = E_left / ē_s capped at 1, so the last electric segment is cut where the budget ends).
 - ``oracle`` — Problem 1, mean ē_s, with p_s = 1 on the true remaining route (upper bound).
 
-Off the stored routes (no route passes the segment) the predicting strategies have no
-forecast and keep the budget (x = 0); charge-depleting and the oracle do not need one.
+Off the stored routes (no route passes the segment) the predicting reference strategies have no
+forecast and keep the budget (x = 0); charge-depleting and the oracle do not need one; ``shipped``
+answers as the car does (the Markov fallback of the file, :mod:`pipeline.vehicle`).
 """
 
 from __future__ import annotations
