@@ -75,9 +75,11 @@ class Bound:
 
 
 def pieces(run, density_of, k: int = PIECES) -> pd.DataFrame:
-    """A run's steps folded into ``k`` equal-length pieces per traversal (by the distance driven
-    into it): segment_id, seq (traversal number), piece, length_m, elec_kwh, nox_mg,
-    exposure_nox_density (NOx × d_s of the trip's hour)."""
+    """A run's steps cut into ``k`` equal-length pieces per traversal: segment_id, seq
+    (traversal number), piece, length_m, elec_kwh, nox_mg, exposure_nox_density (NOx × d_s of
+    the trip's hour). Each quantity is accumulated along the distance driven into the traversal
+    and read at the fractions 0, 1/k, …, 1 (linear between steps), so every traversal has all
+    ``k`` pieces whatever its number of steps, and they add up to its totals."""
     from pipeline.validate.replay import base_segment
 
     st = run.steps
@@ -85,23 +87,33 @@ def pieces(run, density_of, k: int = PIECES) -> pd.DataFrame:
     if st is None or st.empty:
         return pd.DataFrame(columns=cols)
     st = st.assign(seg=[base_segment(x) for x in st["segment_id"]])
-    st = st[st["seg"].notna()].copy()
-    st["trav"] = (st["seg"] != st["seg"].shift()).cumsum() - 1
-    st["dist"] = st["speed_ms"].astype(float)
-    cum = st.groupby("trav")["dist"].cumsum() - st["dist"] / 2.0  # a step's middle
-    tot = st.groupby("trav")["dist"].transform("sum").where(lambda v: v > 0, 1.0)
-    st["piece"] = np.minimum((cum / tot * k).astype(int), k - 1)
-    g = st.groupby(["trav", "piece"], sort=True)
-    out = pd.DataFrame({"segment_id": g["seg"].first(), "length_m": g["dist"].sum(),
-                        "elec_kwh": g["elec_wh"].sum() / 1000.0, "nox_mg": g["nox_mg"].sum()}).reset_index()
-    out = out.rename(columns={"trav": "seq"})
-    out["exposure_nox_density"] = out["nox_mg"] * np.array([density_of(x, run.hour) for x in out["segment_id"]])
-    return out[cols]
+    st = st[st["seg"].notna()]
+    trav = ((st["seg"] != st["seg"].shift()).cumsum() - 1).to_numpy()
+    seg = st["seg"].to_numpy()
+    d = st["speed_ms"].to_numpy(float)
+    q = np.column_stack([d, st["elec_wh"].to_numpy(float) / 1000.0, st["nox_mg"].to_numpy(float)])
+    frac = np.linspace(0.0, 1.0, k + 1)
+    out = []
+    bounds = np.flatnonzero(np.diff(trav, prepend=-1, append=trav[-1] + 1))
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        cd = np.concatenate([[0.0], np.cumsum(d[a:b])])
+        cq = np.vstack([np.zeros(3), np.cumsum(q[a:b], axis=0)])
+        if cd[-1] <= 0:  # standing still the whole traversal: all of it in the head piece
+            at = np.vstack([np.zeros(3), np.repeat(cq[-1:], k, axis=0)])
+        else:
+            f = cd / cd[-1]
+            at = np.column_stack([np.interp(frac, f, cq[:, j]) for j in range(3)])
+        dq = np.diff(at, axis=0)
+        out.append(pd.DataFrame({"segment_id": seg[a], "seq": int(trav[a]), "piece": np.arange(k),
+                                 "length_m": dq[:, 0], "elec_kwh": dq[:, 1], "nox_mg": dq[:, 2]}))
+    df = pd.concat(out, ignore_index=True)
+    df["exposure_nox_density"] = df["nox_mg"] * np.array([density_of(x, run.hour) for x in df["segment_id"]])
+    return df[cols]
 
 
 def align_pieces(ev: pd.DataFrame, petrol: pd.DataFrame) -> pd.DataFrame:
     """Pieces (:func:`pieces`) of the all-electric and all-petrol runs matched by (segment,
-    occurrence, piece); columns ``<c>_e`` / ``<c>_p``."""
+    occurrence, piece): the same stretch of road in both; columns ``<c>_e`` / ``<c>_p``."""
     def occ(df):
         first = df.drop_duplicates("seq")[["seq", "segment_id"]]
         first = first.assign(occ=first.groupby("segment_id").cumcount())
