@@ -32,7 +32,7 @@ def test_demo_report_opens_with_the_answer(tmp_path):
         src = con.execute("SELECT DISTINCT source FROM pedestrian_density").fetchall()
     assert src == [("osm",)], "the demo's d_s is the OpenStreetMap proxy"
     assert v["trip_id"].nunique() >= 10
-    assert (v["budget_kwh"] == pytest.approx(0.22)).all()
+    assert np.allclose(v["budget_kwh"], 0.22)
     per = v.groupby("strategy")[["nox_g", "exposure_nox_density", "exposure_nox_sumo"]].sum()
     assert (per["nox_g"] > 0).all() and (per["exposure_nox_density"] > 0).all(), per
     assert (per["exposure_nox_sumo"] > 0).sum() >= len(per) - 1, "SUMO's walkers are where the car drives"
