@@ -82,6 +82,8 @@ def test_headline_falls_back_and_says_which():
     assert "Average-Forecast (P1) (standing in for the shipped policy" in s
     assert "oracle" in s and "67 % of the reduction" in s      # (1000 - 400) / (1000 - 100)
     assert "overran the 0.22 kWh budget on 2 of 10 trips" in s
+    worse = headline(_out({"none_opt": 1000.0, "depleting": 300.0, "average": 400.0}))
+    assert "-33 % against charge-depleting (more exposure, not less)" in worse
     nobound = headline(_out({"none_opt": 1000.0, "depleting": 900.0, "average": 400.0, "oracle": 990.0}))
     assert "no bound on this run" in nobound and "% of the reduction" not in nobound
     zero = headline(_out({"none_opt": 0.0, "depleting": 0.0, "average": 0.0}, ref_zero=True))

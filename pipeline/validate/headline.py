@@ -90,7 +90,8 @@ def headline(out: dict) -> str:
         if r is None:
             zero.append(ref)
         else:
-            meds.append(f"{_pct(r['median'])} against {ref}")
+            worse = " (more exposure, not less)" if _num(r["median"]) < 0 else ""
+            meds.append(f"{_pct(r['median'])} against {ref}{worse}")
             iqrs.append(f"{_pct(r['q25'])} to {_pct(r['q75'])}")
     if meds:
         sentence = (f"On {n} held-out trips, {who} cut pedestrian exposure to exhaust by {' and '.join(meds)} "
