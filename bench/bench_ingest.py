@@ -40,11 +40,7 @@ def _write_csv(path: Path, n: int) -> None:
 
 def _child(code: str) -> tuple[dict, float]:
     """Run code in a child python; returns (its JSON stdout, its peak RSS in MB)."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    cp = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO,
-                        env=dict(os.environ, KERB_PROGRESS="0"), check=True)
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return json.loads(cp.stdout.strip().splitlines()[-1]), max(peak, before) / 1024.0
+    return _child_args(code, [])
 
 
 def bench_gps(tmp: Path) -> dict:
@@ -75,6 +71,66 @@ def bench_gps(tmp: Path) -> dict:
         "ratio_kerb_vs_duckdb": round((N_ROWS / kerb["s"]) / (duck["n"] / duck["s"]), 3),
         "ratio_kerb_vs_pandas": round((N_ROWS / kerb["s"]) / (pdres["n"] / pdres["s"]), 3),
     }
+
+
+#: Batched vs per-file GPS: files of a vehicle's nightly delivery (one per day), fixes per file.
+BATCH_FILES = int(os.environ.get("KERB_BENCH_GPS_FILES", "60"))
+BATCH_FIXES = int(os.environ.get("KERB_BENCH_GPS_FIX_PER_FILE", "3000"))
+
+_INGEST_CHILD = """
+import json, sys, time
+from pipeline.db import connect
+mode, db, files = sys.argv[1], sys.argv[2], sys.argv[3:]
+con = connect(db)
+t = time.perf_counter()
+if mode == "per_file":
+    from pipeline.ingest.gps_load import ingest_gps
+    r = ingest_gps(con, files, vehicle="bench")
+else:
+    from pipeline.ingest.gps_batch import ingest_gps_batch
+    r = ingest_gps_batch(con, files, vehicle="bench", workers=int(mode.split("_")[1]))
+s = time.perf_counter() - t
+q = {"gps_points": "SELECT * FROM gps_points ORDER BY ALL",
+     "quarantine": "SELECT source_path, row_number, reason, raw FROM quarantine ORDER BY ALL",
+     "ingested_files": "SELECT sha256, rows_ok, rows_bad FROM ingested_files ORDER BY ALL",
+     "trips": "SELECT vehicle_id, trip_id, t_start, t_end, n_points, short FROM trips ORDER BY ALL"}
+import hashlib
+digest = hashlib.sha256(repr([con.execute(x).fetchall() for x in q.values()]).encode()).hexdigest()
+print(json.dumps({"s": s, "ok": r["rows_ok"], "digest": digest}))
+"""
+
+
+def bench_gps_batch(tmp: Path) -> dict:
+    """Fixes/s of a vehicle's daily GPS files: per file, batched serial, batched on 2 Dask workers."""
+    folder = tmp / "days"
+    folder.mkdir()
+    files = []
+    for k in range(BATCH_FILES):
+        p = folder / f"day{k:03d}.csv"
+        t0 = 1_714_557_600 + 86_400 * k
+        with open(p, "w") as f:
+            f.write("time,lat,lon,speed\n")
+            for i in range(BATCH_FIXES):  # two trips a day, 1 Hz
+                t = t0 + i + (i >= BATCH_FIXES // 2) * 3600
+                d = (i % (BATCH_FIXES // 2)) * 10.0
+                f.write(f"{t},{60.17 + d * 0.7071 / 111195:.7f},{24.94 + d * 0.7071 / 55600:.7f},10.0\n")
+        files.append(str(p))
+    out = {"files": BATCH_FILES, "fixes": BATCH_FILES * BATCH_FIXES}
+    for mode in ("per_file", "batch_1", "batch_2"):
+        r, rss = _child_args(_INGEST_CHILD, [mode, str(tmp / f"{mode}.duckdb"), *files])
+        out[mode] = {"s": round(r["s"], 2), "fixes_per_s": round(r["ok"] / r["s"]), "digest": r["digest"]}
+    out["identical_tables"] = out["per_file"]["digest"] == out["batch_1"]["digest"] == out["batch_2"]["digest"]
+    out["speedup_batch_1"] = round(out["per_file"]["s"] / out["batch_1"]["s"], 2)
+    out["speedup_batch_2"] = round(out["per_file"]["s"] / out["batch_2"]["s"], 2)
+    return out
+
+
+def _child_args(code: str, args: list[str]) -> tuple[dict, float]:
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    cp = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, cwd=REPO,
+                        env=dict(os.environ, KERB_PROGRESS="0"), check=True)
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return json.loads(cp.stdout.strip().splitlines()[-1]), max(peak, before) / 1024.0
 
 
 def bench_can(tmp: Path) -> dict:
@@ -146,7 +202,19 @@ def main() -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="kerb_bench_ingest_") as d:
         tmp = Path(d)
-        res = {"gps_csv": bench_gps(tmp), "can_decode": bench_can(tmp), "can_vector": bench_can_vector(tmp)}
+        if os.environ.get("KERB_BENCH_INGEST") == "gps_batch":  # just the batched-vs-per-file figures
+            res = {"gps_batch": bench_gps_batch(tmp)}
+        else:
+            res = {"gps_csv": bench_gps(tmp), "can_decode": bench_can(tmp), "can_vector": bench_can_vector(tmp),
+                   "gps_batch": bench_gps_batch(tmp)}
+    b = res["gps_batch"]
+    print(f"GPS daily files ({b['files']} x {b['fixes'] // b['files']:,} fixes): per file {b['per_file']['fixes_per_s']:,} "
+          f"fixes/s, batched {b['batch_1']['fixes_per_s']:,} fixes/s (x{b['speedup_batch_1']}), batched on 2 Dask "
+          f"workers {b['batch_2']['fixes_per_s']:,} fixes/s (x{b['speedup_batch_2']}); identical tables: "
+          f"{b['identical_tables']}")
+    (OUT / "bench_ingest.json").write_text(json.dumps(res, indent=2) + "\n")
+    if "gps_csv" not in res:
+        return
     g, c, v = res["gps_csv"], res["can_decode"], res["can_vector"]
     print(f"GPS CSV ingest: {g['rows']:,} rows ({g['file_mb']} MB) in {g['kerb_s']} s = {g['kerb_rows_per_s']:,} rows/s, "
           f"peak RSS {g['kerb_peak_rss_mb']} MB; ok {g['kerb_rows_ok']:,}, bad {g['kerb_rows_bad']}, trips {g['kerb_trips']}")

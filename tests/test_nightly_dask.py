@@ -123,3 +123,80 @@ def test_unreachable_scheduler_is_one_error(fleet, tmp_path):
             mine(con, workers=0)
     finally:
         con.close()
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def external_cluster(tmp_path_factory):
+    """A real ``dask scheduler`` and two ``dask worker`` processes on 127.0.0.1 (stopped at teardown)."""
+    import os
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    from dask.distributed import Client
+
+    dask_cli = [str(Path(sys.executable).with_name("dask"))]
+    root = tmp_path_factory.mktemp("cluster")
+    addr = f"tcp://127.0.0.1:{_free_port()}"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]), KERB_PROGRESS="0")
+    logs = []
+    procs = []
+
+    def start(args, name):
+        log = open(root / f"{name}.log", "w")
+        logs.append(log)
+        procs.append(subprocess.Popen(dask_cli + args, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=root))
+
+    try:
+        start(["scheduler", "--host", "127.0.0.1", "--port", addr.rsplit(":", 1)[1], "--no-dashboard"], "scheduler")
+        for k in range(2):
+            start(["worker", addr, "--host", "127.0.0.1", "--nthreads", "1", "--no-dashboard", "--name", f"w{k}",
+                   "--local-directory", str(root / f"w{k}")], f"worker{k}")
+        t0 = time.monotonic()
+        with Client(addr, timeout=60) as c:
+            c.wait_for_workers(2, timeout=120)
+        yield {"address": addr, "startup_s": time.monotonic() - t0}
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        for log in logs:
+            log.close()
+
+
+def test_nightly_cli_on_an_external_cluster_equals_serial(fleet, external_cluster, helsinki_network, tmp_path):
+    """``kerb nightly --scheduler ADDR`` against real scheduler/worker processes: same tables as serial."""
+    import json
+
+    from tests.conftest import run_kerb
+
+    db1 = fleet["w1"][0]
+    db = tmp_path / "cluster.duckdb"
+    shutil.copyfile(helsinki_network, db)  # the serial run's starting point
+    cp = run_kerb("nightly", "--config", str(db1.parent / "kerb.toml"), "--scheduler", external_cluster["address"],
+                  "--json", db=db, timeout=300)
+    assert cp.returncode == 0, cp.stderr
+    out = json.loads(cp.stdout)
+    assert not out.get("errors") and set(out["steps"]["plan"]) == {"car1", "car2"}
+    from dask.distributed import Client
+
+    with Client(external_cluster["address"], timeout=30) as c:  # the cluster ran the parsing and matching
+        prefixes = c.run_on_scheduler(lambda dask_scheduler: sorted(dask_scheduler.task_prefixes))
+    assert "parse_gps_task" in prefixes and len(prefixes) >= 3, prefixes
+    s1, s2 = _sums(db1), _sums(db)
+    assert not s1["gps_points"].startswith("0:") and not s1["schedules"].startswith("0:")
+    assert s1 == s2, [t for t in s1 if s1[t] != s2.get(t)]

@@ -21,7 +21,6 @@ same paths).
 
 from __future__ import annotations
 
-
 from pipeline.dask_pool import client_for, map_ordered
 from pipeline.db import stage_run
 from pipeline.errors import KerbError
