@@ -3,8 +3,11 @@
 1. Fleet: ``KERB_FLEET_VEHICLES`` (20) simulated vehicles x ``KERB_FLEET_DAYS`` (90) days in Dublin
    (``../shared/data/dublin/dublin.osm.pbf``; skipped with a message when absent), about
    ``KERB_FLEET_TRIPS_PER_DAY`` (2) trips a day at 1 Hz with CAN. One nightly over the whole
-   inbox with 1 and with 2 Dask workers, each on a fresh copy of the same network database:
-   end-to-end wall time, GPS points per second, and whether every table checksum is identical.
+   inbox with 1 and with 2 Dask workers, alternated ``KERB_FLEET_ROUNDS`` (3) times, each on a fresh
+   copy of the same network database, with the machine's 2-process ceiling (:func:`ceiling`)
+   measured before each round: median wall times, the speed-up against the ceiling, median stage
+   times, whether every table checksum is identical, and a projection to a daily increment of
+   10,000 vehicles from the measured cost per vehicle-day.
 2. Vehicle-year: one vehicle, 365 days of 1 Hz GPS + CAN (~300 k fixes), one nightly end to end
    with 1 and with 2 workers (goal <= 120 s on 2 cores).
 
@@ -39,6 +42,7 @@ TRIPS_PER_DAY = float(os.environ.get("KERB_FLEET_TRIPS_PER_DAY", "2"))
 YEAR_TRIPS = int(os.environ.get("KERB_YEAR_TRIPS", "500"))
 YEAR_DAYS = int(os.environ.get("KERB_YEAR_DAYS", "365"))
 SIM_PROCS = int(os.environ.get("KERB_FLEET_SIM_PROCS", "2"))
+ROUNDS = int(os.environ.get("KERB_FLEET_ROUNDS", "3"))
 
 
 def _write_config(root: Path, osm: Path, vehicles: list[str]) -> Path:
@@ -110,8 +114,10 @@ def _nightly(cfg: Path, template: Path, tag: str, workers: int) -> dict:
            "--workers", str(workers)]
     load0 = round(os.getloadavg()[0], 2)
     t0 = time.perf_counter()
-    cp = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=dict(os.environ, KERB_PROGRESS="0"))
+    cp = subprocess.run(["/usr/bin/time", "-f", "%M", *cmd], capture_output=True, text=True, cwd=REPO,
+                        env=dict(os.environ, KERB_PROGRESS="0"))
     wall = time.perf_counter() - t0
+    peak_mb = int(cp.stderr.strip().splitlines()[-1]) / 1024 if cp.returncode == 0 else None
     if cp.returncode != 0:
         raise SystemExit(f"nightly failed ({tag}): {cp.stderr[-2000:]}")
     import duckdb
@@ -134,6 +140,7 @@ def _nightly(cfg: Path, template: Path, tag: str, workers: int) -> dict:
     r = {"workers": workers, "wall_s": round(wall, 1), "load_avg_before": load0, "gps_points": points,
          "can_rows": can_rows, "can_frames_decoded": frames,
          "points_per_s": round(points / wall, 1), "noop_rerun_s": round(noop, 1), "stage_s": stages,
+         "peak_rss_mb": round(peak_mb, 1),
          "checksums": sums}
     print(f"[{tag}] workers={workers}: {wall:.1f} s, {points} GPS points, {points / wall:.0f} points/s, "
           f"no-op rerun {noop:.1f} s", flush=True)
@@ -164,17 +171,80 @@ def main() -> dict:
         vehicles = [f"v{i:02d}" for i in range(VEHICLES)]
         cfg, template, sim = _prepare(f"dublin_{VEHICLES}x{DAYS}d", DUBLIN, vehicles,
                                       max(1, int(TRIPS_PER_DAY * DAYS)), DAYS)
-        one = _nightly(cfg, template, "w1", 1)
-        two = _nightly(cfg, template, "w2", 2)
-        c1, c2 = one.pop("checksums"), two.pop("checksums")
-        same = c1 == c2
-        res["fleet"] = {"simulation": sim, "w1": one, "w2": two, "identical_output": same,
-                        "tables_compared": len(c1),
-                        "tables_differing": sorted(t for t in set(c1) | set(c2) if c1.get(t) != c2.get(t)),
-                        "speedup_2_vs_1": round(one["wall_s"] / two["wall_s"], 2)}
-        print(f"fleet: 1 worker {one['wall_s']} s, 2 workers {two['wall_s']} s, identical tables: {same}")
+        res["fleet"] = _fleet(cfg, template, sim, len(vehicles), DAYS)
         _write(res)
     return res
+
+
+def _burn(n: int) -> float:
+    """A fixed CPU-bound task (pure Python + numpy, like the pipeline's mix); its seconds."""
+    import numpy as np
+
+    t0 = time.perf_counter()
+    acc = 0
+    for i in range(n):
+        acc += i * i % 7
+    a = np.random.default_rng(0).random((400, 400))
+    for _ in range(8):
+        a = a @ a
+        a /= a.max()
+    return time.perf_counter() - t0
+
+
+def ceiling(n: int = 3_000_000) -> dict:
+    """The machine's 2-process ceiling now: 2 x (time of the task alone) / (wall of two at once)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(2) as ex:
+        list(ex.map(_burn, [10_000, 10_000]))  # start both processes first
+        one = ex.submit(_burn, n).result()
+        t0 = time.perf_counter()
+        list(ex.map(_burn, [n, n]))
+        two = time.perf_counter() - t0
+    return {"one_s": round(one, 2), "two_wall_s": round(two, 2), "speedup": round(2 * one / two, 3)}
+
+
+def _fleet(cfg: Path, template: Path, sim: dict, n_vehicles: int, days: int) -> dict:
+    """1 and 2 workers alternated ROUNDS times, the 2-process ceiling measured between them."""
+    from statistics import median
+
+    runs = {1: [], 2: []}
+    ceilings = []
+    sums = {}
+    for k in range(ROUNDS):
+        ceilings.append(ceiling())
+        for w in (1, 2) if k % 2 == 0 else (2, 1):
+            r = _nightly(cfg, template, f"w{w}", w)
+            sums.setdefault(w, r.pop("checksums"))
+            runs[w].append(r)
+    m1, m2 = median(r["wall_s"] for r in runs[1]), median(r["wall_s"] for r in runs[2])
+    ceil = median(c["speedup"] for c in ceilings)
+    speedup = m1 / m2
+    c1, c2 = sums[1], sums[2]
+    stage_w1 = {st: median(r["stage_s"].get(st, 0.0) for r in runs[1]) for st in runs[1][0]["stage_s"]}
+    stage_w2 = {st: median(r["stage_s"].get(st, 0.0) for r in runs[2]) for st in runs[2][0]["stage_s"]}
+    per_vd = m1 / (n_vehicles * days)  # seconds of one worker per vehicle-day
+    rss = max(r.get("peak_rss_mb", 0) for r in runs[1] + runs[2])
+    proj = {"vehicle_day_s_one_worker": round(per_vd, 4),
+            "daily_10k_vehicles_one_machine_2_workers_h": round(10_000 * per_vd / speedup / 3600, 2),
+            "daily_10k_vehicles_1_worker_h": round(10_000 * per_vd / 3600, 2),
+            **{f"daily_10k_vehicles_{n}_workers_h": round(10_000 * per_vd / (n * speedup / 2) / 3600, 3)
+               for n in (8, 32, 128)},
+            "peak_rss_mb_per_process": rss}
+    out = {"simulation": sim, "runs": runs, "ceilings": ceilings, "median_wall_s": {"1": m1, "2": m2},
+           "speedup_2_vs_1": round(speedup, 3), "ceiling_2_process": ceil,
+           "share_of_ceiling": round((speedup - 1) / (ceil - 1), 3) if ceil > 1 else None,
+           "speedup_over_ceiling": round(speedup / ceil, 3),
+           "stage_s_median": {"1": stage_w1, "2": stage_w2},
+           "identical_output": c1 == c2, "tables_differing": sorted(t for t in set(c1) | set(c2) if c1.get(t) != c2.get(t)),
+           "projection": proj}
+    print(f"fleet {n_vehicles} x {days} d: median wall 1 worker {m1:.1f} s, 2 workers {m2:.1f} s "
+          f"(x{speedup:.2f}); 2-process ceiling now x{ceil:.2f} (runs {[c['speedup'] for c in ceilings]}); "
+          f"speed-up / ceiling {speedup / ceil:.2f}; identical tables: {c1 == c2}")
+    print(f"  stage seconds (median), 1 worker: {json.dumps(stage_w1)}")
+    print(f"  stage seconds (median), 2 workers: {json.dumps(stage_w2)}")
+    print(f"  projection: {json.dumps(proj)}")
+    return out
 
 
 def _write(res: dict) -> None:
