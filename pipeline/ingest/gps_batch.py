@@ -31,8 +31,8 @@ from pipeline.db import stage_run
 from pipeline.errors import KerbError
 from pipeline.ingest.files import file_sha256, is_ingested, quarantine, record_file
 from pipeline.ingest.gps import read_gps
-from pipeline.ingest.gps_load import (_POINT_COLUMNS, _VED_SIGNALS, _ved_signals_to_grid, merge_windows,
-                                      parse_chunk, trip_summary)
+from pipeline.ingest.gps_load import (_POINT_COLUMNS, _VED_SIGNALS, ChunkRows, _ved_signals_to_grid,
+                                      merge_windows, parse_chunk, trip_summary)
 from pipeline.ingest.trips import GAP_S, resplit_trips
 from pipeline.ingest.validate import MAX_SPEED_MPS, FixValidator
 
@@ -40,17 +40,11 @@ _DUP_REASON = "duplicate fix (this vehicle already has a fix at this time)"
 
 
 @dataclass
-class ParsedGps:
-    """One GPS file read and validated, not yet written."""
+class ParsedGps(ChunkRows):
+    """One GPS file read and validated, not yet written: its chunks' rows together."""
 
-    path: str
-    sha256: str
-    points: pd.DataFrame
-    bad: list
-    ok: int
-    vehicles: list
-    windows: dict
-    signals: pd.DataFrame | None
+    path: str = ""
+    sha256: str = ""
 
 
 def parse_gps_task(item: tuple[str, str], vehicle, fmt, columns, t0, max_speed_mps):
@@ -71,8 +65,8 @@ def parse_gps_task(item: tuple[str, str], vehicle, fmt, columns, t0, max_speed_m
     except KerbError as e:
         return str(e)
     pts = pd.concat(points, ignore_index=True) if points else pd.DataFrame(columns=_POINT_COLUMNS)
-    return ParsedGps(path, sha, pts, bad, ok, sorted(vehicles), windows,
-                     pd.concat(sig, ignore_index=True) if sig else None)
+    return ParsedGps(points=pts, bad=bad, ok=ok, vehicles=sorted(vehicles), windows=windows,
+                     signals=pd.concat(sig, ignore_index=True) if sig else None, path=path, sha256=sha)
 
 
 def new_files(con, paths, kind: str, out: dict) -> list[tuple[Path, str]]:
