@@ -138,6 +138,7 @@ class SharedCluster:
         check_workers(workers)
         self.workers, self.scheduler = workers, scheduler
         self._cluster = None
+        self._client = None
 
     def address(self) -> str | None:
         """Scheduler address for the stages (None: serial)."""
@@ -149,8 +150,25 @@ class SharedCluster:
             self._cluster = local_cluster(self.workers)
         return self._cluster.scheduler_address
 
+    def client(self):
+        """A client of the shared cluster for submitting work ahead (None: serial)."""
+        addr = self.address()
+        if addr is None:
+            return None
+        if self._client is None:
+            from dask.distributed import Client
+
+            try:
+                self._client = Client(addr, timeout="5s")
+            except (OSError, ValueError, TypeError) as e:
+                raise KerbError(f"--scheduler {addr}: cannot connect to a Dask scheduler ({e})") from None
+        return self._client
+
     def close(self) -> None:
         """Stop the local cluster if one was started."""
+        if self._client is not None:
+            self._client.close()
+            self._client = None
         if self._cluster is not None:
             self._cluster.close()
             self._cluster = None

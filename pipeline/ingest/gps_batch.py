@@ -91,7 +91,7 @@ def new_files(con, paths, kind: str, out: dict) -> list[tuple[Path, str]]:
 
 def ingest_gps_batch(con, paths, vehicle: str | None = None, fmt: str | None = None, columns: dict | None = None,
                      t0: str | None = None, gap_s: float = GAP_S, max_speed_mps: float = MAX_SPEED_MPS,
-                     workers: int = 1, scheduler: str | None = None) -> dict:
+                     workers: int = 1, scheduler: str | None = None, parsed: dict | None = None) -> dict:
     """Ingest many GPS files (see the module docstring).
 
     Parameters
@@ -102,6 +102,9 @@ def ingest_gps_batch(con, paths, vehicle: str | None = None, fmt: str | None = N
         As for :func:`pipeline.ingest.gps_load.ingest_gps`.
     workers, scheduler
         Dask for the parsing (see :mod:`pipeline.dask_pool`); workers read the files themselves.
+    parsed : dict, optional
+        sha256 -> :func:`parse_gps_task` result or Dask future of it, submitted ahead by the
+        caller (the nightly submits every vehicle's files before writing the first).
 
     Returns
     -------
@@ -116,11 +119,18 @@ def ingest_gps_batch(con, paths, vehicle: str | None = None, fmt: str | None = N
     if not todo:
         return out
     con.execute("SET enable_progress_bar = false")
-    with client_for(workers, scheduler) as client:
-        parsed, _ = map_ordered(client, parse_gps_task, [(str(p), sha) for p, sha in todo], vehicle, fmt, columns,
-                                t0, max_speed_mps, desc="parsing GPS")
+    ahead = parsed or {}
+    rest = [(str(p), sha) for p, sha in todo if sha not in ahead]
+    got: dict = {}
+    if rest:
+        with client_for(workers, scheduler) as client:
+            res, _ = map_ordered(client, parse_gps_task, rest, vehicle, fmt, columns, t0, max_speed_mps,
+                                 desc="parsing GPS")
+        got = dict(zip((sha for _, sha in rest), res))
     good = []
-    for d in parsed:
+    for _, sha in todo:
+        d = got[sha] if sha in got else ahead[sha]
+        d = d.result() if hasattr(d, "result") else d
         (out["errors"] if isinstance(d, str) else good).append(d)
     if not good:
         return out

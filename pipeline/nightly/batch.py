@@ -8,9 +8,12 @@ one recorded in ``nightly_state`` and is skipped when they are equal, so a batch
 files only hashes what changed on disk and finishes in seconds.
 
 Scale-out: with ``--workers N`` (or ``--scheduler ADDR``) one Dask cluster is started on first
-use and shared by every distributing step (:class:`pipeline.dask_pool.SharedCluster`): CAN
+use and shared by every distributing step (:class:`pipeline.dask_pool.SharedCluster`): GPS
+parsing (every vehicle's new files submitted before the first vehicle is written, each
+vehicle then one :func:`pipeline.ingest.gps_batch.ingest_gps_batch` transaction), CAN
 decoding (a vehicle's new logs in one :func:`pipeline.ingest.can_batch.ingest_can_batch`
-call), matching, mining and planning (all changed vehicles in one stage run each). Results
+call), matching, mining and planning (all changed vehicles in one stage run each). This
+process is the single DuckDB writer and only receives ready frames. Results
 do not depend on the number of workers for ingest, mine and plan (tested); matching is the
 match stage's own contract.
 
@@ -38,6 +41,8 @@ from pipeline.nightly.state import FileHashes, columns, combine, get_state, inge
 #: Tables a vehicle's mining reads / planning reads (their rows for that vehicle).
 MINE_INPUTS = ("trips", "matched_segments", "can_signals")
 PLAN_INPUTS = ("routes", "transitions", "segment_energy", "segment_flow")
+#: GPS files parsed ahead on the cluster (their frames wait in worker memory until written).
+PARSE_AHEAD_FILES = 400
 
 
 def _vehicle_fp(con, tables, vehicle: str) -> dict:
@@ -131,38 +136,29 @@ class _Batch:
         done: dict = {}
         any_new = False
         already = ingested_set(con)
+        todo = []
         for v in cfg.vehicles:
             for kind in KINDS:
-                files = v.files(kind)
                 new, seen = [], set()
-                for f in files:
+                for f in v.files(kind):
                     sha = self.hashes.sha256(f)
                     if sha in seen or (sha, kind) in already:
                         continue  # the same content delivered again (maybe under another name)
                     seen.add(sha)
-                    new.append(f)
-                if not new:
-                    continue
-                any_new = True
-                progress.step(f"nightly: ingest {kind} {v.vehicle_id}: {len(new)} new file(s)")
-                # A broken file is reported and retried next time, the others go on.
-                agg: dict = {}
-                batched = {"can": stages.ingest_can_batch if v.dbc else None, "gps": stages.ingest_gps_batch}
-                if batched.get(kind):  # all files at once: parallel parsing, one transaction and re-split
-                    results = [self.guard("ingest", f"{v.vehicle_id}/{kind}", batched[kind], con, new, v,
-                                          self.workers, self.address())]
-                    for e in (results[0] or {}).get("errors", []):
-                        self.summary.setdefault("errors", []).append(f"ingest {v.vehicle_id}/{kind}: {e}")
-                        progress.step(f"nightly: ingest {v.vehicle_id}/{kind} failed: {e}")
-                else:  # file by file
-                    results = [self.guard("ingest", f"{v.vehicle_id}/{kind} {f.name}", stages.ingest, con, kind, [f], v)
-                               for f in new]
-                for r in results:
-                    for k, val in (r or {}).items():
-                        if isinstance(val, (int, float)) and not isinstance(val, bool):
-                            agg[k] = agg.get(k, 0) + val
-                done[f"{v.vehicle_id}/{kind}"] = agg
-                self.committed()
+                    new.append((f, sha))
+                if new:
+                    todo.append((v, kind, new))
+        ahead = self._parse_ahead(todo)
+        for v, kind, new in todo:
+            any_new = True
+            progress.step(f"nightly: ingest {kind} {v.vehicle_id}: {len(new)} new file(s)")
+            agg: dict = {}
+            for r in self._ingest_kind(v, kind, new, ahead):
+                for k, val in (r or {}).items():
+                    if isinstance(val, (int, float)) and not isinstance(val, bool):
+                        agg[k] = agg.get(k, 0) + val
+            done[f"{v.vehicle_id}/{kind}"] = agg
+            self.committed()
         density_new = []
         for src in cfg.density:
             for f in src.files():
@@ -182,6 +178,43 @@ class _Batch:
                 any_new = bool(done)
         self.note("ingest", done or "no new files")
         return any_new
+
+    def _parse_ahead(self, todo) -> dict:
+        """sha256 -> Dask future: every vehicle's new GPS files submitted before the first is written.
+
+        The workers parse vehicle k+1's files while this process (the single writer) writes
+        vehicle k's. At most :data:`PARSE_AHEAD_FILES` files are held ahead (their frames wait
+        in worker memory); the rest are parsed when their vehicle's turn comes.
+        """
+        if self.scheduler is None and self.workers <= 1:
+            return {}
+        gps = [(v, f, sha) for v, kind, new in todo if kind == "gps" for f, sha in new][:PARSE_AHEAD_FILES]
+        if not gps:
+            return {}
+        from pipeline.ingest.gps_batch import parse_gps_task
+        from pipeline.ingest.validate import MAX_SPEED_MPS
+
+        client = self.cluster.client()
+        return {sha: client.submit(parse_gps_task, (str(f), sha), v.vehicle_id, None, None, None, MAX_SPEED_MPS,
+                                   pure=False) for v, f, sha in gps}
+
+    def _ingest_kind(self, v, kind: str, new: list, ahead: dict) -> list:
+        """Ingest one vehicle's new files of one kind; a broken file is reported, the others go on."""
+        con, files = self.con, [f for f, _ in new]
+        if kind == "gps":  # all files at once (parsed ahead on the cluster), one transaction
+            parsed = {sha: ahead.pop(sha) for _, sha in new if sha in ahead}
+            out = self.guard("ingest", f"{v.vehicle_id}/gps", stages.ingest_gps_batch, con, files, v,
+                             self.workers, self.address(), parsed)
+        elif kind == "can" and v.dbc:  # all logs at once: parallel decoding, one re-split per group
+            out = self.guard("ingest", f"{v.vehicle_id}/can", stages.ingest_can_batch, con, files, v,
+                             self.workers, self.address())
+        else:  # file by file
+            return [self.guard("ingest", f"{v.vehicle_id}/{kind} {f.name}", stages.ingest, con, kind, [f], v)
+                    for f in files]
+        for e in (out or {}).get("errors", []):
+            self.summary.setdefault("errors", []).append(f"ingest {v.vehicle_id}/{kind}: {e}")
+            progress.step(f"nightly: ingest {v.vehicle_id}/{kind} failed: {e}")
+        return [out]
 
     # -- match -----------------------------------------------------------------------------
     def match(self) -> None:

@@ -93,10 +93,12 @@ def ingest_can_batch(con, files: list[Path], inbox, workers: int, scheduler: str
     return dict(_jsonable(out), errors=list(out.get("errors", [])))
 
 
-def ingest_gps_batch(con, files: list[Path], inbox, workers: int, scheduler: str | None) -> dict:
+def ingest_gps_batch(con, files: list[Path], inbox, workers: int, scheduler: str | None,
+                     parsed: dict | None = None) -> dict:
     """Ingest a vehicle's new GPS files together (parsed in parallel, one transaction)."""
     fn = _need("ingest gps (batch)", [("pipeline.ingest.gps_batch", "ingest_gps_batch")])
-    out = _call(fn, con, [str(f) for f in files], vehicle=inbox.vehicle_id, workers=workers, scheduler=scheduler)
+    out = _call(fn, con, [str(f) for f in files], vehicle=inbox.vehicle_id, workers=workers, scheduler=scheduler,
+                parsed=parsed)
     return dict(_jsonable(out), errors=list(out.get("errors", [])))
 
 
