@@ -204,6 +204,27 @@ def ceiling(n: int = 3_000_000) -> dict:
     return {"one_s": round(one, 2), "two_wall_s": round(two, 2), "speedup": round(2 * one / two, 3)}
 
 
+def projection(stage_s: dict, speedup: float, n_vehicles: int, days: int, peak_rss_mb: float,
+               fleet: int = 10_000) -> dict:
+    """A daily increment for ``fleet`` vehicles from the measured serial stage seconds.
+
+    Ingest and matching grow with the data (per vehicle-day); mining, planning and export are
+    redone for every vehicle whose trips changed (per vehicle, whatever its history). A daily
+    increment is one day per vehicle, so it costs ``fleet x (per vehicle-day + per vehicle)``
+    worker-seconds; N workers take that / (N x the measured 2-worker efficiency speed-up / 2).
+    """
+    per_day = sum(v for k, v in stage_s.items() if k.startswith(("ingest", "match")))
+    per_vehicle = sum(v for k, v in stage_s.items() if not k.startswith(("ingest", "match", "network")))
+    vd = per_day / (n_vehicles * days)
+    veh = per_vehicle / n_vehicles
+    serial_h = fleet * (vd + veh) / 3600
+    eff = speedup / 2
+    return {"vehicle_day_s": round(vd, 4), "vehicle_s": round(veh, 3), "daily_1_worker_h": round(serial_h, 2),
+            "daily_one_machine_2_workers_h": round(serial_h / speedup, 2),
+            **{f"daily_{n}_workers_h": round(serial_h / (n * eff), 3) for n in (8, 32, 128)},
+            "two_worker_efficiency": round(eff, 3), "peak_rss_mb_per_process": peak_rss_mb}
+
+
 def _fleet(cfg: Path, template: Path, sim: dict, n_vehicles: int, days: int) -> dict:
     """1 and 2 workers alternated ROUNDS times, the 2-process ceiling measured between them."""
     from statistics import median
@@ -223,14 +244,8 @@ def _fleet(cfg: Path, template: Path, sim: dict, n_vehicles: int, days: int) -> 
     c1, c2 = sums[1], sums[2]
     stage_w1 = {st: median(r["stage_s"].get(st, 0.0) for r in runs[1]) for st in runs[1][0]["stage_s"]}
     stage_w2 = {st: median(r["stage_s"].get(st, 0.0) for r in runs[2]) for st in runs[2][0]["stage_s"]}
-    per_vd = m1 / (n_vehicles * days)  # seconds of one worker per vehicle-day
-    rss = max(r.get("peak_rss_mb", 0) for r in runs[1] + runs[2])
-    proj = {"vehicle_day_s_one_worker": round(per_vd, 4),
-            "daily_10k_vehicles_one_machine_2_workers_h": round(10_000 * per_vd / speedup / 3600, 2),
-            "daily_10k_vehicles_1_worker_h": round(10_000 * per_vd / 3600, 2),
-            **{f"daily_10k_vehicles_{n}_workers_h": round(10_000 * per_vd / (n * speedup / 2) / 3600, 3)
-               for n in (8, 32, 128)},
-            "peak_rss_mb_per_process": rss}
+    rss = max(r.get("peak_rss_mb") or 0 for r in runs[1] + runs[2])
+    proj = projection(stage_w1, speedup, n_vehicles, days, rss)
     out = {"simulation": sim, "runs": runs, "ceilings": ceilings, "median_wall_s": {"1": m1, "2": m2},
            "speedup_2_vs_1": round(speedup, 3), "ceiling_2_process": ceil,
            "share_of_ceiling": round((speedup - 1) / (ceil - 1), 3) if ceil > 1 else None,
