@@ -31,8 +31,8 @@ from pipeline.db import stage_run
 from pipeline.errors import KerbError
 from pipeline.ingest.files import file_sha256, is_ingested, quarantine, record_file
 from pipeline.ingest.gps import read_gps
-from pipeline.ingest.gps_load import (_POINT_COLUMNS, _VED_SIGNALS, _ved_signals_to_grid, merge_windows,
-                                      parse_chunk, trip_summary)
+from pipeline.ingest.gps_load import (_POINT_COLUMNS, _VED_SIGNALS, ChunkRows, _ved_signals_to_grid,
+                                      merge_windows, parse_chunk, trip_summary)
 from pipeline.ingest.trips import GAP_S, resplit_trips
 from pipeline.ingest.validate import MAX_SPEED_MPS, FixValidator
 
@@ -40,17 +40,11 @@ _DUP_REASON = "duplicate fix (this vehicle already has a fix at this time)"
 
 
 @dataclass
-class ParsedGps:
-    """One GPS file read and validated, not yet written."""
+class ParsedGps(ChunkRows):
+    """One GPS file read and validated, not yet written: its chunks' rows together."""
 
-    path: str
-    sha256: str
-    points: pd.DataFrame
-    bad: list
-    ok: int
-    vehicles: list
-    windows: dict
-    signals: pd.DataFrame | None
+    path: str = ""
+    sha256: str = ""
 
 
 def parse_gps_task(item: tuple[str, str], vehicle, fmt, columns, t0, max_speed_mps):
@@ -71,8 +65,8 @@ def parse_gps_task(item: tuple[str, str], vehicle, fmt, columns, t0, max_speed_m
     except KerbError as e:
         return str(e)
     pts = pd.concat(points, ignore_index=True) if points else pd.DataFrame(columns=_POINT_COLUMNS)
-    return ParsedGps(path, sha, pts, bad, ok, sorted(vehicles), windows,
-                     pd.concat(sig, ignore_index=True) if sig else None)
+    return ParsedGps(points=pts, bad=bad, ok=ok, vehicles=sorted(vehicles), windows=windows,
+                     signals=pd.concat(sig, ignore_index=True) if sig else None, path=path, sha256=sha)
 
 
 def new_files(con, paths, kind: str, out: dict) -> list[tuple[Path, str]]:
@@ -97,7 +91,7 @@ def new_files(con, paths, kind: str, out: dict) -> list[tuple[Path, str]]:
 
 def ingest_gps_batch(con, paths, vehicle: str | None = None, fmt: str | None = None, columns: dict | None = None,
                      t0: str | None = None, gap_s: float = GAP_S, max_speed_mps: float = MAX_SPEED_MPS,
-                     workers: int = 1, scheduler: str | None = None) -> dict:
+                     workers: int = 1, scheduler: str | None = None, parsed: dict | None = None) -> dict:
     """Ingest many GPS files (see the module docstring).
 
     Parameters
@@ -108,6 +102,9 @@ def ingest_gps_batch(con, paths, vehicle: str | None = None, fmt: str | None = N
         As for :func:`pipeline.ingest.gps_load.ingest_gps`.
     workers, scheduler
         Dask for the parsing (see :mod:`pipeline.dask_pool`); workers read the files themselves.
+    parsed : dict, optional
+        sha256 -> :func:`parse_gps_task` result or Dask future of it, submitted ahead by the
+        caller (the nightly submits every vehicle's files before writing the first).
 
     Returns
     -------
@@ -122,11 +119,18 @@ def ingest_gps_batch(con, paths, vehicle: str | None = None, fmt: str | None = N
     if not todo:
         return out
     con.execute("SET enable_progress_bar = false")
-    with client_for(workers, scheduler) as client:
-        parsed, _ = map_ordered(client, parse_gps_task, [(str(p), sha) for p, sha in todo], vehicle, fmt, columns,
-                                t0, max_speed_mps, desc="parsing GPS")
+    ahead = parsed or {}
+    rest = [(str(p), sha) for p, sha in todo if sha not in ahead]
+    got: dict = {}
+    if rest:
+        with client_for(workers, scheduler) as client:
+            res, _ = map_ordered(client, parse_gps_task, rest, vehicle, fmt, columns, t0, max_speed_mps,
+                                 desc="parsing GPS")
+        got = dict(zip((sha for _, sha in rest), res))
     good = []
-    for d in parsed:
+    for _, sha in todo:
+        d = got[sha] if sha in got else ahead[sha]
+        d = d.result() if hasattr(d, "result") else d
         (out["errors"] if isinstance(d, str) else good).append(d)
     if not good:
         return out
