@@ -302,3 +302,48 @@ def test_output_refuses_a_non_loopback_address(world):
     cp = run_kerb("vehicle", "run", str(world["export"]), "--public-key", str(world["public_key"]),
                   "--gps", str(world["day"]), "--out", "tcp:192.0.2.1:9")
     assert cp.returncode != 0 and "loopback" in cp.stderr and "Traceback" not in cp.stderr
+
+
+def test_export_carries_the_geometry_of_the_plan(world):
+    """h-13a's trie policy export with the #18 geometry section: every driven segment and its successors."""
+    from pipeline.car.geometry import decode
+    from pipeline.db import connect
+    from pipeline.vehicle import VehicleSchedule
+
+    sched = VehicleSchedule.load(world["export"])
+    assert sched.kind == "trie_policy"
+    geo = decode(sched.sections["geometry"])
+    driven = set(world["truth"]["segment_id"])
+    assert driven <= set(geo.ids)
+    con = connect(world["db"], read_only=True)
+    try:
+        succ = {b for a, b in con.execute("SELECT segment_id, next_segment_id FROM segment_successors").fetchall()
+                if a in driven}
+    finally:
+        con.close()
+    assert succ <= set(geo.ids)
+    assert world["export_info"]["geometry_bytes"] == len(sched.sections["geometry"]) > 0
+
+
+def test_runtime_path_imports_nothing_heavy(world):
+    """What runs on the car: no DuckDB, pandas, numpy, shapely or pyproj in the process."""
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO
+
+    code = f"""
+import io, json, sys
+from pipeline.car.loop import run
+from pipeline.car.session import open_session
+s = open_session({str(world["export"])!r}, {str(world["day"])!r}, public_key={str(world["public_key"])!r},
+                 can={str(world["can"])!r}, dbc={str(world["sim"] / "kerb_phev.dbc")!r},
+                 signals={str(world["sim"] / "kerb_phev_signals.toml")!r})
+out = []
+run(s.runtime, s.fixes, s.readings, out.append)
+print(len(out), sorted(m for m in ("numpy", "pandas", "duckdb", "shapely", "pyproj") if m in sys.modules))
+"""
+    cp = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert cp.returncode == 0, cp.stderr
+    n, mods = cp.stdout.split(" ", 1)
+    assert int(n) >= len(_rows(world)) and mods.strip() == "[]"
