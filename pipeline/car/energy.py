@@ -52,6 +52,7 @@ class CanEnergy:
         voltage): the runtime then reports ``no_battery_signal``.
     frames, decoded, bad : int
         Frames read, battery/speed frames decoded, lines or frames that could not be used.
+        Only frames of the mapped messages are parsed by python-can; the rest are counted.
     """
 
     def __init__(self, dbc, signals=None, max_gap_s: float = MAX_GAP_S):
@@ -99,7 +100,6 @@ class CanEnergy:
             except (ValueError, IndexError):  # python-can on a malformed line: skip it, keep reading
                 self.bad += 1
                 continue
-            self.frames += 1
             if msg.is_error_frame or msg.is_remote_frame:
                 continue
             if channels and str(msg.channel) not in channels:
@@ -139,14 +139,24 @@ class _Lines:
         self.lines, self.owner = lines, owner
 
     def __iter__(self):
+        want = self.owner._ids
         for line in self.lines:
             s = line.strip()
             if not s:
                 continue
-            if not (s.startswith("(") and "#" in s):
+            h = s.find("#")
+            if not s.startswith("(") or h < 0:
                 self.owner.bad += 1
                 continue
-            yield s
+            # Frames of messages the car does not read never reach python-can (most of a bus).
+            try:
+                fid = int(s[s.rindex(" ", 0, h) + 1:h], 16)
+            except ValueError:
+                self.owner.bad += 1
+                continue
+            self.owner.frames += 1
+            if fid in want:
+                yield s
 
     def close(self):
         close = getattr(self.lines, "close", None)
