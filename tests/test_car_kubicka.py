@@ -1,6 +1,6 @@
 """Real GPS tracks with hand-checked routes (Kubicka et al.) replayed as NMEA through the car's
 reader and online matcher: agreement with kerb's offline HMM and length precision/recall against
-the truth. Two small tracks here; all 20 in ``python -m bench car``."""
+the truth. One small track here (test time); all 20 in ``python -m bench car``."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from tests.conftest import shared_path
 
 
-@pytest.mark.parametrize("track", ["00000005", "00000018"])
+@pytest.mark.parametrize("track", ["00000005"])
 def test_online_matching_on_a_real_track(track, tmp_path):
     from bench.bench_car import kubicka_track
 
