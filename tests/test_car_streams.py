@@ -110,6 +110,8 @@ def test_open_lines_errors(tmp_path):
         open_lines(str(tmp_path / "missing.nmea"))
     with pytest.raises(SourceError, match="folder"):
         open_lines(str(tmp_path))
+    with pytest.raises(SourceError, match="loopback"):
+        open_lines("socket://192.0.2.1:2947")
 
 
 def _steps(n=600, dt=1.0):

@@ -110,7 +110,17 @@ def _text_lines(fh) -> Iterator[str]:
 
 
 def _serial_lines(src: str, baud: int, url: bool) -> Iterator[str]:
+    import ipaddress
     import serial
+
+    if url and src.split("://", 1)[0] in ("socket", "rfc2217"):  # a network port: this machine only
+        host = src.split("://", 1)[1].rsplit(":", 1)[0].strip("[]")
+        try:
+            loop = host == "localhost" or ipaddress.ip_address(host).is_loopback
+        except ValueError:
+            loop = False
+        if not loop:
+            raise SourceError(f"{src}: a network GPS source must be on this machine (a loopback address)")
 
     try:
         port = serial.serial_for_url(src, baudrate=baud, timeout=1.0) if url else serial.Serial(src, baud, timeout=1.0)
