@@ -157,3 +157,19 @@ def test_a_broken_file_is_reported_and_the_rest_goes_on(setup):
     con.close()
     assert str(good) in names and str(bad) not in names
     bad.unlink()
+
+
+def test_nightly_exports_the_adaptive_policy(setup):
+    """The car's default file (the trip-aware policy) is written beside the schedule tables and
+    answers with the prefix since ignition."""
+    from pipeline.vehicle import load
+
+    f = setup["root"] / "exports" / "car1.policy.kerb"
+    sched = load(f)
+    assert sched.header["problem"] == "policy"
+    con = duckdb.connect(str(setup["db"]), read_only=True)
+    route = con.execute("SELECT segments FROM routes WHERE vehicle_id = 'car1' ORDER BY count DESC LIMIT 1").fetchone()[0]
+    con.close()
+    xs = [sched.decide(s, 0.22, 12, prefix=list(route[:k + 1])) for k, s in enumerate(route)]
+    assert all(0.0 <= x <= 1.0 for x in xs)
+    assert sched.decide(route[0], 0.0, 12, prefix=[route[0]]) == 0.0

@@ -33,6 +33,7 @@ from pipeline import progress
 from pipeline.dask_pool import SharedCluster
 from pipeline.ingest.textio import limits
 from pipeline.db import connect, snapshot_path, stage_run
+from pipeline.export import POLICY
 from pipeline.nightly import stages
 from pipeline.nightly.config import KINDS, NightlyConfig, load_config
 from pipeline.nightly.lineage import input_files, record_plan_lineage, schedule_runs, write_sidecar
@@ -42,6 +43,8 @@ from pipeline.nightly.state import FileHashes, columns, combine, get_state, inge
 #: Tables a vehicle's mining reads / planning reads (their rows for that vehicle).
 MINE_INPUTS = ("trips", "matched_segments", "can_signals")
 PLAN_INPUTS = ("routes", "transitions", "segment_energy", "segment_flow")
+#: What the adaptive policy is planned from (the plan inputs plus the matched trips behind Robust's reserve).
+POLICY_INPUTS = PLAN_INPUTS + ("matched_segments",)
 #: GPS files parsed ahead on the cluster (their frames wait in worker memory until written).
 PARSE_AHEAD_FILES = 400
 
@@ -332,14 +335,22 @@ class _Batch:
         net = rows_fingerprint(con, "segments")
         for v in cfg.vehicles:
             vid = v.vehicle_id
-            for problem in cfg.problems:
+            # The adaptive policy (what the car runs by default) is planned from the mined tables at
+            # export time; the per-problem schedule tables of `kerb plan` are exported beside it.
+            for problem in (POLICY, *cfg.problems):
                 scope = f"{vid}/{problem}"
-                fp = combine(net, rows_fingerprint(con, "schedules", "vehicle_id = ? AND problem = ?", [vid, problem]))
+                if problem == POLICY:
+                    fp = combine(net, _vehicle_fp(con, POLICY_INPUTS, vid), self._density_fp())
+                    ready = con.execute("SELECT count(*) FROM routes WHERE vehicle_id = ?", [vid]).fetchone()[0]
+                else:
+                    fp = combine(net, rows_fingerprint(con, "schedules", "vehicle_id = ? AND problem = ?",
+                                                       [vid, problem]))
+                    ready = con.execute("SELECT count(*) FROM schedules WHERE vehicle_id = ? AND problem = ?",
+                                        [vid, problem]).fetchone()[0]
                 path = cfg.export_dir / f"{vid}.{problem}.kerb"
                 if get_state(con, "export", scope) == fp and stages.export_ok(path, cfg):
                     continue
-                if not con.execute("SELECT count(*) FROM schedules WHERE vehicle_id = ? AND problem = ?",
-                                   [vid, problem]).fetchone()[0]:
+                if not ready:
                     continue
                 res = self.guard("export", scope, stages.export, con, vid, problem, path, cfg)
                 if res is None:
