@@ -27,6 +27,9 @@ counter locations ingested, matched and mined — and runs the whole validation 
 50 held out); ``KERB_BENCH_VALIDATE_SEED`` / ``KERB_BENCH_VALIDATE_HISTORY_TRIPS`` /
 ``KERB_BENCH_VALIDATE_TRIPS`` override seed, simulated trips and held-out trips. The validated
 copy is kept as ``..._validated.duckdb`` beside it (the report and the breakdown read it).
+``python -m bench.bench_validate replace-bound SRC DST`` copies the hindsight rows of one validate
+run over another's on the same history (e.g. the bound recomputed with newer code, ``kerb validate
+--strategies none_opt,depleting,hindsight``), for ``kerb validate --rerender``.
 """
 
 from __future__ import annotations
