@@ -214,6 +214,12 @@ def _vehicle(cfg_path: Path, t, i: int) -> VehicleInbox:
     vid = r.get("id", str).strip()
     if not vid:
         raise r._err("id", "must not be empty")
+    from pipeline.safeio import UnsafePathError, check_id
+
+    try:
+        check_id(vid, "id")
+    except UnsafePathError as e:
+        raise r._err("id", str(e)) from None
     folders = []
     for j, f in enumerate(r.strings("inbox")):
         p = Path(f).expanduser()
@@ -305,6 +311,8 @@ def load_config(path: str | os.PathLike) -> NightlyConfig:
             continue
         pat = r.get("path", str)
         pat = pat if os.path.isabs(pat) else str(cfg_path.parent / pat)
+        if not _glob.has_magic(pat) and os.path.isdir(pat):  # a missing file is a warning of the batch
+            raise r._err("path", f"'{r.table['path']}' is a folder, not a file or a glob ({pat})")
         density.append(DensitySource(pat, r.path("locations", default=None)))
 
     plan = _Reader(cfg_path, _table(top, "plan"), "plan")
