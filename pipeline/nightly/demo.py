@@ -55,12 +55,12 @@ def write_config(root: Path, osm: Path, vehicle: str = "demo1", validate_trips: 
         raise ValueError(f"density must be 'osm' or 'edgedata', got {density!r}")
     inbox = root / "inbox" / vehicle
     inbox.mkdir(parents=True, exist_ok=True)
+    dens = ("osm = true" if density == "osm" else
+            f"path = {json.dumps(str((inbox / 'pedestrians' / 'edgedata.xml').relative_to(root)))}")
     from pipeline.keys import KEY_NAME, init_keys
 
     if not (root / "keys" / KEY_NAME).exists():  # the exports are signed; the car gets keys/kerb-signing.pub
         init_keys(root / "keys")
-    dens = ("osm = true" if density == "osm" else
-            f"path = {json.dumps(str((inbox / 'pedestrians' / 'edgedata.xml').relative_to(root)))}")
     text = f"""# Written by `make demo` (pipeline/nightly/demo.py); see kerb.example.toml for every option.
 [network]
 osm = {json.dumps(str(osm))}
