@@ -34,6 +34,9 @@ def test_demo_report_opens_with_the_answer(tmp_path):
     assert v["trip_id"].nunique() >= 10
     assert np.allclose(v["budget_kwh"], 0.22)
     per = v.groupby("strategy")[["nox_g", "exposure_nox_density", "exposure_nox_sumo"]].sum()
+    # all_ev is the hindsight bound's all-electric replay: zero exhaust by construction.
+    assert per.loc["all_ev", "nox_g"] == 0
+    per = per.drop(index="all_ev")
     assert (per["nox_g"] > 0).all() and (per["exposure_nox_density"] > 0).all(), per
     assert (per["exposure_nox_sumo"] > 0).sum() >= len(per) - 1, "SUMO's walkers are where the car drives"
     assert per["exposure_nox_density"].round(3).nunique() == len(per), "strategies differ"
