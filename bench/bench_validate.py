@@ -19,9 +19,11 @@ Figures (also in ``bench/out/bench_validate.json``):
 
 The Dublin set-up is built from the repository (:mod:`bench.validate_setup`): when
 ``KERB_BENCH_VALIDATE_DB`` is not given, ``python -m bench validate`` builds (or finds, cached
-under ``bench/out/val_dublin_seed<S>_t<N>.duckdb``) the seeded history — simulated driver
-``car4`` on ``../shared/data/dublin/dublin.osm.pbf``, GPS/CAN/real footfall density with the
-counter locations ingested, matched and mined — and runs the whole validation on it.
+under ``bench/out/val_dublin_core_seed<S>_t<N>.duckdb``) the seeded history — simulated driver
+``car4`` on ``../shared/data/dublin/dublin.osm.pbf``, living within 500 m of the footfall
+counters' centroid and driving to destinations within 2 km of it (where the pedestrians are
+measured), GPS/CAN/real footfall density with the counter locations ingested, matched and
+mined — prints how many held-out trips pass pedestrians, and runs the whole validation on it.
 ``KERB_BENCH_VALIDATE_HISTORY=second`` picks the second, independently seeded history (seed 11,
 40 trips over 15 days, 5 held out) instead of the headline one (seed 4, 160 trips over 60 days,
 50 held out); ``KERB_BENCH_VALIDATE_SEED`` / ``KERB_BENCH_VALIDATE_HISTORY_TRIPS`` /
@@ -191,7 +193,9 @@ def history() -> tuple[Path, int, bool]:
     db, facts = vs.build_history(seed, n, days)
     how = "cached" if facts.get("cached") else f"built in {facts['build_wall_s']} s"
     print(f"validation history: {db} ({how})")
-    return db, int(trips_env or held), True
+    held = int(trips_env or held)
+    print("held-out trips passing pedestrians:", vs.pedestrian_share(db, held))
+    return db, held, True
 
 
 def summarise_run(r: dict, wall: float) -> dict:

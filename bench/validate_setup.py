@@ -5,8 +5,15 @@ pipeline's own CLI steps, each in its own process (libsumo runs one simulation p
 
 1. ``kerb network build dublin.osm.pbf`` (once for every history: ``val_dublin_network.duckdb``,
    copied as the start of each history's database; its SUMO net stays beside the original);
-2. ``kerb simulate drives --vehicle car4 --trips N --seed S --no-pedestrians`` (validation adds
-   its own walkers; the pedestrian day of the simulator is not needed);
+2. ``kerb simulate drives --vehicle car4 --trips N --seed S --no-pedestrians --home-near LAT,LON
+   --home-radius-m 500 --dest-radius-m 2000`` (validation adds its own walkers; the pedestrian
+   day of the simulator is not needed). The point is the centroid of the footfall counters
+   (``footfall_counter_locations.csv``, in the city core): the counters' density kernel reaches
+   450 m (``pipeline.mine.density``), so a driver anywhere in Dublin mostly drives where no
+   pedestrian is measured (seed 4 unplaced: 45 of 50 held-out trips passed none) and the
+   validation would compare strategies on a handful of trips. Home within 500 m and
+   destinations within 2 km of the core put every habitual route through it, as in the paper's
+   case study;
 3. ``kerb ingest gps``, ``kerb ingest can`` (the simulator's DBC and signal map), ``kerb ingest
    density`` with the real footfall counts and the counter locations;
 4. ``kerb match``, ``kerb mine``.
@@ -39,6 +46,21 @@ VEHICLE = "car4"
 HEADLINE = (4, 160, 60, 50)
 SECOND = (11, 40, 15, 5)
 
+#: Where the driver lives and goes (m around the counters' centroid), see the module docstring.
+HOME_RADIUS_M = 500.0
+DEST_RADIUS_M = 2000.0
+
+
+def counters_centre(path: Path = LOCATIONS) -> tuple[float, float]:
+    """(lat, lon) centroid of the footfall counters (the mean of their coordinates)."""
+    import csv
+
+    with path.open(newline="", encoding="utf-8-sig") as f:
+        rows = [(float(r["Latitude"]), float(r["Longitude"])) for r in csv.DictReader(f)]
+    if not rows:
+        raise ValueError(f"{path}: no counter locations")
+    return (round(sum(r[0] for r in rows) / len(rows), 6), round(sum(r[1] for r in rows) / len(rows), 6))
+
 
 def _kerb(db: Path, *args: str, log: Path | None = None) -> dict:
     """One ``kerb`` CLI call in its own process; its JSON answer."""
@@ -56,7 +78,7 @@ def _kerb(db: Path, *args: str, log: Path | None = None) -> dict:
 
 def history_path(seed: int, trips: int) -> Path:
     """Where the history of ``seed`` / ``trips`` is cached."""
-    return OUT / f"val_dublin_seed{seed}_t{trips}.duckdb"
+    return OUT / f"val_dublin_core_seed{seed}_t{trips}.duckdb"
 
 
 def network_db() -> Path:
@@ -94,7 +116,7 @@ def build_history(seed: int, trips: int, days: int, vehicle: str = VEHICLE, work
     if db.exists():
         return db, {"cached": True}
     net = network_db()
-    work = OUT / f"val_dublin_seed{seed}_t{trips}.work"
+    work = db.with_suffix(".work")
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     tmp = work / "building.duckdb"
@@ -103,9 +125,12 @@ def build_history(seed: int, trips: int, days: int, vehicle: str = VEHICLE, work
     sim = work / "sim"
     facts: dict = {"cached": False, "seed": seed, "trips": trips, "days": days, "vehicle": vehicle}
     t0 = time.perf_counter()
+    lat, lon = counters_centre()
     s = _kerb(tmp, "simulate", "drives", "--vehicle", vehicle, "--out", str(sim), "--trips", str(trips),
-              "--days", str(days), "--seed", str(seed), "--no-pedestrians", log=log)
+              "--days", str(days), "--seed", str(seed), "--no-pedestrians", "--home-near", f"{lat},{lon}",
+              "--home-radius-m", str(HOME_RADIUS_M), "--dest-radius-m", str(DEST_RADIUS_M), log=log)
     facts["simulated_trips"] = s.get("trips")
+    facts["placement"] = s.get("placement")
     gps = sorted(str(p) for p in (sim / "gps").glob("*.csv"))
     can = sorted(str(p) for p in (sim / "can").glob("*.log*"))
     _kerb(tmp, "ingest", "gps", *gps, "--vehicle", vehicle, log=log)
@@ -120,14 +145,42 @@ def build_history(seed: int, trips: int, days: int, vehicle: str = VEHICLE, work
     return db, facts
 
 
+def pedestrian_share(db: Path, held: int, vehicle: str = VEHICLE) -> dict:
+    """How many of the ``held`` held-out trips (as ``kerb validate`` splits them) drive at least
+    one segment with pedestrians (``pedestrian_density`` > 0 at the trip's hour): the trips on
+    which a strategy can reduce exposure at all. A check to run before the long validation."""
+    from pipeline.db import connect
+    from pipeline.validate import data as vdata
+
+    con = connect(db, read_only=True)
+    try:
+        _, pieces = vdata.split_trips(con, vehicle, held)
+        dens: dict[tuple[str, int], float] = {
+            (s, int(h)): float(v) for s, h, v in con.execute(
+                "SELECT segment_id, hour, persons FROM pedestrian_density WHERE persons > 0").fetchall()}
+    finally:
+        con.close()
+    trips: dict[str, list] = {}
+    for p in pieces:
+        trips.setdefault(p.trip_id, []).append(p)
+    with_peds = {t: sum(1 for p in ps for s in p.segments if dens.get((s, vdata.utc_hour(ps[0].t_start)), 0) > 0)
+                 for t, ps in trips.items()}
+    return {"held_out": len(trips), "with_pedestrians": sum(1 for n in with_peds.values() if n > 0),
+            "median_segments_with_pedestrians": sorted(with_peds.values())[len(with_peds) // 2] if with_peds else 0}
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m bench.validate_setup", description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=HEADLINE[0])
     ap.add_argument("--trips", type=int, default=HEADLINE[1])
     ap.add_argument("--days", type=int, default=HEADLINE[2])
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--check", type=int, metavar="HELD", default=None,
+                    help="Also count the HELD held-out trips that pass pedestrians (see pedestrian_share).")
     a = ap.parse_args(argv)
     db, facts = build_history(a.seed, a.trips, a.days, workers=a.workers)
+    if a.check:
+        facts["pedestrians"] = pedestrian_share(db, a.check)
     print(json.dumps({"db": str(db), **facts}))
 
 

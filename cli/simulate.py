@@ -36,6 +36,11 @@ def _human(r: dict) -> None:
         print(f"  EV energy per 100 m: median {e['median']:.4f} kWh, p95 {e['p95']:.4f} kWh")
     print(f"  exhaust on EV segments: CO2 {r['co2_mg_on_ev_segments']:g} mg, NOx {r['nox_mg_on_ev_segments']:g} mg")
     print(f"  GPS artefacts {r['gps_artefacts']} ({r['gps_rows_to_quarantine']} rows for ingest to quarantine)")
+    pl = r.get("placement")
+    if pl:
+        print(f"  home {pl['home_distance_m']:.0f} m from {pl['home_near'][0]},{pl['home_near'][1]} "
+              f"({pl['home_candidates']} home edges within {pl['home_radius_m']:.0f} m, "
+              f"{pl['dest_candidates']} destination edges)")
     if r.get("pedestrians"):
         print(f"  pedestrians: {r['pedestrians']['persons']} walkers, {r['pedestrians']['edgedata']}")
 
@@ -68,12 +73,16 @@ def drives(
     can_gzip: bool = typer.Option(False, "--can-gzip", help="Write the candump logs gzip-compressed (.log.gz, ~4x smaller)."),
     lookahead: bool = typer.Option(True, "--lookahead/--no-lookahead", hidden=True,
                                    help="Ablation: --no-lookahead switches the class only on the segment (leaks exhaust)."),
+    home_near: Optional[str] = typer.Option(None, "--home-near", help="Put the driver near LAT,LON (WGS84): the home edge is drawn among edges within --home-radius-m of it."),
+    home_radius_m: float = typer.Option(1000.0, "--home-radius-m", help="Radius (m) around --home-near the home edge lies in."),
+    dest_radius_m: Optional[float] = typer.Option(None, "--dest-radius-m", help="Also draw destinations among edges within this radius (m) of --home-near."),
     sumo_net: Optional[Path] = typer.Option(None, "--sumo-net", help="Drive on a bare SUMO net (pseudo-segments) instead of the built network."),
 ) -> None:
     """Simulate a PHEV driver's history in SUMO: GPS, CAN (candump + DBC) and ground truth."""
     from pipeline.simulate.run import DriveConfig
 
     lo_hi = _floats(route_length, "--route-length", 2)
+    near = _floats(home_near, "--home-near", 2)
     cfg = DriveConfig(vehicle_id=vehicle, out_dir=out, routes=routes,
                       frequencies=_floats(frequencies, "--frequencies", routes), trips=trips, days=days,
                       start_date=start_date, sampling_s=sampling_s, gps_sigma_m=gps_sigma_m, seed=seed,
@@ -82,7 +91,8 @@ def drives(
                       pedestrians=pedestrians, persons_per_day=persons_per_day, ped_scale=ped_scale,
                       ped_scale_csv=ped_scale_csv, footfall=footfall, footfall_locations=footfall_locations,
                       artefacts=artefacts, can_gzip=can_gzip,
-                      lookahead=lookahead)
+                      lookahead=lookahead, home_near=(near[0], near[1]) if near else None,
+                      home_radius_m=home_radius_m, dest_radius_m=dest_radius_m)
     if sumo_net is not None:
         from pipeline.simulate.run import simulate_drives
         from pipeline.simulate.segmap import SegmentIndex

@@ -203,3 +203,52 @@ def test_config_errors_name_the_option(tmp_path):
         cfg = DriveConfig(**{"vehicle_id": "v", "out_dir": tmp_path, **kw})
         with pytest.raises(KerbError, match=word):
             _validate(cfg)
+
+
+def _grid_routes():
+    """A 30 x 30 grid of 100 m edges "x_y"; fastest route = Manhattan path along x then y."""
+    def find_route(a, b):
+        (ax, ay), (bx, by) = (tuple(map(int, a.split("_"))), tuple(map(int, b.split("_"))))
+        sx, sy = (1 if bx >= ax else -1), (1 if by >= ay else -1)
+        path = [f"{x}_{ay}" for x in range(ax, bx + sx, sx)] + [f"{bx}_{y}" for y in range(ay + sy, by + sy, sy)]
+        return path, 100.0 * (len(path) - 1)
+
+    # edge "x_y" sits x * 100 m east and y * 100 m north of (53.30, -6.30)
+    pos = {f"{x}_{y}": (53.30 + y * 100.0 / 111_195.0, -6.30 + x * 100.0 / (111_195.0 * 0.5977))
+           for x in range(30) for y in range(30)}
+    return find_route, sorted(pos), pos
+
+
+def test_home_near_puts_the_driver_within_the_radius():
+    from pipeline.errors import KerbError
+    from pipeline.simulate.driver import distance_m, edges_near, plan_driver
+
+    find_route, cands, pos = _grid_routes()
+    centre = pos["25_25"]
+    kw = dict(seed=3, n_trips=40, days=10, one_off_share=0.2)
+    free = plan_driver("v", find_route, lambda e: 100.0, cands, **kw)
+    homes, dests = edges_near(pos, centre, 250.0), edges_near(pos, centre, 1200.0)
+    assert "25_25" in homes and all(distance_m(centre, pos[e]) <= 250.0 for e in homes)
+    placed = plan_driver("v", find_route, lambda e: 100.0, cands, home_candidates=homes, dest_candidates=dests,
+                         placement={"home_radius_m": 250.0}, **kw)
+    again = plan_driver("v", find_route, lambda e: 100.0, cands, home_candidates=homes, dest_candidates=dests, **kw)
+    assert distance_m(centre, pos[placed.home_edge]) <= 250.0
+    assert distance_m(centre, pos[free.home_edge]) > 250.0  # the option changed the choice
+    assert placed.home_edge == again.home_edge and placed.trips == again.trips  # deterministic for a seed
+    assert placed.params["placement"] == {"home_radius_m": 250.0} and "placement" not in free.params
+    ends = {t.edges[-1] for t in placed.trips}
+    assert ends <= set(dests) and any(t.route_k == 0 for t in placed.trips)  # one-offs stay inside too
+    with pytest.raises(KerbError, match=r"no drivable edge within 30 m \(the nearest is \d+ m away\)"):
+        edges_near(pos, (53.20, -6.30), 30.0)
+    with pytest.raises(KerbError, match="radius"):
+        edges_near(pos, centre, 0.0)
+
+
+def test_dest_radius_needs_home_near(tmp_path):
+    from pipeline.errors import KerbError
+    from pipeline.simulate.run import DriveConfig, _validate
+
+    with pytest.raises(KerbError, match="--dest-radius-m needs --home-near"):
+        _validate(DriveConfig(vehicle_id="v", out_dir=tmp_path, dest_radius_m=500.0))
+    with pytest.raises(KerbError, match="--home-radius-m"):
+        _validate(DriveConfig(vehicle_id="v", out_dir=tmp_path, home_near=(53.3, -6.2), home_radius_m=-1.0))

@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import math
 import random
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from datetime import datetime, timezone
+
+from pyproj import Geod
 
 from pipeline.constructs.drive import DriverPlan, HabitualRoute, PlannedTrip
 from pipeline.errors import KerbError
@@ -47,6 +49,59 @@ def _no_uturn(find_route: FindRoute) -> FindRoute:
     return f
 
 
+_GEOD = Geod(ellps="WGS84")
+
+
+def distance_m(a: tuple[float, float], b: tuple[float, float]) -> float:
+    """Geodesic distance (m) between two (lat, lon) points."""
+    return float(_GEOD.inv(a[1], a[0], b[1], b[0])[2])
+
+
+def edges_near(positions: Mapping[str, tuple[float, float]], centre: tuple[float, float],
+               radius_m: float, what: str = "--home-near") -> list[str]:
+    """The edges whose position lies within ``radius_m`` of ``centre`` (sorted, for determinism).
+
+    Used to put the driver where something is measured (for example the footfall counters of
+    a city core): the home edge, and optionally the destinations, are drawn among these.
+
+    Parameters
+    ----------
+    positions : mapping of str to (lat, lon)
+        A representative point of every candidate edge (WGS84 degrees).
+    centre : (float, float)
+        (lat, lon) of the point.
+    radius_m : float
+        Geodesic radius (m).
+    what : str
+        Option named in the error.
+
+    Returns
+    -------
+    list of str
+
+    Raises
+    ------
+    KerbError
+        When the radius is not positive or no edge lies within it (names the nearest distance).
+    """
+    if not radius_m > 0:
+        raise KerbError(f"{what}: radius {radius_m} m must be > 0")
+    lat0, lon0 = centre
+    if not (-90.0 <= lat0 <= 90.0 and -180.0 <= lon0 <= 180.0):
+        raise KerbError(f"{what} {lat0},{lon0}: expected LAT,LON in degrees")
+    names = sorted(positions)
+    if not names:
+        raise KerbError(f"{what}: no candidate edges to choose from")
+    lats = [positions[e][0] for e in names]
+    lons = [positions[e][1] for e in names]
+    _, _, dist = _GEOD.inv([lon0] * len(names), [lat0] * len(names), lons, lats)
+    near = [e for e, d in zip(names, dist) if d <= radius_m]
+    if not near:
+        raise KerbError(f"{what} {lat0},{lon0}: no drivable edge within {radius_m:.0f} m "
+                        f"(the nearest is {min(dist):.0f} m away)")
+    return near
+
+
 def _shared_prefix_m(a: Sequence[str], b: Sequence[str], edge_len: Callable[[str], float]) -> float:
     m = 0.0
     for x, y in zip(a, b):
@@ -58,7 +113,8 @@ def _shared_prefix_m(a: Sequence[str], b: Sequence[str], edge_len: Callable[[str
 
 def choose_routes(find_route: FindRoute, edge_len: Callable[[str], float], candidates: Sequence[str],
                   rng: random.Random, k: int, len_range_m: tuple[float, float] = (1500.0, 5000.0),
-                  min_shared_m: float = 200.0, homes_to_try: int = 30, dests_per_home: int = 60
+                  min_shared_m: float = 200.0, homes_to_try: int = 30, dests_per_home: int = 60,
+                  dest_candidates: Sequence[str] | None = None
                   ) -> tuple[str, list[tuple[list[str], float]]]:
     """Pick a home edge and K overlapping habitual routes from it.
 
@@ -69,7 +125,8 @@ def choose_routes(find_route: FindRoute, edge_len: Callable[[str], float], candi
     edge_len : callable
         Length of an edge (m).
     candidates : sequence of str
-        Edges allowed as home or destination (sorted, for determinism).
+        Edges allowed as home, and as destination unless ``dest_candidates`` is given (sorted,
+        for determinism).
     rng : random.Random
     k : int
         Number of routes.
@@ -77,6 +134,10 @@ def choose_routes(find_route: FindRoute, edge_len: Callable[[str], float], candi
         Accepted route lengths.
     min_shared_m : float
         Each route after the first shares at least this much of its start with an earlier one.
+    homes_to_try, dests_per_home : int
+        Search effort: homes drawn, destinations tried per home.
+    dest_candidates : sequence of str, optional
+        Edges allowed as destination (sorted); default ``candidates``.
 
     Returns
     -------
@@ -88,11 +149,12 @@ def choose_routes(find_route: FindRoute, edge_len: Callable[[str], float], candi
         When no home with K such routes is found (network too small for ``len_range_m``).
     """
     lo, hi = len_range_m
+    dests = list(candidates if dest_candidates is None else dest_candidates)
     best: tuple[str, list] | None = None
     for _ in range(homes_to_try):
         home = rng.choice(candidates)
         found: list[tuple[list[str], float]] = []
-        for dest in rng.sample(list(candidates), min(dests_per_home, len(candidates))):
+        for dest in rng.sample(dests, min(dests_per_home, len(dests))):
             if dest == home:
                 continue
             edges, length = find_route(home, dest)
@@ -150,7 +212,8 @@ def plan_driver(vehicle_id: str, find_route: FindRoute, edge_len: Callable[[str]
                 frequencies: Sequence[float] | None = None, n_trips: int = 200, days: int = 60,
                 start_date: str = "2026-01-05", one_off_share: float = 0.05, ev_trip_share: float = 0.35,
                 charge_prob: float = 0.8, len_range_m: tuple[float, float] = (1500.0, 5000.0),
-                min_shared_m: float = 200.0) -> DriverPlan:
+                min_shared_m: float = 200.0, home_candidates: Sequence[str] | None = None,
+                dest_candidates: Sequence[str] | None = None, placement: dict | None = None) -> DriverPlan:
     """Make the driver: home, habitual routes, and the planned trips.
 
     Parameters
@@ -171,6 +234,11 @@ def plan_driver(vehicle_id: str, find_route: FindRoute, edge_len: Callable[[str]
         Share of trips on which the driver keeps EV mode on wherever the battery allows.
     charge_prob : float
         Chance that the car is charged overnight (the first trip starts full).
+    home_candidates, dest_candidates : sequence of str, optional
+        Subsets of ``candidates`` the home edge and the destinations (habitual and one-off) are
+        drawn from (see :func:`edges_near`); default ``candidates``.
+    placement : dict, optional
+        How those subsets were chosen, recorded in the plan's parameters.
 
     Returns
     -------
@@ -184,7 +252,10 @@ def plan_driver(vehicle_id: str, find_route: FindRoute, edge_len: Callable[[str]
         raise KerbError(f"--one-off-share {one_off_share}: must be in [0, 1)")
     rng = random.Random(seed)
     find_route = _no_uturn(find_route)
-    home, found = choose_routes(find_route, edge_len, candidates, rng, n_routes, len_range_m, min_shared_m)
+    homes = list(candidates if home_candidates is None else home_candidates)
+    dests = list(candidates if dest_candidates is None else dest_candidates)
+    home, found = choose_routes(find_route, edge_len, homes, rng, n_routes, len_range_m, min_shared_m,
+                                dest_candidates=dests)
     routes = [HabitualRoute(k + 1, tuple(e), freqs[k], round(length, 3)) for k, (e, length) in enumerate(found)]
     departs = trip_calendar(n_trips, days, start_date, rng)
     habitual_ends = {r.edges[-1] for r in routes}
@@ -198,7 +269,7 @@ def plan_driver(vehicle_id: str, find_route: FindRoute, edge_len: Callable[[str]
         if rng.random() < one_off_share:
             edges: list[str] = []
             for _ in range(50):
-                dest = rng.choice(candidates)
+                dest = rng.choice(dests)
                 if dest in habitual_ends:
                     continue
                 edges, length = find_route(home, dest)
@@ -216,6 +287,8 @@ def plan_driver(vehicle_id: str, find_route: FindRoute, edge_len: Callable[[str]
     params = dict(seed=seed, n_routes=n_routes, frequencies=list(freqs), n_trips=n_trips, days=days,
                   start_date=start_date, one_off_share=one_off_share, ev_trip_share=ev_trip_share,
                   charge_prob=charge_prob, len_range_m=list(len_range_m), min_shared_m=min_shared_m)
+    if placement:
+        params["placement"] = dict(placement)
     return DriverPlan(vehicle_id, home, routes, trips, params)
 
 

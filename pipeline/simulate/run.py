@@ -29,7 +29,7 @@ from pipeline.progress import step
 from pipeline.simulate import can as canmod
 from pipeline.simulate import gps as gpsmod
 from pipeline.simulate.drive import QUIET_HIGHWAYS, drive_history
-from pipeline.simulate.driver import chi_square, plan_driver
+from pipeline.simulate.driver import chi_square, distance_m, edges_near, plan_driver
 from pipeline.simulate.segmap import SegmentIndex
 from pipeline.simulate.truth import observed_span, route_segments, segment_runs, write_parquet
 from pipeline.sumo import Simulation, SumoOptions
@@ -64,6 +64,9 @@ class DriveConfig:
     artefacts: bool = True
     can_gzip: bool = False
     lookahead: bool = True
+    home_near: tuple[float, float] | None = None
+    home_radius_m: float = 1000.0
+    dest_radius_m: float | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -82,6 +85,26 @@ def _validate(cfg: DriveConfig) -> None:
         if p is not None and not Path(p).is_file():
             raise KerbError(f"{p}: file not found")
     _footfall(cfg)  # both or neither
+    if cfg.home_near is None and cfg.dest_radius_m is not None:
+        raise KerbError("--dest-radius-m needs --home-near (destinations are drawn around that point)")
+    if cfg.home_near is not None:
+        for name, r in (("--home-radius-m", cfg.home_radius_m), ("--dest-radius-m", cfg.dest_radius_m)):
+            if r is not None and not r > 0:
+                raise KerbError(f"{name} {r}: must be > 0")
+
+
+def _placement(cfg: DriveConfig, candidates: list[str], edge_latlon) -> tuple[list | None, list | None, dict | None]:
+    """Home and destination candidates of ``--home-near`` / ``--dest-radius-m`` (None: all edges)."""
+    if cfg.home_near is None:
+        return None, None, None
+    pos = {e: edge_latlon(e) for e in candidates}
+    homes = edges_near(pos, cfg.home_near, cfg.home_radius_m, "--home-near/--home-radius-m")
+    dests = None
+    if cfg.dest_radius_m is not None:
+        dests = edges_near(pos, cfg.home_near, cfg.dest_radius_m, "--home-near/--dest-radius-m")
+    info = {"home_near": list(cfg.home_near), "home_radius_m": cfg.home_radius_m, "home_candidates": len(homes),
+            "dest_radius_m": cfg.dest_radius_m, "dest_candidates": len(dests) if dests else len(candidates)}
+    return homes, dests, info
 
 
 def _zone_fn(highway: dict[str, str] | None, index: SegmentIndex, net_types: dict[str, str]):
@@ -163,11 +186,24 @@ def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highw
             raise KerbError(f"{net_path}: only {len(candidates)} drivable SUMO edges carry segments")
         net_types = {e: t.edge.getType(e) for e in candidates} if not highway else {}
         zone = _zone_fn(highway, index, net_types)
+
+        def edge_latlon(e: str) -> tuple[float, float]:
+            shape = t.lane.getShape(f"{e}_0")
+            x, y = shape[len(shape) // 2]  # a vertex near the middle: edges here are short
+            lon, lat = t.simulation.convertGeo(x, y)
+            return lat, lon
+
+        homes, dests, placement = _placement(cfg, candidates, edge_latlon)
         step("planning the driver (home, habitual routes, calendar)")
         plan = plan_driver(cfg.vehicle_id, sim.find_route, edge_len, candidates, seed=cfg.seed,
                            n_routes=cfg.routes, frequencies=cfg.frequencies, n_trips=cfg.trips, days=cfg.days,
                            start_date=cfg.start_date, one_off_share=cfg.one_off_share,
-                           ev_trip_share=cfg.ev_trip_share, len_range_m=cfg.route_length_m)
+                           ev_trip_share=cfg.ev_trip_share, len_range_m=cfg.route_length_m,
+                           home_candidates=homes, dest_candidates=dests, placement=placement)
+        if placement:  # where the home landed, for the manifest (rounded: same seed, same bytes)
+            lat, lon = edge_latlon(plan.home_edge)
+            plan.params["placement"].update(home_latlon=[round(lat, 6), round(lon, 6)],
+                                            home_distance_m=round(distance_m(cfg.home_near, (lat, lon)), 1))
         for d in drive_history(sim, plan, index, zone, capacity_kwh=cfg.battery_kwh,
                                background_vph=cfg.background_vph, candidates=candidates, seed=cfg.seed,
                                lookahead=cfg.lookahead):
@@ -250,6 +286,8 @@ def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highw
     summary.update({"vehicle_id": cfg.vehicle_id, "trips": len(trips), "gps_fixes": n_fixes, "can_frames": n_frames,
                     "gps_files": len(per_day), "can_files": len(per_day), "pedestrians": ped,
                     "home_edge": plan.home_edge})
+    if placement:
+        summary["placement"] = plan.params["placement"]
     manifest = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items() if k != "out_dir"},
                 "driver": plan.params, "summary": summary,
                 "files": {"dbc": canmod.DBC_PATH.name, "signals": canmod.SIGNALS_PATH.name}}
