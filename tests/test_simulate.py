@@ -156,3 +156,18 @@ def test_bad_input_is_one_line(helsinki_network, tmp_path):
     assert cp.returncode == 2 and "--sampling-s" in cp.stderr
     cp = run_kerb("simulate", "drives", "--vehicle", "v", "--out", str(tmp_path / "x"), db=tmp_path / "empty.duckdb")
     assert cp.returncode == 2 and "network" in cp.stderr and "Traceback" not in cp.stderr
+
+
+def test_home_near_without_an_edge_there_is_one_line(helsinki_network, tmp_path):
+    # (0, 0) is in the Gulf of Guinea: no edge of the Helsinki net within 300 m (edge positions
+    # come from the SUMO net's own geo-projection)
+    cp = run_kerb("simulate", "drives", "--vehicle", "v", "--out", str(tmp_path / "x"), "--home-near", "0,0",
+                  "--home-radius-m", "300", db=helsinki_network)
+    assert cp.returncode == 2 and "Traceback" not in cp.stderr, cp.stderr
+    line = cp.stderr.strip().splitlines()[-1]
+    assert line.startswith("kerb: error: --home-near") and "no drivable edge within 300 m" in line
+    nearest_km = float(line.split("the nearest is ")[1].split(" m")[0]) / 1000
+    assert 6800 < nearest_km < 7200  # Helsinki is ~7,000 km from (0, 0): the geo-conversion is real
+    cp = run_kerb("simulate", "drives", "--vehicle", "v", "--out", str(tmp_path / "x"), "--home-near", "60.2",
+                  db=helsinki_network)
+    assert cp.returncode == 2 and "--home-near '60.2': expected 2 numbers" in cp.stderr
