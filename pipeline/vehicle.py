@@ -22,7 +22,8 @@ little-endian arrays. The header's and the index's ``kind`` says which payload f
     node moves to its child of that segment; where there is none (the driver left the stored
     route, or started mid-route) it re-anchors on the node of that segment whose path agrees
     with the longest tail of the prefix (the route store's back-off), and where no stored route
-    passes the segment the segment's Markov fallback threshold answers. Then
+    passes the segment the segment's Markov fallback threshold answers while the trip keeps its
+    node (the next stored segment continues from it). Then
     ``x = 1 if c <= 0 else clamp((E - a)/c, 0, 1)``, which never plans more than the energy left
     (``x·c <= E - a`` and ``a >= 0``).
 
@@ -279,21 +280,25 @@ class VehicleSchedule:
         prefix = list(prefix)
         last = self._last
         if last is not None and len(last[0]) == len(prefix) - 1 and last[0] == prefix[:-1]:
-            node = self._step(last[1], prefix, len(prefix) - 1)  # the car's usual call: one more segment
+            state, node = self._step(last[1], prefix, len(prefix) - 1)  # the car's usual call: one more segment
         else:
-            node = -1
+            state = node = -1
             for k in range(len(prefix)):
-                node = self._step(node, prefix, k)
-        self._last = (prefix, node)
+                state, node = self._step(state, prefix, k)
+        self._last = (prefix, state)
         return self._answer(node, segment, remaining_kwh, h)
 
-    def _step(self, node: int | None, prefix, k: int) -> int | None:
-        """Trie node after entering ``prefix[k]`` from ``node``: its child, else the anchor."""
-        if node is not None:
-            nxt = self._t["child"].get((node, prefix[k]))
+    def _step(self, state: int | None, prefix, k: int) -> tuple[int | None, int | None]:
+        """(state, node) after entering ``prefix[k]`` from trie node ``state``: its child, else
+        the anchor. A segment no stored route passes (node None: a connector the matcher left
+        out between two pieces of a trip, or a short detour) keeps the state, so that the trip
+        goes on from the node it had reached when it comes back to a stored route."""
+        if state is not None:
+            nxt = self._t["child"].get((state, prefix[k]))
             if nxt is not None:
-                return nxt
-        return self._anchor(prefix, k)
+                return nxt, nxt
+        node = self._anchor(prefix, k)
+        return (state if node is None else node), node
 
     def _anchor(self, prefix, k: int) -> int | None:
         """Where ``prefix[:k + 1]`` left the trie: the node of ``prefix[k]`` whose path agrees
@@ -370,7 +375,8 @@ class Trip:
     def __init__(self, schedule: VehicleSchedule):
         self.schedule = schedule
         self.prefix: list[str] = []
-        self._node: int | None = -1
+        self._state: int | None = -1   # trie node the trip goes on from (kept across unknown segments)
+        self._node: int | None = -1    # trie node of the segment entered last (None: off the routes)
 
     def enter(self, segment: str, remaining_kwh: float, hour: int | None = None) -> Decision:
         """The car enters ``segment`` with ``remaining_kwh`` of the budget left: its decision.
@@ -383,9 +389,7 @@ class Trip:
         prefix = self.prefix
         if not prefix or prefix[-1] != segment:
             prefix.append(segment)
-            node = self._node
-            nxt = sched._t["child"].get((node, segment)) if node is not None else None
-            self._node = nxt if nxt is not None else sched._anchor(prefix, len(prefix) - 1)
+            self._state, self._node = sched._step(self._state, prefix, len(prefix) - 1)
         # the hot path: a plain int hour in range needs no checking
         h = hour if type(hour) is int and 0 <= hour < sched.hours else sched._hour(hour)
         return sched._answer(self._node, segment, remaining_kwh, h)

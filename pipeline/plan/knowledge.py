@@ -68,6 +68,10 @@ class PlanKnowledge:
     density_known: dict[str, np.ndarray] = field(default_factory=dict)
     #: Segment -> NOx (mg) of one petrol traversal (``segment_exhaust``; :meth:`nox` fills gaps).
     exhaust: dict[str, float] = field(default_factory=dict)
+    #: Routes since ignition for the policy's trie: the pieces of one trip joined in time order
+    #: (:func:`whole_trips`); none = :attr:`routes`. A trip the matcher broke at a gap is several
+    #: routes of the store, but one trip for the car, whose prefix runs on across the gap.
+    trip_routes: list[tuple[str, tuple[str, ...], float]] | None = None
     _index: RouteIndex | None = field(default=None, repr=False)
 
     @property
@@ -166,6 +170,30 @@ def _hourly(con, table: str, column: str) -> tuple[dict[str, np.ndarray], dict[s
     return out, known
 
 
+def whole_trips(pieces) -> list:
+    """The matched pieces of each trip joined in time order (consecutive repeats collapsed), one
+    :class:`pipeline.constructs.route.DrivenTrip` per trip, oldest first: what the car drives
+    between ignition and stop, whatever gaps the matcher found."""
+    from pipeline.constructs.route import DrivenTrip
+
+    by: dict[str, list] = {}
+    for p in pieces:
+        by.setdefault(p.trip_id, []).append(p)
+    out = []
+    for tid, ps in by.items():
+        segs = [s for p in ps for s in p.segments]
+        segs = [s for i, s in enumerate(segs) if i == 0 or segs[i - 1] != s]
+        out.append(DrivenTrip(ps[0].vehicle_id, tid, 0, segs, ps[0].t_start, ps[-1].t_end))
+    return out
+
+
+def trip_routes(pieces) -> list[tuple[str, tuple[str, ...], float]]:
+    """Route store rows of :func:`whole_trips` (the policy's trie)."""
+    from pipeline.mine.routes import build_store
+
+    return [(str(r), tuple(s), float(c)) for r, s, c in build_store(whole_trips(pieces)).as_tuples() if c > 0]
+
+
 def build(con, vehicle: str, routes, energy: pd.DataFrame, allowance=None, markov=None,
           exhaust: dict[str, float] | None = None) -> PlanKnowledge:
     """The one builder: routes, an energy frame (``segment_id, mean_kwh, max_kwh``), the city's
@@ -208,8 +236,11 @@ def from_tables(con, vehicle: str, with_allowance: bool = True) -> PlanKnowledge
                                          [vehicle]).fetchall()}
         allowance = realisation_allowance(con, vehicle, ids) if ids else None
     from pipeline.mine.exhaust import exhaust_of
+    from pipeline.mine.routes import driven_trips
 
-    return build(con, vehicle, rows, en, allowance, markov, exhaust_of(con, vehicle))
+    k = build(con, vehicle, rows, en, allowance, markov, exhaust_of(con, vehicle))
+    k.trip_routes = trip_routes(driven_trips(con, vehicle)) or None
+    return k
 
 
 def from_trips(con, vehicle: str, train) -> PlanKnowledge:
@@ -240,5 +271,7 @@ def from_trips(con, vehicle: str, train) -> PlanKnowledge:
     markov = MarkovModel(count_transitions((p.segments for p in train), 1), 1)
     from pipeline.mine.exhaust import exhaust_from_trips
 
-    return build(con, vehicle, routes, en, realisation_allowance(con, vehicle, train_ids), markov,
-                 exhaust_from_trips(con, vehicle, train_ids))
+    k = build(con, vehicle, routes, en, realisation_allowance(con, vehicle, train_ids), markov,
+              exhaust_from_trips(con, vehicle, train_ids))
+    k.trip_routes = trip_routes(train) or None
+    return k

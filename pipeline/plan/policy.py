@@ -286,7 +286,7 @@ def build_policy(k: PlanKnowledge, weight: str = "ev_energy", cost: str = "max",
     if weight not in WEIGHTS:
         raise ValueError(f"unknown weight {weight!r} (known: {', '.join(WEIGHTS)})")
     wfun = WEIGHTS[weight]
-    trie = Trie.of(k.routes)
+    trie = Trie.of(k.trip_routes or k.routes)  # routes since ignition (pieces of a trip joined)
     c, r = segment_costs(k, trie.seg, cost, cost_scale, reserve_scale, reserve_share)
     c = _f32_up(c)
     prob = trie.prob()

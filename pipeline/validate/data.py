@@ -10,7 +10,6 @@ flows are the tables as mined (they describe the city, not the driver).
 
 from __future__ import annotations
 
-from collections import defaultdict
 
 import numpy as np
 import pandas as pd
@@ -19,7 +18,7 @@ from pipeline.errors import KerbError
 from pipeline.mine.routes import driven_trips
 from pipeline.network import sumo_route_for_segments
 from pipeline.plan.knowledge import PlanKnowledge as PlanData
-from pipeline.plan.knowledge import from_trips
+from pipeline.plan.knowledge import from_trips, whole_trips
 from pipeline.validate.replay import HeldOutTrip
 
 
@@ -54,18 +53,14 @@ def split_trips(con, vehicle: str, k: int) -> tuple[list, list]:
 def held_out_trips(con, pieces) -> tuple[list[HeldOutTrip], list[dict]]:
     """SUMO routes of the held-out trips (pieces of one trip joined in time order); trips whose
     route SUMO cannot drive are returned as skipped, with the reason."""
-    by_trip: dict[str, list] = defaultdict(list)
-    for p in pieces:
-        by_trip[p.trip_id].append(p)
     out, skipped = [], []
-    for tid, ps in by_trip.items():
-        segs = [s for p in ps for s in p.segments]
-        segs = [s for k, s in enumerate(segs) if k == 0 or segs[k - 1] != s]
+    for trip in whole_trips(pieces):
+        tid, segs = trip.trip_id, trip.segments
         edges = sumo_route_for_segments(con, segs)
         if len(edges) < 1:
             skipped.append({"trip_id": tid, "reason": "no SUMO edges for its segments"})
             continue
-        out.append(HeldOutTrip(tid, segs, edges, utc_hour(ps[0].t_start), ps[0].t_start))
+        out.append(HeldOutTrip(tid, segs, edges, utc_hour(trip.t_start), trip.t_start))
     return out, skipped
 
 
