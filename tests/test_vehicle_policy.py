@@ -201,3 +201,41 @@ def test_hours_on_two_processes_plan_the_same(shipped):
     _, _, pol, know, _ = shipped
     two = build_policy(know, workers=2)
     assert np.array_equal(two.a_exact, pol.a_exact) and np.array_equal(two.a_code, pol.a_code)
+
+
+def test_a_segment_on_no_stored_route_keeps_the_trip_node(shipped):
+    """A connector the matcher left out between two pieces of a trip (no stored route passes it)
+    is answered as unknown, and the trip goes on from the node it had reached: s6 → zz → s2 → s5
+    is the stored s6 → s2 → s5 (re-anchoring s2 on its one-segment tail would pick the more
+    driven s1 → s2 and then s1 → s2 → s5, another node with other thresholds)."""
+    from pipeline.vehicle import VehicleSchedule
+
+    _, info, pol, _, _ = shipped
+    car = VehicleSchedule.load(info["path"])
+    drive = ["s6", "zz", "s2", "s5"]
+    n = _node(pol, ["s6", "s2", "s5"])
+    assert n != _node(pol, ["s1", "s2", "s5"])
+    other = _node(pol, ["s1", "s2", "s5"])
+    differ = 0
+    for h in (0, 9, 17):
+        for E in np.linspace(0.0, 0.3, 31):
+            trip = car.trip()
+            for k, s in enumerate(drive):
+                d = trip.enter(s, float(E), h)
+                assert d == car.decision(s, float(E), h, drive[:k + 1])
+                assert d.source == ("unknown" if s == "zz" else "route")
+            assert d.x == _planner_x(pol, int(pol.a_code[n, h]), float(pol.cost[n]), float(E))
+            differ += d.x != _planner_x(pol, int(pol.a_code[other, h]), float(pol.cost[other]), float(E))
+    assert differ > 0  # the two nodes' answers differ somewhere, so the test tells them apart
+
+
+def test_the_trie_holds_whole_trips():
+    """Pieces of one trip are one route of the policy's trie (the car's prefix runs across the
+    matcher's gap), while the route store keeps them apart."""
+    from pipeline.constructs.route import DrivenTrip
+    from pipeline.plan.knowledge import trip_routes, whole_trips
+
+    pieces = [DrivenTrip("v", "t1", 0, ["a", "b"], None, None), DrivenTrip("v", "t1", 1, ["b", "c", "d"], None, None),
+              DrivenTrip("v", "t2", 0, ["a", "b"], None, None)]
+    assert [(t.trip_id, t.segments) for t in whole_trips(pieces)] == [("t1", ["a", "b", "c", "d"]), ("t2", ["a", "b"])]
+    assert sorted((s, c) for _, s, c in trip_routes(pieces)) == [(("a", "b"), 1.0), (("a", "b", "c", "d"), 1.0)]
