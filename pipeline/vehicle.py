@@ -225,8 +225,8 @@ class VehicleSchedule:
         return segment in self._t["fb"] or (-1, segment) in self._t["child"]
 
     def _hour(self, hour: int | None) -> int:
-        if hour is None:
-            return time.localtime().tm_hour
+        if hour is None:  # the thresholds are per UTC hour, as the density tables (and the car runtime)
+            return time.gmtime().tm_hour
         try:
             h = operator.index(hour)
         except TypeError:
@@ -246,7 +246,7 @@ class VehicleSchedule:
         remaining_kwh : float
             EV energy left of the trip's budget (kWh).
         hour : int, optional
-            Hour of day 0..23 (default: now, local time).
+            Hour of day 0..23, UTC as the export's thresholds (default: now, UTC).
         prefix : sequence of str, optional
             The segments driven since ignition, ending with ``segment`` (default: ``[segment]``,
             as if the trip started here). Only ``trie_policy`` files use it.
@@ -345,7 +345,7 @@ class VehicleSchedule:
         return self.decision(segment, remaining_kwh, hour, prefix).x
 
     def x(self, segment: str, remaining_kwh: float, hour: int | None = None) -> float:
-        """EV fraction on ``segment`` with ``remaining_kwh`` left, at ``hour`` (default: now, local),
+        """EV fraction on ``segment`` with ``remaining_kwh`` left, at ``hour`` (UTC; default: now),
         as if the trip started on ``segment`` (``prefix = [segment]``).
 
         Raises
