@@ -234,3 +234,13 @@ def test_missing_or_nan_max_energy_never_reaches_a_plan():
     assert np.isfinite(d.energy(["r5", "nowhere"], "max")).all()
     # None-Opt's fraction stays a share of the budget (min(1, E / NaN) would be 1: all electric).
     assert decide_fraction("none_opt", d, Context("r1", ["r1"], 0.01, 12)) < 0.5
+
+
+def test_safety_net_guards_robust_and_the_shipped_policy():
+    from pipeline.validate.stage import guarded_strategies
+
+    names = ["shipped", "none_opt", "robust", "average"]
+    assert guarded_strategies(names, guard=False, robust_net=True) == {"robust", "shipped"}
+    assert guarded_strategies(["average"], guard=False, robust_net=True) == set()
+    assert guarded_strategies(names, guard=True, robust_net=True) == set(names)
+    assert guarded_strategies(names, guard=False, robust_net=False) is False

@@ -297,7 +297,7 @@ figure{{margin:1em 0}} img{{max-width:100%}} figcaption{{font-size:13px;color:#4
 {first}
 <h2>How this was measured</h2>
 <p>{out['held_out_trips']} held-out trips (newest; planner trained on {out['training_trips']} older trips) replayed
-in SUMO with pedestrians, budget {budget:g} kWh per trip (budget guard for every strategy {'on' if out.get('guard') else 'off'}; Robust's safety net {'on' if out.get('robust_net') else 'off'}), {len(out['strategies'])} strategies re-planning at every
+in SUMO with pedestrians, budget {budget:g} kWh per trip (budget guard for every strategy {'on' if out.get('guard') else 'off'}; safety net for Robust and the shipped policy {'on' if out.get('robust_net') else 'off'}), {len(out['strategies'])} strategies re-planning at every
 segment entry; {out['runs']} runs ({out['runs_failed']} failed, {out['runs_not_arrived']} not arrived). Replay speed
 {rp.get('sim_s_per_wall_s')} simulated s per wall s ({rp.get('simulated_s', 0):.0f} s simulated).</p>
 <h2>Strategies</h2>{_table(out)}

@@ -55,6 +55,22 @@ def _route_trips(con, pdata, hour: int, strategies: list[str]) -> list[HeldOutTr
     return out
 
 
+#: Strategies the safety net guards when ``robust_net`` is on: Robust (under its reserve) and the
+#: shipped policy, because the car runtime itself stops EV once the trip's energy is spent
+#: (:mod:`pipeline.car`), so validating the file "as on the car" includes that guard.
+SAFETY_NET = ("robust", "shipped")
+
+
+def guarded_strategies(names, guard: bool, robust_net: bool) -> set[str] | bool:
+    """Which replayed strategies run under the budget guard: all with ``guard``, else the
+    :data:`SAFETY_NET` ones among ``names`` with ``robust_net``, else none (False)."""
+    if guard:
+        return set(names)
+    if robust_net:
+        return {n for n in SAFETY_NET if n in names}
+    return False
+
+
 def _checks(summary: pd.DataFrame, seg: pd.DataFrame, budget: float) -> dict:
     """The paper's qualitative results, measured (each with the numbers behind it)."""
     held = summary[~summary["trip_id"].str.startswith(ROUTE_PREFIX)]
@@ -127,8 +143,9 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
         = the plans as they are, so that overruns show how well each strategy keeps its budget
         by itself.
     robust_net : bool
-        The same guard for Robust alone, as a final safety net under its reserve (how often it
-        acted, and the planned EV metres it cut, are reported: ``guard_cuts``).
+        The same guard for Robust and the shipped policy only (:data:`SAFETY_NET`), as a final
+        safety net under their reserves; the car runtime applies it too (how often it acted, and
+        the planned EV metres it cut, are reported: ``guard_cuts``).
     weight : str
         The shipped policy's weight (:data:`pipeline.plan.knowledge.WEIGHTS`: ``ev_energy``,
         the paper's d_s·ē_s, or ``exhaust``, d_s × the segment's petrol NOx).
@@ -206,7 +223,7 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
             runs, persons, facts = replay_runs(
                 net, todo + routes, run_names, index, decide, budget_kwh=budget_kwh, seed=seed, work_dir=Path(tmp),
                 density_of=density_of, walker_weight=walker_weight, walker_scale=walker_scale,
-                walker_cap=walker_cap, guard=set(names) if guard else ({"robust"} if robust_net else False),
+                walker_cap=walker_cap, guard=guarded_strategies(names, guard, robust_net),
                 progress=lambda: next(bar, None), on_run=hind.on_run if hind is not None else None)
         wall = time.perf_counter() - w0
         segs = [segment_table(r, density_of, persons) for r in runs]
