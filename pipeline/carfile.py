@@ -37,7 +37,7 @@ except ImportError:  # pragma: no cover
 
 MAGIC = b"KERB-SCHEDULE\n"
 FORMAT = "kerb-vehicle-schedule"
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3  # 3: trie_policy layout 3 (one shared segment table, profile-coded thresholds)
 HOURS = 24
 MAX_HEADER_BYTES = 64 * 1024
 MAX_PAYLOAD_BYTES = 32 * 1024 * 1024

@@ -31,6 +31,8 @@ import numpy as np
 from pipeline.db import db_files, stage_run, table_exists
 from pipeline.errors import KerbError
 from pipeline import carfile
+from pipeline.payload import BLOCKS, LAYOUT  # the blocks' reader, and its layout (3)
+from pipeline.packing import encode_ids, encode_profiles, put_uint, table_order
 from pipeline.safeio import check_id, check_target
 
 HOURS = 24
@@ -77,7 +79,7 @@ def _body(index: dict, arrays: bytes, sections: dict[str, bytes] | None) -> byte
 
 
 def _geometry(con, segments) -> dict[str, bytes] | None:
-    """#18 hook: the geometry section of the segments a policy covers (+ successors)."""
+    """#18 hook: the geometry section of the segments a policy covers (+ successors), names inline."""
     if not table_exists(con, "segments"):
         return None
     from pipeline.car.geometry import encode as encode_geometry
@@ -90,25 +92,62 @@ def _geometry(con, segments) -> dict[str, bytes] | None:
 POLICY = "policy"
 
 
-def policy_payload(policy, sections: dict[str, bytes] | None = None) -> tuple[bytes, str, int]:
-    """The uncompressed ``trie_policy`` payload of a :class:`pipeline.plan.policy.Policy`, its kind
-    and the number of segments it knows."""
+def _uints(values) -> bytes:
+    out = bytearray()
+    for v in values:
+        put_uint(out, int(v))
+    return bytes(out)
+
+
+def _cost_mode(policy) -> str:
+    """``segment`` when c_n depends on the node's segment alone (the policy's rule): the block then
+    holds one float32 per segment, at its first node; else ``node`` (one per node)."""
+    seen: dict[str, float] = {}
+    cost = policy.cost.astype("<f4")
+    same = all(seen.setdefault(s, c) == c for s, c in zip(policy.trie.seg, cost.tolist()))
+    return "segment" if same else "node"
+
+
+def _node_costs(policy) -> np.ndarray:
+    cost = policy.cost.astype("<f4")
+    if _cost_mode(policy) == "node":
+        return cost
+    first = dict.fromkeys(policy.trie.seg)
+    for k in range(len(cost) - 1, -1, -1):  # the first node of each segment, in node order
+        first[policy.trie.seg[k]] = k
+    return cost[sorted(first.values())]
+
+
+def policy_payload(policy, geometry=None) -> tuple[bytes, str, int, dict[str, int]]:
+    """The uncompressed ``trie_policy`` payload of a :class:`pipeline.plan.policy.Policy`, its kind,
+    the number of segments in its table and each block's / section's uncompressed bytes.
+
+    ``geometry`` is :func:`pipeline.car.geometry.collect`'s ``(ids, lines, successors)``: its
+    segments join the one table every block refers to by index, and the section stores indices.
+    """
     trie = policy.trie
-    segments = sorted(set(trie.seg) | set(policy.fb_segments))
-    pos = {s: k for k, s in enumerate(segments)}
+    table = table_order(set(policy_segments(policy)) | set(geometry[0] if geometry else ()))
+    pos = {s: k for k, s in enumerate(table)}
     n, m = len(trie.seg), len(policy.fb_segments)
     node = np.arange(n)
     up = np.where(np.asarray(trie.parent, dtype=np.int64) < 0, node + 1, node - np.asarray(trie.parent))
-    index = {"kind": "trie_policy", "hours": HOURS, "segments": segments, "nodes": n, "fallback": m,
-             "quantum_kwh": policy.quantum_kwh}
-    arrays = b"".join([
-        np.array([pos[s] for s in trie.seg], dtype="<u4").tobytes(), up.astype("<u4").tobytes(),
-        policy.cost.astype("<f4").tobytes(),
-        np.minimum(np.round(np.asarray(trie.count, float)), 2**32 - 1).astype("<u4").tobytes(),
-        policy.a_code.astype("<u2").tobytes(),
-        np.array([pos[s] for s in policy.fb_segments], dtype="<u4").tobytes(),
-        policy.fb_cost.astype("<f4").tobytes(), policy.fb_code.astype("<u2").tobytes()])
-    return _body(index, arrays, sections), "trie_policy", len(segments)
+    blocks = {
+        "segments": encode_ids(table),
+        "node_seg": _uints(pos[s] for s in trie.seg), "node_up": _uints(up),
+        "node_cost": _node_costs(policy).tobytes(),
+        "node_count": _uints(np.minimum(np.round(np.asarray(trie.count, float)), 2**32 - 1)),
+        "node_a": encode_profiles(policy.a_code, HOURS),
+        "fb_seg": _uints(pos[s] for s in policy.fb_segments), "fb_cost": policy.fb_cost.astype("<f4").tobytes(),
+        "fb_a": encode_profiles(policy.fb_code, HOURS)}
+    index = {"kind": "trie_policy", "layout": LAYOUT, "hours": HOURS, "segments": len(table), "nodes": n,
+             "fallback": m, "quantum_kwh": policy.quantum_kwh, "node_cost": _cost_mode(policy), "blocks": [[k, len(blocks[k])] for k in BLOCKS]}
+    sections = None
+    if geometry:
+        from pipeline.car.geometry import encode_lines
+
+        sections = {"geometry": encode_lines(*geometry, table=pos)}
+    sizes = {k: len(b) for k, b in {**blocks, **(sections or {})}.items()}
+    return _body(index, b"".join(blocks[k] for k in BLOCKS), sections), "trie_policy", len(table), sizes
 
 
 def policy_segments(policy) -> list[str]:
@@ -144,8 +183,12 @@ def export_knowledge(con, knowledge, out: str | os.PathLike, key=None, valid_day
     from pipeline.plan.policy import build_policy
 
     pol = build_policy(knowledge, **policy_options)
-    sections = _geometry(con, policy_segments(pol))
-    body, kind, n_seg = policy_payload(pol, sections)
+    geometry = None
+    if table_exists(con, "segments"):
+        from pipeline.car.geometry import collect
+
+        geometry = collect(con, policy_segments(pol))
+    body, kind, n_seg, sizes = policy_payload(pol, geometry)
     fields = {"vehicle_id": knowledge.vehicle, "network_fingerprint": network_fingerprint(con), "problem": POLICY,
               "energy": pol.params["cost"], "n_origins": n_seg, "kind": kind, "version": version,
               "x_formula": "x = 1 if c <= 0 else clamp((E - a) / c, 0, 1)",
@@ -159,8 +202,9 @@ def export_knowledge(con, knowledge, out: str | os.PathLike, key=None, valid_day
             "quantum_kwh": pol.quantum_kwh, "policy": pol.params, "payload_bytes": header["payload_bytes"],
             "network_fingerprint": header["network_fingerprint"], "payload_sha256": header["payload_sha256"],
             "version": version, "key_id": header["key_id"], "signed": header["key_id"] is not None,
-            "expires_at": header["expires_at"],
-            "geometry_bytes": len((sections or {}).get("geometry", b""))}
+            "expires_at": header["expires_at"], "payload_uncompressed_bytes": len(body),
+            "geometry_bytes": sizes.get("geometry", 0), "geometry_segments": len(geometry[0]) if geometry else 0,
+            "block_bytes": sizes}
 
 
 def _next_version(con, vehicle: str, out: Path) -> int:

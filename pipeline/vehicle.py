@@ -13,11 +13,13 @@ little-endian arrays. The header's and the index's ``kind`` says which payload f
     ``c[O*H]`` (row-major: origin, then hour); ``x = 1 if c <= 0 else clamp((E - a)/c, 0, 1)``.
 
 ``trie_policy`` (the adaptive budget-safe policy, :mod:`pipeline.plan.policy`; the default)
-    index ``{"kind": "trie_policy", "hours": H, "segments": [...], "nodes": N, "fallback": M,
-    "quantum_kwh": q}``; then ``node_seg`` uint32[N] (index into ``segments``), ``node_up``
-    uint32[N] (n - parent, n + 1 for a first segment), ``node_cost`` float32[N] (c_n kWh),
-    ``node_count`` uint32[N] (routes driven through the node), ``node_a`` uint16[N*H] (threshold a_n in units of q, 65535 = never electric), and the Markov
-    fallback ``fb_seg`` uint32[M], ``fb_cost`` float32[M], ``fb_a`` uint16[M*H]. The car keeps
+    index ``{"kind": "trie_policy", "layout": 3, "hours": H, "segments": S, "nodes": N,
+    "fallback": M, "quantum_kwh": q, "blocks": [[name, bytes], ...]}``; then the blocks
+    :mod:`pipeline.payload` reads: one segment-id table (S ids, which every block and the
+    ``geometry`` section refer to by index, :attr:`VehicleSchedule.segments`), the trie nodes
+    (segment index, n - parent, c_n float32, route count), their thresholds a_n (N x H codes
+    in units of q, 65535 = never electric, stored as hourly profiles) and the Markov fallback
+    (segment index, cost, M x H codes). The car keeps
     the segments driven since ignition (the *prefix*) and its trie node: entering a segment, the
     node moves to its child of that segment; where there is none (the driver left the stored
     route, or started mid-route) it re-anchors on the node of that segment whose path agrees
@@ -42,6 +44,7 @@ from typing import NamedTuple
 
 from pipeline import carfile
 from pipeline.carfile import HEADER_KEYS, MAGIC, SCHEMA_VERSION, ScheduleFileError, header_digest  # noqa: F401
+from pipeline.payload import read_policy
 
 
 #: uint16 threshold code of "never electric" in ``trie_policy`` payloads.
@@ -139,6 +142,7 @@ class VehicleSchedule:
         self.hours = int(header["hours"])
         self._t = table
         self.sections: dict[str, bytes] = {}   # name -> bytes of the payload's extra sections
+        self.segments: list[str] | None = None  # trie_policy: the shared segment table (geometry.decode)
 
     @classmethod
     def load(cls, path, public_key=None, state: dict | None = None, vehicle_id: str | None = None,
@@ -188,21 +192,15 @@ class VehicleSchedule:
             raise ScheduleFileError(f"{path}: payload longer than its index says")
         sched = cls(header, table, kind)
         sched.sections = sections
+        if kind == "trie_policy":  # the table the geometry section's indices refer to
+            sched.segments = table["segments"]
         return sched
 
     @staticmethod
     def _parse_policy(index: dict, body: memoryview, off: int, H: int, path) -> tuple[dict, int]:
-        segs, N, M = index["segments"], int(index["nodes"]), int(index["fallback"])
-        seg, off = _arr("I", body, N, off)
-        up, off = _arr("I", body, N, off)
-        cost, off = _arr("f", body, N, off)
-        count, off = _arr("I", body, N, off)
-        a, off = _arr("H", body, N * H, off)
-        fseg, off = _arr("I", body, M, off)
-        fcost, off = _arr("f", body, M, off)
-        fa, off = _arr("H", body, M * H, off)
-        if any(i >= len(segs) for i in seg) or any(i >= len(segs) for i in fseg):
-            raise ScheduleFileError(f"{path}: payload names a segment outside its table")
+        blk, off = read_policy(index, body, off, H, path)
+        segs, seg, up, count = blk["segments"], blk["node_seg"], blk["node_up"], blk["node_count"]
+        N, M = len(seg), len(blk["fb_seg"])
         child: dict[tuple[int, str], int] = {}
         parent = [k - up[k] for k in range(N)]
         names = [segs[i] for i in seg]
@@ -214,9 +212,10 @@ class VehicleSchedule:
             at.setdefault(names[k], []).append(k)
         for nodes in at.values():  # anchoring prefers the most driven node
             nodes.sort(key=lambda k: (-count[k], k))
-        fallback = {segs[fseg[j]]: j for j in range(M)}
-        return {"child": child, "parent": parent, "name": names, "at": at, "cost": cost, "a": a,
-                "fb": fallback, "fb_cost": fcost, "fb_a": fa, "q": float(index["quantum_kwh"]), "H": H}, off
+        fallback = {segs[blk["fb_seg"][j]]: j for j in range(M)}
+        return {"child": child, "parent": parent, "name": names, "at": at, "cost": blk["node_cost"],
+                "a": blk["node_a"], "fb": fallback, "fb_cost": blk["fb_cost"], "fb_a": blk["fb_a"],
+                "q": float(index["quantum_kwh"]), "H": H, "segments": segs}, off
 
     def __contains__(self, segment: str) -> bool:
         if self.kind == "closed_form":

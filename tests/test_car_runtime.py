@@ -312,7 +312,7 @@ def test_export_carries_the_geometry_of_the_plan(world):
 
     sched = VehicleSchedule.load(world["export"])
     assert sched.kind == "trie_policy"
-    geo = decode(sched.sections["geometry"])
+    geo = decode(sched.sections["geometry"], sched.segments)
     driven = set(world["truth"]["segment_id"])
     assert driven <= set(geo.ids)
     con = connect(world["db"], read_only=True)

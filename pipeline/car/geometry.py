@@ -6,9 +6,11 @@ writes them; :func:`decode` (car side, standard library only) reads them back.
 
 Section layout (``zlib`` of)::
 
-    b"KGEO" version(1 byte)
-    varint n, then n JSON bytes    {"lat0", "lon0", "q": quantum_m, "n": segments}
-    varint n, then n UTF-8 bytes   segment ids joined by "\\n" (encoded order)
+    b"KGEO" version(1 byte, 2)
+    varint n, then n JSON bytes    {"lat0", "lon0", "q": quantum_m, "n": segments, "ids": "inline"|"table"}
+    "inline": varint n, then n UTF-8 bytes   segment ids joined by "\\n" (encoded order)
+    "table":  per segment a zigzag-varint delta of its index in the export's segment table
+              (:mod:`pipeline.packing`, shared with the policy: the ids are stored once)
     per segment                    varint vertex count, then zigzag-varint deltas of the
                                    quantised (x, y) of every vertex (from the previous vertex
                                    written, across segments: neighbours share end points)
@@ -29,8 +31,11 @@ import math
 import zlib
 from dataclasses import dataclass
 
+from pipeline.packing import PackError, Reader, put_int, put_uint
+
 MAGIC = b"KGEO"
-VERSION = 1
+#: 2: ids either inline or indices into the export's shared segment table (``"ids"`` in meta).
+VERSION = 2
 #: Earth radius of the local frame (m; the WGS84 mean radius).
 EARTH_R = 6_371_008.8
 #: Decompressed size cap (bytes): a section never inflates past it (a crafted one cannot
@@ -40,52 +45,6 @@ MAX_INFLATED = 16 << 20
 
 class GeometryError(ValueError):
     """The geometry section is missing, truncated or malformed."""
-
-
-# -- varints -----------------------------------------------------------------------------
-
-def _put(out: bytearray, v: int) -> None:
-    while v >= 0x80:
-        out.append((v & 0x7F) | 0x80)
-        v >>= 7
-    out.append(v)
-
-
-def _zz(v: int) -> int:
-    return (v << 1) if v >= 0 else ((-v << 1) - 1)
-
-
-def _unzz(v: int) -> int:
-    return (v >> 1) if not v & 1 else -((v + 1) >> 1)
-
-
-class _Reader:
-    def __init__(self, buf: bytes):
-        self.buf, self.pos = buf, 0
-
-    def uint(self) -> int:
-        v = shift = 0
-        buf, pos = self.buf, self.pos
-        while True:
-            if pos >= len(buf):
-                raise GeometryError("geometry section truncated")
-            b = buf[pos]
-            pos += 1
-            v |= (b & 0x7F) << shift
-            if b < 0x80:
-                break
-            shift += 7
-            if shift > 63:
-                raise GeometryError("geometry section: varint too long")
-        self.pos = pos
-        return v
-
-    def bytes(self, n: int) -> bytes:
-        if self.pos + n > len(self.buf):
-            raise GeometryError("geometry section truncated")
-        b = self.buf[self.pos:self.pos + n]
-        self.pos += n
-        return b
 
 
 # -- the decoded geometry ----------------------------------------------------------------
@@ -142,7 +101,7 @@ def local_frame(lat0: float, lon0: float):
 # -- encode / decode ---------------------------------------------------------------------
 
 def encode_lines(ids: list[str], lines_wgs84: list[list[tuple[float, float]]], succ: dict[str, list[str]],
-                 quantum_m: float = 0.5) -> bytes:
+                 quantum_m: float = 0.5, table: dict[str, int] | None = None) -> bytes:
     """Encode polylines given as ``[(lon, lat), ...]`` per segment (pure Python).
 
     Parameters
@@ -153,6 +112,9 @@ def encode_lines(ids: list[str], lines_wgs84: list[list[tuple[float, float]]], s
         segment_id -> successor ids (those not in ``ids`` are dropped).
     quantum_m : float
         Coordinate resolution (m).
+    table : dict, optional
+        segment_id -> index in the export's shared segment table: the section then stores
+        indices, not names (:func:`decode` needs the table back). Default: names inline.
 
     Returns
     -------
@@ -172,39 +134,60 @@ def encode_lines(ids: list[str], lines_wgs84: list[list[tuple[float, float]]], s
     pos = {s: i for i, s in enumerate(ids)}
     out = bytearray(MAGIC)
     out.append(VERSION)
-    meta = json.dumps({"lat0": lat0, "lon0": lon0, "q": quantum_m, "n": len(ids)}, separators=(",", ":")).encode()
-    _put(out, len(meta))
+    meta = json.dumps({"lat0": lat0, "lon0": lon0, "q": quantum_m, "n": len(ids),
+                       "ids": "inline" if table is None else "table"}, separators=(",", ":")).encode()
+    put_uint(out, len(meta))
     out += meta
-    names = "\n".join(ids).encode()
-    _put(out, len(names))
-    out += names
+    if table is None:
+        names = "\n".join(ids).encode()
+        put_uint(out, len(names))
+        out += names
+    else:
+        prev = 0
+        for s in ids:
+            put_int(out, table[s] - prev)
+            prev = table[s]
     px = py = 0
     for ln in lines_wgs84:
-        _put(out, len(ln))
+        put_uint(out, len(ln))
         for lon, lat in ln:
             x, y = proj(lat, lon)
             qx, qy = round(x / quantum_m), round(y / quantum_m)
-            _put(out, _zz(qx - px))
-            _put(out, _zz(qy - py))
+            put_int(out, qx - px)
+            put_int(out, qy - py)
             px, py = qx, qy
     for i, s in enumerate(ids):
         nxt = sorted({pos[t] for t in succ.get(s, ()) if t in pos})
-        _put(out, len(nxt))
+        put_uint(out, len(nxt))
         prev = i
         for j in nxt:
-            _put(out, _zz(j - prev))
+            put_int(out, j - prev)
             prev = j
     return zlib.compress(bytes(out), 9)
 
 
-def decode(data: bytes) -> Geometry:
+def decode(data: bytes, table: list[str] | None = None) -> Geometry:
     """Read a geometry section (standard library only).
+
+    Parameters
+    ----------
+    data : bytes
+    table : list of str, optional
+        The export's segment table (:attr:`pipeline.vehicle.VehicleSchedule.segments`), needed
+        by a section that stores indices into it.
 
     Raises
     ------
     GeometryError
         Not a section, an unknown version, truncated or inconsistent.
     """
+    try:
+        return _decode(data, table)
+    except PackError as e:
+        raise GeometryError(str(e)) from None
+
+
+def _decode(data: bytes, table: list[str] | None) -> Geometry:
     try:
         d = zlib.decompressobj()
         raw = d.decompress(data, MAX_INFLATED)
@@ -216,19 +199,34 @@ def decode(data: bytes) -> Geometry:
         raise GeometryError("not a geometry section (bad magic)")
     if len(raw) < 5 or raw[4] != VERSION:
         raise GeometryError(f"geometry section version {raw[4] if len(raw) > 4 else None!r} not supported")
-    r = _Reader(raw)
-    r.pos = 5
+    r = Reader(raw, 5, what="geometry section")
     try:
         meta = json.loads(r.bytes(r.uint()))
         lat0, lon0, q, n = float(meta["lat0"]), float(meta["lon0"]), float(meta["q"]), int(meta["n"])
+        mode = meta["ids"]
     except (ValueError, KeyError, TypeError) as e:
         raise GeometryError(f"geometry section: bad meta ({e})") from None
-    if not (math.isfinite(lat0) and math.isfinite(lon0) and q > 0 and -90 < lat0 < 90) or n < 0:
+    if not (math.isfinite(lat0) and math.isfinite(lon0) and q > 0 and -90 < lat0 < 90) or not 0 <= n <= len(raw):
         raise GeometryError("geometry section: meta out of range")
-    names = r.bytes(r.uint()).decode("utf-8", errors="strict")
-    ids = names.split("\n") if n else []
-    if len(ids) != n:
-        raise GeometryError(f"geometry section: {len(ids)} ids for {n} segments")
+    if mode == "inline":
+        try:
+            names = r.bytes(r.uint()).decode("utf-8", errors="strict")
+        except UnicodeDecodeError:
+            raise GeometryError("geometry section: ids are not UTF-8") from None
+        ids = names.split("\n") if n else []
+    elif mode == "table":
+        if table is None:
+            raise GeometryError("geometry section refers to the export's segment table, none given")
+        ids, k = [], 0
+        for _ in range(n):
+            k += r.int()
+            if not 0 <= k < len(table):
+                raise GeometryError(f"geometry section: segment index {k} outside the table of {len(table)}")
+            ids.append(table[k])
+    else:
+        raise GeometryError(f"geometry section: unknown id mode {str(mode)[:20]!r}")
+    if len(ids) != n or len(set(ids)) != n:
+        raise GeometryError(f"geometry section: {len(set(ids))} distinct ids for {n} segments")
     lines: list[list[tuple[float, float]]] = []
     px = py = 0
     for _ in range(n):
@@ -237,43 +235,28 @@ def decode(data: bytes) -> Geometry:
             raise GeometryError(f"geometry section: a segment with {k} vertices")
         ln = []
         for _ in range(k):
-            px += _unzz(r.uint())
-            py += _unzz(r.uint())
+            px += r.int()
+            py += r.int()
             ln.append((px * q, py * q))
         lines.append(ln)
     succ: list[tuple[int, ...]] = []
     for i in range(n):
-        k = r.uint()
+        k = r.count(n)
         prev, nxt = i, []
         for _ in range(k):
-            prev += _unzz(r.uint())
+            prev += r.int()
             if not 0 <= prev < n:
                 raise GeometryError(f"geometry section: successor index {prev} out of range")
             nxt.append(prev)
         succ.append(tuple(nxt))
-    if r.pos != len(raw):
-        raise GeometryError(f"geometry section: {len(raw) - r.pos} unexpected trailing bytes")
+    r.done()
     return Geometry(ids, lines, succ, lat0, lon0, q)
 
 
-def encode(con, segment_ids, quantum_m: float = 0.5, with_successors: bool = True) -> bytes:
-    """The section for ``segment_ids`` (and their successors) from a kerb database.
-
-    Parameters
-    ----------
-    con : duckdb.DuckDBPyConnection
-        With ``segments`` (WKB WGS84 ``geometry``) and ``segment_successors``.
-    segment_ids : iterable of str
-        The segments the plan covers.
-    quantum_m : float
-    with_successors : bool
-        Add every successor of a covered segment (the car sees itself leave the plan).
-
-    Returns
-    -------
-    bytes
-        Empty when none of the segments has a geometry (nothing for the car to locate itself on).
-    """
+def collect(con, segment_ids, with_successors: bool = True):
+    """``(ids, lines, successors)`` of ``segment_ids`` (and their successors) from a kerb
+    database, ids in chain order (small deltas), lines as ``[(lon, lat), ...]``; None when
+    none of them has a geometry (a synthetic network: nothing to locate the car on)."""
     import shapely  # server side only: the car needs nothing but decode()
 
     want = sorted(set(segment_ids))
@@ -289,14 +272,42 @@ def encode(con, segment_ids, quantum_m: float = 0.5, with_successors: bool = Tru
     all_succ = con.execute(succ_sql, [ids]).fetchall()
     rows = [r for r in rows if r[1] is not None]  # a table without geometry (a synthetic network)
     if not rows:
-        return b""
+        return None
     order = [r[0] for r in rows]
     geoms = shapely.from_wkb([bytes(r[1]) for r in rows])
     lines = [[(float(x), float(y)) for x, y in shapely.get_coordinates(g)] for g in geoms]
     succ: dict[str, list[str]] = {}
     for a, b in all_succ:
         succ.setdefault(a, []).append(b)
-    return encode_lines(_chain_order(order, succ), _reorder(order, lines, succ), succ, quantum_m)
+    return _chain_order(order, succ), _reorder(order, lines, succ), succ
+
+
+def encode(con, segment_ids, quantum_m: float = 0.5, with_successors: bool = True,
+           table: dict[str, int] | None = None) -> bytes:
+    """The section for ``segment_ids`` (and their successors) from a kerb database.
+
+    Parameters
+    ----------
+    con : duckdb.DuckDBPyConnection
+        With ``segments`` (WKB WGS84 ``geometry``) and ``segment_successors``.
+    segment_ids : iterable of str
+        The segments the plan covers.
+    quantum_m : float
+    with_successors : bool
+        Add every successor of a covered segment (the car sees itself leave the plan).
+    table : dict, optional
+        See :func:`encode_lines` (must hold every segment :func:`collect` returns).
+
+    Returns
+    -------
+    bytes
+        Empty when none of the segments has a geometry (nothing for the car to locate itself on).
+    """
+    got = collect(con, segment_ids, with_successors)
+    if got is None:
+        return b""
+    ids, lines, succ = got
+    return encode_lines(ids, lines, succ, quantum_m, table)
 
 
 def _chain_order(ids: list[str], succ: dict[str, list[str]]) -> list[str]:

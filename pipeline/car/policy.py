@@ -113,7 +113,7 @@ def load_policy(path, public_key=None, state=None, budget_kwh: float | None = No
     if not raw:
         raise PolicyError(f"{path}: the export has no geometry section (re-export with this kerb)")
     try:
-        geo = decode(raw)
+        geo = decode(raw, getattr(sched, "segments", None))  # indices into the shared segment table
     except GeometryError as e:
         raise PolicyError(f"{path}: {e}") from None
     b = _budget(header, sched)

@@ -1,0 +1,231 @@
+"""Compact, bounded binary blocks of the vehicle export (standard library only; the car imports it).
+
+* varints (LEB128) and zigzag signed varints, read by :class:`Reader` with a bounds check on
+  every byte, so a truncated or crafted block is one :class:`PackError`, never an IndexError;
+* the **segment-id table** every payload section refers to by index (:func:`encode_ids`,
+  :func:`decode_ids`). kerb's ids are ``way:u-v:part`` (OSM way, from node, to node, piece):
+  those are stored as four integer columns (way delta from the previous id, from-node delta
+  from the previous from-node, to-node delta from its from-node, piece), each a run of zigzag
+  varints, which the container's zlib compresses far better than the strings; any other id
+  (a parallel edge's ``v~key``, synthetic ids) follows as UTF-8 joined by newlines.
+* hourly threshold profiles (:func:`encode_profiles`, :func:`decode_profiles`): rows of 24
+  uint16 codes, each either a reference to an earlier equal row or the row itself as
+  zigzag deltas over the hours, the whole block ``lzma``-compressed (the codes are the bulk
+  of the file and lzma's context model takes ~12 % off zlib's figure).
+"""
+
+from __future__ import annotations
+
+import re
+
+#: ``way:u-v:part`` with canonical decimal integers (so the columns give back the same string).
+_ID = re.compile(r"(0|[1-9][0-9]{0,18}):(0|[1-9][0-9]{0,18})-(0|[1-9][0-9]{0,18}):(0|[1-9][0-9]{0,18})")
+
+
+class PackError(ValueError):
+    """A block is truncated or malformed."""
+
+
+def put_uint(out: bytearray, v: int) -> None:
+    """Append the LEB128 varint of ``v >= 0``."""
+    while v >= 0x80:
+        out.append((v & 0x7F) | 0x80)
+        v >>= 7
+    out.append(v)
+
+
+def zigzag(v: int) -> int:
+    return (v << 1) if v >= 0 else ((-v << 1) - 1)
+
+
+def unzigzag(v: int) -> int:
+    return (v >> 1) if not v & 1 else -((v + 1) >> 1)
+
+
+def put_int(out: bytearray, v: int) -> None:
+    """Append the zigzag varint of a signed ``v``."""
+    put_uint(out, zigzag(v))
+
+
+class Reader:
+    """Bounded reader over ``buf[pos:end]``; every read past ``end`` raises :class:`PackError`."""
+
+    def __init__(self, buf, pos: int = 0, end: int | None = None, what: str = "block"):
+        self.buf, self.pos, self.what = buf, pos, what
+        self.end = len(buf) if end is None else end
+
+    def uint(self) -> int:
+        v = shift = 0
+        buf, pos, end = self.buf, self.pos, self.end
+        while True:
+            if pos >= end:
+                raise PackError(f"{self.what} truncated")
+            b = buf[pos]
+            pos += 1
+            v |= (b & 0x7F) << shift
+            if b < 0x80:
+                break
+            shift += 7
+            if shift > 63:
+                raise PackError(f"{self.what}: varint too long")
+        self.pos = pos
+        return v
+
+    def int(self) -> int:
+        return unzigzag(self.uint())
+
+    def bytes(self, n: int) -> bytes:
+        if n < 0 or self.pos + n > self.end:
+            raise PackError(f"{self.what} truncated")
+        b = bytes(self.buf[self.pos:self.pos + n])
+        self.pos += n
+        return b
+
+    def count(self, cap: int) -> int:
+        """A length field, refused when above ``cap`` (a crafted count cannot make the reader loop)."""
+        n = self.uint()
+        if n > cap:
+            raise PackError(f"{self.what}: count {n} larger than the block allows ({cap})")
+        return n
+
+    def done(self) -> None:
+        if self.pos != self.end:
+            raise PackError(f"{self.what}: {self.end - self.pos} unexpected trailing bytes")
+
+
+# -- the segment-id table ----------------------------------------------------------------
+
+def _key(s: str):
+    m = _ID.fullmatch(s)
+    return tuple(int(g) for g in m.groups()) if m else None
+
+
+def table_order(ids) -> list[str]:
+    """The ids in the order :func:`encode_ids` stores them (index = position in the payload):
+    those of the ``way:u-v:part`` form by their integers, then any other (sorted)."""
+    keys = {s: _key(s) for s in set(ids)}
+    return (sorted((s for s, k in keys.items() if k is not None), key=keys.__getitem__)
+            + sorted(s for s, k in keys.items() if k is None))
+
+
+def encode_ids(ids: list[str]) -> bytes:
+    """The table of ``ids`` (already in :func:`table_order`): varint count of the columnar ids,
+    the byte sizes of their four columns, the columns; then varint count of the other ids,
+    varint byte size and their UTF-8 joined by newlines."""
+    keys = [_key(s) for s in ids]
+    k = next((i for i, key in enumerate(keys) if key is None), len(ids))
+    if any(key is not None for key in keys[k:]):
+        raise ValueError("ids are not in table_order()")
+    cols = [bytearray() for _ in range(4)]
+    pw = pu = 0
+    for w, u, v, p in keys[:k]:
+        put_int(cols[0], w - pw)
+        put_int(cols[1], u - pu)
+        put_int(cols[2], v - u)
+        put_uint(cols[3], p)
+        pw, pu = w, u
+    out = bytearray()
+    put_uint(out, k)
+    for c in cols:
+        put_uint(out, len(c))
+    for c in cols:
+        out += c
+    text = "\n".join(ids[k:]).encode()
+    put_uint(out, len(ids) - k)
+    put_uint(out, len(text))
+    return bytes(out + text)
+
+
+def decode_ids(buf, pos: int = 0, end: int | None = None) -> list[str]:
+    """Read a table written by :func:`encode_ids` from ``buf[pos:end]`` (all of it)."""
+    r = Reader(buf, pos, end, "segment table")
+    n = r.count(r.end - r.pos)  # every id takes at least one byte
+    sizes = [r.uint() for _ in range(4)]
+    cols = []
+    for size in sizes:
+        if size > r.end - r.pos:
+            raise PackError("segment table truncated")
+        cols.append(Reader(buf, r.pos, r.pos + size, "segment table"))
+        r.pos += size
+    ids, w, u = [], 0, 0
+    for _ in range(n):
+        w += cols[0].int()
+        u += cols[1].int()
+        v, p = u + cols[2].int(), cols[3].uint()
+        if w < 0 or u < 0 or v < 0:
+            raise PackError("segment table: negative id column")
+        ids.append(f"{w}:{u}-{v}:{p}")
+    for c in cols:
+        c.done()
+    m = r.count(r.end - r.pos)
+    text = r.bytes(r.uint())
+    try:
+        more = text.decode("utf-8").split("\n") if m else []
+    except UnicodeDecodeError:
+        raise PackError("segment table: ids are not UTF-8") from None
+    if len(more) != m:
+        raise PackError(f"segment table: {len(more)} ids for {m}")
+    r.done()
+    ids += more
+    if len(set(ids)) != len(ids):
+        raise PackError("segment table: an id appears twice")
+    return ids
+
+
+# -- hourly threshold profiles -----------------------------------------------------------
+
+def encode_profiles(rows, hours: int) -> bytes:
+    """``rows`` (sequences of ``hours`` ints 0..65535) -> the lzma block (see the module docstring)."""
+    import lzma
+
+    out = bytearray()
+    seen: dict[tuple, int] = {}
+    for row in rows:
+        row = tuple(int(v) for v in row)
+        if len(row) != hours:
+            raise ValueError(f"profile of {len(row)} hours, expected {hours}")
+        j = seen.get(row)
+        if j is not None:
+            put_uint(out, j + 1)
+            continue
+        seen[row] = len(seen)
+        out.append(0)
+        prev = 0
+        for v in row:
+            put_int(out, v - prev)
+            prev = v
+    return lzma.compress(bytes(out), format=lzma.FORMAT_XZ, check=lzma.CHECK_NONE, preset=9 | lzma.PRESET_EXTREME)
+
+
+def decode_profiles(data: bytes, n: int, hours: int) -> list[int]:
+    """The ``n * hours`` codes (row-major) of a block written by :func:`encode_profiles`."""
+    import lzma
+
+    cap = n * (hours * 3 + 1) + n * 4  # the largest the raw stream can be for n rows
+    d = lzma.LZMADecompressor(format=lzma.FORMAT_XZ)
+    try:
+        raw = d.decompress(data, cap + 1)
+    except lzma.LZMAError as e:
+        raise PackError(f"threshold block does not decompress ({e})") from None
+    if len(raw) > cap or not d.eof or d.unused_data:
+        raise PackError("threshold block: bad length")
+    r = Reader(raw, what="threshold block")
+    codes: list[int] = []
+    profiles: list[int] = []  # start offset in ``codes`` of each distinct profile
+    for _ in range(n):
+        ref = r.uint()
+        if ref:
+            if ref > len(profiles):
+                raise PackError(f"threshold block: reference to profile {ref - 1} of {len(profiles)}")
+            k = profiles[ref - 1]
+            codes.extend(codes[k:k + hours])
+            continue
+        profiles.append(len(codes))
+        v = 0
+        for _ in range(hours):
+            v += r.int()
+            if not 0 <= v <= 0xFFFF:
+                raise PackError(f"threshold block: code {v} outside 0..65535")
+            codes.append(v)
+    r.done()
+    return codes
