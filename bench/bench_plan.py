@@ -6,7 +6,9 @@ one is given (``KERB_BENCH_NETWORK_DB``, e.g. a built Dublin DB; else ``data/ker
 it has segments), otherwise synthetic ids on a synthetic grid. Energies ~ 0.15 kWh/km with
 noise, hourly pedestrian profiles (10 % of segment-hours missing), flows.
 
-Figures (also in ``bench/out/bench_plan.json``):
+Figures (also in ``bench/out/bench_plan.json``). On a real network the store's segments get
+the network's geometry and successors, so the adaptive policy's export is the whole signed file
+a real vehicle loads (policy + the car's geometry section), measured against the 256 kB goal.
 
 * ``kerb plan`` stage wall time (read tables, compute, write ``schedules``) for Problems 1/3
   (closed form) — goal <= 10 s on 2 cores — and the compute part alone;
@@ -289,15 +291,33 @@ def main() -> None:
         out["highs_resolve_us"] = round(peer, 1)
         print(f"vehicle lookup: {us:.2f} us per query in process (goal <= 5 us; file load {out['load_ms']:.0f} ms); "
               f"peer (HiGHS re-solve on the car, {len(idx)} columns): {peer:.0f} us -> {peer / us:.0f}x")
-        out["policy"] = policy_figures(con, Path(tmp), routes, sorted(length))
+        out["policy"] = policy_figures(con, Path(tmp), routes, sorted(length), source)
         con.close()
     (HERE / "out").mkdir(exist_ok=True)
     (HERE / "out" / "bench_plan.json").write_text(json.dumps(out, indent=2))
 
 
-def policy_figures(con, tmp: Path, routes, network: list[str]) -> dict:
+def add_geometry(con, network_db: str) -> bool:
+    """Copy the real network's segment geometry and successors into the bench database, so the
+    export carries the car's geometry section as a real vehicle's does (False: synthetic grid)."""
+    if not Path(network_db).exists():
+        return False
+    con.execute(f"ATTACH '{network_db}' AS net (READ_ONLY)")
+    try:
+        con.execute("UPDATE segments SET geometry = n.geometry FROM net.segments n "
+                    "WHERE segments.segment_id = n.segment_id")
+        con.execute("INSERT INTO segment_successors BY NAME SELECT s.* FROM net.segment_successors s "
+                    "WHERE s.segment_id IN (SELECT segment_id FROM segments) "
+                    "AND s.next_segment_id IN (SELECT segment_id FROM segments)")
+    finally:
+        con.execute("DETACH net")
+    return True
+
+
+def policy_figures(con, tmp: Path, routes, network: list[str], source: str = "") -> dict:
     """Plan, export and drive the adaptive policy of the bench vehicle (see the module docstring)."""
     from pipeline.export import export_vehicle
+    from pipeline.keys import init_keys
     from pipeline.mine.markov import MarkovModel, count_transitions, write_transitions
     from pipeline.plan.knowledge import from_tables
     from pipeline.plan.policy import build_policy
@@ -315,19 +335,27 @@ def policy_figures(con, tmp: Path, routes, network: list[str]) -> dict:
     build_policy(know, workers=2)
     t_plan2 = time.perf_counter() - t
     path = tmp / "bench.policy.kerb"
+    with_geometry = add_geometry(con, source)  # the whole file the car loads: policy + geometry, signed
+    keys = init_keys(tmp / "keys")
     t = time.perf_counter()
-    ex = export_vehicle(con, "bench", path)
+    ex = export_vehicle(con, "bench", path, key=keys["private_key"])
     t_export = time.perf_counter() - t
     sched = VehicleSchedule.load(path)
     fig = {"trie_nodes": len(pol.trie.seg), "fallback_segments": len(pol.fb_segments), "hours": 24,
            "knowledge_s": round(t_know, 3), "plan_s": round(t_plan, 3), "plan_2_workers_s": round(t_plan2, 3),
            "export_stage_s": round(t_export, 3),
-           "export_bytes": ex["bytes"], "quantum_kwh": pol.quantum_kwh}
+           "export_bytes": ex["bytes"], "export_signed": ex["signed"], "geometry_segments": ex["geometry_segments"],
+           "export_block_bytes": ex["block_bytes"], "payload_uncompressed_bytes": ex["payload_uncompressed_bytes"],
+           "quantum_kwh": pol.quantum_kwh}
     print(f"adaptive policy: {len(pol.trie.seg)} trie nodes + {len(pol.fb_segments)} fallback segments x 24 h "
           f"planned in {t_plan:.2f} s, {t_plan2:.2f} s on 2 processes (goal <= 10 s on 2 cores; knowledge read "
           f"{t_know:.2f} s, whole export stage {t_export:.2f} s)")
-    print(f"  export: {ex['bytes'] / 1024:.1f} KiB for {len(routes)} routes (goal <= 256 kB = 250 KiB), "
-          f"thresholds quantised to {pol.quantum_kwh * 1e3:.3g} Wh")
+    what = (f"policy + geometry of {ex['geometry_segments']} segments" if with_geometry
+            else "policy only: synthetic grid, no geometry")
+    print(f"  whole vehicle file ({what}, signed={ex['signed']}): {ex['bytes']} bytes = {ex['bytes'] / 1000:.1f} kB "
+          f"for {len(routes)} routes, {ex['bytes'] / 256e3:.0%} of the 256 kB goal; thresholds quantised to "
+          f"{pol.quantum_kwh * 1e3:.3g} Wh; uncompressed blocks "
+          + ", ".join(f"{k} {v / 1000:.1f} kB" for k, v in ex["block_bytes"].items() if v))
     rng = random.Random(4)
     trips = []
     stored = {s for _, segs, _ in routes for s in segs}
