@@ -32,7 +32,7 @@ from pipeline.db import db_files, stage_run, table_exists
 from pipeline.errors import KerbError
 from pipeline import carfile
 from pipeline.payload import BLOCKS, LAYOUT  # the blocks' reader, and its layout (3)
-from pipeline.packing import encode_ids, encode_profiles, put_uint, table_order
+from pipeline.packing import encode_ids, encode_profiles, put_int, put_uint, table_order
 from pipeline.safeio import check_id, check_target
 
 HOURS = 24
@@ -99,6 +99,16 @@ def _uints(values) -> bytes:
     return bytes(out)
 
 
+def _seg_deltas(trie, pos: dict[str, int]) -> bytes:
+    """Each node's segment index as a zigzag delta from its parent's (0 for a first node): the
+    table is in way order, so a route's next segment is often a near index."""
+    out = bytearray()
+    for k, s in enumerate(trie.seg):
+        p = trie.parent[k]
+        put_int(out, pos[s] - (pos[trie.seg[p]] if p >= 0 else 0))
+    return bytes(out)
+
+
 def _cost_mode(policy) -> str:
     """``segment`` when c_n depends on the node's segment alone (the policy's rule): the block then
     holds one float32 per segment, at its first node; else ``node`` (one per node)."""
@@ -133,7 +143,7 @@ def policy_payload(policy, geometry=None) -> tuple[bytes, str, int, dict[str, in
     up = np.where(np.asarray(trie.parent, dtype=np.int64) < 0, node + 1, node - np.asarray(trie.parent))
     blocks = {
         "segments": encode_ids(table),
-        "node_seg": _uints(pos[s] for s in trie.seg), "node_up": _uints(up),
+        "node_seg": _seg_deltas(trie, pos), "node_up": _uints(up),
         "node_cost": _node_costs(policy).tobytes(),
         "node_count": _uints(np.minimum(np.round(np.asarray(trie.count, float)), 2**32 - 1)),
         "node_a": encode_profiles(policy.a_code, HOURS),

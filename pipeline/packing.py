@@ -4,9 +4,9 @@
   every byte, so a truncated or crafted block is one :class:`PackError`, never an IndexError;
 * the **segment-id table** every payload section refers to by index (:func:`encode_ids`,
   :func:`decode_ids`). kerb's ids are ``way:u-v:part`` (OSM way, from node, to node, piece):
-  those are stored as four integer columns (way delta from the previous id, from-node delta
-  from the previous from-node, to-node delta from its from-node, piece), each a run of zigzag
-  varints, which the container's zlib compresses far better than the strings; any other id
+  those are stored as a dictionary of their OSM nodes and four integer columns (way, from
+  node, to node, piece; see :func:`encode_ids`), runs of varints which the container's zlib
+  compresses far better than the strings (5 -> 3.6 B per Dublin id); any other id
   (a parallel edge's ``v~key``, synthetic ids) follows as UTF-8 joined by newlines.
 * hourly threshold profiles (:func:`encode_profiles`, :func:`decode_profiles`): rows of 24
   uint16 codes, each either a reference to an earlier equal row or the row itself as
@@ -109,23 +109,35 @@ def table_order(ids) -> list[str]:
 
 
 def encode_ids(ids: list[str]) -> bytes:
-    """The table of ``ids`` (already in :func:`table_order`): varint count of the columnar ids,
-    the byte sizes of their four columns, the columns; then varint count of the other ids,
-    varint byte size and their UTF-8 joined by newlines."""
+    """The table of ``ids`` (already in :func:`table_order`).
+
+    Layout: varint count K of the ``way:u-v:part`` ids; the OSM nodes they name (varint count,
+    then ascending varint deltas: ids share their nodes, a segment's ``v`` is its successor's
+    ``u``); the byte sizes of the four columns, then the columns (zigzag varints: way delta
+    from the previous id, ``u``'s node index delta from the previous ``u``'s, ``v``'s node
+    index delta from ``u``'s, and the piece). Then varint count of the other ids, varint byte
+    size and their UTF-8 joined by newlines."""
     keys = [_key(s) for s in ids]
     k = next((i for i, key in enumerate(keys) if key is None), len(ids))
     if any(key is not None for key in keys[k:]):
         raise ValueError("ids are not in table_order()")
+    nodes = sorted({n for key in keys[:k] for n in key[1:3]})
+    at = {n: i for i, n in enumerate(nodes)}
+    out = bytearray()
+    put_uint(out, k)
+    put_uint(out, len(nodes))
+    prev = 0
+    for n in nodes:
+        put_uint(out, n - prev)
+        prev = n
     cols = [bytearray() for _ in range(4)]
     pw = pu = 0
     for w, u, v, p in keys[:k]:
         put_int(cols[0], w - pw)
-        put_int(cols[1], u - pu)
-        put_int(cols[2], v - u)
+        put_int(cols[1], at[u] - pu)
+        put_int(cols[2], at[v] - at[u])
         put_uint(cols[3], p)
-        pw, pu = w, u
-    out = bytearray()
-    put_uint(out, k)
+        pw, pu = w, at[u]
     for c in cols:
         put_uint(out, len(c))
     for c in cols:
@@ -140,6 +152,10 @@ def decode_ids(buf, pos: int = 0, end: int | None = None) -> list[str]:
     """Read a table written by :func:`encode_ids` from ``buf[pos:end]`` (all of it)."""
     r = Reader(buf, pos, end, "segment table")
     n = r.count(r.end - r.pos)  # every id takes at least one byte
+    nodes, v = [], 0
+    for _ in range(r.count(r.end - r.pos)):
+        v += r.uint()
+        nodes.append(v)
     sizes = [r.uint() for _ in range(4)]
     cols = []
     for size in sizes:
@@ -152,9 +168,9 @@ def decode_ids(buf, pos: int = 0, end: int | None = None) -> list[str]:
         w += cols[0].int()
         u += cols[1].int()
         v, p = u + cols[2].int(), cols[3].uint()
-        if w < 0 or u < 0 or v < 0:
-            raise PackError("segment table: negative id column")
-        ids.append(f"{w}:{u}-{v}:{p}")
+        if w < 0 or not 0 <= u < len(nodes) or not 0 <= v < len(nodes):
+            raise PackError("segment table: an id column out of range")
+        ids.append(f"{w}:{nodes[u]}-{nodes[v]}:{p}")
     for c in cols:
         c.done()
     m = r.count(r.end - r.pos)

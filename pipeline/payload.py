@@ -7,7 +7,7 @@ as long as the index's ``"blocks": [[name, bytes], ...]`` says (written by
 ==============  ==========================================================================
 ``segments``    the one segment-id table (:func:`pipeline.packing.decode_ids`); every other
                 block and the ``geometry`` section name segments by their index in it
-``node_seg``    N varints: the node's segment index
+``node_seg``    N zigzag varints: the node's segment index minus its parent's (0 at a root)
 ``node_up``     N varints: n - parent (n + 1 for a first segment)
 ``node_cost``   float32: c_n (kWh), per node, or (index ``"node_cost": "segment"``, c_n being
                 a cost of the segment) once per distinct segment in first-node order
@@ -58,6 +58,22 @@ def _floats(buf, start: int, end: int, n: int, name: str) -> array:
     return a
 
 
+def _seg_indices(body, span: tuple[int, int], up: list[int], S: int) -> list[int]:
+    """Node segment indices from their deltas to the parent's (first nodes: from 0)."""
+    r = Reader(body, *span, "block node_seg")
+    seg: list[int] = []
+    for k, u in enumerate(up):
+        p = k - u
+        if p < -1:
+            raise PackError(f"trie node {k} has a parent before the first node")
+        s = r.int() + (seg[p] if p >= 0 else 0)
+        if not 0 <= s < S:
+            raise PackError(f"block node_seg: node {k} names segment {s} outside the table of {S}")
+        seg.append(s)
+    r.done()
+    return seg
+
+
 def _node_costs(mode, body, span: tuple[int, int], node_seg: list[int]) -> array:
     """c_n of every node: stored per node, or (``segment``) once per segment at its first node."""
     if mode == "node":
@@ -104,8 +120,9 @@ def read_policy(index: dict, body, off: int, hours: int, path) -> tuple[dict, in
         out = {"segments": decode_ids(body, *spans["segments"])}
         if len(out["segments"]) != S:
             raise PackError(f"segment table holds {len(out['segments'])} ids, the index says {S}")
-        for name, n in (("node_seg", N), ("node_up", N), ("node_count", N), ("fb_seg", M)):
+        for name, n in (("node_up", N), ("node_count", N), ("fb_seg", M)):
             out[name] = _uints(body, *spans[name], n, name)
+        out["node_seg"] = _seg_indices(body, spans["node_seg"], out["node_up"], S)
         out["node_cost"] = _node_costs(index.get("node_cost"), body, spans["node_cost"], out["node_seg"])
         out["fb_cost"] = _floats(body, *spans["fb_cost"], M, "fb_cost")
         for name, n in (("node_a", N), ("fb_a", M)):

@@ -144,7 +144,7 @@ def _relabel(body: bytes, edit=None, blocks=None) -> bytes:
 #: What each damaged payload's error line says.
 WHY = {"layout 2": "layout 2 not supported", "blocks reordered": "blocks must be",
        "block beyond the payload": "shorter than its index says (block node_cost)",
-       "segment count": "the index says", "node count": "block node_seg: 1 unexpected trailing",
+       "segment count": "the index says", "node count": "1 unexpected trailing bytes",
        "cost mode": "node_cost mode 'hour' unknown", "table truncated": "segment table: count 1000000",
        "thresholds damaged": "threshold block does not decompress", "segment outside the table": "outside its table",
        "costs short": "6 bytes for"}
