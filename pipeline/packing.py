@@ -11,12 +11,16 @@
 * hourly threshold profiles (:func:`encode_profiles`, :func:`decode_profiles`): rows of 24
   uint16 codes, each either a reference to an earlier equal row or the row itself as
   zigzag deltas over the hours, the whole block ``lzma``-compressed (the codes are the bulk
-  of the file and lzma's context model takes ~12 % off zlib's figure).
+  of the file and lzma's context model takes ~12 % off zlib's figure), laid out so the car
+  decodes it mostly in C (array, slicing, accumulate).
 """
 
 from __future__ import annotations
 
 import re
+import sys
+from array import array
+from itertools import accumulate
 
 #: ``way:u-v:part`` with canonical decimal integers (so the columns give back the same string).
 _ID = re.compile(r"(0|[1-9][0-9]{0,18}):(0|[1-9][0-9]{0,18})-(0|[1-9][0-9]{0,18}):(0|[1-9][0-9]{0,18})")
@@ -191,33 +195,46 @@ def decode_ids(buf, pos: int = 0, end: int | None = None) -> list[str]:
 # -- hourly threshold profiles -----------------------------------------------------------
 
 def encode_profiles(rows, hours: int) -> bytes:
-    """``rows`` (sequences of ``hours`` ints 0..65535) -> the lzma block (see the module docstring)."""
+    """``rows`` (sequences of ``hours`` ints 0..65535) -> the lzma block.
+
+    Inside: varint count of the rows, then one varint per row (0: a new profile, j + 1: the
+    same as the j-th new profile), then the new profiles' codes as zigzag deltas over the hours
+    modulo 2**16 (exact for uint16), 16 bits each, low bytes of all of them then high bytes
+    (lzma finds the small high bytes' runs; the car reads the planes with C-level slicing).
+    """
     import lzma
 
-    out = bytearray()
+    refs = bytearray()
     seen: dict[tuple, int] = {}
+    deltas: list[int] = []
     for row in rows:
         row = tuple(int(v) for v in row)
-        if len(row) != hours:
-            raise ValueError(f"profile of {len(row)} hours, expected {hours}")
+        if len(row) != hours or not all(0 <= v <= 0xFFFF for v in row):
+            raise ValueError(f"a profile must be {hours} codes in 0..65535")
         j = seen.get(row)
-        if j is not None:
-            put_uint(out, j + 1)
-            continue
-        seen[row] = len(seen)
-        out.append(0)
-        prev = 0
-        for v in row:
-            put_int(out, v - prev)
-            prev = v
+        put_uint(refs, 0 if j is None else j + 1)
+        if j is None:
+            seen[row] = len(seen)
+            prev = 0
+            for v in row:
+                d = (v - prev + 0x8000) % 0x10000 - 0x8000  # signed 16-bit wrap
+                deltas.append(zigzag(d))
+                prev = v
+    words = array("H", deltas)
+    if sys.byteorder == "big":
+        words.byteswap()
+    raw = words.tobytes()
+    out = bytearray()
+    put_uint(out, len(refs))
+    out += refs + raw[0::2] + raw[1::2]
     return lzma.compress(bytes(out), format=lzma.FORMAT_XZ, check=lzma.CHECK_NONE, preset=9 | lzma.PRESET_EXTREME)
 
 
-def decode_profiles(data: bytes, n: int, hours: int) -> list[int]:
-    """The ``n * hours`` codes (row-major) of a block written by :func:`encode_profiles`."""
+def decode_profiles(data: bytes, n: int, hours: int) -> array:
+    """The ``n * hours`` codes (row-major, ``array('H')``) of a block from :func:`encode_profiles`."""
     import lzma
 
-    cap = n * (hours * 3 + 1) + n * 4  # the largest the raw stream can be for n rows
+    cap = 10 + 5 * n + 2 * n * hours  # the largest the inner stream can be for n rows
     d = lzma.LZMADecompressor(format=lzma.FORMAT_XZ)
     try:
         raw = d.decompress(data, cap + 1)
@@ -226,22 +243,34 @@ def decode_profiles(data: bytes, n: int, hours: int) -> list[int]:
     if len(raw) > cap or not d.eof or d.unused_data:
         raise PackError("threshold block: bad length")
     r = Reader(raw, what="threshold block")
-    codes: list[int] = []
-    profiles: list[int] = []  # start offset in ``codes`` of each distinct profile
-    for _ in range(n):
-        ref = r.uint()
-        if ref:
-            if ref > len(profiles):
-                raise PackError(f"threshold block: reference to profile {ref - 1} of {len(profiles)}")
-            k = profiles[ref - 1]
-            codes.extend(codes[k:k + hours])
+    refs_end = r.count(len(raw))
+    refs_end += r.pos
+    if refs_end > len(raw):
+        raise PackError("threshold block truncated")
+    refs = Reader(raw, r.pos, refs_end, "threshold block")
+    ref = [refs.uint() for _ in range(n)]
+    refs.done()
+    planes = raw[refs_end:]
+    k = sum(1 for j in ref if j == 0)
+    if len(planes) != 2 * k * hours:
+        raise PackError(f"threshold block: {len(planes)} bytes for {k} profiles")
+    inter = bytearray(len(planes))
+    inter[0::2], inter[1::2] = planes[:k * hours], planes[k * hours:]
+    words = array("H")
+    words.frombytes(bytes(inter))
+    if sys.byteorder == "big":
+        words.byteswap()
+    deltas = [(v >> 1) ^ -(v & 1) for v in words]
+    new: list[list[int]] = []
+    out = array("H")
+    for j in ref:
+        if j:
+            if j > len(new):
+                raise PackError(f"threshold block: reference to profile {j - 1} of {len(new)}")
+            out.extend(new[j - 1])
             continue
-        profiles.append(len(codes))
-        v = 0
-        for _ in range(hours):
-            v += r.int()
-            if not 0 <= v <= 0xFFFF:
-                raise PackError(f"threshold block: code {v} outside 0..65535")
-            codes.append(v)
-    r.done()
-    return codes
+        base = len(new) * hours
+        row = [v & 0xFFFF for v in accumulate(deltas[base:base + hours])]  # sums mod 2**16
+        new.append(row)
+        out.extend(row)
+    return out

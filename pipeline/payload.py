@@ -127,7 +127,7 @@ def read_policy(index: dict, body, off: int, hours: int, path) -> tuple[dict, in
         out["fb_cost"] = _floats(body, *spans["fb_cost"], M, "fb_cost")
         for name, n in (("node_a", N), ("fb_a", M)):
             start, end = spans[name]
-            out[name] = array("H", decode_profiles(bytes(body[start:end]), n, hours))
+            out[name] = decode_profiles(bytes(body[start:end]), n, hours)
     except PackError as e:
         raise ScheduleFileError(f"{path}: malformed payload ({e})") from None
     if any(i >= S for i in out["node_seg"]) or any(i >= S for i in out["fb_seg"]):

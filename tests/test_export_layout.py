@@ -43,8 +43,8 @@ def test_threshold_profiles_round_trip():
     rows[7] = 65535               # never electric all day
     rows[8] = 0
     data = encode_profiles(rows, 24)
-    assert decode_profiles(data, 300, 24) == rows.ravel().tolist()
-    assert decode_profiles(encode_profiles(np.zeros((0, 24), int), 24), 0, 24) == []
+    assert decode_profiles(data, 300, 24).tolist() == rows.ravel().tolist()
+    assert len(decode_profiles(encode_profiles(np.zeros((0, 24), int), 24), 0, 24)) == 0
     for bad, n in ((data[:-5], 300), (data, 301), (data, 299), (b"\xfd7zXZ" + data[6:], 300)):
         with pytest.raises(PackError):
             decode_profiles(bad, n, 24)
