@@ -9,7 +9,11 @@ Two payload kinds (layout and loader in :mod:`pipeline.vehicle`):
 * ``closed_form`` (``--problem expected|robust|flow``): the ``schedules`` rows of ``kerb plan``.
 
 Both carry the car's ``geometry`` section (#18, :mod:`pipeline.car.geometry`): the segments the
-policy knows plus their successors, for the car's own map matching.
+policy knows plus their successors, for the car's own map matching. In a ``trie_policy`` file
+(layout 3, :mod:`pipeline.payload`) the trie, the fallback and the geometry name segments by
+their index in one shared segment table (:mod:`pipeline.packing`); the thresholds are stored
+exactly (the planner's upward-rounded codes, hourly profiles, lzma), so the file's decisions
+are the planner's to the bit.
 
 The container (signed header, version, expiry, safe write) is :mod:`pipeline.carfile`'s. The
 file goes to a ``mkstemp`` name beside the target and is renamed, so a reader never sees half a
