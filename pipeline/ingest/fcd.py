@@ -4,13 +4,14 @@
 Only geo output is usable here: SUMO writes lon/lat into ``x``/``y`` when run with
 ``--fcd-output.geo true`` (its header comment says so), or ``lon``/``lat`` attributes are
 given; plain network metres are refused (they need the net's projection). Times are
-simulation seconds, placed after ``t0``. Read with ``iterparse`` and elements cleared as
-they are used, so memory stays flat.
+simulation seconds, placed after ``t0``. Read as capped events (:mod:`pipeline.ingest.xmlio`:
+regular files, the decompressed cap, no DTD/entities, bounded depth) with elements cleared as
+they are used, so memory stays flat; a line over the line cap (SUMO writes one element a line)
+is one quarantine row and the rest of the file goes on.
 """
 
 from __future__ import annotations
 
-import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 
 import numpy as np
@@ -18,7 +19,8 @@ import pandas as pd
 
 from pipeline.constructs.ingest import RawChunk
 from pipeline.errors import InputFileError
-from pipeline.ingest.textio import CHUNK_ROWS, Source, head_bytes, open_binary, source_name
+from pipeline.ingest.textio import CHUNK_ROWS, OVERLONG, Source, bad_line_reason, head_bytes, source_name
+from pipeline.ingest.xmlio import xml_events
 
 DEFAULT_T0 = "2020-01-01T00:00:00Z"
 
@@ -34,6 +36,7 @@ def read_fcd(source: Source, t0: str | None = None, chunk_rows: int = CHUNK_ROWS
     head = head_bytes(source, 16384).decode("utf-8", errors="replace")
     geo_header = 'fcd-output.geo value="true"' in head
     buf: dict[str, list] = {"row": [], "veh": [], "time": [], "lat": [], "lon": [], "speed": [], "raw": []}
+    bad: list[tuple[int, str, str]] = []
     row = 0
     cur_time = None
 
@@ -43,46 +46,49 @@ def read_fcd(source: Source, t0: str | None = None, chunk_rows: int = CHUNK_ROWS
             time=np.asarray(buf["time"], dtype=object), lat=np.asarray(buf["lat"], dtype=object),
             lon=np.asarray(buf["lon"], dtype=object), speed_kmh=np.asarray(buf["speed"], dtype=object),
             speed_factor=3.6, vehicle_id=np.asarray(buf["veh"], dtype=object),
-            raw=lambda i, raws=list(buf["raw"]): raws[i],
+            raw=lambda i, raws=list(buf["raw"]): raws[i], bad=list(bad),
         )
+        bad.clear()
         for v in buf.values():
             v.clear()
         return chunk
 
-    try:
-        with open_binary(source) as f:
-            for event, el in ET.iterparse(f, events=("start", "end")):
-                if event == "start":
-                    if el.tag == "timestep":
-                        cur_time = el.get("time")
-                    continue
-                if el.tag == "vehicle":
-                    row += 1
-                    a = el.attrib
-                    if "lon" in a or "lat" in a:
-                        lon, lat = a.get("lon"), a.get("lat")
-                    elif geo_header:
-                        lon, lat = a.get("x"), a.get("y")
-                    else:
-                        raise InputFileError(name, "FCD coordinates are network metres, not geographic "
-                                                   "(run sumo with --fcd-output.geo true)")
-                    try:
-                        tt = base_us + float(cur_time) * 1e6 if cur_time is not None else None
-                    except ValueError:
-                        tt = f"bad timestep time {cur_time!r}"
-                    buf["row"].append(row)
-                    buf["veh"].append(a.get("id") or None)
-                    buf["time"].append(tt)
-                    buf["lat"].append(lat)
-                    buf["lon"].append(lon)
-                    buf["speed"].append(a.get("speed"))
-                    buf["raw"].append(f"time={cur_time} " + " ".join(f'{k}="{v}"' for k, v in a.items())[:900])
-                    el.clear()
-                    if len(buf["row"]) >= chunk_rows:
-                        yield flush()
-                elif el.tag == "timestep":
-                    el.clear()
-    except ET.ParseError as e:
-        raise InputFileError(name, f"not well-formed FCD XML: {e}") from None
-    if buf["row"]:
+    # capped (a line over the cap is one "overlong" event), no DTD/entities, bounded depth
+    with xml_events(source, "SUMO FCD XML") as events:
+        for event, el in events:
+            if event == "overlong":  # SUMO writes one vehicle a line: that row is quarantined, the rest goes on
+                row += 1
+                bad.append((row, bad_line_reason(OVERLONG.decode(), ""), ""))
+                continue
+            if event == "start":
+                if el.tag == "timestep":
+                    cur_time = el.get("time")
+                continue
+            if el.tag == "vehicle":
+                row += 1
+                a = el.attrib
+                if "lon" in a or "lat" in a:
+                    lon, lat = a.get("lon"), a.get("lat")
+                elif geo_header:
+                    lon, lat = a.get("x"), a.get("y")
+                else:
+                    raise InputFileError(name, "FCD coordinates are network metres, not geographic "
+                                               "(run sumo with --fcd-output.geo true)")
+                try:
+                    tt = base_us + float(cur_time) * 1e6 if cur_time is not None else None
+                except ValueError:
+                    tt = f"bad timestep time {cur_time!r}"
+                buf["row"].append(row)
+                buf["veh"].append(a.get("id") or None)
+                buf["time"].append(tt)
+                buf["lat"].append(lat)
+                buf["lon"].append(lon)
+                buf["speed"].append(a.get("speed"))
+                buf["raw"].append(f"time={cur_time} " + " ".join(f'{k}="{v}"' for k, v in a.items())[:900])
+                el.clear()
+                if len(buf["row"]) >= chunk_rows:
+                    yield flush()
+            elif el.tag == "timestep":
+                el.clear()
+    if buf["row"] or bad:
         yield flush()

@@ -39,15 +39,18 @@ def file_sha256(path: str | os.PathLike) -> str:
     InputFileError
         When the file does not exist or cannot be read.
     """
+    from pipeline.safeio import UnsafePathError, open_regular
+
     h = hashlib.sha256()
     try:
-        with open(path, "rb") as f:
+        # regular files only: a FIFO would block here forever, a device never end
+        f, _ = open_regular(path, "input file")
+    except UnsafePathError as e:
+        raise InputFileError(path, str(e).split(": ", 1)[-1]) from None
+    try:
+        with f:
             while block := f.read(_BLOCK):
                 h.update(block)
-    except FileNotFoundError:
-        raise InputFileError(path, "file not found") from None
-    except IsADirectoryError:
-        raise InputFileError(path, "is a directory, not a file") from None
     except OSError as e:
         raise InputFileError(path, f"cannot read: {e.strerror or e}") from None
     return h.hexdigest()

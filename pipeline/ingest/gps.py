@@ -279,16 +279,62 @@ def read_gpx(source: Source) -> Iterator[RawChunk]:
     )
 
 
+#: Largest Parquet footer (schema + row-group metadata) read: a GPS file's is a few kB.
+PARQUET_MAX_FOOTER = 16 * 1024 ** 2
+
+
+def check_parquet_bounds(f, name: str) -> None:
+    """Refuse a Parquet file whose size or footer is over the caps, from its last 8 bytes only
+    (4-byte footer length, ``PAR1``), so a crafted footer is never decoded."""
+    import struct
+
+    try:
+        end = f.seek(0, io.SEEK_END)
+        if end > textio.LIMITS.max_decompressed_bytes:
+            raise InputFileError(name, f"{end} bytes, over the per-file cap of {textio.LIMITS.max_decompressed_bytes} "
+                                       "([ingest] max_decompressed_mb)")
+        if end < 12:
+            raise InputFileError(name, "not a readable Parquet file: shorter than its magic and footer")
+        f.seek(end - 8)
+        tail = f.read(8)
+        f.seek(0)
+    except OSError as e:
+        raise InputFileError(name, f"cannot read: {e}") from None
+    n = struct.unpack("<I", tail[:4])[0]
+    if tail[4:] != b"PAR1":
+        raise InputFileError(name, "not a readable Parquet file: no PAR1 magic at its end")
+    if n > PARQUET_MAX_FOOTER:
+        raise InputFileError(name, f"Parquet footer is {n} bytes (at most {PARQUET_MAX_FOOTER}): "
+                                   "schema too wide or too many row groups; not a GPS file")
+
+
 def read_parquet(source: Source, columns: dict | None = None, chunk_rows: int = CHUNK_ROWS) -> Iterator[RawChunk]:
     """Parquet with the same column names as CSV, read in record batches."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     name = source_name(source)
+    if isinstance(source, (str, Path)) or hasattr(source, "__fspath__"):
+        from pipeline.safeio import UnsafePathError, open_regular
+
+        try:
+            fh, _ = open_regular(source, "input file")  # a FIFO or device is refused before any read
+        except UnsafePathError as e:
+            raise InputFileError(name, str(e).split(": ", 1)[-1]) from None
+        with fh:
+            yield from read_parquet(fh, columns, chunk_rows)
+        return
+    check_parquet_bounds(source, name)
     try:
         pf = pq.ParquetFile(source)
     except (pa.ArrowException, OSError, ValueError) as e:
         raise InputFileError(name, f"not a readable Parquet file: {str(e).splitlines()[0]}") from None
+    # the schema width and the declared data size, from the footer, before any data page is read
+    check_header_width(name, pf.metadata.num_columns)
+    size = sum(pf.metadata.row_group(i).total_byte_size for i in range(pf.metadata.num_row_groups))
+    if size > textio.LIMITS.max_decompressed_bytes:
+        raise InputFileError(name, f"Parquet data is {size} bytes uncompressed, over the per-file cap of "
+                                   f"{textio.LIMITS.max_decompressed_bytes} ([ingest] max_decompressed_mb)")
     names = pf.schema_arrow.names
     cols = resolve_columns(names, columns, name)
     start = 1

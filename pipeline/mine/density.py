@@ -28,7 +28,6 @@ quarantined with a reason (good rows go on) and reported in the result.
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import math
 from pathlib import Path
@@ -40,6 +39,7 @@ import pandas as pd
 from pipeline.db import stage_run
 from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest.files import file_sha256, is_ingested, quarantine, record_file
+from pipeline.ingest.textio import OVERLONG, bad_line_reason, check_header_width, csv_with_header, head_bytes
 from pipeline.mine import edgedata, footfall
 
 SIGMA_M = 150.0
@@ -50,8 +50,7 @@ FORMATS = ("footfall", "csv", "edgedata")
 
 def detect_format(path: Path) -> str:
     """``edgedata`` for XML, ``csv`` for a ``segment_id,...`` header, else ``footfall``."""
-    with open(path, "rb") as f:
-        head = f.read(4096).decode("utf-8-sig", errors="replace").lstrip()
+    head = head_bytes(path, 4096).decode("utf-8-sig", errors="replace").lstrip()  # regular files only, gunzipped
     if head.startswith("<"):
         return "edgedata"
     first = head.splitlines()[0].lower() if head else ""
@@ -149,53 +148,54 @@ def from_csv(con, path: Path):
     """(hourly frame, None, quarantine rows, facts) for a ``segment_id,hour,persons`` file."""
     known = {r[0] for r in con.execute("SELECT segment_id FROM segments").fetchall()}
     good, bad, seen = [], [], set()
-    try:
-        with open(path, newline="", encoding="utf-8-sig") as f:
-            r = csv.reader(f)
-            header = [h.strip().lower() for h in next(r, [])]
-            if header[:3] != ["segment_id", "hour", "persons"]:
-                raise InputFileError(path, f"expected header segment_id,hour,persons (got {','.join(header)!r})")
-            for i, rec in enumerate(r, start=2):
-                raw = ",".join(rec)
-                if not any(x.strip() for x in rec):
-                    continue
-                if len(rec) < 3:
-                    bad.append((i, "expected 3 fields segment_id,hour,persons", raw))
-                    continue
-                sid, h, p = rec[0].strip(), rec[1].strip(), rec[2].strip()
-                try:
-                    hour, persons = int(h), float(p)
-                except ValueError:
-                    bad.append((i, f"hour {h!r} / persons {p!r} is not a number", raw))
-                    continue
-                reason = None
-                if sid not in known:
-                    reason = f"segment {sid!r} does not exist in the network"
-                elif not 0 <= hour <= 23:
-                    reason = f"hour {hour} out of range 0-23"
-                elif not math.isfinite(persons) or persons < 0:
-                    reason = f"persons {p!r} is negative or not finite"
-                elif (sid, hour) in seen:
-                    reason = f"segment {sid!r} hour {hour} given twice (first row kept)"
-                if reason:
-                    bad.append((i, reason, raw))
-                    continue
-                seen.add((sid, hour))
-                good.append((sid, hour, persons))
-    except UnicodeDecodeError:
-        raise InputFileError(path, "not a UTF-8 text file") from None
+    # capped reading core: a line over the cap or a malformed record is one quarantine row
+    header, records = csv_with_header(path)
+    check_header_width(str(path), len(header))
+    header = [h.strip().lower() for h in header]
+    if header[:3] != ["segment_id", "hour", "persons"]:
+        raise InputFileError(path, f"expected header segment_id,hour,persons (got {','.join(header)[:200]!r})")
+    for i, rec, err in records:
+        if rec is None:
+            bad.append((i, err, ""))
+            continue
+        raw = ",".join(rec)[:1000]
+        if len(rec) < 3:
+            bad.append((i, "expected 3 fields segment_id,hour,persons", raw))
+            continue
+        sid, h, p = rec[0].strip(), rec[1].strip(), rec[2].strip()
+        try:
+            hour, persons = int(h), float(p)
+        except ValueError:
+            bad.append((i, f"hour {h[:40]!r} / persons {p[:40]!r} is not a number", raw))
+            continue
+        reason = None
+        if sid not in known:
+            reason = f"segment {sid[:80]!r} does not exist in the network"
+        elif not 0 <= hour <= 23:
+            reason = f"hour {hour} out of range 0-23"
+        elif not math.isfinite(persons) or persons < 0:
+            reason = f"persons {p!r} is negative or not finite"
+        elif (sid, hour) in seen:
+            reason = f"segment {sid!r} hour {hour} given twice (first row kept)"
+        if reason:
+            bad.append((i, reason, raw))
+            continue
+        seen.add((sid, hour))
+        good.append((sid, hour, persons))
     return pd.DataFrame(good, columns=["segment_id", "hour", "persons"]), None, {path: bad}, {"readings": len(good)}
 
 
 def from_edgedata(con, path: Path):
     """(hourly frame, None, quarantine rows, facts) for SUMO person edgeData."""
-    per_edge = edgedata.edge_counts_per_hour(edgedata.read_edgedata(path))
+    raw = edgedata.read_edgedata(path)
+    per_edge = edgedata.edge_counts_per_hour(raw)
     seg, unmapped, n_internal = edgedata.to_segments(con, per_edge)
     # Walkers on footways and squares are real but off the drivable network (no segment):
     # reported. An edge the SUMO net does not have at all is bad input: quarantined.
     in_net = _sumo_edge_ids(con)
     unknown = [e for e in unmapped if in_net is None or e not in in_net]
     bad = [(None, f"SUMO edge {e!r} is not in the network's SUMO net nor mapped to a segment", e) for e in unknown]
+    bad += [(None, bad_line_reason(OVERLONG.decode(), ""), "")] * raw.attrs.get("lines_over_cap", 0)
     facts = {"edges": int(per_edge["edge_id"].nunique()), "internal_edge_rows_skipped": n_internal,
              "edges_off_drivable_network": len(unmapped) - len(unknown),
              "unknown_edges": unknown, "readings": int(len(per_edge))}

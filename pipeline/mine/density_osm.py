@@ -27,6 +27,7 @@ ways at the mean of their node locations (``with_locations``).
 
 from __future__ import annotations
 
+import gzip
 import json
 import math
 from dataclasses import dataclass
@@ -100,6 +101,50 @@ def place_kind(tags) -> str | None:
     return None
 
 
+def check_osm_bounds(path: Path) -> None:
+    """Refuse an OSM input libosmium should not be handed: not a regular file (a FIFO would
+    block the reader), over the per-file cap of ``[ingest] max_decompressed_mb`` on disk or,
+    for OSM XML (plain, .gz, .bz2), after decompression, or XML with a DTD or entity
+    declaration (an entity bomb). The XML check is one streaming pass with a fixed buffer.
+
+    PBF is bounded on disk only: libosmium refuses any PBF blob over 32 MB decompressed
+    (its ``max_uncompressed_blob_size``), and places are kept as points, not the file.
+
+    Raises
+    ------
+    InputFileError
+        Naming the file and the cap.
+    """
+    import bz2
+
+    from pipeline.ingest import textio
+    from pipeline.safeio import UnsafePathError, open_regular
+
+    try:
+        f, st = open_regular(path, "OSM file")
+    except UnsafePathError as e:
+        raise InputFileError(path, str(e).split(": ", 1)[-1]) from None
+    cap = textio.LIMITS.max_decompressed_bytes
+    with f:
+        if st.st_size > cap:
+            raise InputFileError(path, f"{st.st_size} bytes on disk, over the per-file cap of {cap} bytes "
+                                       "([ingest] max_decompressed_mb)")
+        name = path.name.lower()
+        if name.endswith(".pbf"):
+            return
+        inner = bz2.BZ2File(f) if name.endswith(".bz2") else (gzip.GzipFile(fileobj=f) if name.endswith(".gz") else f)
+        stream = textio.CappedStream(inner, str(path), lines=False)
+        tail = b""
+        try:
+            while block := stream.read(1 << 20):
+                seen = tail + block
+                if b"<!ENTITY" in seen or b"<!DOCTYPE" in seen:
+                    raise InputFileError(path, "OSM XML with a DTD or entity declaration (refused: no entities)")
+                tail = seen[-16:]
+        except (OSError, EOFError, ValueError) as e:
+            raise InputFileError(path, f"not a readable OSM file: {e}") from None
+
+
 def read_places(path: str | Path) -> pd.DataFrame:
     """Every place of :data:`KINDS` in an OSM file, as points.
 
@@ -125,6 +170,7 @@ def read_places(path: str | Path) -> pd.DataFrame:
 
     path = Path(path)
     check_osm_path(path)
+    check_osm_bounds(path)
     rows: list[tuple[str, float, float, float]] = []
     try:
         fp = osmium.FileProcessor(str(path), osmium.osm.NODE | osmium.osm.WAY).with_locations()

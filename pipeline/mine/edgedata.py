@@ -10,13 +10,13 @@ segment and are skipped (reported, not counted).
 
 from __future__ import annotations
 
-import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import duckdb
 import pandas as pd
 
 from pipeline.errors import InputFileError
+from pipeline.ingest.xmlio import xml_events
 
 
 def read_edgedata(path: str | Path) -> pd.DataFrame:
@@ -26,31 +26,37 @@ def read_edgedata(path: str | Path) -> pd.DataFrame:
     -------
     pandas.DataFrame
         edge_id, begin_s, end_s, passed (entered + departed: how many started moving along
-        the edge in the interval), sampled_s (sampledSeconds).
+        the edge in the interval), sampled_s (sampledSeconds). ``attrs["lines_over_cap"]``:
+        lines over the line cap, skipped (the caller quarantines them).
 
     Raises
     ------
     InputFileError
-        Not XML, or no ``<interval>/<edge>`` elements.
+        Not XML, a DTD/entity declaration, over the caps of :mod:`pipeline.ingest.xmlio`, or no
+        ``<interval>/<edge>`` elements.
     """
     rows = []
+    over = 0
     try:
-        for _, el in ET.iterparse(str(path), events=("end",)):
-            if el.tag != "interval":
-                continue
-            b, e = float(el.get("begin", 0)), float(el.get("end", 0))
-            for ed in el.iter("edge"):
-                a = ed.attrib
-                passed = float(a.get("entered", 0) or 0) + float(a.get("departed", 0) or 0)
-                rows.append((a.get("id"), b, e, passed, float(a.get("sampledSeconds", 0) or 0)))
-            el.clear()
-    except ET.ParseError as ex:
-        raise InputFileError(path, f"not a SUMO edgeData XML file: {ex}") from None
+        # capped, regular files only, no DTD/entities, bounded depth (pipeline.ingest.xmlio)
+        with xml_events(path, "SUMO edgeData XML") as events:
+            for event, el in events:
+                over += event == "overlong"
+                if event != "end" or el.tag != "interval":
+                    continue
+                b, e = float(el.get("begin", 0)), float(el.get("end", 0))
+                for ed in el.iter("edge"):
+                    a = ed.attrib
+                    passed = float(a.get("entered", 0) or 0) + float(a.get("departed", 0) or 0)
+                    rows.append((a.get("id"), b, e, passed, float(a.get("sampledSeconds", 0) or 0)))
+                el.clear()
     except ValueError as ex:
         raise InputFileError(path, f"edgeData attribute is not a number: {ex}") from None
     if not rows:
         raise InputFileError(path, "no <interval><edge .../></interval> elements (not SUMO edgeData output)")
-    return pd.DataFrame(rows, columns=["edge_id", "begin_s", "end_s", "passed", "sampled_s"])
+    df = pd.DataFrame(rows, columns=["edge_id", "begin_s", "end_s", "passed", "sampled_s"])
+    df.attrs["lines_over_cap"] = over  # one <edge> each (SUMO writes one a line): not read, quarantined
+    return df
 
 
 def edge_counts_per_hour(df: pd.DataFrame) -> pd.DataFrame:

@@ -14,7 +14,6 @@ with :mod:`difflib`; what still does not match is reported.
 
 from __future__ import annotations
 
-import csv
 import difflib
 import re
 from pathlib import Path
@@ -23,6 +22,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.errors import InputFileError
+from pipeline.ingest.textio import check_header_width, csv_with_header
 
 _DIRECTION = re.compile(r"\s+(?:pedestrians?\s+)?(in|out)\s*$", re.IGNORECASE)
 _ABBREV = {"street": "st", "road": "rd", "place": "pl", "terrace": "tce", "upper": "upp", "lower": "low",
@@ -69,32 +69,41 @@ def match_counters(columns: list[str], locations: list[str]) -> tuple[dict[str, 
     return pairs, [c for c in columns if c not in pairs], [l for l in locations if l not in taken]
 
 
+def _records(path) -> tuple[list[str], list[tuple[int, list[str]]], list[tuple[int, str, str]]]:
+    """Header, ``(line, fields)`` records and quarantine rows of a CSV, through the capped core.
+
+    Regular files only, the per-file decompressed cap, the header column cap (a file error),
+    and a line over the line cap or a malformed record as one quarantine row
+    (:mod:`pipeline.ingest.textio`).
+    """
+    header, rows = csv_with_header(path)
+    check_header_width(str(path), len(header))
+    recs, bad = [], []
+    for i, rec, err in rows:
+        if rec is None:
+            bad.append((i, err, ""))
+        else:
+            recs.append((i, rec))
+    return list(header), recs, bad
+
+
 def read_locations(path: str | Path) -> tuple[pd.DataFrame, list[tuple[int, str, str]]]:
     """Counter locations and the rows that could not be used (row_number, reason, raw)."""
-    bad: list[tuple[int, str, str]] = []
+    header, recs, bad = _records(path)
+    if len(header) < 3:
+        raise InputFileError(path, "expected a header 'Counter Locations,Latitude,Longitude'")
     rows = []
-    try:
-        with open(path, newline="", encoding="utf-8-sig") as f:
-            r = csv.reader(f)
-            header = next(r, None)
-            if not header or len(header) < 3:
-                raise InputFileError(path, "expected a header 'Counter Locations,Latitude,Longitude'")
-            for i, rec in enumerate(r, start=2):
-                if not any(x.strip() for x in rec):
-                    continue
-                try:
-                    name, lat, lon = rec[0].strip(), float(rec[1]), float(rec[2])
-                except (ValueError, IndexError):
-                    bad.append((i, "latitude/longitude is not a number", ",".join(rec)))
-                    continue
-                if not (-90 <= lat <= 90 and -180 <= lon <= 180) or not name:
-                    bad.append((i, f"latitude {lat} / longitude {lon} out of range or no name", ",".join(rec)))
-                    continue
-                rows.append((name, lat, lon))
-    except FileNotFoundError:
-        raise InputFileError(path, "file not found") from None
-    except UnicodeDecodeError:
-        raise InputFileError(path, "not a UTF-8 text file") from None
+    for i, rec in recs:
+        raw = ",".join(rec)[:1000]
+        try:
+            name, lat, lon = rec[0].strip(), float(rec[1]), float(rec[2])
+        except (ValueError, IndexError):
+            bad.append((i, "latitude/longitude is not a number", raw))
+            continue
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180) or not name:
+            bad.append((i, f"latitude {lat} / longitude {lon} out of range or no name", raw))
+            continue
+        rows.append((name, lat, lon))
     return pd.DataFrame(rows, columns=["name", "lat", "lon"]), bad
 
 
@@ -107,16 +116,24 @@ def read_footfall(path: str | Path) -> tuple[pd.DataFrame, list[tuple[int, str, 
         Index ``time`` (naive local time), one float column per counter; quarantine rows
         (row_number = line in the file, reason, raw cell).
     """
-    try:
-        raw = pd.read_csv(path, dtype=str, keep_default_na=False, encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise InputFileError(path, "file not found") from None
-    except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError) as e:
-        raise InputFileError(path, f"not a footfall CSV: {str(e).splitlines()[0] if str(e) else e}") from None
+    header, recs, bad = _records(path)
+    seen: dict[str, int] = {}
+    for k, h in enumerate(header):  # a repeated name becomes "name.1", as pandas.read_csv names it
+        n = seen.get(h, 0)
+        seen[h] = n + 1
+        header[k] = f"{h}.{n}" if n else h
+    width = len(header)
+    kept, line = [], []
+    for i, rec in recs:
+        if len(rec) > width:  # a row that does not fit the header is that row's problem, not the file's
+            bad.append((i, f"{len(rec)} fields, the header has {width}", ",".join(rec)[:1000]))
+            continue
+        kept.append(rec + [""] * (width - len(rec)))  # a short row: the cells it lacks are no reading
+        line.append(i)
+    raw = pd.DataFrame(kept, columns=header, dtype=str)
+    line = np.asarray(line, dtype=np.int64)
     if "Time" not in raw.columns:
         raise InputFileError(path, "no 'Time' column (expected the footfall layout: Time, then one column per counter)")
-    bad: list[tuple[int, str, str]] = []
-    line = np.arange(len(raw)) + 2  # header is line 1
     t = pd.to_datetime(raw["Time"].str.strip(), format="%d/%m/%Y %H:%M", errors="coerce")
     for i in np.flatnonzero(t.isna().to_numpy()):
         bad.append((int(line[i]), f"Time {raw['Time'].iloc[i]!r} is not DD/MM/YYYY HH:MM", raw["Time"].iloc[i]))
