@@ -125,10 +125,11 @@ def test_edgedata_refuses_entities_depth_fifo_and_bombs(tmp_path):
     long = tmp_path / "long.xml"
     long.write_bytes(b'<meandata>\n<interval begin="0" end="3600">\n<edge id="e1" entered="3"/>\n'
                      b'<edge id="e2" entered="' + b"7" * (200 << 10) + b'"/>\n<edge id="e3" entered="5"/>\n'
-                     b'</interval>\n</meandata>\n')
+                     b'</interval>\n' + b"6" * (100 << 10) + b'\n<interval begin="3600" end="7200">\n'
+                     b'<edge id="e4" entered="2"/>\n</interval>\n</meandata>\n')
     with limits(**SMALL):
         df = read_edgedata(long)
-    assert df["edge_id"].tolist() == ["e1", "e3"] and df.attrs["lines_over_cap"] == 1
+    assert df["edge_id"].tolist() == ["e1", "e3", "e4"] and df.attrs["lines_over_cap"] == 2
 
 
 def test_osm_density_input_is_a_capped_regular_file(tmp_path, helsinki_pbf):
@@ -157,14 +158,16 @@ def test_fcd_long_line_is_one_quarantine_row_entities_refused(tmp_path):
     lines = f.read_bytes().split(b"\n")
     k = next(i for i, ln in enumerate(lines) if b'<vehicle' in ln and b'time="20.00"' in lines[i - 1])
     lines[k] = b'        <vehicle id="v1" x="1" y="' + b"9" * (200 << 10) + b'"/>'
+    j = next(i for i, ln in enumerate(lines) if b'time="31.00"' in ln)  # and one between two timesteps
+    lines.insert(j, b"8" * (100 << 10))
     f.write_bytes(b"\n".join(lines))
     con = connect(tmp_path / "g.duckdb")
     try:
         with limits(**SMALL):
             out = ingest_gps(con, [f], fmt="fcd")
-        assert out["rows_ok"] == 39 and out["rows_bad"] == 1
-        [(row, reason)] = con.execute("SELECT row_number, reason FROM quarantine").fetchall()
-        assert row == 21 and "line longer than 65536 bytes" in reason
+        assert out["rows_ok"] == 39 and out["rows_bad"] == 2
+        q = con.execute("SELECT row_number, reason FROM quarantine ORDER BY row_number").fetchall()
+        assert [r for r, _ in q] == [21, 32] and all("line longer than 65536 bytes" in w for _, w in q)
         (tmp_path / "ent.xml").write_bytes(ENTITY_XML.replace(b"meandata", b"fcd-export"))
         with pytest.raises(KerbError, match="refused: DTDForbidden"):
             ingest_gps(con, [tmp_path / "ent.xml"], fmt="fcd")
@@ -191,6 +194,9 @@ def test_parquet_schema_width_and_footer_checked_before_data(tmp_path):
     pq.write_table(pa.table({f"c{i}": np.zeros(1) for i in range(300)}), wide)
     with limits(max_columns=200), pytest.raises(InputFileError, match="header has 300 columns"):
         list(read_parquet(wide))
+    # detected as Parquet even when its first "line" is over the line cap (the magic is read as bytes)
+    with limits(max_columns=200, max_line_bytes=1024), pytest.raises(InputFileError, match="header has 300 columns"):
+        list(gps.read_gps(wide))
     old = gps.PARQUET_MAX_FOOTER
     gps.PARQUET_MAX_FOOTER = 1024
     try:

@@ -48,7 +48,7 @@ def detect_format(source: Source) -> str:
     head = head_bytes(source, 8192)
     if not head.strip():
         raise InputFileError(source_name(source), "empty file")
-    if head[:4] == b"PAR1":
+    if head_bytes(source, 4, lines=False) == b"PAR1":  # binary: its first "line" may be over the line cap
         return "parquet"
     text = head.decode("utf-8", errors="replace").lstrip("\ufeff \r\n\t")
     if text.startswith("<") or text.startswith("<?xml"):

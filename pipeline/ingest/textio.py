@@ -179,11 +179,12 @@ def _peek(f, n: int) -> bytes:
     return b
 
 
-def head_bytes(source: Source, n: int = 4096) -> bytes:
-    """First ``n`` (decompressed) bytes of a source, leaving a file object where it was."""
+def head_bytes(source: Source, n: int = 4096, lines: bool = True) -> bytes:
+    """First ``n`` (decompressed) bytes of a source, leaving a file object where it was
+    (``lines=False``: as they are, a binary format's first "line" may be over the line cap)."""
     pos = None if isinstance(source, (str, os.PathLike)) else source.tell()
     try:
-        with open_binary(source) as f:
+        with open_binary(source, lines=lines) as f:
             return f.read(n)
     except (OSError, EOFError) as e:  # gzip with a bad body
         raise InputFileError(source_name(source), f"cannot read: {e}") from None

@@ -53,19 +53,24 @@ def xml_events(source: Source, what: str, lines: bool = True) -> Iterator[Iterat
         def events():
             depth = 0
             prev = None  # the event before: the text after its tag is complete once the next tag is seen
+
+            def cut(event, el) -> int:  # markers in the text after this event's tag, taken out
+                attr = "text" if event == "start" else "tail"
+                text = getattr(el, attr)
+                if not text or marker not in text:
+                    return 0
+                setattr(el, attr, text.replace(marker, ""))
+                return text.count(marker)
+
             try:
                 for event, el in _safe_iterparse(f, events=("start", "end"), forbid_dtd=True):
-                    if prev is not None:
-                        pe, pel = prev
-                        text = pel.text if pe == "start" else pel.tail
-                        if text and marker in text:
-                            for _ in range(text.count(marker)):
-                                yield "overlong", pel
-                            if pe == "start":
-                                pel.text = None
-                            else:
-                                pel.tail = None
+                    # The parser runs ahead of the events, so an element's tail may already be set when
+                    # it is handed on (and the caller may clear it): look before and after handing it on.
+                    for _ in range(cut(*prev) if prev else 0):
+                        yield "overlong", prev[1]
                     prev = (event, el)
+                    for _ in range(cut(event, el) if event == "end" else 0):
+                        yield "overlong", el
                     if event == "start":
                         depth += 1
                         if depth > MAX_DEPTH:
