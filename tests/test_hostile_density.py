@@ -192,7 +192,7 @@ def test_parquet_schema_width_and_footer_checked_before_data(tmp_path):
     assert sum(len(c.row_number) for c in read_parquet(ok)) == 20
     wide = tmp_path / "wide.parquet"
     pq.write_table(pa.table({f"c{i}": np.zeros(1) for i in range(300)}), wide)
-    with limits(max_columns=200), pytest.raises(InputFileError, match="header has 300 columns"):
+    with limits(max_columns=200), pytest.raises(InputFileError, match=f"^{wide}: header has 300 columns"):
         list(read_parquet(wide))
     # detected as Parquet even when its first "line" is over the line cap (the magic is read as bytes)
     with limits(max_columns=200, max_line_bytes=1024), pytest.raises(InputFileError, match="header has 300 columns"):

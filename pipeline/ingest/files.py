@@ -39,14 +39,10 @@ def file_sha256(path: str | os.PathLike) -> str:
     InputFileError
         When the file does not exist or cannot be read.
     """
-    from pipeline.safeio import UnsafePathError, open_regular
+    from pipeline.ingest.textio import open_input
 
     h = hashlib.sha256()
-    try:
-        # regular files only: a FIFO would block here forever, a device never end
-        f, _ = open_regular(path, "input file")
-    except UnsafePathError as e:
-        raise InputFileError(path, str(e).split(": ", 1)[-1]) from None
+    f, _ = open_input(path)  # regular files only: a FIFO would block here forever, a device never end
     try:
         with f:
             while block := f.read(_BLOCK):

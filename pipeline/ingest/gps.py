@@ -310,20 +310,19 @@ def check_parquet_bounds(f, name: str) -> None:
 
 def read_parquet(source: Source, columns: dict | None = None, chunk_rows: int = CHUNK_ROWS) -> Iterator[RawChunk]:
     """Parquet with the same column names as CSV, read in record batches."""
+    name = source_name(source)
+    if isinstance(source, (str, Path)) or hasattr(source, "__fspath__"):
+        fh, _ = textio.open_input(source)  # a FIFO or device is refused before any read
+        with fh:
+            yield from _read_parquet(fh, name, columns, chunk_rows)
+    else:
+        yield from _read_parquet(source, name, columns, chunk_rows)
+
+
+def _read_parquet(source, name: str, columns: dict | None, chunk_rows: int) -> Iterator[RawChunk]:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    name = source_name(source)
-    if isinstance(source, (str, Path)) or hasattr(source, "__fspath__"):
-        from pipeline.safeio import UnsafePathError, open_regular
-
-        try:
-            fh, _ = open_regular(source, "input file")  # a FIFO or device is refused before any read
-        except UnsafePathError as e:
-            raise InputFileError(name, str(e).split(": ", 1)[-1]) from None
-        with fh:
-            yield from read_parquet(fh, columns, chunk_rows)
-        return
     check_parquet_bounds(source, name)
     try:
         pf = pq.ParquetFile(source)

@@ -146,6 +146,17 @@ def source_name(source: Source) -> str:
     return getattr(source, "name", "<memory>")
 
 
+def open_input(path, what: str = "input file"):
+    """``(binary file, os.stat_result)`` of a regular file; anything else (missing, a FIFO, a
+    device, a folder) is refused before a byte is read, as one :class:`InputFileError`."""
+    from pipeline.safeio import UnsafePathError, open_regular
+
+    try:
+        return open_regular(path, what)
+    except UnsafePathError as e:
+        raise InputFileError(path, str(e).split(": ", 1)[-1]) from None
+
+
 @contextmanager
 def open_binary(source: Source, lines: bool = True) -> Iterator[io.BufferedIOBase]:
     """Open a path (regular files only) or pass through a binary file object, gunzipping when it
@@ -155,12 +166,7 @@ def open_binary(source: Source, lines: bool = True) -> Iterator[io.BufferedIOBas
     """
     own = isinstance(source, (str, os.PathLike))
     if own:
-        from pipeline.safeio import UnsafePathError, open_regular
-
-        try:
-            f, _ = open_regular(source, "input file")
-        except UnsafePathError as e:
-            raise InputFileError(source, str(e).split(": ", 1)[-1]) from None
+        f, _ = open_input(source)
     else:
         f = source
     try:

@@ -118,12 +118,8 @@ def check_osm_bounds(path: Path) -> None:
     import bz2
 
     from pipeline.ingest import textio
-    from pipeline.safeio import UnsafePathError, open_regular
 
-    try:
-        f, st = open_regular(path, "OSM file")
-    except UnsafePathError as e:
-        raise InputFileError(path, str(e).split(": ", 1)[-1]) from None
+    f, st = textio.open_input(path, "OSM file")
     cap = textio.LIMITS.max_decompressed_bytes
     with f:
         if st.st_size > cap:
