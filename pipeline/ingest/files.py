@@ -39,15 +39,14 @@ def file_sha256(path: str | os.PathLike) -> str:
     InputFileError
         When the file does not exist or cannot be read.
     """
+    from pipeline.ingest.textio import open_input
+
     h = hashlib.sha256()
+    f, _ = open_input(path)  # regular files only: a FIFO would block here forever, a device never end
     try:
-        with open(path, "rb") as f:
+        with f:
             while block := f.read(_BLOCK):
                 h.update(block)
-    except FileNotFoundError:
-        raise InputFileError(path, "file not found") from None
-    except IsADirectoryError:
-        raise InputFileError(path, "is a directory, not a file") from None
     except OSError as e:
         raise InputFileError(path, f"cannot read: {e.strerror or e}") from None
     return h.hexdigest()
