@@ -170,3 +170,30 @@ def test_energy_feed():
     assert [(r.t, r.used_kwh) for r in rd] == [(T0, 0.01), (T0 + 1, 0.02)]
     with pytest.raises(ValueError, match="energy_used_kwh"):
         list(feed_readings(["t,kwh\n"]))
+
+
+def test_candump_split_matches_python_can(tmp_path):
+    """The car's own candump split gives python-can's frames (time, channel, id, data) for the
+    messages it reads, leaves out remote and error frames, reads an FD line, and the runtime's
+    battery-only decoding (speed=False) integrates the same energy."""
+    import can
+
+    from pipeline.car.energy import CanEnergy, _frames
+    from pipeline.simulate.can import DBC_PATH, SIGNALS_PATH, load_dbc, trip_frames, write_candump
+
+    log = tmp_path / "bus.log"
+    write_candump(log, trip_frames(_steps(120), 1.0, np.random.default_rng(1), load_dbc()))
+    lines = open(log).read().splitlines()
+    battery = next(s for s in lines if " 3B0#" in s)
+    ts = float(battery[1:battery.index(")")])
+    extra = [f"({ts:.6f}) can0 3B0#R", f"({ts:.6f}) can0 200003B0#0000000000000000",  # remote, error frame
+             f"({ts:.6f}) can1 3B0##1" + battery.split("#")[1]]                       # CAN FD
+    ce = CanEnergy(DBC_PATH, SIGNALS_PATH)
+    mine = list(_frames(lines[:400] + extra, ce))
+    ref = [(m.timestamp, str(m.channel), (m.arbitration_id, m.is_extended_id), bytes(m.data))
+           for m in can.CanutilsLogReader(io.StringIO("\n".join(lines[:400] + extra) + "\n"))
+           if not (m.is_error_frame or m.is_remote_frame) and (m.arbitration_id, m.is_extended_id) in ce._ids]
+    assert len(mine) > 100 and mine == ref and mine[-1][1] == "can1"
+    full = [r.used_kwh for r in CanEnergy(DBC_PATH, SIGNALS_PATH).readings(lines) if r.used_kwh is not None]
+    lean = list(CanEnergy(DBC_PATH, SIGNALS_PATH, speed=False).readings(lines))
+    assert all(r.speed_ms is None for r in lean) and [r.used_kwh for r in lean] == full

@@ -5,7 +5,9 @@ Both yield :class:`Reading` objects in time order: the pack energy drawn since t
 runtime subtracts the value at ignition to get the energy used on the trip.
 
 CAN: the frames are a candump log (``candump -l`` lines from a file, a pipe or ``-``), decoded
-with the DBC and the signal map kerb's ingest uses (:mod:`pipeline.ingest.signals`). Power is
+with the DBC (cantools, message objects looked up once) and the signal map kerb's ingest uses
+(:mod:`pipeline.ingest.signals`); the candump layout is split here, not by python-can (see
+:func:`_frames`). Power is
 ``V · I`` of each battery frame; it is held from the previous battery frame to this one (the
 simulator's frames carry the state of the interval they close, so the rectangle rule reproduces
 the pack's energy). A gap between battery frames longer than ``max_gap_s`` is not integrated:
@@ -44,6 +46,10 @@ class CanEnergy:
     signals : path, optional
         The signal map (TOML, ``[signals] hv_current_a = "BATTERY.CURRENT"`` ...); without one,
         kerb's default names where the DBC has them.
+    speed : bool
+        Also decode the speed frames (a :class:`Reading` with ``speed_ms`` each). The runtime
+        takes its speed from the GPS and leaves them undecoded: on a Prius-like bus they are
+        half of the frames it would otherwise parse.
 
     Attributes
     ----------
@@ -52,10 +58,10 @@ class CanEnergy:
         voltage): the runtime then reports ``no_battery_signal``.
     frames, decoded, bad : int
         Frames read, battery/speed frames decoded, lines or frames that could not be used.
-        Only frames of the mapped messages are parsed by python-can; the rest are counted.
+        Only frames of the mapped messages are decoded; the rest are counted.
     """
 
-    def __init__(self, dbc, signals=None, max_gap_s: float = MAX_GAP_S):
+    def __init__(self, dbc, signals=None, max_gap_s: float = MAX_GAP_S, speed: bool = True):
         import cantools
 
         from pipeline.ingest.signals import load_signal_map
@@ -73,95 +79,117 @@ class CanEnergy:
         if lacking:
             self.missing = f"the signal map/DBC has no {' or '.join(lacking)}"
         self.max_gap_s = max_gap_s
-        self._ids: dict[int, list[tuple[str, str]]] = {}
-        for q in ("hv_current_a", "hv_voltage_v", "speed_kmh"):
-            if q in sig:
+        # (frame id, extended?) -> [cantools Message, current, voltage, speed signal names or None]:
+        # looked up once here, so a frame costs one dict lookup and one cantools decode.
+        self._ids: dict[tuple[int, bool], list] = {}
+        wanted = ("hv_current_a", "hv_voltage_v") + (("speed_kmh",) if speed else ())
+        for slot, q in enumerate(("hv_current_a", "hv_voltage_v", "speed_kmh"), start=1):
+            if q in sig and q in wanted:
                 msg = self.db.get_message_by_name(sig[q][0])
-                self._ids.setdefault(msg.frame_id, []).append((sig[q][1], q))
+                self._ids.setdefault((msg.frame_id, bool(msg.is_extended_frame)), [msg, None, None, None])[slot] = \
+                    sig[q][1]
         self.scale = dict(self.map.scale)
         self.frames = self.decoded = self.bad = 0
         self.battery_frames = 0
 
     def readings(self, lines: Iterable[str]) -> Iterator[Reading]:
         """Readings from candump lines (a battery frame or a speed frame each)."""
-        import can
-
         used, last_t = 0.0, None
         cur = volt = None
         channels = self.map.channels
         offset = self.map.time_offset_s
-        reader = can.CanutilsLogReader(_Lines(lines, self))
-        it = iter(reader)
-        while True:
+        kc, kv = self.scale.get("hv_current_a", 1.0), self.scale.get("hv_voltage_v", 1.0)
+        ks = self.scale.get("speed_kmh", 1.0) / 3.6
+        no_energy = bool(self.missing)
+        gap = self.max_gap_s
+        for t, chan, key, data in _frames(lines, self):
+            if channels and chan not in channels:
+                continue
+            m, ci, vi, si = self._ids[key]
             try:
-                msg = next(it)
-            except StopIteration:
-                return
-            except (ValueError, IndexError):  # python-can on a malformed line: skip it, keep reading
-                self.bad += 1
-                continue
-            if msg.is_error_frame or msg.is_remote_frame:
-                continue
-            if channels and str(msg.channel) not in channels:
-                continue
-            want = self._ids.get(msg.arbitration_id)
-            if not want:
-                continue
-            try:
-                vals = self.db.decode_message(msg.arbitration_id, bytes(msg.data), decode_choices=False)
+                vals = m.decode(data, decode_choices=False)
+                c = float(vals[ci]) * kc if ci is not None and ci in vals else None
+                v = float(vals[vi]) * kv if vi is not None and vi in vals else None
+                s = float(vals[si]) * ks if si is not None and si in vals else None
             except Exception:  # a frame the DBC cannot decode (short, bad multiplexer): one bad frame
                 self.bad += 1
                 continue
             self.decoded += 1
-            t = float(msg.timestamp) + offset
-            got = {q: float(vals[s]) * self.scale.get(q, 1.0) for s, q in want if s in vals}
-            if "speed_kmh" in got and len(got) == 1:
-                yield Reading(t, None, got["speed_kmh"] / 3.6)
+            t += offset
+            if c is None and v is None:
+                if s is not None:
+                    yield Reading(t, None, s)
                 continue
-            cur = got.get("hv_current_a", cur)
-            volt = got.get("hv_voltage_v", volt)
-            if self.missing or cur is None or volt is None or not (math.isfinite(cur) and math.isfinite(volt)):
+            if c is not None:
+                cur = c
+            if v is not None:
+                volt = v
+            if no_energy or cur is None or volt is None or not (math.isfinite(cur) and math.isfinite(volt)):
                 continue
             self.battery_frames += 1
-            p = cur * volt
             if last_t is not None:
                 dt = t - last_t
-                if 0.0 < dt <= self.max_gap_s:
-                    used += p * dt / 3.6e6
+                if 0.0 < dt <= gap:
+                    used += cur * volt * dt / 3.6e6
             last_t = t
-            yield Reading(t, used, got["speed_kmh"] / 3.6 if "speed_kmh" in got else None)
+            yield Reading(t, used, s)
 
 
-class _Lines:
-    """candump text lines for python-can's reader, blank or unparseable lines left out."""
+def _frames(lines: Iterable[str], owner: CanEnergy) -> Iterator[tuple[float, str, tuple[int, bool], bytes]]:
+    """``(t, channel, (id, extended), data)`` of the frames of ``owner``'s messages in candump lines.
 
-    def __init__(self, lines: Iterable[str], owner: CanEnergy):
-        self.lines, self.owner = lines, owner
-
-    def __iter__(self):
-        want = self.owner._ids
-        for line in self.lines:
+    candump's ``-l`` layout, ``(1767599094.001396) can0 3B0#1601305A0E270000``, is split here
+    rather than by python-can's reader: at 10-20 frames per fix its general parser was most of
+    the runtime's cost. CAN FD lines (``ID##F…``) still go to python-can; remote frames carry no
+    data and error frames have ids no DBC message has, so neither is decoded. Frames of messages
+    the car does not read are counted and dropped before any parsing of their payload.
+    """
+    want = owner._ids
+    try:
+        for line in lines:
             s = line.strip()
             if not s:
                 continue
-            h = s.find("#")
-            if not s.startswith("(") or h < 0:
-                self.owner.bad += 1
+            p = s.find(") ")
+            h = s.find("#", p)
+            if not s.startswith("(") or p < 0 or h < 0:
+                owner.bad += 1
                 continue
-            # Frames of messages the car does not read never reach python-can (most of a bus).
+            sp = s.find(" ", p + 2)
             try:
-                fid = int(s[s.rindex(" ", 0, h) + 1:h], 16)
+                fid = int(s[sp + 1:h], 16)
             except ValueError:
-                self.owner.bad += 1
+                owner.bad += 1
                 continue
-            self.owner.frames += 1
-            if fid in want:
-                yield s
-
-    def close(self):
-        close = getattr(self.lines, "close", None)
+            owner.frames += 1
+            # python-can's rule: more than 3 digits is an extended id (an error frame's flag bit matches none)
+            key = (fid, h - sp - 1 > 3)
+            if key not in want:
+                continue
+            body = s[h + 1:].split(" ", 1)[0]  # a trailing direction flag (candump -x) is not data
+            try:
+                if body.startswith("#"):
+                    yield _fd_frame(s)
+                    continue
+                if body[:1] in ("R", "r"):
+                    continue
+                yield float(s[1:p]), s[p + 2:sp], key, bytes.fromhex(body)
+            except (ValueError, IndexError):
+                owner.bad += 1
+    finally:
+        close = getattr(lines, "close", None)
         if close:
             close()
+
+
+def _fd_frame(line: str) -> tuple[float, str, tuple[int, bool], bytes]:
+    """A CAN FD candump line, read by python-can."""
+    import io
+
+    import can
+
+    msg = next(iter(can.CanutilsLogReader(io.StringIO(line + "\n"))))
+    return float(msg.timestamp), str(msg.channel), (msg.arbitration_id, bool(msg.is_extended_id)), bytes(msg.data)
 
 
 def feed_readings(lines: Iterable[str]) -> Iterator[Reading]:

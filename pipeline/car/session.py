@@ -71,7 +71,7 @@ def open_session(export, gps: str, *, public_key=None, state=None, can: str | No
             missing = "--can needs --dbc"
         else:
             try:
-                can_energy = CanEnergy(dbc, signals)
+                can_energy = CanEnergy(dbc, signals, speed=False)  # the runtime takes speed from the GPS
                 missing = can_energy.missing
                 lines = can_lines if can_lines is not None else open_lines(can)
                 live = live or (can_lines is None and is_live(can))
