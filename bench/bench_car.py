@@ -287,6 +287,7 @@ def shipped_reference(sched, truth_trip: pd.DataFrame, steps: pd.DataFrame, hour
 
 
 def dublin(held_out: int = 12) -> dict | None:
+    from pipeline.car.energy import CanEnergy
     from pipeline.car.loop import run
     from pipeline.car.runtime import CarRuntime
     from pipeline.car.session import open_session
@@ -301,7 +302,7 @@ def dublin(held_out: int = 12) -> dict | None:
     print(f"dublin: history simulated and exported in {time.perf_counter() - t0:.0f} s "
           f"({world['info']['bytes']} B, geometry {world['info']['geometry_bytes']} B)", flush=True)
     sched = VehicleSchedule.load(world["export"])
-    per_trip, lat_us, fixes_total, wall_total = [], [], 0, 0.0
+    per_trip, lat_us, entry_us, fixes_total, wall_total, fixes_nocan, wall_nocan = [], [], [], 0, 0.0, 0, 0.0
     trips = world["trips"].set_index("trip_id")
     for tid in world["test_ids"]:
         trip = trips.loc[tid]
@@ -312,14 +313,27 @@ def dublin(held_out: int = 12) -> dict | None:
         got: list[dict] = []
         orig = s.runtime.on_fix
 
-        def timed(fx, _orig=orig):
+        def timed(fx, _orig=orig, _rt=s.runtime):
+            asked = len(_rt.decided)
             a = time.perf_counter()
             d = _orig(fx)
-            lat_us.append((time.perf_counter() - a) * 1e6)
+            us = (time.perf_counter() - a) * 1e6
+            lat_us.append(us)
+            if len(_rt.decided) > asked:  # the plan was asked (a segment entered or looked ahead at)
+                entry_us.append(us)
             return d
 
         s.runtime.on_fix = timed
         st = run(s.runtime, s.fixes, s.readings, lambda line: got.append(json.loads(line)))
+        # The same trip with its battery readings decoded beforehand: the runtime alone.
+        s2 = open_session(world["export"], "-", public_key=world["public_key"], gps_lines=io.StringIO(gps),
+                          energy=None, budget_kwh=BUDGET)
+        readings = list(CanEnergy(world["run"] / "sim" / "kerb_phev.dbc", world["run"] / "sim" / "kerb_phev_signals.toml",
+                                  speed=False).readings(io.StringIO(can)))
+        s2.runtime.energy_source = True
+        st2 = run(s2.runtime, s2.fixes, readings, lambda line: None)
+        fixes_nocan += st2.fixes
+        wall_nocan += st2.wall_s
         fixes_total += st.fixes
         wall_total += st.wall_s
         hour = int(pd.Timestamp(trip["t_start"]).tz_convert("UTC").hour)
@@ -358,12 +372,18 @@ def dublin(held_out: int = 12) -> dict | None:
                "overruns": sum(r["overrun_kwh"] > 1e-9 for r in per_trip),
                "max_used_over_budget": max(r["closed_loop_used_kwh"] for r in per_trip) / BUDGET,
                "latency_us_median": _pct(lat_us, 50), "latency_us_p99": _pct(lat_us, 99),
+               "latency_us_max": max(lat_us, default=float("nan")),
+               "entry_latency_us_median": _pct(entry_us, 50), "entry_latency_us_p99": _pct(entry_us, 99),
                "fixes_per_s_with_can": fixes_total / max(wall_total, 1e-9),
+               "fixes_per_s_without_can": fixes_nocan / max(wall_nocan, 1e-9),
                "export_bytes": world["info"]["bytes"], "geometry_bytes": world["info"]["geometry_bytes"]}
     print(f"dublin {summary['trips']} held-out trips: x equal to the shipped rule on {summary['x_equal_share']:.3f} "
           f"of {seg_n} located segments ({summary['x_within_0.05_share']:.3f} within 0.05); closed-loop overruns "
           f"{summary['overruns']}; fix->decision median {summary['latency_us_median']:.0f} us, p99 "
-          f"{summary['latency_us_p99']:.0f} us; {summary['fixes_per_s_with_can']:.0f} fixes/s incl. CSV + CAN decoding")
+          f"{summary['latency_us_p99']:.0f} us, max {summary['latency_us_max']:.0f} us (fixes asking the plan: median "
+          f"{summary['entry_latency_us_median']:.0f} us, p99 {summary['entry_latency_us_p99']:.0f} us); "
+          f"{summary['fixes_per_s_with_can']:.0f} fixes/s incl. CSV + CAN decoding, "
+          f"{summary['fixes_per_s_without_can']:.0f} fixes/s with the battery readings decoded beforehand (goal >= 1000)")
     return {"summary": summary, "trips": per_trip}
 
 

@@ -380,15 +380,34 @@ class Trip:
             if not self.prefix or self.prefix[-1] != segment:
                 self.prefix.append(segment)
             return sched.decision(segment, remaining_kwh, hour, self.prefix)
-        prefix = self.prefix
-        if not prefix or prefix[-1] != segment:
-            prefix.append(segment)
-            node = self._node
-            nxt = sched._t["child"].get((node, segment)) if node is not None else None
-            self._node = nxt if nxt is not None else sched._anchor(prefix, len(prefix) - 1)
+        if not self.prefix or self.prefix[-1] != segment:
+            self._node = self._node_after(segment)
+            self.prefix.append(segment)
+        return sched._answer(self._node, segment, remaining_kwh, self._h(hour))
+
+    def peek(self, segment: str, remaining_kwh: float, hour: int | None = None) -> Decision:
+        """The decision :meth:`enter` would give on entering ``segment`` next, without entering
+        it: the car's look-ahead one step before a boundary. The trip's cursor does not move, so
+        the next :meth:`enter` still costs one lookup."""
+        sched = self.schedule
+        if sched.kind != "trie_policy":
+            return sched.decision(segment, remaining_kwh, hour)  # blind to the prefix
+        node = self._node if self.prefix and self.prefix[-1] == segment else self._node_after(segment)
+        return sched._answer(node, segment, remaining_kwh, self._h(hour))
+
+    def _node_after(self, segment: str) -> int | None:
+        """Trie node once ``segment`` follows the prefix: the child, else the re-anchored node."""
+        sched = self.schedule
+        node = self._node
+        nxt = sched._t["child"].get((node, segment)) if node is not None else None
+        if nxt is not None:
+            return nxt
+        return sched._anchor(self.prefix + [segment], len(self.prefix))
+
+    def _h(self, hour) -> int:
         # the hot path: a plain int hour in range needs no checking
-        h = hour if type(hour) is int and 0 <= hour < sched.hours else sched._hour(hour)
-        return sched._answer(self._node, segment, remaining_kwh, h)
+        sched = self.schedule
+        return hour if type(hour) is int and 0 <= hour < sched.hours else sched._hour(hour)
 
 
 def load(path, public_key=None, **kw) -> VehicleSchedule:

@@ -347,3 +347,42 @@ print(len(out), sorted(m for m in ("numpy", "pandas", "duckdb", "shapely", "pypr
     assert cp.returncode == 0, cp.stderr
     n, mods = cp.stdout.split(" ", 1)
     assert int(n) >= len(_rows(world)) and mods.strip() == "[]"
+
+
+def test_lookahead_peeks_without_moving_the_trip_cursor(world):
+    """``Trip.peek`` answers what ``enter`` will, leaving the cursor where it is; the runtime's
+    policy keeps one cursor through decide -> look-ahead -> decide (no walk of the prefix again),
+    and its answers equal the whole-prefix decision also when the prefix is taken back or restarts."""
+    from pipeline.car.policy import load_policy
+    from pipeline.vehicle import VehicleSchedule
+
+    sched = VehicleSchedule.load(world["export"])
+    assert sched.kind == "trie_policy"
+    geo = load_policy(world["export"]).geometry
+    truth = world["truth"].sort_values(["trip_id", "seq"])
+    drive = [s for s in truth[truth["trip_id"] == truth["trip_id"].iloc[0]]["segment_id"]]
+    drive = [s for k, s in enumerate(drive) if k == 0 or drive[k - 1] != s]
+    trip, seen, peeked = sched.trip(), [], 0
+    for k, seg in enumerate(drive):
+        seen.append(seg)
+        E = BUDGET - 0.003 * k
+        assert trip.enter(seg, E, 8) == sched.decision(seg, E, 8, seen)
+        node = trip._node
+        for nxt in geo.succ[geo.index[seg]] if seg in geo.index else ():
+            nid = geo.ids[nxt]
+            assert trip.peek(nid, E, 8) == sched.decision(nid, E, 8, seen + [nid])
+            peeked += 1
+        assert trip._node == node and trip.prefix == seen
+    assert peeked > len(drive)
+
+    pol = load_policy(world["export"])
+    cursor = None
+    for k in range(1, len(drive) + 1):
+        pre = drive[:k]
+        assert pol.decide(pre[-1], 0.1, 8, pre) == sched.decision(pre[-1], 0.1, 8, pre).x
+        cursor = cursor or pol._trip
+        if k < len(drive):
+            assert pol.peek(drive[k], 0.1, 8, pre) == sched.decision(drive[k], 0.1, 8, drive[:k + 1]).x
+        assert pol._trip is cursor  # moved forward, never rebuilt
+    for pre in (drive[:3] + drive[5:6], drive[4:6], drive[4:6] + [drive[0]]):  # taken back, a new trip
+        assert pol.decide(pre[-1], 0.1, 8, pre) == sched.decision(pre[-1], 0.1, 8, pre).x

@@ -47,6 +47,7 @@ class Policy:
     def __post_init__(self):
         self._trip_aware = callable(getattr(self.schedule, "decide", None))
         self._covers: dict[str, bool] = {}
+        self._trip = None  # the schedule's Trip cursor, kept in step with the runtime's prefix
 
     def covers(self, segment: str) -> bool:
         """True when the plan has an answer for ``segment`` (else it is a successor only)."""
@@ -61,11 +62,41 @@ class Policy:
         return hit
 
     def decide(self, segment: str, remaining_kwh: float, hour: int, prefix: Sequence[str]) -> float:
-        """EV fraction in [0, 1] (raises for a segment the plan does not cover)."""
+        """EV fraction in [0, 1] on entering ``segment``, the last of ``prefix`` (raises for a
+        segment the plan does not cover)."""
+        trip = self._cursor(prefix)
+        if trip is not None:
+            return self._clamp(trip.enter(segment, remaining_kwh, hour).x, segment)
         if self._trip_aware:
-            x = self.schedule.decide(segment, remaining_kwh, hour, list(prefix))
-        else:
-            x = self.schedule.x(segment, remaining_kwh, hour)
+            return self._clamp(self.schedule.decide(segment, remaining_kwh, hour, list(prefix)), segment)
+        return self._clamp(self.schedule.x(segment, remaining_kwh, hour), segment)
+
+    def peek(self, segment: str, remaining_kwh: float, hour: int, prefix: Sequence[str]) -> float:
+        """The fraction :meth:`decide` will give ``segment`` once it follows ``prefix`` (the
+        look-ahead), without moving the trip's cursor."""
+        trip = self._cursor(prefix)
+        if trip is not None:
+            return self._clamp(trip.peek(segment, remaining_kwh, hour).x, segment)
+        if self._trip_aware:
+            return self._clamp(self.schedule.decide(segment, remaining_kwh, hour, [*prefix, segment]), segment)
+        return self._clamp(self.schedule.x(segment, remaining_kwh, hour), segment)
+
+    def _cursor(self, prefix: Sequence[str]):
+        """The schedule's :class:`pipeline.vehicle.Trip` at the end of ``prefix``: moved forward
+        when the prefix grew, rebuilt when it changed otherwise (a new trip, a segment taken
+        back), None for a schedule without trips."""
+        make = getattr(self.schedule, "trip", None)
+        if make is None or getattr(self.schedule, "kind", None) != "trie_policy":
+            return None  # a closed-form table is blind to the prefix
+        trip, n = self._trip, len(prefix)
+        if trip is None or len(trip.prefix) > n or trip.prefix != list(prefix[:len(trip.prefix)]):
+            trip = self._trip = make()
+        for seg in prefix[len(trip.prefix):]:
+            trip.enter(seg, 0.0, 0)  # moves the cursor; the answer is asked for below
+        return trip
+
+    @staticmethod
+    def _clamp(x, segment: str) -> float:
         x = float(x)
         if not math.isfinite(x):
             raise PolicyError(f"the plan answered {x!r} on {segment}")

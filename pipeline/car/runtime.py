@@ -185,7 +185,7 @@ class CarRuntime:
         if L - step.along_m <= reach:
             for nxt in geo.succ[step.segment]:
                 nid = geo.ids[nxt]
-                if self.policy.covers(nid) and self._x(nid, left, hour, self.prefix + [nid]) > 0.0:
+                if self.policy.covers(nid) and self._x(nid, left, hour, self.prefix, ahead=True) > 0.0:
                     return self._out(t, seg, x, "ev", "lookahead")
         return self._out(t, seg, x, "hybrid", "plan")
 
@@ -204,11 +204,13 @@ class CarRuntime:
             return "stale_energy"
         return self.policy.budget_kwh - used
 
-    def _x(self, seg: str, left: float, hour: int, prefix: list[str]) -> float:
-        """The plan's fraction of ``seg``, asked once per segment and trip."""
+    def _x(self, seg: str, left: float, hour: int, prefix: list[str], ahead: bool = False) -> float:
+        """The plan's fraction of ``seg`` (the last of ``prefix``, or with ``ahead`` the segment
+        about to follow it), asked once per segment and trip."""
         x = self.decided.get(seg)
         if x is None:
-            x = self.policy.decide(seg, max(left, 0.0), hour, prefix)
+            ask = self.policy.peek if ahead else self.policy.decide
+            x = ask(seg, max(left, 0.0), hour, prefix)
             self.decided[seg] = x
         return x
 
