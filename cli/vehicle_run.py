@@ -25,6 +25,9 @@ def run(file: Path = typer.Argument(..., help="Exported schedule file."),
         dbc: Optional[Path] = typer.Option(None, help="DBC of the CAN bus."),
         signals: Optional[Path] = typer.Option(None, help="Signal map (TOML) naming the DBC's signals."),
         energy: Optional[str] = typer.Option(None, help="Plain energy feed: CSV t,energy_used_kwh (instead of CAN)."),
+        obd: Optional[str] = typer.Option(None, help="Polled OBD-II log (time,header,pid,data as kerb ingest obd reads; "
+                                                     "file, '-' or FIFO) with the pack current and voltage PIDs."),
+        pids: Optional[Path] = typer.Option(None, help="PID table CSV for --obd (e.g. the Prius Gen III table)."),
         budget_kwh: Optional[float] = typer.Option(None, help="Trip budget when the export states none (kWh; default 0.22, "
                                                                "kerb validate's)."),
         out: Optional[str] = typer.Option(None, help="'-' (stdout), unix:PATH or tcp:127.0.0.1:PORT."),
@@ -43,13 +46,17 @@ def run(file: Path = typer.Argument(..., help="Exported schedule file."),
         fail("--stale-gps-s and --step-s must be > 0")
     if can and not dbc:
         fail("--can needs --dbc (and usually --signals)")
+    if obd and not pids:
+        fail("--obd needs --pids (the PID table CSV)")
+    if sum(map(bool, (can, obd, energy))) > 1:
+        fail("give one battery source: --can, --obd or --energy")
     try:
         write = open_sink(out)
     except SinkError as e:
         fail(str(e))
     try:
         sess = open_session(file, gps, public_key=public_key, state=state, can=can, dbc=dbc, signals=signals,
-                            energy=energy, budget_kwh=budget_kwh,
+                            energy=energy, obd=obd, pids=pids, budget_kwh=budget_kwh,
                             config=RuntimeConfig(stale_gps_s=stale_gps_s, step_s=step_s))
     except SourceError as e:
         fail(str(e))
@@ -66,6 +73,8 @@ def run(file: Path = typer.Argument(..., help="Exported schedule file."),
     g = sess.gps_stats
     if g.skipped:
         sys.stderr.write(f"kerb: warning: --gps {gps}: {g.skipped} line(s) skipped (first: {g.first_problem})\n")
+    if sess.obd is not None and sess.obd.bad:
+        sys.stderr.write(f"kerb: warning: --obd {obd}: {sess.obd.bad} row(s) skipped (first: {sess.obd.first_problem})\n")
     if stats.fixes == 0:
         fail(f"--gps {gps}: no usable fix ({g.format or 'empty stream'}"
              f"{'; ' + g.first_problem if g.first_problem else ''})")

@@ -325,12 +325,16 @@ def test_export_carries_the_geometry_of_the_plan(world):
     assert world["export_info"]["geometry_bytes"] == len(sched.sections["geometry"]) > 0
 
 
-def test_runtime_path_imports_nothing_heavy(world):
-    """What runs on the car: no DuckDB, pandas, numpy, shapely or pyproj in the process."""
+def test_runtime_path_imports_nothing_heavy(world, tmp_path):
+    """What runs on the car (CAN or OBD battery source): no DuckDB, pandas, numpy, shapely or pyproj."""
     import subprocess
     import sys
 
     from tests.conftest import REPO
+    from tests.test_car_streams import OBD_PIDS, obd_poll_lines
+
+    (tmp_path / "pids.csv").write_text(OBD_PIDS)
+    (tmp_path / "obd.csv").write_text("\n".join(obd_poll_lines([(1767614276.0 + k, 5.0, 200.0) for k in range(9)])))
 
     code = f"""
 import io, json, sys
@@ -341,6 +345,8 @@ s = open_session({str(world["export"])!r}, {str(world["day"])!r}, public_key={st
                  signals={str(world["sim"] / "kerb_phev_signals.toml")!r})
 out = []
 run(s.runtime, s.fixes, s.readings, out.append)
+from pipeline.car.obd import ObdEnergy
+assert len(list(ObdEnergy({str(tmp_path / "pids.csv")!r}).readings(open({str(tmp_path / "obd.csv")!r})))) == 9
 print(len(out), sorted(m for m in ("numpy", "pandas", "duckdb", "shapely", "pyproj") if m in sys.modules))
 """
     cp = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
@@ -386,3 +392,40 @@ def test_lookahead_peeks_without_moving_the_trip_cursor(world):
         assert pol._trip is cursor  # moved forward, never rebuilt
     for pre in (drive[:3] + drive[5:6], drive[4:6], drive[4:6] + [drive[0]]):  # taken back, a new trip
         assert pol.decide(pre[-1], 0.1, 8, pre) == sched.decision(pre[-1], 0.1, 8, pre).x
+
+
+def test_obd_polls_as_the_battery_source(world, tmp_path):
+    """``--obd LOG --pids TABLE``: the day's pack current and voltage, polled at 2 Hz over OBD-II
+    (Prius Gen III PIDs) instead of the 10 Hz CAN broadcast, give the same trip energy and the
+    same modes as the CAN run, through the CLI."""
+    import cantools
+
+    from tests.test_car_streams import OBD_PIDS, obd_poll_lines
+
+    db = cantools.database.load_file(str(world["sim"] / "kerb_phev.dbc"))
+    bat = db.get_message_by_name("BATTERY")
+    samples = []
+    for line in world["can"].read_text().splitlines():
+        ts, _, frame = line.split(" ")
+        fid, data = frame.split("#")
+        if int(fid, 16) == bat.frame_id:
+            v = bat.decode(bytes.fromhex(data))
+            samples.append((float(ts.strip("()")), float(v["CURRENT"]), float(v["VOLTAGE"])))
+    log, pids = tmp_path / "obd.csv", tmp_path / "pids.csv"
+    log.write_text("\n".join(obd_poll_lines(samples[::5])) + "\n")
+    pids.write_text(OBD_PIDS)
+    cp = run_kerb("vehicle", "run", str(world["export"]), "--public-key", str(world["public_key"]),
+                  "--gps", str(world["day"]), "--obd", str(log), "--pids", str(pids), "--budget-kwh", str(BUDGET))
+    assert cp.returncode == 0, cp.stderr
+    by_obd = [json.loads(line) for line in cp.stdout.splitlines()]
+    by_can, _ = _run(world)
+    assert len(by_obd) == len(by_can) and sum(d["mode"] == "ev" for d in by_obd) > 10
+    assert not {d["reason"] for d in by_obd} & {"no_energy", "no_battery_signal"}
+    left = [(a["energy_left_kwh"], b["energy_left_kwh"]) for a, b in zip(by_obd, by_can)
+            if a["energy_left_kwh"] is not None and b["energy_left_kwh"] is not None]
+    assert len(left) > 0.9 * len(by_can) and max(abs(a - b) for a, b in left) < 0.02 * BUDGET
+    same = sum(a["mode"] == b["mode"] for a, b in zip(by_obd, by_can)) / len(by_can)
+    assert same >= 0.97, same
+    bad = run_kerb("vehicle", "run", str(world["export"]), "--public-key", str(world["public_key"]),
+                   "--gps", str(world["day"]), "--obd", str(log))
+    assert bad.returncode != 0 and "--obd needs --pids" in bad.stderr.splitlines()[-1]

@@ -197,3 +197,66 @@ def test_candump_split_matches_python_can(tmp_path):
     full = [r.used_kwh for r in CanEnergy(DBC_PATH, SIGNALS_PATH).readings(lines) if r.used_kwh is not None]
     lean = list(CanEnergy(DBC_PATH, SIGNALS_PATH, speed=False).readings(lines))
     assert all(r.speed_ms is None for r in lean) and [r.used_kwh for r in lean] == full
+
+
+#: The two Prius Gen III rows the car needs, in the PID table's layout (kerb ingest obd's reader).
+OBD_PIDS = ('"Name","ShortName","ModeAndPID","Equation","Min Value","Max Value","Units","Header"\n'
+            '"VL-Voltage before Boosting","VLB","2174","(F * 256 + G) / 2","0","300","V","7E2"\n'
+            '"Batt Pack Current Val","Bty Curr","2198","(A * 256 + B) / 100 - 327.68","-200","200","Amperes","7E2"\n'
+            '"Engine Speed","RPM","010C","(A * 256 + B) / 4","0","16383.75","rpm","7E0"\n')
+
+
+def obd_poll_lines(samples, t0: float = T0) -> list[str]:
+    """A polled log (time,header,pid,data) from ``(t, current_a, voltage_v)``: the voltage asked
+    0.2 s before each current, as a dongle cycling through its PIDs does."""
+    from datetime import datetime, timezone
+
+    def iso(t):
+        return datetime.fromtimestamp(t, timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+    out = ["time,header,pid,data"]
+    for t, i, v in samples:
+        raw_v, raw_i = round(v * 2), round((i + 327.68) * 100)
+        out.append(f"{iso(t - 0.2)},7E2,2174,3C 3C 3C 3C 00 {raw_v >> 8:02X} {raw_v & 255:02X} 00")
+        out.append(f"{iso(t)},7E2,2198,{raw_i >> 8:02X} {raw_i & 255:02X} 10 20")
+    return out
+
+
+def test_obd_energy_integrates_polled_v_times_i(tmp_path):
+    """Polled pack current and voltage decoded by kerb's PID equations: ∫V·I dt as the trapezoid of
+    the polls; unreadable rows counted with the first reason, other PIDs ignored, a gap not integrated."""
+    from pipeline.car.obd import ObdEnergy
+
+    pids = tmp_path / "pids.csv"
+    pids.write_text(OBD_PIDS)
+    # 10 A at 200 V discharging for 60 s (polls every 0.5 s), then 4 A of regeneration for 30 s.
+    samples = [(T0 + 0.5 * k, 10.0 if k <= 120 else -4.0, 200.0) for k in range(181)]
+    lines = obd_poll_lines(samples)
+    lines[5:5] = [f"{T0 + 2.1:.3f},7E0,010C,1A F8", "not-a-time,7E2,2198,80 64", f"{T0 + 2.2:.3f},7E2,2198,zz",
+                  f"{T0 + 2.3:.3f},7E2,2198,80"]
+    ob = ObdEnergy(pids)
+    rd = list(ob.readings(lines))
+    # The trapezoid across the step from +10 A to -4 A: half an interval of each.
+    want = (200 * 10 * 60.25 - 200 * 4 * 29.75) / 3.6e6
+    assert ob.missing == "" and len(rd) == 181 and rd[-1].used_kwh == pytest.approx(want, rel=1e-3)
+    assert ob.bad == 3 and "unparseable time" in ob.first_problem and "row 7" in ob.first_problem
+    # A 60 s silence of the dongle is not integrated (the runtime sees stale energy meanwhile).
+    gap = samples[:10] + [(t + 60, i, v) for t, i, v in samples[10:]]
+    assert list(ob.readings(obd_poll_lines(gap)))[-1].used_kwh == pytest.approx(rd[-1].used_kwh - 200 * 10 * 0.5 / 3.6e6,
+                                                                               rel=1e-3)
+    only_rpm = tmp_path / "rpm.csv"
+    only_rpm.write_text(OBD_PIDS.splitlines()[0] + "\n" + OBD_PIDS.splitlines()[3] + "\n")
+    assert "hv_current_a" in ObdEnergy(only_rpm).missing
+    with pytest.raises(ValueError, match="OBD log needs time, header, pid"):
+        list(ob.readings(["when,ecu,x\n", "1,7E2,2198\n"]))
+
+
+def test_obd_energy_with_the_prius_gen3_table():
+    """The real Prius Gen III table (../shared): its current and voltage PIDs drive the integration."""
+    from pipeline.car.obd import ObdEnergy
+    from tests.conftest import shared_path
+
+    ob = ObdEnergy(shared_path("data", "can", "prius_gen3_obd_pids.csv"))
+    rd = list(ob.readings(obd_poll_lines([(T0 + k, 20.0, 201.5) for k in range(61)])))
+    assert ob.missing == "" and ob.bad == 0
+    assert rd[-1].used_kwh == pytest.approx(20.0 * 201.5 * 60 / 3.6e6, rel=1e-3)

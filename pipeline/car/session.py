@@ -12,6 +12,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
 from pipeline.car.energy import CanEnergy, Reading, feed_readings
+from pipeline.car.obd import ObdEnergy
 from pipeline.car.policy import PolicyError, load_policy
 from pipeline.car.runtime import CarRuntime, RuntimeConfig
 from pipeline.car.streams import Fix, StreamStats, is_live, open_lines, read_fixes
@@ -28,10 +29,12 @@ class Session:
     gps_stats: StreamStats
     warnings: list[str] = field(default_factory=list)
     can: CanEnergy | None = None
+    obd: ObdEnergy | None = None
 
 
 def open_session(export, gps: str, *, public_key=None, state=None, can: str | None = None, dbc=None,
-                 signals=None, energy: str | None = None, budget_kwh: float | None = None,
+                 signals=None, energy: str | None = None, obd: str | None = None, pids=None,
+                 budget_kwh: float | None = None,
                  config: RuntimeConfig | None = None, gps_lines: Iterable[str] | None = None,
                  can_lines: Iterable[str] | None = None) -> Session:
     """Load the export and open the streams.
@@ -45,6 +48,9 @@ def open_session(export, gps: str, *, public_key=None, state=None, can: str | No
         A candump source with its DBC and signal map.
     energy : str, optional
         A plain ``t,energy_used_kwh`` feed instead of CAN.
+    obd, pids : optional
+        A polled OBD-II log (the layout ``kerb ingest obd`` reads) and its PID table, instead
+        of CAN (``signals`` may name the PIDs in an ``[obd]`` table).
     budget_kwh : float, optional
         Used when the export states no trip budget.
     gps_lines, can_lines : iterable of str, optional
@@ -65,7 +71,8 @@ def open_session(export, gps: str, *, public_key=None, state=None, can: str | No
     stats = StreamStats()
     fixes = read_fixes(gps_lines if gps_lines is not None else open_lines(gps), stats)
     readings: Iterator[Reading] | None = None
-    missing, source, can_energy = "", bool(can or can_lines is not None or energy), None
+    obd_energy = None
+    missing, source, can_energy = "", bool(can or can_lines is not None or energy or obd), None
     if can or can_lines is not None:
         if dbc is None:
             missing = "--can needs --dbc"
@@ -80,6 +87,18 @@ def open_session(export, gps: str, *, public_key=None, state=None, can: str | No
                 missing = str(e).splitlines()[0] if str(e) else type(e).__name__
         if missing:
             warnings.append(f"no battery energy from the CAN stream ({missing}): every decision is hybrid")
+    elif obd:
+        try:
+            if pids is None:
+                raise ValueError("--obd needs --pids")
+            obd_energy = ObdEnergy(pids, signals)
+            missing = obd_energy.missing
+            readings = obd_energy.readings(open_lines(obd), obd)
+            live = live or is_live(obd)
+        except Exception as e:  # a bad table/map/source: no energy, answers stay hybrid
+            missing = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if missing:
+            warnings.append(f"no battery energy from the OBD log ({missing}): every decision is hybrid")
     elif energy:
         try:
             readings = feed_readings(open_lines(energy))
@@ -90,7 +109,7 @@ def open_session(export, gps: str, *, public_key=None, state=None, can: str | No
     rt = CarRuntime(policy, config, energy_source=source, energy_missing=missing, error=error)
     if not source:
         fixes = _energy_from_fixes(fixes, rt)
-    return Session(rt, fixes, readings, live, stats, warnings, can_energy)
+    return Session(rt, fixes, readings, live, stats, warnings, can_energy, obd_energy)
 
 
 def _energy_from_fixes(fixes: Iterable[Fix], rt: CarRuntime) -> Iterator[Fix]:

@@ -171,6 +171,35 @@ def quantity_map(table: PidTable, signals=None, standard: bool = False) -> dict[
     return {q: d for q, ref in defaults.items() if (d := table.find(ref)) is not None}
 
 
+_LOG_COLUMNS = {
+    "time": ("time", "timestamp", "t", "unixtime", "datetime"),
+    "header": ("header", "ecu", "tx", "canid", "txheader", "ecuheader"),
+    "pid": ("pid", "modepid", "modeandpid", "command", "request"),
+    "data": ("data", "bytes", "databytes"),
+    "response": ("response", "reply", "rx"),
+}
+
+
+def log_columns(header: list[str], name) -> tuple[dict[str, int], bool]:
+    """Positions of a polled log's columns (role -> index) and whether it holds whole responses.
+
+    Raises
+    ------
+    InputFileError
+        No time, header, pid and data (or response) column.
+    """
+    norm = [norm_name(h) for h in header]
+    pos = {}
+    for role, names in _LOG_COLUMNS.items():
+        for n in names:
+            if n in norm:
+                pos[role] = norm.index(n)
+                break
+    if not all(r in pos for r in ("time", "header", "pid")) or not ("data" in pos or "response" in pos):
+        raise InputFileError(name, f"OBD log needs time, header, pid and data (or response) columns; header {header}")
+    return pos, "data" not in pos
+
+
 def _parse_bytes(s: str) -> bytes | None:
     h = s.replace(" ", "").replace(":", "")
     if len(h) % 2 or not _HEX.match(h):

@@ -8,24 +8,15 @@ import numpy as np
 import pandas as pd
 
 from pipeline.constructs.ingest import FileResult
-from pipeline.errors import InputFileError, KerbError
+from pipeline.errors import KerbError
 from pipeline.ingest.files import quarantine
 from pipeline.ingest.obd import OBD_MAX_GAP_S, PidTable, _parse_bytes, decode_response, load_pid_table, \
-    quantity_map, standard_table
+    log_columns, quantity_map, standard_table
 from pipeline.ingest.resample import grid_window, insert_grid, to_grid
 from pipeline.ingest.run import ingest_files
-from pipeline.ingest.textio import chunked, csv_with_header, norm_name, source_name
+from pipeline.ingest.textio import chunked, csv_with_header, source_name
 from pipeline.ingest.times import parse_times
 from pipeline.ingest.trips import GAP_S, resplit_trips
-
-_LOG_COLUMNS = {
-    "time": ("time", "timestamp", "t", "unixtime", "datetime"),
-    "header": ("header", "ecu", "tx", "canid", "txheader", "ecuheader"),
-    "pid": ("pid", "modepid", "modeandpid", "command", "request"),
-    "data": ("data", "bytes", "databytes"),
-    "response": ("response", "reply", "rx"),
-}
-
 
 def ingest_obd(con, paths, vehicle: str, pids=None, signals=None, gap_s: float = GAP_S) -> dict:
     """``kerb ingest obd``: decode polled OBD-II logs (one transaction per file).
@@ -68,16 +59,7 @@ def load_obd_file(con, source, sha: str, run_id, vehicle: str, table: PidTable, 
     """Decode one polled log and store it (caller's transaction)."""
     name = source_name(source)
     header, rows = csv_with_header(source)
-    norm = [norm_name(h) for h in header]
-    pos = {}
-    for role, names in _LOG_COLUMNS.items():
-        for n in names:
-            if n in norm:
-                pos[role] = norm.index(n)
-                break
-    if not all(r in pos for r in ("time", "header", "pid")) or not ("data" in pos or "response" in pos):
-        raise InputFileError(name, f"OBD log needs time, header, pid and data (or response) columns; header {header}")
-    full = "data" not in pos
+    pos, full = log_columns(header, name)
     width = len(header)
     ok = bad = unknown = nvalues = 0
     samples: dict[str, tuple[list, list]] = {q: ([], []) for q in qmap}
