@@ -22,7 +22,8 @@ def export(vehicle: str = typer.Option(..., help="Vehicle id."),
                                                  "planned from the mined tables) | expected | robust | flow "
                                                  "(the schedules `kerb plan` stored)."),
            key: Optional[Path] = typer.Option(None, help="Ed25519 signing key (kerb keys init); the car refuses unsigned files."),
-           valid_days: float = typer.Option(30.0, help="Days until the file expires on the car.")) -> None:
+           valid_days: float = typer.Option(30.0, help="Days until the file expires on the car."),
+           budget_kwh: float = typer.Option(0.22, help="The trip's EV budget the car uses (kWh; 5 % of 4.4 kWh).")) -> None:
     """Write the vehicle's policy to a self-describing, signed file."""
     from pipeline.db import connect
     from pipeline.export import export_vehicle
@@ -32,7 +33,7 @@ def export(vehicle: str = typer.Option(..., help="Vehicle id."),
     check_target(out, [str(db_path())])  # before the database is opened: --out must not be it
     con = connect(db_path())
     try:
-        emit(export_vehicle(con, vehicle, out, problem, key=key, valid_days=valid_days))
+        emit(export_vehicle(con, vehicle, out, problem, key=key, valid_days=valid_days, budget_kwh=budget_kwh))
     finally:
         con.close()
 

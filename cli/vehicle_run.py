@@ -28,8 +28,8 @@ def run(file: Path = typer.Argument(..., help="Exported schedule file."),
         obd: Optional[str] = typer.Option(None, help="Polled OBD-II log (time,header,pid,data as kerb ingest obd reads; "
                                                      "file, '-' or FIFO) with the pack current and voltage PIDs."),
         pids: Optional[Path] = typer.Option(None, help="PID table CSV for --obd (e.g. the Prius Gen III table)."),
-        budget_kwh: Optional[float] = typer.Option(None, help="Trip budget when the export states none (kWh; default 0.22, "
-                                                               "kerb validate's)."),
+        budget_kwh: Optional[float] = typer.Option(None, help="Trip budget (kWh), overriding the export's "
+                                                               "(kerb export --budget-kwh; files without one: 0.22)."),
         out: Optional[str] = typer.Option(None, help="'-' (stdout), unix:PATH or tcp:127.0.0.1:PORT."),
         realtime: bool = typer.Option(False, help="Replay recorded files at their timestamps' pace."),
         stale_gps_s: float = typer.Option(10.0, help="No fix for this long: hybrid, reason stale_gps."),
@@ -44,6 +44,8 @@ def run(file: Path = typer.Argument(..., help="Exported schedule file."),
 
     if stale_gps_s <= 0 or step_s <= 0:
         fail("--stale-gps-s and --step-s must be > 0")
+    if budget_kwh is not None and not budget_kwh >= 0:
+        fail(f"--budget-kwh must be a non-negative number of kWh, got {budget_kwh}")
     if can and not dbc:
         fail("--can needs --dbc (and usually --signals)")
     if obd and not pids:

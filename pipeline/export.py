@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import struct
 from datetime import datetime, timezone
@@ -34,6 +35,9 @@ from pipeline import carfile
 from pipeline.safeio import check_id, check_target
 
 HOURS = 24
+#: The trip's EV budget written into the header when the caller states none (kWh): ``kerb
+#: validate``'s default, the paper's 5 % of a 4.4 kWh pack. The car's runtime reads it.
+DEFAULT_BUDGET_KWH = 0.22
 
 
 def network_fingerprint(con) -> str:
@@ -117,7 +121,7 @@ def policy_segments(policy) -> list[str]:
 
 
 def export_knowledge(con, knowledge, out: str | os.PathLike, key=None, valid_days: float = 30.0,
-                     version: int = 1, protect=(), **policy_options) -> dict:
+                     version: int = 1, protect=(), budget_kwh: float = DEFAULT_BUDGET_KWH, **policy_options) -> dict:
     """Plan the adaptive policy from ``knowledge`` and write it to ``out`` (``trie_policy``).
 
     Parameters
@@ -133,6 +137,8 @@ def export_knowledge(con, knowledge, out: str | os.PathLike, key=None, valid_day
         The file's version (``export_vehicle`` passes the vehicle's next one).
     protect : sequence of str
         Paths the write must never replace (the database).
+    budget_kwh : float
+        The trip's EV budget, a header field the car's runtime uses.
     **policy_options
         Passed to :func:`pipeline.plan.policy.build_policy` (weight, cost, reserve_scale...).
 
@@ -150,7 +156,7 @@ def export_knowledge(con, knowledge, out: str | os.PathLike, key=None, valid_day
               "energy": pol.params["cost"], "n_origins": n_seg, "kind": kind, "version": version,
               "x_formula": "x = 1 if c <= 0 else clamp((E - a) / c, 0, 1)",
               "n_nodes": len(pol.trie.seg), "n_fallback": len(pol.fb_segments), "policy": pol.params,
-              "quantum_kwh": pol.quantum_kwh}
+              "quantum_kwh": pol.quantum_kwh, "budget_kwh": _check_budget(budget_kwh)}
     data = carfile.build(fields, body, key, valid_days)
     header = json.loads(data[len(carfile.MAGIC):data.index(b"\n", len(carfile.MAGIC))])
     carfile.write(out, data, protect)
@@ -159,8 +165,15 @@ def export_knowledge(con, knowledge, out: str | os.PathLike, key=None, valid_day
             "quantum_kwh": pol.quantum_kwh, "policy": pol.params, "payload_bytes": header["payload_bytes"],
             "network_fingerprint": header["network_fingerprint"], "payload_sha256": header["payload_sha256"],
             "version": version, "key_id": header["key_id"], "signed": header["key_id"] is not None,
-            "expires_at": header["expires_at"],
+            "expires_at": header["expires_at"], "budget_kwh": budget_kwh,
             "geometry_bytes": len((sections or {}).get("geometry", b""))}
+
+
+def _check_budget(budget_kwh) -> float:
+    if isinstance(budget_kwh, bool) or not isinstance(budget_kwh, (int, float)) or not math.isfinite(budget_kwh) \
+            or budget_kwh < 0:
+        raise KerbError(f"--budget-kwh must be a non-negative number of kWh, got {budget_kwh!r}")
+    return float(budget_kwh)
 
 
 def _next_version(con, vehicle: str, out: Path) -> int:
@@ -177,7 +190,7 @@ def _next_version(con, vehicle: str, out: Path) -> int:
 
 
 def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | None = None, key=None,
-                   valid_days: float = 30.0) -> dict:
+                   valid_days: float = 30.0, budget_kwh: float = DEFAULT_BUDGET_KWH) -> dict:
     """Write the schedule file of ``vehicle``.
 
     Parameters
@@ -192,6 +205,8 @@ def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | Non
         The signing key (``kerb keys init``); unsigned when None (the car refuses such a file).
     valid_days : float
         The file's expiry, in days from now.
+    budget_kwh : float
+        The trip's EV budget written into the header (the car's runtime default).
 
     Returns
     -------
@@ -199,6 +214,7 @@ def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | Non
         Path, size in bytes, origins, problem, fingerprint, payload SHA-256, version, key id.
     """
     check_id(vehicle, "--vehicle")
+    _check_budget(budget_kwh)
     protect = db_files(con)
     check_target(out, protect, owned_magic=carfile.MAGIC)
     if key is not None and not hasattr(key, "sign"):
@@ -210,7 +226,7 @@ def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | Non
 
         with stage_run(con, "export", {"vehicle": vehicle, "problem": POLICY, "out": str(out)}) as rec:
             version = _next_version(con, vehicle, Path(out))
-            res = export_knowledge(con, from_tables(con, vehicle), out, key, valid_days, version, protect)
+            res = export_knowledge(con, from_tables(con, vehicle), out, key, valid_days, version, protect, budget_kwh)
             con.execute("INSERT OR REPLACE INTO export_versions (vehicle_id, export_version, key_id, exported_at) "
                         "VALUES (?, ?, ?, ?)", [vehicle, version, res["key_id"], datetime.now(timezone.utc)])
             rec.rows_in, rec.rows_out = res["nodes"] + res["fallback_segments"], 1
@@ -235,7 +251,7 @@ def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | Non
         fields = {
             "vehicle_id": vehicle, "network_fingerprint": network_fingerprint(con), "problem": problem,
             "energy": energy or "mean", "n_origins": n_origins, "kind": kind, "version": version,
-            "x_formula": "x = 1 if c <= 0 else clamp((E - a) / c, 0, 1)",
+            "x_formula": "x = 1 if c <= 0 else clamp((E - a) / c, 0, 1)", "budget_kwh": _check_budget(budget_kwh),
         }
         data = carfile.build(fields, body, key, valid_days)
         header = json.loads(data[len(carfile.MAGIC):data.index(b"\n", len(carfile.MAGIC))])
@@ -248,5 +264,5 @@ def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | Non
     return {"path": str(out), "bytes": len(data), "vehicle": vehicle, "problem": problem, "origins": n_origins,
             "rows": len(rows), "network_fingerprint": header["network_fingerprint"],
             "payload_sha256": header["payload_sha256"], "version": version, "key_id": header["key_id"],
-            "signed": header["key_id"] is not None, "expires_at": header["expires_at"],
+            "signed": header["key_id"] is not None, "expires_at": header["expires_at"], "budget_kwh": budget_kwh,
             "geometry_bytes": len((sections or {}).get("geometry", b""))}

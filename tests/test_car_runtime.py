@@ -36,9 +36,9 @@ def _run(world, gps_text: str | None = None, can_text: str | None = None, export
     gps_lines = io.StringIO(gps_text if gps_text is not None else world["day"].read_text())
     can_lines = io.StringIO(can_text if can_text is not None else world["can"].read_text())
     kw.setdefault("public_key", world["public_key"])
+    kw.setdefault("budget_kwh", BUDGET)
     s = open_session(export or world["export"], "-", gps_lines=gps_lines, can_lines=can_lines,
-                     dbc=world["sim"] / "kerb_phev.dbc", signals=world["sim"] / "kerb_phev_signals.toml",
-                     budget_kwh=BUDGET, **kw)
+                     dbc=world["sim"] / "kerb_phev.dbc", signals=world["sim"] / "kerb_phev_signals.toml", **kw)
     out: list[dict] = []
     run(s.runtime, s.fixes, s.readings, lambda line: out.append(json.loads(line)))
     return out, s
@@ -429,3 +429,27 @@ def test_obd_polls_as_the_battery_source(world, tmp_path):
     bad = run_kerb("vehicle", "run", str(world["export"]), "--public-key", str(world["public_key"]),
                    "--gps", str(world["day"]), "--obd", str(log))
     assert bad.returncode != 0 and "--obd needs --pids" in bad.stderr.splitlines()[-1]
+
+
+def test_trip_budget_comes_from_the_export_header(world, tmp_path):
+    """``kerb export --budget-kwh`` writes the trip budget into the signed header; the runtime uses
+    it, ``--budget-kwh`` of the runtime overrides it, and a bad budget is one error line."""
+    from pipeline.car.policy import load_policy
+
+    key = world["public_key"].parent / "kerb-signing.key"
+    out = tmp_path / "b.kerb"
+    cp = run_kerb("export", "--vehicle", "car1", "--out", str(out), "--problem", "expected", "--key", str(key),
+                  "--budget-kwh", "0.05", db=world["db"])
+    assert cp.returncode == 0, cp.stderr
+    pol = load_policy(out, world["public_key"])
+    assert pol.header["budget_kwh"] == 0.05 and pol.budget_kwh == 0.05
+    assert load_policy(out, world["public_key"], budget_kwh=0.1).budget_kwh == 0.1
+    got, _ = _run(world, export=out, budget_kwh=None)
+    left = [d["energy_left_kwh"] for d in got if d["energy_left_kwh"] is not None]
+    assert left and max(left) == pytest.approx(0.05, abs=1e-6)
+    assert all(d["energy_left_kwh"] > 0 for d in got if d["mode"] == "ev")
+    got, _ = _run(world, export=out, budget_kwh=0.3)
+    assert max(d["energy_left_kwh"] for d in got if d["energy_left_kwh"] is not None) == pytest.approx(0.3, abs=1e-6)
+    bad = run_kerb("export", "--vehicle", "car1", "--out", str(tmp_path / "c.kerb"), "--problem", "expected",
+                   "--budget-kwh", "-1", db=world["db"])
+    assert bad.returncode != 0 and "--budget-kwh" in bad.stderr.splitlines()[-1] and not (tmp_path / "c.kerb").exists()

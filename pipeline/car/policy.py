@@ -35,7 +35,7 @@ class Policy:
         The loaded schedule (``decide(segment, E, hour, prefix)`` or ``x(segment, E, hour)``).
     geometry : Geometry
     budget_kwh : float or None
-        EV energy for one trip (from the export's settings, else the one given to the loader).
+        EV energy for one trip (the loader's caller's, else the export header's, else 0.22).
     header : dict
     """
 
@@ -126,7 +126,8 @@ def load_policy(path, public_key=None, state=None, budget_kwh: float | None = No
         The car's state file: an export older than the last accepted one is refused; an
         accepted one moves the state forward.
     budget_kwh : float, optional
-        Used only when the export states no budget (default :data:`DEFAULT_BUDGET_KWH`).
+        The trip budget, overriding the export's header field ``budget_kwh`` (which ``kerb
+        export --budget-kwh`` writes); with neither, :data:`DEFAULT_BUDGET_KWH`.
 
     Raises
     ------
@@ -147,9 +148,9 @@ def load_policy(path, public_key=None, state=None, budget_kwh: float | None = No
         geo = decode(raw)
     except GeometryError as e:
         raise PolicyError(f"{path}: {e}") from None
-    b = _budget(header, sched)
+    b = budget_kwh if budget_kwh is not None else _budget(header, sched)
     if b is None:
-        b = DEFAULT_BUDGET_KWH if budget_kwh is None else budget_kwh
+        b = DEFAULT_BUDGET_KWH
     if b is not None and not (math.isfinite(b) and b >= 0):
         raise PolicyError(f"{path}: trip budget {b!r} is not a non-negative number")
     return Policy(sched, geo, b, header)

@@ -52,7 +52,7 @@ def open_session(export, gps: str, *, public_key=None, state=None, can: str | No
         A polled OBD-II log (the layout ``kerb ingest obd`` reads) and its PID table, instead
         of CAN (``signals`` may name the PIDs in an ``[obd]`` table).
     budget_kwh : float, optional
-        Used when the export states no trip budget.
+        The trip budget, overriding the export's (see :func:`pipeline.car.policy.load_policy`).
     gps_lines, can_lines : iterable of str, optional
         Already-open line sources (tests, an embedding host).
 
