@@ -302,7 +302,7 @@ def dublin(held_out: int = 12) -> dict | None:
     print(f"dublin: history simulated and exported in {time.perf_counter() - t0:.0f} s "
           f"({world['info']['bytes']} B, geometry {world['info']['geometry_bytes']} B)", flush=True)
     sched = VehicleSchedule.load(world["export"])
-    per_trip, lat_us, entry_us, fixes_total, wall_total, fixes_nocan, wall_nocan = [], [], [], 0, 0.0, 0, 0.0
+    per_trip, lat_us, cpu_us, entry_us, fixes_total, wall_total, fixes_nocan, wall_nocan = [], [], [], [], 0, 0.0, 0, 0.0
     trips = world["trips"].set_index("trip_id")
     for tid in world["test_ids"]:
         trip = trips.loc[tid]
@@ -315,12 +315,13 @@ def dublin(held_out: int = 12) -> dict | None:
 
         def timed(fx, _orig=orig, _rt=s.runtime):
             asked = len(_rt.decided)
-            a = time.perf_counter()
+            a, c = time.perf_counter(), time.thread_time()
             d = _orig(fx)
-            us = (time.perf_counter() - a) * 1e6
+            us, cpu = (time.perf_counter() - a) * 1e6, (time.thread_time() - c) * 1e6
             lat_us.append(us)
+            cpu_us.append(cpu)
             if len(_rt.decided) > asked:  # the plan was asked (a segment entered or looked ahead at)
-                entry_us.append(us)
+                entry_us.append(cpu)
             return d
 
         s.runtime.on_fix = timed
@@ -373,15 +374,19 @@ def dublin(held_out: int = 12) -> dict | None:
                "max_used_over_budget": max(r["closed_loop_used_kwh"] for r in per_trip) / BUDGET,
                "latency_us_median": _pct(lat_us, 50), "latency_us_p99": _pct(lat_us, 99),
                "latency_us_max": max(lat_us, default=float("nan")),
-               "entry_latency_us_median": _pct(entry_us, 50), "entry_latency_us_p99": _pct(entry_us, 99),
+               "cpu_latency_us_median": _pct(cpu_us, 50), "cpu_latency_us_p99": _pct(cpu_us, 99),
+               "cpu_latency_us_max": max(cpu_us, default=float("nan")),
+               "entry_cpu_latency_us_median": _pct(entry_us, 50), "entry_cpu_latency_us_p99": _pct(entry_us, 99),
                "fixes_per_s_with_can": fixes_total / max(wall_total, 1e-9),
                "fixes_per_s_without_can": fixes_nocan / max(wall_nocan, 1e-9),
                "export_bytes": world["info"]["bytes"], "geometry_bytes": world["info"]["geometry_bytes"]}
     print(f"dublin {summary['trips']} held-out trips: x equal to the shipped rule on {summary['x_equal_share']:.3f} "
           f"of {seg_n} located segments ({summary['x_within_0.05_share']:.3f} within 0.05); closed-loop overruns "
           f"{summary['overruns']}; fix->decision median {summary['latency_us_median']:.0f} us, p99 "
-          f"{summary['latency_us_p99']:.0f} us, max {summary['latency_us_max']:.0f} us (fixes asking the plan: median "
-          f"{summary['entry_latency_us_median']:.0f} us, p99 {summary['entry_latency_us_p99']:.0f} us); "
+          f"{summary['latency_us_p99']:.0f} us, max {summary['latency_us_max']:.0f} us wall (other processes' time slices "
+          f"included); CPU time median {summary['cpu_latency_us_median']:.0f} us, p99 {summary['cpu_latency_us_p99']:.0f} us, "
+          f"max {summary['cpu_latency_us_max']:.0f} us (fixes asking the plan: median "
+          f"{summary['entry_cpu_latency_us_median']:.0f} us, p99 {summary['entry_cpu_latency_us_p99']:.0f} us); "
           f"{summary['fixes_per_s_with_can']:.0f} fixes/s incl. CSV + CAN decoding, "
           f"{summary['fixes_per_s_without_can']:.0f} fixes/s with the battery readings decoded beforehand (goal >= 1000)")
     return {"summary": summary, "trips": per_trip}
