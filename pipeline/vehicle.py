@@ -389,9 +389,25 @@ class Trip:
         if not prefix or prefix[-1] != segment:
             prefix.append(segment)
             self._state, self._node = sched._step(self._state, prefix, len(prefix) - 1)
+        return sched._answer(self._node, segment, remaining_kwh, self._h(hour))
+
+    def peek(self, segment: str, remaining_kwh: float, hour: int | None = None) -> Decision:
+        """The decision :meth:`enter` would give on entering ``segment`` next, without entering
+        it: the car's look-ahead one step before a boundary. The trip's cursor does not move, so
+        the next :meth:`enter` still costs one lookup."""
+        sched = self.schedule
+        if sched.kind != "trie_policy":
+            return sched.decision(segment, remaining_kwh, hour)  # blind to the prefix
+        if self.prefix and self.prefix[-1] == segment:
+            node = self._node
+        else:
+            _, node = sched._step(self._state, self.prefix + [segment], len(self.prefix))
+        return sched._answer(node, segment, remaining_kwh, self._h(hour))
+
+    def _h(self, hour) -> int:
         # the hot path: a plain int hour in range needs no checking
-        h = hour if type(hour) is int and 0 <= hour < sched.hours else sched._hour(hour)
-        return sched._answer(self._node, segment, remaining_kwh, h)
+        sched = self.schedule
+        return hour if type(hour) is int and 0 <= hour < sched.hours else sched._hour(hour)
 
 
 def load(path, public_key=None, **kw) -> VehicleSchedule:

@@ -36,9 +36,9 @@ def _run(world, gps_text: str | None = None, can_text: str | None = None, export
     gps_lines = io.StringIO(gps_text if gps_text is not None else world["day"].read_text())
     can_lines = io.StringIO(can_text if can_text is not None else world["can"].read_text())
     kw.setdefault("public_key", world["public_key"])
+    kw.setdefault("budget_kwh", BUDGET)
     s = open_session(export or world["export"], "-", gps_lines=gps_lines, can_lines=can_lines,
-                     dbc=world["sim"] / "kerb_phev.dbc", signals=world["sim"] / "kerb_phev_signals.toml",
-                     budget_kwh=BUDGET, **kw)
+                     dbc=world["sim"] / "kerb_phev.dbc", signals=world["sim"] / "kerb_phev_signals.toml", **kw)
     out: list[dict] = []
     run(s.runtime, s.fixes, s.readings, lambda line: out.append(json.loads(line)))
     return out, s
@@ -325,12 +325,16 @@ def test_export_carries_the_geometry_of_the_plan(world):
     assert world["export_info"]["geometry_bytes"] == len(sched.sections["geometry"]) > 0
 
 
-def test_runtime_path_imports_nothing_heavy(world):
-    """What runs on the car: no DuckDB, pandas, numpy, shapely or pyproj in the process."""
+def test_runtime_path_imports_nothing_heavy(world, tmp_path):
+    """What runs on the car (CAN or OBD battery source): no DuckDB, pandas, numpy, shapely or pyproj."""
     import subprocess
     import sys
 
     from tests.conftest import REPO
+    from tests.test_car_streams import OBD_PIDS, obd_poll_lines
+
+    (tmp_path / "pids.csv").write_text(OBD_PIDS)
+    (tmp_path / "obd.csv").write_text("\n".join(obd_poll_lines([(1767614276.0 + k, 5.0, 200.0) for k in range(9)])))
 
     code = f"""
 import io, json, sys
@@ -341,9 +345,111 @@ s = open_session({str(world["export"])!r}, {str(world["day"])!r}, public_key={st
                  signals={str(world["sim"] / "kerb_phev_signals.toml")!r})
 out = []
 run(s.runtime, s.fixes, s.readings, out.append)
+from pipeline.car.obd import ObdEnergy
+assert len(list(ObdEnergy({str(tmp_path / "pids.csv")!r}).readings(open({str(tmp_path / "obd.csv")!r})))) == 9
 print(len(out), sorted(m for m in ("numpy", "pandas", "duckdb", "shapely", "pyproj") if m in sys.modules))
 """
     cp = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert cp.returncode == 0, cp.stderr
     n, mods = cp.stdout.split(" ", 1)
     assert int(n) >= len(_rows(world)) and mods.strip() == "[]"
+
+
+def test_lookahead_peeks_without_moving_the_trip_cursor(world):
+    """``Trip.peek`` answers what ``enter`` will, leaving the cursor where it is; the runtime's
+    policy keeps one cursor through decide -> look-ahead -> decide (no walk of the prefix again),
+    and its answers equal the whole-prefix decision also when the prefix is taken back or restarts."""
+    from pipeline.car.policy import load_policy
+    from pipeline.vehicle import VehicleSchedule
+
+    sched = VehicleSchedule.load(world["export"])
+    assert sched.kind == "trie_policy"
+    geo = load_policy(world["export"]).geometry
+    truth = world["truth"].sort_values(["trip_id", "seq"])
+    drive = [s for s in truth[truth["trip_id"] == truth["trip_id"].iloc[0]]["segment_id"]]
+    drive = [s for k, s in enumerate(drive) if k == 0 or drive[k - 1] != s]
+    trip, seen, peeked = sched.trip(), [], 0
+    for k, seg in enumerate(drive):
+        seen.append(seg)
+        E = BUDGET - 0.003 * k
+        assert trip.enter(seg, E, 8) == sched.decision(seg, E, 8, seen)
+        node = trip._node
+        for nxt in geo.succ[geo.index[seg]] if seg in geo.index else ():
+            nid = geo.ids[nxt]
+            assert trip.peek(nid, E, 8) == sched.decision(nid, E, 8, seen + [nid])
+            peeked += 1
+        assert trip._node == node and trip.prefix == seen
+    assert peeked > len(drive)
+
+    pol = load_policy(world["export"])
+    cursor = None
+    for k in range(1, len(drive) + 1):
+        pre = drive[:k]
+        assert pol.decide(pre[-1], 0.1, 8, pre) == sched.decision(pre[-1], 0.1, 8, pre).x
+        cursor = cursor or pol._trip
+        if k < len(drive):
+            assert pol.peek(drive[k], 0.1, 8, pre) == sched.decision(drive[k], 0.1, 8, drive[:k + 1]).x
+        assert pol._trip is cursor  # moved forward, never rebuilt
+    for pre in (drive[:3] + drive[5:6], drive[4:6], drive[4:6] + [drive[0]]):  # taken back, a new trip
+        assert pol.decide(pre[-1], 0.1, 8, pre) == sched.decision(pre[-1], 0.1, 8, pre).x
+
+
+def test_obd_polls_as_the_battery_source(world, tmp_path):
+    """``--obd LOG --pids TABLE``: the day's pack current and voltage, polled at 2 Hz over OBD-II
+    (Prius Gen III PIDs) instead of the 10 Hz CAN broadcast, give the same trip energy and the
+    same modes as the CAN run, through the CLI."""
+    import cantools
+
+    from tests.test_car_streams import OBD_PIDS, obd_poll_lines
+
+    db = cantools.database.load_file(str(world["sim"] / "kerb_phev.dbc"))
+    bat = db.get_message_by_name("BATTERY")
+    samples = []
+    for line in world["can"].read_text().splitlines():
+        ts, _, frame = line.split(" ")
+        fid, data = frame.split("#")
+        if int(fid, 16) == bat.frame_id:
+            v = bat.decode(bytes.fromhex(data))
+            samples.append((float(ts.strip("()")), float(v["CURRENT"]), float(v["VOLTAGE"])))
+    log, pids = tmp_path / "obd.csv", tmp_path / "pids.csv"
+    log.write_text("\n".join(obd_poll_lines(samples[::5])) + "\n")
+    pids.write_text(OBD_PIDS)
+    cp = run_kerb("vehicle", "run", str(world["export"]), "--public-key", str(world["public_key"]),
+                  "--gps", str(world["day"]), "--obd", str(log), "--pids", str(pids), "--budget-kwh", str(BUDGET))
+    assert cp.returncode == 0, cp.stderr
+    by_obd = [json.loads(line) for line in cp.stdout.splitlines()]
+    by_can, _ = _run(world)
+    assert len(by_obd) == len(by_can) and sum(d["mode"] == "ev" for d in by_obd) > 10
+    assert not {d["reason"] for d in by_obd} & {"no_energy", "no_battery_signal"}
+    left = [(a["energy_left_kwh"], b["energy_left_kwh"]) for a, b in zip(by_obd, by_can)
+            if a["energy_left_kwh"] is not None and b["energy_left_kwh"] is not None]
+    assert len(left) > 0.9 * len(by_can) and max(abs(a - b) for a, b in left) < 0.02 * BUDGET
+    same = sum(a["mode"] == b["mode"] for a, b in zip(by_obd, by_can)) / len(by_can)
+    assert same >= 0.97, same
+    bad = run_kerb("vehicle", "run", str(world["export"]), "--public-key", str(world["public_key"]),
+                   "--gps", str(world["day"]), "--obd", str(log))
+    assert bad.returncode != 0 and "--obd needs --pids" in bad.stderr.splitlines()[-1]
+
+
+def test_trip_budget_comes_from_the_export_header(world, tmp_path):
+    """``kerb export --budget-kwh`` writes the trip budget into the signed header; the runtime uses
+    it, ``--budget-kwh`` of the runtime overrides it, and a bad budget is one error line."""
+    from pipeline.car.policy import load_policy
+
+    key = world["public_key"].parent / "kerb-signing.key"
+    out = tmp_path / "b.kerb"
+    cp = run_kerb("export", "--vehicle", "car1", "--out", str(out), "--problem", "expected", "--key", str(key),
+                  "--budget-kwh", "0.05", db=world["db"])
+    assert cp.returncode == 0, cp.stderr
+    pol = load_policy(out, world["public_key"])
+    assert pol.header["budget_kwh"] == 0.05 and pol.budget_kwh == 0.05
+    assert load_policy(out, world["public_key"], budget_kwh=0.1).budget_kwh == 0.1
+    got, _ = _run(world, export=out, budget_kwh=None)
+    left = [d["energy_left_kwh"] for d in got if d["energy_left_kwh"] is not None]
+    assert left and max(left) == pytest.approx(0.05, abs=1e-6)
+    assert all(d["energy_left_kwh"] > 0 for d in got if d["mode"] == "ev")
+    got, _ = _run(world, export=out, budget_kwh=0.3)
+    assert max(d["energy_left_kwh"] for d in got if d["energy_left_kwh"] is not None) == pytest.approx(0.3, abs=1e-6)
+    bad = run_kerb("export", "--vehicle", "car1", "--out", str(tmp_path / "c.kerb"), "--problem", "expected",
+                   "--budget-kwh", "-1", db=world["db"])
+    assert bad.returncode != 0 and "--budget-kwh" in bad.stderr.splitlines()[-1] and not (tmp_path / "c.kerb").exists()

@@ -35,7 +35,7 @@ class Policy:
         The loaded schedule (``decide(segment, E, hour, prefix)`` or ``x(segment, E, hour)``).
     geometry : Geometry
     budget_kwh : float or None
-        EV energy for one trip (from the export's settings, else the one given to the loader).
+        EV energy for one trip (the loader's caller's, else the export header's, else 0.22).
     header : dict
     """
 
@@ -47,6 +47,7 @@ class Policy:
     def __post_init__(self):
         self._trip_aware = callable(getattr(self.schedule, "decide", None))
         self._covers: dict[str, bool] = {}
+        self._trip = None  # the schedule's Trip cursor, kept in step with the runtime's prefix
 
     def covers(self, segment: str) -> bool:
         """True when the plan has an answer for ``segment`` (else it is a successor only)."""
@@ -61,11 +62,41 @@ class Policy:
         return hit
 
     def decide(self, segment: str, remaining_kwh: float, hour: int, prefix: Sequence[str]) -> float:
-        """EV fraction in [0, 1] (raises for a segment the plan does not cover)."""
+        """EV fraction in [0, 1] on entering ``segment``, the last of ``prefix`` (raises for a
+        segment the plan does not cover)."""
+        trip = self._cursor(prefix)
+        if trip is not None:
+            return self._clamp(trip.enter(segment, remaining_kwh, hour).x, segment)
         if self._trip_aware:
-            x = self.schedule.decide(segment, remaining_kwh, hour, list(prefix))
-        else:
-            x = self.schedule.x(segment, remaining_kwh, hour)
+            return self._clamp(self.schedule.decide(segment, remaining_kwh, hour, list(prefix)), segment)
+        return self._clamp(self.schedule.x(segment, remaining_kwh, hour), segment)
+
+    def peek(self, segment: str, remaining_kwh: float, hour: int, prefix: Sequence[str]) -> float:
+        """The fraction :meth:`decide` will give ``segment`` once it follows ``prefix`` (the
+        look-ahead), without moving the trip's cursor."""
+        trip = self._cursor(prefix)
+        if trip is not None:
+            return self._clamp(trip.peek(segment, remaining_kwh, hour).x, segment)
+        if self._trip_aware:
+            return self._clamp(self.schedule.decide(segment, remaining_kwh, hour, [*prefix, segment]), segment)
+        return self._clamp(self.schedule.x(segment, remaining_kwh, hour), segment)
+
+    def _cursor(self, prefix: Sequence[str]):
+        """The schedule's :class:`pipeline.vehicle.Trip` at the end of ``prefix``: moved forward
+        when the prefix grew, rebuilt when it changed otherwise (a new trip, a segment taken
+        back), None for a schedule without trips."""
+        make = getattr(self.schedule, "trip", None)
+        if make is None or getattr(self.schedule, "kind", None) != "trie_policy":
+            return None  # a closed-form table is blind to the prefix
+        trip, n = self._trip, len(prefix)
+        if trip is None or len(trip.prefix) > n or trip.prefix != list(prefix[:len(trip.prefix)]):
+            trip = self._trip = make()
+        for seg in prefix[len(trip.prefix):]:
+            trip.enter(seg, 0.0, 0)  # moves the cursor; the answer is asked for below
+        return trip
+
+    @staticmethod
+    def _clamp(x, segment: str) -> float:
         x = float(x)
         if not math.isfinite(x):
             raise PolicyError(f"the plan answered {x!r} on {segment}")
@@ -95,7 +126,8 @@ def load_policy(path, public_key=None, state=None, budget_kwh: float | None = No
         The car's state file: an export older than the last accepted one is refused; an
         accepted one moves the state forward.
     budget_kwh : float, optional
-        Used only when the export states no budget (default :data:`DEFAULT_BUDGET_KWH`).
+        The trip budget, overriding the export's header field ``budget_kwh`` (which ``kerb
+        export --budget-kwh`` writes); with neither, :data:`DEFAULT_BUDGET_KWH`.
 
     Raises
     ------
@@ -116,9 +148,9 @@ def load_policy(path, public_key=None, state=None, budget_kwh: float | None = No
         geo = decode(raw, getattr(sched, "segments", None))  # indices into the shared segment table
     except GeometryError as e:
         raise PolicyError(f"{path}: {e}") from None
-    b = _budget(header, sched)
+    b = budget_kwh if budget_kwh is not None else _budget(header, sched)
     if b is None:
-        b = DEFAULT_BUDGET_KWH if budget_kwh is None else budget_kwh
+        b = DEFAULT_BUDGET_KWH
     if b is not None and not (math.isfinite(b) and b >= 0):
         raise PolicyError(f"{path}: trip budget {b!r} is not a non-negative number")
     return Policy(sched, geo, b, header)
