@@ -208,9 +208,12 @@ def test_parser_fuzz_never_crashes(path, value):
 @settings(max_examples=200, deadline=None)
 @given(st.binary(max_size=60))
 def test_loader_fuzz_bytes(tmp_path_factory, blob):
+    """Any bytes: an Instance, or one KerbError line that names the file — never another exception."""
     p = tmp_path_factory.mktemp("fz") / "x.json"
     p.write_bytes(blob)
     try:
-        load_instance(p)
-    except KerbError:
-        pass
+        inst = load_instance(p)
+    except KerbError as e:
+        assert str(e).startswith(f"{p}: ") and "\n" not in str(e), str(e)
+        return
+    assert isinstance(inst, Instance), inst

@@ -3,9 +3,15 @@
 Each test feeds generated files (good rows mixed with damaged ones) to a reader in process and
 checks the contract: the reader either refuses the whole file with one :class:`KerbError`, or
 accounts for every row (``rows_ok + rows_bad == rows written``, and the tables grew by exactly
-that much) — never another exception. Case counts per reader are written to
-``bench/out/reliability_fuzz.json``. The default run is 10,756 cases (about 40 s on an idle
-2-core machine); ``KERB_FUZZ_SCALE`` multiplies the counts (e.g. 0.2 for a quick look).
+that much) — never another exception. A crash fails the test it happens in at once (hypothesis
+then shrinks it to the smallest input), so each test holds its own outcome, run alone or with
+the rest. Case counts per reader are written to ``reliability_fuzz.json`` in the session's
+temporary folder (its path is printed in the summary). The default run is 10,756 cases (about
+40 s on an idle 2-core machine), so the file is marked ``slow`` (CI runs it: ``KERB_SLOW=1``);
+``KERB_FUZZ_SCALE`` multiplies the counts (e.g. 0.2 for a quick look).
+
+``python -m pytest -p tests.inject_crash`` with ``KERB_INJECT_CRASH=module:function`` makes one
+reader raise, to see the test that uses it fail on its own (``-k``).
 """
 
 from __future__ import annotations
@@ -24,8 +30,9 @@ from hypothesis import strategies as st
 from pipeline.db import connect
 from pipeline.errors import KerbError
 
+pytestmark = pytest.mark.slow
+
 SCALE = float(os.environ.get("KERB_FUZZ_SCALE", "1"))
-OUT = Path(__file__).resolve().parents[1] / "bench" / "out" / "reliability_fuzz.json"
 
 #: reader -> {"cases": n, "crashes": n, "rows_lost": n, "refused": n}
 STATS: dict[str, Counter] = {}
@@ -36,15 +43,10 @@ def _settings(n: int):
                     suppress_health_check=list(HealthCheck))
 
 
-#: (reader, message) of every crash; the fuzz tests go on after one so that each reader runs all
-#: its cases, and test_zz_no_reader_crashed (last in the file) fails listing them.
-CRASHES: list[tuple[str, str]] = []
-
-
 def _crash(reader: str, message: str) -> None:
+    """A reader raised something other than a KerbError: count it and fail the calling test."""
     _count(reader, crashes=1)
-    if not any(r == reader for r, _ in CRASHES[-50:]) or len(CRASHES) < 200:
-        CRASHES.append((reader, message[:300]))
+    raise AssertionError(message[:2000])
 
 
 def _count(reader: str, **kw) -> None:
@@ -54,9 +56,9 @@ def _count(reader: str, **kw) -> None:
 
 
 @pytest.fixture(scope="module", autouse=True)
-def _report():
+def _report(tmp_path_factory):
     yield
-    OUT.parent.mkdir(parents=True, exist_ok=True)
+    OUT = tmp_path_factory.getbasetemp() / "reliability_fuzz.json"
     old = json.loads(OUT.read_text()) if OUT.exists() else {}
     old.update({k: dict(v) for k, v in STATS.items()})
     old["_total_cases"] = sum(v.get("cases", 0) for k, v in old.items() if not k.startswith("_"))
@@ -167,7 +169,6 @@ def _check_ingest(reader: str, con, fn, path: Path, n_rows: int, tables=("gps_po
         return
     except Exception as e:  # noqa: BLE001 - a crash is what this test counts
         _crash(reader, f"{reader} crashed on {path}: {type(e).__name__}: {e}")
-        return
     if out.get("files_skipped_as_already_ingested"):
         _count(reader, skipped_duplicate=1)
         return
@@ -177,8 +178,10 @@ def _check_ingest(reader: str, con, fn, path: Path, n_rows: int, tables=("gps_po
     assert _rows(con, "quarantine") - before_q == out["rows_bad"]
 
 
-def _read_rows(reader: str, path: Path, fmt: str, n_rows: int) -> None:
-    """Reader + validator, no database: every written row comes out as a fix or a bad row."""
+def _read_rows(reader: str, path: Path, fmt: str, n_rows: int) -> str:
+    """Reader + validator, no database: every written row comes out as a fix or a bad row.
+
+    Returns ``"refused"`` (one KerbError for the whole file) or ``"read"``; a crash fails the test."""
     from pipeline.ingest.gps import read_gps
     from pipeline.ingest.gps_load import validate_chunk
     from pipeline.ingest.validate import FixValidator
@@ -192,13 +195,13 @@ def _read_rows(reader: str, path: Path, fmt: str, n_rows: int) -> None:
             bad += len(chunk.bad)
     except KerbError:
         _count(reader, refused=1)
-        return
+        return "refused"
     except Exception as e:  # noqa: BLE001
         _crash(reader, f"{reader} crashed on {path}: {type(e).__name__}: {e}")
-        return
     lost = n_rows - (seen + bad)
     _count(reader, rows=n_rows, rows_lost=abs(lost))
     assert lost == 0, f"{reader}: {n_rows} rows written, {seen} read + {bad} unsplittable"
+    return "read"
 
 
 @_settings(1500)
@@ -264,7 +267,6 @@ def test_fuzz_gps_gpx_reader(workdir, case):
             _count("gps_gpx_truncated", refused=1)
         except Exception as e:  # noqa: BLE001
             _crash("gps_gpx_truncated", f"gpx reader crashed on truncated {path}: {type(e).__name__}: {e}")
-            return
         return
     _read_rows("gps_gpx_reader", path, "gpx", n)
 
@@ -301,7 +303,6 @@ def test_fuzz_gps_random_bytes(workdir, data):
         _count("gps_bytes", refused=1)
     except Exception as e:  # noqa: BLE001
         _crash("gps_bytes", f"gps reader crashed on {data!r}: {type(e).__name__}: {e}")
-        return
 
 
 # --------------------------------------------------------------------------------------------
@@ -391,7 +392,6 @@ def test_fuzz_solve_instances(data):
         return
     except Exception as e:  # noqa: BLE001
         _crash("solve", f"solve crashed on {json.dumps(data)[:400]}: {type(e).__name__}: {e}")
-        return
     _check_solution(inst, sol)
     _count("solve", solved=1, optimal=int(sol.status == "optimal"))
 
@@ -409,7 +409,6 @@ def test_fuzz_solve_json_text(workdir, text):
         _count("solve_text", refused=1)
     except Exception as e:  # noqa: BLE001
         _crash("solve_text", f"load_instance crashed on {text!r}: {type(e).__name__}: {e}")
-        return
 
 
 # --------------------------------------------------------------------------------------------
@@ -467,7 +466,6 @@ def test_fuzz_nightly_config(workdir, lines):
         assert str(e).startswith(str(path)), str(e)
     except Exception as e:  # noqa: BLE001
         _crash("kerb_toml", f"load_config crashed on {lines}: {type(e).__name__}: {e}")
-        return
 
 
 # --------------------------------------------------------------------------------------------
@@ -536,7 +534,6 @@ def test_fuzz_can_candump_reader(workdir, can_db, lines):
         return
     except Exception as e:  # noqa: BLE001
         _crash("can_candump", f"CAN reader crashed on {lines[:5]}: {type(e).__name__}: {e}")
-        return
     parts = dec.frames_decoded + dec.frames_unknown + dec.frames_failed + dec.frames_other_channel
     lost = len(lines) - (dec.frames_read + len(bad))
     _count("can_candump", rows=len(lines), rows_lost=abs(lost) + abs(dec.frames_read - parts))
@@ -559,7 +556,6 @@ def test_fuzz_can_ingest(con, workdir, can_db, lines):
         return
     except Exception as e:  # noqa: BLE001
         _crash("can_ingest", f"CAN ingest crashed on {path}: {type(e).__name__}: {e}")
-        return
     if out.get("files_skipped_as_already_ingested"):
         return
     bad_lines = out["rows_bad"] - out["frames_failed"]
@@ -600,7 +596,6 @@ def test_fuzz_density_csv(con, workdir, rows):
         return
     except Exception as e:  # noqa: BLE001
         _crash("density_csv", f"density reader crashed on {rows}: {type(e).__name__}: {e}")
-        return
     if out.get("files_skipped_as_already_ingested"):
         return
     lost = len(rows) - (out["rows_ok"] + out["rows_bad"])
@@ -623,13 +618,4 @@ def test_empty_gpx_is_not_a_crash(con, workdir):
 
 def test_cr_nul_gps_file_is_refused_cleanly(workdir):
     """Regression: found by the random-bytes fuzz (_csv.Error escaped for b'\\r\\x00'), fixed in ingest."""
-    _read_rows("gps_cr_nul", _file(workdir, ".dat", b"\r\x00"), None, 0)
-    assert not [c for c in CRASHES if c[0] == "gps_cr_nul"]
-
-
-def test_zz_no_reader_crashed():
-    """Every fuzzed reader above ran all its cases; none raised anything but a KerbError."""
-    first = {}
-    for reader, msg in CRASHES:
-        first.setdefault(reader, msg)
-    assert not CRASHES, f"{len(CRASHES)} crash(es): " + " | ".join(f"{r}: {m}" for r, m in first.items())
+    assert _read_rows("gps_cr_nul", _file(workdir, ".dat", b"\r\x00"), None, 0) == "refused"
