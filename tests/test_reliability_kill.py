@@ -11,7 +11,7 @@
 These need a simulated drive history (SUMO), so they are marked ``slow``:
 ``KERB_SLOW=1 KERB_KILLS=20 .venv/bin/python -m pytest -q tests/test_reliability_kill.py``
 (``KERB_KILLS`` = kills, default 20; about 15-30 min on a busy 2-core machine). Figures go to
-``bench/out/reliability_kill.json``.
+``reliability_kill.json`` in the session's temporary folder.
 """
 
 from __future__ import annotations
@@ -33,11 +33,9 @@ from pipeline.nightly.state import table_checksums
 from tests.conftest import REPO
 
 #: Long (SUMO simulation, many batches): skipped in the default run so that CI stays fast.
-pytestmark = [pytest.mark.slow,
-              pytest.mark.skipif(os.environ.get("KERB_SLOW") != "1", reason="slow: run with `KERB_SLOW=1 .venv/bin/python -m pytest -q tests/test_reliability_kill.py`")]
+pytestmark = pytest.mark.slow
 
 KILLS = int(os.environ.get("KERB_KILLS", "20"))
-OUT = REPO / "bench" / "out" / "reliability_kill.json"
 
 
 def _nightly_cmd(db: Path, cfg: Path) -> list[str]:
@@ -64,11 +62,16 @@ def _checksums(db: Path) -> dict:
         con.close()
 
 
-def _record(key: str, value) -> None:
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    old = json.loads(OUT.read_text()) if OUT.exists() else {}
+@pytest.fixture(scope="module")
+def figures(tmp_path_factory) -> Path:
+    """The JSON file the figures of this module go to (under the session's temporary folder)."""
+    return tmp_path_factory.getbasetemp() / "reliability_kill.json"
+
+
+def _record(out: Path, key: str, value) -> None:
+    old = json.loads(out.read_text()) if out.exists() else {}
     old[key] = value
-    OUT.write_text(json.dumps(old, indent=2, sort_keys=True, default=str))
+    out.write_text(json.dumps(old, indent=2, sort_keys=True, default=str))
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +110,7 @@ def _fresh_db(inbox: dict, name: str) -> Path:
     return db
 
 
-def test_kill9_during_nightly_then_rerun_equals_uninterrupted(inbox):
+def test_kill9_during_nightly_then_rerun_equals_uninterrupted(inbox, figures):
     _fill_inbox(inbox)
     exports = inbox["cfg"].parent / "exports"
     shutil.rmtree(exports, ignore_errors=True)
@@ -142,7 +145,7 @@ def test_kill9_during_nightly_then_rerun_equals_uninterrupted(inbox):
         con = duckdb.connect(str(db), read_only=True)
         aborted = con.execute("SELECT count(*) FROM runs WHERE status = 'aborted'").fetchone()[0]
         con.close()
-    _record("kill9", {"kills": kills, "rounds": rounds, "tables_compared": len(want),
+    _record(figures, "kill9", {"kills": kills, "rounds": rounds, "tables_compared": len(want),
                       "tables_differing": sorted(set(diffs)), "uninterrupted_s": round(t_full, 1),
                       "noop_rerun_s": round(t_noop, 1), "aborted_runs_last_round": aborted})
     assert not diffs, f"tables differ from the uninterrupted run after {kills} kills: {sorted(set(diffs))}"
@@ -152,7 +155,7 @@ def test_kill9_during_nightly_then_rerun_equals_uninterrupted(inbox):
         load(f)
 
 
-def test_same_file_twice_and_tampered_export(inbox):
+def test_same_file_twice_and_tampered_export(inbox, figures):
     _fill_inbox(inbox)
     gps = sorted((inbox["inbox"] / "gps").glob("*.csv"))
     shutil.copyfile(gps[0], inbox["inbox"] / "gps" / ("again_" + gps[0].name))
@@ -180,11 +183,11 @@ def test_same_file_twice_and_tampered_export(inbox):
     assert cp.returncode != 0 and "Traceback" not in cp.stderr
     _run(db, inbox["cfg"])                             # the next batch notices and rewrites it
     load(f)
-    _record("duplicate_and_tamper", {"gps_files": len(gps), "delivered": len(gps) + 1, "ingested": n_files,
+    _record(figures, "duplicate_and_tamper", {"gps_files": len(gps), "delivered": len(gps) + 1, "ingested": n_files,
                                      "tampered_refused": True, "rewritten_by_next_batch": True})
 
 
-def test_queries_during_a_nightly_never_fail(inbox):
+def test_queries_during_a_nightly_never_fail(inbox, figures):
     # First batch on half the days, so there is a model to query; the second batch runs while we query.
     _fill_inbox(inbox, parts=("pedestrians",))
     days = sorted(p.name for p in (inbox["sim"] / "gps").glob("*.csv"))
@@ -232,6 +235,6 @@ def test_queries_during_a_nightly_never_fail(inbox):
         t.join()
     issued, failed, from_snapshot = counts["issued"], counts["failed"], counts["from_snapshot"]
     assert writer.wait() == 0, writer.stderr.read()[-2000:]
-    _record("queries_during_nightly", {"issued": issued, "failed": failed, "answered_from_snapshot": from_snapshot,
+    _record(figures, "queries_during_nightly", {"issued": issued, "failed": failed, "answered_from_snapshot": from_snapshot,
                                        "errors": errors[:5]})
     assert issued >= 3 and failed == 0, errors[:5]

@@ -3,7 +3,8 @@ true segment sequences standing in for matched trips, held-out trips replayed in
 walkers under every strategy, the tables, the figures and the HTML report (rendered in
 headless Chromium when it is installed).
 
-Figures and screenshots go to ``reports/test_validate/`` (gitignored) for a person to look at.
+Figures and screenshots go to the session's temporary folder (``report_dir``; pytest keeps the
+last three sessions' under its basetemp) for a person to look at. SUMO-heavy: marked ``slow``.
 """
 
 from __future__ import annotations
@@ -16,9 +17,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tests.conftest import REPO, run_kerb
+from tests.conftest import run_kerb
 
-OUT = REPO / "reports" / "test_validate"
+pytestmark = pytest.mark.slow
+
 BUDGET = 0.22
 
 
@@ -54,14 +56,18 @@ def _fill_history(db: Path, tmp: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def validated(helsinki_network, tmp_path_factory):
+def report_dir(tmp_path_factory) -> Path:
+    """Where the validation writes its report, figures and screenshots."""
+    return tmp_path_factory.mktemp("test_validate_report")
+
+
+@pytest.fixture(scope="module")
+def validated(helsinki_network, tmp_path_factory, report_dir):
     tmp = tmp_path_factory.mktemp("validate")
     db = tmp / "kerb.duckdb"
     shutil.copyfile(helsinki_network, db)
     _fill_history(db, tmp)
-    if OUT.exists():
-        shutil.rmtree(OUT)
-    cp = run_kerb("validate", "--trips", "3", "--report", str(OUT), "--budget-kwh", str(BUDGET), "--guard", "--json",
+    cp = run_kerb("validate", "--trips", "3", "--report", str(report_dir), "--budget-kwh", str(BUDGET), "--guard", "--json",
                   db=db)
     assert cp.returncode == 0, cp.stderr
     return db, json.loads(cp.stdout)
@@ -124,14 +130,14 @@ def test_no_exhaust_on_electric_pieces(validated):
     assert full[1] > 0 and full[0] == pytest.approx(0.0, abs=1e-6)
 
 
-def test_report_files(validated):
+def test_report_files(validated, report_dir):
     _, res = validated
     page = Path(res["report"])
     assert page.exists()
     text = page.read_text()
     for name in ("new_result1_density_vs_ev.png", "new_result2_soc.png", "new_result3_objective.png",
                  "new_result4_clean_air.png", "new_result5_robust_soc.png", "new_result6_routes.png", "map.png"):
-        assert (OUT / name).stat().st_size > 5000, name
+        assert (report_dir / name).stat().st_size > 5000, name
     assert text.count("data:image/png;base64,") >= 7
     # Offline: nothing loaded from elsewhere (Leaflet is inlined; its comments may name URLs).
     import re
@@ -140,14 +146,14 @@ def test_report_files(validated):
     assert "srcdoc=" in text
 
 
-def test_report_renders_in_chromium(validated):
+def test_report_renders_in_chromium(validated, report_dir):
     from tests.chromium import render
 
     _, res = validated
-    shot, errors = render(Path(res["report"]), OUT / "screenshot_report.png")
+    shot, errors = render(Path(res["report"]), report_dir / "screenshot_report.png")
     assert shot.stat().st_size > 20000
     assert errors == [], errors
-    map_shot, map_errors = render(OUT / "map.html", OUT / "screenshot_map.png", size="1200,800")
+    map_shot, map_errors = render(report_dir / "map.html", report_dir / "screenshot_map.png", size="1200,800")
     assert map_shot.stat().st_size > 10000
     assert map_errors == [], map_errors
 
