@@ -2,6 +2,10 @@
 
 Tests that need ``../shared`` use the ``shared_dir`` fixture (or ``SHARED``), which skips
 with a reason when the folder is absent: a user's fresh clone has no ``../shared``.
+
+Tests marked ``slow`` (the fuzz suites, the SUMO-heavy ones, the end-to-end runs) run only with
+``KERB_SLOW=1``, which is what CI sets (``.ci/run``): the marker is the one switch, no test
+checks the variable itself.
 """
 
 from __future__ import annotations
@@ -17,6 +21,19 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 
 os.environ.setdefault("KERB_PROGRESS", "0")
+
+#: ``KERB_SLOW=1`` runs the tests marked ``slow`` too (CI sets it).
+RUN_SLOW = os.environ.get("KERB_SLOW") == "1"
+
+
+def pytest_collection_modifyitems(config, items):
+    """Skip the ``slow`` tests unless ``KERB_SLOW=1``, with the way to run them as the reason."""
+    if RUN_SLOW:
+        return
+    skip = pytest.mark.skip(reason="slow: run with KERB_SLOW=1 (CI does)")
+    for item in items:
+        if item.get_closest_marker("slow") is not None:
+            item.add_marker(skip)
 
 
 def shared_path(*parts: str) -> Path:

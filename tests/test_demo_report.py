@@ -9,7 +9,6 @@ Slow (the demo chain on Helsinki with SUMO): ``KERB_SLOW=1``. The PNG is written
 from __future__ import annotations
 
 import html
-import os
 import re
 
 import duckdb
@@ -19,8 +18,7 @@ import pytest
 from pipeline.nightly.demo import VALIDATE_TRIPS, answer_and_table, build_demo
 from tests.chromium import render
 
-pytestmark = [pytest.mark.slow,
-              pytest.mark.skipif(os.environ.get("KERB_SLOW") != "1", reason="slow: run with KERB_SLOW=1")]
+pytestmark = pytest.mark.slow
 
 
 def test_demo_report_opens_with_the_answer(tmp_path):

@@ -20,6 +20,9 @@ from shapely.geometry import LineString
 from pipeline.simulate.truth import segment_runs
 from tests.conftest import run_kerb
 
+#: Runs SUMO (a simulated drive history): with the slow tests, KERB_SLOW=1.
+pytestmark = pytest.mark.slow
+
 ARGS = ["--vehicle", "hel2", "--trips", "20", "--days", "4", "--seed", "2", "--one-off-share", "0.5",
         "--no-pedestrians"]
 

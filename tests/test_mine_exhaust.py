@@ -11,6 +11,9 @@ import pytest
 
 from tests.conftest import run_kerb
 
+#: Runs SUMO (a simulated drive history): with the slow tests, KERB_SLOW=1.
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def mined(helsinki_network, tmp_path_factory):

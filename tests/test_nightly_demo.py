@@ -5,7 +5,6 @@ Slow (two SUMO simulations): ``KERB_SLOW=1 .venv/bin/python -m pytest -q tests/t
 
 from __future__ import annotations
 
-import os
 import shutil
 
 import duckdb
@@ -15,8 +14,7 @@ from pipeline.nightly.demo import build_demo
 from pipeline.nightly.state import table_checksums
 
 #: Long (SUMO simulation, many batches): skipped in the default run so that CI stays fast.
-pytestmark = [pytest.mark.slow,
-              pytest.mark.skipif(os.environ.get("KERB_SLOW") != "1", reason="slow: run with `KERB_SLOW=1 .venv/bin/python -m pytest -q tests/test_nightly_demo.py`")]
+pytestmark = pytest.mark.slow
 
 
 def _run(root, db) -> dict:

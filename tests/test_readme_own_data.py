@@ -56,7 +56,6 @@ def test_readme_block_is_at_most_six_commands_and_signs():
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(os.environ.get("KERB_SLOW") != "1", reason="slow: run with KERB_SLOW=1")
 def test_readme_commands_run_literally(tmp_path, helsinki_pbf):
     work = tmp_path / "mycity"
     work.mkdir()

@@ -17,6 +17,9 @@ import pytest
 from pipeline.simulate.truth import compare_quarantine
 from tests.conftest import run_kerb
 
+#: Runs SUMO (a simulated drive history): with the slow tests, KERB_SLOW=1.
+pytestmark = pytest.mark.slow
+
 ARGS = ["--vehicle", "hel1", "--trips", "4", "--days", "2", "--seed", "3", "--persons-per-day", "120"]
 
 
