@@ -69,7 +69,7 @@ def corridor_geometry(con, net, lon, lat, corridor_m: float = CORRIDOR_M) -> byt
 
 def kubicka_track(folder: Path, work: Path) -> dict:
     """One track: online (NMEA -> matcher) vs offline HMM vs truth."""
-    from bench.kubicka import load_track
+    from tests.kubicka import load_track
     from pipeline.car.geometry import decode
     from pipeline.car.matcher import OnlineMatcher
     from pipeline.car.streams import StreamStats, nmea_lines, read_fixes
@@ -140,7 +140,7 @@ def kubicka_track(folder: Path, work: Path) -> dict:
 
 
 def kubicka(n_tracks: int | None = None) -> dict | None:
-    from bench.kubicka import track_dirs
+    from tests.kubicka import track_dirs
 
     if not KUBICKA.exists():
         print(f"kubicka: skipped ({KUBICKA} absent)")

@@ -132,7 +132,7 @@ def _truth_pairs(db: Path, truth: Path) -> dict:
 
 # -- 2. Kubicka ---------------------------------------------------------------------------
 def kubicka() -> dict:
-    from bench.kubicka import load_track, track_dirs
+    from tests.kubicka import load_track, track_dirs
     from pipeline.match.evaluate import score_trip
     from pipeline.match.matcher import HmmMatcher
 

@@ -8,7 +8,7 @@ from tests.conftest import shared_path
 
 
 def test_kubicka_track_matches_its_true_route(tmp_path):
-    from bench.kubicka import load_track, write_osm_xml
+    from tests.kubicka import load_track, write_osm_xml
     from pipeline.match.evaluate import score_trip
     from pipeline.match.matcher import HmmMatcher
 
