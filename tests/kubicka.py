@@ -9,8 +9,9 @@ The network becomes OSM XML (node id = line + 1, each arc a one-way ``highway=pr
 id = arc id + 1, since OSM ids are positive) and goes through :func:`pipeline.network.build_network`
 like any map. osmnx merges chains of arcs between junctions into one edge, so a segment carries
 the arc ids of its whole edge (``osm_way_ids``); the true segments are therefore those whose
-ways include a true arc *and* whose geometry lies on the true arcs (overlap within 1 m), with
-the overlap as the truth fraction.
+geometry lies on the true arcs among their own ways (overlap within 1 m), with the overlap as the
+truth fraction. Their own ways only: those are the arcs of the segment's direction, so a road the
+track drives both ways is true in each direction just where it was driven that way.
 """
 
 from __future__ import annotations
@@ -90,27 +91,37 @@ def load_track(folder: Path, workdir: Path | None = None) -> KubickaTrack:
 
 
 def _truth_segments(folder: Path, net: MatchNetwork, ways: pd.DataFrame, route_arcs: np.ndarray):
+    """The segments the true route drives, in driving order, with the share of each that it drives.
+
+    A segment is true where its geometry lies within 1 m of the true arcs *among its own ways*:
+    its ways are the one-way arcs of its own direction, so a track that drives a road both ways
+    (or one way here and the other way further on along the same merged edge) gives each
+    direction's segments only the stretch driven in that direction.
+    """
     name = folder.name
     nodes = np.loadtxt(folder / f"{name}.nodes", ndmin=2)
     arcs = np.loadtxt(folder / f"{name}.arcs", dtype=np.int64, ndmin=2)
     tf = Transformer.from_crs("EPSG:4326", net.crs, always_xy=True)
     x, y = tf.transform(nodes[:, 0], nodes[:, 1])
-    true_way = set((route_arcs + 1).tolist())
-    arc_lines = shapely.linestrings(np.stack([np.column_stack([x[arcs[route_arcs, 0]], y[arcs[route_arcs, 0]]]),
-                                              np.column_stack([x[arcs[route_arcs, 1]], y[arcs[route_arcs, 1]]])],
-                                             axis=1))
-    zone = shapely.union_all(shapely.buffer(arc_lines, 1.0, cap_style="flat"))
+    true_arcs = np.unique(route_arcs)
+    arc_lines = dict(zip((true_arcs + 1).tolist(), shapely.linestrings(np.stack(
+        [np.column_stack([x[arcs[true_arcs, 0]], y[arcs[true_arcs, 0]]]),
+         np.column_stack([x[arcs[true_arcs, 1]], y[arcs[true_arcs, 1]]])], axis=1))))
     way_of = dict(zip(ways["segment_id"], ways["osm_way_ids"]))
+    zones: dict[tuple[int, ...], object] = {}  # the segments of one merged edge share their ways
     scored = []
     for i, sid in enumerate(net.segment_ids):
         w = way_of.get(sid)
-        if w is None or not true_way.intersection(int(v) for v in w):
+        own = tuple(sorted({int(v) for v in (() if w is None else w)} & arc_lines.keys()))
+        if not own:
             continue
+        if own not in zones:
+            zones[own] = shapely.union_all(shapely.buffer([arc_lines[a] for a in own], 1.0, cap_style="flat"))
         line = net.lines[i]
-        share = shapely.length(shapely.intersection(line, zone)) / max(line.length, 1e-9)
+        share = shapely.length(shapely.intersection(line, zones[own])) / max(line.length, 1e-9)
         if share > 0.05:
             # Order along the route: position of the first true arc of the segment's ways.
-            first = min(np.flatnonzero(np.isin(route_arcs + 1, np.asarray(w, dtype=np.int64))))
+            first = min(np.flatnonzero(np.isin(route_arcs + 1, np.asarray(own, dtype=np.int64))))
             scored.append((first, float(net.length[i] and share), i))
     scored.sort()
     return [i for _, _, i in scored], [min(1.0, f) for _, f, _ in scored]
