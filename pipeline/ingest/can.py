@@ -13,7 +13,6 @@ quarantines the rest as one row.
 from __future__ import annotations
 
 import io
-import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,7 +21,7 @@ import can
 import numpy as np
 
 from pipeline.errors import InputFileError, KerbError
-from pipeline.ingest.can_candump import parse_candump
+from pipeline.ingest.can_candump import CANDUMP_LINE, parse_candump
 from pipeline.ingest.can_decode import FrameArrays, decode_arrays, frames_from_messages
 from pipeline.ingest.signals import SignalMap
 from pipeline.ingest.textio import Source, bad_line_reason, open_binary, source_name
@@ -32,11 +31,6 @@ from pipeline.ingest.textio import Source, bad_line_reason, open_binary, source_
 FAST_PATH_MAX_BYTES = 64 * 1024 ** 2
 
 READERS = {".log": can.CanutilsLogReader, ".asc": can.ASCReader, ".blf": can.BLFReader, ".trc": can.TRCReader}
-
-_CANDUMP = re.compile(
-    r"^\(\d+(?:\.\d*)?\)\s+\S+\s+[0-9A-Fa-f]{1,8}#(?:#[0-9A-Fa-f])?(?:(?:[0-9A-Fa-f]{2})*|[Rr]\d{0,2})(?:\s+[RrTt])?$"
-)
-
 
 def load_dbc(path):
     """Load a DBC with cantools (KerbError naming the file when it cannot be read)."""
@@ -73,7 +67,7 @@ class _CandumpLines:
             s = line.strip()
             if not s:
                 continue
-            if _CANDUMP.match(s):
+            if CANDUMP_LINE.match(s):
                 yield s
             else:
                 self.bad.append((n, bad_line_reason(s, "not a candump frame line"), s[:500]))

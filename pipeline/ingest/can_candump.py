@@ -3,7 +3,7 @@
 The common line ``(1736070000.123456) can0 1C4#0011223344556677`` is parsed column-wise
 (byte classes, field boundaries, hex nibbles) into :class:`FrameArrays`. Lines that are not of
 that exact shape are looked at one by one with the same rule as the python-can path
-(:data:`pipeline.ingest.can._CANDUMP`): blank lines are skipped, a line the rule rejects is
+(:data:`CANDUMP_LINE`): blank lines are skipped, a line the rule rejects is
 a quarantine row (same line number, same text). A line the rule accepts but the fast shape
 does not (remote or CAN FD frames, ``R``/``T`` direction flags, odd spacing, non-ASCII
 digits, carriage returns) sends the whole file to python-can, so both paths always agree.
@@ -15,10 +15,18 @@ by ``float`` itself.
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
 from pipeline.ingest.can_decode import ERROR_FRAME, FrameArrays
 from pipeline.ingest.textio import bad_line_reason
+
+#: One candump frame line, ``(time) channel ID#DATA`` (also ``ID##F...`` CAN FD, ``ID#R`` remote
+#: frames): the rule both readers apply, this whole-file parser and python-can's line stream.
+CANDUMP_LINE = re.compile(
+    r"^\(\d+(?:\.\d*)?\)\s+\S+\s+[0-9A-Fa-f]{1,8}#(?:#[0-9A-Fa-f])?(?:(?:[0-9A-Fa-f]{2})*|[Rr]\d{0,2})(?:\s+[RrTt])?$"
+)
 
 #: Lines parsed per numpy pass (bounds the temporary (lines x width) byte matrices).
 CHUNK_LINES = 1 << 18
@@ -79,8 +87,6 @@ def parse_candump(raw: bytes, bad: list) -> FrameArrays | None:
 
 
 def _chunk(buf, raw, starts, ends, first_line, rows_bad) -> dict:
-    from pipeline.ingest.can import _CANDUMP
-
     n = len(starts)
     ok = np.ones(n, dtype=bool)
     if n == 0:
@@ -137,7 +143,7 @@ def _chunk(buf, raw, starts, ends, first_line, rows_bad) -> dict:
         s = raw[int(starts[i]):int(ends[i])].decode("utf-8", errors="replace").strip()
         if not s:
             continue
-        if _CANDUMP.match(s):
+        if CANDUMP_LINE.match(s):
             raise _Slow()
         rows_bad.append((first_line + i + 1, bad_line_reason(s, "not a candump frame line"), s[:500]))
 
