@@ -13,7 +13,7 @@ import numpy as np
 
 from pipeline.constructs.instance import Instance, Solution
 from pipeline.plan.problems import SparseLP
-from pipeline.plan.solve import Prepared, green_message, prepare, solve_prepared
+from pipeline.plan.prepare import Prepared, green_message, prepare, solve_prepared
 
 _CAP_TOL = 1e-7
 
