@@ -148,7 +148,8 @@ def answer_and_table(db: Path) -> tuple[str, str]:
     import duckdb
 
     from pipeline.validate.headline import headline
-    from pipeline.validate.stage import ROUTE_PREFIX, summarise
+    from pipeline.validate.data import ROUTE_PREFIX
+    from pipeline.validate.stage import summarise
     from pipeline.validate.strategies import STRATEGIES
 
     con = duckdb.connect(str(db), read_only=True)

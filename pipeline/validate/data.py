@@ -21,6 +21,8 @@ from pipeline.plan.knowledge import PlanKnowledge as PlanData
 from pipeline.plan.knowledge import from_trips, whole_trips
 from pipeline.validate.replay import HeldOutTrip
 
+#: Trip id prefix of the stored routes replayed besides the held-out trips (``route:<k>:<id>``).
+ROUTE_PREFIX = "route:"
 
 def pick_vehicle(con, vehicle: str | None) -> str:
     """The vehicle to validate (the only one with matched trips when not given)."""

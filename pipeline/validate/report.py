@@ -24,7 +24,7 @@ import pandas as pd
 from pipeline.safeio import write_atomic
 from pipeline.validate import figures as fig
 from pipeline.validate.headline import check_sentences, headline, pick_bound, pick_policy
-from pipeline.validate.stage import ROUTE_PREFIX
+from pipeline.validate.data import ROUTE_PREFIX
 from pipeline.validate.strategies import STRATEGIES, sweep_budgets
 
 #: Battery of the 2015 Prius Plug-in (kWh): SOC axis of the figures.

@@ -28,7 +28,9 @@ from pipeline.progress import step
 from pipeline.validate import data as vdata
 from pipeline.validate import hindsight as hs
 from pipeline.validate.metrics import hindsight_share, reductions, run_summary, segment_table, strategy_table
+from pipeline.validate.data import ROUTE_PREFIX
 from pipeline.validate.replay import FractionIndex, HeldOutTrip, replay_runs
+from pipeline.validate.report import write_report
 from pipeline.validate.strategies import STRATEGIES, Context, decide_fraction, ship
 
 #: Every name ``--strategies`` accepts: the policies, and the hindsight bound (three more runs
@@ -37,7 +39,6 @@ KNOWN = [*STRATEGIES, hs.BOUND]
 
 #: Stored routes replayed under Average-Forecast and Robust (Problem 2 figures).
 ROUTE_REPLAYS = 4
-ROUTE_PREFIX = "route:"
 
 
 def _route_trips(con, pdata, hour: int, strategies: list[str]) -> list[HeldOutTrip]:
@@ -254,8 +255,6 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
         rec.message = (f"{len(todo)} held-out trips x {len(names)} strategies, "
                        f"{out['runs_failed']} failed, {out['replay']['simulated_s']:.0f} simulated s")
     if report_dir is not None:  # after the commit: a failing report never loses the replay
-        from pipeline.validate.report import write_report
-
         out["report"] = str(write_report(con, Path(report_dir), out, summary, seg, pdata, todo, budget_kwh))
     return out
 
@@ -300,8 +299,6 @@ def summarise(summary: pd.DataFrame, seg: pd.DataFrame, names: list[str], budget
 def rerender_report(con, report_dir: str | Path, vehicle: str | None = None) -> dict:
     """Write the report again from the stored ``validation`` tables of the last validate run
     (no SUMO): same held-out split and planner knowledge, recomputed from its parameters."""
-    from pipeline.validate.report import write_report
-
     row = con.execute("SELECT params FROM runs WHERE stage = 'validate' AND status = 'ok' "
                       "ORDER BY run_id DESC LIMIT 1").fetchone()
     if row is None:
