@@ -14,15 +14,22 @@ planted symlink is never followed) and are renamed over the target.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import stat
 import tempfile
 from pathlib import Path
 
 try:  # inside kerb the CLI turns this into one error line; on the car it is a plain Exception
+    from pipeline.errors import InputFileError
     from pipeline.errors import KerbError as _Base
 except ImportError:  # pragma: no cover
     _Base = Exception
+
+    class InputFileError(Exception):  # the car's stand-in: same message, "<path>: <what>"
+        def __init__(self, path, what: str):
+            super().__init__(f"{path}: {what}")
+            self.path = str(path)
 
 #: Longest file name written (most file systems' NAME_MAX).
 NAME_MAX = 255
@@ -89,6 +96,51 @@ def open_regular(path, what: str = "file"):
     except BaseException:
         os.close(fd)
         raise
+
+
+def open_input(path, what: str = "input file"):
+    """``(binary file, os.stat_result)`` of a regular file; anything else (missing, a FIFO, a
+    device, a folder) is refused before a byte is read, as one :class:`InputFileError`."""
+    try:
+        return open_regular(path, what)
+    except UnsafePathError as e:
+        raise InputFileError(path, str(e).split(": ", 1)[-1]) from None
+
+
+#: Read size for hashing (large enough to be fast, small enough to keep memory flat).
+_BLOCK = 1 << 20
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 hex digest of a file's bytes, read in blocks (memory stays flat).
+
+    The identity of every input file: the network's OSM extract, the inbox files, the density
+    files (see :mod:`pipeline.ingest.files`).
+
+    Parameters
+    ----------
+    path : path
+        The file.
+
+    Returns
+    -------
+    str
+        64 hex digits.
+
+    Raises
+    ------
+    InputFileError
+        When the file does not exist or cannot be read.
+    """
+    h = hashlib.sha256()
+    f, _ = open_input(path)  # regular files only: a FIFO would block here forever, a device never end
+    try:
+        with f:
+            while block := f.read(_BLOCK):
+                h.update(block)
+    except OSError as e:
+        raise InputFileError(path, f"cannot read: {e.strerror or e}") from None
+    return h.hexdigest()
 
 
 def read_small(path, cap: int, what: str = "file") -> bytes:

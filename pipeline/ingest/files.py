@@ -1,6 +1,6 @@
 """Input files as units of work: content hash, idempotency, quarantine rows.
 
-A file is identified by the SHA-256 of its bytes, so the same file under another name is
+A file is identified by the SHA-256 of its bytes (:func:`pipeline.safeio.file_sha256`), so the same file under another name is
 still recognised, and an edited file is new. Every stage that reads files (GPS, CAN, OBD,
 pedestrian density) records each file in ``ingested_files`` inside the same transaction as
 its rows, so "already ingested" means "its rows are in the database".
@@ -8,48 +8,10 @@ its rows, so "already ingested" means "its rows are in the database".
 
 from __future__ import annotations
 
-import hashlib
-import os
 from datetime import datetime, timezone
 from pathlib import Path
 
 import duckdb
-
-from pipeline.errors import InputFileError
-
-#: Read size for hashing (large enough to be fast, small enough to keep memory flat).
-_BLOCK = 1 << 20
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    """SHA-256 hex digest of a file's bytes, read in blocks (memory stays flat).
-
-    Parameters
-    ----------
-    path : path
-        The file.
-
-    Returns
-    -------
-    str
-        64 hex digits.
-
-    Raises
-    ------
-    InputFileError
-        When the file does not exist or cannot be read.
-    """
-    from pipeline.ingest.textio import open_input
-
-    h = hashlib.sha256()
-    f, _ = open_input(path)  # regular files only: a FIFO would block here forever, a device never end
-    try:
-        with f:
-            while block := f.read(_BLOCK):
-                h.update(block)
-    except OSError as e:
-        raise InputFileError(path, f"cannot read: {e.strerror or e}") from None
-    return h.hexdigest()
 
 
 def is_ingested(con: duckdb.DuckDBPyConnection, sha256: str, kind: str) -> bool:

@@ -21,6 +21,7 @@ from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest import textio
 from pipeline.ingest.textio import (CHUNK_ROWS, OVERLONG, Source, bad_line_reason, check_header_width, head_bytes,
                                     norm_name, open_binary, sniff_delimiter, source_name)
+from pipeline.safeio import open_input
 
 FORMATS = ("csv", "gpx", "parquet", "fcd", "ved")
 
@@ -312,7 +313,7 @@ def read_parquet(source: Source, columns: dict | None = None, chunk_rows: int = 
     """Parquet with the same column names as CSV, read in record batches."""
     name = source_name(source)
     if isinstance(source, (str, Path)) or hasattr(source, "__fspath__"):
-        fh, _ = textio.open_input(source)  # a FIFO or device is refused before any read
+        fh, _ = open_input(source)  # a FIFO or device is refused before any read
         with fh:
             yield from _read_parquet(fh, name, columns, chunk_rows)
     else:

@@ -29,12 +29,13 @@ import pandas as pd
 from pipeline.dask_pool import client_for, map_ordered
 from pipeline.db import stage_run
 from pipeline.errors import KerbError
-from pipeline.ingest.files import file_sha256, is_ingested, quarantine, record_file
+from pipeline.ingest.files import is_ingested, quarantine, record_file
 from pipeline.ingest.gps import read_gps
 from pipeline.ingest.gps_load import (_POINT_COLUMNS, _VED_SIGNALS, ChunkRows, _ved_signals_to_grid,
                                       merge_windows, parse_chunk, trip_summary)
 from pipeline.ingest.trips import GAP_S, resplit_trips
 from pipeline.ingest.validate import MAX_SPEED_MPS, FixValidator
+from pipeline.safeio import file_sha256
 
 _DUP_REASON = "duplicate fix (this vehicle already has a fix at this time)"
 

@@ -15,8 +15,9 @@ from typing import Callable
 from pipeline.constructs.ingest import FileResult
 from pipeline.db import stage_run
 from pipeline.errors import InputFileError, KerbError
-from pipeline.ingest.files import file_sha256, is_ingested, record_file
+from pipeline.ingest.files import is_ingested, record_file
 from pipeline.progress import step
+from pipeline.safeio import file_sha256
 
 #: DuckDB memory cap while ingesting (env KERB_INGEST_MEMORY_LIMIT); bigger files spill to disk.
 INGEST_MEMORY_LIMIT = "1GB"

@@ -29,6 +29,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from pipeline.errors import InputFileError
+from pipeline.safeio import open_input
 
 Source = str | os.PathLike | io.IOBase
 
@@ -144,17 +145,6 @@ def source_name(source: Source) -> str:
     if isinstance(source, (str, os.PathLike)):
         return str(source)
     return getattr(source, "name", "<memory>")
-
-
-def open_input(path, what: str = "input file"):
-    """``(binary file, os.stat_result)`` of a regular file; anything else (missing, a FIFO, a
-    device, a folder) is refused before a byte is read, as one :class:`InputFileError`."""
-    from pipeline.safeio import UnsafePathError, open_regular
-
-    try:
-        return open_regular(path, what)
-    except UnsafePathError as e:
-        raise InputFileError(path, str(e).split(": ", 1)[-1]) from None
 
 
 @contextmanager

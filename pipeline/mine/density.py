@@ -38,7 +38,8 @@ import pandas as pd
 
 from pipeline.db import stage_run
 from pipeline.errors import InputFileError, KerbError
-from pipeline.ingest.files import file_sha256, is_ingested, quarantine, record_file
+from pipeline.ingest.files import is_ingested, quarantine, record_file
+from pipeline.safeio import file_sha256
 from pipeline.ingest.textio import OVERLONG, bad_line_reason, check_header_width, csv_with_header, head_bytes
 from pipeline.mine import edgedata, footfall
 

@@ -37,6 +37,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.errors import InputFileError, KerbError
+from pipeline.safeio import open_input
 
 SIGMA_M = 150.0
 CUTOFF_M = 3 * SIGMA_M
@@ -119,7 +120,7 @@ def check_osm_bounds(path: Path) -> None:
 
     from pipeline.ingest import textio
 
-    f, st = textio.open_input(path, "OSM file")
+    f, st = open_input(path, "OSM file")
     cap = textio.LIMITS.max_decompressed_bytes
     with f:
         if st.st_size > cap:
@@ -291,7 +292,8 @@ def ingest_osm_density(con, osm: str | Path | None = None, profile: str | Path |
         segments, segments_with_places, rows_written, places per kind, profile.
     """
     from pipeline.db import stage_run
-    from pipeline.ingest.files import file_sha256, is_ingested, record_file
+    from pipeline.ingest.files import is_ingested, record_file
+    from pipeline.safeio import file_sha256
     from pipeline.mine.density import _upsert
     from pipeline.network.store import require_network
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.errors import InputFileError, KerbError
-from pipeline.ingest.files import file_sha256
+from pipeline.safeio import file_sha256
 
 #: Suffixes we accept (libosmium picks the format from them).
 SUFFIXES = (".osm", ".osm.gz", ".osm.bz2", ".osm.pbf", ".pbf")

@@ -18,7 +18,7 @@ from pathlib import Path
 import duckdb
 
 from pipeline.db import table_exists
-from pipeline.ingest.files import file_sha256
+from pipeline.safeio import file_sha256
 
 #: Columns that differ between two runs over the same inputs: run-log ids and wall-clock times
 #: (``validation.wall_s`` is the replay's own duration), the file-system metadata of the hash
