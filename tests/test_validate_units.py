@@ -145,7 +145,7 @@ def _drive_worst_case(d: PlanData, route: tuple[str, ...], budget: float, planne
 
 
 def test_robust_reserve_keeps_the_budget_at_worst_case_execution():
-    from pipeline.validate.allowance import Allowance
+    from pipeline.mine.allowance import Allowance
 
     # Executed heads cost up to 0.004-0.012 kWh more than x·ē_max (the replay's waits and starts).
     al = Allowance(per_segment={"r1": 0.004, "r2": 0.012, "r3": 0.006, "r4": 0.01, "r5": 0.008}, default_kwh=0.012)
@@ -168,7 +168,7 @@ def test_robust_reserve_keeps_the_budget_at_worst_case_execution():
 
 def test_allowance_measures_the_wait_before_and_the_head_of_a_traversal(tmp_path):
     from pipeline.db import connect
-    from pipeline.validate.allowance import realisation_allowance
+    from pipeline.mine.allowance import realisation_allowance
 
     con = connect(tmp_path / "k.duckdb")
     t0 = pd.Timestamp("2026-01-05 08:00:00", tz="UTC")

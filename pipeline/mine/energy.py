@@ -34,7 +34,9 @@ MAX_GAP_S = 2.5
 MIN_CLASS_SEGMENTS = 3
 
 
-def _signals(con: duckdb.DuckDBPyConnection, vehicle: str) -> pd.DataFrame:
+def hv_signals(con: duckdb.DuckDBPyConnection, vehicle: str) -> pd.DataFrame:
+    """The vehicle's 1 Hz grid as the energy models read it: ``t`` (s), HV power ``p_kw``
+    (V·I where no power signal), ``ev`` (engine off or EV mode) and ``speed_kmh``, by time."""
     return con.execute(
         """SELECT epoch_us(t) / 1e6 AS t,
                   coalesce(hv_power_kw, hv_voltage_v * hv_current_a / 1000.0) AS p_kw,
@@ -45,7 +47,7 @@ def _signals(con: duckdb.DuckDBPyConnection, vehicle: str) -> pd.DataFrame:
     ).df()
 
 
-def _cumulative(t: np.ndarray, y: np.ndarray, ok_step: np.ndarray) -> np.ndarray:
+def cumulative(t: np.ndarray, y: np.ndarray, ok_step: np.ndarray) -> np.ndarray:
     """Trapezoid cumulative integral of y over t, not integrating across steps marked not ok."""
     inc = np.zeros_like(t)
     if len(t) > 1:
@@ -72,7 +74,7 @@ def traversal_energy(con: duckdb.DuckDBPyConnection, vehicle: str,
            ORDER BY trip_id, seq""",
         [vehicle],
     ).df()
-    sig = _signals(con, vehicle)
+    sig = hv_signals(con, vehicle)
     cols = ["trip_id", "seq", "segment_id", "fraction", "duration_s", "kwh", "mean_speed_kmh", "covered", "electric"]
     if ms.empty or len(sig) < 2:
         return pd.DataFrame(columns=cols)
@@ -81,8 +83,8 @@ def traversal_energy(con: duckdb.DuckDBPyConnection, vehicle: str,
     v = sig["speed_kmh"].to_numpy(float)
     known_p = ~np.isnan(p)
     step_ok = (np.diff(t) <= MAX_GAP_S) & known_p[1:] & known_p[:-1]
-    energy_kj = _cumulative(t, np.nan_to_num(p), step_ok)
-    speed_int = _cumulative(t, np.nan_to_num(v), np.diff(t) <= MAX_GAP_S)
+    energy_kj = cumulative(t, np.nan_to_num(p), step_ok)
+    speed_int = cumulative(t, np.nan_to_num(v), np.diff(t) <= MAX_GAP_S)
     # A bad step (gap, unknown power) or a non-EV / unknown-mode sample inside the window
     # disqualifies it; counting them cumulatively makes each window test O(log n).
     bad_steps = np.concatenate([[0], np.cumsum(~step_ok)])

@@ -47,7 +47,7 @@ class PlanKnowledge:
         ē_mean of a segment without estimate (the vehicle's median ē_mean).
     max_ratio : float
         ē_max / ē_mean used where ē_max is missing (>= 1).
-    allowance : pipeline.validate.allowance.Allowance, optional
+    allowance : pipeline.mine.allowance.Allowance, optional
         Per-segment realisation allowance (the reserve of Robust and of the policy); none = 0.
     markov : pipeline.mine.markov.MarkovModel, optional
         The first-order turn model the policy falls back to off the stored routes.
@@ -92,7 +92,7 @@ class PlanKnowledge:
 
     def reserve(self, segment: str) -> float:
         """The realisation reserve of ``segment`` (kWh): what executing a share x > 0 of it can
-        cost beyond x·ē_max (:mod:`pipeline.validate.allowance`)."""
+        cost beyond x·ē_max (:mod:`pipeline.mine.allowance`)."""
         return self.allowance.of(segment) if self.allowance is not None else 0.0
 
     def nox(self, segs: Sequence[str]) -> np.ndarray:
@@ -230,7 +230,7 @@ def from_tables(con, vehicle: str, with_allowance: bool = True) -> PlanKnowledge
     markov = MarkovModel({((), a, b): int(n) for a, b, n in trans}, order=1) if trans else None
     allowance = None
     if with_allowance:
-        from pipeline.validate.allowance import realisation_allowance
+        from pipeline.mine.allowance import realisation_allowance
 
         ids = {t for (t,) in con.execute("SELECT DISTINCT trip_id FROM matched_segments WHERE vehicle_id = ?",
                                          [vehicle]).fetchall()}
@@ -248,7 +248,7 @@ def from_trips(con, vehicle: str, train) -> PlanKnowledge:
     the allowance and the Markov model rebuilt from them with the mining stage's own functions."""
     from pipeline.mine.markov import MarkovModel, count_transitions
     from pipeline.mine.routes import build_store
-    from pipeline.validate.allowance import realisation_allowance
+    from pipeline.mine.allowance import realisation_allowance
 
     train = list(train)
     store = build_store(train)

@@ -11,7 +11,7 @@ Two parts, both solved by the same Bellman recursion (:mod:`pipeline.plan.bellma
   recursion on an energy grid (:func:`markov_thresholds`), one threshold per (segment, hour).
 
 The cost c_n is conservative: ē_max (or ē_mean × ``cost_scale``) of the segment's EV energy plus
-its realisation reserve r_n (the allowance Robust keeps, :mod:`pipeline.validate.allowance`), and
+its realisation reserve r_n (the allowance Robust keeps, :mod:`pipeline.mine.allowance`), and
 every threshold is at least r_n: when x > 0, x·c_n + r_n <= E, so a segment never spends more than
 the energy left while its realised cost stays within x·ē_max + r_n. Re-planning at the next
 entry from the energy actually left releases whatever was not used.

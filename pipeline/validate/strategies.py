@@ -24,7 +24,7 @@ x of the current segment.
   the energy of a share x only on average along the segment; as executed (electric head
   first, mode switched one step early) the head and the wait in front of it cost more, by at
   most the segment's realisation allowance a_i measured on the training trips
-  (:mod:`pipeline.validate.allowance`). So at each entry Problem 2 is solved with E_left − a_i
+  (:mod:`pipeline.mine.allowance`). So at each entry Problem 2 is solved with E_left − a_i
   (a reserve for the current segment's realisation error): if x_i > 0 the segment costs at
   most x_i ē_max,i + a_i, which leaves every route's rest of the plan fundable, so the energy
   left never goes below zero while the training bounds hold. Re-planning at the next entry

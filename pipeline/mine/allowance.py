@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.mine.energy import MAX_GAP_S, _cumulative, _signals
+from pipeline.mine.energy import MAX_GAP_S, cumulative, hv_signals
 
 #: A standstill ending this close before the entry time counts as a wait in front of the segment (s).
 WAIT_GAP_S = 2.0
@@ -79,7 +79,7 @@ def realisation_allowance(con, vehicle: str, train_ids: set[str]) -> Allowance:
            FROM matched_segments WHERE vehicle_id = ? AND t_enter IS NOT NULL AND t_exit IS NOT NULL
            ORDER BY trip_id, seq""", [vehicle]).df()
     ms = ms[ms["trip_id"].isin(train_ids)]
-    sig = _signals(con, vehicle)
+    sig = hv_signals(con, vehicle)
     if ms.empty or len(sig) < 2:
         return Allowance()
     t = sig["t"].to_numpy(float)
@@ -90,8 +90,8 @@ def realisation_allowance(con, vehicle: str, train_ids: set[str]) -> Allowance:
     stand = np.nan_to_num(v, nan=np.inf) < STAND_KMH
     p_ok = ok & ~np.isnan(p[1:]) & ~np.isnan(p[:-1])
     moving = np.concatenate([[False], ~(stand[1:] & stand[:-1])])  # steps not spent standing
-    energy = _cumulative(t, np.nan_to_num(p), p_ok & moving[1:]) / 3600.0  # kWh in motion
-    dist = _cumulative(t, np.nan_to_num(v) / 3.6, ok)  # m
+    energy = cumulative(t, np.nan_to_num(p), p_ok & moving[1:]) / 3600.0  # kWh in motion
+    dist = cumulative(t, np.nan_to_num(v) / 3.6, ok)  # m
     idle = p[stand & ev & (np.nan_to_num(p) > 0)]
     idle_kw = float(np.median(idle)) if len(idle) else 0.0
     # Start time of the standstill each sample belongs to (NaN when moving).
