@@ -11,7 +11,7 @@ Needs ``../shared/data/dublin`` (skips with a reason otherwise). Figures (also i
 * planning level: a simulated Dublin vehicle (``kerb simulate drives`` on the Dublin network,
   ingested, matched and mined with the ordinary commands), Problem 1 from its home at every
   hour 7-20 with the paper's 0.22 kWh, planned on the proxy and on the counters, both scored
-  on the counters (:func:`pipeline.mine.density_osm_fit.plan_exposure`). The counters know
+  on the counters (:func:`pipeline.validate.proxy.plan_exposure`). The counters know
   d_s only within 450 m of a counter; "unmasked" lets the proxy plan everywhere (EV spent
   where the counters know nothing scores nothing), "masked" plans on the proxy only where the
   counters give a value (does the proxy rank those segments as the counters do?).
@@ -77,6 +77,7 @@ def run(write_profile: bool = False) -> dict:
     from pipeline.mine import density_osm as dosm
     from pipeline.mine import density_osm_fit as fit
     from pipeline.validate import data as vdata
+    from pipeline.validate.proxy import plan_exposure
 
     OUT.mkdir(exist_ok=True)
     t0 = time.perf_counter()
@@ -107,7 +108,7 @@ def run(write_profile: bool = False) -> dict:
     keep = ("cells", "origins", "reduction_plan_on_counters", "reduction_plan_on_proxy", "share_of_counter_plan_reduction")
     planning = {}
     for name, d in (("proxy_unmasked", proxy), ("proxy_masked", masked), ("uniform_masked", uniform)):
-        r = fit.plan_exposure(pdata, d, counters, 0.22, HOURS)
+        r = plan_exposure(pdata, d, counters, 0.22, HOURS)
         planning[name] = {k: (round(r[k], 3) if isinstance(r.get(k), float) else r.get(k)) for k in keep}
     route_segs = {s for _, segs, _ in pdata.routes for s in segs}
     # Segment level: the proxy against the counters' kernel-spread density (the planner's d_s

@@ -10,6 +10,7 @@ import pytest
 from pipeline.db import connect
 from pipeline.mine import density_osm as dosm
 from pipeline.mine import density_osm_fit as fit
+from pipeline.validate.proxy import plan_exposure
 
 
 def test_place_kinds_follow_the_documented_tags():
@@ -138,8 +139,8 @@ def test_plan_exposure_scores_both_plans_on_the_scoring_density():
     truth = {s: np.full(24, v) for s, v in (("o", 1.0), ("d1", 100.0), ("a2", 1.0), ("b1", 1.0), ("b2", 1.0))}
     wrong = {s: np.full(24, v) for s, v in (("o", 1.0), ("d1", 1.0), ("a2", 1.0), ("b1", 100.0), ("b2", 1.0))}
     pdata = PlanData(routes=routes, e_mean=e, e_max=e, density=truth)
-    good = fit.plan_exposure(pdata, truth, truth, 0.05, [12])
-    bad = fit.plan_exposure(pdata, wrong, truth, 0.05, [12])
+    good = plan_exposure(pdata, truth, truth, 0.05, [12])
+    bad = plan_exposure(pdata, wrong, truth, 0.05, [12])
     assert good["reduction_plan_on_proxy"] == pytest.approx(good["reduction_plan_on_counters"])
     assert good["reduction_plan_on_counters"] > 0.5
     assert bad["reduction_plan_on_proxy"] < good["reduction_plan_on_counters"]
