@@ -50,7 +50,7 @@ def bench_gps(tmp: Path) -> dict:
     gen_s = time.perf_counter() - t
     size_mb = csv.stat().st_size / 1e6
     kerb, rss = _child(
-        "import json,time\nfrom pipeline.db import connect\nfrom pipeline.ingest.gps_load import ingest_gps\n"
+        "import json,time\nfrom pipeline.db import connect\nfrom pipeline.ingest.gps.stage import ingest_gps\n"
         f"con=connect({str(tmp / 'k.duckdb')!r}); t=time.perf_counter()\n"
         f"r=ingest_gps(con,[{str(csv)!r}],vehicle='bench'); s=time.perf_counter()-t\n"
         "print(json.dumps({'s':s,'ok':r['rows_ok'],'bad':r['rows_bad'],'trips':r['trips']['trips']}))")
@@ -84,10 +84,10 @@ mode, db, files = sys.argv[1], sys.argv[2], sys.argv[3:]
 con = connect(db)
 t = time.perf_counter()
 if mode == "per_file":
-    from pipeline.ingest.gps_load import ingest_gps
+    from pipeline.ingest.gps.stage import ingest_gps
     r = ingest_gps(con, files, vehicle="bench")
 else:
-    from pipeline.ingest.gps_batch import ingest_gps_batch
+    from pipeline.ingest.gps.batch import ingest_gps_batch
     r = ingest_gps_batch(con, files, vehicle="bench", workers=int(mode.split("_")[1]))
 s = time.perf_counter() - t
 q = {"gps_points": "SELECT * FROM gps_points ORDER BY ALL",

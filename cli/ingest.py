@@ -57,7 +57,7 @@ def ingest_gps_cmd(
     gap_s: float = typer.Option(300.0, "--gap-s", help="Time gap (s) that ends a trip."),
 ) -> None:
     """Ingest GPS traces: validated, bad rows quarantined, split into trips."""
-    from pipeline.ingest.gps_load import ingest_gps
+    from pipeline.ingest.gps.stage import ingest_gps
 
     _run(ingest_gps, files, vehicle=vehicle, fmt=fmt, columns=_parse_columns(columns), t0=t0, gap_s=gap_s)
 

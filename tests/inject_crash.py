@@ -1,6 +1,6 @@
 """A pytest plugin that makes one pipeline function raise, to see which tests notice.
 
-``KERB_INJECT_CRASH=pipeline.ingest.gps:read_gps python -m pytest -p tests.inject_crash -k ...``
+``KERB_INJECT_CRASH=pipeline.ingest.gps.read:read_gps python -m pytest -p tests.inject_crash -k ...``
 replaces that function (in its own module and in every loaded module that imported it by name)
 with one that raises ``RuntimeError`` — not a ``KerbError``, so a reader "crashes". A test that
 still passes does not hold its own outcome. Used by hand; nothing in the suite loads it.

@@ -151,7 +151,7 @@ def test_osm_density_input_is_a_capped_regular_file(tmp_path, helsinki_pbf):
 
 
 def test_fcd_long_line_is_one_quarantine_row_entities_refused(tmp_path):
-    from pipeline.ingest.gps_load import ingest_gps
+    from pipeline.ingest.gps.stage import ingest_gps
 
     t, lat, lon, sp = drive(40)
     f = write_fcd(tmp_path / "f.xml", {"v1": (lat, lon, sp)})
@@ -183,8 +183,8 @@ def test_parquet_schema_width_and_footer_checked_before_data(tmp_path):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from pipeline.ingest import gps
-    from pipeline.ingest.gps import read_parquet
+    from pipeline.ingest.gps import read as gps
+    from pipeline.ingest.gps.read import read_parquet
 
     t, lat, lon, sp = drive(20)
     ok = tmp_path / "ok.parquet"

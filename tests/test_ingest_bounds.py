@@ -23,7 +23,7 @@ def _quarantine(con):
 
 
 def test_gps_long_line_is_one_quarantine_row_and_bomb_is_one_error(con, tmp_path):
-    from pipeline.ingest.gps_load import ingest_gps
+    from pipeline.ingest.gps.stage import ingest_gps
     from pipeline.ingest.textio import limits
 
     good = write_csv(tmp_path / "g.csv", *drive(50)).read_bytes()
@@ -94,7 +94,7 @@ def test_candump_long_line_quarantined_both_paths(con, tmp_path):
 
 
 def test_fifo_and_ids_refused(con, tmp_path):
-    from pipeline.ingest.gps_load import ingest_gps
+    from pipeline.ingest.gps.stage import ingest_gps
 
     fifo = tmp_path / "in.csv"
     os.mkfifo(fifo)
@@ -107,7 +107,7 @@ def test_fifo_and_ids_refused(con, tmp_path):
 
 
 def test_environment_values_never_reach_sql(con, tmp_db, tmp_path, monkeypatch, kerb):
-    from pipeline.ingest.gps_load import ingest_gps
+    from pipeline.ingest.gps.stage import ingest_gps
 
     con.execute("CREATE TABLE canary (x INT)")
     good = write_csv(tmp_path / "g.csv", *drive(5))

@@ -11,7 +11,7 @@ import pytest
 from pipeline.db import connect
 from pipeline.errors import KerbError
 from pipeline.ingest.can_load import ingest_can
-from pipeline.ingest.gps_load import ingest_gps
+from pipeline.ingest.gps.stage import ingest_gps
 from tests.conftest import run_kerb, shared_path
 from tests.ingest_fixtures import T0, TEST_DBC, TEST_MAP, can_messages, drive, write_can_log, write_candump, write_csv
 

@@ -19,8 +19,8 @@ from hypothesis import strategies as st
 
 from pipeline.db import connect
 from pipeline.errors import KerbError
-from pipeline.ingest.gps import read_gps
-from pipeline.ingest.gps_load import load_gps_file
+from pipeline.ingest.gps.read import read_gps
+from pipeline.ingest.gps.stage import load_gps_file
 from pipeline.ingest.pid_expr import Equation, EquationError, compile_equation
 from tests.ingest_fixtures import TEST_DBC, TEST_MAP, VED_HEADER, iso
 
@@ -275,7 +275,7 @@ def test_fast_walk_matches_reference(steps, chunk):
     """The vectorised walk keeps exactly the fixes the fix-by-fix rules keep, across chunk boundaries."""
     import numpy as np
 
-    from pipeline.ingest.validate import FixValidator
+    from pipeline.ingest.gps.fixes import FixValidator
 
     _count("gps sequence rules vs reference")
     t = np.cumsum([s[0] for s in steps]).astype(np.int64) * 1_000_000 + 1_600_000_000_000_000
@@ -296,7 +296,7 @@ def test_fast_walk_matches_reference(steps, chunk):
                       min_size=1, max_size=4))
 def test_windowed_resplit_equals_full(tmp_path_factory, files):
     """Re-splitting only near each new file gives the same trips as re-splitting everything."""
-    from pipeline.ingest.gps_load import ingest_gps
+    from pipeline.ingest.gps.stage import ingest_gps
     from pipeline.ingest.trips import resplit_trips
     from tests.ingest_fixtures import drive, write_csv
 

@@ -9,7 +9,7 @@ import pytest
 
 from pipeline.db import connect
 from pipeline.errors import KerbError
-from pipeline.ingest.gps_load import ingest_gps
+from pipeline.ingest.gps.stage import ingest_gps
 from tests.conftest import run_kerb
 from tests.ingest_fixtures import T0, drive, iso, write_csv, write_fcd, write_gpx, write_parquet, write_ved
 
@@ -90,7 +90,7 @@ def test_outlier_at_start_reanchors(con, tmp_path):
 
 
 def test_chunk_boundaries_keep_state(con, tmp_path, monkeypatch):
-    import pipeline.ingest.gps as gps
+    import pipeline.ingest.gps.read as gps
 
     t, lat, lon, _ = drive(50)
     lat = lat.copy()
@@ -196,7 +196,7 @@ def test_idempotent_and_cli(tmp_path, tmp_db):
 
 def test_file_is_one_transaction(con, tmp_path, monkeypatch):
     """A failure half way through a file leaves none of its rows and no ingested_files row."""
-    import pipeline.ingest.gps_load as gl
+    import pipeline.ingest.gps.stage as gl
 
     t, lat, lon, _ = drive(30)
     f = write_csv(tmp_path / "a.csv", t, lat, lon)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.db import connect
-from pipeline.ingest.gps_batch import ingest_gps_batch
-from pipeline.ingest.gps_load import ingest_gps
+from pipeline.ingest.gps.batch import ingest_gps_batch
+from pipeline.ingest.gps.stage import ingest_gps
 from tests.ingest_fixtures import T0, drive, write_csv, write_ved
 
 # Columns that name the run or the wall clock (one run per batch instead of one per file).

@@ -182,9 +182,9 @@ def _read_rows(reader: str, path: Path, fmt: str, n_rows: int) -> str:
     """Reader + validator, no database: every written row comes out as a fix or a bad row.
 
     Returns ``"refused"`` (one KerbError for the whole file) or ``"read"``; a crash fails the test."""
-    from pipeline.ingest.gps import read_gps
-    from pipeline.ingest.gps_load import validate_chunk
-    from pipeline.ingest.validate import FixValidator
+    from pipeline.ingest.gps.read import read_gps
+    from pipeline.ingest.gps.stage import validate_chunk
+    from pipeline.ingest.gps.fixes import FixValidator
 
     try:
         v = FixValidator()
@@ -215,7 +215,7 @@ def test_fuzz_gps_csv_reader(workdir, case):
 @_settings(60)
 @given(case=gps_rows())
 def test_fuzz_gps_csv_ingest(con, workdir, case):
-    from pipeline.ingest.gps_load import ingest_gps
+    from pipeline.ingest.gps.stage import ingest_gps
 
     header, rows = case
     path = _file(workdir, ".csv", "\n".join([header, *rows]) + "\n")
@@ -257,7 +257,7 @@ def test_fuzz_gps_gpx_reader(workdir, case):
     doc, n = case
     path = _file(workdir, ".gpx", doc)
     if n is None:  # truncated: refused as a whole (or, if the cut left a well-formed prefix, read)
-        from pipeline.ingest.gps import read_gps
+        from pipeline.ingest.gps.read import read_gps
 
         try:
             for _ in read_gps(path, "gpx"):
@@ -274,7 +274,7 @@ def test_fuzz_gps_gpx_reader(workdir, case):
 @_settings(25)
 @given(case=gpx_doc())
 def test_fuzz_gps_gpx_ingest(con, workdir, case):
-    from pipeline.ingest.gps_load import ingest_gps
+    from pipeline.ingest.gps.stage import ingest_gps
 
     doc, n = case
     if n is None:
@@ -287,9 +287,9 @@ def test_fuzz_gps_gpx_ingest(con, workdir, case):
 @given(data=st.binary(max_size=300))
 def test_fuzz_gps_random_bytes(workdir, data):
     """Arbitrary bytes, format auto-detected: refused, or read without a crash."""
-    from pipeline.ingest.gps import read_gps
-    from pipeline.ingest.gps_load import validate_chunk
-    from pipeline.ingest.validate import FixValidator
+    from pipeline.ingest.gps.read import read_gps
+    from pipeline.ingest.gps.stage import validate_chunk
+    from pipeline.ingest.gps.fixes import FixValidator
 
     path = _file(workdir, ".dat", data)
     try:
@@ -605,7 +605,7 @@ def test_fuzz_density_csv(con, workdir, rows):
 
 def test_empty_gpx_is_not_a_crash(con, workdir):
     """Regression: found by the GPX fuzz (IndexError in check_values on an empty chunk), fixed in ingest."""
-    from pipeline.ingest.gps_load import ingest_gps
+    from pipeline.ingest.gps.stage import ingest_gps
 
     path = _file(workdir, ".gpx", '<?xml version="1.0"?><gpx version="1.1" creator="t" '
                                   'xmlns="http://www.topografix.com/GPX/1/1"><trk><trkseg></trkseg></trk></gpx>')

@@ -27,7 +27,7 @@ from pipeline.errors import KerbError
 from pipeline.ingest.can import load_dbc
 from pipeline.ingest.can_load import decode_can_file, write_can_file
 from pipeline.ingest.files import record_file
-from pipeline.ingest.gps_batch import new_files
+from pipeline.ingest.gps.batch import new_files
 from pipeline.ingest.resample import insert_grids
 from pipeline.ingest.signals import load_signal_map
 from pipeline.ingest.trips import GAP_S, resplit_trips

@@ -10,7 +10,7 @@ files only hashes what changed on disk and finishes in seconds.
 Scale-out: with ``--workers N`` (or ``--scheduler ADDR``) one Dask cluster is started on first
 use and shared by every distributing step (:class:`pipeline.dask_pool.SharedCluster`): GPS
 parsing (every vehicle's new files submitted before the first vehicle is written, each
-vehicle then one :func:`pipeline.ingest.gps_batch.ingest_gps_batch` transaction), CAN
+vehicle then one :func:`pipeline.ingest.gps.batch.ingest_gps_batch` transaction), CAN
 decoding (a vehicle's new logs in one :func:`pipeline.ingest.can_batch.ingest_can_batch`
 call), matching, mining and planning (all changed vehicles in one stage run each). This
 process is the single DuckDB writer and only receives ready frames. Results
@@ -198,8 +198,8 @@ class _Batch:
         gps = [(v, f, sha) for v, kind, new in todo if kind == "gps" for f, sha in new][:PARSE_AHEAD_FILES]
         if not gps:
             return {}
-        from pipeline.ingest.gps_batch import parse_gps_task
-        from pipeline.ingest.validate import MAX_SPEED_MPS
+        from pipeline.ingest.gps.batch import parse_gps_task
+        from pipeline.ingest.gps.fixes import MAX_SPEED_MPS
 
         client = self.cluster.client()
         return {sha: client.submit(parse_gps_task, (str(f), sha), v.vehicle_id, None, None, None, MAX_SPEED_MPS,

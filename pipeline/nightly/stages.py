@@ -70,7 +70,7 @@ def build_network(con, cfg, db_path: Path) -> dict:
 
 # -- ingest ----------------------------------------------------------------------------------
 _INGEST = {
-    "gps": [("pipeline.ingest.gps_load", "ingest_gps"), ("pipeline.ingest", "ingest_gps")],
+    "gps": [("pipeline.ingest.gps.stage", "ingest_gps"), ("pipeline.ingest", "ingest_gps")],
     "can": [("pipeline.ingest.can_load", "ingest_can"), ("pipeline.ingest.can", "ingest_can"),
             ("pipeline.ingest", "ingest_can")],
     "obd": [("pipeline.ingest.obd_load", "ingest_obd"), ("pipeline.ingest.obd", "ingest_obd"),
@@ -96,7 +96,7 @@ def ingest_can_batch(con, files: list[Path], inbox, workers: int, scheduler: str
 def ingest_gps_batch(con, files: list[Path], inbox, workers: int, scheduler: str | None,
                      parsed: dict | None = None) -> dict:
     """Ingest a vehicle's new GPS files together (parsed in parallel, one transaction)."""
-    fn = _need("ingest gps (batch)", [("pipeline.ingest.gps_batch", "ingest_gps_batch")])
+    fn = _need("ingest gps (batch)", [("pipeline.ingest.gps.batch", "ingest_gps_batch")])
     out = _call(fn, con, [str(f) for f in files], vehicle=inbox.vehicle_id, workers=workers, scheduler=scheduler,
                 parsed=parsed)
     return dict(_jsonable(out), errors=list(out.get("errors", [])))

@@ -12,12 +12,12 @@ import pandas as pd
 from pipeline.constructs.ingest import FileResult, RawChunk
 from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest.files import quarantine
-from pipeline.ingest.gps import FORMATS, read_gps
+from pipeline.ingest.gps.read import FORMATS, read_gps
 from pipeline.ingest.resample import insert_grid, to_grid
 from pipeline.ingest.run import ingest_files
 from pipeline.ingest.times import parse_times
 from pipeline.ingest.trips import GAP_S, resplit_trips
-from pipeline.ingest.validate import MAX_SPEED_MPS, FixValidator, check_values
+from pipeline.ingest.gps.fixes import MAX_SPEED_MPS, FixValidator, check_values
 from pipeline.progress import track
 
 #: VED signal columns staged for resampling.

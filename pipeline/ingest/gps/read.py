@@ -2,7 +2,7 @@
 
 Every reader yields :class:`~pipeline.constructs.ingest.RawChunk` objects of bounded size,
 so a big file streams through; validation happens afterwards in one place
-(:mod:`pipeline.ingest.validate`). Readers accept a path or a binary file object.
+(:mod:`pipeline.ingest.gps.fixes`). Readers accept a path or a binary file object.
 """
 
 from __future__ import annotations
@@ -88,14 +88,14 @@ def read_gps(source: Source, fmt: str | None = None, columns: dict | None = None
     if fmt == "csv":
         return read_csv(source, columns, chunk_rows)
     if fmt == "ved":
-        from pipeline.ingest.ved import read_ved
+        from pipeline.ingest.gps.ved import read_ved
 
         return read_ved(source, chunk_rows)
     if fmt == "gpx":
         return read_gpx(source)
     if fmt == "parquet":
         return read_parquet(source, columns, chunk_rows)
-    from pipeline.ingest.fcd import read_fcd
+    from pipeline.ingest.gps.fcd import read_fcd
 
     return read_fcd(source, t0, chunk_rows)
 

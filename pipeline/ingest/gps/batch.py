@@ -1,12 +1,12 @@
 """GPS ingest for many files at once (the nightly's path): parse in parallel, one transaction per batch.
 
-``kerb ingest gps`` writes file by file (:func:`pipeline.ingest.gps_load.ingest_gps`): each file
+``kerb ingest gps`` writes file by file (:func:`pipeline.ingest.gps.stage.ingest_gps`): each file
 is a transaction, a duplicate check against the table and a trip re-split. For a vehicle's
 nightly delivery that per-file database work costs more than the parsing. Here, as for CAN
 (:mod:`pipeline.ingest.can_batch`):
 
 1. every new file is read and validated on its own (:func:`parse_gps_task`, pure, the per-file
-   path's :func:`~pipeline.ingest.gps_load.parse_chunk`), serially or on Dask workers;
+   path's :func:`~pipeline.ingest.gps.stage.parse_chunk`), serially or on Dask workers;
 2. the parsed files are written in **one** stage run: their quarantine rows, then all fixes at
    once through one anti-join insert (a fix whose vehicle already has one at that time, in the
    table, in an earlier file of the batch or in an earlier row of its own file, is quarantined
@@ -30,11 +30,11 @@ from pipeline.dask_pool import client_for, map_ordered
 from pipeline.db import stage_run
 from pipeline.errors import KerbError
 from pipeline.ingest.files import is_ingested, quarantine, record_file
-from pipeline.ingest.gps import read_gps
-from pipeline.ingest.gps_load import (_POINT_COLUMNS, _VED_SIGNALS, ChunkRows, _ved_signals_to_grid,
+from pipeline.ingest.gps.read import read_gps
+from pipeline.ingest.gps.stage import (_POINT_COLUMNS, _VED_SIGNALS, ChunkRows, _ved_signals_to_grid,
                                       merge_windows, parse_chunk, trip_summary)
 from pipeline.ingest.trips import GAP_S, resplit_trips
-from pipeline.ingest.validate import MAX_SPEED_MPS, FixValidator
+from pipeline.ingest.gps.fixes import MAX_SPEED_MPS, FixValidator
 from pipeline.safeio import file_sha256
 
 _DUP_REASON = "duplicate fix (this vehicle already has a fix at this time)"
@@ -100,7 +100,7 @@ def ingest_gps_batch(con, paths, vehicle: str | None = None, fmt: str | None = N
     con : duckdb.DuckDBPyConnection
     paths : list of path
     vehicle, fmt, columns, t0, gap_s, max_speed_mps
-        As for :func:`pipeline.ingest.gps_load.ingest_gps`.
+        As for :func:`pipeline.ingest.gps.stage.ingest_gps`.
     workers, scheduler
         Dask for the parsing (see :mod:`pipeline.dask_pool`); workers read the files themselves.
     parsed : dict, optional
