@@ -152,7 +152,7 @@ def bench_can(tmp: Path) -> dict:
         log = write_candump(tmp / "synthetic.log", can_messages(cantools.database.load_file(str(dbc)), n_s=4000))
         source = "synthetic"
     kerb, _ = _child(
-        "import json,time\nfrom pipeline.db import connect\nfrom pipeline.ingest.can_load import ingest_can\n"
+        "import json,time\nfrom pipeline.db import connect\nfrom pipeline.ingest.can.stage import ingest_can\n"
         f"con=connect({str(tmp / 'c.duckdb')!r}); t=time.perf_counter()\n"
         f"r=ingest_can(con,[{str(log)!r}],vehicle='v',dbc={str(dbc)!r},signals={str(smap)!r}); s=time.perf_counter()-t\n"
         "print(json.dumps({'s':s,'read':r['frames_read'],'dec':r['frames_decoded'],'unk':r['frames_unknown']}))")
@@ -180,7 +180,7 @@ def bench_can_vector(tmp: Path) -> dict:
     smap = tmp / "v.toml"
     smap.write_text(TEST_MAP)
     log = write_candump(tmp / "vector.log", can_messages(cantools.database.load_file(str(dbc)), n_s=10_000))
-    code = ("import json,time\nfrom pipeline.ingest.can import load_dbc, read_frames, decode_frames, iter_frames\n"
+    code = ("import json,time\nfrom pipeline.ingest.can.read import load_dbc, read_frames, decode_frames, iter_frames\n"
             "from pipeline.ingest.signals import load_signal_map\nfrom tests.test_ingest_can_vector import reference_decode\n"
             f"db=load_dbc({str(dbc)!r}); sm=load_signal_map({str(smap)!r}, db)\n"
             "t=time.perf_counter(); c=time.process_time()\n"

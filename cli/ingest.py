@@ -71,7 +71,7 @@ def ingest_can_cmd(
     gap_s: float = typer.Option(300.0, "--gap-s", help="Time gap (s) that ends a trip."),
 ) -> None:
     """Ingest CAN logs: decoded with the DBC, mapped signals on a 1 Hz grid in can_signals."""
-    from pipeline.ingest.can_load import ingest_can
+    from pipeline.ingest.can.stage import ingest_can
 
     _run(ingest_can, files, vehicle=vehicle, dbc=dbc, signals=signals, gap_s=gap_s)
 

@@ -63,8 +63,8 @@ def test_obd_csv_reader_caps(con, tmp_path):
 def test_candump_long_line_quarantined_both_paths(con, tmp_path):
     import cantools
 
-    from pipeline.ingest import can as can_mod
-    from pipeline.ingest.can_load import ingest_can
+    from pipeline.ingest.can import read as can_mod
+    from pipeline.ingest.can.stage import ingest_can
     from pipeline.ingest.textio import limits
 
     dbc, smap = tmp_path / "t.dbc", tmp_path / "m.toml"

@@ -10,7 +10,7 @@ import pytest
 
 from pipeline.db import connect
 from pipeline.errors import KerbError
-from pipeline.ingest.can_load import ingest_can
+from pipeline.ingest.can.stage import ingest_can
 from pipeline.ingest.gps.stage import ingest_gps
 from tests.conftest import run_kerb, shared_path
 from tests.ingest_fixtures import T0, TEST_DBC, TEST_MAP, can_messages, drive, write_can_log, write_candump, write_csv
@@ -147,7 +147,7 @@ def _table(con, sql):
 def test_batch_ingest_writes_what_file_by_file_writes(tmp_path, tmp_db, bus, workers):
     """The nightly's batch path: same rows as `kerb ingest can` file by file; a broken file is
     reported and left for the next run; a rerun adds nothing."""
-    from pipeline.ingest.can_batch import ingest_can_batch
+    from pipeline.ingest.can.batch import ingest_can_batch
 
     dbc, smap, db = bus
     logs = []

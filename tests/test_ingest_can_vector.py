@@ -17,9 +17,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pipeline.ingest.can import Decoded, decode_frames, iter_frames, load_dbc, read_frames
-from pipeline.ingest.can_candump import parse_candump
-from pipeline.ingest.can_decode import frames_from_messages
+from pipeline.ingest.can.read import Decoded, decode_frames, iter_frames, load_dbc, read_frames
+from pipeline.ingest.can.candump import parse_candump
+from pipeline.ingest.can.decode import frames_from_messages
 from pipeline.ingest.signals import SignalMap
 from tests.conftest import shared_path
 

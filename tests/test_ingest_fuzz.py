@@ -169,7 +169,7 @@ _line = st.one_of(_frame.map(lambda f: f"({f[0]:.6f}) can0 {f[1]}#{f[2]}"), _tex
 @given(lines=st.lists(_line, max_size=40))
 def test_candump_lines(bus, lines):
     _count("can candump lines")
-    from pipeline.ingest.can import decode_frames, failure_rows, iter_frames
+    from pipeline.ingest.can.read import decode_frames, failure_rows, iter_frames
 
     db, smap = bus
     bad = []

@@ -166,7 +166,7 @@ def test_idempotent_and_cli(tmp_path, tmp_db):
     assert first["files"] == 2 and first["rows_ok"] == 80 and first["files_skipped_as_already_ingested"] == 0
     import cantools
 
-    from pipeline.ingest.can_load import ingest_can
+    from pipeline.ingest.can.stage import ingest_can
     from pipeline.ingest.obd_load import ingest_obd
     from tests.ingest_fixtures import TEST_DBC, TEST_MAP, can_messages, write_candump
 

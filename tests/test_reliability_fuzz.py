@@ -489,7 +489,7 @@ BO_ 452 ENGINE_RPM: 4 ECU
 """
     path = tmp_path_factory.mktemp("dbc") / "fuzz.dbc"
     path.write_text(dbc)
-    from pipeline.ingest.can import load_dbc
+    from pipeline.ingest.can.read import load_dbc
     from pipeline.ingest.signals import load_signal_map
 
     d = load_dbc(path)
@@ -522,7 +522,7 @@ def candump_lines(draw):
 @_settings(1000)
 @given(lines=candump_lines())
 def test_fuzz_can_candump_reader(workdir, can_db, lines):
-    from pipeline.ingest.can import decode_frames, iter_frames
+    from pipeline.ingest.can.read import decode_frames, iter_frames
 
     _, db, smap = can_db
     path = _file(workdir, ".log", "\n".join(lines) + "\n")
@@ -544,7 +544,7 @@ def test_fuzz_can_candump_reader(workdir, can_db, lines):
 @_settings(25)
 @given(lines=candump_lines())
 def test_fuzz_can_ingest(con, workdir, can_db, lines):
-    from pipeline.ingest.can_load import ingest_can
+    from pipeline.ingest.can.stage import ingest_can
 
     path = _file(workdir, ".log", "\n".join(lines) + "\n")
     before_q = _rows(con, "quarantine")

@@ -11,7 +11,7 @@ Scale-out: with ``--workers N`` (or ``--scheduler ADDR``) one Dask cluster is st
 use and shared by every distributing step (:class:`pipeline.dask_pool.SharedCluster`): GPS
 parsing (every vehicle's new files submitted before the first vehicle is written, each
 vehicle then one :func:`pipeline.ingest.gps.batch.ingest_gps_batch` transaction), CAN
-decoding (a vehicle's new logs in one :func:`pipeline.ingest.can_batch.ingest_can_batch`
+decoding (a vehicle's new logs in one :func:`pipeline.ingest.can.batch.ingest_can_batch`
 call), matching, mining and planning (all changed vehicles in one stage run each). This
 process is the single DuckDB writer and only receives ready frames. Results
 do not depend on the number of workers for ingest, mine and plan (tested); matching is the

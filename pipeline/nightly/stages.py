@@ -71,7 +71,7 @@ def build_network(con, cfg, db_path: Path) -> dict:
 # -- ingest ----------------------------------------------------------------------------------
 _INGEST = {
     "gps": [("pipeline.ingest.gps.stage", "ingest_gps"), ("pipeline.ingest", "ingest_gps")],
-    "can": [("pipeline.ingest.can_load", "ingest_can"), ("pipeline.ingest.can", "ingest_can"),
+    "can": [("pipeline.ingest.can.stage", "ingest_can"), ("pipeline.ingest.can.read", "ingest_can"),
             ("pipeline.ingest", "ingest_can")],
     "obd": [("pipeline.ingest.obd_load", "ingest_obd"), ("pipeline.ingest.obd", "ingest_obd"),
             ("pipeline.ingest", "ingest_obd")],
@@ -87,7 +87,7 @@ def ingest(con, kind: str, files: list[Path], inbox) -> dict:
 
 def ingest_can_batch(con, files: list[Path], inbox, workers: int, scheduler: str | None) -> dict:
     """Ingest a vehicle's new CAN logs together (decoded in parallel, few transactions)."""
-    fn = _need("ingest can (batch)", [("pipeline.ingest.can_batch", "ingest_can_batch")])
+    fn = _need("ingest can (batch)", [("pipeline.ingest.can.batch", "ingest_can_batch")])
     out = _call(fn, con, [str(f) for f in files], vehicle=inbox.vehicle_id, dbc=inbox.dbc, signals=inbox.signals,
                 workers=workers, scheduler=scheduler)
     return dict(_jsonable(out), errors=list(out.get("errors", [])))

@@ -3,7 +3,7 @@
 ``kerb ingest gps`` writes file by file (:func:`pipeline.ingest.gps.stage.ingest_gps`): each file
 is a transaction, a duplicate check against the table and a trip re-split. For a vehicle's
 nightly delivery that per-file database work costs more than the parsing. Here, as for CAN
-(:mod:`pipeline.ingest.can_batch`):
+(:mod:`pipeline.ingest.can.batch`):
 
 1. every new file is read and validated on its own (:func:`parse_gps_task`, pure, the per-file
    path's :func:`~pipeline.ingest.gps.stage.parse_chunk`), serially or on Dask workers;

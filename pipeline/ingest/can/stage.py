@@ -7,7 +7,7 @@ from pathlib import Path
 
 from pipeline.constructs.ingest import FileResult
 from pipeline.errors import KerbError
-from pipeline.ingest.can import Decoded, decode_frames, failure_rows, load_dbc, read_frames
+from pipeline.ingest.can.read import Decoded, decode_frames, failure_rows, load_dbc, read_frames
 from pipeline.ingest.files import quarantine
 from pipeline.ingest.resample import grid_window, insert_grid, to_grid
 from pipeline.ingest.run import ingest_files
@@ -88,7 +88,7 @@ def write_can_file(con, d: DecodedFile, sha: str, run_id, vehicle: str, grid_row
     """Write one decoded log's grid rows and quarantine rows (caller's transaction).
 
     ``grid_rows``: (inserted, overlapping) when the caller already inserted the grid
-    (:mod:`pipeline.ingest.can_batch` inserts a whole group at once).
+    (:mod:`pipeline.ingest.can.batch` inserts a whole group at once).
     """
     quarantine(con, d.path, d.quarantine, sha, run_id)
     inserted, overlapping = grid_rows if grid_rows is not None else insert_grid(con, d.grid, vehicle, sha, "can")

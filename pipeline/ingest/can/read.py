@@ -2,7 +2,7 @@
 
 Formats by suffix (a trailing ``.gz`` is unpacked): candump ``.log`` (``candump -l``),
 Vector ``.asc``, ``.blf``, PEAK ``.trc``. Decoding is vectorised per arbitration id
-(:mod:`pipeline.ingest.can_decode`), bit-identical to cantools frame by frame. Frames whose id is not in the DBC are counted
+(:mod:`pipeline.ingest.can.decode`), bit-identical to cantools frame by frame. Frames whose id is not in the DBC are counted
 (``frames_unknown``), not errors. Frames that fail to decode go to quarantine, one row per
 (id, error) with the count and the first such frame, so a bus with a wrong DBC does not
 write a million identical rows. A candump line that is not a frame is a quarantine row of
@@ -21,8 +21,8 @@ import can
 import numpy as np
 
 from pipeline.errors import InputFileError, KerbError
-from pipeline.ingest.can_candump import CANDUMP_LINE, parse_candump
-from pipeline.ingest.can_decode import FrameArrays, decode_arrays, frames_from_messages
+from pipeline.ingest.can.candump import CANDUMP_LINE, parse_candump
+from pipeline.ingest.can.decode import FrameArrays, decode_arrays, frames_from_messages
 from pipeline.ingest.signals import SignalMap
 from pipeline.ingest.textio import Source, bad_line_reason, open_binary, source_name
 
@@ -139,7 +139,7 @@ class Decoded:
 def read_frames(source: Source, fmt: str | None, bad: list) -> FrameArrays:
     """All frames of a log as columns; unusable lines/tails are appended to ``bad``.
 
-    candump logs go through the whole-file numpy parser (:mod:`pipeline.ingest.can_candump`);
+    candump logs go through the whole-file numpy parser (:mod:`pipeline.ingest.can.candump`);
     other formats, and candump files that parser hands back, through python-can
     (:func:`iter_frames`). Both give the same frames and the same quarantine rows.
     """

@@ -4,7 +4,7 @@
 file re-splits the vehicle's trips. For a vehicle-year that is hundreds of daily logs, and
 the per-file database work (transaction, re-split) costs more than decoding. Here:
 
-1. every new log is decoded on its own (:func:`pipeline.ingest.can_load.decode_can_file`,
+1. every new log is decoded on its own (:func:`pipeline.ingest.can.stage.decode_can_file`,
    pure), serially or on Dask workers, results in file order;
 2. the decoded files are written in one stage run (or groups of :data:`FILES_PER_TRANSACTION`):
    per file its quarantine rows, grid rows and ``ingested_files`` row exactly as the
@@ -24,8 +24,8 @@ from __future__ import annotations
 from pipeline.dask_pool import client_for, map_ordered
 from pipeline.db import stage_run
 from pipeline.errors import KerbError
-from pipeline.ingest.can import load_dbc
-from pipeline.ingest.can_load import decode_can_file, write_can_file
+from pipeline.ingest.can.read import load_dbc
+from pipeline.ingest.can.stage import decode_can_file, write_can_file
 from pipeline.ingest.files import record_file
 from pipeline.ingest.gps.batch import new_files
 from pipeline.ingest.resample import insert_grids

@@ -185,7 +185,7 @@ def _message_plans(m, wanted: list[tuple[str, str]]):
 
 
 def decode_arrays(fa: FrameArrays, db, smap, out):
-    """Decode ``fa`` against ``db`` into ``out`` (a :class:`pipeline.ingest.can.Decoded`).
+    """Decode ``fa`` against ``db`` into ``out`` (a :class:`pipeline.ingest.can.read.Decoded`).
 
     Same counts, failures and samples as decoding frame by frame with cantools (see the
     module docstring for what still goes through cantools).

@@ -19,7 +19,7 @@ import re
 
 import numpy as np
 
-from pipeline.ingest.can_decode import ERROR_FRAME, FrameArrays
+from pipeline.ingest.can.decode import ERROR_FRAME, FrameArrays
 from pipeline.ingest.textio import bad_line_reason
 
 #: One candump frame line, ``(time) channel ID#DATA`` (also ``ID##F...`` CAN FD, ``ID#R`` remote
