@@ -85,7 +85,7 @@ def ingest_obd_cmd(
     gap_s: float = typer.Option(300.0, "--gap-s", help="Time gap (s) that ends a trip."),
 ) -> None:
     """Ingest polled OBD-II logs decoded with a PID table (safe equation evaluator)."""
-    from pipeline.ingest.obd_load import ingest_obd
+    from pipeline.ingest.obd.stage import ingest_obd
 
     _run(ingest_obd, files, vehicle=vehicle, pids=pids, signals=signals, gap_s=gap_s)
 

@@ -42,7 +42,7 @@ def test_gps_long_line_is_one_quarantine_row_and_bomb_is_one_error(con, tmp_path
 
 
 def test_obd_csv_reader_caps(con, tmp_path):
-    from pipeline.ingest.obd_load import ingest_obd
+    from pipeline.ingest.obd.stage import ingest_obd
     from pipeline.ingest.textio import limits
 
     text = (f"timestamp,ecu,pid,response\n{T0},7E0,010C,41 0C 1A F8\n{T0 + 0.5},7E0,010D,41 0D 32\n").encode()

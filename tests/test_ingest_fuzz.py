@@ -21,7 +21,7 @@ from pipeline.db import connect
 from pipeline.errors import KerbError
 from pipeline.ingest.gps.read import read_gps
 from pipeline.ingest.gps.stage import load_gps_file
-from pipeline.ingest.pid_expr import Equation, EquationError, compile_equation
+from pipeline.ingest.obd.pid_expr import Equation, EquationError, compile_equation
 from tests.ingest_fixtures import TEST_DBC, TEST_MAP, VED_HEADER, iso
 
 N = int(os.environ.get("KERB_FUZZ_EXAMPLES", "100"))
@@ -219,8 +219,8 @@ def test_pid_expressions(text, data):
                                st.one_of(_hex, _text)), max_size=30))
 def test_obd_rows(con, rows):
     _count("obd log rows")
-    from pipeline.ingest.obd import quantity_map, standard_table
-    from pipeline.ingest.obd_load import load_obd_file
+    from pipeline.ingest.obd.read import quantity_map, standard_table
+    from pipeline.ingest.obd.stage import load_obd_file
 
     table = standard_table()
     lines = ["time,header,pid,data"] + [",".join(r) for r in rows]

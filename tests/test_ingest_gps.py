@@ -167,7 +167,7 @@ def test_idempotent_and_cli(tmp_path, tmp_db):
     import cantools
 
     from pipeline.ingest.can.stage import ingest_can
-    from pipeline.ingest.obd_load import ingest_obd
+    from pipeline.ingest.obd.stage import ingest_obd
     from tests.ingest_fixtures import TEST_DBC, TEST_MAP, can_messages, write_candump
 
     dbc, smap = tmp_path / "t.dbc", tmp_path / "m.toml"

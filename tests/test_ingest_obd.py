@@ -6,9 +6,9 @@ import pytest
 
 from pipeline.db import connect
 from pipeline.errors import KerbError
-from pipeline.ingest.obd import load_pid_table, standard_table
-from pipeline.ingest.obd_load import ingest_obd
-from pipeline.ingest.pid_expr import EquationError, compile_equation
+from pipeline.ingest.obd.read import load_pid_table, standard_table
+from pipeline.ingest.obd.stage import ingest_obd
+from pipeline.ingest.obd.pid_expr import EquationError, compile_equation
 from tests.conftest import shared_path
 from tests.ingest_fixtures import iso, T0
 

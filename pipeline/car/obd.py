@@ -1,9 +1,9 @@
 """Battery input of the car from polled OBD-II PIDs (a dongle asking the hybrid ECU), integrating V·I.
 
-The log is the layout ``kerb ingest obd`` reads (:mod:`pipeline.ingest.obd`): CSV with ``time``,
+The log is the layout ``kerb ingest obd`` reads (:mod:`pipeline.ingest.obd.read`): CSV with ``time``,
 ``header`` (the ECU asked, e.g. ``7E2``), ``pid`` (mode + PID, e.g. ``2198``) and ``data`` (or
 the whole ``response``), one poll a row, decoded with a PID table through kerb's own equation
-evaluator (:mod:`pipeline.ingest.pid_expr`). The quantities ``hv_current_a`` and
+evaluator (:mod:`pipeline.ingest.obd.pid_expr`). The quantities ``hv_current_a`` and
 ``hv_voltage_v`` are the table's (Prius Gen III: ``7E2:Bty Curr`` and ``7E2:VLB``) or an
 ``[obd]`` section of a signal map names them.
 
@@ -22,7 +22,7 @@ from collections.abc import Iterable, Iterator
 
 from pipeline.car.energy import Reading
 from pipeline.car.streams import parse_time
-from pipeline.ingest.obd import OBD_MAX_GAP_S, _parse_bytes, decode_response, load_pid_table, log_columns, \
+from pipeline.ingest.obd.read import OBD_MAX_GAP_S, _parse_bytes, decode_response, load_pid_table, log_columns, \
     quantity_map
 
 

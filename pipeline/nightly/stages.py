@@ -73,7 +73,7 @@ _INGEST = {
     "gps": [("pipeline.ingest.gps.stage", "ingest_gps"), ("pipeline.ingest", "ingest_gps")],
     "can": [("pipeline.ingest.can.stage", "ingest_can"), ("pipeline.ingest.can.read", "ingest_can"),
             ("pipeline.ingest", "ingest_can")],
-    "obd": [("pipeline.ingest.obd_load", "ingest_obd"), ("pipeline.ingest.obd", "ingest_obd"),
+    "obd": [("pipeline.ingest.obd.stage", "ingest_obd"), ("pipeline.ingest.obd.read", "ingest_obd"),
             ("pipeline.ingest", "ingest_obd")],
 }
 

@@ -10,7 +10,7 @@ import pandas as pd
 from pipeline.constructs.ingest import FileResult
 from pipeline.errors import KerbError
 from pipeline.ingest.files import quarantine
-from pipeline.ingest.obd import OBD_MAX_GAP_S, PidTable, _parse_bytes, decode_response, load_pid_table, \
+from pipeline.ingest.obd.read import OBD_MAX_GAP_S, PidTable, _parse_bytes, decode_response, load_pid_table, \
     log_columns, quantity_map, standard_table
 from pipeline.ingest.resample import grid_window, insert_grid, to_grid
 from pipeline.ingest.run import ingest_files

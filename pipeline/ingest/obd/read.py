@@ -7,7 +7,7 @@ start with the echo ``mode+0x40, PID``), bytes in hex with or without spaces.
 
 PID table: CSV ``Name, ShortName, ModeAndPID, Equation, Min Value, Max Value, Units,
 Header``; several rows may share one request (each reads its own bytes of the response).
-Equations go through :mod:`pipeline.ingest.pid_expr`; a table row whose equation is refused
+Equations go through :mod:`pipeline.ingest.obd.pid_expr`; a table row whose equation is refused
 is reported (``pids_refused``) and not used. Without a table, a few standard SAE J1979 mode
 01 PIDs are known.
 
@@ -30,7 +30,7 @@ from pathlib import Path
 
 
 from pipeline.errors import InputFileError, KerbError
-from pipeline.ingest.pid_expr import Equation, EquationError, compile_equation
+from pipeline.ingest.obd.pid_expr import Equation, EquationError, compile_equation
 from pipeline.ingest.signals import QUANTITIES
 from pipeline.ingest.textio import norm_name
 
