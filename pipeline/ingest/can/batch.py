@@ -1,6 +1,6 @@
 """CAN ingest for many files at once (the nightly's path): decode in parallel, write in few transactions.
 
-``kerb ingest can`` writes file by file (:func:`pipeline.ingest.run.ingest_files`), and each
+``kerb ingest can`` writes file by file (:func:`pipeline.ingest.per_file.ingest_files`), and each
 file re-splits the vehicle's trips. For a vehicle-year that is hundreds of daily logs, and
 the per-file database work (transaction, re-split) costs more than decoding. Here:
 

@@ -10,7 +10,7 @@ from pipeline.errors import KerbError
 from pipeline.ingest.can.read import Decoded, decode_frames, failure_rows, load_dbc, read_frames
 from pipeline.ingest.files import quarantine
 from pipeline.ingest.resample import grid_window, insert_grid, to_grid
-from pipeline.ingest.run import ingest_files
+from pipeline.ingest.per_file import ingest_files
 from pipeline.ingest.signals import load_signal_map
 from pipeline.ingest.trips import GAP_S, resplit_trips
 from pipeline.progress import step

@@ -14,8 +14,8 @@ from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest.files import quarantine
 from pipeline.ingest.gps.read import FORMATS, read_gps
 from pipeline.ingest.resample import insert_grid, to_grid
-from pipeline.ingest.run import ingest_files
-from pipeline.ingest.times import parse_times
+from pipeline.ingest.per_file import ingest_files
+from pipeline.ingest.timestamps import parse_times
 from pipeline.ingest.trips import GAP_S, resplit_trips
 from pipeline.ingest.gps.fixes import MAX_SPEED_MPS, FixValidator, check_values
 from pipeline.progress import track
@@ -49,7 +49,7 @@ def ingest_gps(con, paths, vehicle: str | None = None, fmt: str | None = None, c
     Returns
     -------
     dict
-        See :func:`pipeline.ingest.run.ingest_files`, plus ``vehicles`` and ``trips``.
+        See :func:`pipeline.ingest.per_file.ingest_files`, plus ``vehicles`` and ``trips``.
     """
     if fmt is not None and fmt not in FORMATS:
         raise KerbError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")

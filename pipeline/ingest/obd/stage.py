@@ -13,9 +13,9 @@ from pipeline.ingest.files import quarantine
 from pipeline.ingest.obd.read import OBD_MAX_GAP_S, PidTable, _parse_bytes, decode_response, load_pid_table, \
     log_columns, quantity_map, standard_table
 from pipeline.ingest.resample import grid_window, insert_grid, to_grid
-from pipeline.ingest.run import ingest_files
+from pipeline.ingest.per_file import ingest_files
 from pipeline.ingest.textio import chunked, csv_with_header, source_name
-from pipeline.ingest.times import parse_times
+from pipeline.ingest.timestamps import parse_times
 from pipeline.ingest.trips import GAP_S, resplit_trips
 
 def ingest_obd(con, paths, vehicle: str, pids=None, signals=None, gap_s: float = GAP_S) -> dict:
