@@ -74,8 +74,8 @@ def _as_dict(long) -> dict:
 
 def run(write_profile: bool = False) -> dict:
     from pipeline.db import connect
-    from pipeline.mine import density_osm as dosm
-    from pipeline.mine import density_osm_fit as fit
+    from pipeline.ingest.density import osm as dosm
+    from pipeline.ingest.density import osm_fit as fit
     from pipeline.validate import data as vdata
     from pipeline.validate.proxy import plan_exposure
 

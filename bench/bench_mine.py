@@ -134,8 +134,8 @@ def dublin_density() -> dict | None:
     import shapely
 
     from pipeline.db import connect
-    from pipeline.mine.density import ingest_density
-    from pipeline.mine.footfall import normalise_name
+    from pipeline.ingest.density.stage import ingest_density
+    from pipeline.ingest.density.footfall import normalise_name
     from pipeline.network import build_network
     from pipeline.network.store import segments_frame
 

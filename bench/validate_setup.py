@@ -9,7 +9,7 @@ pipeline's own CLI steps, each in its own process (libsumo runs one simulation p
    --home-radius-m 500 --dest-radius-m 2000`` (validation adds its own walkers; the pedestrian
    day of the simulator is not needed). The point is the centroid of the footfall counters
    (``footfall_counter_locations.csv``, in the city core): the counters' density kernel reaches
-   450 m (``pipeline.mine.density``), so a driver anywhere in Dublin mostly drives where no
+   450 m (``pipeline.ingest.density.stage``), so a driver anywhere in Dublin mostly drives where no
    pedestrian is measured (seed 4 unplaced: 45 of 50 held-out trips passed none) and the
    validation would compare strategies on a handful of trips. Home within 500 m and
    destinations within 2 km of the core put every habitual route through it, as in the paper's

@@ -114,11 +114,11 @@ def ingest_density_cmd(
     con = connect(db_path())
     try:
         if from_osm:
-            from pipeline.mine.density_osm import ingest_osm_density
+            from pipeline.ingest.density.osm import ingest_osm_density
 
             res = ingest_osm_density(con, osm, profile)
         else:
-            from pipeline.mine.density import ingest_density
+            from pipeline.ingest.density.stage import ingest_density
 
             res = ingest_density(con, file, locations=locations, fmt=fmt, sigma_m=sigma_m, cutoff_m=cutoff_m)
     finally:

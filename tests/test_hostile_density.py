@@ -47,7 +47,7 @@ def _fifo(tmp_path, name):
 
 
 def test_footfall_and_locations_readers_are_bounded(tmp_path):
-    from pipeline.mine.footfall import read_footfall, read_locations
+    from pipeline.ingest.density.footfall import read_footfall, read_locations
 
     good = (tmp_path / "ok.csv")
     good.write_text(FOOTFALL)
@@ -76,7 +76,7 @@ def test_footfall_and_locations_readers_are_bounded(tmp_path):
 
 
 def test_density_csv_reader_is_bounded(tmp_path, seg_con):
-    from pipeline.mine.density import detect_format, from_csv, ingest_density
+    from pipeline.ingest.density.stage import detect_format, from_csv, ingest_density
 
     text = "segment_id,hour,persons\n" + "".join(f"s{1 + i % 3},{i // 3},{i}.5\n" for i in range(60))
     with limits(**SMALL):
@@ -101,7 +101,7 @@ def test_density_csv_reader_is_bounded(tmp_path, seg_con):
 
 
 def test_edgedata_refuses_entities_depth_fifo_and_bombs(tmp_path):
-    from pipeline.mine.edgedata import read_edgedata
+    from pipeline.ingest.density.edgedata import read_edgedata
 
     ok = tmp_path / "ok.xml"
     ok.write_bytes(b'<meandata><interval begin="0" end="3600"><edge id="e1" entered="3" departed="1"/>'
@@ -133,7 +133,7 @@ def test_edgedata_refuses_entities_depth_fifo_and_bombs(tmp_path):
 
 
 def test_osm_density_input_is_a_capped_regular_file(tmp_path, helsinki_pbf):
-    from pipeline.mine.density_osm import check_osm_bounds, read_places
+    from pipeline.ingest.density.osm import check_osm_bounds, read_places
 
     check_osm_bounds(helsinki_pbf)  # the real PBF passes
     with pytest.raises(InputFileError, match="a FIFO, not a regular file"):

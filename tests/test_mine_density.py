@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.db import connect
-from pipeline.mine.footfall import match_counters, normalise_name
+from pipeline.ingest.density.footfall import match_counters, normalise_name
 
 CORE = (53.338, 53.374, -6.284, -6.224)
 
@@ -177,8 +177,8 @@ def test_density_csv_and_edgedata(helsinki_network_copy, tmp_path, kerb):
 def test_dublin_counters_against_the_osm_proxy(dublin_network):
     """On the real Dublin extract and counters: every counter placed on the network gets
     features and a mean day, and the held-out rank correlation is computed (and positive)."""
-    from pipeline.mine import density_osm as dosm
-    from pipeline.mine import density_osm_fit as fit
+    from pipeline.ingest.density import osm as dosm
+    from pipeline.ingest.density import osm_fit as fit
     from tests.conftest import shared_path
 
     d = shared_path("data", "dublin")

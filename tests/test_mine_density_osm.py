@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from pipeline.db import connect
-from pipeline.mine import density_osm as dosm
-from pipeline.mine import density_osm_fit as fit
+from pipeline.ingest.density import osm as dosm
+from pipeline.ingest.density import osm_fit as fit
 from pipeline.validate.proxy import plan_exposure
 
 

@@ -582,7 +582,7 @@ def density_rows(draw):
 @_settings(80)
 @given(rows=density_rows())
 def test_fuzz_density_csv(con, workdir, rows):
-    from pipeline.mine.density import ingest_density
+    from pipeline.ingest.density.stage import ingest_density
 
     if not _rows(con, "segments"):
         con.execute("INSERT INTO segments (segment_id, length_m) VALUES ('s1', 10), ('s2', 20)")

@@ -1,6 +1,8 @@
-"""Ingest stage: GPS, CAN and OBD-II files into validated, trip-split tables.
+"""Ingest stage: GPS, CAN, OBD-II and pedestrian-density files into validated, trip-split tables.
 
-Modules: ``files`` (hashing, idempotency, quarantine), ``gps`` (GPS readers), ``validate``
-(fix validation), ``can`` (CAN logs), ``signals`` (signal map), ``obd`` (polled OBD-II logs),
-``pid_expr`` (safe PID equation evaluator), ``trips`` (trip splitting).
+One sub-package a source, each with its readers and its ``stage`` (the ``kerb ingest`` command's
+function): ``gps``, ``can``, ``obd``, ``density``. They share a small core: ``files``
+(idempotency, quarantine rows), ``textio`` (capped streams, row-numbered CSV), ``xmlio``
+(bounded XML events), ``timestamps`` (times -> epoch µs), ``signals`` (the signal map),
+``resample`` (the 1 Hz grid), ``trips`` (trip splitting) and ``per_file`` (the per-file loop).
 """

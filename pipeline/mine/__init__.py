@@ -1,1 +1,1 @@
-"""Mining stage: route store, Markov model, segment energy, pedestrian density and flows."""
+"""Mining stage: route store, Markov model, segment energy, exhaust, flows (d_s is ingested: pipeline.ingest.density)."""

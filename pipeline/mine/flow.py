@@ -17,7 +17,7 @@ from pathlib import Path
 import duckdb
 import pandas as pd
 
-from pipeline.mine import edgedata
+from pipeline.ingest.density import edgedata
 
 
 def relative(counts: pd.DataFrame) -> pd.DataFrame:

@@ -105,10 +105,10 @@ def ingest_gps_batch(con, files: list[Path], inbox, workers: int, scheduler: str
 def ingest_density(con, path: Path, locations: Path | None, osm: bool = False) -> dict:
     """Ingest one pedestrian-density file (``osm``: the OpenStreetMap proxy from that OSM file)."""
     if osm:
-        from pipeline.mine.density_osm import ingest_osm_density
+        from pipeline.ingest.density.osm import ingest_osm_density
 
         return _jsonable(ingest_osm_density(con, Path(path)))
-    fn = _need("ingest density", [("pipeline.mine.density", "ingest_density"), ("pipeline.mine", "ingest_density"),
+    fn = _need("ingest density", [("pipeline.ingest.density.stage", "ingest_density"), ("pipeline.mine", "ingest_density"),
                                   ("pipeline.ingest", "ingest_density")])
     return _jsonable(_call(fn, con, Path(path), locations=locations))
 

@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.errors import KerbError
-from pipeline.mine.edgedata import edge_counts_per_hour, read_edgedata
+from pipeline.ingest.density.edgedata import edge_counts_per_hour, read_edgedata
 from pipeline.sumo import SumoOptions, run_sumo, write_edgedata_additional
 
 #: Share of a day's walkers departing in each hour (city centre: lunch and evening peaks).
@@ -92,7 +92,7 @@ def footfall_scale(net_path: Path, edgedata: Path, footfall_csv: Path, locations
     """Factor turning simulated walkers into the real counts of footfall counters.
 
     For each counter with a location (the Dublin City Council layout, read with
-    :mod:`pipeline.mine.footfall`), the simulated walkers per hour on the walkable edges within
+    :mod:`pipeline.ingest.density.footfall`), the simulated walkers per hour on the walkable edges within
     ``radius_m`` (both sidewalks of a street) are compared with the counter's mean hourly count;
     the factor is the median of real / simulated over the counters with simulated walkers.
 
@@ -104,7 +104,7 @@ def footfall_scale(net_path: Path, edgedata: Path, footfall_csv: Path, locations
     """
     import sumolib
 
-    from pipeline.mine import footfall
+    from pipeline.ingest.density import footfall
 
     wide, _ = footfall.read_footfall(footfall_csv)
     locs, _ = footfall.read_locations(locations_csv)

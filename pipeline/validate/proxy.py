@@ -1,6 +1,6 @@
 """The OSM density proxy judged by what the planner does with it (``python -m bench density_osm``).
 
-The proxy's fit (:mod:`pipeline.mine.density_osm_fit`) is scored on ranks; here the question is
+The proxy's fit (:mod:`pipeline.ingest.density.osm_fit`) is scored on ranks; here the question is
 the one that matters to the car: planned on the proxy, how much of the exposure does Problem 1
 avoid, measured on the real counters, next to a plan made on the counters themselves?
 """

@@ -287,7 +287,7 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
         simulation start-up time, signals switched off, walkers added.
     """
     from pipeline.errors import InputFileError
-    from pipeline.mine.edgedata import read_edgedata
+    from pipeline.ingest.density.edgedata import read_edgedata
 
     work_dir.mkdir(parents=True, exist_ok=True)
     counts = work_dir / "persons_edgedata.xml"

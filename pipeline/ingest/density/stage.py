@@ -3,7 +3,7 @@
 Three inputs, one result (``pedestrian_density``: persons per hour along a segment, by hour
 of day 0-23; the footfall input also fills ``pedestrian_density_week``, hour of week 0-167):
 
-* ``footfall`` — the Dublin City Council layout (:mod:`pipeline.mine.footfall`). Each
+* ``footfall`` — the Dublin City Council layout (:mod:`pipeline.ingest.density.footfall`). Each
   counter's hourly mean is spread over the segments around it with a Gaussian distance
   kernel K(d) = exp(-d² / 2σ²), σ = 150 m, cut off at 3σ = 450 m::
 
@@ -15,10 +15,10 @@ of day 0-23; the footfall input also fills ``pedestrian_density_week``, hour of 
   counted). Segments farther than the cut-off from every counter get no row: their
   density is unknown, not zero.
 * ``edgedata`` — SUMO edgeData XML with ``detectPersons="walk"``: persons per hour passing
-  along each edge, carried to segments by ``segment_sumo`` (:mod:`pipeline.mine.edgedata`).
+  along each edge, carried to segments by ``segment_sumo`` (:mod:`pipeline.ingest.density.edgedata`).
 * ``csv`` — ``segment_id,hour,persons``.
 
-A city without counts gets the OpenStreetMap proxy instead (:mod:`pipeline.mine.density_osm`,
+A city without counts gets the OpenStreetMap proxy instead (:mod:`pipeline.ingest.density.osm`,
 ``kerb ingest density --from-osm``): places near each segment shaped over the day.
 
 Bad input never becomes a silent zero: unknown counter names, locations without counts,
@@ -41,7 +41,8 @@ from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest.files import is_ingested, quarantine, record_file
 from pipeline.safeio import file_sha256
 from pipeline.ingest.textio import OVERLONG, bad_line_reason, check_header_width, csv_with_header, head_bytes
-from pipeline.mine import edgedata, footfall
+from pipeline.ingest.density import edgedata
+from pipeline.ingest.density import footfall
 
 SIGMA_M = 150.0
 CUTOFF_M = 3 * SIGMA_M

@@ -3,7 +3,7 @@
 What OSM has near a road says how many people walk there: shops, cafés and pubs, other
 amenities (banks, pharmacies, libraries...), public-transport stops, schools, footways and
 crossings, building entrances. The proxy counts those *places* around every segment with the
-same Gaussian distance kernel the footfall placement uses (:mod:`pipeline.mine.density`,
+same Gaussian distance kernel the footfall placement uses (:mod:`pipeline.ingest.density.stage`,
 σ = 150 m, cut off at 3σ), one count per place kind k::
 
     F_sk = Σ_{places q of kind k} K(d_sq),    K(d) = exp(-d² / 2σ²)
@@ -15,7 +15,7 @@ schools at 8 and 15 h ...)::
     d_s(h) = Σ_k F_sk · B_k(h),    B_k(h) = β_k P_k(h) >= 0
 
 ``B`` (persons per hour per kernel-weighted place, by kind and hour) is fitted on Dublin's
-hourly footfall counters (:mod:`pipeline.mine.density_osm_fit`; ``python -m bench
+hourly footfall counters (:mod:`pipeline.ingest.density.osm_fit`; ``python -m bench
 bench_density_osm`` refits it and prints the rank correlations, also on counters held out of
 the fit) and shipped as ``data/osm_density_profile.json``; :data:`PRIOR_PROFILES` (the
 documented shapes the fit starts from and is shrunk towards) stand in when that file is absent.
@@ -294,7 +294,7 @@ def ingest_osm_density(con, osm: str | Path | None = None, profile: str | Path |
     from pipeline.db import stage_run
     from pipeline.ingest.files import is_ingested, record_file
     from pipeline.safeio import file_sha256
-    from pipeline.mine.density import _upsert
+    from pipeline.ingest.density.stage import _upsert
     from pipeline.network.store import require_network
 
     m = require_network(con)

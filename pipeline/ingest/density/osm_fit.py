@@ -1,8 +1,8 @@
 """Calibrating and evaluating the OSM density proxy against real hourly counters (Dublin).
 
-Targets: each counter's mean persons per hour of day (:func:`pipeline.mine.footfall.hourly_profiles`)
-on the segment it stands at (nearest segment, as :func:`pipeline.mine.density.kernel_weights`
-places it). Features: the proxy's F_sk on that segment (:func:`pipeline.mine.density_osm.place_features`).
+Targets: each counter's mean persons per hour of day (:func:`pipeline.ingest.density.footfall.hourly_profiles`)
+on the segment it stands at (nearest segment, as :func:`pipeline.ingest.density.stage.kernel_weights`
+places it). Features: the proxy's F_sk on that segment (:func:`pipeline.ingest.density.osm.place_features`).
 
 The fit (:func:`fit_profile`) keeps the documented day shapes P_k and scales them: one
 non-negative β_k per kind (:func:`scipy.optimize.nnls` over the training counters' counter ×
@@ -29,8 +29,8 @@ import pandas as pd
 from scipy.optimize import nnls
 from scipy.stats import spearmanr
 
-from pipeline.mine import footfall
-from pipeline.mine.density_osm import KINDS, PRIOR_PROFILES, Profile
+from pipeline.ingest.density import footfall
+from pipeline.ingest.density.osm import KINDS, PRIOR_PROFILES, Profile
 
 
 #: Pull of the per-kind scales towards one common scale (data = 1). Chosen among 0.01, 0.1, 1
@@ -51,7 +51,7 @@ class CounterData:
 def counter_data(con, footfall_csv: Path, locations_csv: Path, features: pd.DataFrame,
                  max_distance_m: float = 50.0) -> CounterData:
     """The counters standing within ``max_distance_m`` of a segment, their segment's F and mean day."""
-    from pipeline.mine.density import kernel_weights
+    from pipeline.ingest.density.stage import kernel_weights
 
     wide, _ = footfall.read_footfall(footfall_csv)
     locs, _ = footfall.read_locations(locations_csv)
