@@ -22,7 +22,7 @@ from collections.abc import Iterable, Iterator
 
 from pipeline.car.energy import Reading
 from pipeline.car.streams import parse_time
-from pipeline.ingest.obd.read import OBD_MAX_GAP_S, _parse_bytes, decode_response, load_pid_table, log_columns, \
+from pipeline.ingest.obd.read import OBD_MAX_GAP_S, parse_bytes, decode_response, load_pid_table, log_columns, \
     quantity_map
 
 
@@ -104,7 +104,7 @@ class ObdEnergy:
             except ValueError:
                 self._skip(n, f"unparseable time {row[it][:40]!r}")
                 continue
-            payload = _parse_bytes(row[idata])
+            payload = parse_bytes(row[idata])
             if payload is None:
                 self._skip(n, "response bytes are not hex")
                 continue

@@ -294,7 +294,7 @@ def ingest_osm_density(con, osm: str | Path | None = None, profile: str | Path |
     from pipeline.db import stage_run
     from pipeline.ingest.files import is_ingested, record_file
     from pipeline.safeio import file_sha256
-    from pipeline.ingest.density.stage import _upsert
+    from pipeline.ingest.density.stage import upsert_density
     from pipeline.network.store import require_network
 
     m = require_network(con)
@@ -318,7 +318,7 @@ def ingest_osm_density(con, osm: str | Path | None = None, profile: str | Path |
         feats = place_features(con, places)
         dens = prof.density(feats)
         # A segment with no place near it is a quiet street, not an unknown one: its row is 0.
-        written = _upsert(con, "pedestrian_density", "hour", dens, "osm")
+        written = upsert_density(con, "pedestrian_density", "hour", dens, "osm")
         record_file(con, sha, osm, "density", None, len(places), 0, rec.run_id)
         rec.rows_in, rec.rows_out = len(places), written
         near = int((feats.to_numpy().sum(axis=1) > 0).sum())

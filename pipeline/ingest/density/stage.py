@@ -214,7 +214,9 @@ def _sumo_edge_ids(con) -> set[str] | None:
         return None
 
 
-def _upsert(con, table: str, key: str, df: pd.DataFrame, source: str) -> int:
+def upsert_density(con, table: str, key: str, df: pd.DataFrame, source: str) -> int:
+    """Insert (or replace, on the same segment and ``key``) ``df``'s rows (``segment_id``, ``key``,
+    ``persons``) into ``table``, tagged ``source``; returns the rows written."""
     if df is None or df.empty:
         return 0
     d = df.assign(source=source)[["segment_id", key, "persons", "source"]]
@@ -273,8 +275,8 @@ def ingest_density(con: duckdb.DuckDBPyConnection, path, locations=None, fmt: st
         else:
             hourly, weekly, bad, facts = from_edgedata(con, path)
         n_bad = sum(quarantine(con, p, rows, sha, rec.run_id) for p, rows in bad.items())
-        written = _upsert(con, "pedestrian_density", "hour", hourly, fmt)
-        written_w = _upsert(con, "pedestrian_density_week", "how", weekly, fmt)
+        written = upsert_density(con, "pedestrian_density", "hour", hourly, fmt)
+        written_w = upsert_density(con, "pedestrian_density_week", "how", weekly, fmt)
         rows_ok = int(facts.pop("readings", written))
         record_file(con, sha, path, "density", None, rows_ok, n_bad, rec.run_id)
         rec.rows_in, rec.rows_out = rows_ok + n_bad, written + written_w

@@ -31,7 +31,7 @@ from pipeline.db import stage_run
 from pipeline.errors import KerbError
 from pipeline.ingest.files import is_ingested, quarantine, record_file
 from pipeline.ingest.gps.read import read_gps
-from pipeline.ingest.gps.stage import (_POINT_COLUMNS, _VED_SIGNALS, ChunkRows, _ved_signals_to_grid,
+from pipeline.ingest.gps.stage import (POINT_COLUMNS, VED_SIGNALS, ChunkRows, ved_signals_to_grid,
                                       merge_windows, parse_chunk, trip_summary)
 from pipeline.ingest.trips import GAP_S, resplit_trips
 from pipeline.ingest.gps.fixes import MAX_SPEED_MPS, FixValidator
@@ -65,7 +65,7 @@ def parse_gps_task(item: tuple[str, str], vehicle, fmt, columns, t0, max_speed_m
                 sig.append(cr.signals)
     except KerbError as e:
         return str(e)
-    pts = pd.concat(points, ignore_index=True) if points else pd.DataFrame(columns=_POINT_COLUMNS)
+    pts = pd.concat(points, ignore_index=True) if points else pd.DataFrame(columns=POINT_COLUMNS)
     return ParsedGps(points=pts, bad=bad, ok=ok, vehicles=sorted(vehicles), windows=windows,
                      signals=pd.concat(sig, ignore_index=True) if sig else None, path=path, sha256=sha)
 
@@ -177,7 +177,7 @@ def _insert_new_fixes(con, good: list[ParsedGps], run_id) -> dict[int, int]:
         FROM staged s
         WINDOW w AS (PARTITION BY vehicle_id, t), w_file AS (PARTITION BY vehicle_id, t, _ord)
         """)
-    cols = ", ".join(_POINT_COLUMNS)
+    cols = ", ".join(POINT_COLUMNS)
     con.execute(f"INSERT INTO gps_points ({cols}) SELECT {cols} FROM _kerb_gps_batch WHERE NOT _dup "
                 "ORDER BY _ord, row_number")
     rows = con.execute("SELECT _ord, row_number, t, lat, lon, speed_kmh FROM _kerb_gps_batch WHERE _dup "
@@ -195,9 +195,9 @@ def _insert_new_fixes(con, good: list[ParsedGps], run_id) -> dict[int, int]:
 def _signals(con, d: ParsedGps) -> int:
     """A VED file's signals onto the 1 Hz grid (the per-file path's staging table and resampling)."""
     con.execute("CREATE OR REPLACE TEMP TABLE _kerb_ved_sig (vehicle_id VARCHAR, t_s DOUBLE, "
-                + ", ".join(f"{c} DOUBLE" for c in _VED_SIGNALS) + ")")
+                + ", ".join(f"{c} DOUBLE" for c in VED_SIGNALS) + ")")
     try:
         con.from_df(d.signals).insert_into("_kerb_ved_sig")
-        return _ved_signals_to_grid(con, d.sha256)
+        return ved_signals_to_grid(con, d.sha256)
     finally:
         con.execute("DROP TABLE IF EXISTS _kerb_ved_sig")

@@ -21,7 +21,7 @@ from pipeline.ingest.gps.fixes import MAX_SPEED_MPS, FixValidator, check_values
 from pipeline.progress import track
 
 #: VED signal columns staged for resampling.
-_VED_SIGNALS = ("speed_kmh", "rpm", "fuel_rate_lph", "hv_current_a", "soc_pct", "hv_voltage_v")
+VED_SIGNALS = ("speed_kmh", "rpm", "fuel_rate_lph", "hv_current_a", "soc_pct", "hv_voltage_v")
 
 
 def ingest_gps(con, paths, vehicle: str | None = None, fmt: str | None = None, columns: dict | None = None,
@@ -159,8 +159,8 @@ def parse_chunk(chunk: RawChunk, validator: FixValidator, vehicle: str | None, n
         if chunk.signals is not None:
             sig = chunk.signals.loc[good].reset_index(drop=True)
             sdf = pd.DataFrame({"vehicle_id": veh[good], "t_s": t_us[good] / 1e6,
-                                **{c: (sig[c].to_numpy() if c in sig else np.nan) for c in _VED_SIGNALS}})
-    return ChunkRows(df.loc[~dup, _POINT_COLUMNS], rows, int(good.sum()), veh[good].tolist(), windows, sdf)
+                                **{c: (sig[c].to_numpy() if c in sig else np.nan) for c in VED_SIGNALS}})
+    return ChunkRows(df.loc[~dup, POINT_COLUMNS], rows, int(good.sum()), veh[good].tolist(), windows, sdf)
 
 
 def load_gps_file(con, source, sha: str, run_id: int | None, vehicle: str | None = None, fmt: str | None = None,
@@ -174,7 +174,7 @@ def load_gps_file(con, source, sha: str, run_id: int | None, vehicle: str | None
     windows: dict = {}
     has_signals = False
     con.execute("CREATE OR REPLACE TEMP TABLE _kerb_ved_sig (vehicle_id VARCHAR, t_s DOUBLE, "
-                + ", ".join(f"{c} DOUBLE" for c in _VED_SIGNALS) + ")")
+                + ", ".join(f"{c} DOUBLE" for c in VED_SIGNALS) + ")")
     try:
         for chunk in track(read_gps(source, fmt, columns=columns, t0=t0), f"{Path(name).name}"):
             cr = parse_chunk(chunk, validator, vehicle, name, sha)
@@ -195,7 +195,7 @@ def load_gps_file(con, source, sha: str, run_id: int | None, vehicle: str | None
         bad += n_dup
         extra = {}
         if has_signals:
-            extra["signal_rows"] = _ved_signals_to_grid(con, sha)
+            extra["signal_rows"] = ved_signals_to_grid(con, sha)
     finally:
         try:
             con.execute("DROP TABLE IF EXISTS _kerb_ved_sig")
@@ -205,7 +205,7 @@ def load_gps_file(con, source, sha: str, run_id: int | None, vehicle: str | None
                       vehicles=sorted(vehicles), extra=extra, windows=windows)
 
 
-_POINT_COLUMNS = ["vehicle_id", "t", "lat", "lon", "speed_kmh", "trip_id", "file_sha256", "row_number", "source_trip"]
+POINT_COLUMNS = ["vehicle_id", "t", "lat", "lon", "speed_kmh", "trip_id", "file_sha256", "row_number", "source_trip"]
 
 
 def _drop_duplicates_of_earlier_fixes(con, name: str, sha: str, run_id) -> int:
@@ -233,12 +233,12 @@ def _drop_duplicates_of_earlier_fixes(con, name: str, sha: str, run_id) -> int:
     return len(dups)
 
 
-def _ved_signals_to_grid(con, sha: str) -> int:
+def ved_signals_to_grid(con, sha: str) -> int:
     """Resample the staged VED signals per vehicle onto the 1 Hz grid -> can_signals."""
     n = 0
     for (veh,) in con.execute("SELECT DISTINCT vehicle_id FROM _kerb_ved_sig ORDER BY 1").fetchall():
         df = con.execute("SELECT * FROM _kerb_ved_sig WHERE vehicle_id = ? ORDER BY t_s", [veh]).df()
         t = df["t_s"].to_numpy()
-        grid = to_grid({c: (t, df[c].to_numpy(dtype=float)) for c in _VED_SIGNALS}, max_gap_s=2.0)
+        grid = to_grid({c: (t, df[c].to_numpy(dtype=float)) for c in VED_SIGNALS}, max_gap_s=2.0)
         n += insert_grid(con, grid, veh, sha, "ved")[0]
     return n

@@ -200,7 +200,8 @@ def log_columns(header: list[str], name) -> tuple[dict[str, int], bool]:
     return pos, "data" not in pos
 
 
-def _parse_bytes(s: str) -> bytes | None:
+def parse_bytes(s: str) -> bytes | None:
+    """The data bytes of a hex response (spaces and ``:`` allowed); None when not whole hex bytes."""
     h = s.replace(" ", "").replace(":", "")
     if len(h) % 2 or not _HEX.match(h):
         return None

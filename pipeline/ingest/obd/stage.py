@@ -10,7 +10,7 @@ import pandas as pd
 from pipeline.constructs.ingest import FileResult
 from pipeline.errors import KerbError
 from pipeline.ingest.files import quarantine
-from pipeline.ingest.obd.read import OBD_MAX_GAP_S, PidTable, _parse_bytes, decode_response, load_pid_table, \
+from pipeline.ingest.obd.read import OBD_MAX_GAP_S, PidTable, parse_bytes, decode_response, load_pid_table, \
     log_columns, quantity_map, standard_table
 from pipeline.ingest.resample import grid_window, insert_grid, to_grid
 from pipeline.ingest.per_file import ingest_files
@@ -75,11 +75,11 @@ def load_obd_file(con, source, sha: str, run_id, vehicle: str, table: PidTable, 
             raw = ",".join(f)[:1000]
             hdr = f[pos["header"]].strip().upper()
             pid = f[pos["pid"]].strip().upper().replace(" ", "")
-            payload = _parse_bytes(f[pos["response" if full else "data"]])
+            payload = parse_bytes(f[pos["response" if full else "data"]])
             if treason[i] is not None:
                 qrows.append((ln, treason[i], raw))
                 continue
-            if not hdr or not pid or len(pid) % 2 or _parse_bytes(pid) is None:
+            if not hdr or not pid or len(pid) % 2 or parse_bytes(pid) is None:
                 qrows.append((ln, f"unreadable header/PID {hdr!r} {pid!r}", raw))
                 continue
             if payload is None:
