@@ -163,6 +163,48 @@ def table_exists(con: duckdb.DuckDBPyConnection, name: str) -> bool:
     )
 
 
+@contextmanager
+def registered(con: duckdb.DuckDBPyConnection, name: str, frame) -> Iterator[str]:
+    """``frame`` (pandas or Arrow) visible to SQL as the view ``name`` for the block, and
+    unregistered however the block ends (an error inside a stage must not leave it behind)."""
+    con.register(name, frame)
+    try:
+        yield name
+    finally:
+        con.unregister(name)
+
+
+def insert_frame(con: duckdb.DuckDBPyConnection, table: str, frame, columns=None, select: str = "*",
+                 verb: str = "INSERT", by_name: bool = False, params: list | None = None) -> int:
+    """Write a frame into a table: ``{verb} INTO table [BY NAME] [(columns)] SELECT {select} FROM frame``.
+
+    Parameters
+    ----------
+    con : duckdb.DuckDBPyConnection
+    table : str
+    frame : pandas.DataFrame or pyarrow.Table
+    columns : sequence of str, optional
+        The table's columns to fill (default: all, in order, or by name with ``by_name``).
+    select : str
+        What to select from the frame (casts, ``?`` placeholders for ``params``).
+    verb : str
+        ``INSERT``, ``INSERT OR REPLACE`` or ``INSERT OR IGNORE``.
+    by_name : bool
+        Match the frame's columns to the table's by name.
+    params : list, optional
+        Values for the ``?`` in ``select``.
+
+    Returns
+    -------
+    int
+        Rows written.
+    """
+    cols = f" ({', '.join(columns)})" if columns else ""
+    with registered(con, "_kerb_frame", frame):
+        return int(con.execute(f"{verb} INTO {table}{' BY NAME' if by_name else ''}{cols} SELECT {select} "
+                               "FROM _kerb_frame", params or []).fetchone()[0])
+
+
 @dataclass
 class RunRecord:
     """What a stage reports about itself; filled in by the stage inside :func:`stage_run`."""

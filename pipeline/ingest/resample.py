@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from pipeline.db import insert_frame
+
 #: How each can_signals quantity is put on the grid.
 KIND = {
     "speed_kmh": "interp",
@@ -150,11 +152,7 @@ def insert_grids(con, frames: list[tuple[pd.DataFrame, str]], vehicle_id: str, s
     df["t"] = pd.to_datetime(df["t_s"], unit="s", utc=True).dt.as_unit("us")
     df["vehicle_id"] = vehicle_id
     df["source"] = source
-    con.register("_kerb_grid", df[list(GRID_COLUMNS)])
-    try:
-        con.execute(f"INSERT INTO can_signals ({', '.join(GRID_COLUMNS)}) SELECT * FROM _kerb_grid")
-    finally:
-        con.unregister("_kerb_grid")
+    insert_frame(con, "can_signals", df[list(GRID_COLUMNS)], GRID_COLUMNS)
     return [(int(kept.get(k, 0)), int(sizes.get(k, 0) - kept.get(k, 0))) for k in range(len(frames))]
 
 

@@ -23,7 +23,7 @@ import pandas as pd
 
 from pipeline.constructs.match import MatchParams, TripMatch
 from pipeline.dask_pool import check_workers, client_for
-from pipeline.db import stage_run
+from pipeline.db import insert_frame, registered, stage_run
 from pipeline.errors import KerbError
 from pipeline.match.compact import MatchNetwork
 from pipeline.match.matcher import HmmMatcher, sigma_from_fixes
@@ -231,21 +231,18 @@ def match_trips(con, vehicle: str | None = None, workers: int = 1, scheduler: st
         con.execute("DELETE FROM match_quality WHERE (vehicle_id, trip_id) NOT IN "
                     "(SELECT vehicle_id, trip_id FROM trips)")
         if trips:
-            con.register("_kerb_match_todo", pd.DataFrame(trips, columns=["vehicle_id", "trip_id"]))
-            for table in ("matched_segments", "match_quality"):
-                con.execute(f"DELETE FROM {table} WHERE (vehicle_id, trip_id) IN "
+            with registered(con, "_kerb_match_todo", pd.DataFrame(trips, columns=["vehicle_id", "trip_id"])):
+                for table in ("matched_segments", "match_quality"):
+                    con.execute(f"DELETE FROM {table} WHERE (vehicle_id, trip_id) IN "
+                                "(SELECT vehicle_id, trip_id FROM _kerb_match_todo)")
+                insert_frame(con, "matched_segments", seg,
+                             ["vehicle_id", "trip_id", "seq", "segment_id", "t_enter", "t_exit", "piece", "fraction",
+                              "n_fixes"],
+                             "vehicle_id, trip_id, seq, segment_id, to_timestamp(t_enter), to_timestamp(t_exit), "
+                             "piece, fraction, n_fixes")
+                insert_frame(con, "match_quality", q)
+                con.execute("UPDATE trips SET matched = TRUE WHERE (vehicle_id, trip_id) IN "
                             "(SELECT vehicle_id, trip_id FROM _kerb_match_todo)")
-            con.register("_kerb_match_seg", seg)
-            con.execute(
-                "INSERT INTO matched_segments (vehicle_id, trip_id, seq, segment_id, t_enter, t_exit, piece, "
-                "fraction, n_fixes) SELECT vehicle_id, trip_id, seq, segment_id, to_timestamp(t_enter), "
-                "to_timestamp(t_exit), piece, fraction, n_fixes FROM _kerb_match_seg")
-            con.register("_kerb_match_q", q)
-            con.execute("INSERT INTO match_quality SELECT * FROM _kerb_match_q")
-            con.execute("UPDATE trips SET matched = TRUE WHERE (vehicle_id, trip_id) IN "
-                        "(SELECT vehicle_id, trip_id FROM _kerb_match_todo)")
-            for name in ("_kerb_match_todo", "_kerb_match_seg", "_kerb_match_q"):
-                con.unregister(name)
         wall = time.perf_counter() - t0
         status = dict(sorted(Counter(r.status for r in results).items()))
         rec.rows_in = len(fixes)

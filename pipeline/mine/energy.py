@@ -22,7 +22,7 @@ import duckdb
 import numpy as np
 import pandas as pd
 
-from pipeline.db import table_exists
+from pipeline.db import insert_frame, table_exists
 
 #: Traversals covering less of their segment than this are not used for ē_s.
 DEFAULT_MIN_FRACTION = 0.9
@@ -223,11 +223,7 @@ def segment_energy(con: duckdb.DuckDBPyConnection, vehicle: str,
         df = pd.concat(frames, ignore_index=True).assign(vehicle_id=vehicle)
         df = df[["vehicle_id", "segment_id", "n", "mean_kwh", "max_kwh", "p90_kwh", "std_kwh", "source"]]
         df["n"] = df["n"].astype("int64")
-        con.register("_kerb_energy", df)
-        try:
-            con.execute("INSERT INTO segment_energy SELECT * FROM _kerb_energy")
-        finally:
-            con.unregister("_kerb_energy")
+        insert_frame(con, "segment_energy", df)
     return {
         "traversals": int(len(trav)),
         "electric_traversals": int(trav["electric"].sum()) if len(trav) else 0,

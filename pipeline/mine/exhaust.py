@@ -31,6 +31,7 @@ import duckdb
 import numpy as np
 import pandas as pd
 
+from pipeline.db import insert_frame
 from pipeline.errors import KerbError
 from pipeline.mine.energy import DEFAULT_MIN_FRACTION, MAX_GAP_S
 
@@ -170,11 +171,7 @@ def segment_exhaust(con: duckdb.DuckDBPyConnection, vehicle: str, min_fraction: 
     con.execute("DELETE FROM segment_exhaust WHERE vehicle_id = ?", [vehicle])
     if len(df):
         df = df.astype({"n": "int64"})
-        con.register("_kerb_exhaust", df)
-        try:
-            con.execute("INSERT INTO segment_exhaust SELECT * FROM _kerb_exhaust")
-        finally:
-            con.unregister("_kerb_exhaust")
+        insert_frame(con, "segment_exhaust", df)
     pt = trav[trav["petrol"]] if len(trav) else trav
     return {"petrol_traversals": int(len(pt)),
             "fuel_from_can": int((pt["fuel_source"] == "can").sum()) if len(pt) else 0,

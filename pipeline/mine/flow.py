@@ -17,6 +17,7 @@ from pathlib import Path
 import duckdb
 import pandas as pd
 
+from pipeline.db import insert_frame
 from pipeline.ingest.density import edgedata
 
 
@@ -53,12 +54,8 @@ def write_flow(con: duckdb.DuckDBPyConnection, flow: pd.DataFrame, source: str) 
     # A simulated count (edgedata) of the whole traffic beats the fleet's own sample: fleet
     # rows never overwrite it.
     verb = "INSERT OR IGNORE" if source == "fleet" else "INSERT OR REPLACE"
-    con.register("_kerb_flow", d)
-    try:
-        con.execute(f"{verb} INTO segment_flow (segment_id, hour, flow, source) "
-                    "SELECT segment_id, CAST(hour AS INTEGER), flow, source FROM _kerb_flow")
-    finally:
-        con.unregister("_kerb_flow")
+    insert_frame(con, "segment_flow", d, ["segment_id", "hour", "flow", "source"],
+                 "segment_id, CAST(hour AS INTEGER), flow, source", verb=verb)
     return len(d)
 
 

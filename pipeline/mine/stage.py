@@ -24,7 +24,7 @@ import time
 import duckdb
 
 from pipeline.dask_pool import check_workers, client_for, from_wire, map_ordered, to_wire
-from pipeline.db import ensure_schema, stage_run
+from pipeline.db import ensure_schema, insert_frame, stage_run
 from pipeline.errors import KerbError
 from pipeline.mine import energy, exhaust, flow, markov, routes
 from pipeline.progress import track
@@ -75,9 +75,7 @@ def mine_on_worker(task: tuple, segments, capacity: int, order: int, min_fractio
     try:
         ensure_schema(con)
         for name, rows in dict(tables, segments=segments).items():
-            con.register("_kerb_in", from_wire(rows))
-            con.execute(f"INSERT INTO {name} BY NAME SELECT * FROM _kerb_in")
-            con.unregister("_kerb_in")
+            insert_frame(con, name, from_wire(rows), by_name=True)
         facts = mine_vehicle(con, v, capacity, order, min_fraction)
         return facts, {t: to_wire(con.execute(f"SELECT * FROM {t}").to_arrow_table()) for t in _WRITES}
     finally:
@@ -89,9 +87,7 @@ def _store(con: duckdb.DuckDBPyConnection, v: str, rows: dict) -> None:
         con.execute(f"DELETE FROM {t} WHERE vehicle_id = ?", [v])
         table = from_wire(rows[t])
         if table.num_rows:
-            con.register("_kerb_out", table)
-            con.execute(f"INSERT INTO {t} BY NAME SELECT * FROM _kerb_out")
-            con.unregister("_kerb_out")
+            insert_frame(con, t, table, by_name=True)
 
 
 def mine(con: duckdb.DuckDBPyConnection, vehicle: str | None = None, capacity: int = routes.DEFAULT_CAPACITY,

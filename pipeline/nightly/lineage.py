@@ -13,6 +13,10 @@ import os
 from pathlib import Path
 
 import duckdb
+import pandas as pd
+
+from pipeline.db import insert_frame
+from pipeline.safeio import write_atomic
 
 
 def input_files(con: duckdb.DuckDBPyConnection, vehicle: str) -> list[tuple[str, str, str]]:
@@ -46,17 +50,11 @@ def record_plan_lineage(con: duckdb.DuckDBPyConnection, vehicle: str, osm_sha256
     runs = schedule_runs(con, vehicle)
     if not runs or not files:
         return 0
-    import pandas as pd
-
     # One statement for all (run, file) pairs: a fleet's vehicle has hundreds of daily files.
     rows = pd.DataFrame([(r, vehicle, sha, kind) for r in runs for sha, kind in files],
                         columns=["run_id", "vehicle_id", "input_sha256", "input_kind"]).drop_duplicates()
-    con.register("_kerb_lineage", rows)
-    try:
-        return int(con.execute("INSERT OR IGNORE INTO lineage (run_id, vehicle_id, input_sha256, input_kind) "
-                               "SELECT run_id, vehicle_id, input_sha256, input_kind FROM _kerb_lineage").fetchone()[0])
-    finally:
-        con.unregister("_kerb_lineage")
+    return insert_frame(con, "lineage", rows, ["run_id", "vehicle_id", "input_sha256", "input_kind"],
+                        "run_id, vehicle_id, input_sha256, input_kind", verb="INSERT OR IGNORE")
 
 
 def lineage_of_run(con: duckdb.DuckDBPyConnection, run_id: int) -> list[dict]:
@@ -75,8 +73,6 @@ def sidecar_path(export_path: str | os.PathLike) -> Path:
 
 def write_sidecar(export_path: str | os.PathLike, payload: dict) -> Path:
     """Write the lineage sidecar of an export atomically (temporary name, fsync, rename)."""
-    from pipeline.safeio import write_atomic
-
     dst = sidecar_path(export_path)
     data = (json.dumps(payload, indent=2, sort_keys=True, default=str) + "\n").encode()
     return write_atomic(dst, data, owned_magic=b"{")  # mkstemp + rename, never through a symlink

@@ -20,7 +20,7 @@ import numpy as np
 
 from pipeline.constructs.instance import PROBLEMS, ScheduleTable
 from pipeline.dask_pool import check_workers, client_for, map_ordered
-from pipeline.db import stage_run
+from pipeline.db import insert_frame, stage_run
 from pipeline.errors import KerbError
 from pipeline.plan.inputs import HOURS, PlanInputs, load_inputs
 from pipeline.plan.schedule import compute_schedule, origin_arrays, x_closed_form
@@ -138,14 +138,12 @@ def plan(con, vehicle: str | None = None, problem: str = "expected", energy: str
         for v, inp, table, secs in _tables(con, vehicles, problem, energy, client):
             df = schedule_frame(table)
             con.execute("DELETE FROM schedules WHERE vehicle_id = ? AND problem = ?", [v, problem])
-            con.register("_sched_df", df)
-            con.execute(
-                "INSERT INTO schedules (vehicle_id, problem, origin_segment_id, hour, a_kwh, e_kwh, breakpoints,"
-                " run_id, origin_energy_kwh, energy, density_missing, inputs) "
-                "SELECT vehicle_id, problem, origin_segment_id, hour, a_kwh, e_kwh, breakpoints::DOUBLE[][], ?, "
-                "origin_energy_kwh, ?, density_missing, ? FROM _sched_df",
-                [rec.run_id, energy, json.dumps(table.lineage, sort_keys=True)])
-            con.unregister("_sched_df")
+            insert_frame(con, "schedules", df,
+                         ["vehicle_id", "problem", "origin_segment_id", "hour", "a_kwh", "e_kwh", "breakpoints",
+                          "run_id", "origin_energy_kwh", "energy", "density_missing", "inputs"],
+                         "vehicle_id, problem, origin_segment_id, hour, a_kwh, e_kwh, breakpoints::DOUBLE[][], ?, "
+                         "origin_energy_kwh, ?, density_missing, ?",
+                         params=[rec.run_id, energy, json.dumps(table.lineage, sort_keys=True)])
             rec.rows_in += len(inp.routes)
             rec.rows_out += len(df)
             out["rows"] += len(df)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline.db import stage_run
+from pipeline.db import insert_frame, stage_run
 from pipeline.errors import KerbError
 from pipeline.network import sumo_net_path, sumo_route_for_segments
 from pipeline.progress import step
@@ -351,16 +351,8 @@ def _write(con, run_id: int, vehicle: str, summary: pd.DataFrame, seg: pd.DataFr
     con.execute("DELETE FROM validation_segments WHERE vehicle_id = ?", [vehicle])
     cols = [r[0] for r in con.execute("DESCRIBE validation").fetchall()]
     df = summary.assign(run_id=run_id, vehicle_id=vehicle)[cols]
-    con.register("_kerb_val", df)
-    try:
-        con.execute("INSERT INTO validation SELECT * FROM _kerb_val")
-    finally:
-        con.unregister("_kerb_val")
+    insert_frame(con, "validation", df)
     if len(seg):
         cols = [r[0] for r in con.execute("DESCRIBE validation_segments").fetchall()]
         sdf = seg.assign(vehicle_id=vehicle)[cols]
-        con.register("_kerb_vseg", sdf)
-        try:
-            con.execute("INSERT INTO validation_segments SELECT * FROM _kerb_vseg")
-        finally:
-            con.unregister("_kerb_vseg")
+        insert_frame(con, "validation_segments", sdf)

@@ -36,13 +36,12 @@ import duckdb
 import numpy as np
 import pandas as pd
 
-from pipeline.db import stage_run
+from pipeline.db import insert_frame, stage_run
 from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest.files import is_ingested, quarantine, record_file
 from pipeline.safeio import file_sha256
 from pipeline.ingest.textio import OVERLONG, bad_line_reason, check_header_width, csv_with_header, head_bytes
-from pipeline.ingest.density import edgedata
-from pipeline.ingest.density import footfall
+from pipeline.ingest.density import edgedata, footfall
 
 SIGMA_M = 150.0
 CUTOFF_M = 3 * SIGMA_M
@@ -220,12 +219,8 @@ def upsert_density(con, table: str, key: str, df: pd.DataFrame, source: str) -> 
     if df is None or df.empty:
         return 0
     d = df.assign(source=source)[["segment_id", key, "persons", "source"]]
-    con.register("_kerb_density", d)
-    try:
-        con.execute(f"INSERT OR REPLACE INTO {table} (segment_id, {key}, persons, source) "
-                    f"SELECT segment_id, CAST({key} AS INTEGER), persons, source FROM _kerb_density")
-    finally:
-        con.unregister("_kerb_density")
+    insert_frame(con, table, d, ["segment_id", key, "persons", "source"],
+                 f"segment_id, CAST({key} AS INTEGER), persons, source", verb="INSERT OR REPLACE")
     return len(d)
 
 
