@@ -308,8 +308,8 @@ class _Batch:
 
     def validate(self) -> None:
         cfg = self.cfg
-        if cfg.validate_trips <= 0 or not stages.has_validate():
-            self.note("validate", "skipped (disabled)" if cfg.validate_trips <= 0 else "skipped (stage not available)")
+        if cfg.validate_trips <= 0:
+            self.note("validate", "skipped (disabled)")
             return
         out = {}
         for v in cfg.vehicles:
