@@ -36,6 +36,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from tests.history import plan_from_truth
+from tests.kubicka import kubicka_track
+
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 OUT = HERE / "out"
@@ -43,8 +46,6 @@ WORK = OUT / "car"
 SHARED = REPO.parent / "shared"
 KUBICKA = SHARED / "data" / "kubicka"
 DUBLIN = SHARED / "data" / "dublin" / "dublin.osm.pbf"
-#: The car's geometry around a Kubicka track (m).
-CORRIDOR_M = 400.0
 BUDGET = 0.22
 
 
@@ -53,91 +54,6 @@ def _pct(v, q):
 
 
 # -- 1. Kubicka -------------------------------------------------------------------------------
-
-def corridor_geometry(con, net, lon, lat, corridor_m: float = CORRIDOR_M) -> bytes:
-    """Geometry section of the segments within ``corridor_m`` of a track (no successors added:
-    the corridor already holds the neighbours)."""
-    import shapely
-
-    from pipeline.car.geometry import encode
-
-    xy = net.to_metric(lon, lat)
-    track = shapely.buffer(shapely.linestrings(xy), corridor_m)
-    near = [str(net.segment_ids[i]) for i in np.flatnonzero(shapely.intersects(net.lines, track))]
-    return encode(con, near, with_successors=False)
-
-
-def kubicka_track(folder: Path, work: Path) -> dict:
-    """One track: online (NMEA -> matcher) vs offline HMM vs truth."""
-    from tests.kubicka import load_track
-    from pipeline.car.geometry import decode
-    from pipeline.car.matcher import OnlineMatcher
-    from pipeline.car.streams import StreamStats, nmea_lines, read_fixes
-    from pipeline.db import connect
-    from pipeline.match.evaluate import score_trip
-    from pipeline.match.matcher import HmmMatcher
-
-    tr = load_track(folder, work / folder.name)
-    con = connect(work / folder.name / "kerb.duckdb", read_only=True)
-    try:
-        section = corridor_geometry(con, tr.net, tr.lon, tr.lat)
-    finally:
-        con.close()
-    geo = decode(section)
-    t0 = float(tr.t[0])
-    base = 1_700_000_000.0  # the tracks' clocks start at 0; NMEA needs a date
-    nmea = "".join(nmea_lines((base + float(t) - t0, float(la), float(lo), None)
-                              for t, la, lo in zip(tr.t, tr.lat, tr.lon)))
-    stats = StreamStats()
-    m = OnlineMatcher(geo)
-    heads, lags, lat_us = [], {}, []
-    w0 = time.perf_counter()
-    for fx in read_fixes(io.StringIO(nmea), stats):  # parse + match: what the car does per fix
-        a = time.perf_counter()
-        st = m.step(fx.t, *geo.to_local(fx.lat, fx.lon))
-        lat_us.append((time.perf_counter() - a) * 1e6)
-        heads.append(geo.ids[st.segment] if st.segment is not None else None)
-        if st.lagged is not None:
-            lags[st.lagged_seq] = geo.ids[st.lagged]
-    wall = time.perf_counter() - w0
-    # Memory of the stream itself (tracemalloc slows Python down: a second pass, not timed).
-    m2 = OnlineMatcher(geo)
-    tracemalloc.start()
-    for fx in read_fixes(io.StringIO(nmea)):
-        m2.step(fx.t, *geo.to_local(fx.lat, fx.lon))
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
-    # Offline: kerb's HMM on the whole track; the segment of each fix from its row's time span.
-    off = HmmMatcher(tr.net).match("kubicka", folder.name, tr.t, tr.lon, tr.lat)
-    rows = sorted(off.rows, key=lambda r: r[2])
-    offline = []
-    for t in tr.t:
-        hit = [r[1] for r in rows if r[2] - 1e-6 <= t <= r[3] + 1e-6]
-        offline.append(str(tr.net.segment_ids[hit[-1]]) if hit else None)
-    seq = [m_ for m_ in range(len(heads))]
-    matched_seq = [i for i, h in enumerate(heads) if h is not None]
-    # The lagged path is indexed by the matcher's own fix counter (fixes it matched).
-    lagged = [None] * len(heads)
-    for k, i in enumerate(matched_seq):
-        lagged[i] = lags.get(k, heads[i])
-    both = [i for i in seq if offline[i] is not None]
-    agree_head = sum(heads[i] == offline[i] for i in both) / max(len(both), 1)
-    agree_lag = sum(lagged[i] == offline[i] for i in both) / max(len(both), 1)
-    lengths = {str(s): float(v) for s, v in zip(tr.net.segment_ids, tr.net.length)}
-    truth = [str(tr.net.segment_ids[i]) for i in tr.truth]
-    s_head = score_trip([h for h in heads if h], truth, lengths, None, tr.truth_fraction)
-    s_lag = score_trip([h for h in lagged if h], truth, lengths, None, tr.truth_fraction)
-    s_off = score_trip([str(tr.net.segment_ids[r[1]]) for r in off.rows], truth, lengths,
-                       [r[5] for r in off.rows], tr.truth_fraction)
-    return {"track": folder.name, "fixes": len(heads), "geometry_segments": len(geo),
-            "geometry_bytes": len(section), "located": len(matched_seq) / max(len(heads), 1),
-            "agree_head": agree_head, "agree_lag": agree_lag,
-            "precision_head": s_head["precision"], "recall_head": s_head["recall"],
-            "precision_lag": s_lag["precision"], "recall_lag": s_lag["recall"],
-            "precision_offline": s_off["precision"], "recall_offline": s_off["recall"],
-            "fixes_per_s": len(heads) / wall, "latency_us_median": _pct(lat_us, 50), "latency_us_p99": _pct(lat_us, 99),
-            "peak_traced_kb": peak / 1024, "nmea_skipped": stats.skipped}
-
 
 def kubicka(n_tracks: int | None = None) -> dict | None:
     from tests.kubicka import track_dirs
@@ -174,33 +90,6 @@ def kubicka(n_tracks: int | None = None) -> dict | None:
 
 
 # -- 2. Dublin: the whole runtime on simulated drives ------------------------------------------
-
-def plan_from_truth(con, vehicle: str, train: pd.DataFrame, segments: list[str], seed: int) -> None:
-    """The planner's tables from a simulated history's truth: its segment sequences as matched
-    trips, mined routes and transitions, the truth's EV energies as ``segment_energy`` (a
-    length-based estimate where a segment was never driven electric, as the mining model does)
-    and lognormal pedestrian densities on ``segments``."""
-    from pipeline.mine.stage import mine
-
-    ms = train[["trip_id", "seq", "segment_id", "t_enter", "t_exit"]].assign(vehicle_id=vehicle)
-    con.register("_ms", ms)
-    con.execute("INSERT INTO matched_segments (vehicle_id, trip_id, seq, segment_id, t_enter, t_exit) "
-                "SELECT vehicle_id, trip_id, seq, segment_id, t_enter, t_exit FROM _ms")
-    con.unregister("_ms")
-    mine(con, vehicle)
-    lengths = dict(con.execute("SELECT segment_id, length_m FROM segments").fetchall())
-    ev = train.dropna(subset=["ev_kwh"]).groupby("segment_id")["ev_kwh"].agg(["size", "mean", "max"])
-    rows = [(s, int(r["size"]), float(r["mean"]), float(r["max"])) for s, r in ev.iterrows()]
-    per_m = float(np.median([m / max(lengths[s], 1.0) for s, _, m, _ in rows]))
-    for s in set(train["segment_id"]) - set(ev.index):
-        rows.append((s, 0, per_m * lengths[s], 1.3 * per_m * lengths[s]))
-    con.execute("DELETE FROM segment_energy WHERE vehicle_id = ?", [vehicle])
-    con.executemany("INSERT INTO segment_energy VALUES (?, ?, ?, ?, ?, NULL, NULL, 'bench')",
-                    [(vehicle, *r) for r in rows])
-    rng = np.random.default_rng(seed)
-    con.executemany("INSERT INTO pedestrian_density VALUES (?, ?, ?, 'bench')",
-                    [(s, h, float(rng.lognormal(4.0, 1.0))) for s in segments for h in range(24)])
-
 
 def dublin_world(work: Path, trips: int = 40, held_out: int = 12, seed: int = 11) -> dict:
     """Network (reused when ``work`` has one), a simulated driver, the export of the training trips."""

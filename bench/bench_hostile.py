@@ -54,7 +54,7 @@ def _run(args: list[str], timeout: float = 900) -> dict:
 
 
 def _refusals(d: Path, keys: dict) -> dict:
-    from bench.hostile import forge_all_electric, sample_export
+    from tests.hostile import forge_all_electric, sample_export
     from pipeline.keys import init_keys, load_private_key
 
     sk = load_private_key(keys["private_key"])
@@ -76,7 +76,7 @@ def _refusals(d: Path, keys: dict) -> dict:
 
 
 def _ingest_inputs(d: Path) -> dict:
-    from bench.hostile import write_gzip_bomb, write_long_line, write_wide_header
+    from tests.hostile import write_gzip_bomb, write_long_line, write_wide_header
 
     bomb_gb = float(os.environ.get("KERB_BOMB_GB", "2.5"))
     good_gps = "time,lat,lon\n" + "".join(f"{1714557600 + i},60.17{i:03d},24.94{i:03d}\n" for i in range(200))
@@ -135,7 +135,7 @@ def _density_inputs(d: Path, seg_ids: list[str]) -> dict:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from bench.hostile import write_gzip_bomb, write_long_line, write_wide_header
+    from tests.hostile import write_gzip_bomb, write_long_line, write_wide_header
 
     bomb = int(float(os.environ.get("KERB_BOMB_GB", "2.5")) * GB)
     csv_ok = "segment_id,hour,persons\n" + "".join(f"{seg_ids[i % len(seg_ids)]},{i % 24},{i}.5\n" for i in range(200))
@@ -254,7 +254,7 @@ def _lookup_time(d: Path, keys: dict) -> dict:
     from pipeline import carfile
     from pipeline.keys import load_private_key, load_public_key
     from pipeline.vehicle import VehicleSchedule
-    from bench.hostile import sample_export
+    from tests.hostile import sample_export
 
     pk = load_public_key(keys["public_key"])
     f = sample_export(d, key=load_private_key(keys["private_key"]), n_origins=2000, name="big.kerb")
@@ -288,7 +288,7 @@ def _lookup_time(d: Path, keys: dict) -> dict:
 
 
 def main() -> None:
-    from bench.hostile import fuzz_loader, sample_export
+    from tests.hostile import fuzz_loader, sample_export
     from pipeline.keys import init_keys, load_private_key, load_public_key
 
     res: dict = {}

@@ -1,7 +1,7 @@
 """A small simulated history on the real Helsinki network, planned and exported, for the car tests.
 
 The simulator drives a driver's habitual routes in SUMO and writes what a car would log (GPS CSV,
-candump with kerb's DBC) plus the truth; :func:`bench.bench_car.plan_from_truth` turns the truth
+candump with kerb's DBC) plus the truth; :func:`tests.history.plan_from_truth` turns the truth
 into the planner's tables (as the validation tests do) and ``kerb export`` writes the signed file
 the car loads (h-13a's trie policy).
 """
@@ -19,7 +19,7 @@ BUDGET = 0.22
 
 def build_export(network_db: Path, tmp: Path, trips: int = 6, seed: int = 5) -> dict:
     """Simulate, plan and export; returns paths (db, export, sim folder) and the truth frames."""
-    from bench.bench_car import plan_from_truth
+    from tests.history import plan_from_truth
     from pipeline.db import connect
     from pipeline.export import export_vehicle
     from pipeline.keys import init_keys

@@ -16,7 +16,10 @@ track drives both ways is true in each direction just where it was driven that w
 
 from __future__ import annotations
 
+import io
 import tempfile
+import time
+import tracemalloc
 from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
@@ -125,3 +128,96 @@ def _truth_segments(folder: Path, net: MatchNetwork, ways: pd.DataFrame, route_a
             scored.append((first, float(net.length[i] and share), i))
     scored.sort()
     return [i for _, _, i in scored], [min(1.0, f) for _, f, _ in scored]
+
+
+# -- the car's online matcher on a track (tests/test_car_kubicka.py, python -m bench car) ----------
+#: The car's geometry around a Kubicka track (m).
+CORRIDOR_M = 400.0
+
+
+def _pct(v, q):
+    return float(np.percentile(np.asarray(v, float), q)) if len(v) else float("nan")
+
+
+def corridor_geometry(con, net, lon, lat, corridor_m: float = CORRIDOR_M) -> bytes:
+    """Geometry section of the segments within ``corridor_m`` of a track (no successors added:
+    the corridor already holds the neighbours)."""
+    import shapely
+
+    from pipeline.car.geometry import encode
+
+    xy = net.to_metric(lon, lat)
+    track = shapely.buffer(shapely.linestrings(xy), corridor_m)
+    near = [str(net.segment_ids[i]) for i in np.flatnonzero(shapely.intersects(net.lines, track))]
+    return encode(con, near, with_successors=False)
+
+
+def kubicka_track(folder: Path, work: Path) -> dict:
+    """One track: online (NMEA -> matcher) vs offline HMM vs truth."""
+    from pipeline.car.geometry import decode
+    from pipeline.car.matcher import OnlineMatcher
+    from pipeline.car.streams import StreamStats, nmea_lines, read_fixes
+    from pipeline.db import connect
+    from pipeline.match.evaluate import score_trip
+    from pipeline.match.matcher import HmmMatcher
+
+    tr = load_track(folder, work / folder.name)
+    con = connect(work / folder.name / "kerb.duckdb", read_only=True)
+    try:
+        section = corridor_geometry(con, tr.net, tr.lon, tr.lat)
+    finally:
+        con.close()
+    geo = decode(section)
+    t0 = float(tr.t[0])
+    base = 1_700_000_000.0  # the tracks' clocks start at 0; NMEA needs a date
+    nmea = "".join(nmea_lines((base + float(t) - t0, float(la), float(lo), None)
+                              for t, la, lo in zip(tr.t, tr.lat, tr.lon)))
+    stats = StreamStats()
+    m = OnlineMatcher(geo)
+    heads, lags, lat_us = [], {}, []
+    w0 = time.perf_counter()
+    for fx in read_fixes(io.StringIO(nmea), stats):  # parse + match: what the car does per fix
+        a = time.perf_counter()
+        st = m.step(fx.t, *geo.to_local(fx.lat, fx.lon))
+        lat_us.append((time.perf_counter() - a) * 1e6)
+        heads.append(geo.ids[st.segment] if st.segment is not None else None)
+        if st.lagged is not None:
+            lags[st.lagged_seq] = geo.ids[st.lagged]
+    wall = time.perf_counter() - w0
+    # Memory of the stream itself (tracemalloc slows Python down: a second pass, not timed).
+    m2 = OnlineMatcher(geo)
+    tracemalloc.start()
+    for fx in read_fixes(io.StringIO(nmea)):
+        m2.step(fx.t, *geo.to_local(fx.lat, fx.lon))
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    # Offline: kerb's HMM on the whole track; the segment of each fix from its row's time span.
+    off = HmmMatcher(tr.net).match("kubicka", folder.name, tr.t, tr.lon, tr.lat)
+    rows = sorted(off.rows, key=lambda r: r[2])
+    offline = []
+    for t in tr.t:
+        hit = [r[1] for r in rows if r[2] - 1e-6 <= t <= r[3] + 1e-6]
+        offline.append(str(tr.net.segment_ids[hit[-1]]) if hit else None)
+    seq = [m_ for m_ in range(len(heads))]
+    matched_seq = [i for i, h in enumerate(heads) if h is not None]
+    # The lagged path is indexed by the matcher's own fix counter (fixes it matched).
+    lagged = [None] * len(heads)
+    for k, i in enumerate(matched_seq):
+        lagged[i] = lags.get(k, heads[i])
+    both = [i for i in seq if offline[i] is not None]
+    agree_head = sum(heads[i] == offline[i] for i in both) / max(len(both), 1)
+    agree_lag = sum(lagged[i] == offline[i] for i in both) / max(len(both), 1)
+    lengths = {str(s): float(v) for s, v in zip(tr.net.segment_ids, tr.net.length)}
+    truth = [str(tr.net.segment_ids[i]) for i in tr.truth]
+    s_head = score_trip([h for h in heads if h], truth, lengths, None, tr.truth_fraction)
+    s_lag = score_trip([h for h in lagged if h], truth, lengths, None, tr.truth_fraction)
+    s_off = score_trip([str(tr.net.segment_ids[r[1]]) for r in off.rows], truth, lengths,
+                       [r[5] for r in off.rows], tr.truth_fraction)
+    return {"track": folder.name, "fixes": len(heads), "geometry_segments": len(geo),
+            "geometry_bytes": len(section), "located": len(matched_seq) / max(len(heads), 1),
+            "agree_head": agree_head, "agree_lag": agree_lag,
+            "precision_head": s_head["precision"], "recall_head": s_head["recall"],
+            "precision_lag": s_lag["precision"], "recall_lag": s_lag["recall"],
+            "precision_offline": s_off["precision"], "recall_offline": s_off["recall"],
+            "fixes_per_s": len(heads) / wall, "latency_us_median": _pct(lat_us, 50), "latency_us_p99": _pct(lat_us, 99),
+            "peak_traced_kb": peak / 1024, "nmea_skipped": stats.skipped}

@@ -11,7 +11,7 @@ from tests.conftest import shared_path
 
 @pytest.mark.parametrize("track", ["00000005"])
 def test_online_matching_on_a_real_track(track, tmp_path):
-    from bench.bench_car import kubicka_track
+    from tests.kubicka import kubicka_track
 
     r = kubicka_track(shared_path("data", "kubicka", track), tmp_path)
     assert r["fixes"] > 300 and r["nmea_skipped"] == 0

@@ -11,7 +11,7 @@ from datetime import datetime, timedelta, timezone
 
 import pytest
 
-from bench.hostile import forge_all_electric, fuzz_loader, mutate, sample_export
+from tests.hostile import forge_all_electric, fuzz_loader, mutate, sample_export
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +95,7 @@ def test_signed_file_accepted_and_every_attack_refused(keys, tmp_path):
     (lambda h: h.update(version=True), "wrong type"),
 ])
 def test_header_fields_checked_even_when_rechecksummed(tmp_path, edit, word):
-    from bench.hostile import _join, _split
+    from tests.hostile import _join, _split
     from pipeline.vehicle import ScheduleFileError, VehicleSchedule
 
     h, payload = _split(sample_export(tmp_path).read_bytes())
@@ -107,7 +107,7 @@ def test_header_fields_checked_even_when_rechecksummed(tmp_path, edit, word):
 
 
 def _rechecksum(h, payload):
-    from bench.hostile import _join
+    from tests.hostile import _join
     from pipeline import carfile
 
     h["header_sha256"] = carfile.header_digest(h)
@@ -118,7 +118,7 @@ def test_nan_energies_malformed_index_deep_header(tmp_path):
     import struct
     import zlib
 
-    from bench.hostile import _join, _split
+    from tests.hostile import _join, _split
     from pipeline.vehicle import ScheduleFileError, VehicleSchedule
 
     h, payload = _split(sample_export(tmp_path).read_bytes())

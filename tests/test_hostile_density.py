@@ -15,7 +15,7 @@ import os
 import numpy as np
 import pytest
 
-from bench.hostile import write_gzip_bomb, write_long_line, write_wide_header
+from tests.hostile import write_gzip_bomb, write_long_line, write_wide_header
 from pipeline.db import connect
 from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest.textio import limits

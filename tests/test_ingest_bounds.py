@@ -9,7 +9,7 @@ import os
 
 import pytest
 
-from bench.hostile import write_gzip_bomb, write_long_line, write_wide_header
+from tests.hostile import write_gzip_bomb, write_long_line, write_wide_header
 from pipeline.errors import KerbError
 from tests.ingest_fixtures import T0, TEST_DBC, TEST_MAP, can_messages, drive, write_candump, write_csv
 from tests.test_ingest_gps import con  # noqa: F401 - the same database fixture

@@ -1,4 +1,4 @@
-"""Hostile inputs shared by the tests and ``bench/bench_hostile.py``.
+"""Hostile inputs shared by the tests and ``bench/bench_hostile.py`` (a test fixture the bench reuses).
 
 * :func:`sample_export` — a small signed schedule file made by the real export code path
   (``pipeline.export._payload`` + :func:`pipeline.carfile.build`).
