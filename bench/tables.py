@@ -18,12 +18,14 @@ import duckdb
 
 from pipeline.nightly.state import table_checksums
 
-DEFAULT_DB = Path(__file__).resolve().parents[1] / "data" / "kerb.duckdb"
+from pipeline import DEFAULT_DB
+
+DEMO_DB = Path(__file__).resolve().parents[1] / DEFAULT_DB
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.tables", description=__doc__.splitlines()[0])
-    ap.add_argument("db", nargs="?", default=str(DEFAULT_DB), help="the database (default: the demo's)")
+    ap.add_argument("db", nargs="?", default=str(DEMO_DB), help="the database (default: the demo's)")
     ap.add_argument("--json", action="store_true", help="one JSON object instead of lines")
     args = ap.parse_args(argv)
     if not Path(args.db).is_file():

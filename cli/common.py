@@ -10,6 +10,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from pipeline import DEFAULT_DB
+
 
 @dataclass
 class GlobalState:
@@ -19,7 +21,7 @@ class GlobalState:
     json: bool = False
 
 
-STATE = GlobalState(db=Path(os.environ.get("KERB_DB", "data/kerb.duckdb")))
+STATE = GlobalState(db=Path(os.environ.get("KERB_DB", str(DEFAULT_DB))))
 
 
 def _jsonable(o: Any) -> Any:

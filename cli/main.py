@@ -14,6 +14,7 @@ import typer
 
 from cli.apps import app
 from cli.common import STATE
+from pipeline import DEFAULT_DB
 
 # Command modules register their commands on the groups in cli.apps when imported.
 from cli import network, ingest, simulate, match, mine, plan, validate, export, runs, nightly, keys, vehicle_run  # noqa: E402,F401,E501
@@ -63,7 +64,7 @@ def main(argv: list[str] | None = None) -> None:
 
 @app.callback()
 def _root(
-    db: Path = typer.Option(Path("data/kerb.duckdb"), "--db", envvar="KERB_DB", show_envvar=True,
+    db: Path = typer.Option(DEFAULT_DB, "--db", envvar="KERB_DB", show_envvar=True,
                             help="The DuckDB database (also after the subcommand)."),
     json: bool = typer.Option(False, "--json", help="Machine-readable output (also after the subcommand)."),
 ) -> None:

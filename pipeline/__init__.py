@@ -7,5 +7,11 @@ their own: they receive a ``duckdb.DuckDBPyConnection`` from :mod:`pipeline.db` 
 themselves in the ``runs`` table through :func:`pipeline.db.stage_run`.
 """
 
-__all__ = ["__version__"]
+from pathlib import Path
+
+__all__ = ["__version__", "DEFAULT_DB"]
 __version__ = "0.1.0"
+
+#: The database when neither ``--db`` nor ``KERB_DB`` names one, relative to the working folder.
+#: Defined here rather than in :mod:`pipeline.db` so that the CLI shows it without importing DuckDB.
+DEFAULT_DB = Path("data") / "kerb.duckdb"

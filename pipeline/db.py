@@ -25,13 +25,12 @@ from pathlib import Path
 
 import duckdb
 
+from pipeline import DEFAULT_DB
 from pipeline.errors import KerbError
 
 #: Repository folder holding one DDL file per table.
 SQL_DIR = Path(__file__).resolve().parents[1] / "sql"
 
-#: Default database location, relative to the working directory.
-DEFAULT_DB = Path("data") / "kerb.duckdb"
 
 
 def default_db_path() -> Path:

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import duckdb
 
+from pipeline import DEFAULT_DB
 from pipeline.db import artefact_dir, connect, snapshot_path
 from pipeline.errors import KerbError
 from pipeline.keys import KEY_NAME, init_keys
@@ -42,7 +43,7 @@ from pipeline.validate.strategies import STRATEGIES
 
 REPO = Path(__file__).resolve().parents[2]
 DEMO_DIR = REPO / "data" / "demo"
-DEMO_DB = REPO / "data" / "kerb.duckdb"
+DEMO_DB = REPO / DEFAULT_DB
 DBC = REPO / "data" / "dbc" / "kerb_phev.dbc"
 SIGNALS = REPO / "data" / "dbc" / "kerb_phev_signals.toml"
 
