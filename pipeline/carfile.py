@@ -38,6 +38,8 @@ except ImportError:  # pragma: no cover
 MAGIC = b"KERB-SCHEDULE\n"
 FORMAT = "kerb-vehicle-schedule"
 SCHEMA_VERSION = 3  # 3: trie_policy layout 3 (one shared segment table, profile-coded thresholds)
+#: Hours of the day every hourly profile has (d_s(h), flows, schedules, the file's tables):
+#: defined once here, the file format's, and imported by the planner and the export.
 HOURS = 24
 MAX_HEADER_BYTES = 64 * 1024
 MAX_PAYLOAD_BYTES = 32 * 1024 * 1024

@@ -36,11 +36,11 @@ import numpy as np
 from pipeline.db import db_files, stage_run, table_exists
 from pipeline.errors import KerbError
 from pipeline import carfile
+from pipeline.carfile import HOURS
 from pipeline.payload import BLOCKS, LAYOUT  # the blocks' reader, and its layout (3)
 from pipeline.packing import encode_ids, encode_profiles, put_int, put_uint, table_order
 from pipeline.safeio import check_id, check_target
 
-HOURS = 24
 #: The trip's EV budget written into the header when the caller states none (kWh): ``kerb
 #: validate``'s default, the paper's 5 % of a 4.4 kWh pack. The car's runtime reads it.
 DEFAULT_BUDGET_KWH = 0.22

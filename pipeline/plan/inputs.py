@@ -14,9 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.errors import KerbError
+from pipeline.carfile import HOURS
 from pipeline.plan import knowledge
-
-HOURS = knowledge.HOURS
 
 
 @dataclass

@@ -25,11 +25,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from pipeline.carfile import HOURS
 from pipeline.errors import KerbError
 from pipeline.mine import energy as energy_mod
 from pipeline.mine.probability import RouteIndex
-
-HOURS = 24
 
 
 @dataclass
