@@ -27,8 +27,8 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 import pandas as pd
 import shapely
-from pyproj import Transformer
 
+from pipeline.geometry import to_metric
 from pipeline.match.compact import MatchNetwork
 
 
@@ -104,7 +104,7 @@ def _truth_segments(folder: Path, net: MatchNetwork, ways: pd.DataFrame, route_a
     name = folder.name
     nodes = np.loadtxt(folder / f"{name}.nodes", ndmin=2)
     arcs = np.loadtxt(folder / f"{name}.arcs", dtype=np.int64, ndmin=2)
-    tf = Transformer.from_crs("EPSG:4326", net.crs, always_xy=True)
+    tf = to_metric(net.crs)
     x, y = tf.transform(nodes[:, 0], nodes[:, 1])
     true_arcs = np.unique(route_arcs)
     arc_lines = dict(zip((true_arcs + 1).tolist(), shapely.linestrings(np.stack(

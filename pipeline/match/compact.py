@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import shapely
-from pyproj import Transformer
 
 from pipeline.errors import KerbError
+from pipeline.geometry import to_metric
 
 
 @dataclass
@@ -84,7 +84,7 @@ class MatchNetwork:
         # DuckDB returns BLOBs as bytearray; shapely wants bytes.
         lines = shapely.from_wkb([bytes(g) for g in segments["geometry"]])
         coords, owner = shapely.get_coordinates(lines, return_index=True)
-        tf = Transformer.from_crs("EPSG:4326", crs, always_xy=True)
+        tf = to_metric(crs)
         x, y = tf.transform(coords[:, 0], coords[:, 1])
         xy = np.column_stack([x, y]).astype(np.float64)
         geom_ptr = np.zeros(n + 1, dtype=np.int64)
@@ -182,7 +182,7 @@ class MatchNetwork:
     def to_metric(self, lon, lat) -> np.ndarray:
         """Project WGS84 lon/lat arrays to the metric CRS; returns an (n, 2) array."""
         if self._to_metric is None:
-            self._to_metric = Transformer.from_crs("EPSG:4326", self.crs, always_xy=True)
+            self._to_metric = to_metric(self.crs)
         x, y = self._to_metric.transform(np.asarray(lon, float), np.asarray(lat, float))
         return np.column_stack([x, y])
 

@@ -11,9 +11,9 @@ import math
 from typing import Protocol
 
 import numpy as np
-from pyproj import Transformer
 
 from pipeline.constructs.match import MatchParams, TripMatch
+from pipeline.geometry import to_lonlat
 from pipeline.match.candidates import find_candidates
 from pipeline.match.compact import MatchNetwork
 from pipeline.match.hmm import estimate_sigma
@@ -75,7 +75,7 @@ class HmmMatcher:
         """Load (or compile) every kernel by matching two fixes on the first segment."""
         net = self.net
         xy = net.xy[np.minimum([0, 1], len(net.xy) - 1)]
-        lon, lat = Transformer.from_crs(net.crs, "EPSG:4326", always_xy=True).transform(xy[:, 0], xy[:, 1])
+        lon, lat = to_lonlat(net.crs).transform(xy[:, 0], xy[:, 1])
         self.match("warm-up", "warm-up", np.array([0.0, 1.0]), lon, lat)
 
     # -- one trip -----------------------------------------------------------------------

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
-from pyproj import Transformer
 
+from pipeline.geometry import to_lonlat
 from pipeline.match.compact import MatchNetwork
 
 
@@ -89,7 +89,7 @@ def make_trace(net: MatchNetwork, seed: int, length_m: float = 3000.0, interval_
     s = s[s <= total]
     pts = shapely.line_interpolate_point(line, s)
     xy = shapely.get_coordinates(pts) + rng.normal(0.0, sigma_m, (len(s), 2))
-    inv = Transformer.from_crs(net.crs, "EPSG:4326", always_xy=True)
+    inv = to_lonlat(net.crs)
     lon, lat = inv.transform(xy[:, 0], xy[:, 1])
     t = t0 + interval_s * np.arange(len(s))
     # Truth: the segments actually reached by the sampled span.

@@ -17,6 +17,8 @@ import duckdb
 import numpy as np
 import shapely
 
+from pipeline.geometry import GEOD
+
 
 def _passenger_point(net, edge_id: str, pos_m: float):
     """Lon/lat at lane position ``pos_m`` (lane-length metres) on the edge's first passenger lane."""
@@ -40,13 +42,11 @@ def position_roundtrip(con: duckdb.DuckDBPyConnection, samples: int = 300, seed:
     dict
         ``n, same_segment`` (share mapped back to the row's segment), ``median_m, p90_m, p95_m, max_m``.
     """
-    from pyproj import Geod
-
     from pipeline.network.sumo_lookup import SumoPositionMapper, load_sumo_net
 
     net = load_sumo_net(con)
     mapper = SumoPositionMapper(con)
-    geod = Geod(ellps="WGS84")
+    geod = GEOD
     rows = con.execute(
         "SELECT sumo_edge_id, edge_start_m, edge_end_m, segment_id FROM segment_sumo "
         "WHERE edge_end_m - edge_start_m > 5 ORDER BY segment_id, sumo_edge_id"

@@ -28,14 +28,12 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from pipeline.geometry import osmnx_great_circle_m
 from pipeline.network.edges import EdgeTable
 
 #: osmnx 2.1 ``_add_paths``: ``oneway`` values meaning one-way, and those meaning reversed.
 ONEWAY_VALUES = frozenset({"yes", "true", "1", "-1", "reverse", "T", "F"})
 REVERSED_VALUES = frozenset({"-1", "reverse", "T"})
-
-#: Earth radius osmnx's ``great_circle`` uses (metres).
-_EARTH_RADIUS_M = 6_371_009
 
 
 def drive_edges(ways, way_tags, node_lonlat) -> EdgeTable:
@@ -65,7 +63,7 @@ def drive_edges(ways, way_tags, node_lonlat) -> EdgeTable:
     oneway = np.array([_one_way(way_tags[w])[0] for w, _ in ways], dtype=bool)
     names = [way_tags[w].get("name") for w, _ in ways]
     highways = [way_tags[w].get("highway") for w, _ in ways]
-    gc = _great_circle(lonlat[eu], lonlat[ev])
+    gc = osmnx_great_circle_m(lonlat[eu], lonlat[ev])
 
     is_end = _endpoints(eu, ev, len(nodes))
     paths = _paths(eu, ev, is_end)
@@ -212,13 +210,6 @@ def _rings(ru, rv, alive, n) -> np.ndarray:
     ends = _endpoints(ru, rv, n) & alive
     has_end[labels[ends]] = True
     return alive & ~has_end[labels]
-
-
-def _great_circle(a, b) -> np.ndarray:
-    """osmnx's ``distance.great_circle`` (haversine) between (lon, lat) rows."""
-    y1, x1, y2, x2 = np.deg2rad(a[:, 1]), np.deg2rad(a[:, 0]), np.deg2rad(b[:, 1]), np.deg2rad(b[:, 0])
-    h = np.sin((y2 - y1) / 2) ** 2 + np.cos(y1) * np.cos(y2) * np.sin((x2 - x1) / 2) ** 2
-    return 2 * _EARTH_RADIUS_M * np.arcsin(np.sqrt(np.clip(h, 0, 1)))
 
 
 def _table(nodes, lonlat, us, vs, coords, wlists, ones, hws, nms, lens, alive) -> EdgeTable:

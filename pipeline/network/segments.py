@@ -24,7 +24,6 @@ of OSM content only. Row order never enters an id.
 from __future__ import annotations
 
 import hashlib
-import math
 from collections import defaultdict
 
 import networkx as nx
@@ -32,24 +31,11 @@ import numpy as np
 import pandas as pd
 import shapely
 
+from pipeline.geometry import GEOD, to_lonlat, to_metric, utm_epsg
 from pipeline.network.edges import EdgeTable, edges_from_graph
 
 #: Coordinates are compared at 1e-7 degree (~1 cm), the precision of OSM itself.
 _COORD_DECIMALS = 7
-
-
-def utm_epsg(lon: float, lat: float) -> str:
-    """EPSG code (``"EPSG:326zz"`` north / ``"EPSG:327zz"`` south) of the UTM zone of a point."""
-    zone = int(math.floor((lon + 180.0) / 6.0)) % 60 + 1
-    return f"EPSG:{32600 + zone if lat >= 0 else 32700 + zone}"
-
-
-def _transformers(crs: str):
-    from pyproj import Transformer
-
-    fwd = Transformer.from_crs("EPSG:4326", crs, always_xy=True)
-    inv = Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
-    return fwd, inv
 
 
 def _apply(transformer, geoms):
@@ -86,11 +72,9 @@ def segment_edges(E: EdgeTable, max_segment_m: float, way_tags: dict[int, dict] 
     graph_length_m, osmnx_length_m : float
         The graph's total length: geodesic (WGS84) and osmnx's spherical ``length`` sum.
     """
-    from pyproj import Geod
-
     way_tags = way_tags or {}
     crs = utm_epsg(*E.center)
-    fwd, inv = _transformers(crs)
+    fwd, inv = to_metric(crs), to_lonlat(crs)
     n_e, cs = len(E), E.coord_start
     vert_edge = np.repeat(np.arange(n_e), np.diff(cs))
     mx, my = fwd.transform(E.lon, E.lat)
@@ -100,7 +84,7 @@ def segment_edges(E: EdgeTable, max_segment_m: float, way_tags: dict[int, dict] 
     # haversine on a sphere of radius 6 371 009 m, which reads ~0.2 % short at 53-60 deg N; it is
     # reported beside it as ``osmnx_length_m``.)
     inner = vert_edge[1:] == vert_edge[:-1]
-    _, _, d = Geod(ellps="WGS84").inv(E.lon[:-1][inner], E.lat[:-1][inner], E.lon[1:][inner], E.lat[1:][inner])
+    _, _, d = GEOD.inv(E.lon[:-1][inner], E.lat[:-1][inner], E.lon[1:][inner], E.lat[1:][inner])
     graph_length_m = float(np.sum(d))
     osmnx_length_m = float(sum(E.osmnx_length_m.tolist()))
 

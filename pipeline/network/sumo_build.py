@@ -33,6 +33,7 @@ import shapely
 from shapely.geometry import LineString
 
 from pipeline.errors import KerbError
+from pipeline.geometry import to_metric
 from pipeline.progress import step
 
 #: netconvert options: a realistic urban net where pedestrians can walk (sidewalks, crossings).
@@ -130,11 +131,9 @@ def sumo_edge_table(net) -> pd.DataFrame:
 
 def lonlat_to_net_xy(net, geoms_ll: np.ndarray) -> np.ndarray:
     """Transform WGS84 geometries into the net's XY (its projection plus ``netOffset``)."""
-    from pyproj import Transformer
-
     proj = net._location["projParameter"]
     dx, dy = net.getLocationOffset()
-    tr = Transformer.from_crs("EPSG:4326", proj, always_xy=True)
+    tr = to_metric(proj)
 
     def f(xy):
         x, y = tr.transform(xy[:, 0], xy[:, 1])

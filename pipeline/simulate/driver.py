@@ -15,10 +15,10 @@ import random
 from collections.abc import Callable, Mapping, Sequence
 from datetime import datetime, timezone
 
-from pyproj import Geod
 
 from pipeline.constructs.drive import DriverPlan, HabitualRoute, PlannedTrip
 from pipeline.errors import KerbError
+from pipeline.geometry import GEOD
 
 #: The paper's route frequencies (routes 1-4).
 PAPER_FREQUENCIES = (0.4, 0.3, 0.2, 0.1)
@@ -49,12 +49,9 @@ def _no_uturn(find_route: FindRoute) -> FindRoute:
     return f
 
 
-_GEOD = Geod(ellps="WGS84")
-
-
 def distance_m(a: tuple[float, float], b: tuple[float, float]) -> float:
     """Geodesic distance (m) between two (lat, lon) points."""
-    return float(_GEOD.inv(a[1], a[0], b[1], b[0])[2])
+    return float(GEOD.inv(a[1], a[0], b[1], b[0])[2])
 
 
 def edges_near(positions: Mapping[str, tuple[float, float]], centre: tuple[float, float],
@@ -94,7 +91,7 @@ def edges_near(positions: Mapping[str, tuple[float, float]], centre: tuple[float
         raise KerbError(f"{what}: no candidate edges to choose from")
     lats = [positions[e][0] for e in names]
     lons = [positions[e][1] for e in names]
-    _, _, dist = _GEOD.inv([lon0] * len(names), [lat0] * len(names), lons, lats)
+    _, _, dist = GEOD.inv([lon0] * len(names), [lat0] * len(names), lons, lats)
     near = [e for e, d in zip(names, dist) if d <= radius_m]
     if not near:
         raise KerbError(f"{what} {lat0},{lon0}: no drivable edge within {radius_m:.0f} m "

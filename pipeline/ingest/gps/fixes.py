@@ -15,6 +15,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from pipeline.geometry import haversine_m
+
 #: A car does not move faster than this between two fixes (252 km/h).
 MAX_SPEED_MPS = 70.0
 #: Consecutive mutually consistent "jump" fixes after which the stream re-anchors.
@@ -89,14 +91,6 @@ def _to_float(raw) -> np.ndarray:
         return pd.to_numeric(pd.Series(raw, dtype=object), errors="coerce").to_numpy(dtype=float, copy=True)
 
 
-def _haversine_m(lat1, lon1, lat2, lon2):
-    """Great-circle distance in metres (numpy arrays or floats)."""
-    p1 = np.radians(lat1)
-    p2 = np.radians(lat2)
-    a = np.sin((p2 - p1) / 2) ** 2 + np.cos(p1) * np.cos(p2) * np.sin(np.radians(lon2 - lon1) / 2) ** 2
-    return 2.0 * 6371008.8 * np.arcsin(np.sqrt(np.minimum(1.0, a)))
-
-
 class _Stream:
     """Carry-over state of one stream: the last kept fix and the run of rejected jumps."""
 
@@ -131,7 +125,7 @@ def _walk(t, lat, lon, rown, st: _Stream, max_speed: float, reanchor_after: int)
     plo = np.r_[st.lon, lon[:-1]]
     dt = (t - pt) / 1e6
     with np.errstate(divide="ignore", invalid="ignore"):
-        ok_prev = (dt > 0) & (_haversine_m(pla, plo, lat, lon) <= max_speed * dt)
+        ok_prev = (dt > 0) & (haversine_m(pla, plo, lat, lon) <= max_speed * dt)
     suspects = np.flatnonzero(~ok_prev)
     synced = st.cand_n == 0  # the last kept fix is the predecessor of fix `start`
     i = start
@@ -153,13 +147,13 @@ def _walk(t, lat, lon, rown, st: _Stream, max_speed: float, reanchor_after: int)
             code[i], ref[i], val[i] = _BACK, st.row, -d_t
             synced = False
         else:
-            v = float(_haversine_m(st.lat, st.lon, lat[i], lon[i])) / d_t
+            v = float(haversine_m(st.lat, st.lon, lat[i], lon[i])) / d_t
             if v > max_speed:
                 # A run of rejected fixes that agree with each other means the anchor was wrong.
                 consistent = False
                 if st.cand_n > 0:
                     dtc = (t[i] - st.cand_t) / 1e6
-                    consistent = dtc > 0 and float(_haversine_m(st.cand_lat, st.cand_lon, lat[i], lon[i])) / dtc <= max_speed
+                    consistent = dtc > 0 and float(haversine_m(st.cand_lat, st.cand_lon, lat[i], lon[i])) / dtc <= max_speed
                 st.cand_n = st.cand_n + 1 if consistent else 1
                 st.cand_t, st.cand_lat, st.cand_lon = t[i], lat[i], lon[i]
                 if st.cand_n >= reanchor_after:
