@@ -2,7 +2,7 @@
 
 After the payload's JSON index (:mod:`pipeline.vehicle`) come these blocks, in this order, each
 as long as the index's ``"blocks": [[name, bytes], ...]`` says (written by
-:func:`pipeline.export.policy_payload`):
+:func:`pipeline.plan.vehicle_file.policy_payload`):
 
 ==============  ==========================================================================
 ``segments``    the one segment-id table (:func:`pipeline.packing.decode_ids`); every other

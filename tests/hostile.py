@@ -1,7 +1,7 @@
 """Hostile inputs shared by the tests and ``bench/bench_hostile.py`` (a test fixture the bench reuses).
 
 * :func:`sample_export` — a small signed schedule file made by the real export code path
-  (``pipeline.export._payload`` + :func:`pipeline.carfile.build`).
+  (``pipeline.plan.vehicle_file.closed_form_payload`` + :func:`pipeline.carfile.build`).
 * :func:`mutate` — an attacker's edit of a file: header values, payload values or raw bytes
   changed, then both SHA-256 digests recomputed (the attacker has no key, so the signature
   is kept or replaced by garbage).
@@ -33,9 +33,9 @@ def sample_rows(n_origins: int = 5, seed: int = 0) -> list[tuple]:
 def sample_export(folder: Path, vehicle: str = "car1", version: int = 1, network: str = "osm:net-1",
                   key=None, valid_days: float = 30.0, n_origins: int = 5, now=None, name: str | None = None) -> Path:
     """Write a schedule file through the real payload and container code; returns its path."""
-    from pipeline.export import _payload
+    from pipeline.plan.vehicle_file import closed_form_payload
 
-    body, kind, n = _payload(sample_rows(n_origins))
+    body, kind, n = closed_form_payload(sample_rows(n_origins))
     fields = {"vehicle_id": vehicle, "network_fingerprint": network, "problem": "expected", "energy": "mean",
               "n_origins": n, "kind": kind, "version": version}
     out = Path(folder) / (name or f"{vehicle}.v{version}.kerb")

@@ -56,7 +56,7 @@ def shipped(helsinki_network, tmp_path_factory):
     from pipeline import carfile
     from pipeline.car.geometry import collect
     from pipeline.db import connect
-    from pipeline.export import policy_payload, policy_segments
+    from pipeline.plan.vehicle_file import policy_payload, policy_segments
     from pipeline.plan.policy import Policy, Trie
 
     con = connect(helsinki_network, read_only=True)

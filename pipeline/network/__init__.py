@@ -4,7 +4,8 @@ Public API (other stages use these names)
 -----------------------------------------
 - :func:`build_network` — the stage itself (``kerb network build``); it is
   :func:`prepare_network` (no database) followed by :func:`write_prepared` (one transaction).
-- :func:`network_info`, :func:`network_fingerprint`, :func:`metric_crs`, :func:`sumo_net_path`.
+- :func:`network_info`, :func:`network_fingerprint` (computed), :func:`stored_fingerprint` (as built),
+  :func:`metric_crs`, :func:`sumo_net_path`.
 - :func:`segments_frame` (GeoDataFrame), :func:`segment_graph` (networkx DiGraph of segments).
 - :func:`export_segments` (GeoParquet).
 - :func:`sumo_route_for_segments`, :func:`segments_for_sumo_position`,
@@ -21,7 +22,7 @@ mapping), ``store`` (tables in and out), ``build`` (the stage), ``check`` (mappi
 _EXPORTS = {
     "build_network": "build", "prepare_network": "build", "write_prepared": "build",
     "SUMO_NET_NAME": "build",
-    "network_info": "store", "network_fingerprint": "store", "metric_crs": "store",
+    "network_info": "store", "network_fingerprint": "store", "stored_fingerprint": "store", "metric_crs": "store",
     "segments_frame": "store", "segment_graph": "store", "export_segments": "store",
     "sumo_net_path": "sumo_lookup", "load_sumo_net": "sumo_lookup",
     "sumo_route_for_segments": "sumo_lookup", "segments_for_sumo_position": "sumo_lookup",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 from pathlib import Path
 
@@ -10,7 +11,9 @@ import duckdb
 import networkx as nx
 import pandas as pd
 
+from pipeline.db import db_files, table_exists
 from pipeline.errors import KerbError
+from pipeline.safeio import write_atomic
 
 #: Columns of ``segments`` that enter the fingerprint, in this order.
 _FP_COLUMNS = ("segment_id", "osm_way_id", "from_node", "to_node", "part", "n_parts",
@@ -59,6 +62,18 @@ def network_fingerprint(con: duckdb.DuckDBPyConnection) -> str:
                 h.update(b"\x1f")
             h.update(b"\n")
     return h.hexdigest()
+
+
+def stored_fingerprint(con: duckdb.DuckDBPyConnection) -> str:
+    """The fingerprint the build stored (``network_meta['fingerprint']``), else
+    :func:`network_fingerprint` computed now (the SHA-256 of nothing when there are no segments)."""
+    if table_exists(con, "network_meta"):
+        row = con.execute("SELECT value FROM network_meta WHERE key = 'fingerprint'").fetchone()
+        if row and row[0]:
+            return str(row[0])
+    if not table_exists(con, "segments"):
+        return hashlib.sha256(b"").hexdigest()
+    return network_fingerprint(con)
 
 
 def metric_crs(con: duckdb.DuckDBPyConnection) -> str:
@@ -150,17 +165,11 @@ def export_segments(con: duckdb.DuckDBPyConnection, out_path) -> dict:
     dict
         ``out, segments, bytes``.
     """
-    import io
-
-    from pipeline.safeio import write_atomic
-
     out = Path(out_path)
     gdf = segments_frame(con)
     buf = io.BytesIO()
     gdf.to_parquet(buf, index=False)
     # like the schedule export: never over the database, a device/FIFO, a symlink or a non-Parquet file
-    from pipeline.db import db_files
-
     write_atomic(out, buf.getvalue(), protect=db_files(con), owned_magic=b"PAR1")
     return {"out": str(out), "segments": int(len(gdf)), "bytes": out.stat().st_size}
 

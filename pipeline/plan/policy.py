@@ -109,7 +109,7 @@ class Trie:
 
 @dataclass
 class Policy:
-    """The planned policy: what :mod:`pipeline.export` writes and :mod:`pipeline.vehicle` reads.
+    """The planned policy: what :mod:`pipeline.plan.vehicle_file` writes and :mod:`pipeline.vehicle` reads.
 
     Attributes
     ----------

@@ -129,11 +129,11 @@ def ship(con, data: PlanData, work_dir, **policy_options):
     Returns
     -------
     (pipeline.vehicle.VehicleSchedule, dict)
-        The loaded file and :func:`pipeline.export.export_knowledge`'s facts (size, nodes...).
+        The loaded file and :func:`pipeline.plan.vehicle_file.export_knowledge`'s facts (size, nodes...).
     """
     from pathlib import Path
 
-    from pipeline.export import export_knowledge
+    from pipeline.plan.vehicle_file import export_knowledge
     from pipeline.vehicle import VehicleSchedule
 
     path = Path(work_dir) / f"{data.vehicle or 'vehicle'}.shipped.kerb"
