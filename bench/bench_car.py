@@ -94,7 +94,7 @@ def kubicka(n_tracks: int | None = None) -> dict | None:
 def dublin_world(work: Path, trips: int = 40, held_out: int = 12, seed: int = 11) -> dict:
     """Network (reused when ``work`` has one), a simulated driver, the export of the training trips."""
     from pipeline.db import connect
-    from pipeline.export import export_vehicle
+    from pipeline.export.stage import export_vehicle
     from pipeline.keys import init_keys
     from pipeline.network import build_network
     from pipeline.simulate.run import DriveConfig, simulate_from_db

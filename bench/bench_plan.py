@@ -213,7 +213,7 @@ def paper_figures() -> dict:
 
 
 def main() -> None:
-    from pipeline.export import export_vehicle
+    from pipeline.export.stage import export_vehicle
     from pipeline.plan.inputs import load_inputs
     from pipeline.plan.problems import KnapsackLP, RobustLP
     from pipeline.plan.schedule import compute_schedule, origin_arrays
@@ -316,7 +316,7 @@ def add_geometry(con, network_db: str) -> bool:
 
 def policy_figures(con, tmp: Path, routes, network: list[str], source: str = "") -> dict:
     """Plan, export and drive the adaptive policy of the bench vehicle (see the module docstring)."""
-    from pipeline.export import export_vehicle
+    from pipeline.export.stage import export_vehicle
     from pipeline.keys import init_keys
     from pipeline.mine.markov import MarkovModel, count_transitions, write_transitions
     from pipeline.plan.knowledge import from_tables

@@ -26,7 +26,7 @@ def export(vehicle: str = typer.Option(..., help="Vehicle id."),
            budget_kwh: float = typer.Option(0.22, help="The trip's EV budget the car uses (kWh; 5 % of 4.4 kWh).")) -> None:
     """Write the vehicle's policy to a self-describing, signed file."""
     from pipeline.db import connect
-    from pipeline.export import export_vehicle
+    from pipeline.export.stage import export_vehicle
     from pipeline.safeio import check_id, check_target
 
     check_id(vehicle, "--vehicle")

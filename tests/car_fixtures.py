@@ -21,7 +21,7 @@ def build_export(network_db: Path, tmp: Path, trips: int = 6, seed: int = 5) -> 
     """Simulate, plan and export; returns paths (db, export, sim folder) and the truth frames."""
     from tests.history import plan_from_truth
     from pipeline.db import connect
-    from pipeline.export import export_vehicle
+    from pipeline.export.stage import export_vehicle
     from pipeline.keys import init_keys
     from pipeline.plan.stage import plan
     from pipeline.simulate.run import DriveConfig, simulate_from_db

@@ -179,7 +179,7 @@ def test_altered_or_truncated_export_is_hybrid(world, tmp_path, damage):
 def _signed_export(world, tmp_path, name: str, **kw) -> Path:
     """Another export of the same vehicle (``key``, ``valid_days`` as ``kerb export``)."""
     from pipeline.db import connect
-    from pipeline.export import export_vehicle
+    from pipeline.export.stage import export_vehicle
 
     con = connect(world["db"])
     try:

@@ -17,7 +17,7 @@ from tests.test_plan_schedule import fill_tables
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     from pipeline.db import connect
-    from pipeline.export import export_vehicle
+    from pipeline.export.stage import export_vehicle
     from pipeline.keys import init_keys
     from pipeline.plan.stage import plan
 

@@ -19,7 +19,7 @@ TRANSITIONS = [("s1", "s2", 8), ("s2", "s3", 5), ("s2", "s5", 5), ("s3", "s4", 5
 @pytest.fixture(scope="module")
 def shipped(tmp_path_factory):
     from pipeline.db import connect
-    from pipeline.export import export_vehicle
+    from pipeline.export.stage import export_vehicle
     from pipeline.plan.vehicle_file import export_knowledge
     from pipeline.plan.knowledge import from_tables
     from pipeline.plan.policy import build_policy

@@ -33,7 +33,7 @@ from pipeline import progress
 from pipeline.dask_pool import SharedCluster
 from pipeline.ingest.textio import limits
 from pipeline.db import connect, snapshot_path, stage_run
-from pipeline.export import POLICY
+from pipeline.export.stage import POLICY
 from pipeline.nightly import stages
 from pipeline.nightly.config import KINDS, NightlyConfig, load_config
 from pipeline.nightly.lineage import input_files, record_plan_lineage, schedule_runs, write_sidecar

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.db import artefact_dir
-from pipeline.export import export_vehicle
+from pipeline.export.stage import export_vehicle
 from pipeline.ingest.can.batch import ingest_can_batch as _ingest_can_batch
 from pipeline.ingest.can.stage import ingest_can
 from pipeline.ingest.density.osm import ingest_osm_density

@@ -4,7 +4,7 @@ Two payload kinds (layout and loader in :mod:`pipeline.vehicle`):
 
 * ``trie_policy`` (``--problem policy``, the default): the adaptive budget-safe policy of
   :mod:`pipeline.plan.policy`, planned from the vehicle's knowledge; the same function
-  (:func:`export_knowledge`) writes the export stage's file (:mod:`pipeline.export`) and the
+  (:func:`export_knowledge`) writes the export stage's file (:mod:`pipeline.export.stage`) and the
   file that ``kerb validate`` replays as ``shipped``: validation checks what would be shipped;
 * ``closed_form`` (``--problem expected|robust|flow``): the ``schedules`` rows of ``kerb plan``
   (:func:`closed_form_payload`).
