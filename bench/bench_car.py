@@ -97,7 +97,7 @@ def dublin_world(work: Path, trips: int = 40, held_out: int = 12, seed: int = 11
     from pipeline.export.stage import export_vehicle
     from pipeline.keys import init_keys
     from pipeline.network import build_network
-    from pipeline.simulate.run import DriveConfig, simulate_from_db
+    from pipeline.simulate.stage import DriveConfig, simulate_from_db
 
     work.mkdir(parents=True, exist_ok=True)
     base = work / "network.duckdb"

@@ -32,7 +32,7 @@ def _phases(pbf: Path, work: Path) -> dict:
     """Time each phase of the build separately (same functions build_network calls)."""
     import sumolib
 
-    from pipeline.network.build import drive_graph
+    from pipeline.network.stage import drive_graph
     from pipeline.network.osm import convert_osm
     from pipeline.network.segments import segment_edges
     from pipeline.network.sumo_build import build_sumo_net, map_segments_to_sumo
@@ -74,7 +74,7 @@ def _id_stability(pbf: Path, work: Path, seg) -> dict:
     import numpy as np
     import shapely
 
-    from pipeline.network.build import prepare_network
+    from pipeline.network.stage import prepare_network
     from pipeline.network.osm import copy_osm
     from pipeline.network.segments import independent_ways
 

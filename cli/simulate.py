@@ -79,7 +79,7 @@ def drives(
     sumo_net: Optional[Path] = typer.Option(None, "--sumo-net", help="Drive on a bare SUMO net (pseudo-segments) instead of the built network."),
 ) -> None:
     """Simulate a PHEV driver's history in SUMO: GPS, CAN (candump + DBC) and ground truth."""
-    from pipeline.simulate.run import DriveConfig
+    from pipeline.simulate.stage import DriveConfig
 
     lo_hi = _floats(route_length, "--route-length", 2)
     near = _floats(home_near, "--home-near", 2)
@@ -94,13 +94,13 @@ def drives(
                       lookahead=lookahead, home_near=(near[0], near[1]) if near else None,
                       home_radius_m=home_radius_m, dest_radius_m=dest_radius_m)
     if sumo_net is not None:
-        from pipeline.simulate.run import simulate_drives
+        from pipeline.simulate.stage import simulate_drives
         from pipeline.simulate.segmap import SegmentIndex
 
         result = simulate_drives(cfg, sumo_net, SegmentIndex.from_sumo_net(sumo_net))
     else:
         from pipeline.db import connect
-        from pipeline.simulate.run import simulate_from_db
+        from pipeline.simulate.stage import simulate_from_db
 
         con = connect(db_path(), read_only=True)
         try:

@@ -24,7 +24,7 @@ def build_export(network_db: Path, tmp: Path, trips: int = 6, seed: int = 5) -> 
     from pipeline.export.stage import export_vehicle
     from pipeline.keys import init_keys
     from pipeline.plan.stage import plan
-    from pipeline.simulate.run import DriveConfig, simulate_from_db
+    from pipeline.simulate.stage import DriveConfig, simulate_from_db
 
     db = tmp / "kerb.duckdb"
     shutil.copyfile(network_db, db)

@@ -20,7 +20,7 @@ def mined(helsinki_network, tmp_path_factory):
     import shutil
 
     from pipeline.db import connect
-    from pipeline.simulate.run import DriveConfig, simulate_from_db
+    from pipeline.simulate.stage import DriveConfig, simulate_from_db
 
     tmp = tmp_path_factory.mktemp("exhaust")
     db = tmp / "kerb.duckdb"

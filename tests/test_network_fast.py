@@ -20,7 +20,7 @@ OSMNX_DIGEST = {
 
 
 def _tables(path, graph):
-    from pipeline.network.build import prepare_network
+    from pipeline.network.stage import prepare_network
 
     prep = prepare_network(path, 100.0, build_sumo=False, graph=graph)
     try:

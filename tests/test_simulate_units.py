@@ -193,7 +193,7 @@ def test_candump_gzip_is_reproducible(tmp_path):
 
 def test_config_errors_name_the_option(tmp_path):
     from pipeline.errors import KerbError
-    from pipeline.simulate.run import DriveConfig, _validate
+    from pipeline.simulate.stage import DriveConfig, _validate
 
     ok = tmp_path / "f.csv"
     ok.write_text("x\n")
@@ -246,7 +246,7 @@ def test_home_near_puts_the_driver_within_the_radius():
 
 def test_dest_radius_needs_home_near(tmp_path):
     from pipeline.errors import KerbError
-    from pipeline.simulate.run import DriveConfig, _validate
+    from pipeline.simulate.stage import DriveConfig, _validate
 
     with pytest.raises(KerbError, match="--dest-radius-m needs --home-near"):
         _validate(DriveConfig(vehicle_id="v", out_dir=tmp_path, dest_radius_m=500.0))

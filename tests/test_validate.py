@@ -27,7 +27,7 @@ BUDGET = 0.22
 def _fill_history(db: Path, tmp: Path) -> None:
     """Simulate 10 trips on Helsinki; write matched_segments, segment_energy and densities."""
     from pipeline.db import connect
-    from pipeline.simulate.run import DriveConfig, simulate_from_db
+    from pipeline.simulate.stage import DriveConfig, simulate_from_db
 
     con = connect(db)
     try:

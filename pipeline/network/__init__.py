@@ -14,14 +14,14 @@ Public API (other stages use these names)
 
 Modules: ``osm`` (reading/validating OSM, PBF -> XML, drivable filter), ``segments`` (cutting
 edges, ids, successors), ``sumo_build`` (netconvert + mapping), ``sumo_lookup`` (using the
-mapping), ``store`` (tables in and out), ``build`` (the stage), ``check`` (mapping quality).
+mapping), ``store`` (tables in and out), ``stage`` (the stage: build_network), ``check`` (mapping quality).
 """
 
 # Names are resolved lazily (PEP 562) so that ``import pipeline.network.osm`` (used by the CLI to
 # reject bad arguments at once) does not pay for pandas, osmnx and sumolib.
 _EXPORTS = {
-    "build_network": "build", "prepare_network": "build", "write_prepared": "build",
-    "SUMO_NET_NAME": "build",
+    "build_network": "stage", "prepare_network": "stage", "write_prepared": "stage",
+    "SUMO_NET_NAME": "stage",
     "network_info": "store", "network_fingerprint": "store", "stored_fingerprint": "store", "metric_crs": "store",
     "segments_frame": "store", "segment_graph": "store", "export_segments": "store",
     "sumo_net_path": "sumo_lookup", "load_sumo_net": "sumo_lookup",

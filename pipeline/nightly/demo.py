@@ -7,7 +7,7 @@
 2. runs the nightly once: it builds the network and derives d_s from the OSM places
    (the inbox is still empty);
 3. simulates the vehicle's drive history into the inbox (GPS CSV + CAN candump per day) with
-   :func:`pipeline.simulate.run.simulate_from_db`, in a child process of its own (libsumo
+   :func:`pipeline.simulate.stage.simulate_from_db`, in a child process of its own (libsumo
    runs one simulation per process);
 4. runs the same nightly again: ingest -> match -> mine -> plan -> validate -> export;
 5. prints the answer (the report's first sentence), the strategy table and where the
@@ -35,7 +35,7 @@ from pipeline.db import artefact_dir, connect, snapshot_path
 from pipeline.errors import KerbError
 from pipeline.keys import KEY_NAME, init_keys
 from pipeline.nightly.batch import run_nightly
-from pipeline.simulate.run import DriveConfig, simulate_from_db
+from pipeline.simulate.stage import DriveConfig, simulate_from_db
 from pipeline.validate.data import ROUTE_PREFIX
 from pipeline.validate.headline import headline
 from pipeline.validate.stage import summarise
