@@ -111,7 +111,7 @@ def peer_drive(db: Path) -> dict | None:
     from pipeline.network import sumo_net_path, sumo_route_for_segments
     from pipeline.simulate.drive import Battery, drive_trip
     from pipeline.simulate.segmap import SegmentIndex
-    from pipeline.constructs.drive import PlannedTrip
+    from pipeline.constructs.driver import PlannedTrip
     from pipeline.sumo import Simulation, SumoOptions, add_phev_type
     from pipeline.validate import data as vdata
     from pipeline.validate.replay import FractionIndex

@@ -112,7 +112,7 @@ def planned_db(tmp_db):
 
 
 def _optimal_with(con, seg, hour, E, x_origin):
-    from pipeline.constructs.instance import Route, SegmentData
+    from pipeline.constructs.schedule import Route, SegmentData
     from pipeline.plan.inputs import load_inputs
     from pipeline.plan.solve import prepare
 

@@ -12,7 +12,7 @@ import re
 from pathlib import Path
 from typing import Callable
 
-from pipeline.constructs.ingest import FileResult
+from pipeline.constructs.trace import FileResult
 from pipeline.db import stage_run
 from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest.files import is_ingested, record_file

@@ -14,7 +14,7 @@ from pathlib import Path
 import duckdb
 import shapely
 
-from pipeline.constructs.network import PreparedNetwork
+from pipeline.constructs.segment import PreparedNetwork
 from pipeline.db import artefact_dir, stage_run
 from pipeline.errors import InputFileError
 from pipeline.network.osm import check_build_args, convert_osm

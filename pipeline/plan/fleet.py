@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.constructs.instance import Instance, Solution
+from pipeline.constructs.schedule import Instance, Solution
 from pipeline.plan.problems import SparseLP
 from pipeline.plan.prepare import Prepared, green_message, prepare, solve_prepared
 

@@ -13,7 +13,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from pipeline.constructs.instance import PROBLEMS, FleetGroup, Instance, Route, SegmentData
+from pipeline.constructs.schedule import PROBLEMS, FleetGroup, Instance, Route, SegmentData
 from pipeline.errors import KerbError
 
 #: Largest magnitude accepted for any number (energies, counts, pedestrians, caps): beyond it

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.constructs.instance import Route, SegmentData
+from pipeline.constructs.schedule import Route, SegmentData
 from pipeline.mine.probability import consistent_routes, segment_probabilities
 from pipeline.plan.knapsack import FEAS_TOL, solve_knapsack
 from pipeline.plan.problems import KnapsackLP, RobustLP

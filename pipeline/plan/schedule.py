@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.constructs.instance import ScheduleTable
+from pipeline.constructs.schedule import ScheduleTable
 from pipeline.mine.probability import consistent_routes, segment_probabilities
 from pipeline.plan.inputs import HOURS, PlanInputs
 from pipeline.plan.knapsack import TIE_RTOL

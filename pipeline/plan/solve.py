@@ -6,7 +6,7 @@ A single vehicle's problem is prepared and solved by :mod:`pipeline.plan.prepare
 
 from __future__ import annotations
 
-from pipeline.constructs.instance import Instance, Solution
+from pipeline.constructs.schedule import Instance, Solution
 from pipeline.plan.fleet import solve_fleet
 from pipeline.plan.knapsack import FEAS_TOL
 from pipeline.plan.prepare import Prepared, green_message, prepare, solve_prepared

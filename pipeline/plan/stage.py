@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from pipeline.constructs.instance import PROBLEMS, ScheduleTable
+from pipeline.constructs.schedule import PROBLEMS, ScheduleTable
 from pipeline.dask_pool import check_workers, client_for, map_ordered
 from pipeline.db import insert_frame, stage_run
 from pipeline.errors import KerbError
@@ -178,9 +178,9 @@ def schedule_show(con, vehicle: str, segment: str, budget: float, hour: int,
                         f"{' for ' + problem if problem else ''} (run `kerb plan` first)")
     problem, a, c, _, energy, dmiss = row
     x_now = x_closed_form(a, c, budget)
-    from pipeline.constructs.instance import SegmentData
+    from pipeline.constructs.schedule import SegmentData
     from pipeline.plan.solve import prepare, solve_prepared
-    from pipeline.constructs.instance import Route
+    from pipeline.constructs.schedule import Route
 
     inp = load_inputs(con, vehicle, energy or "mean")
     routes = tuple(Route(r, s, n) for r, s, n in inp.routes_through(segment))

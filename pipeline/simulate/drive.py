@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from pipeline.constructs.drive import DriverPlan, PlannedTrip
+from pipeline.constructs.driver import DriverPlan, PlannedTrip
 from pipeline.progress import track
 from pipeline.sumo import ModeController, Simulation, add_phev_type, read_step
 

@@ -16,7 +16,7 @@ from collections.abc import Callable, Mapping, Sequence
 from datetime import datetime, timezone
 
 
-from pipeline.constructs.drive import DriverPlan, HabitualRoute, PlannedTrip
+from pipeline.constructs.driver import DriverPlan, HabitualRoute, PlannedTrip
 from pipeline.errors import KerbError
 from pipeline.geometry import GEOD
 

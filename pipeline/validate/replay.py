@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline.constructs.drive import PlannedTrip
+from pipeline.constructs.driver import PlannedTrip
 from pipeline.errors import KerbError
 from pipeline.simulate.drive import Battery, drive_trip
 from pipeline.sumo import Simulation, SumoOptions, add_phev_type, write_edgedata_additional

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.constructs.ingest import FileResult
+from pipeline.constructs.trace import FileResult
 from pipeline.errors import KerbError
 from pipeline.ingest.can.read import Decoded, decode_frames, failure_rows, load_dbc, read_frames
 from pipeline.ingest.files import quarantine

@@ -17,7 +17,7 @@ from collections.abc import Iterator
 import numpy as np
 import pandas as pd
 
-from pipeline.constructs.ingest import RawChunk
+from pipeline.constructs.trace import RawChunk
 from pipeline.errors import InputFileError
 from pipeline.ingest.textio import CHUNK_ROWS, OVERLONG, Source, bad_line_reason, head_bytes, source_name
 from pipeline.ingest.xmlio import xml_events

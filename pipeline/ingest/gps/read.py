@@ -1,6 +1,6 @@
 """GPS readers: CSV, GPX, Parquet, SUMO FCD XML and the VED CSV layout, auto-detected.
 
-Every reader yields :class:`~pipeline.constructs.ingest.RawChunk` objects of bounded size,
+Every reader yields :class:`~pipeline.constructs.trace.RawChunk` objects of bounded size,
 so a big file streams through; validation happens afterwards in one place
 (:mod:`pipeline.ingest.gps.fixes`). Readers accept a path or a binary file object.
 """
@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline.constructs.ingest import RawChunk
+from pipeline.constructs.trace import RawChunk
 from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest import textio
 from pipeline.ingest.textio import (CHUNK_ROWS, OVERLONG, Source, bad_line_reason, check_header_width, head_bytes,

@@ -9,7 +9,7 @@ import duckdb
 import numpy as np
 import pandas as pd
 
-from pipeline.constructs.ingest import FileResult, RawChunk
+from pipeline.constructs.trace import FileResult, RawChunk
 from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest.files import quarantine
 from pipeline.ingest.gps.read import FORMATS, read_gps

@@ -17,7 +17,7 @@ from collections.abc import Iterator
 import numpy as np
 import pandas as pd
 
-from pipeline.constructs.ingest import RawChunk
+from pipeline.constructs.trace import RawChunk
 from pipeline.errors import InputFileError
 from pipeline.ingest.textio import CHUNK_ROWS, Source, chunked, csv_with_header, norm_name, source_name
 

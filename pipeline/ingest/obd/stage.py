@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline.constructs.ingest import FileResult
+from pipeline.constructs.trace import FileResult
 from pipeline.errors import KerbError
 from pipeline.ingest.files import quarantine
 from pipeline.ingest.obd.read import OBD_MAX_GAP_S, PidTable, parse_bytes, decode_response, load_pid_table, \

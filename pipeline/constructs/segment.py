@@ -1,4 +1,4 @@
-"""Value type of the network stage: a network computed from an OSM file, not yet stored."""
+"""Segments of the road network as computed from an OSM file (with successors and SUMO mapping), not yet stored."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Value types of the planner: one optimisation instance and its solution.
+"""A schedule and what it is solved from: one optimisation instance, its solution, the schedule table.
 
 An :class:`Instance` is what ``kerb solve`` reads from JSON and what ``kerb plan`` builds from
 the tables for one origin segment and hour. A :class:`Solution` is what every solver (the exact

@@ -1,4 +1,4 @@
-"""Value types of the ingest stage: a chunk of raw rows, and what one file yielded."""
+"""A trace as read from a file: chunks of raw rows before validation, and what one file yielded."""
 
 from __future__ import annotations
 

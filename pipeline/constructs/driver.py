@@ -1,4 +1,4 @@
-"""Value types of the drive-history simulator: the driver, its habitual routes, its trips."""
+"""The driver (of the drive-history simulator): its habitual routes, its plan, its trips."""
 
 from __future__ import annotations
 
