@@ -28,6 +28,7 @@ import os
 import zlib
 from datetime import datetime, timedelta, timezone
 
+from pipeline.keys import key_id
 from pipeline.safeio import UnsafePathError, open_regular, read_small, write_atomic
 
 try:  # inside kerb the CLI turns this into one error line; on the car it is a plain Exception
@@ -96,8 +97,6 @@ def build(fields: dict, body: bytes, signing_key=None, valid_days: float = 30.0,
     valid_days : float
         Expiry = creation + this many days.
     """
-    from pipeline.keys import key_id
-
     if not (isinstance(valid_days, (int, float)) and math.isfinite(valid_days) and 0 < valid_days <= 3660):
         raise ScheduleFileError(f"valid_days must be in (0, 3660], got {valid_days!r}")
     if len(body) > MAX_UNCOMPRESSED_BYTES:
@@ -161,9 +160,8 @@ def _check_fields(h: dict, where) -> None:
 
 
 def _verify(h: dict, path, public_key) -> None:
+    # cryptography: only signing and verifying need it
     from cryptography.exceptions import InvalidSignature
-
-    from pipeline.keys import key_id
 
     sig = h.get("signature")
     if sig is None or h["key_id"] is None:

@@ -20,6 +20,8 @@ import time
 from collections.abc import Callable, Iterable
 from contextlib import contextmanager
 
+import numpy as np
+
 from pipeline.errors import KerbError
 from pipeline.progress import track
 
@@ -42,6 +44,7 @@ def local_cluster(workers: int, fork: bool = False):
         a spawned one re-imports numpy, pandas and numba first (~2 s a worker on a busy
         machine). Workers must never touch this process's DuckDB connection.
     """
+    # dask: start-up time; only runs with workers need it
     import dask
     from dask.distributed import LocalCluster
 
@@ -68,6 +71,7 @@ def client_for(workers: int, scheduler: str | None, fork: bool = False):
     if scheduler is None and workers <= 1:
         yield None
         return
+    # dask: start-up time; only runs with workers need it
     from dask.distributed import Client
 
     cluster = None
@@ -156,6 +160,7 @@ class SharedCluster:
         if addr is None:
             return None
         if self._client is None:
+            # dask: start-up time; only runs with workers need it
             from dask.distributed import Client
 
             try:
@@ -176,6 +181,7 @@ class SharedCluster:
 
 def to_wire(table) -> bytes:
     """An Arrow table as IPC stream bytes (for shipping to / from workers)."""
+    # pyarrow: start-up time; only its file formats need it
     import pyarrow as pa
 
     sink = pa.BufferOutputStream()
@@ -190,7 +196,7 @@ def from_wire(data: bytes):
     Buffers that arrive through Dask's serialisation can sit at odd offsets; Arrow's scan
     (used by DuckDB to read a registered table) then warns about every one.
     """
-    import numpy as np
+    # pyarrow: start-up time; only its file formats need it
     import pyarrow as pa
 
     buf = pa.allocate_buffer(len(data))

@@ -29,6 +29,7 @@ class KeyError_(UnsafePathError):
 
 def key_id(public_key) -> str:
     """16 hex digits naming an Ed25519 public key."""
+    # cryptography: only signing and verifying need it
     from cryptography.hazmat.primitives import serialization
 
     raw = public_key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
@@ -43,6 +44,7 @@ def init_keys(out_dir) -> dict:
     dict
         ``private_key`` and ``public_key`` paths and the ``key_id`` (never the key itself).
     """
+    # cryptography: only signing and verifying need it
     from cryptography.hazmat.primitives import serialization
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
@@ -79,6 +81,7 @@ def init_keys(out_dir) -> dict:
 
 def load_private_key(path):
     """The Ed25519 signing key in ``path`` (refused when group/others may read it)."""
+    # cryptography: only signing and verifying need it
     from cryptography.hazmat.primitives import serialization
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
@@ -99,6 +102,7 @@ def load_private_key(path):
 
 def load_public_key(path):
     """The Ed25519 public key in ``path`` (PEM SubjectPublicKeyInfo)."""
+    # cryptography: only signing and verifying need it
     from cryptography.hazmat.primitives import serialization
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 

@@ -9,8 +9,8 @@ earlier stage that imports a later stage's module is an arrow against the flow. 
 seven stages (``db``, ``errors``, ``geometry``, ``constructs``, ``sumo``, ``simulate``, ``nightly``,
 ``car`` ...) are not ranked, except that the shared core (``CORE``) must not import any stage.
 
-An import inside a function counts as *explained* when a ``#`` comment stands on its line or on the
-line just above it (the reason: start-up time, an optional dependency, a child process ...).
+An import inside a function counts as *explained* when a ``#`` comment stands on its line or just
+above the block of imports it belongs to (the reason: start-up time, an optional dependency ...).
 """
 
 from __future__ import annotations
@@ -63,9 +63,13 @@ def _resolve(node: ast.ImportFrom, src: str, is_pkg: bool) -> str:
 
 
 def _commented(lines: list[str], lineno: int) -> bool:
-    here = lines[lineno - 1]
-    above = lines[lineno - 2].strip() if lineno >= 2 else ""
-    return "#" in here or above.startswith("#")
+    """A ``#`` comment on the import's line, or above the block of imports it stands in."""
+    if "#" in lines[lineno - 1]:
+        return True
+    k = lineno - 2
+    while k >= 0 and lines[k].strip().startswith(("import ", "from ")):
+        k -= 1
+    return k >= 0 and lines[k].strip().startswith("#")
 
 
 def imports(mods: dict[str, Path], package: str = "pipeline") -> list[Import]:

@@ -12,6 +12,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import duckdb
+import pandas as pd
 
 
 def is_ingested(con: duckdb.DuckDBPyConnection, sha256: str, kind: str) -> bool:
@@ -77,7 +78,6 @@ def quarantine(con: duckdb.DuckDBPyConnection, source_path, rows: list[tuple[int
     """
     if not rows:
         return 0
-    import pandas as pd
 
     df = pd.DataFrame(
         {

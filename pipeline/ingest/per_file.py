@@ -17,7 +17,7 @@ from pipeline.db import stage_run
 from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest.files import is_ingested, record_file
 from pipeline.progress import step
-from pipeline.safeio import file_sha256
+from pipeline.safeio import check_id, file_sha256
 
 #: DuckDB memory cap while ingesting (env KERB_INGEST_MEMORY_LIMIT); bigger files spill to disk.
 INGEST_MEMORY_LIMIT = "1GB"
@@ -66,8 +66,6 @@ def ingest_files(con, paths, kind: str, load: Loader, params: dict | None = None
         ``rows_bad``, the sums of every numeric ``extra`` entry, ``per_file``.
     """
     if vehicle_id is not None:
-        from pipeline.safeio import check_id
-
         check_id(vehicle_id, "--vehicle")
     out = {"files": 0, "files_ingested": 0, "files_skipped_as_already_ingested": 0,
            "rows_ok": 0, "rows_bad": 0}

@@ -18,6 +18,7 @@ import shapely
 
 from pipeline.errors import KerbError
 from pipeline.geometry import to_metric
+from pipeline.match.candidates import Grid
 
 
 @dataclass
@@ -167,8 +168,6 @@ class MatchNetwork:
     def grid(self):
         """Spatial index of the candidate search (:class:`~pipeline.match.candidates.Grid`)."""
         if self._grid is None:
-            from pipeline.match.candidates import Grid
-
             self._grid = Grid(self.xy, self.geom_ptr)
         return self._grid
 

@@ -16,9 +16,12 @@ same road.
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from pipeline.errors import InputFileError
 
 
 def _weights(ids: Iterable[str], lengths: Mapping[str, float], fractions=None) -> dict[str, float]:
@@ -130,10 +133,6 @@ def summarize(per: list[dict]) -> dict:
 
 
 def _truth_frame(path) -> pd.DataFrame:
-    from pathlib import Path
-
-    from pipeline.errors import InputFileError
-
     p = Path(path)
     if p.is_dir():
         cand = [p / "segments.parquet", p / "truth" / "segments.parquet"]

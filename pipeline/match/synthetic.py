@@ -34,6 +34,7 @@ def random_route(net: MatchNetwork, rng: np.random.Generator, length_m: float) -
     Shortest routes between random places look like real trips (no random-walk zig-zags,
     no turning around at every dead end). The distance is straight-line from the origin.
     """
+    # scipy: start-up time; only this computation needs it
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import dijkstra
 

@@ -17,10 +17,11 @@ import math
 from collections.abc import Sequence
 
 from pipeline.constructs.route import DrivenTrip
+from pipeline.errors import KerbError
 from pipeline.mine.markov import MarkovModel, count_transitions, storage_bytes
 from pipeline.mine.predict import markov_model_predict, route_model_predict
 from pipeline.mine.probability import END, RouteIndex
-from pipeline.mine.routes import DEFAULT_CAPACITY, build_store
+from pipeline.mine.routes import DEFAULT_CAPACITY, build_store, driven_trips
 
 #: Probabilities are clipped to [EPS, 1 - EPS] for the log-loss.
 EPS = 1e-4
@@ -133,9 +134,6 @@ def evaluate_models(trips: Sequence[DrivenTrip], train_sizes: Sequence[int] | No
 def evaluate_vehicle(con, vehicle: str, capacity: int = DEFAULT_CAPACITY, order: int = 1,
                      test_share: float = 0.25) -> dict:
     """:func:`evaluate_models` on ``vehicle``'s matched trips (oldest first)."""
-    from pipeline.errors import KerbError
-    from pipeline.mine.routes import driven_trips
-
     trips = list(driven_trips(con, vehicle))
     try:
         return evaluate_models(trips, capacity=capacity, order=order, test_share=test_share)

@@ -31,9 +31,11 @@ import duckdb
 import numpy as np
 import pandas as pd
 
-from pipeline.db import insert_frame
+from pipeline.db import insert_frame, table_exists
 from pipeline.errors import KerbError
 from pipeline.mine.energy import DEFAULT_MIN_FRACTION, MAX_GAP_S
+from pipeline.sumo.phev import PHEV_ICE_CLASS
+from pipeline.sumo.sim import sumo_binary, sumo_home
 
 #: Output columns of ``emissionsDrivingCycle`` (its fixed order, rates in mg/s).
 _CYCLE_COLS = ("time", "speed", "accel", "slope", "co", "co2", "hc", "pmx", "nox", "fuel", "electricity")
@@ -48,9 +50,6 @@ COLUMNS = ["vehicle_id", "segment_id", "n", "fuel_ml", "nox_mg", "nox_mg_max", "
 def emission_rates(speed_ms: np.ndarray, accel_ms2: np.ndarray, emission_class: str | None = None) -> pd.DataFrame:
     """NOx and fuel (mg/s) of the HBEFA4 PHEV petrol class at each (speed, acceleration) sample,
     computed by SUMO's ``emissionsDrivingCycle``."""
-    from pipeline.sumo.phev import PHEV_ICE_CLASS
-    from pipeline.sumo.sim import sumo_binary, sumo_home
-
     n = len(speed_ms)
     if n == 0:
         return pd.DataFrame({"nox": np.zeros(0), "fuel": np.zeros(0)})
@@ -181,8 +180,6 @@ def segment_exhaust(con: duckdb.DuckDBPyConnection, vehicle: str, min_fraction: 
 
 def exhaust_of(con: duckdb.DuckDBPyConnection, vehicle: str) -> dict[str, float]:
     """NOx (mg) per petrol traversal of every segment with a row, for the planner's weight."""
-    from pipeline.db import table_exists
-
     if not table_exists(con, "segment_exhaust"):
         return {}
     return {s: float(v) for s, v in con.execute(

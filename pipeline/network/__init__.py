@@ -17,6 +17,8 @@ edges, ids, successors), ``sumo_build`` (netconvert + mapping), ``sumo_lookup`` 
 mapping), ``store`` (tables in and out), ``stage`` (the stage: build_network), ``check`` (mapping quality).
 """
 
+import importlib
+
 # Names are resolved lazily (PEP 562) so that ``import pipeline.network.osm`` (used by the CLI to
 # reject bad arguments at once) does not pay for pandas, osmnx and sumolib.
 _EXPORTS = {
@@ -33,8 +35,6 @@ __all__ = sorted(_EXPORTS)
 
 def __getattr__(name: str):
     if name in _EXPORTS:
-        import importlib
-
         value = getattr(importlib.import_module(f"pipeline.network.{_EXPORTS[name]}"), name)
         globals()[name] = value
         return value

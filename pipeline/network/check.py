@@ -18,10 +18,13 @@ import numpy as np
 import shapely
 
 from pipeline.geometry import GEOD
+from pipeline.network.store import segment_graph
+from pipeline.network.sumo_lookup import SumoPositionMapper, load_sumo_net, sumo_route_for_segments
 
 
 def _passenger_point(net, edge_id: str, pos_m: float):
     """Lon/lat at lane position ``pos_m`` (lane-length metres) on the edge's first passenger lane."""
+    # sumolib: start-up time; only the SUMO steps read nets with it
     from sumolib.geomhelper import positionAtShapeOffset
 
     lane = next(ln for ln in net.getEdge(edge_id).getLanes() if ln.allows("passenger"))
@@ -42,8 +45,6 @@ def position_roundtrip(con: duckdb.DuckDBPyConnection, samples: int = 300, seed:
     dict
         ``n, same_segment`` (share mapped back to the row's segment), ``median_m, p90_m, p95_m, max_m``.
     """
-    from pipeline.network.sumo_lookup import SumoPositionMapper, load_sumo_net
-
     net = load_sumo_net(con)
     mapper = SumoPositionMapper(con)
     geod = GEOD
@@ -94,9 +95,6 @@ def route_connectivity(con: duckdb.DuckDBPyConnection, walks: int = 100, steps: 
         ``length_ratio`` (median SUMO route length / segment walk length; below 1 because SUMO
         edges stop where junction areas begin, above ~1.2 would mean detours).
     """
-    from pipeline.network.store import segment_graph
-    from pipeline.network.sumo_lookup import load_sumo_net, sumo_route_for_segments
-
     g = segment_graph(con)
     net = load_sumo_net(con)
     per_seg: dict[str, list[str]] = {}

@@ -162,6 +162,7 @@ def convert_osm(path: Path, workdir: Path, drive_xml: bool = False) -> OsmExtrac
         When libosmium cannot read the file (truncated PBF, text that is not OSM XML, ...) or
         the file holds no drivable road.
     """
+    # osmium: only the OSM readers need it
     import osmium
     from osmium.osm import mutable
 
@@ -270,6 +271,7 @@ def copy_osm(src, dst, keep=None) -> Path:
     Used to make edited copies of real extracts (one way deleted, roads removed) and to convert
     between formats.
     """
+    # osmium: only the OSM readers need it
     import osmium
 
     with osmium.SimpleWriter(str(dst), overwrite=True) as w:

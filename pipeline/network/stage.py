@@ -22,6 +22,7 @@ from pipeline.network.edges import edges_from_graph
 from pipeline.network.fastgraph import drive_edges
 from pipeline.network.segments import segment_edges
 from pipeline.network.store import db_file, network_info, write_network
+from pipeline.network.sumo_build import build_sumo_net, map_segments_to_sumo
 from pipeline.progress import step
 
 
@@ -31,6 +32,7 @@ SUMO_NET_NAME = "net.net.xml"
 
 def _osmnx_graph(drive_xml: Path, source: Path):
     """The drivable directed graph (oneways respected, twins for two-way roads, simplified)."""
+    # osmnx: ~1 s to import; only the network build needs it
     import osmnx as ox
 
     try:
@@ -99,9 +101,8 @@ def prepare_network(osm_path, max_segment_m: float = 100.0, build_sumo: bool = T
         seg, succ, crs, graph_len, osmnx_len = segment_edges(E, max_m, ex.way_tags)
         mapping = net_tmp = None
         if build_sumo:
+            # sumolib: start-up time; only the SUMO steps read nets with it
             import sumolib
-
-            from pipeline.network.sumo_build import build_sumo_net, map_segments_to_sumo
 
             step("building the SUMO net (netconvert)")
             net_tmp = build_sumo_net(ex.full_xml, tmpd / SUMO_NET_NAME)

@@ -10,6 +10,7 @@ from pathlib import Path
 import duckdb
 import networkx as nx
 import pandas as pd
+import shapely
 
 from pipeline.db import db_files, table_exists
 from pipeline.errors import KerbError
@@ -138,8 +139,8 @@ def segments_frame(con: duckdb.DuckDBPyConnection):
     geopandas.GeoDataFrame
         Indexed 0..n-1 in ``segment_id`` order, geometry decoded from WKB.
     """
+    # geopandas: start-up time; only the spatial joins need it
     import geopandas as gpd
-    import shapely
 
     require_network(con)
     df = con.execute("SELECT * FROM segments ORDER BY segment_id").df()

@@ -35,6 +35,7 @@ from shapely.geometry import LineString
 from pipeline.errors import KerbError
 from pipeline.geometry import to_metric
 from pipeline.progress import step
+from pipeline.sumo import sumo_binary
 
 #: netconvert options: a realistic urban net where pedestrians can walk (sidewalks, crossings).
 NETCONVERT_OPTIONS = [
@@ -78,9 +79,8 @@ def build_sumo_net(osm_xml: Path, out_path: Path) -> Path:
     KerbError
         When netconvert fails (its first error line is reported).
     """
+    # pyproj: start-up time; only this projection needs it
     import pyproj
-
-    from pipeline.sumo import sumo_binary
 
     out_path.parent.mkdir(parents=True, exist_ok=True)
     cmd = [str(sumo_binary("netconvert")), "--osm-files", str(osm_xml), "-o", str(out_path), *NETCONVERT_OPTIONS]

@@ -37,6 +37,7 @@ def sumo_net_path(con: duckdb.DuckDBPyConnection) -> Path:
 
 @functools.lru_cache(maxsize=2)
 def _read_net(path: str, mtime: float):
+    # sumolib: start-up time; only the SUMO steps read nets with it
     import sumolib
 
     return sumolib.net.readNet(path, withInternal=False)

@@ -56,6 +56,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.errors import KerbError
+from pipeline.network.osm import MIN_SEGMENT_M
+from pipeline.safeio import UnsafePathError, check_id, read_small
 
 #: Input kinds a vehicle inbox may hold, in ingest order (CAN after GPS: trips come from GPS).
 KINDS = ("gps", "can", "obd")
@@ -214,7 +216,6 @@ def _vehicle(cfg_path: Path, t, i: int) -> VehicleInbox:
     vid = r.get("id", str).strip()
     if not vid:
         raise r._err("id", "must not be empty")
-    from pipeline.safeio import UnsafePathError, check_id
 
     try:
         check_id(vid, "id")
@@ -255,8 +256,6 @@ def load_config(path: str | os.PathLike) -> NightlyConfig:
         Missing file, TOML syntax error, or a key that is missing, of the wrong type, out of
         range, or pointing at a file/folder that does not exist (the message names the key).
     """
-    from pipeline.safeio import read_small
-
     cfg_path = Path(path)
     if not os.path.lexists(cfg_path):
         raise KerbError(f"{cfg_path}: config file not found (copy kerb.example.toml to start)")
@@ -273,7 +272,6 @@ def load_config(path: str | os.PathLike) -> NightlyConfig:
     net.unknown({"osm", "max_segment_m", "build_sumo"})
     osm = net.path("osm")
     max_seg = net.number("max_segment_m", default=100.0, positive=True)
-    from pipeline.network.osm import MIN_SEGMENT_M
 
     if max_seg < MIN_SEGMENT_M:
         raise net._err("max_segment_m", f"must be at least {MIN_SEGMENT_M:g} m, got {max_seg:g}")

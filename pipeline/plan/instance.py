@@ -15,6 +15,7 @@ from typing import Any
 
 from pipeline.constructs.schedule import PROBLEMS, FleetGroup, Instance, Route, SegmentData
 from pipeline.errors import KerbError
+from pipeline.safeio import read_small
 
 #: Largest magnitude accepted for any number (energies, counts, pedestrians, caps): beyond it
 #: products in the LP overflow to inf and the solver's "optimal" means nothing.
@@ -191,8 +192,6 @@ def _bounded_int(s: str) -> int:
 
 def load_instance(path: str | Path) -> Instance:
     """Read an instance file; every failure is a :class:`KerbError` naming the file (and field)."""
-    from pipeline.safeio import read_small
-
     p = Path(path)
     if not os.path.lexists(p):
         raise KerbError(f"{p}: no such file")

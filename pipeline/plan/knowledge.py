@@ -26,9 +26,14 @@ import numpy as np
 import pandas as pd
 
 from pipeline.carfile import HOURS
+from pipeline.constructs.route import DrivenTrip
 from pipeline.errors import KerbError
 from pipeline.mine import energy as energy_mod
+from pipeline.mine.allowance import realisation_allowance
+from pipeline.mine.exhaust import exhaust_from_trips, exhaust_of
+from pipeline.mine.markov import MarkovModel, count_transitions
 from pipeline.mine.probability import RouteIndex
+from pipeline.mine.routes import build_store, driven_trips
 
 
 @dataclass
@@ -173,8 +178,6 @@ def whole_trips(pieces) -> list:
     """The matched pieces of each trip joined in time order (consecutive repeats collapsed), one
     :class:`pipeline.constructs.route.DrivenTrip` per trip, oldest first: what the car drives
     between ignition and stop, whatever gaps the matcher found."""
-    from pipeline.constructs.route import DrivenTrip
-
     by: dict[str, list] = {}
     for p in pieces:
         by.setdefault(p.trip_id, []).append(p)
@@ -188,8 +191,6 @@ def whole_trips(pieces) -> list:
 
 def trip_routes(pieces) -> list[tuple[str, tuple[str, ...], float]]:
     """Route store rows of :func:`whole_trips` (the policy's trie)."""
-    from pipeline.mine.routes import build_store
-
     return [(str(r), tuple(s), float(c)) for r, s, c in build_store(whole_trips(pieces)).as_tuples() if c > 0]
 
 
@@ -216,8 +217,6 @@ def build(con, vehicle: str, routes, energy: pd.DataFrame, allowance=None, marko
 def from_tables(con, vehicle: str, with_allowance: bool = True) -> PlanKnowledge:
     """Knowledge from all of ``vehicle``'s trips as mined (``routes``, ``segment_energy``,
     first-order ``transitions``); the allowance from all its matched traversals."""
-    from pipeline.mine.markov import MarkovModel
-
     rows = con.execute("SELECT route_id, segments, count FROM routes WHERE vehicle_id = ? AND count > 0 "
                        "ORDER BY route_id", [vehicle]).fetchall()
     if not rows:
@@ -229,13 +228,9 @@ def from_tables(con, vehicle: str, with_allowance: bool = True) -> PlanKnowledge
     markov = MarkovModel({((), a, b): int(n) for a, b, n in trans}, order=1) if trans else None
     allowance = None
     if with_allowance:
-        from pipeline.mine.allowance import realisation_allowance
-
         ids = {t for (t,) in con.execute("SELECT DISTINCT trip_id FROM matched_segments WHERE vehicle_id = ?",
                                          [vehicle]).fetchall()}
         allowance = realisation_allowance(con, vehicle, ids) if ids else None
-    from pipeline.mine.exhaust import exhaust_of
-    from pipeline.mine.routes import driven_trips
 
     k = build(con, vehicle, rows, en, allowance, markov, exhaust_of(con, vehicle))
     k.trip_routes = trip_routes(driven_trips(con, vehicle)) or None
@@ -245,10 +240,6 @@ def from_tables(con, vehicle: str, with_allowance: bool = True) -> PlanKnowledge
 def from_trips(con, vehicle: str, train) -> PlanKnowledge:
     """Knowledge from a subset of trips (validation's training pieces): the route store, ē_s,
     the allowance and the Markov model rebuilt from them with the mining stage's own functions."""
-    from pipeline.mine.markov import MarkovModel, count_transitions
-    from pipeline.mine.routes import build_store
-    from pipeline.mine.allowance import realisation_allowance
-
     train = list(train)
     store = build_store(train)
     routes = store.as_tuples()
@@ -268,7 +259,6 @@ def from_trips(con, vehicle: str, train) -> PlanKnowledge:
     if en.empty:
         raise KerbError(f"vehicle {vehicle!r}: no electric traversals in the training trips (ē_s unknown)")
     markov = MarkovModel(count_transitions((p.segments for p in train), 1), 1)
-    from pipeline.mine.exhaust import exhaust_from_trips
 
     k = build(con, vehicle, routes, en, realisation_allowance(con, vehicle, train_ids), markov,
               exhaust_from_trips(con, vehicle, train_ids))

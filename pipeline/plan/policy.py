@@ -26,7 +26,9 @@ holds exactly these numbers and the car's x equals the planner's.
 
 from __future__ import annotations
 
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+import multiprocessing as mp
 
 import numpy as np
 
@@ -197,6 +199,7 @@ def markov_thresholds(succ: dict[str, dict[str, float]], segs: list[str], cost: 
     ndarray (H, M)
         Thresholds (kWh); inf where even the top of the grid leaves G steeper than w/c.
     """
+    # scipy: start-up time; only this computation needs it
     import scipy.sparse as sp
 
     m = len(segs)
@@ -327,9 +330,6 @@ def _trie_thresholds(trie: Trie, prob: np.ndarray, cost: np.ndarray, W: np.ndarr
         keys.setdefault(W[h].tobytes(), []).append(h)
     distinct = [hs[0] for hs in keys.values()]
     if workers > 1 and len(distinct) > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
         chunks = [distinct[i::workers] for i in range(workers)]
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as ex:
             parts = list(ex.map(_solve_hours, [(trie.parent, prob, cost, W[ch]) for ch in chunks]))

@@ -24,6 +24,7 @@ def new_highs():
     """A quiet ``highspy.Highs`` (the first construction prints a banner to fd 1: hide it,
     or it would corrupt ``--json`` output)."""
     global _BANNER_DONE
+    # highspy: only LP solves need it
     import highspy
 
     if not _BANNER_DONE:
@@ -51,6 +52,7 @@ class SparseLP:
 
     def __init__(self, cost: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                  rows: Sequence[tuple[np.ndarray, np.ndarray]], row_lo: np.ndarray, row_hi: np.ndarray):
+        # highspy: only LP solves need it
         import highspy
 
         self._hs = highspy

@@ -17,13 +17,15 @@ import json
 import time
 
 import numpy as np
+import pandas as pd
 
-from pipeline.constructs.schedule import PROBLEMS, ScheduleTable
+from pipeline.constructs.schedule import PROBLEMS, Route, ScheduleTable, SegmentData
 from pipeline.dask_pool import check_workers, client_for, map_ordered
 from pipeline.db import insert_frame, stage_run
 from pipeline.errors import KerbError
 from pipeline.plan.inputs import HOURS, PlanInputs, load_inputs
 from pipeline.plan.schedule import compute_schedule, origin_arrays, x_closed_form
+from pipeline.plan.solve import prepare, solve_prepared
 
 
 def _check_problem(problem: str) -> None:
@@ -33,8 +35,6 @@ def _check_problem(problem: str) -> None:
 
 def schedule_frame(t: ScheduleTable):
     """The ``schedules`` rows of a table as a DataFrame."""
-    import pandas as pd
-
     O = len(t.origins)
     rows = {
         "vehicle_id": [t.vehicle] * (O * HOURS), "problem": [t.problem] * (O * HOURS),
@@ -178,9 +178,6 @@ def schedule_show(con, vehicle: str, segment: str, budget: float, hour: int,
                         f"{' for ' + problem if problem else ''} (run `kerb plan` first)")
     problem, a, c, _, energy, dmiss = row
     x_now = x_closed_form(a, c, budget)
-    from pipeline.constructs.schedule import SegmentData
-    from pipeline.plan.solve import prepare, solve_prepared
-    from pipeline.constructs.schedule import Route
 
     inp = load_inputs(con, vehicle, energy or "mean")
     routes = tuple(Route(r, s, n) for r, s, n in inp.routes_through(segment))

@@ -14,6 +14,7 @@ resistance) solved so that ``V * I`` equals SUMO's power exactly (before the DBC
 from __future__ import annotations
 
 from dataclasses import dataclass
+import gzip
 from pathlib import Path
 
 import numpy as np
@@ -102,8 +103,6 @@ def write_candump(path, frames: list[tuple[float, int, bytes]], channel: str = "
     """
     text = "".join(f"({t:.6f}) {channel} {fid:03X}#{data.hex().upper()}\n" for t, fid, data in frames)
     if str(path).endswith(".gz"):
-        import gzip
-
         with open(path, "wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as f:
             f.write(text.encode())
     else:
@@ -114,6 +113,7 @@ def write_candump(path, frames: list[tuple[float, int, bytes]], channel: str = "
 
 def load_dbc():
     """The project's DBC as a cantools database."""
+    # cantools: start-up time; only DBC work needs it
     import cantools
 
     return cantools.database.load_file(str(DBC_PATH))

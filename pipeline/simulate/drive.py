@@ -91,6 +91,7 @@ def drive_trip(sim: Simulation, trip: PlannedTrip, depart_unix: float, index, ba
                zone: Callable[[str], bool], vtype: str, background: Background | None = None,
                max_s: float = 4 * 3600.0, lookahead: bool = True) -> DrivenTrip:
     """Drive one trip to its end; see the module docstring."""
+    # libsumo: loaded only where a simulation runs (one per process)
     import libsumo as t
 
     dt = sim.step_length

@@ -297,6 +297,7 @@ def chi_square(observed: Sequence[int], expected_share: Sequence[float]) -> dict
     dict
         ``chi2``, ``dof``, ``p_value`` (scipy), ``expected`` counts.
     """
+    # scipy: start-up time; only this computation needs it
     from scipy.stats import chisquare
 
     n = sum(observed)

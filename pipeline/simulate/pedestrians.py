@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.errors import KerbError
+from pipeline.ingest.density import footfall
 from pipeline.ingest.density.edgedata import edge_counts_per_hour, read_edgedata
 from pipeline.sumo import SumoOptions, run_sumo, write_edgedata_additional
 
@@ -33,6 +34,7 @@ _COUNT_ATTRS = ("sampledSeconds", "entered", "left", "departed", "arrived", "lan
 
 
 def _walk_edges(net_path: Path) -> tuple[list[str], np.ndarray]:
+    # sumolib: start-up time; only the SUMO steps read nets with it
     import sumolib
 
     net = sumolib.net.readNet(str(net_path), withInternal=False)
@@ -48,6 +50,7 @@ def _walk_edges(net_path: Path) -> tuple[list[str], np.ndarray]:
 def write_person_trips(path: Path, edges: list[str], xy: np.ndarray, n_persons: int, rng: np.random.Generator,
                        weights: np.ndarray | None = None, dist_m: tuple[float, float] = (200.0, 1200.0)) -> int:
     """Write a SUMO route file of ``n_persons`` walking ``personTrip`` s over one day."""
+    # scipy: start-up time; only this computation needs it
     from scipy.spatial import cKDTree
 
     w = weights if weights is not None else rng.lognormal(0.0, 1.0, len(edges))
@@ -102,9 +105,8 @@ def footfall_scale(net_path: Path, edgedata: Path, footfall_csv: Path, locations
     facts : dict
         Per-counter real and simulated means, counters used, counters without walkers nearby.
     """
+    # sumolib: start-up time; only the SUMO steps read nets with it
     import sumolib
-
-    from pipeline.ingest.density import footfall
 
     wide, _ = footfall.read_footfall(footfall_csv)
     locs, _ = footfall.read_locations(locations_csv)

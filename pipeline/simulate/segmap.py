@@ -50,6 +50,7 @@ class SegmentIndex:
     @classmethod
     def from_sumo_net(cls, net_path: str | Path, max_segment_m: float = 100.0) -> "SegmentIndex":
         """Pseudo-segments on a bare SUMO net: each passenger edge cut into equal pieces."""
+        # sumolib: start-up time; only the SUMO steps read nets with it
         import sumolib
 
         net = sumolib.net.readNet(str(net_path))

@@ -25,11 +25,13 @@ import pandas as pd
 import shapely
 
 from pipeline.errors import KerbError
+from pipeline.network.sumo_lookup import sumo_net_path
 from pipeline.progress import step
 from pipeline.simulate import can as canmod
 from pipeline.simulate import gps as gpsmod
 from pipeline.simulate.drive import QUIET_HIGHWAYS, drive_history
 from pipeline.simulate.driver import chi_square, distance_m, edges_near, plan_driver
+from pipeline.simulate.pedestrians import simulate_pedestrians
 from pipeline.simulate.segmap import SegmentIndex
 from pipeline.simulate.truth import observed_span, route_segments, segment_runs, write_parquet
 from pipeline.sumo import Simulation, SumoOptions
@@ -159,6 +161,7 @@ def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highw
         gmodel.no_fix_trip_share = gmodel.outlier_rate = gmodel.duplicate_rate = gmodel.dropout_rate = 0.0
         gmodel.freeze_after_s = float("inf")
 
+    # libsumo: loaded only where a simulation runs (one per process)
     import libsumo as t
 
     per_day: dict[str, dict[str, list] | None] = {}  # day -> pending fixes/frames (None once written)
@@ -275,8 +278,6 @@ def simulate_drives(cfg: DriveConfig, net_path: Path, index: SegmentIndex, highw
 
     ped = None
     if cfg.pedestrians:
-        from pipeline.simulate.pedestrians import simulate_pedestrians
-
         step(f"walking {cfg.persons_per_day} pedestrians for a day")
         ped = simulate_pedestrians(net_path, out / "pedestrians", persons_per_day=cfg.persons_per_day, seed=cfg.seed,
                                    scale=_ped_scale(cfg), footfall=_footfall(cfg))
@@ -375,8 +376,6 @@ def summarise(segs: pd.DataFrame, trips: pd.DataFrame, plan, art: pd.DataFrame) 
 
 def simulate_from_db(con, cfg: DriveConfig) -> dict:
     """:func:`simulate_drives` on the network built in the database (``kerb network build``)."""
-    from pipeline.network.sumo_lookup import sumo_net_path
-
     net = sumo_net_path(con)
     index = SegmentIndex.from_db(con)
     if not index.edges():

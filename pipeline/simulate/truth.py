@@ -20,9 +20,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import shapely
+
+from pipeline.simulate.gps import QUARANTINED_KINDS
 
 
 def _utc(t: np.ndarray) -> pd.Series:
@@ -217,8 +221,6 @@ def _shares(runs: pd.DataFrame, run: np.ndarray, track: _Track | None, lengths: 
 
 def observed_span(fixes: pd.DataFrame) -> tuple[float, float] | None:
     """First and last time (epoch s) of the fixes ingest keeps (none of the quarantined kinds)."""
-    from pipeline.simulate.gps import QUARANTINED_KINDS
-
     ok = fixes[~fixes["artefact"].isin(list(QUARANTINED_KINDS))]
     if ok.empty:
         return None
@@ -332,8 +334,6 @@ def compare_quarantine(out_dir, quarantined) -> dict:
         ``expected`` and ``quarantined`` counts, ``exact`` (same file/row set), ``reasons_ok``
         (each reason starts with the expected prefix), ``unexpected`` and ``missed`` rows.
     """
-    from pathlib import Path
-
     art = pd.read_parquet(Path(out_dir) / "truth" / "gps_artefacts.parquet")
     want = art[art["expect_quarantine"]]
     exp = {(Path(f).name, int(r)): p for f, r, p in want[["gps_file", "row_number", "reason_prefix"]].itertuples(index=False)}

@@ -27,6 +27,7 @@ def add_phev_type(type_id: str = "kerb_phev", ev: bool = True, length_m: float =
     str
         The type id.
     """
+    # libsumo: loaded only where a simulation runs (one per process)
     import libsumo as t
 
     if type_id not in t.vehicletype.getIDList():
@@ -63,6 +64,7 @@ def read_step(veh_id: str, step_length: float) -> StepReading:
     SUMO reports electricity in Wh/s and exhaust/fuel in mg/s; they are multiplied by the step
     length so that sums over steps are amounts.
     """
+    # libsumo: loaded only where a simulation runs (one per process)
     import libsumo as t
 
     v = t.vehicle
@@ -127,6 +129,7 @@ class ModeController:
 
     def _edge_length(self, edge: str) -> float:
         if edge not in self._lengths:
+            # libsumo: loaded only where a simulation runs (one per process)
             import libsumo as t
 
             self._lengths[edge] = t.lane.getLength(f"{edge}_0")
@@ -167,6 +170,7 @@ class ModeController:
             ahead = self.reachable(reading.route_index, reading.edge, reading.lane_pos, reach)
         ev = any(self.mode_of(s, reading) for s in ahead)
         if ev != self._current:
+            # libsumo: loaded only where a simulation runs (one per process)
             import libsumo as t
 
             t.vehicle.setEmissionClass(self.veh_id, PHEV_EV_CLASS if ev else PHEV_ICE_CLASS)

@@ -187,6 +187,7 @@ class Simulation:
         """Start libsumo (one simulation per process)."""
         if _open:
             raise KerbError("a SUMO simulation is already running in this process (libsumo allows one)")
+        # libsumo: loaded only where a simulation runs (one per process)
         import libsumo
 
         try:
@@ -274,6 +275,7 @@ def switch_off_long_signal_cycles(max_cycle_s: float = 150.0) -> list[str]:
     list of str
         Ids of the signals switched off.
     """
+    # libsumo: loaded only where a simulation runs (one per process)
     import libsumo as t
 
     off = []

@@ -31,9 +31,12 @@ two metrics, it is not a rung of this one).
 
 from __future__ import annotations
 
+import html
+
 import numpy as np
 import pandas as pd
 
+from pipeline.plan.knowledge import WEIGHTS
 from pipeline.validate import hindsight as hs
 from pipeline.validate.metrics import hindsight_share
 
@@ -100,8 +103,6 @@ def breakdown(summary: pd.DataFrame, seg: pd.DataFrame, knowledge, budget_kwh: f
         Per strategy: trips, median share, mean of each part (means add up: mean share + Σ mean
         parts = 1), median density_model.
     """
-    from pipeline.plan.knowledge import WEIGHTS
-
     rows = []
     ref = summary[summary["strategy"] == "none_opt"].set_index("trip_id")
     walk = hindsight_share(summary, "none_opt", column="exposure_nox_sumo")[1]
@@ -160,9 +161,11 @@ _PART_LABELS = {"energy_realisation": "energy realisation", "what_is_avoided": "
 def figure(table: list[dict], path) -> object:
     """Stacked bars per strategy: mean share of the bound captured and the mean parts (they add
     up to 100 %)."""
+    # matplotlib: start-up time; only the figures need it
     import matplotlib
 
     matplotlib.use("Agg")
+    # matplotlib: start-up time; only the figures need it
     import matplotlib.pyplot as plt
 
     names = [r["strategy"] for r in table]
@@ -189,8 +192,6 @@ def figure(table: list[dict], path) -> object:
 
 def report_html(out: dict) -> str:
     """The report's table of the split (empty without a bound)."""
-    import html
-
     table = out.get("breakdown") or []
     if not table:
         return ""

@@ -7,6 +7,7 @@ SOC is drawn for the 4.4 kWh battery starting full, as in the paper's figures (t
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import matplotlib
@@ -16,6 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from pipeline.safeio import write_atomic
 from pipeline.validate.strategies import STRATEGIES  # noqa: E402
 
 _COLOURS = {"none_opt": "#7f7f7f", "average": "#1f77b4", "max": "#ff7f0e", "robust": "#2ca02c",
@@ -24,10 +26,6 @@ _COLOURS = {"none_opt": "#7f7f7f", "average": "#1f77b4", "max": "#ff7f0e", "robu
 
 
 def _save(fig, path: Path) -> Path:
-    import io
-
-    from pipeline.safeio import write_atomic
-
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, dpi=90, format="png")
@@ -161,6 +159,7 @@ def static_map(lines: list[tuple[np.ndarray, float]], dens: list[tuple[np.ndarra
                path: Path, title: str) -> Path:
     """The map as a PNG (fallback and screenshot): the road network in light grey, pedestrian
     density as blue width, the segments driven coloured by EV fraction."""
+    # matplotlib: start-up time; only the figures need it
     from matplotlib.collections import LineCollection
 
     fig, ax = plt.subplots(figsize=(8, 6.5))

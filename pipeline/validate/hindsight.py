@@ -39,6 +39,8 @@ import numpy as np
 import pandas as pd
 
 from pipeline.plan.knapsack import solve_knapsack
+from pipeline.validate.metrics import run_summary, segment_table
+from pipeline.validate.replay import Run, base_segment
 
 #: The bound's row, and the three runs per trip it needs (driven in this order).
 BOUND = "hindsight"
@@ -80,8 +82,6 @@ def pieces(run, density_of, k: int = PIECES) -> pd.DataFrame:
     the trip's hour). Each quantity is accumulated along the distance driven into the traversal
     and read at the fractions 0, 1/k, …, 1 (linear between steps), so every traversal has all
     ``k`` pieces whatever its number of steps, and they add up to its totals."""
-    from pipeline.validate.replay import base_segment
-
     st = run.steps
     cols = ["segment_id", "seq", "piece", "length_m", "elec_kwh", "nox_mg", "exposure_nox_density"]
     if st is None or st.empty:
@@ -255,8 +255,6 @@ class HindsightRuns:
         return 0.0 if b is None else b.x_of(seg, max(prefix.count(seg) - 1, 0))
 
     def on_run(self, run) -> None:
-        from pipeline.validate.metrics import segment_table
-
         if run.strategy not in (EV_RUN, PETROL_RUN):
             return
         self.runs[(run.trip_id, run.strategy)] = run
@@ -273,9 +271,6 @@ def bound_rows(runs: list, segs: list[pd.DataFrame], budget_kwh: float,
                density_of) -> tuple[list[dict], list[pd.DataFrame]]:
     """The ``hindsight`` rows (one per trip whose two extreme runs finished) from the final
     segment tables (with SUMO's walker counts): ``(validation rows, validation_segments frames)``."""
-    from pipeline.validate.metrics import run_summary
-    from pipeline.validate.replay import Run
-
     by = {(r.trip_id, r.strategy): (r, s) for r, s in zip(runs, segs)}
     rows, frames = [], []
     for (tid, name), (ev, seg_e) in by.items():

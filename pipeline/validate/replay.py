@@ -35,7 +35,8 @@ import numpy as np
 import pandas as pd
 
 from pipeline.constructs.driver import PlannedTrip
-from pipeline.errors import KerbError
+from pipeline.errors import InputFileError, KerbError
+from pipeline.ingest.density.edgedata import read_edgedata
 from pipeline.simulate.drive import Battery, drive_trip
 from pipeline.sumo import Simulation, SumoOptions, add_phev_type, write_edgedata_additional
 
@@ -180,6 +181,7 @@ class Walkers:
 
     @classmethod
     def from_simulation(cls, weight_of, seed: int) -> "Walkers":
+        # libsumo: loaded only where a simulation runs (one per process); scipy: start-up time; only this computation needs it
         import libsumo as t
         from scipy.spatial import cKDTree
 
@@ -205,6 +207,7 @@ class Walkers:
         """Draw up to ``n`` walks starting near the route, weighted by the hour's density:
         (origin edge, start position, stages). Routing a walk costs ~15 ms on a city net, so a
         trip's walks are drawn and routed once and added again for each strategy (:meth:`add`)."""
+        # libsumo: loaded only where a simulation runs (one per process)
         import libsumo as t
 
         if n <= 0 or len(self.edges) < 2:
@@ -230,6 +233,7 @@ class Walkers:
 
     def add(self, walks: Sequence[tuple[int, float, tuple]]) -> int:
         """Put the planned walks into the simulation now (new person ids each time)."""
+        # libsumo: loaded only where a simulation runs (one per process)
         import libsumo as t
 
         for a, pos, stages in walks:
@@ -286,9 +290,6 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
     facts : dict
         simulation start-up time, signals switched off, walkers added.
     """
-    from pipeline.errors import InputFileError
-    from pipeline.ingest.density.edgedata import read_edgedata
-
     work_dir.mkdir(parents=True, exist_ok=True)
     counts = work_dir / "persons_edgedata.xml"
     add = write_edgedata_additional(work_dir / "persons.add.xml", counts, COUNT_PERIOD_S, persons=True,
@@ -299,6 +300,7 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
     sim = Simulation(net, opts).start()
     facts = {"sumo_start_s": round(time.perf_counter() - t0, 2), "signals_switched_off": len(sim.signals_off)}
     try:
+        # libsumo: loaded only where a simulation runs (one per process)
         import libsumo as t
 
         vtype = add_phev_type()
@@ -336,6 +338,7 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
 
 
 def _route_xy(edges: Sequence[str]) -> np.ndarray:
+    # libsumo: loaded only where a simulation runs (one per process)
     import libsumo as t
 
     pts = []

@@ -21,8 +21,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from pipeline.network import segments_frame
 from pipeline.safeio import write_atomic
+from pipeline.sumo import sumo_home
 from pipeline.validate import figures as fig
+from pipeline.validate.breakdown import report_html
+from pipeline.validate.breakdown import figure as split_figure
 from pipeline.validate.headline import check_sentences, headline, pick_bound, pick_policy
 from pipeline.validate.data import ROUTE_PREFIX
 from pipeline.validate.strategies import STRATEGIES, sweep_budgets
@@ -34,8 +38,6 @@ CAPACITY_KWH = 4.4
 def leaflet_assets() -> tuple[str, str] | None:
     """(leaflet.js, leaflet.css) text from the eclipse-sumo wheel, or None."""
     try:
-        from pipeline.sumo import sumo_home
-
         d = sumo_home() / "tools" / "webWizard"
         return (d / "leaflet.js").read_text(), (d / "leaflet.css").read_text()
     except (OSError, Exception):  # noqa: BLE001 - any failure means: no interactive map
@@ -59,8 +61,6 @@ def _b64(path: Path) -> str:
 def _map_layers(con, seg: pd.DataFrame, pdata, hour: int):
     """Polylines (lon/lat arrays) of the map: (segments driven with their realised EV fraction
     under Average-Forecast, segments with their density at ``hour``, the network around them)."""
-    from pipeline.network import segments_frame
-
     gdf = segments_frame(con)
     av = seg[(seg["strategy"] == "average") & ~seg["trip_id"].str.startswith(ROUTE_PREFIX)]
     g = av.groupby("segment_id")[["ev_m", "length_m"]].sum()
@@ -92,6 +92,7 @@ def _geojson(lines, key: str | None = None) -> dict:
 
 def folium_map(lines, dens, net):
     """The folium map (no tiles): network, density and EV-fraction layers."""
+    # folium's colour maps: only the report's map needs them; folium: only the report's map needs it
     import branca.colormap as cm
     import folium
 
@@ -171,8 +172,6 @@ def _net_note(out: dict) -> str:
 
 
 def split_html(out: dict) -> str:
-    from pipeline.validate.breakdown import report_html
-
     return report_html(out)
 
 
@@ -258,7 +257,6 @@ def write_report(con, report_dir: Path, out: dict, summary: pd.DataFrame, seg: p
                 held, ref, "exposure_nox_density", report_dir / f"reduction_vs_{ref}.png",
                 f"Pedestrian exposure reduction vs {label} ({held['trip_id'].nunique()} held-out trips)")))
     if out.get("breakdown"):  # the distance to the hindsight bound, split (pipeline/validate/breakdown.py)
-        from pipeline.validate.breakdown import figure as split_figure
 
         pngs.append(("Where the distance to the hindsight bound goes",
                      "Each bar is a share of the hindsight bound's reduction: the policy's own part, then what the "

@@ -14,6 +14,7 @@ left out of the per-trip statistics).
 
 from __future__ import annotations
 
+import json
 import tempfile
 import time
 from pathlib import Path
@@ -24,9 +25,11 @@ import pandas as pd
 from pipeline.db import insert_frame, stage_run
 from pipeline.errors import KerbError
 from pipeline.network import sumo_net_path, sumo_route_for_segments
-from pipeline.progress import step
+from pipeline.plan.knowledge import WEIGHTS
+from pipeline.progress import step, track
 from pipeline.validate import data as vdata
 from pipeline.validate import hindsight as hs
+from pipeline.validate.breakdown import breakdown
 from pipeline.validate.metrics import hindsight_share, reductions, run_summary, segment_table, strategy_table
 from pipeline.validate.data import ROUTE_PREFIX
 from pipeline.validate.replay import FractionIndex, HeldOutTrip, replay_runs
@@ -164,7 +167,6 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
     if bad:
         raise KerbError(f"unknown strategy {bad[0]!r} (known: {', '.join(KNOWN)})")
     names = [s for s in asked if s in STRATEGIES]
-    from pipeline.plan.knowledge import WEIGHTS
 
     if weight not in WEIGHTS:
         raise KerbError(f"--weight {weight!r}: unknown (known: {', '.join(WEIGHTS)})")
@@ -217,7 +219,6 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
             if "shipped" in names:
                 car["file"], car["facts"] = ship(con, pdata, tmp, weight=weight)
             n_runs = len(todo) * len(run_names) + sum(len(t.strategies) for t in routes)
-            from pipeline.progress import track
 
             bar = iter(track(range(n_runs), "replaying", total=n_runs))
             # The guard never runs under the bound's runs (they are the extremes, and its x).
@@ -303,7 +304,6 @@ def rerender_report(con, report_dir: str | Path, vehicle: str | None = None) -> 
                       "ORDER BY run_id DESC LIMIT 1").fetchone()
     if row is None:
         raise KerbError("no finished validate run to report on (run `kerb validate` first)")
-    import json
 
     p = json.loads(row[0])
     v = vehicle or p["vehicle"]
@@ -334,8 +334,6 @@ def rerender_report(con, report_dir: str | Path, vehicle: str | None = None) -> 
 def _split(summary: pd.DataFrame, seg: pd.DataFrame, pdata, budget_kwh: float, weight: str) -> tuple[list, list]:
     """Where the distance to the hindsight bound goes (:mod:`pipeline.validate.breakdown`),
     per strategy and per trip, on the held-out trips."""
-    from pipeline.validate.breakdown import breakdown
-
     held = ~summary["trip_id"].str.startswith(ROUTE_PREFIX)
     per, table = breakdown(summary[held], seg[~seg["trip_id"].str.startswith(ROUTE_PREFIX)], pdata, budget_kwh, weight)
     return _records(table), _records(per)

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -50,6 +51,8 @@ from pipeline.mine.probability import RouteIndex
 from pipeline.plan.knapsack import solve_knapsack
 from pipeline.plan.knowledge import PlanKnowledge as PlanData  # noqa: F401  (the one planner input)
 from pipeline.plan.problems import RobustLP
+from pipeline.plan.vehicle_file import export_knowledge
+from pipeline.vehicle import VehicleSchedule
 
 #: Strategy names in report order, with their labels (the paper's names where it has them).
 STRATEGIES = {
@@ -131,11 +134,6 @@ def ship(con, data: PlanData, work_dir, **policy_options):
     (pipeline.vehicle.VehicleSchedule, dict)
         The loaded file and :func:`pipeline.plan.vehicle_file.export_knowledge`'s facts (size, nodes...).
     """
-    from pathlib import Path
-
-    from pipeline.plan.vehicle_file import export_knowledge
-    from pipeline.vehicle import VehicleSchedule
-
     path = Path(work_dir) / f"{data.vehicle or 'vehicle'}.shipped.kerb"
     facts = export_knowledge(con, data, path, **policy_options)
     return VehicleSchedule.load(path), facts

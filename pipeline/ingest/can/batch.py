@@ -31,6 +31,7 @@ from pipeline.ingest.gps.batch import new_files
 from pipeline.ingest.resample import insert_grids
 from pipeline.ingest.signals import load_signal_map
 from pipeline.ingest.trips import GAP_S, resplit_trips
+from pipeline.safeio import check_id
 
 #: Logs written per transaction (a group is one commit and one trip re-split); None = all of
 #: the call's logs in one. The re-split labels a trip's ``split_reason`` from what lies inside
@@ -85,7 +86,6 @@ def ingest_can_batch(con, paths, vehicle: str, dbc, signals=None, gap_s: float =
     """
     if not vehicle:
         raise KerbError("--vehicle is required for CAN logs")
-    from pipeline.safeio import check_id
 
     check_id(vehicle, "--vehicle")
     dbc, signals = str(dbc), (str(signals) if signals else None)

@@ -89,6 +89,7 @@ def frames_from_messages(frames) -> FrameArrays:
 # -- one signal -------------------------------------------------------------------------------
 def _linear(conv):
     """(scale, offset) of a cantools conversion the vector path reproduces exactly, else None."""
+    # cantools: start-up time; only DBC work needs it
     from cantools.database import conversion as cv
 
     if isinstance(conv, cv.NamedSignalConversion):  # decode_choices=False: the inner conversion

@@ -34,6 +34,7 @@ READERS = {".log": can.CanutilsLogReader, ".asc": can.ASCReader, ".blf": can.BLF
 
 def load_dbc(path):
     """Load a DBC with cantools (KerbError naming the file when it cannot be read)."""
+    # cantools: start-up time; only DBC work needs it
     import cantools
 
     try:

@@ -27,6 +27,7 @@ ways at the mean of their node locations (``with_locations``).
 
 from __future__ import annotations
 
+import bz2
 import gzip
 import json
 import math
@@ -35,9 +36,16 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import shapely
 
+from pipeline.db import stage_run
 from pipeline.errors import InputFileError, KerbError
-from pipeline.safeio import open_input
+from pipeline.ingest import textio
+from pipeline.ingest.density.stage import upsert_density
+from pipeline.ingest.files import is_ingested, record_file
+from pipeline.network.osm import check_osm_path
+from pipeline.network.store import metric_crs, require_network, segments_frame
+from pipeline.safeio import file_sha256, open_input
 
 SIGMA_M = 150.0
 CUTOFF_M = 3 * SIGMA_M
@@ -116,10 +124,6 @@ def check_osm_bounds(path: Path) -> None:
     InputFileError
         Naming the file and the cap.
     """
-    import bz2
-
-    from pipeline.ingest import textio
-
     f, st = open_input(path, "OSM file")
     cap = textio.LIMITS.max_decompressed_bytes
     with f:
@@ -161,9 +165,8 @@ def read_places(path: str | Path) -> pd.DataFrame:
     InputFileError
         Missing or unreadable file.
     """
+    # osmium: only the OSM readers need it
     import osmium
-
-    from pipeline.network.osm import check_osm_path
 
     path = Path(path)
     check_osm_path(path)
@@ -212,10 +215,8 @@ def place_features(con, places: pd.DataFrame, sigma_m: float = SIGMA_M, cutoff_m
 
     Every segment of the network has a row (zeros where nothing is near).
     """
+    # geopandas: start-up time; only the spatial joins need it
     import geopandas as gpd
-    import shapely
-
-    from pipeline.network.store import metric_crs, segments_frame
 
     segs = segments_frame(con)[["segment_id", "geometry"]]
     segs = segs.to_crs(metric_crs(con))
@@ -291,12 +292,6 @@ def ingest_osm_density(con, osm: str | Path | None = None, profile: str | Path |
         files, files_skipped_as_already_ingested, rows_ok (places read), rows_bad, format,
         segments, segments_with_places, rows_written, places per kind, profile.
     """
-    from pipeline.db import stage_run
-    from pipeline.ingest.files import is_ingested, record_file
-    from pipeline.safeio import file_sha256
-    from pipeline.ingest.density.stage import upsert_density
-    from pipeline.network.store import require_network
-
     m = require_network(con)
     if osm is None:
         osm = m.get("source_path")

@@ -31,6 +31,7 @@ from scipy.stats import spearmanr
 
 from pipeline.ingest.density import footfall
 from pipeline.ingest.density.osm import KINDS, PRIOR_PROFILES, Profile
+from pipeline.ingest.density.stage import kernel_weights
 
 
 #: Pull of the per-kind scales towards one common scale (data = 1). Chosen among 0.01, 0.1, 1
@@ -51,8 +52,6 @@ class CounterData:
 def counter_data(con, footfall_csv: Path, locations_csv: Path, features: pd.DataFrame,
                  max_distance_m: float = 50.0) -> CounterData:
     """The counters standing within ``max_distance_m`` of a segment, their segment's F and mean day."""
-    from pipeline.ingest.density.stage import kernel_weights
-
     wide, _ = footfall.read_footfall(footfall_csv)
     locs, _ = footfall.read_locations(locations_csv)
     pairs, _, _ = footfall.match_counters(list(wide.columns), list(locs["name"]))

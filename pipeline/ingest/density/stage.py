@@ -39,6 +39,8 @@ import pandas as pd
 from pipeline.db import insert_frame, stage_run
 from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest.files import is_ingested, quarantine, record_file
+from pipeline.network.store import metric_crs, segments_frame
+from pipeline.network.sumo_lookup import load_sumo_net
 from pipeline.safeio import file_sha256
 from pipeline.ingest.textio import OVERLONG, bad_line_reason, check_header_width, csv_with_header, head_bytes
 from pipeline.ingest.density import edgedata, footfall
@@ -64,8 +66,6 @@ def detect_format(path: Path) -> str:
 
 def _segment_geometries(con: duckdb.DuckDBPyConnection):
     """Segments in the network's metric CRS (segment_id, name, geometry)."""
-    from pipeline.network.store import metric_crs, segments_frame
-
     return segments_frame(con)[["segment_id", "name", "geometry"]].to_crs(metric_crs(con))
 
 
@@ -84,6 +84,7 @@ def kernel_weights(con: duckdb.DuckDBPyConnection, points: pd.DataFrame, sigma_m
         counter, segment_id, distance_m, w; and per counter its nearest segment
         (counter, nearest_segment_id, nearest_name, distance_m, n_segments, names_within_50m).
     """
+    # geopandas: start-up time; only the spatial joins need it
     import geopandas as gpd
 
     segs = _segment_geometries(con)
@@ -205,8 +206,6 @@ def from_edgedata(con, path: Path):
 
 def _sumo_edge_ids(con) -> set[str] | None:
     """Edge ids of the network's SUMO net, or None when there is none."""
-    from pipeline.network.sumo_lookup import load_sumo_net
-
     try:
         return {e.getID() for e in load_sumo_net(con).getEdges()}
     except KerbError:

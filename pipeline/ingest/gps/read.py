@@ -12,6 +12,7 @@ import io
 import re
 from collections.abc import Iterator
 from pathlib import Path
+import struct
 
 import numpy as np
 import pandas as pd
@@ -19,6 +20,8 @@ import pandas as pd
 from pipeline.constructs.trace import RawChunk
 from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest import textio
+from pipeline.ingest.gps.fcd import read_fcd
+from pipeline.ingest.gps.ved import read_ved
 from pipeline.ingest.textio import (CHUNK_ROWS, OVERLONG, Source, bad_line_reason, check_header_width, head_bytes,
                                     norm_name, open_binary, sniff_delimiter, source_name)
 from pipeline.safeio import open_input
@@ -88,14 +91,11 @@ def read_gps(source: Source, fmt: str | None = None, columns: dict | None = None
     if fmt == "csv":
         return read_csv(source, columns, chunk_rows)
     if fmt == "ved":
-        from pipeline.ingest.gps.ved import read_ved
-
         return read_ved(source, chunk_rows)
     if fmt == "gpx":
         return read_gpx(source)
     if fmt == "parquet":
         return read_parquet(source, columns, chunk_rows)
-    from pipeline.ingest.gps.fcd import read_fcd
 
     return read_fcd(source, t0, chunk_rows)
 
@@ -135,6 +135,7 @@ def read_csv(source: Source, columns: dict | None = None, chunk_rows: int = CHUN
     records counted from the header (= line numbers unless a quoted value spans lines).
     Blank lines are not data and are not counted.
     """
+    # pyarrow: start-up time; only its file formats need it
     import pyarrow as pa
     import pyarrow.csv as pacsv
 
@@ -209,6 +210,7 @@ def read_csv(source: Source, columns: dict | None = None, chunk_rows: int = CHUN
 
 def _text_column(arr) -> np.ndarray:
     """A binary Arrow column -> numpy object array of str (bad UTF-8 replaced, never fatal)."""
+    # pyarrow: start-up time; only its file formats need it
     import pyarrow as pa
 
     try:
@@ -223,6 +225,7 @@ def _batch_to_chunk(batch, numbers: np.ndarray, bad: list, cols: dict[str, int],
         return RawChunk(row_number=numbers[:0], time=empty, lat=empty, lon=empty,
                         speed_kmh=empty if ("speed_kmh" in cols or "speed_mps" in cols) else None,
                         vehicle_id=empty if "vehicle" in cols else None, raw=lambda i: "", bad=bad)
+    # pyarrow: start-up time; only its file formats need it
     import pyarrow.compute as pc
 
     blank = None
@@ -231,6 +234,7 @@ def _batch_to_chunk(batch, numbers: np.ndarray, bad: list, cols: dict[str, int],
         blank = e if blank is None else pc.and_(blank, e)
     keep = np.flatnonzero(~blank.to_numpy(zero_copy_only=False))
     if keep.size < batch.num_rows:
+        # pyarrow: start-up time; only its file formats need it
         import pyarrow as pa
 
         batch = batch.take(pa.array(keep))
@@ -252,6 +256,7 @@ GPX_MAX_BYTES = 128 * 1024 ** 2
 
 def read_gpx(source: Source) -> Iterator[RawChunk]:
     """GPX 1.0/1.1 through gpxpy: track points, then route points (speed in m/s)."""
+    # gpxpy: only GPX files need it
     import gpxpy
     import gpxpy.gpx
 
@@ -287,8 +292,6 @@ PARQUET_MAX_FOOTER = 16 * 1024 ** 2
 def check_parquet_bounds(f, name: str) -> None:
     """Refuse a Parquet file whose size or footer is over the caps, from its last 8 bytes only
     (4-byte footer length, ``PAR1``), so a crafted footer is never decoded."""
-    import struct
-
     try:
         end = f.seek(0, io.SEEK_END)
         if end > textio.LIMITS.max_decompressed_bytes:
@@ -321,6 +324,7 @@ def read_parquet(source: Source, columns: dict | None = None, chunk_rows: int = 
 
 
 def _read_parquet(source, name: str, columns: dict | None, chunk_rows: int) -> Iterator[RawChunk]:
+    # pyarrow: start-up time; only its file formats need it
     import pyarrow as pa
     import pyarrow.parquet as pq
 
