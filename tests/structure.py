@@ -214,9 +214,10 @@ def in_function_all(root: Path = REPO, package: str = "pipeline") -> list[tuple[
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tests.structure", description=__doc__.splitlines()[0])
     ap.add_argument("--list", action="store_true", help="list every cycle, arrow and import, not only counts")
+    ap.add_argument("--repo", type=Path, default=REPO, help="another checkout to measure (default: this one)")
     args = ap.parse_args(argv)
-    f = figures()
-    infn = in_function_all()
+    f = figures(args.repo)
+    infn = in_function_all(args.repo)
     print(f"modules                         {f['modules']}")
     print(f"cycles (all imports)            {len(f['cycles_all'])}")
     print(f"cycles (module-level imports)   {len(f['cycles_top_level'])}")
@@ -232,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
             print("private  ", f"{e.src}:{e.line} -> {e.dst} {', '.join(e.private)}")
         for src, line, ok in infn:
             path = f["_mods"][src]
-            print("in-func  ", f"{path.relative_to(REPO)}:{line}", "" if ok else "(no reason given)",
+            print("in-func  ", f"{path.relative_to(args.repo)}:{line}", "" if ok else "(no reason given)",
                   path.read_text().splitlines()[line - 1].strip())
     return 0
 
