@@ -145,3 +145,10 @@ def test_plan_exposure_scores_both_plans_on_the_scoring_density():
     assert good["reduction_plan_on_counters"] > 0.5
     assert bad["reduction_plan_on_proxy"] < good["reduction_plan_on_counters"]
     assert bad["share_of_counter_plan_reduction"] < 0.5
+
+
+def test_the_shipped_profile_is_found():
+    """The Dublin-fitted profile the repository ships is the default, not the prior shapes (a
+    module move once lost its path, and the proxy silently fell back to the prior)."""
+    assert dosm.PROFILE_FILE.is_file(), dosm.PROFILE_FILE
+    assert dosm.load_profile().source != dosm.prior_profile().source

@@ -13,15 +13,17 @@ resistance) solved so that ``V * I`` equals SUMO's power exactly (before the DBC
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 import gzip
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from pipeline import DATA_DIR
+
 #: The DBC the simulator encodes with (shipped with the project).
-DBC_PATH = Path(__file__).resolve().parents[2] / "data" / "dbc" / "kerb_phev.dbc"
+DBC_PATH = DATA_DIR / "dbc" / "kerb_phev.dbc"
 #: The signal map for ``kerb ingest can``.
 SIGNALS_PATH = DBC_PATH.with_name("kerb_phev_signals.toml")
 

@@ -38,6 +38,7 @@ import numpy as np
 import pandas as pd
 import shapely
 
+from pipeline import DATA_DIR
 from pipeline.db import stage_run
 from pipeline.errors import InputFileError, KerbError
 from pipeline.ingest import textio
@@ -52,7 +53,7 @@ CUTOFF_M = 3 * SIGMA_M
 #: A footway (or pedestrian street, steps, path) is one place per this many metres.
 FOOTWAY_STEP_M = 10.0
 KINDS = ("shop", "food", "amenity", "transit", "school", "footway", "crossing", "entrance")
-PROFILE_FILE = Path(__file__).resolve().parents[2] / "data" / "osm_density_profile.json"
+PROFILE_FILE = DATA_DIR / "osm_density_profile.json"
 
 _FOOD = {"restaurant", "cafe", "fast_food", "pub", "bar", "food_court", "ice_cream", "biergarten", "nightclub"}
 _SCHOOL = {"school", "kindergarten", "college", "university"}
