@@ -37,6 +37,9 @@ def _human(r: dict) -> None:
             f"{k} {pct(v)}" for k, v in share.items()))
     for k, v in r["checks"].items():
         print(f"  {k}: {'holds' if v['holds'] else 'does not hold'}")
+    if r.get("recorded_streams"):
+        rs = r["recorded_streams"]
+        print(f"recorded the car's streams of {rs['trips']} shipped run(s): {rs['dir']}")
     if r.get("report"):
         print(f"report: {r['report']}")
 
@@ -53,6 +56,7 @@ def validate_cmd(
     guard: bool = typer.Option(False, "--guard/--no-guard", help="Budget guard for every strategy: petrol once the budget is spent, whatever the plan."),
     robust_net: bool = typer.Option(True, "--robust-net/--no-robust-net", help="The budget guard for Robust and the shipped policy (the car runtime's own guard), as a safety net under their reserves (reported when it acts)."),
     weight: str = typer.Option("ev_energy", "--weight", help="The shipped policy's weight w_s: ev_energy (d_s x EV energy, the paper's) or exhaust (d_s x petrol NOx, segment_exhaust)."),
+    record_streams: Optional[Path] = typer.Option(None, "--record-streams", help="Write the car's streams of every held-out shipped run here (1 Hz NMEA, the battery's energy feed, the replay's decisions) with the signed export it loaded, for kerb vehicle run."),
     rerender: bool = typer.Option(False, "--rerender", help="Only write the report again from the stored tables (needs --report)."),
 ) -> None:
     """SUMO replay of held-out trips with pedestrians and per-segment re-planning; strategies compared."""
@@ -72,7 +76,8 @@ def validate_cmd(
             emit(res, _human)
             return
         res = validate(con, vehicle=vehicle, trips=trips, report_dir=report, budget_kwh=budget_kwh, seed=seed,
-                       strategies=names, walker_cap=walker_cap, guard=guard, robust_net=robust_net, weight=weight)
+                       strategies=names, walker_cap=walker_cap, guard=guard, robust_net=robust_net, weight=weight,
+                       record_streams=record_streams)
     finally:
         con.close()
     emit(res, _human)

@@ -34,6 +34,8 @@ def run(file: Path = typer.Argument(..., help="Exported schedule file."),
         realtime: bool = typer.Option(False, help="Replay recorded files at their timestamps' pace."),
         stale_gps_s: float = typer.Option(10.0, help="No fix for this long: hybrid, reason stale_gps."),
         step_s: float = typer.Option(1.0, help="Look-ahead step: the GPS stream's fix interval (s)."),
+        trace: bool = typer.Option(False, help="Each decision also lists the plan's answers asked on that fix "
+                                               "(\"asked\": [[segment, x, energy_left_kwh, look_ahead], ...])."),
         ) -> None:
     """The car-side loop: one JSON decision line per GPS fix (and per stale-GPS event)."""
     from pipeline.car.loop import SinkError, open_sink
@@ -59,7 +61,7 @@ def run(file: Path = typer.Argument(..., help="Exported schedule file."),
     try:
         sess = open_session(file, gps, public_key=public_key, state=state, can=can, dbc=dbc, signals=signals,
                             energy=energy, obd=obd, pids=pids, budget_kwh=budget_kwh,
-                            config=RuntimeConfig(stale_gps_s=stale_gps_s, step_s=step_s))
+                            config=RuntimeConfig(stale_gps_s=stale_gps_s, step_s=step_s, trace=trace))
     except SourceError as e:
         fail(str(e))
     for w in sess.warnings:

@@ -49,6 +49,7 @@ class RuntimeConfig:
     sigma_m: float = 7.0
     radius_m: float = 50.0
     lag: int = 5
+    trace: bool = False          # each decision also lists the plan's answers asked for it (``asked``)
 
 
 class CarRuntime:
@@ -94,6 +95,7 @@ class CarRuntime:
         self.spent = False
         self.still_since: float | None = None
         self._stale_said = False
+        self._asked: list[list] = []
         if self.matcher is not None:
             self.matcher.reset()
 
@@ -212,6 +214,8 @@ class CarRuntime:
             ask = self.policy.peek if ahead else self.policy.decide
             x = ask(seg, max(left, 0.0), hour, prefix)
             self.decided[seg] = x
+            if self.cfg.trace:
+                self._asked.append([seg, round(x, 6), round(left, 6), ahead])
         return x
 
     def _out(self, t: float, seg: str | None, x: float | None, mode: str, reason: str, detail: str = "") -> dict:
@@ -223,4 +227,6 @@ class CarRuntime:
                "energy_left_kwh": left, "reason": reason}
         if detail:
             out["detail"] = detail
+        if self._asked:
+            out["asked"], self._asked = self._asked, []
         return out

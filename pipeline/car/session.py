@@ -8,7 +8,7 @@ required — without positions there is nothing to answer.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
 from pipeline.car.energy import CanEnergy, Reading, feed_readings
@@ -71,45 +71,49 @@ def open_session(export, gps: str, *, public_key=None, state=None, can: str | No
     stats = StreamStats()
     fixes = read_fixes(gps_lines if gps_lines is not None else open_lines(gps), stats)
     readings: Iterator[Reading] | None = None
-    obd_energy = None
-    missing, source, can_energy = "", bool(can or can_lines is not None or energy or obd), None
+    can_energy = obd_energy = None
+    missing, source = "", bool(can or can_lines is not None or energy or obd)
+    battery_live = False
     if can or can_lines is not None:
-        if dbc is None:
-            missing = "--can needs --dbc"
-        else:
-            try:
-                can_energy = CanEnergy(dbc, signals, speed=False)  # the runtime takes speed from the GPS
-                missing = can_energy.missing
-                lines = can_lines if can_lines is not None else open_lines(can)
-                live = live or (can_lines is None and is_live(can))
-                readings = can_energy.readings(lines)
-            except Exception as e:  # a bad DBC/map/source: no energy, answers stay hybrid
-                missing = str(e).splitlines()[0] if str(e) else type(e).__name__
-        if missing:
-            warnings.append(f"no battery energy from the CAN stream ({missing}): every decision is hybrid")
+        def open_can():
+            if dbc is None:
+                raise ValueError("--can needs --dbc")
+            owner = CanEnergy(dbc, signals, speed=False)  # the runtime takes speed from the GPS
+            lines = can_lines if can_lines is not None else open_lines(can)
+            return owner, owner.readings(lines), can_lines is None and is_live(can)
+
+        can_energy, readings, battery_live, missing = _battery("the CAN stream", open_can, warnings)
     elif obd:
-        try:
+        def open_obd():
             if pids is None:
                 raise ValueError("--obd needs --pids")
-            obd_energy = ObdEnergy(pids, signals)
-            missing = obd_energy.missing
-            readings = obd_energy.readings(open_lines(obd), obd)
-            live = live or is_live(obd)
-        except Exception as e:  # a bad table/map/source: no energy, answers stay hybrid
-            missing = str(e).splitlines()[0] if str(e) else type(e).__name__
-        if missing:
-            warnings.append(f"no battery energy from the OBD log ({missing}): every decision is hybrid")
+            owner = ObdEnergy(pids, signals)
+            return owner, owner.readings(open_lines(obd), obd), is_live(obd)
+
+        obd_energy, readings, battery_live, missing = _battery("the OBD log", open_obd, warnings)
     elif energy:
-        try:
-            readings = feed_readings(open_lines(energy))
-            live = live or is_live(energy)
-        except Exception as e:
-            missing = str(e).splitlines()[0]
-            warnings.append(f"energy feed unusable ({missing}): every decision is hybrid")
+        _, readings, battery_live, missing = _battery(
+            "the energy feed", lambda: (None, feed_readings(open_lines(energy)), is_live(energy)), warnings)
+    live = live or battery_live
     rt = CarRuntime(policy, config, energy_source=source, energy_missing=missing, error=error)
     if not source:
         fixes = _energy_from_fixes(fixes, rt)
     return Session(rt, fixes, readings, live, stats, warnings, can_energy, obd_energy)
+
+
+def _battery(what: str, opener: Callable[[], tuple], warnings: list[str]):
+    """Open one battery source: ``(owner, readings, live, missing)``; ``missing`` says why it
+    carries no energy (the owner's own reason, or the error that stopped it opening), and is
+    also added to ``warnings`` — the car then gets answers, every one of them hybrid."""
+    try:
+        owner, readings, live = opener()
+        missing = getattr(owner, "missing", "") or ""
+    except Exception as e:  # a bad DBC/map/PID table/source: no energy, the answers stay hybrid
+        owner, readings, live = None, None, False
+        missing = str(e).splitlines()[0] if str(e) else type(e).__name__
+    if missing:
+        warnings.append(f"no battery energy from {what} ({missing}): every decision is hybrid")
+    return owner, readings, live, missing
 
 
 def _energy_from_fixes(fixes: Iterable[Fix], rt: CarRuntime) -> Iterator[Fix]:

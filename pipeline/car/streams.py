@@ -330,11 +330,12 @@ def _csv(lines: Iterable[str], stats: StreamStats, offset: int) -> Iterator[Fix]
         yield Fix(t, lat, lon, spd, e, n)
 
 
-def nmea_lines(fixes: Iterable[tuple[float, float, float, float | None]]) -> Iterator[str]:
-    """``$GPRMC`` + ``$GPGGA`` sentences for ``(t, lat, lon, speed_ms)`` tuples (tests, bench replays)."""
+def nmea_lines(fixes: Iterable[tuple]) -> Iterator[str]:
+    """``$GPGGA`` + ``$GPRMC`` sentences for ``(t, lat, lon, speed_ms[, course_deg])`` tuples
+    (tests, bench replays, :mod:`pipeline.validate.record`)."""
     import pynmea2
 
-    for t, lat, lon, spd in fixes:
+    for t, lat, lon, spd, *course in fixes:
         dt = datetime.fromtimestamp(t, timezone.utc)
         hms = dt.strftime("%H%M%S") + f".{dt.microsecond // 10000:02d}"
         la = f"{int(abs(lat)):02d}{(abs(lat) % 1) * 60:07.4f}"
@@ -342,7 +343,7 @@ def nmea_lines(fixes: Iterable[tuple[float, float, float, float | None]]) -> Ite
         ns, ew = ("N" if lat >= 0 else "S"), ("E" if lon >= 0 else "W")
         kn = f"{(spd or 0.0) / KNOT_MS:.2f}"
         gga = pynmea2.GGA("GP", "GGA", (hms, la, ns, lo, ew, "1", "08", "0.9", "10.0", "M", "0.0", "M", "", ""))
-        rmc = pynmea2.RMC("GP", "RMC", (hms, "A", la, ns, lo, ew, kn, "0.0", dt.strftime("%d%m%y"), "", "", "A"))
+        rmc = pynmea2.RMC("GP", "RMC", (hms, "A", la, ns, lo, ew, kn, f"{course[0] if course else 0.0:.1f}", dt.strftime("%d%m%y"), "", "", "A"))
         yield str(gga) + "\r\n"
         yield str(rmc) + "\r\n"
 

@@ -115,7 +115,7 @@ def _checks(summary: pd.DataFrame, seg: pd.DataFrame, budget: float) -> dict:
 def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str | Path | None = None,
              budget_kwh: float = 0.22, seed: int = 0, strategies: list[str] | None = None,
              walker_scale: float = 1.0, walker_cap: int = 150, guard: bool = False,
-             robust_net: bool = True, weight: str = "ev_energy") -> dict:
+             robust_net: bool = True, weight: str = "ev_energy", record_streams: str | Path | None = None) -> dict:
     """Replay held-out trips under the strategies and store the comparison.
 
     Parameters
@@ -149,6 +149,10 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
     weight : str
         The shipped policy's weight (:data:`pipeline.plan.knowledge.WEIGHTS`: ``ev_energy``,
         the paper's d_s·ē_s, or ``exhaust``, d_s × the segment's petrol NOx).
+    record_streams : path, optional
+        Write the car's streams of every held-out ``shipped`` run there (NMEA at 1 Hz, the
+        battery's energy feed, the replay's decisions) with the signed export the replay loaded
+        (:mod:`pipeline.validate.record`), for ``kerb vehicle run``.
 
     Returns
     -------
@@ -163,6 +167,8 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
     if bad:
         raise KerbError(f"unknown strategy {bad[0]!r} (known: {', '.join(KNOWN)})")
     names = [s for s in asked if s in STRATEGIES]
+    if record_streams is not None and "shipped" not in names:
+        raise KerbError("--record-streams records the shipped policy's runs: include 'shipped' in --strategies")
     from pipeline.plan.knowledge import WEIGHTS
 
     if weight not in WEIGHTS:
@@ -210,11 +216,20 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
     params = {"vehicle": v, "trips": trips, "budget_kwh": budget_kwh, "seed": seed, "strategies": asked,
               "walker_scale": walker_scale, "walker_cap": walker_cap, "guard": guard, "robust_net": robust_net,
               "weight": weight}
+    recorder = None
+    if record_streams is not None:
+        from pipeline.validate.record import StreamRecorder, signing_key
+
+        recorder = StreamRecorder(record_streams, budget_kwh, {t.trip_id: t for t in todo})
+        sk, pub = signing_key(recorder.dir)
     with stage_run(con, "validate", params) as rec:
         w0 = time.perf_counter()
         with tempfile.TemporaryDirectory(prefix="kerb_validate_") as tmp:
             if "shipped" in names:
-                car["file"], car["facts"] = ship(con, pdata, tmp, weight=weight)
+                signed = {"key": sk, "budget_kwh": budget_kwh} if recorder is not None else {}
+                car["file"], car["facts"] = ship(con, pdata, tmp, weight=weight, **signed)
+                if recorder is not None:
+                    recorder.keep_export(Path(car["facts"]["path"]), pub)
             n_runs = len(todo) * len(run_names) + sum(len(t.strategies) for t in routes)
             from pipeline.progress import track
 
@@ -224,7 +239,8 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
                 net, todo + routes, run_names, index, decide, budget_kwh=budget_kwh, seed=seed, work_dir=Path(tmp),
                 density_of=density_of, walker_weight=walker_weight, walker_scale=walker_scale,
                 walker_cap=walker_cap, guard=guarded_strategies(names, guard, robust_net),
-                progress=lambda: next(bar, None), on_run=hind.on_run if hind is not None else None)
+                progress=lambda: next(bar, None), on_run=_each(hind.on_run if hind is not None else None,
+                                                                  recorder.on_run if recorder is not None else None))
         wall = time.perf_counter() - w0
         segs = [segment_table(r, density_of, persons) for r in runs]
         if bound:
@@ -247,6 +263,8 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
             **summarise(summary, seg, names, budget_kwh),
         }
         out["replay"] = {**facts, **out["replay"], "stage_wall_s": round(wall, 2)}
+        if recorder is not None:
+            out["recorded_streams"] = recorder.finish()
         if bound:
             out["breakdown"], out["breakdown_trips"] = _split(summary, seg, pdata, budget_kwh, weight)
         rec.rows_in = len(todo)
@@ -258,6 +276,12 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
 
         out["report"] = str(write_report(con, Path(report_dir), out, summary, seg, pdata, todo, budget_kwh))
     return out
+
+
+def _each(*hooks):
+    """One ``on_run`` calling every given hook (None when none is)."""
+    hooks = [h for h in hooks if h]
+    return (lambda run: [h(run) for h in hooks]) if hooks else None
 
 
 def summarise(summary: pd.DataFrame, seg: pd.DataFrame, names: list[str], budget_kwh: float) -> dict:

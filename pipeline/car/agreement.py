@@ -1,0 +1,207 @@
+"""The runtime's decisions against validation's shipped decisions on the same drive.
+
+``kerb validate --record-streams DIR`` writes, per held-out trip, the car's streams of the
+replay's ``shipped`` run and the decisions the replay made (:mod:`pipeline.validate.record`).
+:func:`run_recorded` feeds one trip's streams through the runtime exactly as
+``kerb vehicle run FILE --public-key PUB --gps T.nmea --energy T.energy.csv --trace`` does;
+:func:`compare_trip` lines the runtime's decisions up with the replay's, segment by segment.
+
+Per replay decision (segment S, x, energy left, time t_r) the runtime's decision is its first
+plan answer for S on that trip (``asked`` in the trace), at time t_a with its own energy left;
+the matching lag is t_a − t_r. A segment the runtime located but the plan does not cover, or
+never decided, counts as x = 0 (it drove S hybrid). Every disagreement (|Δx| > 1e-6) goes to
+one cause, tried in this order with the file itself (:class:`pipeline.vehicle.VehicleSchedule`):
+
+* ``wrong_segment`` — the runtime never decided S (it was elsewhere), or its answer is not what
+  the file gives on the replay's prefix with the runtime's own energy and hour (so the segments
+  it believed driven differ);
+* ``other`` (hour) — the runtime's clock hour differs from the trip hour the replay planned with;
+* ``lag`` — the same decision, later: the file on the replay's prefix with the replay's own
+  battery at t_a gives the runtime's x;
+* ``energy`` — same segment and prefix, but the energy left differs (the 1 Hz energy feed
+  against the replay's battery);
+* ``other`` — none of these.
+"""
+
+from __future__ import annotations
+
+import bisect
+import csv
+import json
+import math
+import time
+from pathlib import Path
+
+#: |Δx| at or below this is the same decision (the decision stream rounds x to 6 digits).
+EXACT = 1e-6
+CLOSE = 0.05
+CAUSES = ("lag", "wrong_segment", "energy", "other")
+
+
+def run_recorded(export, public_key, nmea, energy, budget_kwh: float | None = None) -> list[dict]:
+    """The runtime's decision lines for one recorded trip (the wiring of ``kerb vehicle run``
+    with ``--trace``)."""
+    from pipeline.car.loop import run
+    from pipeline.car.runtime import RuntimeConfig
+    from pipeline.car.session import open_session
+
+    s = open_session(export, str(nmea), public_key=public_key, energy=str(energy), budget_kwh=budget_kwh,
+                     config=RuntimeConfig(trace=True))
+    out: list[dict] = []
+    run(s.runtime, s.fixes, s.readings, lambda line: out.append(json.loads(line)))
+    return out
+
+
+def read_feed(path) -> tuple[list[float], list[float]]:
+    """``(times, energy_used_kwh)`` of a recorded energy feed."""
+    ts, es = [], []
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            ts.append(float(row["t"]))
+            es.append(float(row["energy_used_kwh"]))
+    return ts, es
+
+
+def _pct(v: list[float], q: float) -> float | None:
+    if not v:
+        return None
+    s = sorted(v)
+    k = (len(s) - 1) * q / 100.0
+    lo = math.floor(k)
+    hi = min(lo + 1, len(s) - 1)
+    return s[lo] + (s[hi] - s[lo]) * (k - lo)
+
+
+def compare_trip(replay: dict, lines: list[dict], schedule, feed: tuple[list[float], list[float]]) -> dict:
+    """Segment-by-segment comparison of one trip (see the module docstring).
+
+    Parameters
+    ----------
+    replay : dict
+        The trip's ``<trip>.replay.json``.
+    lines : list of dict
+        The runtime's decision lines (with ``asked``, i.e. ``--trace``).
+    schedule : pipeline.vehicle.VehicleSchedule
+        The export both used.
+    feed : (list, list)
+        The recorded energy feed (:func:`read_feed`): the replay's battery at any time.
+
+    Returns
+    -------
+    dict
+        ``rows`` (one per replay decision), counts, lags and the energy facts.
+    """
+    budget, hour_r = float(replay["budget_kwh"]), int(replay["hour"])
+    asks: dict[str, tuple[float, float, float, bool]] = {}
+    located: dict[str, float] = {}
+    for d in lines:
+        for seg, x, left, peek in d.get("asked", ()):
+            asks.setdefault(seg, (float(d["t"]), float(x), float(left), bool(peek)))
+        if d.get("segment_id") is not None:
+            located.setdefault(d["segment_id"], float(d["t"]))
+    ft, fe = feed
+
+    def replay_left(t: float) -> float:
+        i = bisect.bisect_right(ft, t + 1e-6) - 1
+        return budget - (fe[i] if i >= 0 else 0.0)
+
+    rows, prefix = [], []
+    for d in replay["decisions"]:
+        seg, x_r, left_r, t_r = d["segment_id"], float(d["x"]), float(d["energy_left_kwh"]), float(d["t"])
+        if not prefix or prefix[-1] != seg:
+            prefix.append(seg)
+        row = {"segment_id": seg, "x_replay": x_r, "t_replay": t_r, "left_replay": left_r}
+        a = asks.get(seg)
+        if a is None:  # not decided: hybrid there (off the plan's cover, or never located)
+            row.update(x_runtime=0.0, t_runtime=located.get(seg), left_runtime=None, peek=False,
+                       decided=False, located=seg in located)
+        else:
+            row.update(x_runtime=a[1], t_runtime=a[0], left_runtime=a[2], peek=a[3], decided=True, located=True)
+        row["lag_s"] = None if row["t_runtime"] is None else row["t_runtime"] - t_r
+        dx = abs(row["x_runtime"] - x_r)
+        row["exact"], row["close"] = dx <= EXACT, dx <= CLOSE
+        row["cause"] = None if row["exact"] else _cause(row, schedule, list(prefix), hour_r, replay_left)
+        rows.append(row)
+    used = float(replay["energy_used_kwh"])
+    ev_dry = sum(1 for d in lines if d["mode"] == "ev" and d.get("energy_left_kwh") is not None
+                 and d["energy_left_kwh"] <= 0.0)
+    # Modes: the runtime's answer at fix k governs the next second, as the replay's controller
+    # switching before step k+1 from the position at step k.
+    rt_mode = {round(float(d["t"]), 3): d["mode"] == "ev" for d in lines if d.get("reason") != "stale_gps"}
+    modes = replay.get("modes", [])
+    pairs = [(rt_mode.get(round(a[0], 3)), b[1]) for a, b in zip(modes, modes[1:])]
+    pairs = [(a, b) for a, b in pairs if a is not None]
+    return {"trip_id": replay["trip_id"], "rows": rows, "decisions": len(rows),
+            "exact": sum(r["exact"] for r in rows), "close": sum(r["close"] for r in rows),
+            "decided": sum(r["decided"] for r in rows),
+            "causes": {c: sum(r["cause"] == c for r in rows) for c in CAUSES},
+            "lags": [r["lag_s"] for r in rows if r["decided"]],
+            "runtime_asks": sum(len(d.get("asked", ())) for d in lines),
+            "energy_used_kwh": used, "budget_kwh": budget, "overrun": used > budget + 1e-9,
+            "ev_with_no_energy_left": ev_dry, "fixes": len(lines),
+            "mode_agree": sum(a == b for a, b in pairs), "mode_n": len(pairs)}
+
+
+def _cause(row: dict, schedule, prefix: list[str], hour_r: int, replay_left) -> str:
+    """Why the runtime's x differs from the replay's (see the module docstring)."""
+    if not row["decided"]:
+        return "wrong_segment"
+    seg, t_a, x_a, left_a = row["segment_id"], row["t_runtime"], row["x_runtime"], row["left_runtime"]
+    hour_a = time.gmtime(t_a).tm_hour
+    if abs(schedule.decide(seg, max(left_a, 0.0), hour_a, prefix) - x_a) > EXACT:
+        return "wrong_segment"
+    if hour_a != hour_r:
+        return "other"
+    if t_a > row["t_replay"] + 0.5 and abs(schedule.decide(seg, max(replay_left(t_a), 0.0), hour_r, prefix) - x_a) <= EXACT:
+        return "lag"
+    if abs(left_a - row["left_replay"]) > 1e-9:
+        return "energy"
+    return "other"
+
+
+def summarise(trips: list[dict]) -> dict:
+    """Totals over trips: agreement (exact, within 0.05, within the matching lag), lag median /
+    p99 / max, the split of the disagreements, overruns."""
+    n = sum(t["decisions"] for t in trips)
+    lags = [x for t in trips for x in t["lags"]]
+    causes = {c: sum(t["causes"][c] for t in trips) for c in CAUSES}
+    exact = sum(t["exact"] for t in trips)
+    mode_n = sum(t["mode_n"] for t in trips)
+    return {"trips": len(trips), "decisions": n, "decided_by_runtime": sum(t["decided"] for t in trips),
+            "x_equal": exact, "x_equal_share": exact / n if n else None,
+            "x_within_0.05_share": sum(t["close"] for t in trips) / n if n else None,
+            "x_equal_within_lag_share": (exact + causes["lag"]) / n if n else None,
+            "disagreements": n - exact, "causes": causes,
+            "lag_s_median": _pct(lags, 50), "lag_s_p99": _pct(lags, 99), "lag_s_max": max(lags, default=None),
+            "lag_s_positive_share": sum(x > 0.5 for x in lags) / len(lags) if lags else None,
+            "mode_agree_share": sum(t["mode_agree"] for t in trips) / mode_n if mode_n else None,
+            "overruns": sum(t["overrun"] for t in trips),
+            "max_used_over_budget": max((t["energy_used_kwh"] / t["budget_kwh"] for t in trips), default=None),
+            "ev_with_no_energy_left": sum(t["ev_with_no_energy_left"] for t in trips)}
+
+
+def compare_dir(folder, lines_of=None) -> dict:
+    """Every trip recorded in ``folder`` (its ``manifest.json``) through the runtime and compared.
+
+    Parameters
+    ----------
+    folder : path
+        A ``kerb validate --record-streams`` folder.
+    lines_of : callable, optional
+        ``(export, public_key, nmea, energy, budget_kwh) -> decision lines`` (default
+        :func:`run_recorded`, in-process; a benchmark may run the CLI instead).
+    """
+    from pipeline.vehicle import VehicleSchedule
+
+    folder = Path(folder)
+    man = json.loads((folder / "manifest.json").read_text())
+    export, pub = Path(man["export"]), Path(man["public_key"])
+    sched = VehicleSchedule.load(export)
+    lines_of = lines_of or run_recorded
+    trips = []
+    for t in man["trips"]:
+        nm = t["name"]
+        replay = json.loads((folder / f"{nm}.replay.json").read_text())
+        lines = lines_of(export, pub, folder / f"{nm}.nmea", folder / f"{nm}.energy.csv", man["budget_kwh"])
+        trips.append(compare_trip(replay, lines, sched, read_feed(folder / f"{nm}.energy.csv")))
+    return {"summary": summarise(trips), "trips": trips}
