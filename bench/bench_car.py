@@ -314,13 +314,13 @@ def dublin(held_out: int = 12) -> dict | None:
         orig = s.runtime.on_fix
 
         def timed(fx, _orig=orig, _rt=s.runtime):
-            asked = len(_rt.decided)
+            asked = len(_rt.decided) + len(_rt.peeked)
             a, c = time.perf_counter(), time.thread_time()
             d = _orig(fx)
             us, cpu = (time.perf_counter() - a) * 1e6, (time.thread_time() - c) * 1e6
             lat_us.append(us)
             cpu_us.append(cpu)
-            if len(_rt.decided) > asked:  # the plan was asked (a segment entered or looked ahead at)
+            if len(_rt.decided) + len(_rt.peeked) > asked:  # the plan was asked (a segment entered or looked ahead at)
                 entry_us.append(cpu)
             return d
 

@@ -91,14 +91,14 @@ def main() -> None:
     print(f"car replay: {s['decisions']} replay decisions on {s['trips']} trips, x equal {s['x_equal_share']:.3f}, "
           f"within 0.05 {s['x_within_0.05_share']:.3f}, equal within the matching lag "
           f"{s['x_equal_within_lag_share']:.3f}; lag median {s['lag_s_median']} s, p99 {s['lag_s_p99']} s, "
-          f"max {s['lag_s_max']} s; disagreements {s['disagreements']} = {s['causes']}; mode per second equal "
-          f"{s['mode_agree_share']:.4f}; overruns {s['overruns']} (max used/budget {s['max_used_over_budget']:.3f}), "
+          f"max {s['lag_s_max']} s; disagreements {s['disagreements']} = {s['causes']} ({s['details']}); mode per "
+          f"second equal {s['mode_agree_share']:.4f} ({s['mode_agree_moving_share']:.4f} while moving); overruns {s['overruns']} (max used/budget {s['max_used_over_budget']:.3f}), "
           f"ev answers with no energy left {s['ev_with_no_energy_left']}")
     bad = [dict(r, trip_id=t["trip_id"]) for t in res["trips"] for r in t["rows"] if not r["exact"]]
     for r in bad[:15]:
         print(f"    {r['trip_id']} {r['segment_id']}: replay x {r['x_replay']:.4f} left {r['left_replay']:.5f} "
               f"t {r['t_replay']:.0f}; runtime x {r['x_runtime']:.4f} left {r['left_runtime']} lag {r['lag_s']} "
-              f"peek {r['peek']} -> {r['cause']}")
+              f"peek {r['peek']} -> {r['cause']} ({r['detail']}); runtime prefix + {r['prefix_extra']}")
     out = {"validate": rec, "summary": s, "disagreements": bad,
            "trips": [{k: v for k, v in t.items() if k != "rows"} for t in res["trips"]]}
     (OUT / "bench_car_replay.json").write_text(json.dumps(out, indent=1, default=float) + "\n")

@@ -34,8 +34,9 @@ def run(file: Path = typer.Argument(..., help="Exported schedule file."),
         realtime: bool = typer.Option(False, help="Replay recorded files at their timestamps' pace."),
         stale_gps_s: float = typer.Option(10.0, help="No fix for this long: hybrid, reason stale_gps."),
         step_s: float = typer.Option(1.0, help="Look-ahead step: the GPS stream's fix interval (s)."),
-        trace: bool = typer.Option(False, help="Each decision also lists the plan's answers asked on that fix "
-                                               "(\"asked\": [[segment, x, energy_left_kwh, look_ahead], ...])."),
+        trace: bool = typer.Option(False, help="Each decision also lists the segment decisions adopted on that fix, "
+                                               "with when and how they were asked (\"asked\": [[segment, x, "
+                                               "energy_left_kwh, t_asked, look_ahead, prefix], ...])."),
         ) -> None:
     """The car-side loop: one JSON decision line per GPS fix (and per stale-GPS event)."""
     from pipeline.car.loop import SinkError, open_sink

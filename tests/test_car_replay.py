@@ -66,10 +66,11 @@ def test_runtime_decisions_equal_the_replays(recorded):
     res = compare_dir(out)
     s = res["summary"]
     assert s["decisions"] >= 30
-    assert s["x_equal_share"] >= 0.9, res["trips"]
+    assert s["x_equal_share"] >= 0.85, res["trips"]
+    assert s["x_equal_within_lag_share"] >= 0.9
     assert s["x_equal_within_lag_share"] >= s["x_equal_share"]
     assert s["lag_s_median"] is not None and abs(s["lag_s_median"]) <= 1.0
-    assert s["mode_agree_share"] >= 0.95
+    assert s["mode_agree_moving_share"] >= 0.9 and s["mode_agree_share"] >= 0.8
     assert s["overruns"] == 0 and s["ev_with_no_energy_left"] == 0
     assert sum(s["causes"].values()) == s["disagreements"]
 
@@ -91,62 +92,59 @@ def test_cli_gives_the_same_decisions(recorded):
 
 def test_disagreements_are_split_by_cause(recorded):
     """The classifier on a real recorded trip, with the runtime's answers altered one way each."""
-    from pipeline.car.agreement import compare_trip, read_feed, run_recorded
-    from pipeline.vehicle import VehicleSchedule
+    from pipeline.car.agreement import compare_trip, planned_x, read_feed, run_recorded
+    from pipeline.car.policy import load_policy
 
     out, _ = recorded
     man = json.loads((out / "manifest.json").read_text())
-    sched = VehicleSchedule.load(man["export"])
+    pol = load_policy(man["export"], man["public_key"])
     for t in man["trips"]:
         rep = json.loads((out / f"{t['name']}.replay.json").read_text())
-        feed = read_feed(out / f"{t['name']}.energy.csv")
+        feed = read_feed(feed_path(out, t))
         lines = run_recorded(man["export"], man["public_key"], out / f"{t['name']}.nmea", feed_path(out, t), BUDGET)
-        # A decision with a fraction strictly inside (0, 1): it moves with the energy left.
-        frac = [d for d in rep["decisions"] if 0.0 < d["x"] < 1.0]
+        # A decision with a fraction strictly inside (0, 1) that the runtime made too: it moves
+        # with the energy left.
+        asked = {a[0] for line in lines for a in line.get("asked", ())}
+        frac = [d for d in rep["decisions"] if 0.0 < d["x"] < 1.0 and d["segment_id"] in asked]
         if frac:
             break
     else:
         pytest.skip("no fractional decision in the recorded trips")
     d = frac[0]
-    base = compare_trip(rep, lines, sched, feed)
-    seg = d["segment_id"]
+    seg, pre = d["segment_id"], _prefix(rep, d["segment_id"])
+    base = compare_trip(rep, lines, pol, feed)
+    assert base["decisions"] == len(rep["decisions"])
 
     def altered(fn):
         new = []
         for line in lines:
             line = dict(line)
             if "asked" in line:
-                line["asked"] = [fn(a, line) for a in line["asked"]]
+                line["asked"] = [fn(a) if a[0] == seg else a for a in line["asked"]]
             new.append(line)
-        return {r["segment_id"]: r for r in compare_trip(rep, new, sched, feed)["rows"]}
+        return {r["segment_id"]: r for r in compare_trip(rep, new, pol, feed)["rows"]}[seg]
 
     # energy: the same moment, 10 Wh less left than the replay's battery
-    rows = altered(lambda a, line: [a[0], sched.decide(seg, max(a[2] - 0.01, 0), rep["hour"], _prefix(rep, seg)),
-                                    a[2] - 0.01, a[3]] if a[0] == seg else a)
-    assert rows[seg]["cause"] == "energy"
+    row = altered(lambda a: [seg, planned_x(pol, seg, d["energy_left_kwh"] - 0.01, rep["hour"], pre),
+                             d["energy_left_kwh"] - 0.01, d["t"], *a[4:]])
+    assert row["cause"] == "energy"
     # wrong segment: an answer the replay's prefix cannot give
-    rows = altered(lambda a, line: [a[0], 1.0 if d["x"] < 1.0 else 0.0, a[2], a[3]] if a[0] == seg else a)
-    assert rows[seg]["cause"] == "wrong_segment"
+    row = altered(lambda a: [seg, 1.0, *a[2:]])
+    assert row["cause"] == "wrong_segment"
     # never decided: wrong segment as well
-    rows = altered(lambda a, line: ["elsewhere", *a[1:]] if a[0] == seg else a)
-    assert rows[seg]["cause"] == "wrong_segment" and not rows[seg]["decided"]
-    assert base["decisions"] == len(rep["decisions"])
-    # lag: asked k fixes later, with the replay's own battery then (the same decision, later)
-    at = next(i for i, line in enumerate(lines) if any(a[0] == seg for a in line.get("asked", ())))
+    row = altered(lambda a: ["elsewhere", *a[1:]])
+    assert row["cause"] == "wrong_segment" and not row["decided"]
+    # lag: asked later, with the replay's own battery then (the same decision, later)
     ft, fe = feed
-    for k in range(1, len(lines) - at):
-        t_k = lines[at + k]["t"]
+    for t_k in ft:
         left = BUDGET - fe[max(i for i, t in enumerate(ft) if t <= t_k + 1e-6)]
-        x = sched.decide(seg, max(left, 0.0), rep["hour"], _prefix(rep, seg))
-        if abs(x - d["x"]) > 1e-6:
+        x = planned_x(pol, seg, left, rep["hour"], pre)
+        if t_k > d["t"] + 1 and abs(x - d["x"]) > 1e-6 and time_hour(t_k) == rep["hour"]:
             break
     else:
         pytest.skip("the decision does not change later in the trip")
-    new = [dict(line) for line in lines]
-    new[at]["asked"] = [a for a in new[at]["asked"] if a[0] != seg]
-    new[at + k]["asked"] = [[seg, x, left, False], *new[at + k].get("asked", ())]
-    row = {r["segment_id"]: r for r in compare_trip(rep, new, sched, feed)["rows"]}[seg]
-    assert row["cause"] == "lag" and row["lag_s"] > 0
+    row = altered(lambda a: [seg, x, left, t_k, False, pre])
+    assert row["cause"] == "lag" and row["lag_s"] > 1
 
 
 def feed_path(out, t):

@@ -81,8 +81,8 @@ def compare_trip(replay: dict, lines: list[dict], schedule, feed: tuple[list[flo
         The trip's ``<trip>.replay.json``.
     lines : list of dict
         The runtime's decision lines (with ``asked``, i.e. ``--trace``).
-    schedule : pipeline.vehicle.VehicleSchedule
-        The export both used.
+    schedule : pipeline.car.policy.Policy
+        The export both used, as the runtime reads it.
     feed : (list, list)
         The recorded energy feed (:func:`read_feed`): the replay's battery at any time.
 
@@ -92,11 +92,11 @@ def compare_trip(replay: dict, lines: list[dict], schedule, feed: tuple[list[flo
         ``rows`` (one per replay decision), counts, lags and the energy facts.
     """
     budget, hour_r = float(replay["budget_kwh"]), int(replay["hour"])
-    asks: dict[str, tuple[float, float, float, bool]] = {}
+    asks: dict[str, tuple] = {}
     located: dict[str, float] = {}
     for d in lines:
-        for seg, x, left, peek in d.get("asked", ()):
-            asks.setdefault(seg, (float(d["t"]), float(x), float(left), bool(peek)))
+        for seg, x, left, t_asked, peek, pre in d.get("asked", ()):
+            asks.setdefault(seg, (float(t_asked), float(x), float(left), bool(peek), pre))
         if d.get("segment_id") is not None:
             located.setdefault(d["segment_id"], float(d["t"]))
     ft, fe = feed
@@ -110,13 +110,16 @@ def compare_trip(replay: dict, lines: list[dict], schedule, feed: tuple[list[flo
         seg, x_r, left_r, t_r = d["segment_id"], float(d["x"]), float(d["energy_left_kwh"]), float(d["t"])
         if not prefix or prefix[-1] != seg:
             prefix.append(seg)
-        row = {"segment_id": seg, "x_replay": x_r, "t_replay": t_r, "left_replay": left_r}
+        row = {"segment_id": seg, "x_replay": x_r, "t_replay": t_r, "left_replay": left_r, "detail": None}
         a = asks.get(seg)
         if a is None:  # not decided: hybrid there (off the plan's cover, or never located)
             row.update(x_runtime=0.0, t_runtime=located.get(seg), left_runtime=None, peek=False,
-                       decided=False, located=seg in located)
+                       decided=False, located=seg in located, prefix_extra=[], prefix_missing=[])
         else:
-            row.update(x_runtime=a[1], t_runtime=a[0], left_runtime=a[2], peek=a[3], decided=True, located=True)
+            seen_r, seen_a = set(prefix), set(a[4])
+            row.update(x_runtime=a[1], t_runtime=a[0], left_runtime=a[2], peek=a[3], decided=True, located=True,
+                       prefix_extra=[p for p in a[4] if p not in seen_r],
+                       prefix_missing=[p for p in prefix if p not in seen_a])
         row["lag_s"] = None if row["t_runtime"] is None else row["t_runtime"] - t_r
         dx = abs(row["x_runtime"] - x_r)
         row["exact"], row["close"] = dx <= EXACT, dx <= CLOSE
@@ -129,34 +132,61 @@ def compare_trip(replay: dict, lines: list[dict], schedule, feed: tuple[list[flo
     # switching before step k+1 from the position at step k.
     rt_mode = {round(float(d["t"]), 3): d["mode"] == "ev" for d in lines if d.get("reason") != "stale_gps"}
     modes = replay.get("modes", [])
-    pairs = [(rt_mode.get(round(a[0], 3)), b[1]) for a, b in zip(modes, modes[1:])]
-    pairs = [(a, b) for a, b in pairs if a is not None]
+    pairs = [(rt_mode.get(round(a[0], 3)), b[1], a[2] >= 0.5) for a, b in zip(modes, modes[1:])]
+    pairs = [p for p in pairs if p[0] is not None]
     return {"trip_id": replay["trip_id"], "rows": rows, "decisions": len(rows),
             "exact": sum(r["exact"] for r in rows), "close": sum(r["close"] for r in rows),
             "decided": sum(r["decided"] for r in rows),
             "causes": {c: sum(r["cause"] == c for r in rows) for c in CAUSES},
+            "details": _count(r["detail"] for r in rows if r["detail"]),
             "lags": [r["lag_s"] for r in rows if r["decided"]],
             "runtime_asks": sum(len(d.get("asked", ())) for d in lines),
             "energy_used_kwh": used, "budget_kwh": budget, "overrun": used > budget + 1e-9,
             "ev_with_no_energy_left": ev_dry, "fixes": len(lines),
-            "mode_agree": sum(a == b for a, b in pairs), "mode_n": len(pairs)}
+            "mode_agree": sum(a == b for a, b, _ in pairs), "mode_n": len(pairs),
+            "mode_agree_moving": sum(a == b for a, b, m in pairs if m), "mode_n_moving": sum(m for *_, m in pairs)}
 
 
-def _cause(row: dict, schedule, prefix: list[str], hour_r: int, replay_left) -> str:
+def planned_x(policy, seg: str, left: float, hour: int, prefix: list[str]) -> float:
+    """The runtime's fraction for ``seg`` after ``prefix`` (the file's, less a head under
+    :data:`pipeline.car.runtime.MIN_EV_M`, which validation's replay drops as well)."""
+    from pipeline.car.runtime import MIN_EV_M
+
+    x = policy.decide(seg, max(left, 0.0), hour, prefix)
+    i = policy.geometry.index.get(seg)
+    return 0.0 if i is not None and x * policy.geometry.length[i] < MIN_EV_M else x
+
+
+def _cause(row: dict, policy, prefix: list[str], hour_r: int, replay_left) -> str:
     """Why the runtime's x differs from the replay's (see the module docstring)."""
     if not row["decided"]:
+        row["detail"] = "not_decided"
         return "wrong_segment"
     seg, t_a, x_a, left_a = row["segment_id"], row["t_runtime"], row["x_runtime"], row["left_runtime"]
     hour_a = time.gmtime(t_a).tm_hour
-    if abs(schedule.decide(seg, max(left_a, 0.0), hour_a, prefix) - x_a) > EXACT:
+    if abs(planned_x(policy, seg, left_a, hour_a, prefix) - x_a) > EXACT:
+        seen = [p for p in prefix if p in policy.geometry.index]
+        # The replay's prefix holds segments outside the export's geometry (the car cannot know
+        # them), or the runtime's own prefix differs (its guesses, or segments the replay's SUMO
+        # mapping does not hold).
+        same = abs(planned_x(policy, seg, left_a, hour_a, seen) - x_a) <= EXACT
+        row["detail"] = "replay_prefix_outside_export" if same else "runtime_prefix"
         return "wrong_segment"
     if hour_a != hour_r:
+        row["detail"] = "hour"  # the trip crossed an hour: the car reads the clock, the replay keeps the start hour
         return "other"
-    if t_a > row["t_replay"] + 0.5 and abs(schedule.decide(seg, max(replay_left(t_a), 0.0), hour_r, prefix) - x_a) <= EXACT:
+    if abs(t_a - row["t_replay"]) > 0.5 and abs(planned_x(policy, seg, replay_left(t_a), hour_r, prefix) - x_a) <= EXACT:
         return "lag"
     if abs(left_a - row["left_replay"]) > 1e-9:
         return "energy"
     return "other"
+
+
+def _count(items) -> dict:
+    out: dict = {}
+    for k in items:
+        out[k] = out.get(k, 0) + 1
+    return out
 
 
 def summarise(trips: list[dict]) -> dict:
@@ -166,15 +196,20 @@ def summarise(trips: list[dict]) -> dict:
     lags = [x for t in trips for x in t["lags"]]
     causes = {c: sum(t["causes"][c] for t in trips) for c in CAUSES}
     exact = sum(t["exact"] for t in trips)
-    mode_n = sum(t["mode_n"] for t in trips)
+    mode_n, moving_n = sum(t["mode_n"] for t in trips), sum(t["mode_n_moving"] for t in trips)
     return {"trips": len(trips), "decisions": n, "decided_by_runtime": sum(t["decided"] for t in trips),
             "x_equal": exact, "x_equal_share": exact / n if n else None,
             "x_within_0.05_share": sum(t["close"] for t in trips) / n if n else None,
             "x_equal_within_lag_share": (exact + causes["lag"]) / n if n else None,
             "disagreements": n - exact, "causes": causes,
+            "details": _count(k for t in trips for k, v in t["details"].items() for _ in range(v)),
             "lag_s_median": _pct(lags, 50), "lag_s_p99": _pct(lags, 99), "lag_s_max": max(lags, default=None),
             "lag_s_positive_share": sum(x > 0.5 for x in lags) / len(lags) if lags else None,
             "mode_agree_share": sum(t["mode_agree"] for t in trips) / mode_n if mode_n else None,
+            # moving (>= 0.5 m/s): the rest is mostly waiting at a light in front of an electric
+            # segment, which SUMO's controller already counts as within reach of it (its edge ends
+            # at the stop line, metres before the OSM node the car's geometry ends at)
+            "mode_agree_moving_share": sum(t["mode_agree_moving"] for t in trips) / moving_n if moving_n else None,
             "overruns": sum(t["overrun"] for t in trips),
             "max_used_over_budget": max((t["energy_used_kwh"] / t["budget_kwh"] for t in trips), default=None),
             "ev_with_no_energy_left": sum(t["ev_with_no_energy_left"] for t in trips)}
@@ -191,12 +226,12 @@ def compare_dir(folder, lines_of=None) -> dict:
         ``(export, public_key, nmea, energy, budget_kwh) -> decision lines`` (default
         :func:`run_recorded`, in-process; a benchmark may run the CLI instead).
     """
-    from pipeline.vehicle import VehicleSchedule
+    from pipeline.car.policy import load_policy
 
     folder = Path(folder)
     man = json.loads((folder / "manifest.json").read_text())
     export, pub = Path(man["export"]), Path(man["public_key"])
-    sched = VehicleSchedule.load(export)
+    sched = load_policy(export, pub, budget_kwh=man["budget_kwh"])
     lines_of = lines_of or run_recorded
     trips = []
     for t in man["trips"]:

@@ -34,6 +34,8 @@ from pipeline.car.streams import Fix
 
 #: Car's strongest acceleration for the look-ahead (m/s², as ModeController).
 MAX_ACCEL = 3.0
+#: An electric head shorter than this is not driven electric (m; validation's replay drops it too).
+MIN_EV_M = 0.5
 
 
 @dataclass
@@ -49,7 +51,7 @@ class RuntimeConfig:
     sigma_m: float = 7.0
     radius_m: float = 50.0
     lag: int = 5
-    trace: bool = False          # each decision also lists the plan's answers asked for it (``asked``)
+    trace: bool = False          # a decision also lists the segment decisions adopted on its fix (``asked``)
 
 
 class CarRuntime:
@@ -89,6 +91,8 @@ class CarRuntime:
         self.trip += 1 if t is not None else 0
         self.prefix: list[str] = []
         self.decided: dict[str, float] = {}
+        self.peeked: dict[str, tuple] = {}   # seg -> (asked from, x, energy left, t, prefix length)
+        self._tail_linked = False            # the prefix's last segment was reached from the one before
         self.baseline: float | None = self.energy_now
         self.used_at_fix: float | None = None
         self.max_step_kwh = 0.0
@@ -159,36 +163,36 @@ class CarRuntime:
         if step.segment is None:
             return self._out(t, None, None, "hybrid", "gps_outlier" if step.status == "outlier" else "off_plan")
         seg = geo.ids[step.segment]
-        if not self.prefix or self.prefix[-1] != seg:
-            if len(self.prefix) >= 2 and self.prefix[-2] == seg:
-                # The filter's head went back (A, B, A): B was a wrong guess, not a segment driven.
-                self.prefix.pop()
-            else:
-                last = geo.index.get(self.prefix[-1]) if self.prefix else None
-                gap = self.matcher.path(last, step.segment) if last is not None else None
-                # Segments passed between two fixes are driven too (the trip-aware plan walks them).
-                self.prefix.extend(geo.ids[i] for i in gap or ())
-                self.prefix.append(seg)
+        passed = self._extend_prefix(seg, step.segment) if not self.prefix or self.prefix[-1] != seg else ()
         if not self.policy.covers(seg):
             return self._out(t, seg, None, "hybrid", "off_plan")
         left = self._left()
         if isinstance(left, str):
             return self._out(t, seg, self.decided.get(seg), "hybrid", left)
         hour = time.gmtime(t).tm_hour
-        x = self._x(seg, left, hour, self.prefix)
+        for k in passed:  # segments passed between two fixes get their decision too (the record)
+            if self.policy.covers(self.prefix[k]):
+                self._x(t, self.prefix[k], left, hour, self.prefix[:k + 1])
+        x = self._x(t, seg, left, hour)
         if self.spent or left - self.max_step_kwh <= 0.0:
             self.spent = True  # as validation's guard: petrol for the rest of the trip
             return self._out(t, seg, x, "hybrid", "budget_spent")
         L = geo.length[step.segment]
-        if step.along_m < x * L:
-            return self._out(t, seg, x, "ev", "plan")
         v = fix.speed_ms if fix.speed_ms is not None else 0.0
         reach = (v + MAX_ACCEL * cfg.step_s) * cfg.step_s
+        ahead = False
         if L - step.along_m <= reach:
+            # Whatever may come next within the step is decided now, one step before the boundary,
+            # as validation's controller does (also while this segment is electric: the decision
+            # then uses the energy left at this moment, as there).
             for nxt in geo.succ[step.segment]:
                 nid = geo.ids[nxt]
-                if self.policy.covers(nid) and self._x(nid, left, hour, self.prefix, ahead=True) > 0.0:
-                    return self._out(t, seg, x, "ev", "lookahead")
+                if self.policy.covers(nid) and self._peek(t, nid, seg, left, hour) > 0.0:
+                    ahead = True
+        if step.along_m < x * L:
+            return self._out(t, seg, x, "ev", "plan")
+        if ahead:
+            return self._out(t, seg, x, "ev", "lookahead")
         return self._out(t, seg, x, "hybrid", "plan")
 
     def _left(self) -> float | str:
@@ -206,17 +210,75 @@ class CarRuntime:
             return "stale_energy"
         return self.policy.budget_kwh - used
 
-    def _x(self, seg: str, left: float, hour: int, prefix: list[str], ahead: bool = False) -> float:
-        """The plan's fraction of ``seg`` (the last of ``prefix``, or with ``ahead`` the segment
-        about to follow it), asked once per segment and trip."""
+    def _extend_prefix(self, seg: str, i: int) -> range:
+        """Add the head ``seg`` (index ``i``) to the driven prefix; the positions of the segments
+        passed between the two fixes, added with it."""
+        geo, prefix = self.policy.geometry, self.prefix
+        last = geo.index.get(prefix[-1]) if prefix else None
+        gap = self.matcher.path(last, i) if last is not None else None
+        if gap is None and prefix and not self._tail_linked:
+            # The last segment was reached by no way of the section and is left by none: it was
+            # a wrong guess (the car came onto the plan, or set off, beside it), not driven.
+            prefix.pop()
+            last = geo.index.get(prefix[-1]) if prefix else None
+            gap = self.matcher.path(last, i) if last is not None else None
+            if prefix and prefix[-1] == seg:
+                return range(0)
+        if gap is None and len(prefix) >= 2:
+            before = geo.index.get(prefix[-2])
+            back = [] if prefix[-2] == seg else (self.matcher.path(before, i) if before is not None else None)
+            if back is not None:
+                # The head went A -> B -> C with no way from B to C but one from A (or C = A):
+                # B was a wrong guess (a successor not taken), not a segment driven.
+                prefix.pop()
+                if prefix[-1] == seg:
+                    return range(0)
+                gap = back
+        n = len(prefix)
+        self._tail_linked = gap is not None
+        # Segments passed between two fixes are driven too (the trip-aware plan walks them).
+        prefix.extend(geo.ids[j] for j in gap or ())
+        prefix.append(seg)
+        return range(n, len(prefix) - 1)
+
+    def _x(self, t: float, seg: str, left: float, hour: int, prefix: list[str] | None = None) -> float:
+        """The plan's fraction of ``seg``, the last of ``prefix`` (default: the driven prefix):
+        decided once per segment and trip — the look-ahead's answer when it was asked from the
+        segment the car came from, else asked now."""
         x = self.decided.get(seg)
         if x is None:
-            ask = self.policy.peek if ahead else self.policy.decide
-            x = ask(seg, max(left, 0.0), hour, prefix)
+            prefix = self.prefix if prefix is None else prefix
+            p = self.peeked.get(seg)
+            if p is not None and len(prefix) >= 2 and p[0] == prefix[-2] and p[4] == len(prefix) - 1:
+                x, asked = p[1], p
+            else:
+                x = self._fraction(seg, self.policy.decide(seg, max(left, 0.0), hour, prefix))
+                asked = (None, x, left, t, len(prefix))
             self.decided[seg] = x
             if self.cfg.trace:
-                self._asked.append([seg, round(x, 6), round(left, 6), ahead])
+                self._asked.append([seg, round(x, 6), round(asked[2], 6), asked[3], asked[0] is not None,
+                                    list(prefix)])
         return x
+
+    def _peek(self, t: float, seg: str, came: str, left: float, hour: int) -> float:
+        """The fraction ``seg`` will get when entered from ``came`` (the look-ahead), asked once
+        per (segment, predecessor) and kept for that entry only: a successor the car does not
+        take is asked again if it is entered later by another way."""
+        x = self.decided.get(seg)
+        if x is not None:  # driven before on this trip: its decision holds
+            return x
+        p = self.peeked.get(seg)
+        if p is None or p[0] != came or p[4] != len(self.prefix):
+            x = self._fraction(seg, self.policy.peek(seg, max(left, 0.0), hour, self.prefix))
+            p = self.peeked[seg] = (came, x, left, t, len(self.prefix))
+        return p[1]
+
+    def _fraction(self, seg: str, x: float) -> float:
+        """x, or 0 when its electric head is shorter than :data:`MIN_EV_M` (as validation's replay:
+        not worth a switch)."""
+        geo = self.policy.geometry
+        i = geo.index.get(seg)
+        return 0.0 if i is not None and x * geo.length[i] < MIN_EV_M else x
 
     def _out(self, t: float, seg: str | None, x: float | None, mode: str, reason: str, detail: str = "") -> dict:
         left = None

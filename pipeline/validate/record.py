@@ -135,7 +135,7 @@ class StreamRecorder:
                 heading = _bearing(lat[prev], lon[prev], lat[i], lon[i])
             prev = i
             fixes.append((t + shift, float(lat[i]), float(lon[i]), float(spd[i]), heading))
-            modes.append([round(t + shift, 3), bool(ev[i])])
+            modes.append([round(t + shift, 3), bool(ev[i]), round(float(spd[i]), 2)])
         from pipeline.car.streams import nmea_lines
 
         (self.dir / f"{name}.nmea").write_text("".join(nmea_lines(fixes)))
