@@ -69,6 +69,40 @@ def record(db: Path, trips: int, streams: Path) -> dict:
             "recorded": res["recorded_streams"]["trips"], "budget_used": res["budget_used"].get("shipped")}
 
 
+def split_wrong_segments(bad: list[dict], streams: Path) -> dict:
+    """Why the runtime's prefix differed, with the database: segments it drove that have no SUMO
+    mapping (so the replay, locating by SUMO edge, never saw them), and whether the replay's x is
+    what the file gives on the car's prefix without them (the difference is then the mapping's)."""
+    from pipeline.car.agreement import planned_x
+    from pipeline.car.policy import load_policy
+    from pipeline.db import connect
+
+    man = json.loads((streams / "manifest.json").read_text())
+    pol = load_policy(man["export"], man["public_key"], budget_kwh=man["budget_kwh"])
+    con = connect(WORK / "validate.duckdb", read_only=True)
+    try:
+        mapped = {r[0] for r in con.execute("SELECT DISTINCT segment_id FROM segment_sumo").fetchall()}
+    finally:
+        con.close()
+    out = {"not_decided": 0, "runtime_drove_unmapped": 0, "explained_by_unmapped": 0, "other": 0}
+    for r in bad:
+        if r["cause"] != "wrong_segment":
+            continue
+        if not r["decided"]:
+            out["not_decided"] += 1
+            continue
+        unmapped = [p for p in r["prefix_extra"] if p not in mapped]
+        if not unmapped:
+            out["other"] += 1
+            continue
+        out["runtime_drove_unmapped"] += 1
+        hour = time.gmtime(r["t_replay"]).tm_hour
+        pre = [p for p in r["prefix_runtime"] if p not in unmapped]
+        out["explained_by_unmapped"] += abs(planned_x(pol, r["segment_id"], r["left_replay"], hour, pre)
+                                            - r["x_replay"]) <= 1e-6
+    return out
+
+
 def main() -> None:
     from pipeline.car.agreement import compare_dir
 
@@ -95,6 +129,10 @@ def main() -> None:
           f"second equal {s['mode_agree_share']:.4f} ({s['mode_agree_moving_share']:.4f} while moving); overruns {s['overruns']} (max used/budget {s['max_used_over_budget']:.3f}), "
           f"ev answers with no energy left {s['ev_with_no_energy_left']}")
     bad = [dict(r, trip_id=t["trip_id"]) for t in res["trips"] for r in t["rows"] if not r["exact"]]
+    s["wrong_segment_split"] = split_wrong_segments(bad, streams)
+    print(f"wrong segment, why: {s['wrong_segment_split']}")
+    print(f"lag over the decisions with x > 0: median {s['lag_s_median_ev']} s, p99 {s['lag_s_p99_ev']} s, "
+          f"|lag| > 0.5 s on {s['lag_s_over_0.5_share_ev']:.3f}")
     for r in bad[:15]:
         print(f"    {r['trip_id']} {r['segment_id']}: replay x {r['x_replay']:.4f} left {r['left_replay']:.5f} "
               f"t {r['t_replay']:.0f}; runtime x {r['x_runtime']:.4f} left {r['left_runtime']} lag {r['lag_s']} "

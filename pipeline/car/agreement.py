@@ -124,6 +124,8 @@ def compare_trip(replay: dict, lines: list[dict], schedule, feed: tuple[list[flo
         dx = abs(row["x_runtime"] - x_r)
         row["exact"], row["close"] = dx <= EXACT, dx <= CLOSE
         row["cause"] = None if row["exact"] else _cause(row, schedule, list(prefix), hour_r, replay_left)
+        if not row["exact"] and a is not None:
+            row["prefix_runtime"] = list(a[4])
         rows.append(row)
     used = float(replay["energy_used_kwh"])
     ev_dry = sum(1 for d in lines if d["mode"] == "ev" and d.get("energy_left_kwh") is not None
@@ -140,6 +142,7 @@ def compare_trip(replay: dict, lines: list[dict], schedule, feed: tuple[list[flo
             "causes": {c: sum(r["cause"] == c for r in rows) for c in CAUSES},
             "details": _count(r["detail"] for r in rows if r["detail"]),
             "lags": [r["lag_s"] for r in rows if r["decided"]],
+            "lags_ev": [r["lag_s"] for r in rows if r["decided"] and r["x_replay"] > 0],
             "runtime_asks": sum(len(d.get("asked", ())) for d in lines),
             "energy_used_kwh": used, "budget_kwh": budget, "overrun": used > budget + 1e-9,
             "ev_with_no_energy_left": ev_dry, "fixes": len(lines),
@@ -194,6 +197,7 @@ def summarise(trips: list[dict]) -> dict:
     p99 / max, the split of the disagreements, overruns."""
     n = sum(t["decisions"] for t in trips)
     lags = [x for t in trips for x in t["lags"]]
+    lags_ev = [x for t in trips for x in t["lags_ev"]]
     causes = {c: sum(t["causes"][c] for t in trips) for c in CAUSES}
     exact = sum(t["exact"] for t in trips)
     mode_n, moving_n = sum(t["mode_n"] for t in trips), sum(t["mode_n_moving"] for t in trips)
@@ -204,7 +208,10 @@ def summarise(trips: list[dict]) -> dict:
             "disagreements": n - exact, "causes": causes,
             "details": _count(k for t in trips for k, v in t["details"].items() for _ in range(v)),
             "lag_s_median": _pct(lags, 50), "lag_s_p99": _pct(lags, 99), "lag_s_max": max(lags, default=None),
-            "lag_s_positive_share": sum(x > 0.5 for x in lags) / len(lags) if lags else None,
+            "lag_s_over_0.5_share": sum(abs(x) > 0.5 for x in lags) / len(lags) if lags else None,
+            # the decisions that drive electric somewhere (x > 0 in the replay)
+            "lag_s_median_ev": _pct(lags_ev, 50), "lag_s_p99_ev": _pct(lags_ev, 99),
+            "lag_s_over_0.5_share_ev": sum(abs(x) > 0.5 for x in lags_ev) / len(lags_ev) if lags_ev else None,
             "mode_agree_share": sum(t["mode_agree"] for t in trips) / mode_n if mode_n else None,
             # moving (>= 0.5 m/s): the rest is mostly waiting at a light in front of an electric
             # segment, which SUMO's controller already counts as within reach of it (its edge ends
