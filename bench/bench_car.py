@@ -18,6 +18,9 @@ decisions vs validation's shipped rule, export geometry size.
    traced memory.
 3. The geometry section's bytes for 100 stored routes on Dublin.
 
+The runtime against the replay's own shipped decisions (``kerb validate --record-streams``) is
+:mod:`bench.bench_car_replay` (``python -m bench car`` runs both).
+
 Results go to ``bench/out/bench_car.json``. ``KERB_BENCH_CAR_TRACKS`` limits the Kubicka tracks,
 ``KERB_BENCH_CAR_TRIPS`` the held-out Dublin trips (default 12).
 """

@@ -6,13 +6,18 @@ GPS has gone stale) — and keeps the trip state:
 
 * ignition: a new trip begins after ``ignition_gap_s`` without a fix or ``standstill_s``
   standing still (kerb's own trip split uses the same 5 minutes);
-* the driven prefix (segments since ignition), the energy used since the trip began (battery
-  counter minus its value at ignition) and the trip budget from the export;
+* the driven prefix (segments since ignition, with those passed between two fixes; a head the
+  filter took back — A, B, A; A, B, C with no way from B to C; a segment reached and left by no
+  way of the section — is not kept), the energy used since the trip began (battery counter minus
+  its value at ignition) and the trip budget from the export;
 * the plan's fraction of each segment, decided once per segment and trip, with the energy left
   at that moment — as validation's replay does (:mod:`pipeline.validate.replay`): the first
-  ``x·L`` metres of a segment electric, the rest petrol, and the switch to electric one step
-  before an electric segment is entered (:class:`pipeline.sumo.phev.ModeController`'s rule: EV
-  when anything reachable within the next step is driven electric).
+  ``x·L`` metres of a segment electric (none when that is under :data:`MIN_EV_M`), the rest
+  petrol, and each segment that may come next decided one step before its boundary, the switch
+  to electric then too (:class:`pipeline.sumo.phev.ModeController`'s rule: EV when anything
+  reachable within the next step is driven electric). A look-ahead answer holds for the entry
+  from the segment it was asked on; entered by another way, the segment is asked again.
+  :mod:`pipeline.car.agreement` checks all of this against the replay's own decisions.
 
 Safety. ``hybrid`` (the factory behaviour) whenever the runtime cannot vouch for ``ev``: no
 usable export, no energy reading or a stale one, a stale or implausible fix, a place off the
