@@ -127,7 +127,10 @@ def main() -> None:
           f"{s['x_equal_within_lag_share']:.3f}; lag median {s['lag_s_median']} s, p99 {s['lag_s_p99']} s, "
           f"max {s['lag_s_max']} s; disagreements {s['disagreements']} = {s['causes']} ({s['details']}); mode per "
           f"second equal {s['mode_agree_share']:.4f} ({s['mode_agree_moving_share']:.4f} while moving); overruns {s['overruns']} (max used/budget {s['max_used_over_budget']:.3f}), "
-          f"ev answers with no energy left {s['ev_with_no_energy_left']}")
+          f"ev answers with no energy left {s['ev_with_no_energy_left']}; the battery following the runtime's modes: "
+          f"closed loop overruns {s['closed_loop_overruns']} (max used/budget "
+          f"{s['closed_loop_max_used_over_budget']:.3f}), open loop {s['est_overruns_under_runtime']} (max "
+          f"{s['est_max_used_over_budget_under_runtime']:.3f})")
     bad = [dict(r, trip_id=t["trip_id"]) for t in res["trips"] for r in t["rows"] if not r["exact"]]
     s["wrong_segment_split"] = split_wrong_segments(bad, streams)
     print(f"wrong segment, why: {s['wrong_segment_split']}")

@@ -21,6 +21,13 @@ one cause, tried in this order with the file itself (:class:`pipeline.vehicle.Ve
 * ``energy`` — same segment and prefix, but the energy left differs (the 1 Hz energy feed
   against the replay's battery);
 * ``other`` — none of these.
+
+Energy. The replay's own use against the budget (its overruns), the runtime's ``ev`` answers
+with no energy left, and two estimates on the replay's drive with the runtime's modes (a second
+the runtime drove electric costs the replay's draw then, or the trip's mean electric draw where
+the replay was in petrol): open loop (:func:`_energy_under_runtime`, the runtime reading the
+replay's battery) and closed loop (:func:`closed_loop`, the runtime reading what it spent itself,
+so its re-planning and budget guard act on it).
 """
 
 from __future__ import annotations
@@ -136,6 +143,7 @@ def compare_trip(replay: dict, lines: list[dict], schedule, feed: tuple[list[flo
     modes = replay.get("modes", [])
     pairs = [(rt_mode.get(round(a[0], 3)), b[1], a[2] >= 0.5) for a, b in zip(modes, modes[1:])]
     pairs = [p for p in pairs if p[0] is not None]
+    est = _energy_under_runtime(modes, rt_mode, ft, fe)
     return {"trip_id": replay["trip_id"], "rows": rows, "decisions": len(rows),
             "exact": sum(r["exact"] for r in rows), "close": sum(r["close"] for r in rows),
             "decided": sum(r["decided"] for r in rows),
@@ -145,9 +153,56 @@ def compare_trip(replay: dict, lines: list[dict], schedule, feed: tuple[list[flo
             "lags_ev": [r["lag_s"] for r in rows if r["decided"] and r["x_replay"] > 0],
             "runtime_asks": sum(len(d.get("asked", ())) for d in lines),
             "energy_used_kwh": used, "budget_kwh": budget, "overrun": used > budget + 1e-9,
+            "est_used_under_runtime_kwh": est, "est_overrun": est > budget + 1e-9,
             "ev_with_no_energy_left": ev_dry, "fixes": len(lines),
             "mode_agree": sum(a == b for a, b, _ in pairs), "mode_n": len(pairs),
             "mode_agree_moving": sum(a == b for a, b, m in pairs if m), "mode_n_moving": sum(m for *_, m in pairs)}
+
+
+def _energy_under_runtime(modes: list, rt_mode: dict, ft: list[float], fe: list[float]) -> float:
+    """An estimate of the trip's EV energy had the car driven the runtime's modes: each second the
+    runtime said ``ev`` costs the replay's battery draw of that second where the replay drove it
+    electric too, else the replay's mean draw per electric second of the trip (open loop: the
+    replay's drive, the runtime's modes)."""
+    def used(t: float) -> float:
+        i = bisect.bisect_right(ft, t + 1e-6) - 1
+        return fe[i] if i >= 0 else 0.0
+
+    steps = [(a, b, used(b[0]) - used(a[0])) for a, b in zip(modes, modes[1:])]
+    ev = [e for _, b, e in steps if b[1]]
+    mean = sum(ev) / len(ev) if ev else 0.0
+    return sum((e if b[1] else mean) for a, b, e in steps if rt_mode.get(round(a[0], 3)))
+
+
+def closed_loop(export, public_key, nmea, replay: dict, feed: tuple[list[float], list[float]],
+                budget_kwh: float | None = None) -> float:
+    """The trip's EV energy with the battery following the runtime's own modes (an estimate on the
+    replay's drive, as :func:`_energy_under_runtime` prices a second): the runtime reads that
+    energy back, so its budget guard acts on what it spent itself."""
+    from pipeline.car.policy import load_policy
+    from pipeline.car.runtime import CarRuntime
+    from pipeline.car.streams import read_fixes
+
+    ft, fe = feed
+    modes = replay["modes"]
+    ev_of = {round(m[0], 3): m[1] for m in modes}
+
+    def used(t: float) -> float:
+        i = bisect.bisect_right(ft, t + 1e-6) - 1
+        return fe[i] if i >= 0 else 0.0
+
+    draws = [used(b[0]) - used(a[0]) for a, b in zip(modes, modes[1:]) if b[1]]
+    mean = sum(draws) / len(draws) if draws else 0.0
+    rt = CarRuntime(load_policy(export, public_key, budget_kwh=budget_kwh))
+    spent, prev = 0.0, None
+    with open(nmea) as f:
+        for fx in read_fixes(f):
+            if prev is not None and prev[1]:  # the second after an "ev" answer
+                nxt = ev_of.get(round(fx.t, 3))
+                spent += used(fx.t) - used(prev[0]) if nxt else mean
+            rt.on_energy(fx.t, spent)
+            prev = (fx.t, rt.on_fix(fx)["mode"] == "ev")
+    return spent
 
 
 def planned_x(policy, seg: str, left: float, hour: int, prefix: list[str]) -> float:
@@ -218,6 +273,12 @@ def summarise(trips: list[dict]) -> dict:
             # at the stop line, metres before the OSM node the car's geometry ends at)
             "mode_agree_moving_share": sum(t["mode_agree_moving"] for t in trips) / moving_n if moving_n else None,
             "overruns": sum(t["overrun"] for t in trips),
+            "closed_loop_overruns": sum(t.get("closed_loop_used_kwh", 0.0) > t["budget_kwh"] + 1e-9 for t in trips),
+            "closed_loop_max_used_over_budget": max((t.get("closed_loop_used_kwh", 0.0) / t["budget_kwh"]
+                                                     for t in trips), default=None),
+            "est_overruns_under_runtime": sum(t["est_overrun"] for t in trips),
+            "est_max_used_over_budget_under_runtime": max((t["est_used_under_runtime_kwh"] / t["budget_kwh"]
+                                                           for t in trips), default=None),
             "max_used_over_budget": max((t["energy_used_kwh"] / t["budget_kwh"] for t in trips), default=None),
             "ev_with_no_energy_left": sum(t["ev_with_no_energy_left"] for t in trips)}
 
@@ -245,5 +306,8 @@ def compare_dir(folder, lines_of=None) -> dict:
         nm = t["name"]
         replay = json.loads((folder / f"{nm}.replay.json").read_text())
         lines = lines_of(export, pub, folder / f"{nm}.nmea", folder / f"{nm}.energy.csv", man["budget_kwh"])
-        trips.append(compare_trip(replay, lines, sched, read_feed(folder / f"{nm}.energy.csv")))
+        feed = read_feed(folder / f"{nm}.energy.csv")
+        trip = compare_trip(replay, lines, sched, feed)
+        trip["closed_loop_used_kwh"] = closed_loop(export, pub, folder / f"{nm}.nmea", replay, feed, man["budget_kwh"])
+        trips.append(trip)
     return {"summary": summarise(trips), "trips": trips}
