@@ -69,6 +69,20 @@ def read_feed(path) -> tuple[list[float], list[float]]:
     return ts, es
 
 
+def _used_at(feed: tuple[list[float], list[float]], t: float) -> float:
+    """The replay battery's energy used at time ``t`` (the feed's last row at or before it)."""
+    i = bisect.bisect_right(feed[0], t + 1e-6) - 1
+    return feed[1][i] if i >= 0 else 0.0
+
+
+def _seconds(modes: list, feed) -> tuple[list[tuple], float]:
+    """Per second of the recorded trip ``(mode row, next mode row, the replay's draw)``, and the
+    mean draw of the seconds the replay drove electric (the price of one the runtime adds)."""
+    steps = [(a, b, _used_at(feed, b[0]) - _used_at(feed, a[0])) for a, b in zip(modes, modes[1:])]
+    ev = [e for _, b, e in steps if b[1]]
+    return steps, (sum(ev) / len(ev) if ev else 0.0)
+
+
 def _pct(v: list[float], q: float) -> float | None:
     if not v:
         return None
@@ -106,11 +120,8 @@ def compare_trip(replay: dict, lines: list[dict], schedule, feed: tuple[list[flo
             asks.setdefault(seg, (float(t_asked), float(x), float(left), bool(peek), pre))
         if d.get("segment_id") is not None:
             located.setdefault(d["segment_id"], float(d["t"]))
-    ft, fe = feed
-
     def replay_left(t: float) -> float:
-        i = bisect.bisect_right(ft, t + 1e-6) - 1
-        return budget - (fe[i] if i >= 0 else 0.0)
+        return budget - _used_at(feed, t)
 
     rows, prefix = [], []
     for d in replay["decisions"]:
@@ -143,7 +154,7 @@ def compare_trip(replay: dict, lines: list[dict], schedule, feed: tuple[list[flo
     modes = replay.get("modes", [])
     pairs = [(rt_mode.get(round(a[0], 3)), b[1], a[2] >= 0.5) for a, b in zip(modes, modes[1:])]
     pairs = [p for p in pairs if p[0] is not None]
-    est = _energy_under_runtime(modes, rt_mode, ft, fe)
+    est = _energy_under_runtime(modes, rt_mode, feed)
     return {"trip_id": replay["trip_id"], "rows": rows, "decisions": len(rows),
             "exact": sum(r["exact"] for r in rows), "close": sum(r["close"] for r in rows),
             "decided": sum(r["decided"] for r in rows),
@@ -159,18 +170,12 @@ def compare_trip(replay: dict, lines: list[dict], schedule, feed: tuple[list[flo
             "mode_agree_moving": sum(a == b for a, b, m in pairs if m), "mode_n_moving": sum(m for *_, m in pairs)}
 
 
-def _energy_under_runtime(modes: list, rt_mode: dict, ft: list[float], fe: list[float]) -> float:
+def _energy_under_runtime(modes: list, rt_mode: dict, feed) -> float:
     """An estimate of the trip's EV energy had the car driven the runtime's modes: each second the
     runtime said ``ev`` costs the replay's battery draw of that second where the replay drove it
     electric too, else the replay's mean draw per electric second of the trip (open loop: the
     replay's drive, the runtime's modes)."""
-    def used(t: float) -> float:
-        i = bisect.bisect_right(ft, t + 1e-6) - 1
-        return fe[i] if i >= 0 else 0.0
-
-    steps = [(a, b, used(b[0]) - used(a[0])) for a, b in zip(modes, modes[1:])]
-    ev = [e for _, b, e in steps if b[1]]
-    mean = sum(ev) / len(ev) if ev else 0.0
+    steps, mean = _seconds(modes, feed)
     return sum((e if b[1] else mean) for a, b, e in steps if rt_mode.get(round(a[0], 3)))
 
 
@@ -183,25 +188,15 @@ def closed_loop(export, public_key, nmea, replay: dict, feed: tuple[list[float],
     from pipeline.car.runtime import CarRuntime
     from pipeline.car.streams import read_fixes
 
-    ft, fe = feed
-    modes = replay["modes"]
-    ev_of = {round(m[0], 3): m[1] for m in modes}
-
-    def used(t: float) -> float:
-        i = bisect.bisect_right(ft, t + 1e-6) - 1
-        return fe[i] if i >= 0 else 0.0
-
-    draws = [used(b[0]) - used(a[0]) for a, b in zip(modes, modes[1:]) if b[1]]
-    mean = sum(draws) / len(draws) if draws else 0.0
+    steps, mean = _seconds(replay["modes"], feed)
+    price = {round(a[0], 3): (e if b[1] else mean) for a, b, e in steps}  # the second after each fix
     rt = CarRuntime(load_policy(export, public_key, budget_kwh=budget_kwh))
-    spent, prev = 0.0, None
+    spent, owed = 0.0, 0.0
     with open(nmea) as f:
         for fx in read_fixes(f):
-            if prev is not None and prev[1]:  # the second after an "ev" answer
-                nxt = ev_of.get(round(fx.t, 3))
-                spent += used(fx.t) - used(prev[0]) if nxt else mean
+            spent += owed  # the second after an "ev" answer is paid
             rt.on_energy(fx.t, spent)
-            prev = (fx.t, rt.on_fix(fx)["mode"] == "ev")
+            owed = price.get(round(fx.t, 3), 0.0) if rt.on_fix(fx)["mode"] == "ev" else 0.0
     return spent
 
 
