@@ -1,5 +1,5 @@
 """The online matcher where the car comes onto the plan from a road the export does not hold:
-a far candidate is let go once a near one appears, and a segment's far end is not a place."""
+a far candidate is let go once a near one appears."""
 
 from __future__ import annotations
 
@@ -40,14 +40,3 @@ def test_a_far_lock_is_let_go_for_a_near_candidate(roads):
     # Once on B (1 m off it, A 45 m off) the head is B, though no way of the section leads there.
     assert all(s == "B" for x, s in got if x >= 110), got
     assert on_b and min(on_b) <= 110
-
-
-def test_a_far_segment_end_is_no_candidate(roads):
-    from pipeline.car.matcher import OnlineMatcher
-
-    geo, at = roads
-    m = OnlineMatcher(geo)
-    # 30 m before B's start on its line: B's nearest point is its start, too far to be on it.
-    assert [geo.ids[s] for _, s, _ in m.candidates(*at(70.0, 45.0))] == ["A"]
-    # 10 m before it (a junction's GPS noise): still a candidate.
-    assert "B" in [geo.ids[s] for _, s, _ in m.candidates(*at(90.0, 45.0))]

@@ -17,10 +17,9 @@ Robustness. A fix farther from the last one than the car can drive (``max_speed_
 outlier (``status="outlier"``, the state is kept; three in a row and the new place is believed).
 No candidate within ``radius_m``: ``off_plan`` (the state is dropped and re-locks on return).
 No route from any previous candidate (a dropout longer than ``max_gap_s``, a jump): the HMM
-restarts from this fix (``relock``); a candidate no previous one reaches competes at a fixed
-price (``RELOCK``), so a lock on a far candidate is let go once a near one appears. A fix whose
-nearest point on a segment is that segment's end, more than ``END_M`` away, is not a candidate
-(the car is on a road outside the section).
+restarts from this fix (``relock``); when nothing the chain reaches is near the fix, a
+candidate no previous one reaches competes at a fixed price (``RELOCK``), so a lock on a far
+candidate is let go once a near one appears.
 """
 
 from __future__ import annotations
@@ -69,15 +68,14 @@ class OnlineMatcher:
 
     CELL_M = 50.0
     BACK_TOL_M = 25.0   # standing still: noise may move the projection back a little
-    #: A fix whose nearest point of a segment is one of its ends, farther than this, is not on
-    #: that segment (m): the car is on a road the section does not hold (off the plan), not
-    #: stuck at the end of a neighbour.
-    END_M = 20.0
-    #: Log-likelihood price of a chain break: a candidate no route of the section reaches from
-    #: the previous ones (the car came by a road outside the section, or the head was a wrong
-    #: guess) still competes, at the best previous score less this. 10 = the emission gap of a
-    #: candidate ~31 m farther off at σ = 7 m: a parallel road never wins by it, a lock on a
-    #: far candidate is let go as soon as a near one appears.
+    #: A candidate within this of the fix is near (m, ~3σ): while the chain reaches one, it holds.
+    NEAR_M = 20.0
+    #: Log-likelihood price of a chain break. When no candidate the chain reaches is within
+    #: ``NEAR_M`` of the fix (the car came onto the plan by a road outside the section, and the
+    #: filter locked on a far neighbour), a candidate no route of the section reaches from the
+    #: previous ones competes at the best previous score less this: the far lock is let go as
+    #: soon as a near candidate appears. With a reachable candidate near, the chain holds (GPS
+    #: noise never breaks it).
     RELOCK = 10.0
 
     def __init__(self, geo: Geometry, sigma_m: float = 7.0, beta_m: float = 6.0, radius_m: float = 50.0,
@@ -127,9 +125,8 @@ class OnlineMatcher:
                     b = best.get(s)
                     if b is None or d2 < b[0]:
                         best[s] = (d2, cum + u * math.sqrt(l2))
-        r2, e2, ln = r * r, self.END_M * self.END_M, self.length
-        out = sorted((math.sqrt(d2), s, a) for s, (d2, a) in best.items()
-                     if d2 <= r2 and (d2 <= e2 or 1e-6 < a < ln[s] - 1e-6))
+        r2 = r * r
+        out = sorted((math.sqrt(d2), s, a) for s, (d2, a) in best.items() if d2 <= r2)
         return out[: self.k]
 
     def _reach(self, a: int, limit: float) -> dict[int, float]:
@@ -223,10 +220,13 @@ class OnlineMatcher:
                     v = sc - abs(route - gc) / self.beta
                     if v > bv:
                         bi, bv = i, v
-                if bi < 0:  # no route from any previous state: a chain break, at a price
-                    bv = -self.RELOCK  # (scores are kept relative to the best previous one, 0)
                 new.append((b, ob, bv + emis[j]))
                 back.append(bi)
+            # Nothing the chain reaches is near the fix: a candidate it does not reach may break
+            # it, at a price (scores are kept relative to the best previous one, 0).
+            if all(cands[j][0] > self.NEAR_M for j, bi in enumerate(back) if bi >= 0):
+                new = [(b, ob, sc if bi >= 0 else emis[j] - self.RELOCK)
+                       for j, ((b, ob, sc), bi) in enumerate(zip(new, back))]
             if all(bi < 0 for bi in back):
                 new, back, status = [], [], "relock"
         elif self._states or last is not None:
