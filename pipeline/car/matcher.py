@@ -17,9 +17,9 @@ Robustness. A fix farther from the last one than the car can drive (``max_speed_
 outlier (``status="outlier"``, the state is kept; three in a row and the new place is believed).
 No candidate within ``radius_m``: ``off_plan`` (the state is dropped and re-locks on return).
 No route from any previous candidate (a dropout longer than ``max_gap_s``, a jump): the HMM
-restarts from this fix (``relock``); when nothing the chain reaches is near the fix, a
-candidate no previous one reaches competes at a fixed price (``RELOCK``), so a lock on a far
-candidate is let go once a near one appears.
+restarts from this fix (``relock``); when nothing the chain reaches is within ``FAR_M`` of the
+fix, a candidate within ``NEAR_M`` that no previous one reaches competes at a fixed price
+(``RELOCK``), so a lock on a far candidate is let go once a near one appears.
 """
 
 from __future__ import annotations
@@ -68,14 +68,15 @@ class OnlineMatcher:
 
     CELL_M = 50.0
     BACK_TOL_M = 25.0   # standing still: noise may move the projection back a little
-    #: A candidate within this of the fix is near (m, ~3σ): while the chain reaches one, it holds.
-    NEAR_M = 20.0
+    #: While the chain reaches a candidate within FAR_M of the fix (m, 5σ) it holds; else a
+    #: candidate it does not reach within NEAR_M (m) may break it (``RELOCK``).
+    FAR_M, NEAR_M = 35.0, 10.0
     #: Log-likelihood price of a chain break. When no candidate the chain reaches is within
-    #: ``NEAR_M`` of the fix (the car came onto the plan by a road outside the section, and the
+    #: ``FAR_M`` of the fix (the car came onto the plan by a road outside the section, and the
     #: filter locked on a far neighbour), a candidate no route of the section reaches from the
-    #: previous ones competes at the best previous score less this: the far lock is let go as
-    #: soon as a near candidate appears. With a reachable candidate near, the chain holds (GPS
-    #: noise never breaks it).
+    #: previous ones and within ``NEAR_M`` competes at the best previous score less this: the far
+    #: lock is let go as soon as a near candidate appears. With a reachable candidate within
+    #: ``FAR_M``, the chain holds (GPS noise does not break it).
     RELOCK = 10.0
 
     def __init__(self, geo: Geometry, sigma_m: float = 7.0, beta_m: float = 6.0, radius_m: float = 50.0,
@@ -222,10 +223,11 @@ class OnlineMatcher:
                         bi, bv = i, v
                 new.append((b, ob, bv + emis[j]))
                 back.append(bi)
-            # Nothing the chain reaches is near the fix: a candidate it does not reach may break
-            # it, at a price (scores are kept relative to the best previous one, 0).
-            if all(cands[j][0] > self.NEAR_M for j, bi in enumerate(back) if bi >= 0):
-                new = [(b, ob, sc if bi >= 0 else emis[j] - self.RELOCK)
+            # Nothing the chain reaches is within FAR_M of the fix: a candidate it does not reach
+            # that lies within NEAR_M may break it, at a price (scores are kept relative to the
+            # best previous one, 0).
+            if all(cands[j][0] > self.FAR_M for j, bi in enumerate(back) if bi >= 0):
+                new = [(b, ob, sc if bi >= 0 or cands[j][0] > self.NEAR_M else emis[j] - self.RELOCK)
                        for j, ((b, ob, sc), bi) in enumerate(zip(new, back))]
             if all(bi < 0 for bi in back):
                 new, back, status = [], [], "relock"
