@@ -14,7 +14,8 @@
    of every disagreement (lag, wrong segment, energy, other), the per-second mode agreement,
    energy used vs budget.
 
-``KERB_BENCH_CAR_REPLAY_TRIPS`` = held-out trips (default 12). Results:
+``KERB_BENCH_CAR_REPLAY_TRIPS`` = held-out trips (default 12); ``KERB_BENCH_CAR_REPLAY_REUSE=1``
+compares again on the streams of the last run (the replay is ~10 min). Results:
 ``bench/out/bench_car_replay.json``.
 """
 
@@ -112,9 +113,13 @@ def main() -> None:
         return
     n = int(os.environ.get("KERB_BENCH_CAR_REPLAY_TRIPS", "12"))
     streams = WORK / "streams"
-    rec = record(db, n, streams)
-    print(f"kerb validate --strategies shipped --trips {n} --record-streams: {rec['recorded']} trips recorded in "
-          f"{rec['wall_s']} s (replay overruns {rec['overruns']}, guard cuts {rec['guard_cuts']})", flush=True)
+    if os.environ.get("KERB_BENCH_CAR_REPLAY_REUSE") and (streams / "manifest.json").exists():
+        rec = json.loads((OUT / "bench_car_replay.json").read_text())["validate"]
+        print(f"reusing the streams recorded in {streams} ({rec['recorded']} trips)", flush=True)
+    else:
+        rec = record(db, n, streams)
+        print(f"kerb validate --strategies shipped --trips {n} --record-streams: {rec['recorded']} trips recorded "
+              f"in {rec['wall_s']} s (replay overruns {rec['overruns']}, guard cuts {rec['guard_cuts']})", flush=True)
     t0 = time.perf_counter()
     res = compare_dir(streams, cli_lines)
     s = res["summary"]
