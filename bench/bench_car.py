@@ -18,6 +18,9 @@ decisions vs validation's shipped rule, export geometry size.
    traced memory.
 3. The geometry section's bytes for 100 stored routes on Dublin.
 
+The runtime against the replay's own shipped decisions (``kerb validate --record-streams``) is
+:mod:`bench.bench_car_replay` (``python -m bench car`` runs both).
+
 Results go to ``bench/out/bench_car.json``. ``KERB_BENCH_CAR_TRACKS`` limits the Kubicka tracks,
 ``KERB_BENCH_CAR_TRIPS`` the held-out Dublin trips (default 12).
 """
@@ -203,13 +206,13 @@ def dublin(held_out: int = 12) -> dict | None:
         orig = s.runtime.on_fix
 
         def timed(fx, _orig=orig, _rt=s.runtime):
-            asked = len(_rt.decided)
+            asked = len(_rt.decided) + len(_rt.peeked)
             a, c = time.perf_counter(), time.thread_time()
             d = _orig(fx)
             us, cpu = (time.perf_counter() - a) * 1e6, (time.thread_time() - c) * 1e6
             lat_us.append(us)
             cpu_us.append(cpu)
-            if len(_rt.decided) > asked:  # the plan was asked (a segment entered or looked ahead at)
+            if len(_rt.decided) + len(_rt.peeked) > asked:  # the plan was asked (a segment entered or looked ahead at)
                 entry_us.append(cpu)
             return d
 
