@@ -1,0 +1,233 @@
+"""Offline policy lab: score the car's decision rule on held-out trips without SUMO.
+
+A validated database (``kerb validate ... --strategies ...,hindsight``) holds, per held-out trip,
+what its **all-electric** and **all-petrol** replays realised per traversal (EV kWh, NOx × d_s =
+exposure; ``validation_segments`` rows of the runs ``all_ev`` / ``all_petrol``, aligned by
+:func:`pipeline.validate.hindsight.align`). The lab drives each trip's true traversal sequence
+(the one SUMO drove) through a strategy's decision rule — the shipped policy from the exported
+file read by :class:`pipeline.vehicle.Trip` as on the car, or a reference strategy of
+:func:`pipeline.validate.strategies.decide_fraction` — on those realised energies, with the
+car's budget guard (no more electric energy than is left; as in ``kerb validate`` for the shipped
+policy and Robust only), and composes each traversal's energy
+and exposure linearly between its two extremes:
+
+    e = e_P + x·(e_E − e_P),   exposure = w_P + x·(w_E − w_P).
+
+It reports the columns of ``kerb validate``: trips over the budget by more than 1 Wh, budget
+used, the exposure reduction against None-Opt (composed the same way) and the share of the
+hindsight bound's reduction (the bound as the validate run stored it, row ``hindsight``).
+
+What the composition leaves out (so the lab ranks policies, the replay confirms them): the
+electric idling of a stop and the head-first execution (the head of a segment after a junction
+holds more than its share of the NOx), and the replay's run-to-run differences in traffic.
+``python -m bench policy_lab`` also prints the lab's figures for the reference strategies beside
+the same strategies as the validate run replayed them (the check of the lab itself).
+
+Environment: ``KERB_LAB_DB`` (default: the headline copy ``bench/out/val_dublin_core_seed4_t160_validated.duckdb``),
+``KERB_LAB_VARIANTS`` (comma-separated names of :data:`VARIANTS`, default all), ``KERB_LAB_REFS``
+(reference strategies, default ``none_opt,depleting,robust``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+HERE = Path(__file__).resolve().parent
+DEFAULT_DB = HERE / "out" / "val_dublin_core_seed4_t160_validated.duckdb"
+
+#: Policy variants the lab compares: name -> options of :func:`pipeline.plan.policy.build_policy`.
+VARIANTS: dict[str, dict] = {
+    "current": {},
+}
+
+#: The replay's rule: a share under half a metre is not worth a mode switch.
+MIN_EV_M = 0.5
+
+
+@dataclass
+class LabTrip:
+    """One held-out trip as the lab drives it: its traversals and their two extremes."""
+
+    trip_id: str
+    hour: int
+    trav: pd.DataFrame   # hs.align columns: segment_id, occ, seq, <c>_p, <c>_e, density
+
+
+def lab_trips(con, vehicle: str) -> list[LabTrip]:
+    """Held-out trips of the last validate run that have both extreme runs."""
+    from pipeline.validate import hindsight as hs
+
+    hours = dict(con.execute("SELECT trip_id, hour FROM validation WHERE vehicle_id = ? AND strategy = ?",
+                             [vehicle, hs.EV_RUN]).fetchall())
+    seg = con.execute("SELECT * FROM validation_segments WHERE vehicle_id = ? AND strategy IN (?, ?) "
+                      "ORDER BY trip_id, strategy, seq", [vehicle, hs.EV_RUN, hs.PETROL_RUN]).df()
+    out = []
+    for tid, g in seg.groupby("trip_id", sort=True):
+        if tid.startswith("route:") or tid not in hours:
+            continue
+        e, p = g[g["strategy"] == hs.EV_RUN], g[g["strategy"] == hs.PETROL_RUN]
+        if len(e) and len(p):
+            out.append(LabTrip(tid, int(hours[tid]), hs.align(e, p)))
+    return out
+
+
+def drive(trip: LabTrip, new_trip, budget_kwh: float, guard: bool = True) -> dict:
+    """Drive ``trip`` under the strategy ``new_trip() -> decide(segment, prefix, energy_left, hour) -> x``.
+
+    Returns
+    -------
+    dict
+        energy_used_kwh, exposure_nox_density, overrun_kwh, guard_cut (the guard lowered an x).
+    """
+    t = trip.trav
+    seg = t["segment_id"].to_numpy()
+    ee, ep = t["elec_kwh_e"].to_numpy(float), t["elec_kwh_p"].to_numpy(float)
+    we, wp = t["exposure_nox_density_e"].to_numpy(float), t["exposure_nox_density_p"].to_numpy(float)
+    length = t["length_m_e"].to_numpy(float)
+    decide = new_trip()
+    used, expo, cut = 0.0, 0.0, False
+    prefix: list[str] = []
+    for i, s in enumerate(seg):
+        if not prefix or prefix[-1] != s:
+            prefix.append(s)
+        left = budget_kwh - used
+        x = min(max(float(decide(s, prefix, left, trip.hour)), 0.0), 1.0) if left > 0 else 0.0
+        if x * length[i] < MIN_EV_M:
+            x = 0.0
+        extra = ee[i] - ep[i]
+        if guard and x > 0 and extra > 0 and used + ep[i] + x * extra > budget_kwh:
+            x, cut = max(0.0, (budget_kwh - used - ep[i]) / extra), True
+        used += ep[i] + x * extra
+        expo += wp[i] + x * (we[i] - wp[i])
+    return {"energy_used_kwh": used, "exposure_nox_density": expo,
+            "overrun_kwh": max(0.0, used - budget_kwh), "guard_cut": cut}
+
+
+def car_decider(car):
+    """The exported file read as on the car: a new :class:`pipeline.vehicle.Trip` per trip."""
+    def new_trip():
+        trip = car.trip()
+        return lambda seg, prefix, left, hour: trip.enter(seg, left, hour).x
+    return new_trip
+
+
+def reference_decider(name: str, k):
+    from pipeline.validate.strategies import Context, decide_fraction
+
+    def new_trip():
+        return lambda seg, prefix, left, hour: decide_fraction(name, k, Context(seg, list(prefix), left, hour))
+    return new_trip
+
+
+def score(rows: pd.DataFrame, budget_kwh: float) -> pd.DataFrame:
+    """The validate columns per strategy from per-trip rows (trip_id, strategy, energy, exposure)."""
+    from pipeline.validate.metrics import hindsight_share, reductions
+
+    red = reductions(rows, "none_opt").set_index("strategy")
+    share = hindsight_share(rows, "none_opt")[0].set_index("strategy")
+    out = []
+    for name, g in rows.groupby("strategy", sort=False):
+        used = g["energy_used_kwh"] / budget_kwh
+        out.append({"strategy": name, "trips": len(g), "over_1wh": int((g["overrun_kwh"] > 1e-3).sum()),
+                    "max_over_wh": round(1000 * float(g["overrun_kwh"].max()), 1),
+                    "budget_used": round(float(used.median()), 3),
+                    "red_vs_none_opt": round(float(red.loc[name, "median"]), 3) if name in red.index else None,
+                    "red_q25": round(float(red.loc[name, "q25"]), 3) if name in red.index else None,
+                    "red_q75": round(float(red.loc[name, "q75"]), 3) if name in red.index else None,
+                    "share_hindsight": round(float(share.loc[name, "median"]), 3) if name in share.index else None,
+                    "exposure_sum": round(float(g["exposure_nox_density"].sum()), 0)})
+    return pd.DataFrame(out)
+
+
+def run_lab(db: str | Path, variants: dict[str, dict], refs: list[str], budget_kwh: float = 0.22,
+            trips: int = 50) -> dict:
+    """Every variant and reference strategy on the held-out trips of ``db``'s last validate run."""
+    from pipeline.db import connect
+    from pipeline.validate import data as vdata
+    from pipeline.validate import hindsight as hs
+    from pipeline.validate.stage import SAFETY_NET
+    from pipeline.validate.strategies import ship
+
+    con = connect(str(db), read_only=True)
+    v = vdata.pick_vehicle(con, None)
+    train, _ = vdata.split_trips(con, v, trips)
+    k = vdata.plan_data(con, v, train)
+    lt = lab_trips(con, v)
+    stored = con.execute("SELECT trip_id, strategy, energy_used_kwh, exposure_nox_density, overrun_kwh FROM validation "
+                         "WHERE vehicle_id = ? AND trip_id NOT LIKE 'route:%'", [v]).df()
+    stored = stored[stored["trip_id"].isin({t.trip_id for t in lt})]
+    bound = stored[stored["strategy"] == hs.BOUND]
+    rows, facts = [], {}
+    with tempfile.TemporaryDirectory(prefix="kerb_lab_") as tmp:
+        for name in refs:  # guarded as kerb validate guards them (its safety net: Robust and shipped)
+            dec, guard = reference_decider(name, k), name in SAFETY_NET
+            rows += [{"trip_id": t.trip_id, "strategy": name, **drive(t, dec, budget_kwh, guard)} for t in lt]
+        for name, opts in variants.items():
+            t0 = time.perf_counter()
+            car, fx = ship(con, k, tmp, **opts)
+            dt = time.perf_counter() - t0
+            facts[name] = {"plan_export_s": round(dt, 2), "nodes": fx["nodes"], "bytes": fx["bytes"],
+                           "fallback_segments": fx["fallback_segments"]}
+            rows += [{"trip_id": t.trip_id, "strategy": name, **drive(t, car_decider(car), budget_kwh)} for t in lt]
+    lab = pd.concat([pd.DataFrame(rows), bound.assign(guard_cut=False)], ignore_index=True)
+    check = stored[stored["strategy"].isin([*refs, hs.BOUND])]
+    return {"db": str(db), "vehicle": v, "trips": len(lt), "lab": score(lab, budget_kwh),
+            "replayed": score(check, budget_kwh), "facts": facts, "rows": lab, "stored": stored}
+
+
+def agreement(lab_rows: pd.DataFrame, stored: pd.DataFrame, names: list[str]) -> pd.DataFrame:
+    """Per strategy: how the lab's per-trip exposure and energy follow the replay's."""
+    out = []
+    for n in names:
+        a = lab_rows[lab_rows["strategy"] == n].set_index("trip_id")
+        b = stored[stored["strategy"] == n].set_index("trip_id").reindex(a.index)
+        ok = b["exposure_nox_density"].notna()
+        if not ok.any():
+            continue
+        ea, eb = a.loc[ok, "exposure_nox_density"], b.loc[ok, "exposure_nox_density"]
+        out.append({"strategy": n, "trips": int(ok.sum()),
+                    "exposure_spearman": round(float(ea.rank().corr(eb.rank())), 3),
+                    "exposure_lab_over_replay": round(float(ea.sum() / max(eb.sum(), 1e-9)), 3),
+                    "energy_lab_over_replay": round(float(a.loc[ok, "energy_used_kwh"].sum()
+                                                          / max(b.loc[ok, "energy_used_kwh"].sum(), 1e-9)), 3)})
+    return pd.DataFrame(out)
+
+
+def main() -> None:
+    db = os.environ.get("KERB_LAB_DB", str(DEFAULT_DB))
+    if not Path(db).exists():
+        print(f"policy_lab: {db} not found (a validated database: `python -m bench validate` builds one)")
+        return
+    names = [n for n in os.environ.get("KERB_LAB_VARIANTS", ",".join(VARIANTS)).split(",") if n]
+    bad = [n for n in names if n not in VARIANTS]
+    if bad:
+        raise SystemExit(f"policy_lab: unknown variant {bad[0]!r} (known: {', '.join(VARIANTS)})")
+    refs = [n for n in os.environ.get("KERB_LAB_REFS", "none_opt,depleting,robust").split(",") if n]
+    if "none_opt" not in refs:
+        refs.insert(0, "none_opt")
+    t0 = time.perf_counter()
+    res = run_lab(db, {n: VARIANTS[n] for n in names}, refs)
+    pd.set_option("display.width", 200)
+    print(f"{res['db']}: vehicle {res['vehicle']}, {res['trips']} held-out trips, {time.perf_counter() - t0:.1f} s")
+    print("lab (composed from the all-EV / all-petrol replays, car's guard):")
+    print(res["lab"].to_string(index=False))
+    print("replayed by the validate run stored in the database (same trips):")
+    print(res["replayed"].to_string(index=False))
+    print("lab vs replay, per trip:")
+    print(agreement(res["rows"], res["stored"], refs).to_string(index=False))
+    print("exports:", json.dumps(res["facts"]))
+    out = HERE / "out" / f"bench_policy_lab_{Path(db).stem}.json"
+    out.write_text(json.dumps({"db": res["db"], "trips": res["trips"], "lab": res["lab"].to_dict("records"),
+                               "replayed": res["replayed"].to_dict("records"), "facts": res["facts"]}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
