@@ -45,7 +45,18 @@ DEFAULT_DB = HERE / "out" / "val_dublin_core_seed4_t160_validated.duckdb"
 
 #: Policy variants the lab compares: name -> options of :func:`pipeline.plan.policy.build_policy`.
 VARIANTS: dict[str, dict] = {
-    "current": {},
+    # the policy as shipped before this lab (ē_max + the whole reserve, 10 Wh margin, d_s·ē_s)
+    "before": {"weight": "ev_energy", "cost": "max", "reserve_share": 1.0, "margin_kwh": 0.010},
+    # one lever at a time from "before"
+    "before_mean_cost": {"weight": "ev_energy", "cost": "mean", "reserve_share": 1.0, "margin_kwh": 0.010},
+    "before_no_reserve_in_cost": {"weight": "ev_energy", "cost": "max", "reserve_share": 0.0, "margin_kwh": 0.010},
+    "before_exhaust": {"weight": "exhaust", "cost": "max", "reserve_share": 1.0, "margin_kwh": 0.010},
+    # the planning cost = what the segment costs on average
+    "mean_cost_only": {"weight": "ev_energy", "reserve_share": 0.0, "margin_kwh": 0.010},
+    "mean_cost_no_margin": {"weight": "ev_energy", "margin_kwh": 0.0},
+    # the defaults (ē_mean, no reserve in c_n, no margin, NOx weight)
+    "default": {},
+    "default_no_floor": {"reserve_scale": 0.0},
 }
 
 #: The replay's rule: a share under half a metre is not worth a mode switch.
@@ -119,11 +130,22 @@ def car_decider(car):
     return new_trip
 
 
-def reference_decider(name: str, k):
+def reference_decider(name: str, k, trip: LabTrip | None = None):
+    """A strategy of :func:`pipeline.validate.strategies.decide_fraction` (``oracle``: told the
+    rest of ``trip``'s driven sequence)."""
     from pipeline.validate.strategies import Context, decide_fraction
 
+    segs = list(trip.trav["segment_id"]) if trip is not None else []
+
     def new_trip():
-        return lambda seg, prefix, left, hour: decide_fraction(name, k, Context(seg, list(prefix), left, hour))
+        at = {"i": -1, "last": None}
+
+        def decide(seg, prefix, left, hour):
+            if seg != at["last"]:
+                at["i"], at["last"] = at["i"] + 1, seg
+            rest = segs[at["i"]:] if name == "oracle" else None
+            return decide_fraction(name, k, Context(seg, list(prefix), left, hour, rest))
+        return decide
     return new_trip
 
 
@@ -168,8 +190,9 @@ def run_lab(db: str | Path, variants: dict[str, dict], refs: list[str], budget_k
     rows, facts = [], {}
     with tempfile.TemporaryDirectory(prefix="kerb_lab_") as tmp:
         for name in refs:  # guarded as kerb validate guards them (its safety net: Robust and shipped)
-            dec, guard = reference_decider(name, k), name in SAFETY_NET
-            rows += [{"trip_id": t.trip_id, "strategy": name, **drive(t, dec, budget_kwh, guard)} for t in lt]
+            guard = name in SAFETY_NET
+            rows += [{"trip_id": t.trip_id, "strategy": name, **drive(t, reference_decider(name, k, t), budget_kwh, guard)}
+                     for t in lt]
         for name, opts in variants.items():
             t0 = time.perf_counter()
             car, fx = ship(con, k, tmp, **opts)

@@ -52,7 +52,7 @@ def validate_cmd(
     walker_cap: int = typer.Option(150, "--walker-cap", help="Most walkers added per run."),
     guard: bool = typer.Option(False, "--guard/--no-guard", help="Budget guard for every strategy: petrol once the budget is spent, whatever the plan."),
     robust_net: bool = typer.Option(True, "--robust-net/--no-robust-net", help="The budget guard for Robust and the shipped policy (the car runtime's own guard), as a safety net under their reserves (reported when it acts)."),
-    weight: str = typer.Option("ev_energy", "--weight", help="The shipped policy's weight w_s: ev_energy (d_s x EV energy, the paper's) or exhaust (d_s x petrol NOx, segment_exhaust)."),
+    weight: Optional[str] = typer.Option(None, "--weight", help="The shipped policy's weight w_s: exhaust (d_s x petrol NOx, segment_exhaust; the export's default) or ev_energy (d_s x EV energy, the paper's)."),
     rerender: bool = typer.Option(False, "--rerender", help="Only write the report again from the stored tables (needs --report)."),
 ) -> None:
     """SUMO replay of held-out trips with pedestrians and per-segment re-planning; strategies compared."""

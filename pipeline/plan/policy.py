@@ -10,14 +10,21 @@ Two parts, both solved by the same Bellman recursion (:mod:`pipeline.plan.bellma
   turns (table ``transitions``): the chain unrolled :data:`MARKOV_DEPTH` segments deep, the same
   recursion on an energy grid (:func:`markov_thresholds`), one threshold per (segment, hour).
 
-The cost c_n is conservative: ē_max (or ē_mean × ``cost_scale``) of the segment's EV energy plus
-its realisation reserve r_n (the allowance Robust keeps, :mod:`pipeline.validate.allowance`), and
-every threshold is at least r_n: when x > 0, x·c_n + r_n <= E, so a segment never spends more than
-the energy left while its realised cost stays within x·ē_max + r_n. Re-planning at the next
-entry from the energy actually left releases whatever was not used.
+The planned cost c_n is by default the segment's mean EV energy ē_mean (``cost="max"``: ē_max;
+``reserve_share`` adds a share of its realisation reserve r_n, the allowance Robust keeps,
+:mod:`pipeline.validate.allowance`), and every threshold is at least r_n. Budget safety does not
+rest on c_n: the car's runtime stops electric driving once the trip's energy is spent (the guard
+``kerb validate`` applies to the shipped policy too). A conservative c_n (ē_max + r_n, about 2.9 ×
+ē_mean on the Dublin core) made the DP hold energy back for the future as if a kWh were worth a
+third of what it is, and spend it late wherever the car then was: on the Dublin headline
+history's 50 held-out trips (``python -m bench policy_lab``) the median exposure reduction vs
+None-Opt went from −15 % (ē_max + r_n, 10 Wh margin) to +33 % (ē_mean, no reserve, no margin) with
+the same d_s·ē_s weight, with 0 trips over budget under the guard in both.
 
-The weight w_n is pluggable (:data:`pipeline.plan.knowledge.WEIGHTS`): by default the paper's
-d_s(hour)·ē_s.
+The weight w_n is pluggable (:data:`pipeline.plan.knowledge.WEIGHTS`): by default
+:data:`DEFAULT_WEIGHT`, d_s(hour) × the segment's mined petrol NOx (what driving it electric
+avoids); ``ev_energy`` is the paper's d_s·ē_s. In the Dublin core the NOx weight gives the larger
+realised reduction (headline +38 % vs +33 %, second history +40 % vs +25 %, ``policy_lab``).
 
 Thresholds are quantised *upwards* to a grid of ``quantum_kwh`` (stored as uint16, 65535 =
 never electric) and costs rounded up to float32 here, in the planner, so the file the car reads
@@ -38,18 +45,22 @@ MARKOV_DEPTH = 40
 #: Energy grid of the fallback DP: points and top (kWh).
 MARKOV_GRID = 161
 MARKOV_TOP_KWH = 0.8
-#: Energy never planned (kWh), added to every threshold: realised costs beyond x·ē_max + r_n on
-#: the last segments of a trip. Simulated Dublin (second history, 5 held-out trips): without it
-#: 2 trips overran by up to 7 Wh; with 5 Wh one still overran by 3.3 Wh, where the car idled
-#: 5.3 Wh electrically in front of a segment planned at x = 0.06 with 8 Wh left (a wait the
-#: training passes of that segment never showed, so its reserve has none).
-MARGIN_KWH = 0.010
+#: Energy never planned (kWh), added to every threshold. It was 10 Wh before the car's budget
+#: guard existed (a wait the training passes never showed overran a trip by 3.3 Wh with 5 Wh);
+#: with the guard the margin is only budget given away: 0 by default (``policy_lab``, Dublin
+#: headline: budget used 94 % -> 99 %, reduction vs None-Opt +33 % -> +38 %, 0 trips over).
+MARGIN_KWH = 0.0
 #: Threshold codes the largest finite threshold is spread over (a quantum of max/4000: the car's
 #: x is within quantum/c_n of the plan's, about 1 % for a 0.2 kWh threshold, and the file stays
 #: small: the codes are most of it).
 QUANTUM_CODES = 4000
-#: Share of the realisation reserve counted in the planned cost c_n (see :func:`segment_costs`).
-RESERVE_SHARE = 1.0
+#: Share of the realisation reserve counted in the planned cost c_n (see :func:`segment_costs`):
+#: 0, the planned cost is what driving the segment costs on average (the guard keeps the budget).
+RESERVE_SHARE = 0.0
+#: Planned EV energy of a segment: ``"mean"`` (ē_mean) or ``"max"`` (ē_max).
+DEFAULT_COST = "mean"
+#: The shipped policy's weight (a name in :data:`pipeline.plan.knowledge.WEIGHTS`).
+DEFAULT_WEIGHT = "exhaust"
 #: uint16 code of "never electric" (threshold beyond the grid).
 NEVER = 65535
 #: Smallest planned segment cost (kWh): a segment whose ē is 0 (regenerating downhill) would
@@ -160,14 +171,14 @@ def _quantise(a: np.ndarray, q: float) -> np.ndarray:
     return np.clip(code, 0, NEVER).astype(np.uint16)
 
 
-def segment_costs(k: PlanKnowledge, segs, cost: str = "max", cost_scale: float = 1.0,
+def segment_costs(k: PlanKnowledge, segs, cost: str = DEFAULT_COST, cost_scale: float = 1.0,
                   reserve_scale: float = 1.0, reserve_share: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(c_n, r_n) of ``segs``: the conservative cost c_n = ē_max (or ē_mean) x ``cost_scale`` +
+    """(c_n, r_n) of ``segs``: the planned cost c_n = ē_mean (or ē_max) x ``cost_scale`` +
     ``reserve_share`` x r_n, and the realisation reserve r_n.
 
-    The reserve is part of the cost so that the plan sees what driving a segment electric really
-    ties up (a segment with a long wait in front costs its idling too); it is also the floor of
-    the segment's threshold (see :func:`build_policy`)."""
+    A share of the reserve in the cost makes the plan see what driving a segment electric can
+    tie up beyond its mean (a long wait in front costs its idling too); the reserve is also the
+    floor of the segment's threshold (see :func:`build_policy`)."""
     share = RESERVE_SHARE if reserve_share is None else reserve_share
     r = np.array([k.reserve(s) for s in segs], dtype=float) * reserve_scale
     e = k.energy(segs, "max" if cost == "max" else "mean") * cost_scale
@@ -252,7 +263,7 @@ def _interp_rows(G: np.ndarray, pos: np.ndarray) -> np.ndarray:
     return G[rows, lo] * (1 - fr) + G[rows, lo + 1] * fr
 
 
-def build_policy(k: PlanKnowledge, weight: str = "ev_energy", cost: str = "max", cost_scale: float = 1.0,
+def build_policy(k: PlanKnowledge, weight: str = DEFAULT_WEIGHT, cost: str = DEFAULT_COST, cost_scale: float = 1.0,
                  reserve_scale: float = 1.0, quantum_kwh: float | None = None,
                  markov_depth: int = MARKOV_DEPTH, margin_kwh: float = MARGIN_KWH,
                  reserve_share: float = RESERVE_SHARE, workers: int = 1) -> Policy:
@@ -262,14 +273,14 @@ def build_policy(k: PlanKnowledge, weight: str = "ev_energy", cost: str = "max",
     ----------
     k : PlanKnowledge
     weight : str
-        Name in :data:`pipeline.plan.knowledge.WEIGHTS` (w_n).
-    cost : {"max", "mean"}
-        c_n = ē_max (default) or ē_mean, times ``cost_scale``.
+        Name in :data:`pipeline.plan.knowledge.WEIGHTS` (w_n), default :data:`DEFAULT_WEIGHT`.
+    cost : {"mean", "max"}
+        c_n = ē_mean (default) or ē_max, times ``cost_scale``.
     reserve_scale : float
         Multiplies the realisation reserve r_n (part of c_n, and the threshold floor).
     reserve_share : float
-        Share of r_n in c_n (1: the plan counts the whole reserve as spent; the floor a_n >= r_n
-        keeps the car budget-safe whatever the share).
+        Share of r_n in c_n (default 0; 1: the plan counts the whole reserve as spent). The floor
+        a_n >= r_n applies whatever the share.
     workers : int
         Processes the 24 hours of the trie DP are spread over (forked; 1 = here).
     margin_kwh : float

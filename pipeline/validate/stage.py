@@ -115,7 +115,7 @@ def _checks(summary: pd.DataFrame, seg: pd.DataFrame, budget: float) -> dict:
 def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str | Path | None = None,
              budget_kwh: float = 0.22, seed: int = 0, strategies: list[str] | None = None,
              walker_scale: float = 1.0, walker_cap: int = 150, guard: bool = False,
-             robust_net: bool = True, weight: str = "ev_energy") -> dict:
+             robust_net: bool = True, weight: str | None = None) -> dict:
     """Replay held-out trips under the strategies and store the comparison.
 
     Parameters
@@ -146,9 +146,10 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
         The same guard for Robust and the shipped policy only (:data:`SAFETY_NET`), as a final
         safety net under their reserves; the car runtime applies it too (how often it acted, and
         the planned EV metres it cut, are reported: ``guard_cuts``).
-    weight : str
+    weight : str, optional
         The shipped policy's weight (:data:`pipeline.plan.knowledge.WEIGHTS`: ``ev_energy``,
-        the paper's d_s·ē_s, or ``exhaust``, d_s × the segment's petrol NOx).
+        the paper's d_s·ē_s, or ``exhaust``, d_s × the segment's petrol NOx); default the
+        export's, :data:`pipeline.plan.policy.DEFAULT_WEIGHT`.
 
     Returns
     -------
@@ -164,7 +165,9 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
         raise KerbError(f"unknown strategy {bad[0]!r} (known: {', '.join(KNOWN)})")
     names = [s for s in asked if s in STRATEGIES]
     from pipeline.plan.knowledge import WEIGHTS
+    from pipeline.plan.policy import DEFAULT_WEIGHT
 
+    weight = DEFAULT_WEIGHT if weight is None else weight
     if weight not in WEIGHTS:
         raise KerbError(f"--weight {weight!r}: unknown (known: {', '.join(WEIGHTS)})")
     bound = hs.BOUND in asked
