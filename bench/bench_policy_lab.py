@@ -54,9 +54,13 @@ VARIANTS: dict[str, dict] = {
     # the planning cost = what the segment costs on average
     "mean_cost_only": {"weight": "ev_energy", "reserve_share": 0.0, "margin_kwh": 0.010},
     "mean_cost_no_margin": {"weight": "ev_energy", "margin_kwh": 0.0},
-    # the defaults (ē_mean, no reserve in c_n, no margin, NOx weight)
+    # the defaults (ē_mean, no reserve in c_n, no margin, NOx weight, branching per hour k=2 h)
     "default": {},
     "default_no_floor": {"reserve_scale": 0.0},
+    # hour-dependent branch probabilities (kernel width h, all-day prior in pseudo-trips)
+    "all_day_branching": {"hour_kernel_h": None},
+    "hours_k1_p2": {"hour_kernel_h": 1.0, "hour_prior": 2.0},
+    "hours_k3_p8": {"hour_kernel_h": 3.0, "hour_prior": 8.0},
 }
 
 #: The replay's rule: a share under half a metre is not worth a mode switch.

@@ -72,6 +72,9 @@ class PlanKnowledge:
     #: (:func:`whole_trips`); none = :attr:`routes`. A trip the matcher broke at a gap is several
     #: routes of the store, but one trip for the car, whose prefix runs on across the gap.
     trip_routes: list[tuple[str, tuple[str, ...], float]] | None = None
+    #: Segments of a :attr:`trip_routes` row -> its trips counted by UTC departure hour (24
+    #: values): the policy's hour-dependent branch probabilities (:mod:`pipeline.plan.branching`).
+    trip_hours: dict[tuple[str, ...], np.ndarray] = field(default_factory=dict)
     _index: RouteIndex | None = field(default=None, repr=False)
 
     @property
@@ -194,6 +197,16 @@ def trip_routes(pieces) -> list[tuple[str, tuple[str, ...], float]]:
     return [(str(r), tuple(s), float(c)) for r, s, c in build_store(whole_trips(pieces)).as_tuples() if c > 0]
 
 
+def trip_route_hours(pieces) -> dict[tuple[str, ...], np.ndarray]:
+    """Trips of each :func:`trip_routes` sequence counted by UTC departure hour."""
+    from pipeline.validate.data import utc_hour
+
+    out: dict[tuple[str, ...], np.ndarray] = {}
+    for t in whole_trips(pieces):
+        out.setdefault(tuple(t.segments), np.zeros(HOURS))[utc_hour(t.t_start)] += 1.0
+    return out
+
+
 def build(con, vehicle: str, routes, energy: pd.DataFrame, allowance=None, markov=None,
           exhaust: dict[str, float] | None = None) -> PlanKnowledge:
     """The one builder: routes, an energy frame (``segment_id, mean_kwh, max_kwh``), the city's
@@ -239,7 +252,8 @@ def from_tables(con, vehicle: str, with_allowance: bool = True) -> PlanKnowledge
     from pipeline.mine.routes import driven_trips
 
     k = build(con, vehicle, rows, en, allowance, markov, exhaust_of(con, vehicle))
-    k.trip_routes = trip_routes(driven_trips(con, vehicle)) or None
+    pieces = list(driven_trips(con, vehicle))
+    k.trip_routes, k.trip_hours = trip_routes(pieces) or None, trip_route_hours(pieces)
     return k
 
 
@@ -273,5 +287,5 @@ def from_trips(con, vehicle: str, train) -> PlanKnowledge:
 
     k = build(con, vehicle, routes, en, realisation_allowance(con, vehicle, train_ids), markov,
               exhaust_from_trips(con, vehicle, train_ids))
-    k.trip_routes = trip_routes(train) or None
+    k.trip_routes, k.trip_hours = trip_routes(train) or None, trip_route_hours(train)
     return k

@@ -61,6 +61,12 @@ RESERVE_SHARE = 0.0
 DEFAULT_COST = "mean"
 #: The shipped policy's weight (a name in :data:`pipeline.plan.knowledge.WEIGHTS`).
 DEFAULT_WEIGHT = "exhaust"
+#: Hour-dependent branch probabilities (:mod:`pipeline.plan.branching`): kernel width (hours;
+#: None = all-day probabilities) and the all-day prior (pseudo-trips). ``policy_lab``: exposure
+#: summed over the Dublin headline's 50 held-out trips −0.3 %, median reduction unchanged; second
+#: history (5 trips) median +40.0 % -> +43.7 % vs None-Opt.
+HOUR_KERNEL_H: float | None = 2.0
+HOUR_PRIOR = 4.0
 #: uint16 code of "never electric" (threshold beyond the grid).
 NEVER = 65535
 #: Smallest planned segment cost (kWh): a segment whose ē is 0 (regenerating downhill) would
@@ -266,7 +272,8 @@ def _interp_rows(G: np.ndarray, pos: np.ndarray) -> np.ndarray:
 def build_policy(k: PlanKnowledge, weight: str = DEFAULT_WEIGHT, cost: str = DEFAULT_COST, cost_scale: float = 1.0,
                  reserve_scale: float = 1.0, quantum_kwh: float | None = None,
                  markov_depth: int = MARKOV_DEPTH, margin_kwh: float = MARGIN_KWH,
-                 reserve_share: float = RESERVE_SHARE, workers: int = 1) -> Policy:
+                 reserve_share: float = RESERVE_SHARE, workers: int = 1,
+                 hour_kernel_h: float | None = HOUR_KERNEL_H, hour_prior: float = HOUR_PRIOR) -> Policy:
     """Plan the adaptive policy of one vehicle: every trie node and fallback segment × 24 hours.
 
     Parameters
@@ -283,6 +290,8 @@ def build_policy(k: PlanKnowledge, weight: str = DEFAULT_WEIGHT, cost: str = DEF
         a_n >= r_n applies whatever the share.
     workers : int
         Processes the 24 hours of the trie DP are spread over (forked; 1 = here).
+    hour_kernel_h, hour_prior : float
+        Branch probabilities per hour (:func:`pipeline.plan.branching.hourly_prob`); None: all day.
     margin_kwh : float
         Energy the policy never plans to spend (added to every threshold): a guard against
         realised costs beyond x·c_n on the last segments of a trip.
@@ -297,10 +306,16 @@ def build_policy(k: PlanKnowledge, weight: str = DEFAULT_WEIGHT, cost: str = DEF
     if weight not in WEIGHTS:
         raise ValueError(f"unknown weight {weight!r} (known: {', '.join(WEIGHTS)})")
     wfun = WEIGHTS[weight]
-    trie = Trie.of(k.trip_routes or k.routes)  # routes since ignition (pieces of a trip joined)
+    routes = k.trip_routes or k.routes  # routes since ignition (pieces of a trip joined)
+    trie = Trie.of(routes)
     c, r = segment_costs(k, trie.seg, cost, cost_scale, reserve_scale, reserve_share)
     c = _f32_up(c)
-    prob = trie.prob()
+    if hour_kernel_h is None:
+        prob = np.tile(trie.prob(), (HOURS, 1))
+    else:
+        from pipeline.plan.branching import hourly_prob
+
+        prob = hourly_prob(trie, routes, k.trip_hours if k.trip_routes else {}, hour_kernel_h, hour_prior)
     W = np.array([wfun(k, trie.seg, h) for h in range(HOURS)])
     a = _trie_thresholds(trie, prob, c, W, workers)
     a = np.maximum(a, r[:, None]) + margin_kwh
@@ -321,21 +336,23 @@ def build_policy(k: PlanKnowledge, weight: str = DEFAULT_WEIGHT, cost: str = DEF
     q = quantum_kwh or max(1e-5, float(np.ceil(finite.max() / QUANTUM_CODES / 1e-5)) * 1e-5)
     params = {"weight": weight, "cost": cost, "cost_scale": cost_scale, "reserve_scale": reserve_scale,
               "margin_kwh": margin_kwh, "reserve_share": reserve_share,
-              "markov_depth": markov_depth, "markov_grid": MARKOV_GRID, "markov_top_kwh": MARKOV_TOP_KWH}
+              "markov_depth": markov_depth, "markov_grid": MARKOV_GRID, "markov_top_kwh": MARKOV_TOP_KWH,
+              "hour_kernel_h": hour_kernel_h, "hour_prior": hour_prior if hour_kernel_h is not None else None}
     return Policy(trie=trie, cost=c, a_code=_quantise(a, q), fb_segments=fb_segs, fb_cost=fb_c,
                   fb_code=_quantise(fb_a, q), quantum_kwh=q, a_exact=a, fb_exact=fb_a, params=params)
 
 
 def _solve_hours(args) -> list[np.ndarray]:
-    parent, prob, cost, weights = args
-    return [solve_tree(parent, prob, cost, w)[0] for w in weights]
+    parent, probs, cost, weights = args
+    return [solve_tree(parent, p, cost, w)[0] for p, w in zip(probs, weights)]
 
 
 def _trie_thresholds(trie: Trie, prob: np.ndarray, cost: np.ndarray, W: np.ndarray, workers: int) -> np.ndarray:
-    """a (N, H): the exact DP of every distinct hour (hours with equal weights solved once)."""
+    """a (N, H): the exact DP of every distinct hour (hours with equal weights and branch
+    probabilities, ``prob`` (H, N), solved once)."""
     keys = {}
     for h in range(W.shape[0]):
-        keys.setdefault(W[h].tobytes(), []).append(h)
+        keys.setdefault(W[h].tobytes() + prob[h].tobytes(), []).append(h)
     distinct = [hs[0] for hs in keys.values()]
     if workers > 1 and len(distinct) > 1:
         import multiprocessing as mp
@@ -343,10 +360,10 @@ def _trie_thresholds(trie: Trie, prob: np.ndarray, cost: np.ndarray, W: np.ndarr
 
         chunks = [distinct[i::workers] for i in range(workers)]
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as ex:
-            parts = list(ex.map(_solve_hours, [(trie.parent, prob, cost, W[ch]) for ch in chunks]))
+            parts = list(ex.map(_solve_hours, [(trie.parent, prob[ch], cost, W[ch]) for ch in chunks]))
         solved = {h: a for ch, part in zip(chunks, parts) for h, a in zip(ch, part)}
     else:
-        solved = dict(zip(distinct, _solve_hours((trie.parent, prob, cost, W[distinct]))))
+        solved = dict(zip(distinct, _solve_hours((trie.parent, prob[distinct], cost, W[distinct]))))
     a = np.zeros((len(trie.seg), W.shape[0]))
     for hs in keys.values():
         for h in hs:
