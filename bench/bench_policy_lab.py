@@ -15,7 +15,9 @@ and exposure linearly between its two extremes:
 
 It reports the columns of ``kerb validate``: trips over the budget by more than 1 Wh, budget
 used, the exposure reduction against None-Opt (composed the same way) and the share of the
-hindsight bound's reduction (the bound as the validate run stored it, row ``hindsight``).
+hindsight bound's reduction (the bound as the validate run stored it, row ``hindsight``, on 10
+pieces per traversal); row ``hindsight_per_segment`` is the exact optimum with one x per traversal
+in the lab's composition, the most any per-segment policy can reach there.
 
 What the composition leaves out (so the lab ranks policies, the replay confirms them): the
 electric idling of a stop and the head-first execution (the head of a segment after a junction
@@ -44,25 +46,33 @@ HERE = Path(__file__).resolve().parent
 DEFAULT_DB = HERE / "out" / "val_dublin_core_seed4_t160_validated.duckdb"
 
 #: Policy variants the lab compares: name -> options of :func:`pipeline.plan.policy.build_policy`.
+_BEFORE = {"weight": "ev_energy", "cost": "max", "reserve_share": 1.0, "margin_kwh": 0.010, "hour_kernel_h": None}
 VARIANTS: dict[str, dict] = {
-    # the policy as shipped before this lab (ē_max + the whole reserve, 10 Wh margin, d_s·ē_s)
-    "before": {"weight": "ev_energy", "cost": "max", "reserve_share": 1.0, "margin_kwh": 0.010},
+    # the policy as shipped before this lab: ē_max + the whole reserve, 10 Wh margin, d_s·ē_s, all-day branching
+    "before": _BEFORE,
     # one lever at a time from "before"
-    "before_mean_cost": {"weight": "ev_energy", "cost": "mean", "reserve_share": 1.0, "margin_kwh": 0.010},
-    "before_no_reserve_in_cost": {"weight": "ev_energy", "cost": "max", "reserve_share": 0.0, "margin_kwh": 0.010},
-    "before_exhaust": {"weight": "exhaust", "cost": "max", "reserve_share": 1.0, "margin_kwh": 0.010},
-    # the planning cost = what the segment costs on average
-    "mean_cost_only": {"weight": "ev_energy", "reserve_share": 0.0, "margin_kwh": 0.010},
-    "mean_cost_no_margin": {"weight": "ev_energy", "margin_kwh": 0.0},
-    # the defaults (ē_mean, no reserve in c_n, no margin, NOx weight, branching per hour k=2 h)
+    "before+mean_cost": {**_BEFORE, "cost": "mean"},
+    "before+no_reserve_in_cost": {**_BEFORE, "reserve_share": 0.0},
+    "before+no_margin": {**_BEFORE, "margin_kwh": 0.0},
+    "before+nox_weight": {**_BEFORE, "weight": "exhaust"},
+    "before+hour_branching": {**_BEFORE, "hour_kernel_h": 2.0},
+    # the levers added one after the other
+    "mean_cost+no_reserve": {**_BEFORE, "cost": "mean", "reserve_share": 0.0},
+    "…+no_margin": {**_BEFORE, "cost": "mean", "reserve_share": 0.0, "margin_kwh": 0.0},
+    "…+nox_weight": {**_BEFORE, "cost": "mean", "reserve_share": 0.0, "margin_kwh": 0.0, "weight": "exhaust"},
+    # = the defaults: …+hour branching (kernel 2 h, prior 4 trips)
     "default": {},
+    # around the defaults
     "default_no_floor": {"reserve_scale": 0.0},
-    # hour-dependent branch probabilities (kernel width h, all-day prior in pseudo-trips)
-    "all_day_branching": {"hour_kernel_h": None},
-    "hours_k1_p2": {"hour_kernel_h": 1.0, "hour_prior": 2.0},
-    "hours_k3_p8": {"hour_kernel_h": 3.0, "hour_prior": 8.0},
+    "default_cost_x0.8": {"cost_scale": 0.8},
+    "default_cost_x1.25": {"cost_scale": 1.25},
+    "default_hours_k1_p2": {"hour_kernel_h": 1.0, "hour_prior": 2.0},
+    "default_hours_k3_p8": {"hour_kernel_h": 3.0, "hour_prior": 8.0},
 }
 
+#: Row of the hindsight optimum with one electric share per traversal, in the lab's linear
+#: composition (the ``hindsight`` row is the validate run's bound on 10 pieces per traversal).
+PER_SEGMENT_BOUND = "hindsight_per_segment"
 #: The replay's rule: a share under half a metre is not worth a mode switch.
 MIN_EV_M = 0.5
 
@@ -114,7 +124,8 @@ def drive(trip: LabTrip, new_trip, budget_kwh: float, guard: bool = True) -> dic
         if not prefix or prefix[-1] != s:
             prefix.append(s)
         left = budget_kwh - used
-        x = min(max(float(decide(s, prefix, left, trip.hour)), 0.0), 1.0) if left > 0 else 0.0
+        x = min(max(float(decide(s, prefix, left, trip.hour)), 0.0), 1.0)  # every entry: the car's cursor
+        x = x if left > 0 else 0.0
         if x * length[i] < MIN_EV_M:
             x = 0.0
         extra = ee[i] - ep[i]
@@ -204,6 +215,11 @@ def run_lab(db: str | Path, variants: dict[str, dict], refs: list[str], budget_k
             facts[name] = {"plan_export_s": round(dt, 2), "nodes": fx["nodes"], "bytes": fx["bytes"],
                            "fallback_segments": fx["fallback_segments"]}
             rows += [{"trip_id": t.trip_id, "strategy": name, **drive(t, car_decider(car), budget_kwh)} for t in lt]
+    for t in lt:  # the lab's own ceiling: the exact optimum with one x per traversal, composed linearly
+        b = hs.solve(t.trip_id, t.trav, budget_kwh)
+        rows.append({"trip_id": t.trip_id, "strategy": PER_SEGMENT_BOUND, "energy_used_kwh": b.energy_kwh,
+                     "exposure_nox_density": b.exposure, "overrun_kwh": max(0.0, b.energy_kwh - budget_kwh),
+                     "guard_cut": False})
     lab = pd.concat([pd.DataFrame(rows), bound.assign(guard_cut=False)], ignore_index=True)
     check = stored[stored["strategy"].isin([*refs, hs.BOUND])]
     return {"db": str(db), "vehicle": v, "trips": len(lt), "lab": score(lab, budget_kwh),

@@ -1,0 +1,52 @@
+"""The offline policy lab's composition (``python -m bench policy_lab``): a traversal's energy
+and exposure mixed by x between its all-electric and all-petrol replays, under the car's guard."""
+
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+
+from bench.bench_policy_lab import LabTrip, drive, score
+
+
+def trip() -> LabTrip:
+    trav = pd.DataFrame({"segment_id": ["a", "b", "b", "c"], "occ": [0, 0, 1, 0], "seq": [0, 1, 2, 3],
+                         "length_m_e": [100.0, 50.0, 50.0, 0.2], "elec_kwh_e": [0.10, 0.08, 0.08, 0.01],
+                         "elec_kwh_p": [0.0, 0.01, 0.0, 0.0], "exposure_nox_density_e": [0.0, 1.0, 0.0, 0.0],
+                         "exposure_nox_density_p": [40.0, 21.0, 30.0, 5.0], "density": [1.0, 1.0, 1.0, 1.0]})
+    return LabTrip("t", 8, trav)
+
+
+def fixed(xs, seen):
+    def new_trip():
+        it = iter(xs)
+
+        def decide(seg, prefix, left, hour):
+            seen.append((seg, list(prefix), round(left, 6), hour))
+            return next(it)
+        return decide
+    return new_trip
+
+
+def test_composition_guard_and_prefix():
+    seen = []
+    out = drive(trip(), fixed([1.0, 0.5, 1.0, 1.0], seen), budget_kwh=0.2)
+    # a: all electric (0.10); b: half of its 0.07 extra on 0.01 petrol draw; b again: the guard
+    # cuts x to the 0.055 kWh left of 0.08; c: 0.2 m electric is under half a metre, so petrol
+    assert out["energy_used_kwh"] == pytest.approx(0.2)
+    assert out["exposure_nox_density"] == pytest.approx(0.0 + (21 - 0.5 * 20) + 30 * (1 - 0.055 / 0.08) + 5)
+    assert out["guard_cut"] and out["overrun_kwh"] == 0.0
+    # the prefix does not repeat a segment driven twice in a row; energy left is what the car sees
+    assert [p for _, p, _, _ in seen] == [["a"], ["a", "b"], ["a", "b"], ["a", "b", "c"]]
+    assert [e for _, _, e, _ in seen] == [0.2, 0.1, 0.055, 0.0] and seen[0][3] == 8
+    unguarded = drive(trip(), fixed([1.0, 0.5, 1.0, 1.0], []), budget_kwh=0.2, guard=False)
+    assert unguarded["overrun_kwh"] == pytest.approx(0.025)
+
+
+def test_score_reports_validate_columns():
+    rows = pd.DataFrame({"trip_id": ["t", "t", "t"], "strategy": ["none_opt", "p", "hindsight"],
+                         "energy_used_kwh": [0.2, 0.21, 0.2], "exposure_nox_density": [100.0, 60.0, 20.0],
+                         "overrun_kwh": [0.0, 0.01, 0.0]})
+    s = score(rows, 0.2).set_index("strategy")
+    assert s.loc["p", "red_vs_none_opt"] == pytest.approx(0.4) and s.loc["p", "share_hindsight"] == pytest.approx(0.5)
+    assert s.loc["p", "over_1wh"] == 1 and s.loc["none_opt", "over_1wh"] == 0
