@@ -3,8 +3,9 @@
 Two parts, both solved by the same Bellman recursion (:mod:`pipeline.plan.bellman`):
 
 * **on the stored routes** — the trie of the routes from their first segment: a node is the
-  prefix driven since ignition, P(child | node) comes from the route counts and a route ending
-  at the node is a terminal child of value 0. The exact policy gives one threshold a_n per node
+  prefix driven since ignition, P(child | node) comes from the route counts (per hour: the trips
+  near that hour of day, shrunk to the all-day counts, :mod:`pipeline.plan.branching`) and a
+  route ending at the node is a terminal child of value 0. The exact policy gives one threshold a_n per node
   and hour: x = clamp((E − a_n)/c_n, 0, 1).
 * **off them** — when the prefix leaves the trie, the first-order Markov model of the driver's
   turns (table ``transitions``): the chain unrolled :data:`MARKOV_DEPTH` segments deep, the same
