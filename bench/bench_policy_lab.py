@@ -185,8 +185,9 @@ def score(rows: pd.DataFrame, budget_kwh: float) -> pd.DataFrame:
 
 
 def run_lab(db: str | Path, variants: dict[str, dict], refs: list[str], budget_kwh: float = 0.22,
-            trips: int = 50) -> dict:
-    """Every variant and reference strategy on the held-out trips of ``db``'s last validate run."""
+            trips: int | None = None) -> dict:
+    """Every variant and reference strategy on the held-out trips of ``db``'s last validate run
+    (``trips``: held out for the training split; default that run's ``--trips``)."""
     from pipeline.db import connect
     from pipeline.validate import data as vdata
     from pipeline.validate import hindsight as hs
@@ -195,6 +196,12 @@ def run_lab(db: str | Path, variants: dict[str, dict], refs: list[str], budget_k
 
     con = connect(str(db), read_only=True)
     v = vdata.pick_vehicle(con, None)
+    if trips is None:
+        row = con.execute("SELECT params FROM runs WHERE stage = 'validate' AND status = 'ok' "
+                          "ORDER BY run_id DESC LIMIT 1").fetchone()
+        if row is None:
+            raise SystemExit(f"policy_lab: {db} has no finished validate run")
+        trips = int(json.loads(row[0])["trips"])
     train, _ = vdata.split_trips(con, v, trips)
     k = vdata.plan_data(con, v, train)
     lt = lab_trips(con, v)

@@ -25,7 +25,7 @@ the same d_s·ē_s weight, with 0 trips over budget under the guard in both.
 The weight w_n is pluggable (:data:`pipeline.plan.knowledge.WEIGHTS`): by default
 :data:`DEFAULT_WEIGHT`, d_s(hour) × the segment's mined petrol NOx (what driving it electric
 avoids); ``ev_energy`` is the paper's d_s·ē_s. In the Dublin core the NOx weight gives the larger
-realised reduction (headline +38 % vs +33 %, second history +40 % vs +25 %, ``policy_lab``).
+realised reduction (headline +38 % vs +33 %, second history +38 % vs +23 %, ``policy_lab``).
 
 Thresholds are quantised *upwards* to a grid of ``quantum_kwh`` (stored as uint16, 65535 =
 never electric) and costs rounded up to float32 here, in the planner, so the file the car reads
@@ -65,7 +65,7 @@ DEFAULT_WEIGHT = "exhaust"
 #: Hour-dependent branch probabilities (:mod:`pipeline.plan.branching`): kernel width (hours;
 #: None = all-day probabilities) and the all-day prior (pseudo-trips). ``policy_lab``: exposure
 #: summed over the Dublin headline's 50 held-out trips −0.3 %, median reduction unchanged; second
-#: history (5 trips) median +40.0 % -> +43.7 % vs None-Opt.
+#: history (5 trips) median +37.6 % -> +39.2 % vs None-Opt.
 HOUR_KERNEL_H: float | None = 2.0
 HOUR_PRIOR = 4.0
 #: uint16 code of "never electric" (threshold beyond the grid).
