@@ -73,6 +73,7 @@ VARIANTS: dict[str, dict] = {
 #: Row of the hindsight optimum with one electric share per traversal, in the lab's linear
 #: composition (the ``hindsight`` row is the validate run's bound on 10 pieces per traversal).
 PER_SEGMENT_BOUND = "hindsight_per_segment"
+SHIPPED = "shipped"
 #: The replay's rule: a share under half a metre is not worth a mode switch.
 MIN_EV_M = 0.5
 
@@ -228,17 +229,19 @@ def run_lab(db: str | Path, variants: dict[str, dict], refs: list[str], budget_k
                      "exposure_nox_density": b.exposure, "overrun_kwh": max(0.0, b.energy_kwh - budget_kwh),
                      "guard_cut": False})
     lab = pd.concat([pd.DataFrame(rows), bound.assign(guard_cut=False)], ignore_index=True)
-    check = stored[stored["strategy"].isin([*refs, hs.BOUND])]
+    check = stored[stored["strategy"].isin([*refs, SHIPPED, hs.BOUND])]
     return {"db": str(db), "vehicle": v, "trips": len(lt), "lab": score(lab, budget_kwh),
             "replayed": score(check, budget_kwh), "facts": facts, "rows": lab, "stored": stored}
 
 
 def agreement(lab_rows: pd.DataFrame, stored: pd.DataFrame, names: list[str]) -> pd.DataFrame:
-    """Per strategy: how the lab's per-trip exposure and energy follow the replay's."""
+    """Per strategy: how the lab's per-trip exposure and energy follow the replay's (the lab's
+    ``default`` variant against the replay's ``shipped``: the same file when the database's
+    validate run was made with the current defaults)."""
     out = []
     for n in names:
         a = lab_rows[lab_rows["strategy"] == n].set_index("trip_id")
-        b = stored[stored["strategy"] == n].set_index("trip_id").reindex(a.index)
+        b = stored[stored["strategy"] == (SHIPPED if n == "default" else n)].set_index("trip_id").reindex(a.index)
         ok = b["exposure_nox_density"].notna()
         if not ok.any():
             continue
@@ -272,7 +275,7 @@ def main() -> None:
     print("replayed by the validate run stored in the database (same trips):")
     print(res["replayed"].to_string(index=False))
     print("lab vs replay, per trip:")
-    print(agreement(res["rows"], res["stored"], refs).to_string(index=False))
+    print(agreement(res["rows"], res["stored"], [*refs, *(["default"] if "default" in names else [])]).to_string(index=False))
     print("exports:", json.dumps(res["facts"]))
     out = HERE / "out" / f"bench_policy_lab_{Path(db).stem}.json"
     out.write_text(json.dumps({"db": res["db"], "trips": res["trips"], "lab": res["lab"].to_dict("records"),
