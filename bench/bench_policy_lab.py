@@ -27,7 +27,8 @@ the same strategies as the validate run replayed them (the check of the lab itse
 
 Environment: ``KERB_LAB_DB`` (default: the headline copy ``bench/out/val_dublin_core_seed4_t160_validated.duckdb``),
 ``KERB_LAB_VARIANTS`` (comma-separated names of :data:`VARIANTS`, default all), ``KERB_LAB_REFS``
-(reference strategies, default ``none_opt,depleting,robust``).
+(reference strategies, default ``none_opt,depleting,robust``), ``KERB_LAB_ROUTE_KNOWN=1`` (also the
+route lever's ceiling: the default policy told each trip's own route).
 """
 
 from __future__ import annotations
@@ -74,6 +75,8 @@ VARIANTS: dict[str, dict] = {
 #: composition (the ``hindsight`` row is the validate run's bound on 10 pieces per traversal).
 PER_SEGMENT_BOUND = "hindsight_per_segment"
 SHIPPED = "shipped"
+#: Row of the default policy whose trie is the trip's own driven route (``KERB_LAB_ROUTE_KNOWN=1``).
+ROUTE_KNOWN = "route_known"
 #: The replay's rule: a share under half a metre is not worth a mode switch.
 MIN_EV_M = 0.5
 
@@ -186,9 +189,10 @@ def score(rows: pd.DataFrame, budget_kwh: float) -> pd.DataFrame:
 
 
 def run_lab(db: str | Path, variants: dict[str, dict], refs: list[str], budget_kwh: float = 0.22,
-            trips: int | None = None) -> dict:
+            trips: int | None = None, route_known: bool = False) -> dict:
     """Every variant and reference strategy on the held-out trips of ``db``'s last validate run
-    (``trips``: held out for the training split; default that run's ``--trips``)."""
+    (``trips``: held out for the training split; default that run's ``--trips``; ``route_known``:
+    also the default policy planned on each trip's own driven route, row :data:`ROUTE_KNOWN`)."""
     from pipeline.db import connect
     from pipeline.validate import data as vdata
     from pipeline.validate import hindsight as hs
@@ -223,6 +227,15 @@ def run_lab(db: str | Path, variants: dict[str, dict], refs: list[str], budget_k
             facts[name] = {"plan_export_s": round(dt, 2), "nodes": fx["nodes"], "bytes": fx["bytes"],
                            "fallback_segments": fx["fallback_segments"]}
             rows += [{"trip_id": t.trip_id, "strategy": name, **drive(t, car_decider(car), budget_kwh)} for t in lt]
+        if route_known:  # the route lever's ceiling: the default policy told the trip's own driven route
+            import copy
+
+            for t in lt:
+                seq = tuple(s for i, s in enumerate(t.trav["segment_id"]) if i == 0 or t.trav["segment_id"].iloc[i - 1] != s)
+                kt = copy.copy(k)
+                kt.trip_routes, kt.trip_hours = [("own", seq, 1.0)], {}
+                car, _ = ship(con, kt, tmp)
+                rows.append({"trip_id": t.trip_id, "strategy": ROUTE_KNOWN, **drive(t, car_decider(car), budget_kwh)})
     for t in lt:  # the lab's own ceiling: the exact optimum with one x per traversal, composed linearly
         b = hs.solve(t.trip_id, t.trav, budget_kwh)
         rows.append({"trip_id": t.trip_id, "strategy": PER_SEGMENT_BOUND, "energy_used_kwh": b.energy_kwh,
@@ -267,7 +280,7 @@ def main() -> None:
     if "none_opt" not in refs:
         refs.insert(0, "none_opt")
     t0 = time.perf_counter()
-    res = run_lab(db, {n: VARIANTS[n] for n in names}, refs)
+    res = run_lab(db, {n: VARIANTS[n] for n in names}, refs, route_known=os.environ.get("KERB_LAB_ROUTE_KNOWN") == "1")
     pd.set_option("display.width", 200)
     print(f"{res['db']}: vehicle {res['vehicle']}, {res['trips']} held-out trips, {time.perf_counter() - t0:.1f} s")
     print("lab (composed from the all-EV / all-petrol replays, car's guard):")
