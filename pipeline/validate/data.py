@@ -18,7 +18,7 @@ from pipeline.errors import KerbError
 from pipeline.mine.routes import driven_trips
 from pipeline.network import sumo_route_for_segments
 from pipeline.plan.knowledge import PlanKnowledge as PlanData
-from pipeline.plan.knowledge import from_trips, whole_trips
+from pipeline.plan.knowledge import from_trips, utc_hour, whole_trips
 from pipeline.validate.replay import HeldOutTrip
 
 #: Trip id prefix of the stored routes replayed besides the held-out trips (``route:<k>:<id>``).
@@ -64,14 +64,6 @@ def held_out_trips(con, pieces) -> tuple[list[HeldOutTrip], list[dict]]:
             continue
         out.append(HeldOutTrip(tid, segs, edges, utc_hour(trip.t_start), trip.t_start))
     return out, skipped
-
-
-def utc_hour(t) -> int:
-    """Hour of day (UTC, as the density tables are kept) of a timestamp; 12 when unknown."""
-    if t is None:
-        return 12
-    ts = pd.Timestamp(t)
-    return int((ts.tz_convert("UTC") if ts.tzinfo else ts).hour)
 
 
 def plan_data(con, vehicle: str, train) -> PlanData:

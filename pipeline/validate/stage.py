@@ -26,6 +26,7 @@ from pipeline.db import insert_frame, stage_run
 from pipeline.errors import KerbError
 from pipeline.network import sumo_net_path, sumo_route_for_segments
 from pipeline.plan.knowledge import WEIGHTS
+from pipeline.plan.policy import DEFAULT_WEIGHT
 from pipeline.progress import step, track
 from pipeline.validate import data as vdata
 from pipeline.validate import hindsight as hs
@@ -120,7 +121,7 @@ def _checks(summary: pd.DataFrame, seg: pd.DataFrame, budget: float) -> dict:
 def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str | Path | None = None,
              budget_kwh: float = 0.22, seed: int = 0, strategies: list[str] | None = None,
              walker_scale: float = 1.0, walker_cap: int = 150, guard: bool = False,
-             robust_net: bool = True, weight: str = "ev_energy", record_streams: str | Path | None = None) -> dict:
+             robust_net: bool = True, weight: str | None = None, record_streams: str | Path | None = None) -> dict:
     """Replay held-out trips under the strategies and store the comparison.
 
     Parameters
@@ -151,9 +152,10 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
         The same guard for Robust and the shipped policy only (:data:`SAFETY_NET`), as a final
         safety net under their reserves; the car runtime applies it too (how often it acted, and
         the planned EV metres it cut, are reported: ``guard_cuts``).
-    weight : str
+    weight : str, optional
         The shipped policy's weight (:data:`pipeline.plan.knowledge.WEIGHTS`: ``ev_energy``,
-        the paper's d_s·ē_s, or ``exhaust``, d_s × the segment's petrol NOx).
+        the paper's d_s·ē_s, or ``exhaust``, d_s × the segment's petrol NOx); default the
+        export's, :data:`pipeline.plan.policy.DEFAULT_WEIGHT`.
     record_streams : path, optional
         Write the car's streams of every held-out ``shipped`` run there (NMEA at 1 Hz, the
         battery's energy feed, the replay's decisions) with the signed export the replay loaded
@@ -175,6 +177,7 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
     if record_streams is not None and "shipped" not in names:
         raise KerbError("--record-streams records the shipped policy's runs: include 'shipped' in --strategies")
 
+    weight = DEFAULT_WEIGHT if weight is None else weight
     if weight not in WEIGHTS:
         raise KerbError(f"--weight {weight!r}: unknown (known: {', '.join(WEIGHTS)})")
     bound = hs.BOUND in asked

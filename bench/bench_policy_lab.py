@@ -1,0 +1,188 @@
+"""Offline policy lab: score the car's decision rule on held-out trips without SUMO.
+
+A validated database (``kerb validate ... --strategies ...,hindsight``) holds, per held-out trip,
+what its **all-electric** and **all-petrol** replays realised per traversal (EV kWh, NOx × d_s =
+exposure; ``validation_segments`` rows of the runs ``all_ev`` / ``all_petrol``, aligned by
+:func:`pipeline.validate.hindsight.align`). The lab drives each trip's true traversal sequence
+(the one SUMO drove) through a strategy's decision rule — the shipped policy from the exported
+file read by :class:`pipeline.vehicle.Trip` as on the car, or a reference strategy of
+:func:`pipeline.validate.strategies.decide_fraction` — on those realised energies, with the
+car's budget guard (no more electric energy than is left; as in ``kerb validate`` for the shipped
+policy and Robust only), and composes each traversal's energy
+and exposure linearly between its two extremes:
+
+    e = e_P + x·(e_E − e_P),   exposure = w_P + x·(w_E − w_P).
+
+It reports the columns of ``kerb validate``: trips over the budget by more than 1 Wh, budget
+used, the exposure reduction against None-Opt (composed the same way) and the share of the
+hindsight bound's reduction (the bound as the validate run stored it, row ``hindsight``, on 10
+pieces per traversal); row ``hindsight_per_segment`` is the exact optimum with one x per traversal
+in the lab's composition, the most any per-segment policy can reach there.
+
+What the composition leaves out (so the lab ranks policies, the replay confirms them): the
+electric idling of a stop and the head-first execution (the head of a segment after a junction
+holds more than its share of the NOx), and the replay's run-to-run differences in traffic.
+``python -m bench policy_lab`` also prints the lab's figures for the reference strategies beside
+the same strategies as the validate run replayed them (the check of the lab itself).
+
+Environment: ``KERB_LAB_DB`` (default: the headline copy ``bench/out/val_dublin_core_seed4_t160_validated.duckdb``),
+``KERB_LAB_VARIANTS`` (comma-separated names of :data:`VARIANTS`, default all), ``KERB_LAB_REFS``
+(reference strategies, default ``none_opt,depleting,robust``), ``KERB_LAB_ROUTE_KNOWN=1`` (also the
+route lever's ceiling: the default policy told each trip's own route).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import pandas as pd
+
+from pipeline.validate.offline import LabTrip, car_decider, drive, lab_trips, reference_decider, score
+
+HERE = Path(__file__).resolve().parent
+DEFAULT_DB = HERE / "out" / "val_dublin_core_seed4_t160_validated.duckdb"
+
+#: Policy variants the lab compares: name -> options of :func:`pipeline.plan.policy.build_policy`.
+_BEFORE = {"weight": "ev_energy", "cost": "max", "reserve_share": 1.0, "margin_kwh": 0.010, "hour_kernel_h": None}
+VARIANTS: dict[str, dict] = {
+    # the policy as shipped before this lab: ē_max + the whole reserve, 10 Wh margin, d_s·ē_s, all-day branching
+    "before": _BEFORE,
+    # one lever at a time from "before"
+    "before+mean_cost": {**_BEFORE, "cost": "mean"},
+    "before+no_reserve_in_cost": {**_BEFORE, "reserve_share": 0.0},
+    "before+no_margin": {**_BEFORE, "margin_kwh": 0.0},
+    "before+nox_weight": {**_BEFORE, "weight": "exhaust"},
+    "before+hour_branching": {**_BEFORE, "hour_kernel_h": 2.0},
+    # the levers added one after the other
+    "mean_cost+no_reserve": {**_BEFORE, "cost": "mean", "reserve_share": 0.0},
+    "…+no_margin": {**_BEFORE, "cost": "mean", "reserve_share": 0.0, "margin_kwh": 0.0},
+    "…+nox_weight": {**_BEFORE, "cost": "mean", "reserve_share": 0.0, "margin_kwh": 0.0, "weight": "exhaust"},
+    # = the defaults: …+hour branching (kernel 2 h, prior 4 trips)
+    "default": {},
+    # around the defaults
+    "default_no_floor": {"reserve_scale": 0.0},
+    "default_cost_x0.8": {"cost_scale": 0.8},
+    "default_cost_x1.25": {"cost_scale": 1.25},
+    "default_hours_k1_p2": {"hour_kernel_h": 1.0, "hour_prior": 2.0},
+    "default_hours_k3_p8": {"hour_kernel_h": 3.0, "hour_prior": 8.0},
+}
+
+#: Row of the hindsight optimum with one electric share per traversal, in the lab's linear
+#: composition (the ``hindsight`` row is the validate run's bound on 10 pieces per traversal).
+PER_SEGMENT_BOUND = "hindsight_per_segment"
+SHIPPED = "shipped"
+#: Row of the default policy whose trie is the trip's own driven route (``KERB_LAB_ROUTE_KNOWN=1``).
+ROUTE_KNOWN = "route_known"
+def run_lab(db: str | Path, variants: dict[str, dict], refs: list[str], budget_kwh: float = 0.22,
+            trips: int | None = None, route_known: bool = False) -> dict:
+    """Every variant and reference strategy on the held-out trips of ``db``'s last validate run
+    (``trips``: held out for the training split; default that run's ``--trips``; ``route_known``:
+    also the default policy planned on each trip's own driven route, row :data:`ROUTE_KNOWN`)."""
+    from pipeline.db import connect
+    from pipeline.validate import data as vdata
+    from pipeline.validate import hindsight as hs
+    from pipeline.validate.stage import SAFETY_NET
+    from pipeline.validate.strategies import ship
+
+    con = connect(str(db), read_only=True)
+    v = vdata.pick_vehicle(con, None)
+    if trips is None:
+        row = con.execute("SELECT params FROM runs WHERE stage = 'validate' AND status = 'ok' "
+                          "ORDER BY run_id DESC LIMIT 1").fetchone()
+        if row is None:
+            raise SystemExit(f"policy_lab: {db} has no finished validate run")
+        trips = int(json.loads(row[0])["trips"])
+    train, _ = vdata.split_trips(con, v, trips)
+    k = vdata.plan_data(con, v, train)
+    lt = lab_trips(con, v)
+    stored = con.execute("SELECT trip_id, strategy, energy_used_kwh, exposure_nox_density, overrun_kwh FROM validation "
+                         "WHERE vehicle_id = ? AND trip_id NOT LIKE 'route:%'", [v]).df()
+    stored = stored[stored["trip_id"].isin({t.trip_id for t in lt})]
+    bound = stored[stored["strategy"] == hs.BOUND]
+    rows, facts = [], {}
+    with tempfile.TemporaryDirectory(prefix="kerb_lab_") as tmp:
+        for name in refs:  # guarded as kerb validate guards them (its safety net: Robust and shipped)
+            guard = name in SAFETY_NET
+            rows += [{"trip_id": t.trip_id, "strategy": name, **drive(t, reference_decider(name, k, t), budget_kwh, guard)}
+                     for t in lt]
+        for name, opts in variants.items():
+            t0 = time.perf_counter()
+            car, fx = ship(con, k, tmp, **opts)
+            dt = time.perf_counter() - t0
+            facts[name] = {"plan_export_s": round(dt, 2), "nodes": fx["nodes"], "bytes": fx["bytes"],
+                           "fallback_segments": fx["fallback_segments"]}
+            rows += [{"trip_id": t.trip_id, "strategy": name, **drive(t, car_decider(car), budget_kwh)} for t in lt]
+        if route_known:  # the route lever's ceiling: the default policy told the trip's own driven route
+            import copy
+
+            for t in lt:
+                seq = tuple(s for i, s in enumerate(t.trav["segment_id"]) if i == 0 or t.trav["segment_id"].iloc[i - 1] != s)
+                kt = copy.copy(k)
+                kt.trip_routes, kt.trip_hours = [("own", seq, 1.0)], {}
+                car, _ = ship(con, kt, tmp)
+                rows.append({"trip_id": t.trip_id, "strategy": ROUTE_KNOWN, **drive(t, car_decider(car), budget_kwh)})
+    for t in lt:  # the lab's own ceiling: the exact optimum with one x per traversal, composed linearly
+        b = hs.solve(t.trip_id, t.trav, budget_kwh)
+        rows.append({"trip_id": t.trip_id, "strategy": PER_SEGMENT_BOUND, "energy_used_kwh": b.energy_kwh,
+                     "exposure_nox_density": b.exposure, "overrun_kwh": max(0.0, b.energy_kwh - budget_kwh),
+                     "guard_cut": False})
+    lab = pd.concat([pd.DataFrame(rows), bound.assign(guard_cut=False)], ignore_index=True)
+    check = stored[stored["strategy"].isin([*refs, SHIPPED, hs.BOUND])]
+    return {"db": str(db), "vehicle": v, "trips": len(lt), "lab": score(lab, budget_kwh),
+            "replayed": score(check, budget_kwh), "facts": facts, "rows": lab, "stored": stored}
+
+
+def agreement(lab_rows: pd.DataFrame, stored: pd.DataFrame, names: list[str]) -> pd.DataFrame:
+    """Per strategy: how the lab's per-trip exposure and energy follow the replay's (the lab's
+    ``default`` variant against the replay's ``shipped``: the same file when the database's
+    validate run was made with the current defaults)."""
+    out = []
+    for n in names:
+        a = lab_rows[lab_rows["strategy"] == n].set_index("trip_id")
+        b = stored[stored["strategy"] == (SHIPPED if n == "default" else n)].set_index("trip_id").reindex(a.index)
+        ok = b["exposure_nox_density"].notna()
+        if not ok.any():
+            continue
+        ea, eb = a.loc[ok, "exposure_nox_density"], b.loc[ok, "exposure_nox_density"]
+        out.append({"strategy": n, "trips": int(ok.sum()),
+                    "exposure_spearman": round(float(ea.rank().corr(eb.rank())), 3),
+                    "exposure_lab_over_replay": round(float(ea.sum() / max(eb.sum(), 1e-9)), 3),
+                    "energy_lab_over_replay": round(float(a.loc[ok, "energy_used_kwh"].sum()
+                                                          / max(b.loc[ok, "energy_used_kwh"].sum(), 1e-9)), 3)})
+    return pd.DataFrame(out)
+
+
+def main() -> None:
+    db = os.environ.get("KERB_LAB_DB", str(DEFAULT_DB))
+    if not Path(db).exists():
+        print(f"policy_lab: {db} not found (a validated database: `python -m bench validate` builds one)")
+        return
+    names = [n for n in os.environ.get("KERB_LAB_VARIANTS", ",".join(VARIANTS)).split(",") if n]
+    bad = [n for n in names if n not in VARIANTS]
+    if bad:
+        raise SystemExit(f"policy_lab: unknown variant {bad[0]!r} (known: {', '.join(VARIANTS)})")
+    refs = [n for n in os.environ.get("KERB_LAB_REFS", "none_opt,depleting,robust").split(",") if n]
+    if "none_opt" not in refs:
+        refs.insert(0, "none_opt")
+    t0 = time.perf_counter()
+    res = run_lab(db, {n: VARIANTS[n] for n in names}, refs, route_known=os.environ.get("KERB_LAB_ROUTE_KNOWN") == "1")
+    pd.set_option("display.width", 200)
+    print(f"{res['db']}: vehicle {res['vehicle']}, {res['trips']} held-out trips, {time.perf_counter() - t0:.1f} s")
+    print("lab (composed from the all-EV / all-petrol replays, car's guard):")
+    print(res["lab"].to_string(index=False))
+    print("replayed by the validate run stored in the database (same trips):")
+    print(res["replayed"].to_string(index=False))
+    print("lab vs replay, per trip:")
+    print(agreement(res["rows"], res["stored"], [*refs, *(["default"] if "default" in names else [])]).to_string(index=False))
+    print("exports:", json.dumps(res["facts"]))
+    out = HERE / "out" / f"bench_policy_lab_{Path(db).stem}.json"
+    out.write_text(json.dumps({"db": res["db"], "trips": res["trips"], "lab": res["lab"].to_dict("records"),
+                               "replayed": res["replayed"].to_dict("records"), "facts": res["facts"]}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
