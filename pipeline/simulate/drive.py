@@ -89,8 +89,14 @@ class Background:
 
 def drive_trip(sim: Simulation, trip: PlannedTrip, depart_unix: float, index, battery: Battery,
                zone: Callable[[str], bool], vtype: str, background: Background | None = None,
-               max_s: float = 4 * 3600.0, lookahead: bool = True) -> DrivenTrip:
-    """Drive one trip to its end; see the module docstring."""
+               max_s: float = 4 * 3600.0, lookahead: bool = True,
+               on_step: Callable[[object], None] | None = None) -> DrivenTrip:
+    """Drive one trip to its end; see the module docstring.
+
+    ``on_step``, when given, is called with every step's reading
+    (:class:`pipeline.sumo.StepReading`) right after its row is recorded, so a caller can read
+    more of the simulation at that step (the validation replay counts the walkers the car meets).
+    """
     import libsumo as t
 
     dt = sim.step_length
@@ -122,6 +128,8 @@ def drive_trip(sim: Simulation, trip: PlannedTrip, depart_unix: float, index, ba
         lon, lat = sim.lon_lat(r.x, r.y)
         rows.append((vid, k, depart_unix + (r.t - t0), lon, lat, r.speed_ms, r.accel_ms2, r.edge, r.lane_pos, seg,
                      r.ev, r.elec_wh, r.co2_mg, r.nox_mg, r.pmx_mg, r.fuel_mg, battery.soc))
+        if on_step is not None:
+            on_step(r)
         ctl.before_step(r)
     if not arrived and vid in t.vehicle.getIDList():
         t.vehicle.remove(vid)

@@ -30,18 +30,23 @@ SEGMENT_COLUMNS = ["trip_id", "strategy", "seq", "segment_id", "t_enter", "t_exi
 
 def segment_table(run: Run, density_of: Callable[[str, int], float], persons: pd.DataFrame,
                   dt: float = 1.0) -> pd.DataFrame:
-    """Aggregate a run's steps per segment (pieces folded into their segment)."""
+    """Aggregate a run's steps per segment (pieces folded into their segment).
+
+    The persons the car met are the steps' own ``persons_present`` (counted per step in the
+    run, :func:`pipeline.validate.replay.replay_runs`); steps without it take ``persons``
+    (``sumo_edge_id, minute, persons_present``) by edge and minute."""
     st = run.steps
     if st is None or st.empty:
         return pd.DataFrame(columns=SEGMENT_COLUMNS)
     st = st.copy()
     st["seg"] = [base_segment(s) for s in st["segment_id"]]
     st = st[st["seg"].notna()]
-    st["minute"] = (st["t"] // 60.0).astype("int64")
-    if len(persons):
-        st = st.merge(persons.rename(columns={"sumo_edge_id": "edge"}), on=["edge", "minute"], how="left")
-    else:
-        st["persons_present"] = 0.0
+    if "persons_present" not in st:  # counts per edge and minute (SUMO edgeData) instead of per step
+        st["minute"] = (st["t"] // 60.0).astype("int64")
+        if len(persons):
+            st = st.merge(persons.rename(columns={"sumo_edge_id": "edge"}), on=["edge", "minute"], how="left")
+        else:
+            st["persons_present"] = 0.0
     st["persons_present"] = st["persons_present"].fillna(0.0)
     st["dist_m"] = st["speed_ms"] * dt
     st["ev_dist"] = np.where(st["ev"], st["dist_m"], 0.0)

@@ -14,21 +14,37 @@ strategy re-plans and the split point is set. The tail (``<segment>#petrol``) is
 Driving the electric part first means the decision made at entry is acted on at once, with
 the energy left known exactly.
 
-Pedestrians. Before each run, walkers are added next to the route (origins within
+Pedestrians. Before each trip, walkers are added next to the route (origins within
 ``WALKER_RADIUS_M`` of it, drawn in proportion to ``pedestrian_density`` of the trip's hour on
 the segments of each SUMO edge) and walk to an edge 200-1200 m away (the same rule as the
-simulator's pedestrian day, :mod:`pipeline.simulate.pedestrians`); SUMO's ``edgeData`` with
-``detectPersons="walk"`` per minute then says how many were on each edge when the car passed.
-A trip's walks are drawn and routed once and the same walks are added before each of its
-strategies (routing a walk costs ~10 ms on Dublin; it was most of the replay's time).
+simulator's pedestrian day, :mod:`pipeline.simulate.pedestrians`). Every step, the walkers on
+the car's edge are counted through libsumo (``persons_present`` of the run's steps): a run
+counts the persons *it* meets, nobody else's.
+
+Fair runs. Every strategy of a trip meets identical conditions. Before each run the previous
+run's walkers are removed, every signal is put back to its program, phase and time left as at
+the start of the simulation, the trip's walks are added again (the same origins, positions and
+routes, drawn once per trip from the trip's own seed) and walk ``SETTLE_STEPS`` s; then the car
+departs, on the run's own clock (``t`` = ``SETTLE_STEPS`` at departure in every run). So the
+runs of a trip do not depend on which trips or strategies came before them. The simulation time
+itself only moves on: rewinding it with ``simulation.loadState`` was tried and rejected — SUMO
+1.28 keeps per-lane caches stamped with the time of the run before (the same strategy loaded
+twice drove differently from the fourth step on, alternating between two trajectories), and
+loading does not restore its random number generators. Nothing random is left to the driver:
+no dawdling (``sigma`` 0, also at minor links), no speed-gain or keep-right lane changes, a
+speed factor drawn per trip from the seed (SUMO's default N(1, 0.1) clipped to [0.2, 2]), every
+walker at the pedestrian type's mean pace. The emission class does not change SUMO's motion,
+so all runs of a trip drive the same trajectory (tested) and differ only in mode, energy and
+exhaust.
 """
 
 from __future__ import annotations
 
 import bisect
 import time
+import zlib
 from collections.abc import Callable, Collection, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,16 +53,13 @@ import pandas as pd
 from pipeline.constructs.drive import PlannedTrip
 from pipeline.errors import KerbError
 from pipeline.simulate.drive import Battery, drive_trip
-from pipeline.sumo import Simulation, SumoOptions, add_phev_type, write_edgedata_additional
+from pipeline.sumo import Simulation, SumoOptions, add_phev_type
+from pipeline.validate.walkers import Walkers, route_xy, walkers_for_route
 
 #: Suffix of a segment's petrol tail piece.
 TAIL = "#petrol"
-#: Walkers start within this distance of the route (m).
-WALKER_RADIUS_M = 400.0
-#: Walking speed used to turn persons/hour into persons present (m/s).
-WALK_SPEED_MS = 1.3
-#: Period of the per-edge person counts (s).
-COUNT_PERIOD_S = 60.0
+#: Steps the trip's walkers walk before the car departs (they spread out from their origins).
+SETTLE_STEPS = 30
 
 
 def base_segment(piece: str | None) -> str | None:
@@ -165,94 +178,6 @@ class Run:
     guard_cut_t: float | None = None   # simulation time the guard switched to petrol
 
 
-@dataclass
-class Walkers:
-    """Pedestrian edges of the running simulation (read through libsumo, not sumolib: a city
-    net is read once, by SUMO)."""
-
-    edges: list[str]
-    xy: np.ndarray
-    length: np.ndarray
-    weight_of: Callable[[str, int], float]
-    rng: np.random.Generator
-    n_added: int = 0
-    tree: object = field(default=None, repr=False)
-
-    @classmethod
-    def from_simulation(cls, weight_of, seed: int) -> "Walkers":
-        import libsumo as t
-        from scipy.spatial import cKDTree
-
-        ids, xy, ln = [], [], []
-        for e in t.edge.getIDList():
-            if e.startswith(":"):
-                continue
-            lane = f"{e}_0"
-            if "pedestrian" not in t.lane.getAllowed(lane) and t.lane.getAllowed(lane):
-                continue
-            length = t.lane.getLength(lane)
-            if length < 5.0:
-                continue
-            shp = t.lane.getShape(lane)
-            ids.append(e)
-            xy.append(((shp[0][0] + shp[-1][0]) / 2, (shp[0][1] + shp[-1][1]) / 2))
-            ln.append(length)
-        xy = np.array(xy, float).reshape(-1, 2)
-        return cls(ids, xy, np.array(ln), weight_of, np.random.default_rng(seed + 7717), tree=cKDTree(xy))
-
-    def plan(self, route_xy: np.ndarray, hour: int, n: int,
-             dist_m: tuple[float, float] = (200.0, 1200.0)) -> list[tuple[int, float, tuple]]:
-        """Draw up to ``n`` walks starting near the route, weighted by the hour's density:
-        (origin edge, start position, stages). Routing a walk costs ~15 ms on a city net, so a
-        trip's walks are drawn and routed once and added again for each strategy (:meth:`add`)."""
-        import libsumo as t
-
-        if n <= 0 or len(self.edges) < 2:
-            return []
-        near = sorted(set(j for hits in self.tree.query_ball_point(route_xy, WALKER_RADIUS_M) for j in hits))
-        if not near:
-            return []
-        w = np.array([self.weight_of(self.edges[j], hour) for j in near]) + 1e-3
-        picks = self.rng.choice(near, size=n, p=w / w.sum())
-        out = []
-        for a in picks:
-            cand = np.asarray(self.tree.query_ball_point(self.xy[a], dist_m[1]), dtype=np.int64)
-            if len(cand):
-                cand = cand[np.hypot(*(self.xy[cand] - self.xy[a]).T) >= dist_m[0]]
-            if not len(cand):
-                continue
-            b = int(cand[int(self.rng.integers(len(cand)))])
-            stages = t.simulation.findIntermodalRoute(self.edges[a], self.edges[b], modes="", pType="DEFAULT_PEDTYPE")
-            if not stages:
-                continue
-            out.append((int(a), float(self.rng.uniform(0.0, self.length[a])), tuple(stages)))
-        return out
-
-    def add(self, walks: Sequence[tuple[int, float, tuple]]) -> int:
-        """Put the planned walks into the simulation now (new person ids each time)."""
-        import libsumo as t
-
-        for a, pos, stages in walks:
-            pid = f"w{self.n_added}"
-            t.person.add(pid, self.edges[a], pos, depart=-3)  # -3: depart now
-            for st in stages:
-                t.person.appendStage(pid, st)
-            self.n_added += 1
-        return len(walks)
-
-    def spawn(self, route_xy: np.ndarray, hour: int, n: int, dist_m: tuple[float, float] = (200.0, 1200.0)) -> int:
-        """Draw, route and add up to ``n`` walkers at once."""
-        return self.add(self.plan(route_xy, hour, n, dist_m))
-
-
-def walkers_for_route(trip: HeldOutTrip, density_of: Callable[[str, int], float], lengths: dict[str, float],
-                      scale: float, cap: int) -> int:
-    """Walkers to add for a run: the persons present on the route's segments at the trip's hour
-    (persons/hour × L / walking speed), times ``scale``, within [5, cap]."""
-    present = sum(density_of(s, trip.hour) * lengths.get(s, 50.0) / (WALK_SPEED_MS * 3600.0) for s in trip.segments)
-    return int(min(cap, max(5, round(scale * present))))
-
-
 def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[str], index: FractionIndex,
                 decide: Callable, *, budget_kwh: float, seed: int, work_dir: Path,
                 density_of: Callable[[str, int], float], walker_weight: Callable[[str, int], float],
@@ -260,7 +185,8 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
                 guard: bool | Collection[str] = False,
                 progress: Callable | None = None,
                 on_run: Callable[[Run], None] | None = None) -> tuple[list[Run], pd.DataFrame, dict]:
-    """Drive every (trip, strategy) in one libsumo simulation.
+    """Drive every (trip, strategy) in one libsumo simulation, every run of a trip from the
+    same saved state (see the module docstring).
 
     Parameters
     ----------
@@ -281,19 +207,15 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
     Returns
     -------
     runs : list of Run
+        Each run's steps carry ``persons_present``: walkers on the car's edge at that step.
     persons : DataFrame
-        ``sumo_edge_id, minute, persons_present`` from SUMO's per-minute edgeData.
+        ``trip_id, strategy, t, sumo_edge_id, persons_present``: those counts, one row per step.
     facts : dict
         simulation start-up time, signals switched off, walkers added.
     """
-    from pipeline.errors import InputFileError
-    from pipeline.mine.edgedata import read_edgedata
-
     work_dir.mkdir(parents=True, exist_ok=True)
-    counts = work_dir / "persons_edgedata.xml"
-    add = write_edgedata_additional(work_dir / "persons.add.xml", counts, COUNT_PERIOD_S, persons=True,
-                                    data_id="validate_persons")
-    opts = SumoOptions(seed=seed, additional=[add], extra=["--ignore-route-errors", "true"])
+    opts = SumoOptions(seed=seed, additional=[_deterministic_car(work_dir / "car.add.xml")],
+                       extra=["--ignore-route-errors", "true"])
     runs: list[Run] = []
     t0 = time.perf_counter()
     sim = Simulation(net, opts).start()
@@ -301,18 +223,31 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
     try:
         import libsumo as t
 
-        vtype = add_phev_type()
+        vtype = add_phev_type(CAR_TYPE)
+        t.vehicletype.setSpeedDeviation("DEFAULT_PEDTYPE", 0.0)  # every walk at the same pace in every run
         walkers = Walkers.from_simulation(walker_weight, seed)
-        routing = 0.0
+        signals = Signals.capture()
+        # Every trip's walks (origins, destinations, routes) drawn and routed once, before any
+        # run: SUMO's pedestrian router answers differently once the simulation has moved on.
+        r0 = time.perf_counter()
+        plans = []
         for trip in trips:
-            # The same walks (origins, destinations, routes) for every strategy of the trip.
-            r0 = time.perf_counter()
-            walks = walkers.plan(_route_xy(trip.edges), trip.hour,
-                                 walkers_for_route(trip, density_of, index.length, walker_scale, walker_cap))
-            routing += time.perf_counter() - r0
+            rng = trip_rng(seed, trip.trip_id)
+            factor = float(np.clip(rng.normal(1.0, 0.1), 0.2, 2.0))
+            walkers.rng = rng
+            plans.append((factor, walkers.plan(route_xy(trip.edges), trip.hour,
+                                               walkers_for_route(trip, density_of, index.length, walker_scale,
+                                                                 walker_cap))))
+        routing = time.perf_counter() - r0
+        for trip, (factor, walks) in zip(trips, plans):
+            t.vehicletype.setSpeedFactor(vtype, factor)
             for name in (trip.strategies or strategies):
+                # The run's scene: nobody else's walkers, the signals as at the start, the trip's walks.
+                for pid in t.person.getIDList():
+                    t.person.remove(pid)
+                signals.restore()
                 n_w = walkers.add(walks)
-                for _ in range(30):  # let the new walkers spread out before the car comes
+                for _ in range(SETTLE_STEPS):  # let the walkers spread out before the car comes
                     sim.step()
                 guarded = guard if isinstance(guard, bool) else name in guard
                 runs.append(_one_run(sim, t, trip, name, index, decide, budget_kwh, capacity_kwh, vtype, n_w, guarded))
@@ -325,29 +260,66 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
         facts["walk_edges"] = len(walkers.edges)
     finally:
         sim.close()
-    try:
-        persons = read_edgedata(counts)
-    except InputFileError:  # no walker was ever on an edge
-        return runs, pd.DataFrame(columns=["sumo_edge_id", "minute", "persons_present"]), facts
-    persons = pd.DataFrame({"sumo_edge_id": persons["edge_id"],
-                            "minute": (persons["begin_s"] // COUNT_PERIOD_S).astype("int64"),
-                            "persons_present": persons["sampled_s"] / COUNT_PERIOD_S})
+    cols = ["trip_id", "strategy", "t", "sumo_edge_id", "persons_present"]
+    parts = [r.steps.assign(trip_id=r.trip_id, strategy=r.strategy).rename(columns={"edge": "sumo_edge_id"})[cols]
+             for r in runs if len(r.steps)]
+    persons = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=cols)
     return runs, persons, facts
 
 
-def _route_xy(edges: Sequence[str]) -> np.ndarray:
-    import libsumo as t
+#: The replay car's SUMO type (defined by :func:`_deterministic_car`).
+CAR_TYPE = "kerb_phev_replay"
 
-    pts = []
-    for e in edges:
-        shp = t.lane.getShape(f"{e}_0")
-        pts.extend(shp[:: max(1, len(shp) // 4)])
-    return np.array(pts, float).reshape(-1, 2)
+
+def _deterministic_car(path: Path) -> Path:
+    """An additional file defining the replay car: the plug-in hybrid's size and speed (as
+    :func:`pipeline.sumo.add_phev_type`), with every random draw of its driver switched off
+    (Krauss dawdling ``sigma``, the same dawdling at minor links ``jmSigmaMinor``, the speed
+    factor's spread ``speedDev``: its factor is set per trip) and no lane change but the
+    route's (``lcSpeedGain``, ``lcKeepRight`` 0), so that a run depends on its scene only."""
+    path.write_text(f'<additional>\n    <vType id="{CAR_TYPE}" length="4.48" maxSpeed="50" sigma="0" '
+                    'jmSigmaMinor="0" speedDev="0" lcSpeedGain="0" lcKeepRight="0"/>\n</additional>\n')
+    return path
+
+
+@dataclass
+class Signals:
+    """Every signal's program, phase and time left in it, put back at the start of each run
+    (fixed-time programs then run identically: every run meets the same lights)."""
+
+    state: list[tuple[str, str, int, float]]
+
+    @classmethod
+    def capture(cls) -> "Signals":
+        import libsumo as t
+
+        now = t.simulation.getTime()
+        return cls([(tl, t.trafficlight.getProgram(tl), t.trafficlight.getPhase(tl),
+                     t.trafficlight.getNextSwitch(tl) - now) for tl in t.trafficlight.getIDList()])
+
+    def restore(self) -> None:
+        import libsumo as t
+
+        for tl, prog, phase, left in self.state:
+            t.trafficlight.setProgram(tl, prog)
+            if prog != "off":
+                t.trafficlight.setPhase(tl, phase)
+                t.trafficlight.setPhaseDuration(tl, left)
+
+
+def trip_rng(seed: int, trip_id: str) -> np.random.Generator:
+    """The trip's own random stream (speed factor, walkers): the same whatever trips precede it."""
+    return np.random.default_rng([int(seed), 7717, zlib.crc32(trip_id.encode())])
 
 
 def _one_run(sim, t, trip: HeldOutTrip, name: str, index: FractionIndex, decide, budget_kwh: float,
              capacity_kwh: float, vtype: str, n_walkers: int, guard: bool = False) -> Run:
     index.reset()
+    s0 = sim.time
+
+    def clock() -> float:  # the run's own clock: every run of every trip departs at SETTLE_STEPS s
+        return float(SETTLE_STEPS) + sim.time - s0
+
     # Start at half charge so that SUMO's regeneration is never clipped at a full battery.
     battery = Battery(capacity_kwh=capacity_kwh, soc=0.5, reserve=-1.0)
     decisions: list[dict] = []
@@ -368,7 +340,7 @@ def _one_run(sim, t, trip: HeldOutTrip, name: str, index: FractionIndex, decide,
             x = 0.0
         index.fraction[piece] = x
         decisions.append({"segment_id": piece, "seq": len(decisions), "x": x, "energy_left_kwh": left,
-                          "t": sim.time})
+                          "t": clock()})
         return x > 0
 
     cut = {"at": None, "t": None, "used": 0.0, "step": 0.0}
@@ -376,7 +348,7 @@ def _one_run(sim, t, trip: HeldOutTrip, name: str, index: FractionIndex, decide,
     def exhausted() -> bool:
         if cut["at"] is not None:
             return True
-        now, used = sim.time, used_kwh()
+        now, used = clock(), used_kwh()
         if now != cut["t"]:  # once per step: the largest step's energy of the run so far (the next
             # step may cost more than the last one: a start from a light after idling)
             cut["step"], cut["used"], cut["t"] = max(cut["step"], used - cut["used"]), used, now
@@ -385,17 +357,23 @@ def _one_run(sim, t, trip: HeldOutTrip, name: str, index: FractionIndex, decide,
             return True
         return False
 
+    met: list[int] = []
+
+    def count(r) -> None:  # walkers on the car's edge now (a junction's inside has no pavement)
+        met.append(0 if r.edge.startswith(":") or not r.edge else len(t.edge.getLastStepPersonIDs(r.edge)))
+
+    # One vehicle id for every run of the trip: nothing of SUMO's may tell the runs apart.
     planned = PlannedTrip(trip_id=f"{trip.trip_id}|{name}", route_k=0, edges=tuple(trip.edges),
-                          depart_unix=sim.time, ev_trip=False, charged_before=False)
-    w0, s0 = time.perf_counter(), sim.time
+                          depart_unix=clock(), ev_trip=False, charged_before=False)
+    w0 = time.perf_counter()
     if guard:
         index.exhausted = exhausted
     try:
-        d = drive_trip(sim, planned, sim.time, index, battery, zone, vtype, None, max_s=3 * 3600.0)
+        d = drive_trip(sim, planned, clock(), index, battery, zone, vtype, None, max_s=3 * 3600.0, on_step=count)
     except KerbError as e:
         return Run(trip.trip_id, name, trip.hour, pd.DataFrame(), decisions, False, False,
                    time.perf_counter() - w0, 0.0, n_walkers, str(e))
     index.exhausted = None
-    return Run(trip.trip_id, name, trip.hour, d.steps, decisions, d.arrived, d.teleported,
+    return Run(trip.trip_id, name, trip.hour, d.steps.assign(persons_present=np.asarray(met, float)), decisions, d.arrived, d.teleported,
                time.perf_counter() - w0, sim.time - s0, n_walkers, guard_cut=cut["at"] is not None,
                guard_cut_t=cut["at"])
