@@ -175,11 +175,30 @@ def full_run(db: Path, trips: int = 50, copy: Path | None = None, report: Path |
         t0 = time.perf_counter()
         cp = subprocess.run(cmd, capture_output=True, text=True, cwd=HERE.parent)
         wall = time.perf_counter() - t0
+        same = same_trajectories(copy) if cp.returncode == 0 else None
     if cp.returncode != 0:
         print(f"(kerb validate failed: {cp.stderr.strip().splitlines()[-1:]})")
         return None
     (report / "validate.json").write_text(cp.stdout)
-    return summarise_run(json.loads(cp.stdout), wall)
+    return {**summarise_run(json.loads(cp.stdout), wall), "same_trajectories": same}
+
+
+def same_trajectories(db: Path) -> dict:
+    """How fair the replay was: held-out trips on which every replayed strategy entered every
+    segment at the same time as the all-electric run (the replay drives all runs of a trip on
+    one trajectory, :mod:`pipeline.validate.replay`), out of the trips with that run."""
+    import duckdb
+
+    con = duckdb.connect(str(db), read_only=True)
+    try:
+        seg = con.execute("SELECT trip_id, strategy, list(segment_id ORDER BY seq) s, list(t_enter ORDER BY seq) t "
+                          "FROM validation_segments WHERE trip_id NOT LIKE 'route:%' AND strategy <> 'hindsight' "
+                          "GROUP BY 1, 2").df()
+    finally:
+        con.close()
+    ref = {r.trip_id: (list(r.s), list(r.t)) for r in seg.itertuples() if r.strategy == "all_ev"}
+    differ = sorted({r.trip_id for r in seg.itertuples() if r.trip_id in ref and (list(r.s), list(r.t)) != ref[r.trip_id]})
+    return {"trips": len(ref), "identical": len(ref) - len(differ), "differing": differ}
 
 
 def history() -> tuple[Path, int, bool]:
@@ -282,6 +301,8 @@ def main() -> None:
         print("one kerb validate call:", json.dumps(res["full_run"], indent=1))
         if res["full_run"]:
             print_side_by_side(res["full_run"]["side_by_side"])
+            print("trips on which every strategy drove the all-electric run's trajectory:",
+                  res["full_run"]["same_trajectories"])
     name = f"bench_validate_{db.stem}.json" if built else "bench_validate.json"
     (HERE / "out" / name).write_text(json.dumps(res, indent=2))
 
@@ -300,7 +321,10 @@ def replace_bound(source: Path, target: Path) -> int:
     try:
         con.execute(f"ATTACH '{source}' AS src (READ_ONLY)")
         n = 0
-        for t in ("validation", "validation_segments"):
+        tables = {r[0] for r in con.execute("SELECT table_name FROM duckdb_tables() WHERE database_name = 'src'").fetchall()}
+        for t in ("validation", "validation_segments", "validation_pieces"):
+            if t == "validation_pieces" and t not in tables:  # a run older than the pieces
+                continue
             con.execute(f"DELETE FROM {t} WHERE strategy IN {names}")
             n += con.execute(f"INSERT INTO {t} SELECT * FROM src.{t} WHERE strategy IN {names} "
                              "AND trip_id NOT LIKE 'route:%'").fetchone()[0]

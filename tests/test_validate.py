@@ -172,9 +172,15 @@ def test_hindsight_bound_is_the_ceiling(validated):
                     "WHERE trip_id NOT LIKE 'route:%'").df()
     top = v[v["strategy"] == "hindsight"].set_index("trip_id")
     assert len(top) == 3 and (top["energy_used_kwh"] <= BUDGET + 1e-9).all()
-    pol = v[~v["strategy"].isin(["hindsight", "all_ev", "all_petrol"])]
+    pol = v[~v["strategy"].isin(["hindsight", "all_ev", "all_petrol", "hindsight_replay"])]
     for r in pol.itertuples():
         assert r.exposure_nox_density >= top.loc[r.trip_id, "exposure_nox_density"] - 1e-6, (r.trip_id, r.strategy)
+    # The bound driven step by step on the trips' one trajectory: its pieces rounded to whole
+    # steps, so within a few per cent of the computed bound (either side) and within the budget.
+    rep = v[v["strategy"] == "hindsight_replay"].set_index("trip_id")
+    assert len(rep) == 3 and (rep["energy_used_kwh"] <= BUDGET + 1e-3).all()
+    gap = (rep["exposure_nox_density"] - top["exposure_nox_density"]).abs() / top["exposure_nox_density"]
+    assert (gap < 0.05).all(), gap
     per = pd.DataFrame(res["breakdown_trips"])
     assert len(per) and (per["E_3"] >= per["E_H"] - 1e-6).all()
 
@@ -191,3 +197,29 @@ def test_split_adds_up(validated):
         assert r["share_mean"] + sum(r[f"{p}_mean"] for p in PARTS) == pytest.approx(1.0)
     shares = {r["strategy"]: r for r in res["hindsight_share_vs_none_opt"]}
     assert shares["hindsight"]["median"] == pytest.approx(1.0) and shares["none_opt"]["median"] == 0.0
+
+
+def test_all_ev_and_all_petrol_pieces_are_stored(validated):
+    """validation_pieces: ten pieces per traversal of every held-out trip's all-electric and
+    all-petrol runs, adding up to the traversal's row in validation_segments; both runs drive the
+    same trajectory, so their pieces are the same stretches of road (an offline evaluator
+    composes any policy from them)."""
+    from pipeline.db import connect
+
+    db, _ = validated
+    con = connect(db, read_only=True)
+    pc = con.execute("SELECT * FROM validation_pieces").df()
+    seg = con.execute("SELECT * FROM validation_segments WHERE strategy IN ('all_ev', 'all_petrol')").df()
+    assert set(pc["strategy"]) == {"all_ev", "all_petrol"} and pc["trip_id"].nunique() == 3
+    assert (pc.groupby(["trip_id", "strategy", "seq"])["piece"].nunique() == 10).all()
+    tot = pc.groupby(["trip_id", "strategy", "seq", "segment_id"])[
+        ["length_m", "elec_kwh", "nox_mg", "exposure_nox_sumo", "exposure_nox_density"]].sum().reset_index()
+    m = tot.merge(seg, on=["trip_id", "strategy", "seq", "segment_id"], suffixes=("_pc", ""))
+    assert len(m) == len(tot) == len(seg)
+    for c in ("length_m", "elec_kwh", "nox_mg", "exposure_nox_sumo", "exposure_nox_density"):
+        assert np.allclose(m[f"{c}_pc"], m[c], rtol=1e-9, atol=1e-9), c
+    ev = pc[pc["strategy"] == "all_ev"].set_index(["trip_id", "seq", "piece"]).sort_index()
+    pe = pc[pc["strategy"] == "all_petrol"].set_index(["trip_id", "seq", "piece"]).sort_index()
+    assert ev.index.equals(pe.index) and (ev["segment_id"] == pe["segment_id"]).all()
+    assert np.allclose(ev["length_m"], pe["length_m"]) and np.allclose(ev["person_s"], pe["person_s"])
+    assert ev["nox_mg"].sum() == 0 and pe["nox_mg"].sum() > 0 and ev["elec_kwh"].sum() > 0

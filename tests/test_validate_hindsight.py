@@ -117,3 +117,44 @@ def test_pieces_keep_the_totals_and_put_the_head_first():
         3.0 * pc.loc[pc["segment_id"] == "b", "nox_mg"].sum())
     al = hs.align_pieces(pc, pc)
     assert len(al) == len(pc) and (al["occ"].max() == 1)
+
+
+def test_pieces_keep_what_is_done_standing_at_a_traversal_start():
+    """A wait booked to the start of a traversal (inside the junction before it, or a departure)
+    is at distance 0: it belongs to the head piece and is never lost."""
+    from pipeline.validate.replay import Run
+
+    rows = [{"t": float(k), "segment_id": "a", "speed_ms": 0.0 if k < 3 else 8.0, "elec_wh": 2.0,
+             "nox_mg": 4.0 if k < 3 else 1.0, "persons_present": 2.0} for k in range(10)]
+    run = Run("t", "all_petrol", 8, pd.DataFrame(rows), [], True, False, 0.0, 10.0)
+    pc = hs.pieces(run, lambda s, h: 1.0, k=5)
+    assert pc["elec_kwh"].sum() == pytest.approx(0.020) and pc["nox_mg"].sum() == pytest.approx(19.0)
+    assert pc["seconds"].sum() == pytest.approx(10.0) and pc["person_s"].sum() == pytest.approx(20.0)
+    assert pc["exposure_nox_sumo"].sum() == pytest.approx(38.0)
+    head = pc[pc["piece"] == 0].iloc[0]
+    assert head["nox_mg"] >= 12.0 and head["seconds"] >= 3.0
+
+
+def test_step_schedule_drives_the_bound_pieces_and_keeps_the_budget():
+    """The bound's electric pieces become electric steps: a step is electric when they cover at
+    least half of its distance (a standing step: its piece's x); over budget, the least covered
+    partial steps go petrol first."""
+    from pipeline.validate.replay import Run
+
+    # one traversal of 100 m in 10 steps of 10 m, then one of 40 m starting with a wait
+    rows = [{"t": float(31 + k), "segment_id": "a", "speed_ms": 10.0, "elec_wh": 1.0, "nox_mg": 1.0}
+            for k in range(10)]
+    rows += [{"t": float(41 + k), "segment_id": "b", "speed_ms": 0.0 if k < 2 else 10.0, "elec_wh": 0.5,
+              "nox_mg": 1.0} for k in range(6)]
+    ev = Run("t", "all_ev", 8, pd.DataFrame(rows), [], True, False, 0.0, 16.0)
+    # a: pieces 0-3 electric (first 40 m), piece 4 at x = 0.6 (the step 40-50 m is 60 % covered);
+    # b: its head piece electric (the wait and the first 4 m)
+    pc = pd.DataFrame([("a", 0, j, 1.0 if j < 4 else (0.6 if j == 4 else 0.0)) for j in range(10)]
+                      + [("b", 0, j, 1.0 if j == 0 else 0.0) for j in range(10)],
+                      columns=["segment_id", "occ", "piece", "x"])
+    got = hs.step_schedule(ev, pc, budget_kwh=1.0)
+    assert got == {31.0, 32.0, 33.0, 34.0, 35.0, 41.0, 42.0}
+    # 6 Wh of EV steps over a 5.5 Wh budget: the partial step (60 % covered) goes first, then the
+    # fully covered ones stay (the bound's own pieces)
+    tight = hs.step_schedule(ev, pc, budget_kwh=0.0055)
+    assert tight == got - {35.0}

@@ -54,6 +54,7 @@ from pipeline.constructs.drive import PlannedTrip
 from pipeline.errors import KerbError
 from pipeline.simulate.drive import Battery, drive_trip
 from pipeline.sumo import Simulation, SumoOptions, add_phev_type
+from pipeline.sumo.phev import PHEV_EV_CLASS, PHEV_ICE_CLASS
 from pipeline.validate.walkers import Walkers, route_xy, walkers_for_route
 
 #: Suffix of a segment's petrol tail piece.
@@ -184,7 +185,9 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
                 walker_scale: float = 1.0, walker_cap: int = 150, capacity_kwh: float = 4.4,
                 guard: bool | Collection[str] = False,
                 progress: Callable | None = None,
-                on_run: Callable[[Run], None] | None = None) -> tuple[list[Run], pd.DataFrame, dict]:
+                on_run: Callable[[Run], None] | None = None,
+                schedule: Callable[[str, HeldOutTrip], Collection[float] | None] | None = None,
+                ) -> tuple[list[Run], pd.DataFrame, dict]:
     """Drive every (trip, strategy) in one libsumo simulation, every run of a trip from the
     same saved state (see the module docstring).
 
@@ -203,6 +206,10 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
     on_run : callable, optional
         Called with every finished :class:`Run` before the next one starts (a later run of
         the same trip may depend on it: the hindsight bound's replay).
+    schedule : callable, optional
+        ``(strategy, trip) -> steps or None``: a run given steps (run clock ``t`` of the
+        steps to drive electric) is driven step by step instead of by segment fractions (the
+        hindsight bound's replay: every run of a trip drives the same trajectory).
 
     Returns
     -------
@@ -250,7 +257,9 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
                 for _ in range(SETTLE_STEPS):  # let the walkers spread out before the car comes
                     sim.step()
                 guarded = guard if isinstance(guard, bool) else name in guard
-                runs.append(_one_run(sim, t, trip, name, index, decide, budget_kwh, capacity_kwh, vtype, n_w, guarded))
+                steps = schedule(name, trip) if schedule is not None else None
+                runs.append(_one_run(sim, t, trip, name, index, decide, budget_kwh, capacity_kwh, vtype, n_w, guarded,
+                                     steps))
                 if on_run is not None:
                     on_run(runs[-1])
                 if progress is not None:
@@ -313,7 +322,8 @@ def trip_rng(seed: int, trip_id: str) -> np.random.Generator:
 
 
 def _one_run(sim, t, trip: HeldOutTrip, name: str, index: FractionIndex, decide, budget_kwh: float,
-             capacity_kwh: float, vtype: str, n_walkers: int, guard: bool = False) -> Run:
+             capacity_kwh: float, vtype: str, n_walkers: int, guard: bool = False,
+             electric_steps: Collection[float] | None = None) -> Run:
     index.reset()
     s0 = sim.time
 
@@ -341,7 +351,8 @@ def _one_run(sim, t, trip: HeldOutTrip, name: str, index: FractionIndex, decide,
         index.fraction[piece] = x
         decisions.append({"segment_id": piece, "seq": len(decisions), "x": x, "energy_left_kwh": left,
                           "t": clock()})
-        return x > 0
+        # Driven step by step, the segment controller stays petrol and leaves the class to count().
+        return x > 0 and electric_steps is None
 
     cut = {"at": None, "t": None, "used": 0.0, "step": 0.0}
 
@@ -361,6 +372,9 @@ def _one_run(sim, t, trip: HeldOutTrip, name: str, index: FractionIndex, decide,
 
     def count(r) -> None:  # walkers on the car's edge now (a junction's inside has no pavement)
         met.append(0 if r.edge.startswith(":") or not r.edge else len(t.edge.getLastStepPersonIDs(r.edge)))
+        if electric_steps is not None:  # the class of the coming step (it ends at clock() + dt)
+            ev = round(clock() + sim.step_length, 3) in electric_steps
+            t.vehicle.setEmissionClass(planned.trip_id, PHEV_EV_CLASS if ev else PHEV_ICE_CLASS)
 
     # One vehicle id for every run of the trip: nothing of SUMO's may tell the runs apart.
     planned = PlannedTrip(trip_id=f"{trip.trip_id}|{name}", route_k=0, edges=tuple(trip.edges),

@@ -224,7 +224,8 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
                 net, todo + routes, run_names, index, decide, budget_kwh=budget_kwh, seed=seed, work_dir=Path(tmp),
                 density_of=density_of, walker_weight=walker_weight, walker_scale=walker_scale,
                 walker_cap=walker_cap, guard=guarded_strategies(names, guard, robust_net),
-                progress=lambda: next(bar, None), on_run=hind.on_run if hind is not None else None)
+                progress=lambda: next(bar, None), on_run=hind.on_run if hind is not None else None,
+                schedule=hind.schedule if hind is not None else None)
         wall = time.perf_counter() - w0
         segs = [segment_table(r, density_of, persons) for r in runs]
         if bound:
@@ -236,7 +237,7 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
         summary = pd.DataFrame([run_summary(r, s, budget_kwh) for r, s in zip(runs, segs)] + rows)
         if frames:
             seg = pd.concat([seg, *frames], ignore_index=True)
-        _write(con, rec.run_id, v, summary, seg)
+        _write(con, rec.run_id, v, summary, seg, hs.piece_rows(runs, density_of) if bound else None)
         out = {
             "vehicle": v, "budget_kwh": budget_kwh, "seed": seed, "strategies": names, "guard": guard,
             "robust_net": robust_net and not guard,
@@ -349,21 +350,22 @@ def _records(df: pd.DataFrame) -> list[dict]:
             for r in df.to_dict("records")]
 
 
-def _write(con, run_id: int, vehicle: str, summary: pd.DataFrame, seg: pd.DataFrame) -> None:
-    con.execute("DELETE FROM validation WHERE vehicle_id = ?", [vehicle])
-    con.execute("DELETE FROM validation_segments WHERE vehicle_id = ?", [vehicle])
-    cols = [r[0] for r in con.execute("DESCRIBE validation").fetchall()]
-    df = summary.assign(run_id=run_id, vehicle_id=vehicle)[cols]
-    con.register("_kerb_val", df)
-    try:
-        con.execute("INSERT INTO validation SELECT * FROM _kerb_val")
-    finally:
-        con.unregister("_kerb_val")
+def _write(con, run_id: int, vehicle: str, summary: pd.DataFrame, seg: pd.DataFrame,
+           pieces: pd.DataFrame | None = None) -> None:
+    for table in ("validation", "validation_segments", "validation_pieces"):
+        con.execute(f"DELETE FROM {table} WHERE vehicle_id = ?", [vehicle])
+    _insert(con, "validation", summary.assign(run_id=run_id, vehicle_id=vehicle))
     if len(seg):
-        cols = [r[0] for r in con.execute("DESCRIBE validation_segments").fetchall()]
-        sdf = seg.assign(vehicle_id=vehicle)[cols]
-        con.register("_kerb_vseg", sdf)
-        try:
-            con.execute("INSERT INTO validation_segments SELECT * FROM _kerb_vseg")
-        finally:
-            con.unregister("_kerb_vseg")
+        _insert(con, "validation_segments", seg.assign(vehicle_id=vehicle))
+    if pieces is not None and len(pieces):  # the all-EV / all-petrol pieces (offline evaluation)
+        _insert(con, "validation_pieces", pieces.assign(vehicle_id=vehicle))
+
+
+def _insert(con, table: str, df: pd.DataFrame) -> None:
+    """Append ``df``'s columns of ``table`` (in the table's order) to it."""
+    cols = [r[0] for r in con.execute(f"DESCRIBE {table}").fetchall()]
+    con.register("_kerb_rows", df[cols])
+    try:
+        con.execute(f"INSERT INTO {table} SELECT * FROM _kerb_rows")
+    finally:
+        con.unregister("_kerb_rows")
