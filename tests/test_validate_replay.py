@@ -10,7 +10,9 @@ import pytest
 
 from pipeline.validate.replay import FractionIndex, HeldOutTrip, replay_runs
 
-RUNS = {"ev": 1.0, "petrol": 0.0, "half": 0.5, "ev_again": 1.0}
+RUNS = {"ev": 1.0, "petrol": 0.0, "half": 0.5, "ev_again": 1.0, "odd_steps": 0.0}
+#: The run driven step by step: electric on the steps ending at an odd second of its clock.
+ODD = {float(k) for k in range(1, 4000, 2)}
 
 
 def _trips(con, net, k: int = 2) -> list[HeldOutTrip]:
@@ -54,7 +56,8 @@ def _replay(db, trips, tmp_path, tag):
     runs, persons, facts = replay_runs(
         net, trips, list(RUNS), index, lambda name, trip, seg, prefix, left: RUNS[name],
         budget_kwh=10.0, seed=3, work_dir=tmp_path / tag, density_of=lambda s, h: 3000.0,
-        walker_weight=lambda e, h: 1.0, walker_cap=60)
+        walker_weight=lambda e, h: 1.0, walker_cap=60,
+        schedule=lambda name, trip: ODD if name == "odd_steps" else None)
     return {(r.trip_id, r.strategy): r for r in runs}, persons, facts
 
 
@@ -128,3 +131,14 @@ def test_the_car_meets_walkers_and_counts_only_its_own_run(replayed):
         x, y = runs[(t1, name)].steps, alone[(t1, name)].steps
         assert x[["t", "edge", "speed_ms", "elec_wh", "nox_mg", "persons_present"]].equals(
             y[["t", "edge", "speed_ms", "elec_wh", "nox_mg", "persons_present"]]), name
+
+
+def test_a_run_driven_step_by_step_follows_its_schedule_from_the_first_step(replayed):
+    """The hindsight bound's replay drives a given set of steps electric (the run clock ``t`` of
+    each step's end), the first step after departure included."""
+    trips, (runs, _, _), _ = replayed
+    for trip in trips:
+        st = runs[(trip.trip_id, "odd_steps")].steps
+        assert len(st) > 20 and (st["ev"].to_numpy() == np.isin(st["t"].to_numpy(), list(ODD))).all()
+        ev = st["ev"].to_numpy()
+        assert (st.loc[ev, "nox_mg"] == 0).all() and (st.loc[~ev, "elec_wh"] == 0).all()

@@ -90,12 +90,15 @@ class Background:
 def drive_trip(sim: Simulation, trip: PlannedTrip, depart_unix: float, index, battery: Battery,
                zone: Callable[[str], bool], vtype: str, background: Background | None = None,
                max_s: float = 4 * 3600.0, lookahead: bool = True,
-               on_step: Callable[[object], None] | None = None) -> DrivenTrip:
+               on_step: Callable[[object], None] | None = None,
+               on_insert: Callable[[], None] | None = None) -> DrivenTrip:
     """Drive one trip to its end; see the module docstring.
 
     ``on_step``, when given, is called with every step's reading
     (:class:`pipeline.sumo.StepReading`) right after its row is recorded, so a caller can read
-    more of the simulation at that step (the validation replay counts the walkers the car meets).
+    more of the simulation at that step (the validation replay counts the walkers the car meets)
+    or set the car's class for the next one; ``on_insert`` once the car is added and the
+    controller has set its first class, before the first step.
     """
     import libsumo as t
 
@@ -106,6 +109,8 @@ def drive_trip(sim: Simulation, trip: PlannedTrip, depart_unix: float, index, ba
     t0 = sim.time
     sim.add_vehicle(vid, route, vtype)
     ctl.before_step(None)
+    if on_insert is not None:
+        on_insert()
     rows = []
     teleported = arrived = False
     k = 0

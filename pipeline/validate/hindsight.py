@@ -1,8 +1,8 @@
 """The hindsight bound: the best any policy could have done on a held-out trip.
 
-Every held-out trip is driven twice more, in the same simulation as the strategies and with the
-same walkers: all electric (``all_ev``: x = 1 on every segment, no guard) and all petrol
-(``all_petrol``: x = 0). Per traversal s of the true route (in driving order, a segment driven
+Every held-out trip is driven twice more, from the same scene as its strategies (the same
+trajectory and walkers, :mod:`pipeline.validate.replay`): all electric (``all_ev``: x = 1 on
+every segment, no guard) and all petrol (``all_petrol``: x = 0). Per traversal s of the true route (in driving order, a segment driven
 twice is two traversals) the pair gives
 
 * the realised EV energy e_s (kWh, all-electric run) and petrol-mode energy e_s^P (≈ 0),

@@ -4,7 +4,7 @@ Per segment (in driving order): time in, time out, metres and seconds driven ele
 electricity (kWh) and exhaust (CO2, NOx, PMx in mg), the planned fraction x, the density
 d_s of the trip's hour, the persons SUMO counted on the segment's edges while the car was
 there, and the pedestrian exposure = exhaust × people present (two ways: × d_s, the planner's
-model of the pavement; × SUMO's walkers counted on the edge at that minute).
+model of the pavement; × SUMO's walkers on the car's edge at that step, counted in the run itself).
 
 Per run: energy used against the budget (an overrun is more than ``OVERRUN_TOL_KWH`` above),
 the paper's clean-air factor Σ d_s x_s (planned x, and realised: EV share of the metres

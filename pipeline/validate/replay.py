@@ -370,11 +370,14 @@ def _one_run(sim, t, trip: HeldOutTrip, name: str, index: FractionIndex, decide,
 
     met: list[int] = []
 
+    def next_class() -> None:  # driven step by step: the class of the coming step (ends at clock() + dt)
+        ev = round(clock() + sim.step_length, 3) in electric_steps
+        t.vehicle.setEmissionClass(planned.trip_id, PHEV_EV_CLASS if ev else PHEV_ICE_CLASS)
+
     def count(r) -> None:  # walkers on the car's edge now (a junction's inside has no pavement)
         met.append(0 if r.edge.startswith(":") or not r.edge else len(t.edge.getLastStepPersonIDs(r.edge)))
-        if electric_steps is not None:  # the class of the coming step (it ends at clock() + dt)
-            ev = round(clock() + sim.step_length, 3) in electric_steps
-            t.vehicle.setEmissionClass(planned.trip_id, PHEV_EV_CLASS if ev else PHEV_ICE_CLASS)
+        if electric_steps is not None:
+            next_class()
 
     # One vehicle id for every run of the trip: nothing of SUMO's may tell the runs apart.
     planned = PlannedTrip(trip_id=f"{trip.trip_id}|{name}", route_k=0, edges=tuple(trip.edges),
@@ -383,7 +386,8 @@ def _one_run(sim, t, trip: HeldOutTrip, name: str, index: FractionIndex, decide,
     if guard:
         index.exhausted = exhausted
     try:
-        d = drive_trip(sim, planned, clock(), index, battery, zone, vtype, None, max_s=3 * 3600.0, on_step=count)
+        d = drive_trip(sim, planned, clock(), index, battery, zone, vtype, None, max_s=3 * 3600.0, on_step=count,
+                       on_insert=next_class if electric_steps is not None else None)
     except KerbError as e:
         return Run(trip.trip_id, name, trip.hour, pd.DataFrame(), decisions, False, False,
                    time.perf_counter() - w0, 0.0, n_walkers, str(e))
