@@ -4,7 +4,7 @@ Per segment (in driving order): time in, time out, metres and seconds driven ele
 electricity (kWh) and exhaust (CO2, NOx, PMx in mg), the planned fraction x, the density
 d_s of the trip's hour, the persons SUMO counted on the segment's edges while the car was
 there, and the pedestrian exposure = exhaust × people present (two ways: × d_s, the planner's
-model of the pavement; × SUMO's walkers counted on the edge at that minute).
+model of the pavement; × SUMO's walkers on the car's edge at that step, counted in the run itself).
 
 Per run: energy used against the budget (an overrun is more than ``OVERRUN_TOL_KWH`` above),
 the paper's clean-air factor Σ d_s x_s (planned x, and realised: EV share of the metres
@@ -30,18 +30,23 @@ SEGMENT_COLUMNS = ["trip_id", "strategy", "seq", "segment_id", "t_enter", "t_exi
 
 def segment_table(run: Run, density_of: Callable[[str, int], float], persons: pd.DataFrame,
                   dt: float = 1.0) -> pd.DataFrame:
-    """Aggregate a run's steps per segment (pieces folded into their segment)."""
+    """Aggregate a run's steps per segment (pieces folded into their segment).
+
+    The persons the car met are the steps' own ``persons_present`` (counted per step in the
+    run, :func:`pipeline.validate.replay.replay_runs`); steps without it take ``persons``
+    (``sumo_edge_id, minute, persons_present``) by edge and minute."""
     st = run.steps
     if st is None or st.empty:
         return pd.DataFrame(columns=SEGMENT_COLUMNS)
     st = st.copy()
     st["seg"] = [base_segment(s) for s in st["segment_id"]]
     st = st[st["seg"].notna()]
-    st["minute"] = (st["t"] // 60.0).astype("int64")
-    if len(persons):
-        st = st.merge(persons.rename(columns={"sumo_edge_id": "edge"}), on=["edge", "minute"], how="left")
-    else:
-        st["persons_present"] = 0.0
+    if "persons_present" not in st:  # counts per edge and minute (SUMO edgeData) instead of per step
+        st["minute"] = (st["t"] // 60.0).astype("int64")
+        if len(persons):
+            st = st.merge(persons.rename(columns={"sumo_edge_id": "edge"}), on=["edge", "minute"], how="left")
+        else:
+            st["persons_present"] = 0.0
     st["persons_present"] = st["persons_present"].fillna(0.0)
     st["dist_m"] = st["speed_ms"] * dt
     st["ev_dist"] = np.where(st["ev"], st["dist_m"], 0.0)
