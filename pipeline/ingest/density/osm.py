@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import bz2
 import gzip
+import hashlib
 import json
 import math
 from dataclasses import dataclass
@@ -302,8 +303,6 @@ def ingest_osm_density(con, osm: str | Path | None = None, profile: str | Path |
     prof = load_profile(profile)
     sha_src = file_sha256(osm)
     # Same places on another network, or with another profile, is a new input.
-    import hashlib
-
     sha = hashlib.sha256(f"{sha_src}|{m.get('fingerprint')}|{prof.b.to_numpy().tobytes().hex()}".encode()).hexdigest()
     result = {"files": 1, "files_skipped_as_already_ingested": 0, "rows_ok": 0, "rows_bad": 0, "format": "osm"}
     if is_ingested(con, sha, "density"):
