@@ -123,6 +123,27 @@ def map_ordered(client, fn: Callable, items: Iterable, *args, desc: str = "tasks
     return out, time.perf_counter() - t0
 
 
+def results_with_ahead(todo: list[tuple], ahead: dict | None, fn: Callable, *args, workers: int = 1,
+                       scheduler: str | None = None, desc: str = "tasks") -> list:
+    """``fn(item, *args)`` for every ``(item, key)`` of ``todo``, in order, using ``ahead[key]``
+    (a result, or a Dask future of it submitted earlier by the caller) where there is one.
+
+    The items without one are mapped now (:func:`map_ordered` on ``workers``/``scheduler``).
+    """
+    ahead = ahead or {}
+    rest = [(it, k) for it, k in todo if k not in ahead]
+    got: dict = {}
+    if rest:
+        with client_for(workers, scheduler) as client:
+            res, _ = map_ordered(client, fn, [it for it, _ in rest], *args, desc=desc)
+        got = dict(zip((k for _, k in rest), res))
+    out = []
+    for _, k in todo:
+        r = got[k] if k in got else ahead[k]
+        out.append(r.result() if hasattr(r, "result") else r)
+    return out
+
+
 class SharedCluster:
     """One Dask cluster for a whole batch, started on first use.
 
@@ -139,6 +160,25 @@ class SharedCluster:
         self.workers, self.scheduler = workers, scheduler
         self._cluster = None
         self._client = None
+        self._starting = None
+
+    def start(self) -> None:
+        """Start a local cluster now, in the background (its worker processes take seconds to
+        import numpy, pandas and the pipeline; the batch hashes its inbox meanwhile)."""
+        if self.scheduler is not None or self.workers <= 1 or self._cluster is not None or self._starting:
+            return
+        import threading
+
+        box: dict = {}
+
+        def run():
+            try:
+                box["cluster"] = local_cluster(self.workers)
+            except BaseException as e:  # re-raised by address(), in the batch's thread
+                box["error"] = e
+
+        self._starting = (threading.Thread(target=run, name="kerb-cluster-start", daemon=True), box)
+        self._starting[0].start()
 
     def address(self) -> str | None:
         """Scheduler address for the stages (None: serial)."""
@@ -146,6 +186,13 @@ class SharedCluster:
             return self.scheduler
         if self.workers <= 1:
             return None
+        if self._starting is not None:
+            thread, box = self._starting
+            thread.join()
+            self._starting = None
+            if "error" in box:
+                raise box["error"]
+            self._cluster = box["cluster"]
         if self._cluster is None:
             self._cluster = local_cluster(self.workers)
         return self._cluster.scheduler_address
@@ -166,6 +213,11 @@ class SharedCluster:
 
     def close(self) -> None:
         """Stop the local cluster if one was started."""
+        if self._starting is not None:
+            try:
+                self.address()
+            except Exception:  # a cluster that failed to start has nothing to stop
+                pass
         if self._client is not None:
             self._client.close()
             self._client = None

@@ -21,7 +21,7 @@ same paths).
 
 from __future__ import annotations
 
-from pipeline.dask_pool import client_for, map_ordered
+from pipeline.dask_pool import results_with_ahead
 from pipeline.db import stage_run
 from pipeline.errors import KerbError
 from pipeline.ingest.can import load_dbc
@@ -63,7 +63,7 @@ def decode_task(path: str, dbc: str, signals: str | None):
 
 
 def ingest_can_batch(con, paths, vehicle: str, dbc, signals=None, gap_s: float = GAP_S, workers: int = 1,
-                     scheduler: str | None = None) -> dict:
+                     scheduler: str | None = None, decoded: dict | None = None, shas: dict | None = None) -> dict:
     """Ingest many CAN logs of one vehicle (see the module docstring).
 
     Parameters
@@ -77,6 +77,11 @@ def ingest_can_batch(con, paths, vehicle: str, dbc, signals=None, gap_s: float =
         Trip gap for the re-split.
     workers, scheduler
         Dask for the decoding (see :mod:`pipeline.dask_pool`).
+    decoded : dict, optional
+        sha256 -> :func:`decode_task` result or Dask future of it, submitted ahead by the caller
+        (the nightly decodes the next vehicles' logs while this one is written).
+    shas : dict, optional
+        str(path) -> sha256 already computed by the caller.
 
     Returns
     -------
@@ -92,15 +97,14 @@ def ingest_can_batch(con, paths, vehicle: str, dbc, signals=None, gap_s: float =
     _bus(dbc, signals)  # a bad DBC or map is one error for the whole call
     out = {"files": len(paths), "files_ingested": 0, "files_skipped_as_already_ingested": 0, "rows_ok": 0,
            "rows_bad": 0, **{k: 0 for k in _COUNTS}, "errors": []}
-    todo = new_files(con, paths, "can", out)
+    todo = new_files(con, paths, "can", out, shas)
     if not todo:
         return out
     con.execute("SET enable_progress_bar = false")
-    with client_for(workers, scheduler) as client:
-        decoded, _ = map_ordered(client, decode_task, [str(p) for p, _ in todo], dbc, signals,
-                                 desc=f"decoding CAN {vehicle}")
+    dec = results_with_ahead([(str(p), sha) for p, sha in todo], decoded, decode_task, dbc, signals,
+                             workers=workers, scheduler=scheduler, desc=f"decoding CAN {vehicle}")
     good = []
-    for (p, sha), d in zip(todo, decoded):
+    for (p, sha), d in zip(todo, dec):
         if isinstance(d, str):
             out["errors"].append(d)
         else:

@@ -26,10 +26,10 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline.dask_pool import client_for, map_ordered
+from pipeline.dask_pool import results_with_ahead
 from pipeline.db import stage_run
 from pipeline.errors import KerbError
-from pipeline.ingest.files import file_sha256, is_ingested, quarantine, record_file
+from pipeline.ingest.files import file_sha256, quarantine, record_file
 from pipeline.ingest.gps import read_gps
 from pipeline.ingest.gps_load import (_POINT_COLUMNS, _VED_SIGNALS, ChunkRows, _ved_signals_to_grid,
                                       merge_windows, parse_chunk, trip_summary)
@@ -69,29 +69,36 @@ def parse_gps_task(item: tuple[str, str], vehicle, fmt, columns, t0, max_speed_m
                      signals=pd.concat(sig, ignore_index=True) if sig else None, path=path, sha256=sha)
 
 
-def new_files(con, paths, kind: str, out: dict) -> list[tuple[Path, str]]:
+def new_files(con, paths, kind: str, out: dict, shas: dict | None = None) -> list[tuple[Path, str]]:
     """``(path, sha256)`` of the files not yet ingested as ``kind`` (first of equal contents).
 
     Missing files go to ``out["errors"]``, known ones count in
-    ``out["files_skipped_as_already_ingested"]``.
+    ``out["files_skipped_as_already_ingested"]``. ``shas``: str(path) -> sha256 the caller
+    already computed (the nightly hashes every inbox file first), so no file is read twice.
     """
-    todo, seen = [], set()
+    shas = shas or {}
+    cand, seen = [], set()
     for p in map(Path, paths):
         if not p.is_file():
             out["errors"].append(f"{p}: {'file not found' if not p.exists() else 'not a regular file'}")
             continue
-        sha = file_sha256(p)
-        if sha in seen or is_ingested(con, sha, kind):
+        sha = shas.get(str(p)) or file_sha256(p)
+        if sha in seen:
             out["files_skipped_as_already_ingested"] += 1
             continue
         seen.add(sha)
-        todo.append((p, sha))
-    return todo
+        cand.append((p, sha))
+    # One look-up for the whole batch (not one query per file in the single writer).
+    known = {r[0] for r in con.execute("SELECT sha256 FROM ingested_files WHERE kind = ? AND list_contains(?, sha256)",
+                                        [kind, [sha for _, sha in cand]]).fetchall()} if cand else set()
+    out["files_skipped_as_already_ingested"] += sum(sha in known for _, sha in cand)
+    return [(p, sha) for p, sha in cand if sha not in known]
 
 
 def ingest_gps_batch(con, paths, vehicle: str | None = None, fmt: str | None = None, columns: dict | None = None,
                      t0: str | None = None, gap_s: float = GAP_S, max_speed_mps: float = MAX_SPEED_MPS,
-                     workers: int = 1, scheduler: str | None = None, parsed: dict | None = None) -> dict:
+                     workers: int = 1, scheduler: str | None = None, parsed: dict | None = None,
+                     shas: dict | None = None) -> dict:
     """Ingest many GPS files (see the module docstring).
 
     Parameters
@@ -105,6 +112,8 @@ def ingest_gps_batch(con, paths, vehicle: str | None = None, fmt: str | None = N
     parsed : dict, optional
         sha256 -> :func:`parse_gps_task` result or Dask future of it, submitted ahead by the
         caller (the nightly submits every vehicle's files before writing the first).
+    shas : dict, optional
+        str(path) -> sha256 already computed by the caller (see :func:`new_files`).
 
     Returns
     -------
@@ -114,23 +123,15 @@ def ingest_gps_batch(con, paths, vehicle: str | None = None, fmt: str | None = N
     """
     out = {"files": len(paths), "files_ingested": 0, "files_skipped_as_already_ingested": 0, "rows_ok": 0,
            "rows_bad": 0, "signal_rows": 0, "errors": []}
-    todo = new_files(con, paths, "gps", out)
+    todo = new_files(con, paths, "gps", out, shas)
     out["vehicles"], out["trips"] = [], trip_summary(con, [])
     if not todo:
         return out
     con.execute("SET enable_progress_bar = false")
-    ahead = parsed or {}
-    rest = [(str(p), sha) for p, sha in todo if sha not in ahead]
-    got: dict = {}
-    if rest:
-        with client_for(workers, scheduler) as client:
-            res, _ = map_ordered(client, parse_gps_task, rest, vehicle, fmt, columns, t0, max_speed_mps,
-                                 desc="parsing GPS")
-        got = dict(zip((sha for _, sha in rest), res))
+    res = results_with_ahead([((str(p), sha), sha) for p, sha in todo], parsed, parse_gps_task, vehicle, fmt,
+                             columns, t0, max_speed_mps, workers=workers, scheduler=scheduler, desc="parsing GPS")
     good = []
-    for _, sha in todo:
-        d = got[sha] if sha in got else ahead[sha]
-        d = d.result() if hasattr(d, "result") else d
+    for d in res:
         (out["errors"] if isinstance(d, str) else good).append(d)
     if not good:
         return out

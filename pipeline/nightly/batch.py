@@ -47,6 +47,8 @@ PLAN_INPUTS = ("routes", "transitions", "segment_energy", "segment_flow")
 POLICY_INPUTS = PLAN_INPUTS + ("matched_segments",)
 #: GPS files parsed ahead on the cluster (their frames wait in worker memory until written).
 PARSE_AHEAD_FILES = 400
+#: Seconds between two snapshots published after stage commits (readers' staleness bound).
+SNAPSHOT_EVERY_S = 30.0
 
 
 def _vehicle_fp(con, tables, vehicle: str) -> dict:
@@ -65,6 +67,48 @@ def _record(con, step: str, items: list[tuple[str, str]], vehicles_for_lineage: 
             set_state(con, step, scope, fp, rec.run_id)
 
 
+class _Ahead:
+    """The ingest's parallel half: every vehicle's new GPS files parsed and CAN logs decoded on the
+    cluster, submitted in the order the single writer consumes them.
+
+    At most :data:`PARSE_AHEAD_FILES` files are in flight or waiting (their frames sit in worker
+    memory until written); each :meth:`take` hands one vehicle's futures to the writer and tops
+    the window up, so the workers decode vehicle k+1.. while this process writes vehicle k.
+    Serial (no cluster): nothing is submitted and the stages parse and decode in process.
+    """
+
+    def __init__(self, batch: "_Batch", todo: list):
+        self.queue = []
+        if batch.scheduler is not None or batch.workers > 1:
+            self.queue = [(kind, v, f, sha) for v, kind, new in todo if kind == "gps" or (kind == "can" and v.dbc)
+                          for f, sha in new]
+        self.batch, self.pos, self.futures = batch, 0, {}
+        self._fill()
+
+    def _fill(self) -> None:
+        from pipeline.ingest.can_batch import decode_task
+        from pipeline.ingest.gps_batch import parse_gps_task
+        from pipeline.ingest.validate import MAX_SPEED_MPS
+
+        client = self.batch.cluster.client() if self.pos < len(self.queue) else None
+        while self.pos < len(self.queue) and len(self.futures) < PARSE_AHEAD_FILES:
+            kind, v, f, sha = self.queue[self.pos]
+            self.pos += 1
+            if kind == "gps":
+                fut = client.submit(parse_gps_task, (str(f), sha), v.vehicle_id, None, None, None, MAX_SPEED_MPS,
+                                    pure=False)
+            else:
+                fut = client.submit(decode_task, str(f), str(v.dbc), str(v.signals) if v.signals else None,
+                                    pure=False)
+            self.futures[(kind, sha)] = fut
+
+    def take(self, kind: str, new: list) -> dict:
+        """sha256 -> future of one vehicle's new files of ``kind``; the window is topped up."""
+        out = {sha: self.futures.pop((kind, sha)) for _, sha in new if (kind, sha) in self.futures}
+        self._fill()
+        return out
+
+
 class _Batch:
     """State of one batch: the connection, the config, and what each step did."""
 
@@ -75,14 +119,24 @@ class _Batch:
         self.hashes = FileHashes(self.con)
         self.osm_sha = None
         self.cluster = SharedCluster(workers, scheduler)
+        self.cluster.start()  # a local cluster's workers start while this process hashes the inbox
+        self._published: float | None = None
 
     def address(self) -> str | None:
         """The Dask scheduler every distributing stage uses (a local cluster starts on first use)."""
         return self.cluster.address()
 
     def committed(self) -> None:
-        """After a stage commit: publish a snapshot for readers when that is cheap."""
-        maybe_publish(self.con, self.db_path)
+        """After a stage commit: publish a snapshot for readers when that is cheap.
+
+        At most every :data:`SNAPSHOT_EVERY_S` seconds: a copy after each vehicle's commit made
+        the single writer copy the growing file (CHECKPOINT, cp, fsync) 40 times for 20 vehicles;
+        the batch's end always publishes one.
+        """
+        now = time.monotonic()
+        if self._published is None or now - self._published >= SNAPSHOT_EVERY_S:
+            maybe_publish(self.con, self.db_path)
+            self._published = now
 
     def note(self, step: str, value) -> None:
         self.summary["steps"][step] = value
@@ -152,12 +206,14 @@ class _Batch:
                     new.append((f, sha))
                 if new:
                     todo.append((v, kind, new))
-        ahead = self._parse_ahead(todo)
+        self.hashes.flush()
+        shas = {str(f): sha for _, _, new in todo for f, sha in new}
+        ahead = _Ahead(self, todo)
         for v, kind, new in todo:
             any_new = True
             progress.step(f"nightly: ingest {kind} {v.vehicle_id}: {len(new)} new file(s)")
             agg: dict = {}
-            for r in self._ingest_kind(v, kind, new, ahead):
+            for r in self._ingest_kind(v, kind, new, ahead.take(kind, new), shas):
                 for k, val in (r or {}).items():
                     if isinstance(val, (int, float)) and not isinstance(val, bool):
                         agg[k] = agg.get(k, 0) + val
@@ -186,35 +242,15 @@ class _Batch:
         self.note("ingest", done or "no new files")
         return any_new
 
-    def _parse_ahead(self, todo) -> dict:
-        """sha256 -> Dask future: every vehicle's new GPS files submitted before the first is written.
-
-        The workers parse vehicle k+1's files while this process (the single writer) writes
-        vehicle k's. At most :data:`PARSE_AHEAD_FILES` files are held ahead (their frames wait
-        in worker memory); the rest are parsed when their vehicle's turn comes.
-        """
-        if self.scheduler is None and self.workers <= 1:
-            return {}
-        gps = [(v, f, sha) for v, kind, new in todo if kind == "gps" for f, sha in new][:PARSE_AHEAD_FILES]
-        if not gps:
-            return {}
-        from pipeline.ingest.gps_batch import parse_gps_task
-        from pipeline.ingest.validate import MAX_SPEED_MPS
-
-        client = self.cluster.client()
-        return {sha: client.submit(parse_gps_task, (str(f), sha), v.vehicle_id, None, None, None, MAX_SPEED_MPS,
-                                   pure=False) for v, f, sha in gps}
-
-    def _ingest_kind(self, v, kind: str, new: list, ahead: dict) -> list:
+    def _ingest_kind(self, v, kind: str, new: list, ahead: dict, shas: dict) -> list:
         """Ingest one vehicle's new files of one kind; a broken file is reported, the others go on."""
         con, files = self.con, [f for f, _ in new]
         if kind == "gps":  # all files at once (parsed ahead on the cluster), one transaction
-            parsed = {sha: ahead.pop(sha) for _, sha in new if sha in ahead}
             out = self.guard("ingest", f"{v.vehicle_id}/gps", stages.ingest_gps_batch, con, files, v,
-                             self.workers, self.address(), parsed)
-        elif kind == "can" and v.dbc:  # all logs at once: parallel decoding, one re-split per group
+                             self.workers, self.address(), ahead, shas)
+        elif kind == "can" and v.dbc:  # all logs at once (decoded ahead on the cluster), one re-split
             out = self.guard("ingest", f"{v.vehicle_id}/can", stages.ingest_can_batch, con, files, v,
-                             self.workers, self.address())
+                             self.workers, self.address(), ahead, shas)
         else:  # file by file
             return [self.guard("ingest", f"{v.vehicle_id}/{kind} {f.name}", stages.ingest, con, kind, [f], v)
                     for f in files]
@@ -407,6 +443,7 @@ def run_nightly(config_path: str | os.PathLike, db_path: str | os.PathLike, work
         b.plan()
         b.validate()
         b.export()
+        b.hashes.flush()
         with stage_run(b.con, "nightly", {"config": str(cfg.path), "workers": workers, "scheduler": scheduler}) as rec:
             rec.message = "; ".join(f"{k}: {v if isinstance(v, str) else 'done'}"
                                     for k, v in b.summary["steps"].items())

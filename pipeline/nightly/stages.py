@@ -85,20 +85,21 @@ def ingest(con, kind: str, files: list[Path], inbox) -> dict:
                            dbc=inbox.dbc, signals=inbox.signals, pids=inbox.pids))
 
 
-def ingest_can_batch(con, files: list[Path], inbox, workers: int, scheduler: str | None) -> dict:
+def ingest_can_batch(con, files: list[Path], inbox, workers: int, scheduler: str | None,
+                     decoded: dict | None = None, shas: dict | None = None) -> dict:
     """Ingest a vehicle's new CAN logs together (decoded in parallel, few transactions)."""
     fn = _need("ingest can (batch)", [("pipeline.ingest.can_batch", "ingest_can_batch")])
     out = _call(fn, con, [str(f) for f in files], vehicle=inbox.vehicle_id, dbc=inbox.dbc, signals=inbox.signals,
-                workers=workers, scheduler=scheduler)
+                workers=workers, scheduler=scheduler, decoded=decoded, shas=shas)
     return dict(_jsonable(out), errors=list(out.get("errors", [])))
 
 
 def ingest_gps_batch(con, files: list[Path], inbox, workers: int, scheduler: str | None,
-                     parsed: dict | None = None) -> dict:
+                     parsed: dict | None = None, shas: dict | None = None) -> dict:
     """Ingest a vehicle's new GPS files together (parsed in parallel, one transaction)."""
     fn = _need("ingest gps (batch)", [("pipeline.ingest.gps_batch", "ingest_gps_batch")])
     out = _call(fn, con, [str(f) for f in files], vehicle=inbox.vehicle_id, workers=workers, scheduler=scheduler,
-                parsed=parsed)
+                parsed=parsed, shas=shas)
     return dict(_jsonable(out), errors=list(out.get("errors", [])))
 
 

@@ -112,15 +112,16 @@ def set_state(con: duckdb.DuckDBPyConnection, step: str, scope: str, fingerprint
 class FileHashes:
     """SHA-256 of inbox files, re-hashed only when a file's size or mtime changed since last seen.
 
-    The cache (``nightly_files``) is read once per batch; new rows are written in autocommit
-    (it is only a cache: a lost row costs a re-hash, never a wrong answer, since size and mtime
-    must both match).
+    The cache (``nightly_files``) is read once per batch; new rows are written by :meth:`flush`
+    in autocommit (it is only a cache: a lost row costs a re-hash, never a wrong answer, since
+    size and mtime must both match).
     """
 
     def __init__(self, con: duckdb.DuckDBPyConnection):
         self.con = con
         self.known = {r[0]: (r[1], r[2], r[3]) for r in con.execute(
             "SELECT path, size, mtime_ns, sha256 FROM nightly_files").fetchall()}
+        self._new: list[tuple] = []
 
     def sha256(self, path: str | os.PathLike) -> str:
         """The file's SHA-256 (from the cache when size and mtime are unchanged)."""
@@ -130,10 +131,20 @@ class FileHashes:
         if r and r[0] == st.st_size and r[1] == st.st_mtime_ns:
             return r[2]
         sha = file_sha256(p)
-        self.con.execute("INSERT OR REPLACE INTO nightly_files (path, size, mtime_ns, sha256) VALUES (?, ?, ?, ?)",
-                         [str(p), st.st_size, st.st_mtime_ns, sha])
         self.known[str(p)] = (st.st_size, st.st_mtime_ns, sha)
+        self._new.append((str(p), st.st_size, st.st_mtime_ns, sha))
         return sha
+
+    def flush(self) -> None:
+        """Write the hashes computed since the last flush to the cache in one statement
+        (one autocommit per file cost the nightly's single writer ~10 ms a file)."""
+        if self._new:
+            import pandas as pd
+
+            rows = pd.DataFrame(self._new, columns=["path", "size", "mtime_ns", "sha256"])  # noqa: F841 (read by SQL)
+            self.con.execute("INSERT OR REPLACE INTO nightly_files (path, size, mtime_ns, sha256) "
+                             "SELECT path, size, mtime_ns, sha256 FROM rows")
+            self._new = []
 
 
 def ingested_set(con: duckdb.DuckDBPyConnection) -> set[tuple[str, str]]:
