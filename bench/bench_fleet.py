@@ -43,6 +43,8 @@ YEAR_TRIPS = int(os.environ.get("KERB_YEAR_TRIPS", "500"))
 YEAR_DAYS = int(os.environ.get("KERB_YEAR_DAYS", "365"))
 SIM_PROCS = int(os.environ.get("KERB_FLEET_SIM_PROCS", "2"))
 ROUNDS = int(os.environ.get("KERB_FLEET_ROUNDS", "3"))
+#: Vehicles simulated with SUMO (the rest are derived from them, see :func:`_derive`); default all.
+DISTINCT = int(os.environ.get("KERB_FLEET_DISTINCT", "0")) or None
 
 
 def _write_config(root: Path, osm: Path, vehicles: list[str]) -> Path:
@@ -76,6 +78,43 @@ def _simulate(db: Path, out: Path, vehicle: str, trips: int, days: int, seed: in
     return {"seconds": secs, "cached": False}
 
 
+def _derive(src: Path, dst: Path, vehicle: str, shift_s: int) -> dict:
+    """``vehicle``'s inbox as a copy of another simulated vehicle's, ``shift_s`` seconds later (cached).
+
+    Simulating a vehicle's 90 days takes SUMO minutes; a fleet of 20 is then hours. A derived
+    vehicle drives the source's history under its own id, every GPS fix and CAN frame shifted by
+    whole seconds (so each file's bytes, hence its SHA-256, are its own and the nightly ingests
+    it as new). The nightly does the same work for it as for a simulated one: the same number
+    of files, fixes and frames to parse, decode, match, mine, plan and export.
+    """
+    from datetime import datetime, timedelta, timezone
+
+    done = dst / "manifest.json"
+    if done.exists():
+        return {"cached": True}
+    shutil.rmtree(dst, ignore_errors=True)
+    src_id = src.name
+    for sub in ("gps", "can"):
+        (dst / sub).mkdir(parents=True, exist_ok=True)
+    for f in sorted((src / "gps").glob("*.csv")):
+        lines = f.read_text().splitlines()
+        out = [lines[0]]
+        for ln in lines[1:]:
+            v, t, rest = ln.split(",", 2)
+            ts = datetime.strptime(t, "%Y-%m-%dT%H:%M:%S.%fZ").replace(tzinfo=timezone.utc) + timedelta(seconds=shift_s)
+            out.append(f"{vehicle},{ts.strftime('%Y-%m-%dT%H:%M:%S.%f')[:-3]}Z,{rest}")
+        (dst / "gps" / f.name.replace(src_id, vehicle, 1)).write_text("\n".join(out) + "\n")
+    for f in sorted((src / "can").glob("*.log")):
+        # candump lines start with a fixed-width "(1767611750.001254)": shift the whole seconds.
+        rows = f.read_bytes().split(b"\n")
+        out = [b"(%d%s" % (int(r[1:11]) + shift_s, r[11:]) if r.startswith(b"(") else r for r in rows]
+        (dst / "can" / f.name.replace(src_id, vehicle, 1)).write_bytes(b"\n".join(out))
+    manifest = json.loads((src / "manifest.json").read_text())
+    manifest["derived_from"] = {"vehicle": src_id, "shift_s": shift_s}
+    done.write_text(json.dumps(manifest, indent=2, sort_keys=True, default=str) + "\n")
+    return {"cached": False}
+
+
 def _prepare(name: str, osm: Path, vehicles: list[str], trips: int, days: int) -> tuple[Path, Path, dict]:
     """Config, network template DB and simulated inboxes (cached); and the simulation timings."""
     from pipeline.nightly.batch import run_nightly
@@ -88,12 +127,18 @@ def _prepare(name: str, osm: Path, vehicles: list[str], trips: int, days: int) -
         run_nightly(cfg, template)                         # network only: inboxes are empty
         print(f"[{name}] network built in {time.perf_counter() - t0:.1f} s", flush=True)
     t0 = time.perf_counter()
+    m = min(DISTINCT or len(vehicles), len(vehicles))
     with ThreadPoolExecutor(max_workers=SIM_PROCS) as ex:  # each simulation is its own process
         sims = list(ex.map(lambda iv: _simulate(template, root / "inbox" / iv[1], iv[1], trips, days, 1000 + iv[0]),
-                           enumerate(vehicles)))
+                           enumerate(vehicles[:m])))
+    t1 = time.perf_counter()
+    for i, v in enumerate(vehicles[m:], start=m):  # 60 s later per generation of copies
+        _derive(root / "inbox" / vehicles[i % m], root / "inbox" / v, v, 60 * (i // m))
+    derive_s = time.perf_counter() - t1
     wall = time.perf_counter() - t0
     per = [s["seconds"] for s in sims if s["seconds"] is not None]
-    sim = {"vehicles": len(vehicles), "trips_per_vehicle": trips, "days": days, "processes": SIM_PROCS,
+    sim = {"vehicles": len(vehicles), "simulated": m, "derived": len(vehicles) - m, "derive_s": round(derive_s, 1),
+           "trips_per_vehicle": trips, "days": days, "processes": SIM_PROCS,
            "cached": all(s["cached"] for s in sims), "wall_s_this_run": round(wall, 1),
            "cpu_process_s_total": round(sum(per), 1) if per else None,
            "inbox_bytes": sum(f.stat().st_size for f in (root / "inbox").rglob("*") if f.is_file())}
@@ -137,13 +182,14 @@ def _nightly(cfg: Path, template: Path, tag: str, workers: int) -> dict:
     t1 = time.perf_counter()
     subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=dict(os.environ, KERB_PROGRESS="0"))
     noop = time.perf_counter() - t1
-    r = {"workers": workers, "wall_s": round(wall, 1), "load_avg_before": load0, "gps_points": points,
+    r = {"workers": workers, "wall_s": round(wall, 1), "load_avg_before": load0,
+         "load_avg_after": round(os.getloadavg()[0], 2), "gps_points": points,
          "can_rows": can_rows, "can_frames_decoded": frames,
          "points_per_s": round(points / wall, 1), "noop_rerun_s": round(noop, 1), "stage_s": stages,
          "peak_rss_mb": round(peak_mb, 1),
          "checksums": sums}
     print(f"[{tag}] workers={workers}: {wall:.1f} s, {points} GPS points, {points / wall:.0f} points/s, "
-          f"no-op rerun {noop:.1f} s", flush=True)
+          f"no-op rerun {noop:.1f} s, load average {load0} -> {r['load_avg_after']}", flush=True)
     return r
 
 
@@ -233,7 +279,7 @@ def _fleet(cfg: Path, template: Path, sim: dict, n_vehicles: int, days: int) -> 
     ceilings = []
     sums = {}
     for k in range(ROUNDS):
-        ceilings.append(ceiling())
+        ceilings.append(dict(ceiling(), load_avg=round(os.getloadavg()[0], 2)))
         for w in (1, 2) if k % 2 == 0 else (2, 1):
             r = _nightly(cfg, template, f"w{w}", w)
             sums.setdefault(w, r.pop("checksums"))

@@ -248,3 +248,23 @@ def from_wire(data: bytes):
     buf = pa.allocate_buffer(len(data))
     np.frombuffer(buf, dtype=np.uint8)[:] = np.frombuffer(data, dtype=np.uint8)
     return pa.ipc.open_stream(buf).read_all()
+
+
+def private_db(tables: dict):
+    """An in-memory DuckDB with the pipeline's schema and these rows (``{table: to_wire bytes}``).
+
+    How a worker runs a stage's own per-vehicle code without opening the database file: the
+    writer ships the rows the code reads, the worker answers from its private copy.
+    """
+    import duckdb
+
+    from pipeline.db import ensure_schema
+
+    con = duckdb.connect(":memory:")
+    ensure_schema(con)
+    for name, rows in tables.items():
+        con.register("_kerb_in", from_wire(rows))
+        con.execute(f"INSERT INTO {name} BY NAME SELECT * FROM _kerb_in")
+        con.unregister("_kerb_in")
+    return con
+

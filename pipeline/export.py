@@ -248,7 +248,7 @@ def _next_version(con, vehicle: str, out: Path) -> int:
 
 
 def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | None = None, key=None,
-                   valid_days: float = 30.0, budget_kwh: float = DEFAULT_BUDGET_KWH) -> dict:
+                   valid_days: float = 30.0, budget_kwh: float = DEFAULT_BUDGET_KWH, knowledge=None) -> dict:
     """Write the schedule file of ``vehicle``.
 
     Parameters
@@ -265,6 +265,9 @@ def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | Non
         The file's expiry, in days from now.
     budget_kwh : float
         The trip's EV budget written into the header (the car's runtime default).
+    knowledge : pipeline.plan.knowledge.PlanKnowledge, optional
+        For ``policy``: ``from_tables(con, vehicle)`` already built (the nightly builds it on
+        its Dask workers); built here when None.
 
     Returns
     -------
@@ -284,7 +287,8 @@ def export_vehicle(con, vehicle: str, out: str | os.PathLike, problem: str | Non
 
         with stage_run(con, "export", {"vehicle": vehicle, "problem": POLICY, "out": str(out)}) as rec:
             version = _next_version(con, vehicle, Path(out))
-            res = export_knowledge(con, from_tables(con, vehicle), out, key, valid_days, version, protect, budget_kwh)
+            k = knowledge if knowledge is not None else from_tables(con, vehicle)
+            res = export_knowledge(con, k, out, key, valid_days, version, protect, budget_kwh)
             con.execute("INSERT OR REPLACE INTO export_versions (vehicle_id, export_version, key_id, exported_at) "
                         "VALUES (?, ?, ?, ?)", [vehicle, version, res["key_id"], datetime.now(timezone.utc)])
             rec.rows_in, rec.rows_out = res["nodes"] + res["fallback_segments"], 1

@@ -23,8 +23,8 @@ import time
 
 import duckdb
 
-from pipeline.dask_pool import check_workers, client_for, from_wire, map_ordered, to_wire
-from pipeline.db import ensure_schema, stage_run
+from pipeline.dask_pool import check_workers, client_for, from_wire, map_ordered, private_db, to_wire
+from pipeline.db import stage_run
 from pipeline.errors import KerbError
 from pipeline.mine import energy, exhaust, flow, markov, routes
 from pipeline.progress import track
@@ -71,13 +71,8 @@ def mine_on_worker(task: tuple, segments, capacity: int, order: int, min_fractio
         The facts, and ``{table: Arrow rows}`` of the tables written.
     """
     v, tables = task
-    con = duckdb.connect(":memory:")
+    con = private_db(dict(tables, segments=segments))
     try:
-        ensure_schema(con)
-        for name, rows in dict(tables, segments=segments).items():
-            con.register("_kerb_in", from_wire(rows))
-            con.execute(f"INSERT INTO {name} BY NAME SELECT * FROM _kerb_in")
-            con.unregister("_kerb_in")
         facts = mine_vehicle(con, v, capacity, order, min_fraction)
         return facts, {t: to_wire(con.execute(f"SELECT * FROM {t}").to_arrow_table()) for t in _WRITES}
     finally:

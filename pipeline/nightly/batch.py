@@ -35,6 +35,8 @@ from pipeline.ingest.textio import limits
 from pipeline.db import connect, snapshot_path, stage_run
 from pipeline.export import POLICY
 from pipeline.nightly import stages
+from pipeline.nightly.cluster_export import submit_knowledge
+from pipeline.nightly.cluster_ingest import Ahead
 from pipeline.nightly.config import KINDS, NightlyConfig, load_config
 from pipeline.nightly.lineage import input_files, record_plan_lineage, schedule_runs, write_sidecar
 from pipeline.nightly.snapshot import clean_stale, maybe_publish, publish_snapshot
@@ -45,8 +47,6 @@ MINE_INPUTS = ("trips", "matched_segments", "can_signals")
 PLAN_INPUTS = ("routes", "transitions", "segment_energy", "segment_flow")
 #: What the adaptive policy is planned from (the plan inputs plus the matched trips behind Robust's reserve).
 POLICY_INPUTS = PLAN_INPUTS + ("matched_segments",)
-#: GPS files parsed ahead on the cluster (their frames wait in worker memory until written).
-PARSE_AHEAD_FILES = 400
 #: Seconds between two snapshots published after stage commits (readers' staleness bound).
 SNAPSHOT_EVERY_S = 30.0
 
@@ -65,48 +65,6 @@ def _record(con, step: str, items: list[tuple[str, str]], vehicles_for_lineage: 
             rec.rows_out += record_plan_lineage(con, v, osm_sha)
         for scope, fp in items:
             set_state(con, step, scope, fp, rec.run_id)
-
-
-class _Ahead:
-    """The ingest's parallel half: every vehicle's new GPS files parsed and CAN logs decoded on the
-    cluster, submitted in the order the single writer consumes them.
-
-    At most :data:`PARSE_AHEAD_FILES` files are in flight or waiting (their frames sit in worker
-    memory until written); each :meth:`take` hands one vehicle's futures to the writer and tops
-    the window up, so the workers decode vehicle k+1.. while this process writes vehicle k.
-    Serial (no cluster): nothing is submitted and the stages parse and decode in process.
-    """
-
-    def __init__(self, batch: "_Batch", todo: list):
-        self.queue = []
-        if batch.scheduler is not None or batch.workers > 1:
-            self.queue = [(kind, v, f, sha) for v, kind, new in todo if kind == "gps" or (kind == "can" and v.dbc)
-                          for f, sha in new]
-        self.batch, self.pos, self.futures = batch, 0, {}
-        self._fill()
-
-    def _fill(self) -> None:
-        from pipeline.ingest.can_batch import decode_task
-        from pipeline.ingest.gps_batch import parse_gps_task
-        from pipeline.ingest.validate import MAX_SPEED_MPS
-
-        client = self.batch.cluster.client() if self.pos < len(self.queue) else None
-        while self.pos < len(self.queue) and len(self.futures) < PARSE_AHEAD_FILES:
-            kind, v, f, sha = self.queue[self.pos]
-            self.pos += 1
-            if kind == "gps":
-                fut = client.submit(parse_gps_task, (str(f), sha), v.vehicle_id, None, None, None, MAX_SPEED_MPS,
-                                    pure=False)
-            else:
-                fut = client.submit(decode_task, str(f), str(v.dbc), str(v.signals) if v.signals else None,
-                                    pure=False)
-            self.futures[(kind, sha)] = fut
-
-    def take(self, kind: str, new: list) -> dict:
-        """sha256 -> future of one vehicle's new files of ``kind``; the window is topped up."""
-        out = {sha: self.futures.pop((kind, sha)) for _, sha in new if (kind, sha) in self.futures}
-        self._fill()
-        return out
 
 
 class _Batch:
@@ -208,7 +166,7 @@ class _Batch:
                     todo.append((v, kind, new))
         self.hashes.flush()
         shas = {str(f): sha for _, _, new in todo for f, sha in new}
-        ahead = _Ahead(self, todo)
+        ahead = Ahead(self.cluster, todo)
         for v, kind, new in todo:
             any_new = True
             progress.step(f"nightly: ingest {kind} {v.vehicle_id}: {len(new)} new file(s)")
@@ -369,6 +327,7 @@ class _Batch:
         out = {}
         cfg.export_dir.mkdir(parents=True, exist_ok=True)
         net = rows_fingerprint(con, "segments")
+        jobs = []
         for v in cfg.vehicles:
             vid = v.vehicle_id
             # The adaptive policy (what the car runs by default) is planned from the mined tables at
@@ -386,28 +345,45 @@ class _Batch:
                 path = cfg.export_dir / f"{vid}.{problem}.kerb"
                 if get_state(con, "export", scope) == fp and stages.export_ok(path, cfg):
                     continue
-                if not ready:
-                    continue
-                res = self.guard("export", scope, stages.export, con, vid, problem, path, cfg)
-                if res is None:
-                    continue
-                sha = self.hashes.sha256(path)
-                runs = schedule_runs(con, vid, problem)
-                with stage_run(con, "nightly.export", {"vehicle": vid, "problem": problem, "path": str(path)}) as rec:
-                    con.execute(
-                        "INSERT OR REPLACE INTO exports (vehicle_id, problem, path, schedule_run_id, run_id, export_sha256, "
-                        "exported_at) VALUES (?, ?, ?, ?, ?, ?, now())",
-                        [vid, problem, str(path), max(runs) if runs else None, rec.run_id, sha])
-                    write_sidecar(path, {
-                        "schema": "kerb.lineage/1", "vehicle_id": vid, "problem": problem, "export": path.name,
-                        "export_sha256": sha, "schedule_run_ids": runs, "export_run_id": rec.run_id,
-                        "inputs": [{"sha256": s, "kind": k, "path": p} for s, k, p in input_files(con, vid)]
-                        + ([{"sha256": self.osm_sha, "kind": "osm", "path": str(cfg.osm)}] if self.osm_sha else []),
-                    })
-                    set_state(con, "export", scope, fp, rec.run_id)
-                    rec.rows_out = 1
-                out[scope] = {"path": str(path), **(res if isinstance(res, dict) else {})}
+                if ready:
+                    jobs.append((vid, problem, scope, fp, path))
+        # The policies' planning knowledge is built on the workers (one vehicle a task) while this
+        # process signs and writes the files in order; serially it is built inside the export.
+        policy = [vid for vid, problem, *_ in jobs if problem == POLICY]
+        knowledge = submit_knowledge(self.cluster.client() if len(policy) > 1 else None, con, policy)
+        for vid, problem, scope, fp, path in jobs:
+            res = self.guard("export", scope, _export_with, con, vid, problem, path, cfg, knowledge.pop(vid, None)
+                             if problem == POLICY else None)
+            if res is None:
+                continue
+            sha = self.hashes.sha256(path)
+            runs = schedule_runs(con, vid, problem)
+            with stage_run(con, "nightly.export", {"vehicle": vid, "problem": problem, "path": str(path)}) as rec:
+                con.execute(
+                    "INSERT OR REPLACE INTO exports (vehicle_id, problem, path, schedule_run_id, run_id, export_sha256, "
+                    "exported_at) VALUES (?, ?, ?, ?, ?, ?, now())",
+                    [vid, problem, str(path), max(runs) if runs else None, rec.run_id, sha])
+                write_sidecar(path, {
+                    "schema": "kerb.lineage/1", "vehicle_id": vid, "problem": problem, "export": path.name,
+                    "export_sha256": sha, "schedule_run_ids": runs, "export_run_id": rec.run_id,
+                    "inputs": [{"sha256": s, "kind": k, "path": p} for s, k, p in input_files(con, vid)]
+                    + ([{"sha256": self.osm_sha, "kind": "osm", "path": str(cfg.osm)}] if self.osm_sha else []),
+                })
+                set_state(con, "export", scope, fp, rec.run_id)
+                rec.rows_out = 1
+            out[scope] = {"path": str(path), **(res if isinstance(res, dict) else {})}
         self.note("export", out or "unchanged")
+
+
+def _export_with(con, vid: str, problem: str, path: Path, cfg, knowledge):
+    """One export; ``knowledge``: the policy's knowledge, or the future / error text of its worker task."""
+    from pipeline.errors import KerbError
+
+    if knowledge is not None and hasattr(knowledge, "result"):
+        knowledge = knowledge.result()
+    if isinstance(knowledge, str):  # the worker's KerbError for this vehicle
+        raise KerbError(knowledge)
+    return stages.export(con, vid, problem, path, cfg, knowledge=knowledge)
 
 
 def run_nightly(config_path: str | os.PathLike, db_path: str | os.PathLike, workers: int = 1,

@@ -154,12 +154,13 @@ _EXPORT = [("pipeline.export", "export_vehicle")]
 _LOAD = [("pipeline.vehicle", "load")]
 
 
-def export(con, vehicle: str, problem: str, out: Path, cfg=None) -> dict:
-    """Write the vehicle's schedule table for ``problem`` to ``out`` (signed with ``[export] key``)."""
+def export(con, vehicle: str, problem: str, out: Path, cfg=None, knowledge=None) -> dict:
+    """Write the vehicle's schedule table for ``problem`` to ``out`` (signed with ``[export] key``);
+    ``knowledge``: the policy's planning knowledge when already built (on a worker)."""
     fn = _need("export", _EXPORT)
     key = getattr(cfg, "export_key", None)
     return _jsonable(_call(fn, con, vehicle=vehicle, out=out, problem=problem, key=key,
-                           valid_days=getattr(cfg, "export_valid_days", 30.0)))
+                           valid_days=getattr(cfg, "export_valid_days", 30.0), knowledge=knowledge))
 
 
 def export_ok(path: Path, cfg=None) -> bool:

@@ -1,0 +1,61 @@
+"""The export step's heavy half on the cluster: each vehicle's planning knowledge built on a worker.
+
+Exporting the adaptive policy starts from :func:`pipeline.plan.knowledge.from_tables` (route
+store, energy, Markov model, fleet densities and flows, and the realisation allowance measured
+over every matched traversal against the decoded signals). That is seconds of Python per
+vehicle, and for a fleet it was the largest step left in the single writer. Vehicles are
+independent, so, as the mine stage does (:mod:`pipeline.mine.stage`), the writer ships each
+vehicle's rows of the tables ``from_tables`` reads, plus the fleet-wide tables once, a worker
+runs the very same ``from_tables`` against a private in-memory copy, and the writer signs and
+writes the files in vehicle order from the returned knowledge. The files are the same as
+building the knowledge in process (tested).
+"""
+
+from __future__ import annotations
+
+from pipeline.dask_pool import private_db, to_wire
+
+#: Tables from_tables reads: the vehicle's rows of each, and fleet-wide ones in full.
+VEHICLE_TABLES = ("routes", "segment_energy", "transitions", "matched_segments", "can_signals", "segment_exhaust")
+FLEET_TABLES = ("pedestrian_density", "segment_flow")
+
+
+def vehicle_rows(con, vehicle: str) -> tuple[str, dict]:
+    """``(vehicle, {table: Arrow IPC bytes})``: the vehicle's rows that its knowledge is built from."""
+    return vehicle, {t: to_wire(con.execute(f"SELECT * FROM {t} WHERE vehicle_id = ?", [vehicle]).to_arrow_table())
+                     for t in VEHICLE_TABLES}
+
+
+def fleet_rows(con) -> dict:
+    """``{table: Arrow IPC bytes}`` of the fleet-wide tables (sent to every worker once)."""
+    return {t: to_wire(con.execute(f"SELECT * FROM {t}").to_arrow_table()) for t in FLEET_TABLES}
+
+
+def knowledge_task(task: tuple[str, dict], fleet: dict):
+    """:func:`pipeline.plan.knowledge.from_tables` of one vehicle, on a worker (private copy of its rows).
+
+    Returns
+    -------
+    PlanKnowledge or str
+        The knowledge, or the error text when the vehicle cannot be planned (a KerbError: the
+        writer reports it for that vehicle, the others go on).
+    """
+    from pipeline.errors import KerbError
+    from pipeline.plan.knowledge import from_tables
+
+    vehicle, tables = task
+    con = private_db(dict(tables, **fleet))
+    try:
+        return from_tables(con, vehicle)
+    except KerbError as e:
+        return str(e)
+    finally:
+        con.close()
+
+
+def submit_knowledge(client, con, vehicles: list[str]) -> dict:
+    """vehicle -> Dask future of :func:`knowledge_task`, submitted in vehicle order."""
+    if client is None or not vehicles:
+        return {}
+    fleet = client.scatter(fleet_rows(con), broadcast=True)
+    return {v: client.submit(knowledge_task, vehicle_rows(con, v), fleet, pure=False) for v in vehicles}
