@@ -200,3 +200,33 @@ def test_nightly_cli_on_an_external_cluster_equals_serial(fleet, external_cluste
     s1, s2 = _sums(db1), _sums(db)
     assert not s1["gps_points"].startswith("0:") and not s1["schedules"].startswith("0:")
     assert s1 == s2, [t for t in s1 if s1[t] != s2.get(t)]
+
+
+def test_policy_knowledge_built_on_a_worker_equals_in_process(fleet):
+    """The export's knowledge from a worker's private copy of the vehicle's rows is the one
+    ``from_tables`` builds on the database; and the 2-worker nightly (which exports from it)
+    wrote the same policy payloads as the serial one."""
+    import numpy as np
+
+    from pipeline.nightly.cluster_export import fleet_rows, knowledge_task, vehicle_rows
+    from pipeline.plan.knowledge import from_tables
+
+    (db1, r1), (_, r2) = fleet["w1"], fleet["w2"]
+    con = duckdb.connect(str(db1), read_only=True)
+    try:
+        shared = fleet_rows(con)
+        for v in ("car1", "car2"):
+            a, b = from_tables(con, v), knowledge_task(vehicle_rows(con, v), shared)
+            assert a.routes and a.routes == b.routes and a.trip_routes == b.trip_routes
+            assert (a.e_mean, a.e_max, a.fallback_kwh, a.max_ratio, a.exhaust) == \
+                   (b.e_mean, b.e_max, b.fallback_kwh, b.max_ratio, b.exhaust)
+            assert a.markov.counts == b.markov.counts and a.markov.counts
+            assert a.allowance.per_segment and a.allowance == b.allowance  # measured from the CAN/VED signals
+            for name in ("density", "flow", "density_known"):
+                x, y = getattr(a, name), getattr(b, name)
+                assert x.keys() == y.keys() and all(np.array_equal(x[s], y[s]) for s in x)
+    finally:
+        con.close()
+    for v in ("car1", "car2"):
+        e1, e2 = r1["steps"]["export"][f"{v}/policy"], r2["steps"]["export"][f"{v}/policy"]
+        assert e1["nodes"] > 0 and e1["payload_sha256"] == e2["payload_sha256"]
