@@ -7,15 +7,16 @@ model or the pedestrian density changed -> validate a sample (when the validate 
 one recorded in ``nightly_state`` and is skipped when they are equal, so a batch with no new
 files only hashes what changed on disk and finishes in seconds.
 
-Scale-out: with ``--workers N`` (or ``--scheduler ADDR``) one Dask cluster is started on first
-use and shared by every distributing step (:class:`pipeline.dask_pool.SharedCluster`): GPS
-parsing (every vehicle's new files submitted before the first vehicle is written, each
-vehicle then one :func:`pipeline.ingest.gps_batch.ingest_gps_batch` transaction), CAN
-decoding (a vehicle's new logs in one :func:`pipeline.ingest.can_batch.ingest_can_batch`
-call), matching, mining and planning (all changed vehicles in one stage run each). This
-process is the single DuckDB writer and only receives ready frames. Results
-do not depend on the number of workers for ingest, mine and plan (tested); matching is the
-match stage's own contract.
+Scale-out: with ``--workers N`` (or ``--scheduler ADDR``) one Dask cluster is started in the
+background as soon as the inbox has a new file (while the rest is hashed), or on first use,
+and shared by every distributing step (:class:`pipeline.dask_pool.SharedCluster`): GPS parsing and CAN decoding (every vehicle's new
+files submitted ahead in writer order, :mod:`pipeline.nightly.cluster_ingest`; each vehicle then
+one :func:`pipeline.ingest.gps_batch.ingest_gps_batch` and one
+:func:`pipeline.ingest.can_batch.ingest_can_batch` call), matching, mining and planning (all
+changed vehicles in one stage run each) and the policy knowledge behind each export
+(:mod:`pipeline.nightly.cluster_export`). This process is the single DuckDB writer and only
+receives ready frames. Results do not depend on the number of workers for ingest, mine, plan
+and export (tested); matching is the match stage's own contract.
 
 Crash safety comes from the stages (each commits its rows and its ``runs`` row in one
 transaction; a file is marked ingested in the transaction of its rows) plus the order used
@@ -77,7 +78,6 @@ class _Batch:
         self.hashes = FileHashes(self.con)
         self.osm_sha = None
         self.cluster = SharedCluster(workers, scheduler)
-        self.cluster.start()  # a local cluster's workers start while this process hashes the inbox
         self._published: float | None = None
 
     def address(self) -> str | None:
@@ -164,6 +164,7 @@ class _Batch:
                     new.append((f, sha))
                 if new:
                     todo.append((v, kind, new))
+                    self.cluster.start()  # a local cluster's workers start while the rest is hashed
         self.hashes.flush()
         shas = {str(f): sha for _, _, new in todo for f, sha in new}
         ahead = Ahead(self.cluster, todo)
