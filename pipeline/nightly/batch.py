@@ -7,15 +7,16 @@ model or the pedestrian density changed -> validate a sample (when the validate 
 one recorded in ``nightly_state`` and is skipped when they are equal, so a batch with no new
 files only hashes what changed on disk and finishes in seconds.
 
-Scale-out: with ``--workers N`` (or ``--scheduler ADDR``) one Dask cluster is started on first
-use and shared by every distributing step (:class:`pipeline.dask_pool.SharedCluster`): GPS
-parsing (every vehicle's new files submitted before the first vehicle is written, each
-vehicle then one :func:`pipeline.ingest.gps.batch.ingest_gps_batch` transaction), CAN
-decoding (a vehicle's new logs in one :func:`pipeline.ingest.can.batch.ingest_can_batch`
-call), matching, mining and planning (all changed vehicles in one stage run each). This
-process is the single DuckDB writer and only receives ready frames. Results
-do not depend on the number of workers for ingest, mine and plan (tested); matching is the
-match stage's own contract.
+Scale-out: with ``--workers N`` (or ``--scheduler ADDR``) one Dask cluster is started in the
+background as soon as the inbox has a new file (while the rest is hashed), or on first use,
+and shared by every distributing step (:class:`pipeline.dask_pool.SharedCluster`): GPS parsing and CAN decoding (every vehicle's new
+files submitted ahead in writer order, :mod:`pipeline.nightly.cluster_ingest`; each vehicle then
+one :func:`pipeline.ingest.gps.batch.ingest_gps_batch` and one
+:func:`pipeline.ingest.can.batch.ingest_can_batch` call), matching, mining and planning (all
+changed vehicles in one stage run each) and the policy knowledge behind each export
+(:mod:`pipeline.nightly.cluster_export`). This process is the single DuckDB writer and only
+receives ready frames. Results do not depend on the number of workers for ingest, mine, plan
+and export (tested); matching is the match stage's own contract.
 
 Crash safety comes from the stages (each commits its rows and its ``runs`` row in one
 transaction; a file is marked ingested in the transaction of its rows) plus the order used
@@ -35,6 +36,8 @@ from pipeline.ingest.textio import limits
 from pipeline.db import connect, snapshot_path, stage_run
 from pipeline.export.stage import POLICY
 from pipeline.nightly import stages
+from pipeline.nightly.cluster_export import submit_knowledge
+from pipeline.nightly.cluster_ingest import Ahead
 from pipeline.nightly.config import KINDS, NightlyConfig, load_config
 from pipeline.nightly.lineage import input_files, record_plan_lineage, schedule_runs, write_sidecar
 from pipeline.nightly.snapshot import clean_stale, maybe_publish, publish_snapshot
@@ -45,8 +48,8 @@ MINE_INPUTS = ("trips", "matched_segments", "can_signals")
 PLAN_INPUTS = ("routes", "transitions", "segment_energy", "segment_flow")
 #: What the adaptive policy is planned from (the plan inputs plus the matched trips behind Robust's reserve).
 POLICY_INPUTS = PLAN_INPUTS + ("matched_segments",)
-#: GPS files parsed ahead on the cluster (their frames wait in worker memory until written).
-PARSE_AHEAD_FILES = 400
+#: Seconds between two snapshots published after stage commits (readers' staleness bound).
+SNAPSHOT_EVERY_S = 30.0
 
 
 def _vehicle_fp(con, tables, vehicle: str) -> dict:
@@ -75,14 +78,23 @@ class _Batch:
         self.hashes = FileHashes(self.con)
         self.osm_sha = None
         self.cluster = SharedCluster(workers, scheduler)
+        self._published: float | None = None
 
     def address(self) -> str | None:
         """The Dask scheduler every distributing stage uses (a local cluster starts on first use)."""
         return self.cluster.address()
 
     def committed(self) -> None:
-        """After a stage commit: publish a snapshot for readers when that is cheap."""
-        maybe_publish(self.con, self.db_path)
+        """After a stage commit: publish a snapshot for readers when that is cheap.
+
+        At most every :data:`SNAPSHOT_EVERY_S` seconds: a copy after each vehicle's commit made
+        the single writer copy the growing file (CHECKPOINT, cp, fsync) 40 times for 20 vehicles;
+        the batch's end always publishes one.
+        """
+        now = time.monotonic()
+        if self._published is None or now - self._published >= SNAPSHOT_EVERY_S:
+            maybe_publish(self.con, self.db_path)
+            self._published = now
 
     def note(self, step: str, value) -> None:
         self.summary["steps"][step] = value
@@ -152,12 +164,15 @@ class _Batch:
                     new.append((f, sha))
                 if new:
                     todo.append((v, kind, new))
-        ahead = self._parse_ahead(todo)
+                    self.cluster.start()  # a local cluster's workers start while the rest is hashed
+        self.hashes.flush()
+        shas = {str(f): sha for _, _, new in todo for f, sha in new}
+        ahead = Ahead(self.cluster, todo)
         for v, kind, new in todo:
             any_new = True
             progress.step(f"nightly: ingest {kind} {v.vehicle_id}: {len(new)} new file(s)")
             agg: dict = {}
-            for r in self._ingest_kind(v, kind, new, ahead):
+            for r in self._ingest_kind(v, kind, new, ahead.take(kind, new), shas):
                 for k, val in (r or {}).items():
                     if isinstance(val, (int, float)) and not isinstance(val, bool):
                         agg[k] = agg.get(k, 0) + val
@@ -186,35 +201,15 @@ class _Batch:
         self.note("ingest", done or "no new files")
         return any_new
 
-    def _parse_ahead(self, todo) -> dict:
-        """sha256 -> Dask future: every vehicle's new GPS files submitted before the first is written.
-
-        The workers parse vehicle k+1's files while this process (the single writer) writes
-        vehicle k's. At most :data:`PARSE_AHEAD_FILES` files are held ahead (their frames wait
-        in worker memory); the rest are parsed when their vehicle's turn comes.
-        """
-        if self.scheduler is None and self.workers <= 1:
-            return {}
-        gps = [(v, f, sha) for v, kind, new in todo if kind == "gps" for f, sha in new][:PARSE_AHEAD_FILES]
-        if not gps:
-            return {}
-        from pipeline.ingest.gps.batch import parse_gps_task
-        from pipeline.ingest.gps.fixes import MAX_SPEED_MPS
-
-        client = self.cluster.client()
-        return {sha: client.submit(parse_gps_task, (str(f), sha), v.vehicle_id, None, None, None, MAX_SPEED_MPS,
-                                   pure=False) for v, f, sha in gps}
-
-    def _ingest_kind(self, v, kind: str, new: list, ahead: dict) -> list:
+    def _ingest_kind(self, v, kind: str, new: list, ahead: dict, shas: dict) -> list:
         """Ingest one vehicle's new files of one kind; a broken file is reported, the others go on."""
         con, files = self.con, [f for f, _ in new]
         if kind == "gps":  # all files at once (parsed ahead on the cluster), one transaction
-            parsed = {sha: ahead.pop(sha) for _, sha in new if sha in ahead}
             out = self.guard("ingest", f"{v.vehicle_id}/gps", stages.ingest_gps_batch, con, files, v,
-                             self.workers, self.address(), parsed)
-        elif kind == "can" and v.dbc:  # all logs at once: parallel decoding, one re-split per group
+                             self.workers, self.address(), ahead, shas)
+        elif kind == "can" and v.dbc:  # all logs at once (decoded ahead on the cluster), one re-split
             out = self.guard("ingest", f"{v.vehicle_id}/can", stages.ingest_can_batch, con, files, v,
-                             self.workers, self.address())
+                             self.workers, self.address(), ahead, shas)
         else:  # file by file
             return [self.guard("ingest", f"{v.vehicle_id}/{kind} {f.name}", stages.ingest, con, kind, [f], v)
                     for f in files]
@@ -333,6 +328,7 @@ class _Batch:
         out = {}
         cfg.export_dir.mkdir(parents=True, exist_ok=True)
         net = rows_fingerprint(con, "segments")
+        jobs = []
         for v in cfg.vehicles:
             vid = v.vehicle_id
             # The adaptive policy (what the car runs by default) is planned from the mined tables at
@@ -350,28 +346,45 @@ class _Batch:
                 path = cfg.export_dir / f"{vid}.{problem}.kerb"
                 if get_state(con, "export", scope) == fp and stages.export_ok(path, cfg):
                     continue
-                if not ready:
-                    continue
-                res = self.guard("export", scope, stages.export, con, vid, problem, path, cfg)
-                if res is None:
-                    continue
-                sha = self.hashes.sha256(path)
-                runs = schedule_runs(con, vid, problem)
-                with stage_run(con, "nightly.export", {"vehicle": vid, "problem": problem, "path": str(path)}) as rec:
-                    con.execute(
-                        "INSERT OR REPLACE INTO exports (vehicle_id, problem, path, schedule_run_id, run_id, export_sha256, "
-                        "exported_at) VALUES (?, ?, ?, ?, ?, ?, now())",
-                        [vid, problem, str(path), max(runs) if runs else None, rec.run_id, sha])
-                    write_sidecar(path, {
-                        "schema": "kerb.lineage/1", "vehicle_id": vid, "problem": problem, "export": path.name,
-                        "export_sha256": sha, "schedule_run_ids": runs, "export_run_id": rec.run_id,
-                        "inputs": [{"sha256": s, "kind": k, "path": p} for s, k, p in input_files(con, vid)]
-                        + ([{"sha256": self.osm_sha, "kind": "osm", "path": str(cfg.osm)}] if self.osm_sha else []),
-                    })
-                    set_state(con, "export", scope, fp, rec.run_id)
-                    rec.rows_out = 1
-                out[scope] = {"path": str(path), **(res if isinstance(res, dict) else {})}
+                if ready:
+                    jobs.append((vid, problem, scope, fp, path))
+        # The policies' planning knowledge is built on the workers (one vehicle a task) while this
+        # process signs and writes the files in order; serially it is built inside the export.
+        policy = [vid for vid, problem, *_ in jobs if problem == POLICY]
+        knowledge = submit_knowledge(self.cluster.client() if len(policy) > 1 else None, con, policy)
+        for vid, problem, scope, fp, path in jobs:
+            res = self.guard("export", scope, _export_with, con, vid, problem, path, cfg, knowledge.pop(vid, None)
+                             if problem == POLICY else None)
+            if res is None:
+                continue
+            sha = self.hashes.sha256(path)
+            runs = schedule_runs(con, vid, problem)
+            with stage_run(con, "nightly.export", {"vehicle": vid, "problem": problem, "path": str(path)}) as rec:
+                con.execute(
+                    "INSERT OR REPLACE INTO exports (vehicle_id, problem, path, schedule_run_id, run_id, export_sha256, "
+                    "exported_at) VALUES (?, ?, ?, ?, ?, ?, now())",
+                    [vid, problem, str(path), max(runs) if runs else None, rec.run_id, sha])
+                write_sidecar(path, {
+                    "schema": "kerb.lineage/1", "vehicle_id": vid, "problem": problem, "export": path.name,
+                    "export_sha256": sha, "schedule_run_ids": runs, "export_run_id": rec.run_id,
+                    "inputs": [{"sha256": s, "kind": k, "path": p} for s, k, p in input_files(con, vid)]
+                    + ([{"sha256": self.osm_sha, "kind": "osm", "path": str(cfg.osm)}] if self.osm_sha else []),
+                })
+                set_state(con, "export", scope, fp, rec.run_id)
+                rec.rows_out = 1
+            out[scope] = {"path": str(path), **(res if isinstance(res, dict) else {})}
         self.note("export", out or "unchanged")
+
+
+def _export_with(con, vid: str, problem: str, path: Path, cfg, knowledge):
+    """One export; ``knowledge``: the policy's knowledge, or the future / error text of its worker task."""
+    from pipeline.errors import KerbError
+
+    if knowledge is not None and hasattr(knowledge, "result"):
+        knowledge = knowledge.result()
+    if isinstance(knowledge, str):  # the worker's KerbError for this vehicle
+        raise KerbError(knowledge)
+    return stages.export(con, vid, problem, path, cfg, knowledge=knowledge)
 
 
 def run_nightly(config_path: str | os.PathLike, db_path: str | os.PathLike, workers: int = 1,
@@ -407,6 +420,7 @@ def run_nightly(config_path: str | os.PathLike, db_path: str | os.PathLike, work
         b.plan()
         b.validate()
         b.export()
+        b.hashes.flush()
         with stage_run(b.con, "nightly", {"config": str(cfg.path), "workers": workers, "scheduler": scheduler}) as rec:
             rec.message = "; ".join(f"{k}: {v if isinstance(v, str) else 'done'}"
                                     for k, v in b.summary["steps"].items())

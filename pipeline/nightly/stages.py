@@ -63,18 +63,19 @@ def ingest(con, kind: str, files: list[Path], inbox) -> dict:
     return _jsonable(out)
 
 
-def ingest_can_batch(con, files: list[Path], inbox, workers: int, scheduler: str | None) -> dict:
+def ingest_can_batch(con, files: list[Path], inbox, workers: int, scheduler: str | None,
+                     decoded: dict | None = None, shas: dict | None = None) -> dict:
     """Ingest a vehicle's new CAN logs together (decoded in parallel, few transactions)."""
     out = _ingest_can_batch(con, [str(f) for f in files], vehicle=inbox.vehicle_id, dbc=inbox.dbc,
-                            signals=inbox.signals, workers=workers, scheduler=scheduler)
+                            signals=inbox.signals, workers=workers, scheduler=scheduler, decoded=decoded, shas=shas)
     return dict(_jsonable(out), errors=list(out.get("errors", [])))
 
 
 def ingest_gps_batch(con, files: list[Path], inbox, workers: int, scheduler: str | None,
-                     parsed: dict | None = None) -> dict:
+                     parsed: dict | None = None, shas: dict | None = None) -> dict:
     """Ingest a vehicle's new GPS files together (parsed in parallel, one transaction)."""
     out = _ingest_gps_batch(con, [str(f) for f in files], vehicle=inbox.vehicle_id, workers=workers,
-                            scheduler=scheduler, parsed=parsed)
+                            scheduler=scheduler, parsed=parsed, shas=shas)
     return dict(_jsonable(out), errors=list(out.get("errors", [])))
 
 
@@ -109,10 +110,11 @@ def validate(con, vehicle: str, cfg, db_path: Path) -> dict:
                                budget_kwh=cfg.budget_kwh))
 
 
-def export(con, vehicle: str, problem: str, out: Path, cfg) -> dict:
-    """Write the vehicle's schedule table for ``problem`` to ``out`` (signed with ``[export] key``)."""
+def export(con, vehicle: str, problem: str, out: Path, cfg, knowledge=None) -> dict:
+    """Write the vehicle's schedule table for ``problem`` to ``out`` (signed with ``[export] key``);
+    ``knowledge``: the policy's planning knowledge when already built (on a worker)."""
     return _jsonable(export_vehicle(con, vehicle=vehicle, out=out, problem=problem, key=cfg.export_key,
-                                    valid_days=cfg.export_valid_days))
+                                    valid_days=cfg.export_valid_days, knowledge=knowledge))
 
 
 def export_ok(path: Path, cfg) -> bool:
