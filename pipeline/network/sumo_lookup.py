@@ -146,11 +146,10 @@ def segments_for_sumo_position(con: duckdb.DuckDBPyConnection, edge_id: str, pos
 
 
 def sumo_route_for_segments(con: duckdb.DuckDBPyConnection, segment_ids) -> list[str]:
-    """SUMO edges to drive along a sequence of segments.
+    """SUMO edges to drive along a sequence of segments, whole first and last segments included.
 
-    Each segment contributes its mapped edges in driving order (by ``seg_start_m``); consecutive
-    duplicates are removed, and where two consecutive edges are not connected in the net the
-    shortest passenger path between them is inserted. Unmapped segments are skipped.
+    The edges of :func:`pipeline.network.sumo_route.route_for_segments` (which also says where
+    gaps were filled, which pieces were left out and which segments have no SUMO edge).
 
     Parameters
     ----------
@@ -162,31 +161,6 @@ def sumo_route_for_segments(con: duckdb.DuckDBPyConnection, segment_ids) -> list
     list of str
         SUMO edge ids (may still be disconnected where the net has no path).
     """
-    ids = list(segment_ids)
-    if not ids:
-        return []
-    rows = con.execute(
-        "SELECT segment_id, sumo_edge_id FROM segment_sumo WHERE segment_id IN (SELECT unnest(?)) "
-        "ORDER BY segment_id, seg_start_m", [ids]
-    ).fetchall()
-    per_seg: dict[str, list[str]] = {}
-    for sid, edge in rows:
-        per_seg.setdefault(sid, []).append(edge)
-    edges: list[str] = []
-    for sid in ids:
-        for e in per_seg.get(sid, []):
-            if not edges or edges[-1] != e:
-                edges.append(e)
-    if len(edges) < 2:
-        return edges
-    net = load_sumo_net(con)
-    out = [edges[0]]
-    for b in edges[1:]:
-        a = out[-1]
-        ea, eb = net.getEdge(a), net.getEdge(b)
-        if eb not in ea.getOutgoing():
-            path, _cost = net.getShortestPath(ea, eb, vClass="passenger")
-            if path:
-                out.extend(e.getID() for e in path[1:-1])
-        out.append(b)
-    return out
+    from pipeline.network.sumo_route import route_for_segments
+
+    return route_for_segments(con, segment_ids).edges

@@ -91,14 +91,18 @@ def drive_trip(sim: Simulation, trip: PlannedTrip, depart_unix: float, index, ba
                zone: Callable[[str], bool], vtype: str, background: Background | None = None,
                max_s: float = 4 * 3600.0, lookahead: bool = True,
                on_step: Callable[[object], None] | None = None,
-               on_insert: Callable[[], None] | None = None) -> DrivenTrip:
+               on_insert: Callable[[], None] | None = None, depart_pos: float | None = None,
+               arrival_pos: float | None = None) -> DrivenTrip:
     """Drive one trip to its end; see the module docstring.
 
     ``on_step``, when given, is called with every step's reading
     (:class:`pipeline.sumo.StepReading`) right after its row is recorded, so a caller can read
     more of the simulation at that step (the validation replay counts the walkers the car meets)
     or set the car's class for the next one; ``on_insert`` once the car is added and the
-    controller has set its first class, before the first step.
+    controller has set its first class, before the first step. ``depart_pos`` / ``arrival_pos``
+    (lane metres on the first / last edge) start and end the trip inside an edge (the
+    validation replay drives a matched trip from where its first segment was entered); by
+    default the car departs at the first edge's start and arrives at the last one's end.
     """
     # libsumo: loaded only where a simulation runs (one per process)
     import libsumo as t
@@ -106,9 +110,10 @@ def drive_trip(sim: Simulation, trip: PlannedTrip, depart_unix: float, index, ba
     dt = sim.step_length
     vid = trip.trip_id
     route = list(trip.edges)
-    ctl = ModeController(vid, route, index, habit(trip, battery, zone), dt, lookahead)
+    ctl = ModeController(vid, route, index, habit(trip, battery, zone), dt, lookahead, depart_pos or 0.0)
     t0 = sim.time
-    sim.add_vehicle(vid, route, vtype)
+    sim.add_vehicle(vid, route, vtype, depart_pos="base" if depart_pos is None else f"{depart_pos:.2f}",
+                    arrival_pos="max" if arrival_pos is None else f"{arrival_pos:.2f}")
     ctl.before_step(None)
     if on_insert is not None:
         on_insert()

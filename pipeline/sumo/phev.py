@@ -112,17 +112,21 @@ class ModeController:
     lookahead : bool
         False switches only once the car is on the segment (the naive way, which leaks the
         first step's exhaust onto EV segments); kept for the ablation in ``bench_simulate``.
+    start_pos : float
+        Lane position on the first edge where the vehicle is inserted (its ``departPos``): the
+        segments before it on that edge are never driven, so never decided.
     """
 
     def __init__(self, veh_id: str, route: Sequence[str], index,
                  decide: Callable[[str | None, StepReading | None], bool], step_length: float,
-                 lookahead: bool = True):
+                 lookahead: bool = True, start_pos: float = 0.0):
         self.veh_id = veh_id
         self.route = list(route)
         self.index = index
         self.decide = decide
         self.dt = step_length
         self.lookahead = lookahead
+        self.start_pos = float(start_pos)
         self.modes: dict[str | None, bool] = {}
         self._current: bool | None = None
         self._lengths: dict[str, float] = {}
@@ -161,10 +165,10 @@ class ModeController:
         """Set the class for the coming step from the vehicle's current state; returns EV?."""
         if not self.lookahead:
             nxt = None if reading is None or reading.route_index + 1 >= len(self.route) else self.route[reading.route_index + 1]
-            ahead = [self.index.locate(self.route[0], 0.0) if reading is None
+            ahead = [self.index.locate(self.route[0], self.start_pos) if reading is None
                      else self.index.locate(reading.edge, reading.lane_pos, nxt)]
-        elif reading is None:  # not inserted yet: it appears at the start of its first edge
-            ahead = self.reachable(0, self.route[0], 0.0, 10.0 + _MAX_ACCEL * self.dt * self.dt)
+        elif reading is None:  # not inserted yet: it appears at its departure position
+            ahead = self.reachable(0, self.route[0], self.start_pos, 10.0 + _MAX_ACCEL * self.dt * self.dt)
         else:
             reach = (reading.speed_ms + _MAX_ACCEL * self.dt) * self.dt + 0.5
             ahead = self.reachable(reading.route_index, reading.edge, reading.lane_pos, reach)

@@ -16,7 +16,7 @@ import pandas as pd
 
 from pipeline.errors import KerbError
 from pipeline.mine.routes import driven_trips
-from pipeline.network import sumo_route_for_segments
+from pipeline.network.sumo_route import end_fractions, route_for_segments
 from pipeline.plan.knowledge import PlanKnowledge as PlanData
 from pipeline.plan.knowledge import from_trips, utc_hour, whole_trips
 from pipeline.validate.replay import HeldOutTrip
@@ -53,16 +53,19 @@ def split_trips(con, vehicle: str, k: int) -> tuple[list, list]:
 
 
 def held_out_trips(con, pieces) -> tuple[list[HeldOutTrip], list[dict]]:
-    """SUMO routes of the held-out trips (pieces of one trip joined in time order); trips whose
-    route SUMO cannot drive are returned as skipped, with the reason."""
+    """SUMO routes of the held-out trips (pieces of one trip joined in time order), each the
+    trip's own matched segments from where its first one was entered to where its last one was
+    left (:func:`pipeline.network.sumo_route.route_for_segments`); trips whose route SUMO cannot
+    drive are returned as skipped, with the reason."""
     out, skipped = [], []
     for trip in whole_trips(pieces):
         tid, segs = trip.trip_id, trip.segments
-        edges = sumo_route_for_segments(con, segs)
-        if len(edges) < 1:
+        route = route_for_segments(con, segs, *end_fractions(con, tid, segs))
+        if len(route.edges) < 1:
             skipped.append({"trip_id": tid, "reason": "no SUMO edges for its segments"})
             continue
-        out.append(HeldOutTrip(tid, segs, edges, utc_hour(trip.t_start), trip.t_start))
+        out.append(HeldOutTrip(tid, segs, route.edges, utc_hour(trip.t_start), trip.t_start,
+                               depart_pos=route.depart_pos, arrival_pos=route.arrival_pos, route=route))
     return out, skipped
 
 

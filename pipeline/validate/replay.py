@@ -1,8 +1,8 @@
 """Replay held-out trips in libsumo with pedestrians, one run per trip and strategy.
 
 One simulation serves every run (starting SUMO on a city net costs tens of seconds): each run
-inserts the car on the trip's SUMO route (its matched segments, via
-:func:`pipeline.network.sumo_route_for_segments`) and drives it with the simulator's own loop
+inserts the car on the trip's SUMO route (its own matched segments, from where the first was
+entered to where the last was left, :func:`pipeline.network.sumo_route.route_for_segments`) and drives it with the simulator's own loop
 (:func:`pipeline.simulate.drive.drive_trip`) and the shared :class:`pipeline.sumo.ModeController`.
 
 Fractions. The paper's x_s is the share of segment s driven electric. The controller switches
@@ -158,6 +158,9 @@ class HeldOutTrip:
     hour: int
     t_start: object = None
     strategies: tuple[str, ...] | None = None   # only these (default: all of the replay)
+    depart_pos: float | None = None   # lane position on edges[0] where the trip starts (None: its start)
+    arrival_pos: float | None = None  # ... on edges[-1] where it ends (None: its end)
+    route: object = None   # how the edges were built (pipeline.network.sumo_route.SegmentRoute)
 
 
 @dataclass
@@ -388,7 +391,8 @@ def _one_run(sim, t, trip: HeldOutTrip, name: str, index: FractionIndex, decide,
         index.exhausted = exhausted
     try:
         d = drive_trip(sim, planned, clock(), index, battery, zone, vtype, None, max_s=3 * 3600.0, on_step=count,
-                       on_insert=next_class if electric_steps is not None else None)
+                       on_insert=next_class if electric_steps is not None else None,
+                       depart_pos=trip.depart_pos, arrival_pos=trip.arrival_pos)
     except KerbError as e:
         return Run(trip.trip_id, name, trip.hour, pd.DataFrame(), decisions, False, False,
                    time.perf_counter() - w0, 0.0, n_walkers, str(e))
