@@ -16,8 +16,12 @@ ODD = {float(k) for k in range(1, 4000, 2)}
 
 
 def _trips(con, net, k: int = 2) -> list[HeldOutTrip]:
-    """``k`` routes of >= 8 segments between far-apart edges, as held-out trips."""
+    """``k`` routes of >= 8 segments between far-apart edges, as held-out trips: their segments,
+    driven from 40 % into the first to 60 % into the last (as a matched trip whose end segments
+    were partly driven), on the route :func:`route_for_segments` builds for them."""
     import sumolib
+
+    from pipeline.network.sumo_route import route_for_segments
 
     n = sumolib.net.readNet(str(net))
     m = con.execute("SELECT sumo_edge_id, segment_id, edge_start_m FROM segment_sumo "
@@ -37,7 +41,9 @@ def _trips(con, net, k: int = 2) -> list[HeldOutTrip]:
         segs = [s for e in route for s in on.get(e, [])]
         segs = [s for i, s in enumerate(segs) if i == 0 or s != segs[i - 1]]
         if len(segs) >= 8 and len(route) >= 5:
-            out.append(HeldOutTrip(f"t{len(out)}", segs, route, 12))
+            r = route_for_segments(con, segs, 0.6, 0.6, net=n)
+            out.append(HeldOutTrip(f"t{len(out)}", segs, r.edges, 12, depart_pos=r.depart_pos,
+                                   arrival_pos=r.arrival_pos, route=r))
             if len(out) == k:
                 return out
     pytest.skip("no route of 8 segments found on the Helsinki net")
@@ -97,6 +103,33 @@ def test_every_strategy_of_a_trip_drives_the_same_trajectory(replayed):
             # the same walkers, met at the same steps
             assert np.array_equal(r.steps["persons_present"].to_numpy(), ev.steps["persons_present"].to_numpy())
     assert facts["walkers_added"] > 0
+
+
+def test_the_replay_drives_the_trips_own_segments(replayed, helsinki_network):
+    """The segments the car enters (the controller's decisions, in order) are the trip's own,
+    from its first to its last, nothing before, after or in between that the trip did not drive
+    (slivers under a metre of lane on netconvert's junction stubs aside)."""
+    from pipeline.db import connect
+    from pipeline.network import SumoPositionMapper
+
+    con = connect(helsinki_network, read_only=True)
+    try:
+        mapper = SumoPositionMapper(con)
+    finally:
+        con.close()
+    trips, (runs, _, _), _ = replayed
+
+    def real(seg):
+        return any(e1 - e0 >= 1.0 for _, _, _, e0, e1 in mapper._by_segment.get(seg, []))
+
+    for trip in trips:
+        assert trip.depart_pos is not None and trip.arrival_pos is not None
+        want = [s for s in trip.segments if real(s) and s not in trip.route.unmapped]
+        for name in ("ev", "half"):
+            got = [d["segment_id"] for d in runs[(trip.trip_id, name)].decisions]
+            assert [s for s in got if real(s)] == want, (trip.trip_id, name)
+        st = runs[(trip.trip_id, "ev")].steps
+        assert st["lane_pos"].iloc[0] >= trip.depart_pos - 1e-6  # it departs inside its first segment
 
 
 def test_modes_differ_only_in_energy_and_exhaust(replayed):
