@@ -11,7 +11,7 @@ import duckdb
 import pytest
 
 from pipeline.network.sumo_lookup import SumoPositionMapper, load_sumo_net
-from pipeline.network.sumo_route import DROP_PENALTY, route_for_segments
+from pipeline.network.sumo_route import DROP_PENALTY, route_for_segments, segments_on_route
 
 
 @pytest.fixture(scope="module")
@@ -30,27 +30,12 @@ def graph(con):
     return succ, mapped
 
 
-#: Lane metres below which a mapped range is not driven as its segment (netconvert's stubs of a
-#: few decimetres between close junctions carry slivers of the segments around them).
+#: Lane metres below which a mapped range is not driven as its segment (see segments_on_route).
 SLIVER_M = 1.0
 
 
 def driven_segments(mapper: SumoPositionMapper, route) -> list[str]:
-    """The segments a car on ``route`` passes, from its departure to its arrival position
-    (ranges under :data:`SLIVER_M` left aside)."""
-    out: list[str] = []
-    last = len(route.edges) - 1
-    for i, e in enumerate(route.edges):
-        for e0, e1, sid, _, _ in mapper._ranges.get(e, []):
-            if e1 - e0 < SLIVER_M:
-                continue
-            if i == 0 and route.depart_pos is not None and e1 <= route.depart_pos + 1e-6:
-                continue
-            if i == last and route.arrival_pos is not None and e0 >= route.arrival_pos - 1e-6:
-                continue
-            if not out or out[-1] != sid:
-                out.append(sid)
-    return out
+    return segments_on_route(mapper, route.edges, route.depart_pos, route.arrival_pos, SLIVER_M)
 
 
 def _walks(graph, n: int, steps: int, seed: int):
@@ -105,12 +90,10 @@ def test_a_hole_in_the_sequence_is_filled_and_counted_as_the_match_gap(con, grap
     pytest.skip("no walk with a fillable hole on the Helsinki net")
 
 
-def test_a_piece_reached_only_by_a_loop_is_left_out_and_reported(con, graph, monkeypatch):
+def test_a_piece_reached_only_by_a_loop_is_left_out_and_reported(con, graph):
     """A stub the segments pass (a mis-matched branch at a fork) whose only way back onto the
     route is a loop is left out; the route goes straight on, as the driver did. Kept at any
     price (the old chaining), the same sequence drives the loop."""
-    import pipeline.network.sumo_route as sr
-
     succ, mapped = graph
     net = load_sumo_net(con)
 
@@ -130,9 +113,7 @@ def test_a_piece_reached_only_by_a_loop_is_left_out_and_reported(con, graph, mon
             assert any(f.kind == "match_gap" for f in r.fills)  # x -> c is a hole of the sequence
             for p, q in zip(r.edges, r.edges[1:]):
                 assert net.getEdge(q) in net.getEdge(p).getOutgoing()
-            with monkeypatch.context() as m:
-                m.setattr(sr, "DROP_PENALTY", 1e9)
-                forced = route_for_segments(con, seq, net=net)
+            forced = route_for_segments(con, seq, net=net, drop_penalty=float("inf"))
             assert not forced.dropped
             kept_m = sum(s1 - s0 for s0, s1, *_ in SumoPositionMapper(con)._by_segment[x])
             assert length(forced) > length(r) + DROP_PENALTY * kept_m - 1e-6 > length(r)

@@ -27,6 +27,7 @@ driven), not at the ends of edges that hold other segments too.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import duckdb
@@ -110,7 +111,7 @@ def _interp(x: float, s0: float, s1: float, e0: float, e1: float) -> float:
 
 
 def route_for_segments(con: duckdb.DuckDBPyConnection, segment_ids, first_fraction: float = 1.0,
-                       last_fraction: float = 1.0, net=None) -> SegmentRoute:
+                       last_fraction: float = 1.0, net=None, drop_penalty: float = DROP_PENALTY) -> SegmentRoute:
     """The SUMO route that drives ``segment_ids`` (see the module docstring).
 
     Parameters
@@ -125,6 +126,9 @@ def route_for_segments(con: duckdb.DuckDBPyConnection, segment_ids, first_fracti
         the last one in.
     net : sumolib.net.Net, optional
         The network's SUMO net (read from the database when not given).
+    drop_penalty : float
+        :data:`DROP_PENALTY`; ``inf`` keeps every piece and fills every gap with the shortest
+        path (plain chaining, the route before issue #13: ``python -m bench route`` compares).
 
     Returns
     -------
@@ -154,7 +158,7 @@ def route_for_segments(con: duckdb.DuckDBPyConnection, segment_ids, first_fracti
     if not pieces:
         return SegmentRoute([], unmapped=unmapped)
     net = net if net is not None else load_sumo_net(con)
-    keep, paths = _choose(pieces, net)
+    keep, paths = _choose(pieces, net, drop_penalty)
     edges: list[str] = []
     fills: list[Fill] = []
     for j, k in zip(keep, keep[1:]):
@@ -186,11 +190,11 @@ def _length(net, edges) -> float:
     return float(sum(net.getEdge(e).getLength() for e in edges))
 
 
-def _choose(pieces: list[_Piece], net) -> tuple[list[int], dict]:
+def _choose(pieces: list[_Piece], net, drop_penalty: float) -> tuple[list[int], dict]:
     """The kept subsequence of ``pieces`` (indices) and the fill paths it uses: a shortest path
     over (piece -> a later piece within :data:`WINDOW`), cost = metres driven + penalties."""
     n = len(pieces)
-    pen = [DROP_PENALTY * p.mapped_m for p in pieces]
+    pen = [0.0 if math.isinf(drop_penalty) else drop_penalty * p.mapped_m for p in pieces]
     cum = [0.0]
     for x in pen:
         cum.append(cum[-1] + x)
@@ -210,6 +214,10 @@ def _choose(pieces: list[_Piece], net) -> tuple[list[int], dict]:
         p = paths[(a, b)]
         return None if p is None else _length(net, p)
 
+    if math.isinf(drop_penalty):  # keep everything: plain chaining
+        for a, b in zip(pieces, pieces[1:]):
+            link(a.edge, b.edge)
+        return list(range(n)), {k: v for k, v in paths.items() if v}
     inf = float("inf")
     # cost[k]: best cost of a route whose last kept piece is k (every piece before the first
     # kept one left out, with its penalty).
@@ -232,6 +240,36 @@ def _choose(pieces: list[_Piece], net) -> tuple[list[int], dict]:
         keep.append(back[keep[-1]])
     keep.reverse()
     return keep, {k: v for k, v in paths.items() if v}
+
+
+def segments_on_route(mapper, edges, depart_pos: float | None = None, arrival_pos: float | None = None,
+                      sliver_m: float = 1.0) -> list[str]:
+    """The segments a car on ``edges`` passes from ``depart_pos`` to ``arrival_pos``, in order.
+
+    Parameters
+    ----------
+    mapper : pipeline.network.sumo_lookup.SumoPositionMapper
+    edges : sequence of str
+    depart_pos, arrival_pos : float, optional
+        Lane positions on the first / last edge (None: its start / end).
+    sliver_m : float
+        Ranges shorter than this (lane metres) are left aside: netconvert's stubs of a few
+        decimetres between close junctions carry slivers of the segments around them, which no
+        car drives as that segment.
+    """
+    out: list[str] = []
+    last = len(edges) - 1
+    for i, e in enumerate(edges):
+        for e0, e1, sid, _, _ in mapper._ranges.get(e, []):
+            if e1 - e0 < sliver_m:
+                continue
+            if i == 0 and depart_pos is not None and e1 <= depart_pos + 1e-6:
+                continue
+            if i == last and arrival_pos is not None and e0 >= arrival_pos - 1e-6:
+                continue
+            if not out or out[-1] != sid:
+                out.append(sid)
+    return out
 
 
 def end_fractions(con: duckdb.DuckDBPyConnection, trip_id: str, segment_ids) -> tuple[float, float]:
