@@ -9,8 +9,10 @@ built by ``python -m bench validate``) and its held-out trips as ``kerb validate
   route before this issue, ``drop_penalty=inf``) and for the route the replay drives now
   (:func:`pipeline.network.sumo_route.route_for_segments`): extra and missing segments, gap
   fills by kind, pieces left out;
-* the matched segments without any SUMO edge, and why: their OSM way has no SUMO edge at all
-  (netconvert joined it into a junction) or it has one the mapping did not take;
+* the matched segments without any SUMO edge, and why: both their end nodes are in one
+  junction netconvert joined (``--junctions.join``: the segment lies inside the junction, the
+  car drives it on internal lanes) or not (nodes netconvert merged into a cluster whose id it
+  truncated, ``..._#3more``, or removed), and whether their OSM way has any SUMO edge;
 * where the simulator's truth of the history is at hand (``<history>.work/sim/truth``, left by
   :mod:`bench.validate_setup`, or rebuilt with the same seeded ``kerb simulate drives`` call):
   matched against simulated segments (the matcher's detours and holes) and the replay's SUMO
@@ -38,6 +40,17 @@ def _truth(db: Path):
             {int(r.route_k): list(r.edges) for r in pd.read_parquet(d / "routes.parquet").itertuples()})
 
 
+def _why_unmapped(segment_id: str, way_on_sumo: set, cluster: dict) -> str:
+    """Why a segment (``way:u-v:k``) has no SUMO edge (see the module docstring)."""
+    try:
+        u, v = segment_id.split(":")[1].split("-")
+    except (IndexError, ValueError):
+        return "unparsed id"
+    inside = cluster.get(u) is not None and cluster.get(u) == cluster.get(v)
+    where = "inside one joined junction" if inside else "ends not in one named junction"
+    return f"{where}, way {'has' if way_on_sumo else 'has no'} SUMO edge"
+
+
 def fidelity(db: Path, held: int) -> dict:
     """The figures of one history (see the module docstring)."""
     import numpy as np
@@ -58,6 +71,11 @@ def fidelity(db: Path, held: int) -> dict:
         lengths = dict(con.execute("SELECT segment_id, length_m FROM segments").fetchall())
         ways = {r[0]: set(r[1]) for r in con.execute("SELECT segment_id, osm_way_ids FROM segments").fetchall()}
         sumo_ways = set().union(*sumo_edge_table(net)["way_ids"])
+        cluster = {}  # OSM node -> the SUMO junction holding it (joined junctions list their nodes)
+        for n in net.getNodes():
+            nid = n.getID()
+            for x in (nid[len("cluster_"):].split("_") if nid.startswith("cluster_") else [nid]):
+                cluster[x] = nid
         truth = _truth(db)
         out = {"history": db.name, "held_out_trips": 0, "matched_segments": 0, "unmapped": {}, "before": {},
                "after": {}}
@@ -77,8 +95,7 @@ def fidelity(db: Path, held: int) -> dict:
             routes = {"before": route_for_segments(con, segs, net=net, drop_penalty=float("inf")),
                       "after": route_for_segments(con, segs, *end_fractions(con, trip.trip_id, segs), net=net)}
             for s in routes["after"].unmapped:
-                unmapped[s] = ("way without SUMO edge (joined into a junction)" if not ways.get(s, set()) & sumo_ways
-                               else "way has SUMO edges, none mapped")
+                unmapped[s] = _why_unmapped(s, ways.get(s, set()) & sumo_ways, cluster)
             want = [s for s in segs if s in mapper._by_segment]
             for k, r in routes.items():
                 got = segments_on_route(mapper, r.edges, None if k == "before" else r.depart_pos,

@@ -74,6 +74,24 @@ class SegmentRoute:
                 "fill_m": round(sum(f.length_m for f in self.fills), 1), "fills_by_kind": kinds}
 
 
+def summarise_routes(routes) -> dict:
+    """:meth:`SegmentRoute.summary` added up over ``routes`` (None entries skipped), with ``trips``."""
+    out: dict = {"trips": 0, "edges": 0, "unmapped_segments": 0, "dropped_pieces": 0, "fills": 0, "fill_edges": 0,
+                 "fill_m": 0.0, "fills_by_kind": {}}
+    for r in routes:
+        if r is None:
+            continue
+        out["trips"] += 1
+        for k, v in r.summary().items():
+            if k == "fills_by_kind":
+                for kind, n in v.items():
+                    out[k][kind] = out[k].get(kind, 0) + n
+            else:
+                out[k] += v
+    out["fill_m"] = round(out["fill_m"], 1)
+    return out
+
+
 @dataclass
 class _Piece:
     edge: str

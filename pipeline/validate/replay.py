@@ -52,6 +52,7 @@ import pandas as pd
 
 from pipeline.constructs.driver import PlannedTrip
 from pipeline.errors import KerbError
+from pipeline.network.sumo_route import summarise_routes
 from pipeline.simulate.drive import Battery, drive_trip
 from pipeline.sumo import Simulation, SumoOptions, add_phev_type
 from pipeline.sumo.phev import PHEV_EV_CLASS, PHEV_ICE_CLASS
@@ -158,8 +159,8 @@ class HeldOutTrip:
     hour: int
     t_start: object = None
     strategies: tuple[str, ...] | None = None   # only these (default: all of the replay)
-    depart_pos: float | None = None   # lane position on edges[0] where the trip starts (None: its start)
-    arrival_pos: float | None = None  # ... on edges[-1] where it ends (None: its end)
+    depart_pos: float | None = None   # lane metres on edges[0] / edges[-1] where it starts / ends
+    arrival_pos: float | None = None  # (None: the edge's start / end)
     route: object = None   # how the edges were built (pipeline.network.sumo_route.SegmentRoute)
 
 
@@ -221,7 +222,7 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
     persons : DataFrame
         ``trip_id, strategy, t, sumo_edge_id, persons_present``: those counts, one row per step.
     facts : dict
-        simulation start-up time, signals switched off, walkers added.
+        SUMO start-up time, signals switched off, walkers added, ``routes`` (how they were built).
     """
     work_dir.mkdir(parents=True, exist_ok=True)
     opts = SumoOptions(seed=seed, additional=[_deterministic_car(work_dir / "car.add.xml")],
@@ -271,6 +272,7 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
         facts["walkers_added"] = walkers.n_added
         facts["walker_routing_s"] = round(routing, 2)
         facts["walk_edges"] = len(walkers.edges)
+        facts["routes"] = summarise_routes(x.route for x in trips)  # gap fills, pieces left out, unmapped
     finally:
         sim.close()
     cols = ["trip_id", "strategy", "t", "sumo_edge_id", "persons_present"]
