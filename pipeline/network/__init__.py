@@ -8,13 +8,14 @@ Public API (other stages use these names)
   :func:`metric_crs`, :func:`sumo_net_path`.
 - :func:`segments_frame` (GeoDataFrame), :func:`segment_graph` (networkx DiGraph of segments).
 - :func:`export_segments` (GeoParquet).
-- :func:`sumo_route_for_segments`, :func:`segments_for_sumo_position`,
+- :func:`sumo_route_for_segments` (the edges of ``sumo_route.route_for_segments``: the route that
+  drives a segment sequence, with its gap fills), :func:`segments_for_sumo_position`,
   :class:`SumoPositionMapper` (fast, for the simulator's per-step lookups; ``lookup`` SUMO ->
   segment and ``to_sumo`` segment -> SUMO), :func:`load_sumo_net`.
 
 Modules: ``osm`` (reading/validating OSM, PBF -> XML, drivable filter), ``segments`` (cutting
 edges, ids, successors), ``sumo_build`` (netconvert + mapping), ``sumo_lookup`` (using the
-mapping), ``store`` (tables in and out), ``stage`` (the stage: build_network), ``check`` (mapping quality).
+mapping), ``sumo_route`` (segment sequences -> SUMO routes), ``store`` (tables in and out), ``stage`` (the stage: build_network), ``check`` (mapping quality).
 """
 
 import importlib
@@ -27,7 +28,7 @@ _EXPORTS = {
     "network_info": "store", "network_fingerprint": "store", "stored_fingerprint": "store", "metric_crs": "store",
     "segments_frame": "store", "segment_graph": "store", "export_segments": "store",
     "sumo_net_path": "sumo_lookup", "load_sumo_net": "sumo_lookup",
-    "sumo_route_for_segments": "sumo_lookup", "segments_for_sumo_position": "sumo_lookup",
+    "sumo_route_for_segments": "sumo_route", "segments_for_sumo_position": "sumo_lookup",
     "SumoPositionMapper": "sumo_lookup",
 }
 __all__ = sorted(_EXPORTS)

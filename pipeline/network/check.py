@@ -19,7 +19,8 @@ import shapely
 
 from pipeline.geometry import GEOD
 from pipeline.network.store import segment_graph
-from pipeline.network.sumo_lookup import SumoPositionMapper, load_sumo_net, sumo_route_for_segments
+from pipeline.network.sumo_lookup import SumoPositionMapper, load_sumo_net
+from pipeline.network.sumo_route import sumo_route_for_segments
 
 
 def _passenger_point(net, edge_id: str, pos_m: float):

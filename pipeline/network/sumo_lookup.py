@@ -143,24 +143,3 @@ def segments_for_sumo_position(con: duckdb.DuckDBPyConnection, edge_id: str, pos
         _MAPPERS.clear()
         mapper = _MAPPERS[key] = SumoPositionMapper(con)
     return mapper.lookup(edge_id, pos_m)
-
-
-def sumo_route_for_segments(con: duckdb.DuckDBPyConnection, segment_ids) -> list[str]:
-    """SUMO edges to drive along a sequence of segments, whole first and last segments included.
-
-    The edges of :func:`pipeline.network.sumo_route.route_for_segments` (which also says where
-    gaps were filled, which pieces were left out and which segments have no SUMO edge).
-
-    Parameters
-    ----------
-    con : duckdb.DuckDBPyConnection
-    segment_ids : sequence of str
-
-    Returns
-    -------
-    list of str
-        SUMO edge ids (may still be disconnected where the net has no path).
-    """
-    from pipeline.network.sumo_route import route_for_segments
-
-    return route_for_segments(con, segment_ids).edges

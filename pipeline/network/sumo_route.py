@@ -32,6 +32,8 @@ from dataclasses import dataclass, field
 
 import duckdb
 
+from pipeline.network.sumo_lookup import load_sumo_net
+
 #: Metres of detour that one metre of a segment's mapped piece is worth keeping (see the module
 #: docstring): a piece is left out only where driving it costs more than 3 times its length extra.
 DROP_PENALTY = 3.0
@@ -153,8 +155,6 @@ def route_for_segments(con: duckdb.DuckDBPyConnection, segment_ids, first_fracti
     SegmentRoute
         ``edges`` empty when no segment has a SUMO edge.
     """
-    from pipeline.network.sumo_lookup import load_sumo_net
-
     ids = list(segment_ids)
     if not ids:
         return SegmentRoute([])
@@ -202,6 +202,24 @@ def route_for_segments(con: duckdb.DuckDBPyConnection, segment_ids, first_fracti
     if len(edges) == 1 and depart is not None and arrival is not None and arrival <= depart + 1.0:
         arrival = None  # a trip inside one edge: drive to its end rather than give SUMO an empty trip
     return SegmentRoute(edges, depart, arrival, unmapped, dropped, fills)
+
+
+def sumo_route_for_segments(con: duckdb.DuckDBPyConnection, segment_ids) -> list[str]:
+    """SUMO edges to drive along a sequence of segments, whole first and last segments included
+    (the edges of :func:`route_for_segments`, which also says where gaps were filled, which
+    pieces were left out and which segments have no SUMO edge).
+
+    Parameters
+    ----------
+    con : duckdb.DuckDBPyConnection
+    segment_ids : sequence of str
+
+    Returns
+    -------
+    list of str
+        SUMO edge ids (may still be disconnected where the net has no path).
+    """
+    return route_for_segments(con, segment_ids).edges
 
 
 def _length(net, edges) -> float:
