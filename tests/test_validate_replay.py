@@ -40,7 +40,12 @@ def _trips(con, net, k: int = 2) -> list[HeldOutTrip]:
         route = [e.getID() for e in path]
         segs = [s for e in route for s in on.get(e, [])]
         segs = [s for i, s in enumerate(segs) if i == 0 or s != segs[i - 1]]
-        if len(segs) >= 8 and len(route) >= 5:
+        # start at a segment whose first edge also holds the segment before it (a trip that
+        # starts inside an edge: the replay must not drive that edge's earlier segments)
+        first = {s: next(e for e in route if s in on.get(e, [])) for s in segs}
+        i = next((i for i in range(1, len(segs) - 8) if segs[i - 1] in on[first[segs[i]]]), None)
+        if i is not None and len(route) >= 5:
+            segs = segs[i:]
             r = route_for_segments(con, segs, 0.6, 0.6, net=n)
             out.append(HeldOutTrip(f"t{len(out)}", segs, r.edges, 12, depart_pos=r.depart_pos,
                                    arrival_pos=r.arrival_pos, route=r))
@@ -122,14 +127,17 @@ def test_the_replay_drives_the_trips_own_segments(replayed, helsinki_network):
     def real(seg):
         return any(e1 - e0 >= 1.0 for _, _, _, e0, e1 in mapper._by_segment.get(seg, []))
 
-    for trip in trips:
+    from pipeline.network.sumo_route import segments_on_route
+
+    for trip in trips:  # the first edge holds a segment before the trip's first one
+        assert segments_on_route(mapper, trip.edges)[0] != trip.segments[0]
         assert trip.depart_pos is not None and trip.arrival_pos is not None
         want = [s for s in trip.segments if real(s) and s not in trip.route.unmapped]
         for name in ("ev", "half"):
             got = [d["segment_id"] for d in runs[(trip.trip_id, name)].decisions]
             assert [s for s in got if real(s)] == want, (trip.trip_id, name)
         st = runs[(trip.trip_id, "ev")].steps
-        assert st["lane_pos"].iloc[0] >= trip.depart_pos - 1e-6  # it departs inside its first segment
+        assert st["lane_pos"].iloc[0] >= trip.depart_pos - 0.01  # it departs inside its first segment (cm)
 
 
 def test_modes_differ_only_in_energy_and_exhaust(replayed):
