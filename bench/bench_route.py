@@ -85,7 +85,7 @@ def fidelity(db: Path, held: int) -> dict:
         if truth is not None:
             out["truth"] = {"habitual_trips": 0, "matched_extra": 0, "matched_extra_m": 0.0, "matched_missing": 0,
                             "matched_missing_m": 0.0, "edges_equal_before": 0, "edges_equal_after": 0,
-                            "detours": {}}
+                            "detours": {}, "holes": {}}
             starts = truth[0]["t_start"].map(lambda x: x.timestamp()).to_numpy()
         unmapped: dict[str, str] = {}
         for trip in whole_trips(pieces):
@@ -125,6 +125,8 @@ def fidelity(db: Path, held: int) -> dict:
                     t["detours"][s] = t["detours"].get(s, 0) + 1
                 hole = [s for s in seen if s not in set(segs)]
                 t["matched_missing"] += len(hole)
+                for s in hole:
+                    t["holes"][s] = t["holes"].get(s, 0) + 1
                 t["matched_missing_m"] += sum(lengths.get(s, 0.0) for s in hole)
                 rk = int(tt.route_k.iloc[i])
                 if rk in rk_edges:  # habitual: the driven SUMO route is stored
