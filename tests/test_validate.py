@@ -184,10 +184,13 @@ def test_hindsight_bound_is_the_ceiling(validated):
     # The bound driven step by step on the trip's one trajectory: within the budget, and its
     # pieces rounded to whole steps put it near the computed bound (either side; on these short
     # Helsinki trips a piece is ~10 m, about one step, so one trip may be off by some per cent).
+    # Since the replay departs where the trip's first segment starts (issue #13: not at the start
+    # of its SUMO edge), the departure steps land on that scored segment: measured 3.0, 5.1 and
+    # 1.7 % on the three trips, the largest per-segment difference at the first segment on two.
     rep = v[v["strategy"] == "hindsight_replay"].set_index("trip_id")
     assert len(rep) == 3 and (rep["energy_used_kwh"] <= BUDGET + 1e-3).all()
     gap = (rep["exposure_nox_density"] - top["exposure_nox_density"]).abs() / top["exposure_nox_density"]
-    assert gap.median() < 0.02 and (gap < 0.15).all(), gap
+    assert gap.median() < 0.04 and (gap < 0.15).all(), gap
     per = pd.DataFrame(res["breakdown_trips"])
     assert len(per) and (per["E_3"] >= per["E_H"] - 1e-6).all()
 
