@@ -35,6 +35,11 @@ from pipeline.mine.markov import MarkovModel, count_transitions
 from pipeline.mine.probability import RouteIndex
 from pipeline.mine.routes import build_store, driven_trips
 
+#: Pseudo-traversals of the vehicle's typical spread in :meth:`PlanKnowledge.spread`.
+SPREAD_PRIOR_N = 3.0
+#: Electric traversals a segment needs for its sd to count in the typical spread (cv).
+SPREAD_MIN_N = 3
+
 
 @dataclass
 class PlanKnowledge:
@@ -79,6 +84,9 @@ class PlanKnowledge:
     #: Segments of a :attr:`trip_routes` row -> its trips counted by UTC departure hour (24
     #: values): the policy's hour-dependent branch probabilities (:mod:`pipeline.plan.branching`).
     trip_hours: dict[tuple[str, ...], np.ndarray] = field(default_factory=dict)
+    #: Segment -> (electric traversals n, population sd of their EV kWh) from the mining stats
+    #: (``segment_energy.n`` / ``std_kwh``); read through :meth:`spread`.
+    e_spread: dict[str, tuple[int, float]] = field(default_factory=dict)
     _index: RouteIndex | None = field(default=None, repr=False)
 
     @property
@@ -96,6 +104,22 @@ class PlanKnowledge:
             table, fb = self.e_mean, self.fallback_kwh
         e = np.array([float(table.get(s, fb)) for s in segs], dtype=float)
         return np.clip(np.where(np.isfinite(e), e, fb), 0.0, None)  # never NaN into a plan
+
+    def spread(self, segs: Sequence[str], prior_n: float = SPREAD_PRIOR_N) -> np.ndarray:
+        """sd (kWh) of one traversal's EV energy for ``segs``, pooled with the vehicle's typical
+        spread: sd² = (n·s² + n0·(cv·ē)²) / (n + n0), with s the segment's own sd over its n
+        electric traversals, cv the median sd/ē_mean of the segments seen at least
+        :data:`SPREAD_MIN_N` times and n0 = ``prior_n`` pseudo-traversals — a segment seen once has
+        s = 0, which says nothing about how its next traversal will differ (a red light or not)."""
+        e = self.energy(segs, "mean")
+        rel = [sd / self.e_mean[s] for s, (n, sd) in self.e_spread.items()
+               if n >= SPREAD_MIN_N and np.isfinite(sd) and self.e_mean.get(s, 0.0) > 0]
+        cv = float(np.median(rel)) if rel else 0.0
+        n = np.array([float(self.e_spread.get(s, (0, 0.0))[0]) for s in segs])
+        sd = np.array([float(self.e_spread.get(s, (0, 0.0))[1]) for s in segs])
+        sd = np.where(np.isfinite(sd), sd, 0.0)
+        den = np.maximum(n + prior_n, 1e-12)
+        return np.sqrt((n * sd ** 2 + prior_n * (cv * e) ** 2) / den)
 
     def reserve(self, segment: str) -> float:
         """The realisation reserve of ``segment`` (kWh): what executing a share x > 0 of it can
@@ -160,6 +184,14 @@ def _energy_tables(en: pd.DataFrame) -> tuple[dict, dict, float, float]:
             e_max[s] = m * ratio
     fallback = float(np.median(list(e_mean.values()))) if e_mean else 0.02
     return e_mean, e_max, fallback, ratio
+
+
+def _spread_table(en: pd.DataFrame) -> dict[str, tuple[int, float]]:
+    """Segment -> (n, sd) of the energy frame's observed rows (none without those columns)."""
+    if "n" not in en or "std_kwh" not in en:
+        return {}
+    return {s: (int(n), float(sd)) for s, n, sd in zip(en["segment_id"], en["n"], en["std_kwh"].astype(float))
+            if pd.notna(n) and int(n) > 0}
 
 
 def _hourly(con, table: str, column: str) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
@@ -231,7 +263,7 @@ def build(con, vehicle: str, routes, energy: pd.DataFrame, allowance=None, marko
     flow, _ = _hourly(con, "segment_flow", "flow")
     return PlanKnowledge(routes=routes, e_mean=e_mean, e_max=e_max, density=dens, flow=flow, fallback_kwh=fallback,
                          allowance=allowance, max_ratio=ratio, markov=markov, vehicle=vehicle, density_known=dk,
-                         exhaust=dict(exhaust or {}))
+                         exhaust=dict(exhaust or {}), e_spread=_spread_table(energy))
 
 
 def from_tables(con, vehicle: str, with_allowance: bool = True) -> PlanKnowledge:
@@ -241,7 +273,7 @@ def from_tables(con, vehicle: str, with_allowance: bool = True) -> PlanKnowledge
                        "ORDER BY route_id", [vehicle]).fetchall()
     if not rows:
         raise KerbError(f"vehicle {vehicle!r}: no routes in table 'routes' (run `kerb mine` first)")
-    en = con.execute("SELECT segment_id, mean_kwh, max_kwh FROM segment_energy WHERE vehicle_id = ? "
+    en = con.execute("SELECT segment_id, mean_kwh, max_kwh, n, std_kwh FROM segment_energy WHERE vehicle_id = ? "
                      "AND mean_kwh IS NOT NULL", [vehicle]).df()
     trans = con.execute("SELECT from_segment_id, to_segment_id, count FROM transitions WHERE vehicle_id = ? "
                         "AND (context IS NULL OR len(context) = 0)", [vehicle]).fetchall()
@@ -275,7 +307,7 @@ def from_trips(con, vehicle: str, train) -> PlanKnowledge:
         en = pd.concat([f for f in (obs, mod) if len(f)], ignore_index=True)
     else:
         # No decoded signals for the training trips (e.g. GPS-only history): the mined table.
-        en = con.execute("SELECT segment_id, mean_kwh, max_kwh FROM segment_energy WHERE vehicle_id = ? "
+        en = con.execute("SELECT segment_id, mean_kwh, max_kwh, n, std_kwh FROM segment_energy WHERE vehicle_id = ? "
                          "AND mean_kwh IS NOT NULL", [vehicle]).df()
     if en.empty:
         raise KerbError(f"vehicle {vehicle!r}: no electric traversals in the training trips (ē_s unknown)")

@@ -61,8 +61,17 @@ QUANTUM_CODES = 4000
 #: Share of the realisation reserve counted in the planned cost c_n (see :func:`segment_costs`):
 #: 0, the planned cost is what driving the segment costs on average (the guard keeps the budget).
 RESERVE_SHARE = 0.0
+#: Share of the realisation reserve r_n that is the floor of the segment's threshold a_n. It was
+#: 1 (every threshold at least r_n): energy the policy never spent on entering a segment, given
+#: away at the end of most trips now that the car's guard keeps the budget. ``policy_lab``:
+#: headline (50 trips) share of the bound 54.9 % -> 55.9 %, budget used 98.1 % -> 100 %;
+#: second history (5 trips) 55.1 % -> 57.9 %; 0 trips over budget in both.
+FLOOR_SHARE = 0.0
 #: Planned EV energy of a segment: ``"mean"`` (ē_mean) or ``"max"`` (ē_max).
 DEFAULT_COST = "mean"
+#: Standard deviations of one traversal's EV energy added to the planned cost (a cost between
+#: ē_mean and ē_max: a segment whose energy varies, a light in front, is planned dearer).
+COST_SD = 0.0
 #: The shipped policy's weight (a name in :data:`pipeline.plan.knowledge.WEIGHTS`).
 DEFAULT_WEIGHT = "exhaust"
 #: Hour-dependent branch probabilities (:mod:`pipeline.plan.branching`): kernel width (hours;
@@ -182,16 +191,21 @@ def _quantise(a: np.ndarray, q: float) -> np.ndarray:
 
 
 def segment_costs(k: PlanKnowledge, segs, cost: str = DEFAULT_COST, cost_scale: float = 1.0,
-                  reserve_scale: float = 1.0, reserve_share: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                  reserve_scale: float = 1.0, reserve_share: float | None = None,
+                  cost_sd: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(c_n, r_n) of ``segs``: the planned cost c_n = ē_mean (or ē_max) x ``cost_scale`` +
+    ``cost_sd`` x the spread of one traversal's EV energy (:meth:`PlanKnowledge.spread`) +
     ``reserve_share`` x r_n, and the realisation reserve r_n.
 
     A share of the reserve in the cost makes the plan see what driving a segment electric can
     tie up beyond its mean (a long wait in front costs its idling too); the reserve is also the
     floor of the segment's threshold (see :func:`build_policy`)."""
     share = RESERVE_SHARE if reserve_share is None else reserve_share
+    ksd = COST_SD if cost_sd is None else cost_sd
     r = np.array([k.reserve(s) for s in segs], dtype=float) * reserve_scale
     e = k.energy(segs, "max" if cost == "max" else "mean") * cost_scale
+    if ksd:
+        e = e + ksd * k.spread(segs)
     c = np.maximum(e + share * r, COST_FLOOR_KWH)
     return c, r
 
@@ -278,7 +292,8 @@ def build_policy(k: PlanKnowledge, weight: str = DEFAULT_WEIGHT, cost: str = DEF
                  reserve_scale: float = 1.0, quantum_kwh: float | None = None,
                  markov_depth: int = MARKOV_DEPTH, margin_kwh: float = MARGIN_KWH,
                  reserve_share: float = RESERVE_SHARE, workers: int = 1,
-                 hour_kernel_h: float | None = HOUR_KERNEL_H, hour_prior: float = HOUR_PRIOR) -> Policy:
+                 hour_kernel_h: float | None = HOUR_KERNEL_H, hour_prior: float = HOUR_PRIOR,
+                 cost_sd: float = COST_SD, floor_share: float = FLOOR_SHARE) -> Policy:
     """Plan the adaptive policy of one vehicle: every trie node and fallback segment × 24 hours.
 
     Parameters
@@ -288,6 +303,11 @@ def build_policy(k: PlanKnowledge, weight: str = DEFAULT_WEIGHT, cost: str = DEF
         Name in :data:`pipeline.plan.knowledge.WEIGHTS` (w_n), default :data:`DEFAULT_WEIGHT`.
     cost : {"mean", "max"}
         c_n = ē_mean (default) or ē_max, times ``cost_scale``.
+    floor_share : float
+        Share of r_n every threshold is at least (the energy the policy never spends on entering
+        the segment; :data:`FLOOR_SHARE`).
+    cost_sd : float
+        Spreads of one traversal's EV energy added to c_n (:func:`segment_costs`).
     reserve_scale : float
         Multiplies the realisation reserve r_n (part of c_n, and the threshold floor).
     reserve_share : float
@@ -313,7 +333,7 @@ def build_policy(k: PlanKnowledge, weight: str = DEFAULT_WEIGHT, cost: str = DEF
     wfun = WEIGHTS[weight]
     routes = k.trip_routes or k.routes  # routes since ignition (pieces of a trip joined)
     trie = Trie.of(routes)
-    c, r = segment_costs(k, trie.seg, cost, cost_scale, reserve_scale, reserve_share)
+    c, r = segment_costs(k, trie.seg, cost, cost_scale, reserve_scale, reserve_share, cost_sd)
     c = _f32_up(c)
     if hour_kernel_h is None:
         prob = np.tile(trie.prob(), (HOURS, 1))
@@ -321,7 +341,7 @@ def build_policy(k: PlanKnowledge, weight: str = DEFAULT_WEIGHT, cost: str = DEF
         prob = hourly_prob(trie, routes, k.trip_hours if k.trip_routes else {}, hour_kernel_h, hour_prior)
     W = np.array([wfun(k, trie.seg, h) for h in range(HOURS)])
     a = _trie_thresholds(trie, prob, c, W, workers)
-    a = np.maximum(a, r[:, None]) + margin_kwh
+    a = np.maximum(a, floor_share * r[:, None]) + margin_kwh
     fb_segs, fb_c, fb_a = [], np.zeros(0), np.zeros((0, HOURS))
     succ = _successors(k)
     # The car re-anchors on the trie wherever a stored route passes the segment, so the fallback
@@ -329,16 +349,17 @@ def build_policy(k: PlanKnowledge, weight: str = DEFAULT_WEIGHT, cost: str = DEF
     sources = sorted(set(succ) - set(trie.seg))
     if sources:
         states = _reachable(succ, sources, markov_depth)
-        st_c, st_r = segment_costs(k, states, cost, cost_scale, reserve_scale, reserve_share)
+        st_c, st_r = segment_costs(k, states, cost, cost_scale, reserve_scale, reserve_share, cost_sd)
         st_c = _f32_up(st_c)
         W = np.array([wfun(k, states, h) for h in range(HOURS)])
-        st_a = np.maximum(markov_thresholds(succ, states, st_c, W, depth=markov_depth).T, st_r[:, None]) + margin_kwh
+        st_a = np.maximum(markov_thresholds(succ, states, st_c, W, depth=markov_depth).T,
+                          floor_share * st_r[:, None]) + margin_kwh
         n_src = len(sources)  # _reachable lists them first
         fb_segs, fb_c, fb_a = sources, st_c[:n_src], st_a[:n_src]
     finite = np.concatenate([a[np.isfinite(a)], fb_a[np.isfinite(fb_a)], [0.0]])
     q = quantum_kwh or max(1e-5, float(np.ceil(finite.max() / QUANTUM_CODES / 1e-5)) * 1e-5)
     params = {"weight": weight, "cost": cost, "cost_scale": cost_scale, "reserve_scale": reserve_scale,
-              "margin_kwh": margin_kwh, "reserve_share": reserve_share,
+              "margin_kwh": margin_kwh, "reserve_share": reserve_share, "cost_sd": cost_sd, "floor_share": floor_share,
               "markov_depth": markov_depth, "markov_grid": MARKOV_GRID, "markov_top_kwh": MARKOV_TOP_KWH,
               "hour_kernel_h": hour_kernel_h, "hour_prior": hour_prior if hour_kernel_h is not None else None}
     return Policy(trie=trie, cost=c, a_code=_quantise(a, q), fb_segments=fb_segs, fb_cost=fb_c,
