@@ -61,24 +61,18 @@ VARIANTS: dict[str, dict] = {
     "mean_cost+no_reserve": {**_BEFORE, "cost": "mean", "reserve_share": 0.0},
     "…+no_margin": {**_BEFORE, "cost": "mean", "reserve_share": 0.0, "margin_kwh": 0.0},
     "…+nox_weight": {**_BEFORE, "cost": "mean", "reserve_share": 0.0, "margin_kwh": 0.0, "weight": "exhaust"},
-    # = the defaults: …+hour branching (kernel 2 h, prior 4 trips)
+    "…+hour_branching": {"floor_share": 1.0},
+    # = the defaults: …+no threshold floor (a_n >= 0 rather than >= r_n; the guard keeps the budget)
     "default": {},
     # around the defaults
-    "default_no_floor": {"reserve_scale": 0.0},
+    "default_floor0.5": {"floor_share": 0.5},
     "default_cost_x0.8": {"cost_scale": 0.8},
     "default_cost_x1.25": {"cost_scale": 1.25},
     # a cost between ē_mean and ē_max: + k spreads of one traversal's EV energy
     "default_cost_sd0.5": {"cost_sd": 0.5},
     "default_cost_sd1": {"cost_sd": 1.0},
     "default_cost_sd2": {"cost_sd": 2.0},
-    # the threshold floor a_n >= share x r_n
-    "default_floor0": {"floor_share": 0.0},
-    "default_floor0.5": {"floor_share": 0.5},
-    "floor0_hours_k1_p2": {"floor_share": 0.0, "hour_kernel_h": 1.0, "hour_prior": 2.0},
-    "floor0_hours_k1_p0.5": {"floor_share": 0.0, "hour_kernel_h": 1.0, "hour_prior": 0.5},
-    "floor0_all_day": {"floor_share": 0.0, "hour_kernel_h": None},
-    "floor0_cost_sd1": {"floor_share": 0.0, "cost_sd": 1.0},
-    "floor0_cost_x1.25": {"floor_share": 0.0, "cost_scale": 1.25},
+    "default_all_day": {"hour_kernel_h": None},
     "default_hours_k1_p2": {"hour_kernel_h": 1.0, "hour_prior": 2.0},
     "default_hours_k3_p8": {"hour_kernel_h": 3.0, "hour_prior": 8.0},
 }

@@ -128,7 +128,9 @@ def test_mix_is_the_probability_weighted_sum():
 
 
 def test_budget_safety_on_random_trips():
-    """Realised costs within x·c_n (+ the reserve r_n when x > 0): the energy left never goes below 0."""
+    """Realised costs within x·c_n (+ the reserve r_n when x > 0) with the floor a_n >= r_n
+    (``floor_share=1``): the energy left never goes below 0 by the plan alone. The shipped default
+    (``floor_share=0``) leaves the realisation beyond x·c_n to the car's budget guard."""
     rng = np.random.default_rng(7)
     for _ in range(200):
         parent, prob, cost, weight = random_tree(rng)

@@ -114,7 +114,7 @@ def test_off_the_stored_routes_reanchor_then_the_markov_fallback(shipped):
     # the fallback threshold is the Bellman DP's on the chain unrolled (here acyclic, so the
     # unrolled tree is finite): the same as the exact trie DP on that tree, within the grid step
     from pipeline.plan.bellman import solve_tree
-    from pipeline.plan.policy import MARGIN_KWH, MARKOV_GRID, MARKOV_TOP_KWH, segment_costs
+    from pipeline.plan.policy import FLOOR_SHARE, MARGIN_KWH, MARKOV_GRID, MARKOV_TOP_KWH, segment_costs
 
     succ = {}
     for a_, b_, n_ in TRANSITIONS:
@@ -139,7 +139,7 @@ def test_off_the_stored_routes_reanchor_then_the_markov_fallback(shipped):
         a_tree, _ = solve_tree(parent, prob, cost, know.d(segs, h) * know.energy(segs))
         j = pol.fb_segments.index("s9")
         assert a_tree[0] > 2 * step  # something ahead worth keeping energy for
-        assert abs(pol.fb_exact[j, h] - (max(a_tree[0], know.reserve("s9")) + MARGIN_KWH)) <= 2 * step + 1e-9
+        assert abs(pol.fb_exact[j, h] - (max(a_tree[0], FLOOR_SHARE * know.reserve("s9")) + MARGIN_KWH)) <= 2 * step + 1e-9
     assert car.decision("zz", 0.1, 9, ["s1", "zz"]) == (0.0, "unknown", None, None)
 
 
