@@ -61,10 +61,10 @@ VARIANTS: dict[str, dict] = {
     "mean_cost+no_reserve": {**_BEFORE, "cost": "mean", "reserve_share": 0.0},
     "…+no_margin": {**_BEFORE, "cost": "mean", "reserve_share": 0.0, "margin_kwh": 0.0},
     "…+nox_weight": {**_BEFORE, "cost": "mean", "reserve_share": 0.0, "margin_kwh": 0.0, "weight": "exhaust"},
-    "…+hour_branching": {"floor_share": 1.0},
-    # = the defaults: …+no threshold floor (a_n >= 0 rather than >= r_n; the guard keeps the budget)
+    # = the defaults: …+hour branching (kernel 2 h, prior 4 trips), thresholds >= r_n
     "default": {},
     # around the defaults
+    "default_floor0": {"floor_share": 0.0},
     "default_floor0.5": {"floor_share": 0.5},
     "default_cost_x0.8": {"cost_scale": 0.8},
     "default_cost_x1.25": {"cost_scale": 1.25},

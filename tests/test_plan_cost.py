@@ -7,7 +7,7 @@ import pandas as pd
 
 from pipeline.mine.allowance import Allowance
 from pipeline.plan.bellman import solve_tree
-from pipeline.plan.knowledge import SPREAD_PRIOR_N, PlanKnowledge, _spread_table
+from pipeline.plan.knowledge import SPREAD_PRIOR_N, PlanKnowledge, spread_table
 from pipeline.plan.policy import FLOOR_SHARE, build_policy, segment_costs
 
 #: a -> b -> c (a crowded street at the end) and a -> e; b has a large realisation reserve.
@@ -40,7 +40,7 @@ def test_floor_share_sets_how_much_of_the_reserve_every_threshold_keeps():
     b = trie.walk(["a", "b"])
     assert none.a_exact[b, 12] < r[b] - 0.01  # the floor bites on b: 80 Wh kept back, never spent
     assert full.params["floor_share"] == 1.0 and none.params["floor_share"] == 0.0
-    assert FLOOR_SHARE == 0.0  # the shipped default: the car's guard keeps the budget
+    assert FLOOR_SHARE == 1.0  # the shipped default: a burst beyond the guard's reach stays inside the budget
 
 
 def test_spread_pools_a_segments_own_sd_with_the_vehicles_typical_one():
@@ -66,5 +66,5 @@ def test_spread_pools_a_segments_own_sd_with_the_vehicles_typical_one():
 def test_spread_table_reads_the_observed_rows_of_the_energy_frame():
     en = pd.DataFrame({"segment_id": ["a", "b", "m"], "mean_kwh": [0.04, 0.05, 0.02], "max_kwh": [0.08, 0.1, 0.03],
                        "n": [3, 1, 0], "std_kwh": [0.01, 0.0, np.nan]})
-    assert _spread_table(en) == {"a": (3, 0.01), "b": (1, 0.0)}  # model rows (n = 0) have none
-    assert _spread_table(en[["segment_id", "mean_kwh", "max_kwh"]]) == {}
+    assert spread_table(en) == {"a": (3, 0.01), "b": (1, 0.0)}  # model rows (n = 0) have none
+    assert spread_table(en[["segment_id", "mean_kwh", "max_kwh"]]) == {}

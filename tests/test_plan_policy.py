@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.plan.bellman import Pieces, mix, solve_tree
-from pipeline.plan.policy import COST_FLOOR_KWH
+from pipeline.plan.cost import COST_FLOOR_KWH
 from pipeline.plan.problems import SparseLP
 
 N_TREES = 520
@@ -128,9 +128,8 @@ def test_mix_is_the_probability_weighted_sum():
 
 
 def test_budget_safety_on_random_trips():
-    """Realised costs within x·c_n (+ the reserve r_n when x > 0) with the floor a_n >= r_n
-    (``floor_share=1``): the energy left never goes below 0 by the plan alone. The shipped default
-    (``floor_share=0``) leaves the realisation beyond x·c_n to the car's budget guard."""
+    """Realised costs within x·c_n (+ the reserve r_n when x > 0) with the floor a_n >= r_n (the
+    default ``floor_share=1``): the energy left never goes below 0 by the plan alone."""
     rng = np.random.default_rng(7)
     for _ in range(200):
         parent, prob, cost, weight = random_tree(rng)

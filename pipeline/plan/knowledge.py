@@ -186,8 +186,10 @@ def _energy_tables(en: pd.DataFrame) -> tuple[dict, dict, float, float]:
     return e_mean, e_max, fallback, ratio
 
 
-def _spread_table(en: pd.DataFrame) -> dict[str, tuple[int, float]]:
-    """Segment -> (n, sd) of the energy frame's observed rows (none without those columns)."""
+def spread_table(en: pd.DataFrame) -> dict[str, tuple[int, float]]:
+    """Segment -> (electric traversals n, population sd of their EV kWh) of an energy frame's
+    observed rows (``segment_energy`` / :func:`pipeline.mine.energy.observed_stats` columns ``n``
+    and ``std_kwh``); model rows (n = 0) and a frame without those columns give none."""
     if "n" not in en or "std_kwh" not in en:
         return {}
     return {s: (int(n), float(sd)) for s, n, sd in zip(en["segment_id"], en["n"], en["std_kwh"].astype(float))
@@ -263,7 +265,7 @@ def build(con, vehicle: str, routes, energy: pd.DataFrame, allowance=None, marko
     flow, _ = _hourly(con, "segment_flow", "flow")
     return PlanKnowledge(routes=routes, e_mean=e_mean, e_max=e_max, density=dens, flow=flow, fallback_kwh=fallback,
                          allowance=allowance, max_ratio=ratio, markov=markov, vehicle=vehicle, density_known=dk,
-                         exhaust=dict(exhaust or {}), e_spread=_spread_table(energy))
+                         exhaust=dict(exhaust or {}), e_spread=spread_table(energy))
 
 
 def from_tables(con, vehicle: str, with_allowance: bool = True) -> PlanKnowledge:

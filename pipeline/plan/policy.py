@@ -13,14 +13,11 @@ Two parts, both solved by the same Bellman recursion (:mod:`pipeline.plan.bellma
 
 The planned cost c_n is by default the segment's mean EV energy ē_mean (``cost="max"``: ē_max;
 ``reserve_share`` adds a share of its realisation reserve r_n, the allowance Robust keeps,
-:mod:`pipeline.mine.allowance`), and every threshold is at least r_n. Budget safety does not
-rest on c_n: the car's runtime stops electric driving once the trip's energy is spent (the guard
-``kerb validate`` applies to the shipped policy too). A conservative c_n (ē_max + r_n, about 2.9 ×
-ē_mean on the Dublin core) made the DP hold energy back for the future as if a kWh were worth a
-third of what it is, and spend it late wherever the car then was: on the Dublin headline
-history's 50 held-out trips (``python -m bench policy_lab``) the median exposure reduction vs
-None-Opt went from −15 % (ē_max + r_n, 10 Wh margin) to +33 % (ē_mean, no reserve, no margin) with
-the same d_s·ē_s weight, with 0 trips over budget under the guard in both.
+:mod:`pipeline.mine.allowance`; ``cost_sd`` adds k spreads of one traversal's EV energy,
+:meth:`pipeline.plan.knowledge.PlanKnowledge.spread`), and every threshold is at least
+``floor_share`` × r_n (default 1), :mod:`pipeline.plan.cost` (with what each choice measured).
+Budget safety rests on neither: the car's runtime stops electric driving once the trip's energy
+is spent (the guard ``kerb validate`` applies to the shipped policy too).
 
 The weight w_n is pluggable (:data:`pipeline.plan.knowledge.WEIGHTS`): by default
 :data:`DEFAULT_WEIGHT`, d_s(hour) × the segment's mined petrol NOx (what driving it electric
@@ -42,6 +39,7 @@ import numpy as np
 
 from pipeline.plan.bellman import solve_tree
 from pipeline.plan.branching import hourly_prob
+from pipeline.plan.cost import COST_SD, DEFAULT_COST, FLOOR_SHARE, RESERVE_SHARE, segment_costs
 from pipeline.plan.knowledge import HOURS, WEIGHTS, PlanKnowledge
 
 #: Depth of the Markov chain unrolled for the fallback (segments ahead).
@@ -58,20 +56,6 @@ MARGIN_KWH = 0.0
 #: x is within quantum/c_n of the plan's, about 1 % for a 0.2 kWh threshold, and the file stays
 #: small: the codes are most of it).
 QUANTUM_CODES = 4000
-#: Share of the realisation reserve counted in the planned cost c_n (see :func:`segment_costs`):
-#: 0, the planned cost is what driving the segment costs on average (the guard keeps the budget).
-RESERVE_SHARE = 0.0
-#: Share of the realisation reserve r_n that is the floor of the segment's threshold a_n. It was
-#: 1 (every threshold at least r_n): energy the policy never spent on entering a segment, given
-#: away at the end of most trips now that the car's guard keeps the budget. ``policy_lab``:
-#: headline (50 trips) share of the bound 54.9 % -> 55.9 %, budget used 98.1 % -> 100 %;
-#: second history (5 trips) 55.1 % -> 57.9 %; 0 trips over budget in both.
-FLOOR_SHARE = 0.0
-#: Planned EV energy of a segment: ``"mean"`` (ē_mean) or ``"max"`` (ē_max).
-DEFAULT_COST = "mean"
-#: Standard deviations of one traversal's EV energy added to the planned cost (a cost between
-#: ē_mean and ē_max: a segment whose energy varies, a light in front, is planned dearer).
-COST_SD = 0.0
 #: The shipped policy's weight (a name in :data:`pipeline.plan.knowledge.WEIGHTS`).
 DEFAULT_WEIGHT = "exhaust"
 #: Hour-dependent branch probabilities (:mod:`pipeline.plan.branching`): kernel width (hours;
@@ -82,10 +66,6 @@ HOUR_KERNEL_H: float | None = 2.0
 HOUR_PRIOR = 4.0
 #: uint16 code of "never electric" (threshold beyond the grid).
 NEVER = 65535
-#: Smallest planned segment cost (kWh): a segment whose ē is 0 (regenerating downhill) would
-#: otherwise be "free" (x = 1 whatever the energy left) although executing it still costs up to
-#: its reserve; with a tiny cost its threshold (>= the reserve) still applies.
-COST_FLOOR_KWH = 1e-6
 
 
 @dataclass
@@ -190,26 +170,6 @@ def _quantise(a: np.ndarray, q: float) -> np.ndarray:
     return np.clip(code, 0, NEVER).astype(np.uint16)
 
 
-def segment_costs(k: PlanKnowledge, segs, cost: str = DEFAULT_COST, cost_scale: float = 1.0,
-                  reserve_scale: float = 1.0, reserve_share: float | None = None,
-                  cost_sd: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(c_n, r_n) of ``segs``: the planned cost c_n = ē_mean (or ē_max) x ``cost_scale`` +
-    ``cost_sd`` x the spread of one traversal's EV energy (:meth:`PlanKnowledge.spread`) +
-    ``reserve_share`` x r_n, and the realisation reserve r_n.
-
-    A share of the reserve in the cost makes the plan see what driving a segment electric can
-    tie up beyond its mean (a long wait in front costs its idling too); the reserve is also the
-    floor of the segment's threshold (see :func:`build_policy`)."""
-    share = RESERVE_SHARE if reserve_share is None else reserve_share
-    ksd = COST_SD if cost_sd is None else cost_sd
-    r = np.array([k.reserve(s) for s in segs], dtype=float) * reserve_scale
-    e = k.energy(segs, "max" if cost == "max" else "mean") * cost_scale
-    if ksd:
-        e = e + ksd * k.spread(segs)
-    c = np.maximum(e + share * r, COST_FLOOR_KWH)
-    return c, r
-
-
 def markov_thresholds(succ: dict[str, dict[str, float]], segs: list[str], cost: np.ndarray,
                       weight: np.ndarray, depth: int = MARKOV_DEPTH, grid: int = MARKOV_GRID,
                       top_kwh: float = MARKOV_TOP_KWH) -> np.ndarray:
@@ -309,10 +269,10 @@ def build_policy(k: PlanKnowledge, weight: str = DEFAULT_WEIGHT, cost: str = DEF
     cost_sd : float
         Spreads of one traversal's EV energy added to c_n (:func:`segment_costs`).
     reserve_scale : float
-        Multiplies the realisation reserve r_n (part of c_n, and the threshold floor).
+        Multiplies the realisation reserve r_n (in c_n and the threshold floor, by their shares).
     reserve_share : float
         Share of r_n in c_n (default 0; 1: the plan counts the whole reserve as spent). The floor
-        a_n >= r_n applies whatever the share.
+        (``floor_share``) applies whatever the share.
     workers : int
         Processes the 24 hours of the trie DP are spread over (forked; 1 = here).
     hour_kernel_h, hour_prior : float
