@@ -17,7 +17,8 @@ used in the lab, 93.6 % in the replay); without it the lab gives a share of the 
 55.9 % vs 54.9 % (second history 57.9 % vs 55.1 %), still 0 trips over, but the replay overran
 (:data:`FLOOR_SHARE`). A cost between ē_mean and
 ē_max gave nothing on the headline (mean + k sd: with the floor k = 0.5 / 1 / 2 → 54.4 / 53.9 /
-51.4 %, without it k = 0.5 / 1 → 55.7 / 55.2 %; ē_mean × 1.25 → 54.1 %): the realised energy of
+51.4 %, without it k = 0.5 / 1 → 55.7 / 55.2 %; ē_mean × 1.25 → 53.5 %; on the second history's
+5 trips k = 0.5 gave 64.2 % vs 55.1 %, unconfirmed by a replay): the realised energy of
 a traversal varies mostly from one pass to the next (a light red or green: 0.45–2.0 × ē_mean
 between the 10th and 90th percentiles), which no per-segment cost knows in advance.
 """
@@ -36,7 +37,8 @@ RESERVE_SHARE = 0.0
 #: (headline share of the bound 54.9 % -> 55.9 %, second history 55.1 % -> 57.9 %) and the replay
 #: of the second history too (40.4 % -> 45.2 %), but there one trip overran by 1.1 Wh: a segment
 #: with a stop in front (r_n 72 Wh) cost 61.5 Wh at x = 0.37, faster than the car's guard (largest
-#: step so far) could stop it. The floor is what keeps such a burst inside the budget: 1.
+#: step so far) could stop it; 0.5 overran the same trip alike. On the headline replay 0 gave
+#: 51.5 % vs 51.3 % (0 over). The floor is what keeps such a burst inside the budget: 1.
 FLOOR_SHARE = 1.0
 #: Planned EV energy of a segment: ``"mean"`` (ē_mean) or ``"max"`` (ē_max).
 DEFAULT_COST = "mean"
