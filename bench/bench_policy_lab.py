@@ -29,6 +29,14 @@ Environment: ``KERB_LAB_DB`` (default: the headline copy ``bench/out/val_dublin_
 ``KERB_LAB_VARIANTS`` (comma-separated names of :data:`VARIANTS`, default all), ``KERB_LAB_REFS``
 (reference strategies, default ``none_opt,depleting,robust``), ``KERB_LAB_ROUTE_KNOWN=1`` (also the
 route lever's ceiling: the default policy told each trip's own route).
+
+Step level (``KERB_LAB_STEPS=PATH.parquet``): the execution inside a segment. The held-out trips'
+all-electric and all-petrol runs, step by step (replayed once in libsumo from the database's
+validate parameters and kept in PATH; a few minutes), drive the default policy's file as the
+replay executes it — head first, one step early, the guard — with each minimum electric speed
+of ``KERB_LAB_MIN_SPEEDS`` (m/s, default ``0,0.5,1,2,3,5``: petrol below it,
+:func:`pipeline.vehicle.electric_now`). Rows ``steps_v<speed>``, beside the step-level
+reference strategies (``steps_none_opt`` ...), scored on the same steps.
 """
 
 from __future__ import annotations
@@ -41,7 +49,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline.validate.offline import LabTrip, car_decider, drive, lab_trips, reference_decider, score
+from pipeline.validate.offline import (LabTrip, car_decider, drive, drive_steps, lab_trips, reference_decider, score,
+                                       step_frame, step_trips)
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_DB = HERE / "out" / "val_dublin_core_seed4_t160_validated.duckdb"
@@ -136,6 +145,71 @@ def run_lab(db: str | Path, variants: dict[str, dict], refs: list[str], budget_k
             "replayed": score(check, budget_kwh), "facts": facts, "rows": lab, "stored": stored}
 
 
+def capture_steps(db: str | Path, out: Path) -> pd.DataFrame:
+    """Replay the held-out trips of ``db``'s last validate run all electric and all petrol (the
+    same scenes as that run: seed, walkers) and keep their steps (:func:`step_frame`) in ``out``."""
+    from pipeline.db import connect
+    from pipeline.network import sumo_net_path
+    from pipeline.validate import data as vdata
+    from pipeline.validate import hindsight as hs
+    from pipeline.validate.replay import FractionIndex, replay_runs
+
+    con = connect(str(db), read_only=True)
+    p = json.loads(con.execute("SELECT params FROM runs WHERE stage = 'validate' AND status = 'ok' "
+                               "ORDER BY run_id DESC LIMIT 1").fetchone()[0])
+    v = vdata.pick_vehicle(con, p.get("vehicle"))
+    train, held = vdata.split_trips(con, v, int(p["trips"]))
+    todo, _ = vdata.held_out_trips(con, held)
+    pdata = vdata.plan_data(con, v, train)
+    ew = vdata.edge_weights(con, pdata.density)
+
+    def density_of(s: str, h: int) -> float:
+        return float(pdata.density[s][h]) if s in pdata.density else 0.0
+
+    with tempfile.TemporaryDirectory(prefix="kerb_lab_steps_") as tmp:
+        runs, _, _ = replay_runs(sumo_net_path(con), todo, [hs.EV_RUN, hs.PETROL_RUN], FractionIndex.from_db(con),
+                                 lambda name, *_: 1.0 if name == hs.EV_RUN else 0.0, budget_kwh=float(p["budget_kwh"]),
+                                 seed=int(p.get("seed", 0)), work_dir=Path(tmp), density_of=density_of,
+                                 walker_weight=lambda e, h: float(ew[e][h]) if e in ew else 0.0,
+                                 walker_scale=float(p.get("walker_scale", 1.0)), walker_cap=int(p.get("walker_cap", 150)))
+    frame = step_frame(runs, density_of)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    frame.to_parquet(out)
+    return frame
+
+
+def step_lab(db: str | Path, steps: Path, speeds: list[float], refs: list[str], budget_kwh: float = 0.22) -> pd.DataFrame:
+    """The step-level rows (see the module docstring) scored as :func:`run_lab`'s."""
+    from pipeline.db import connect
+    from pipeline.validate import data as vdata
+    from pipeline.validate.stage import SAFETY_NET
+    from pipeline.validate.strategies import ship
+
+    frame = pd.read_parquet(steps) if steps.exists() else capture_steps(db, steps)
+    st = step_trips(frame)
+    con = connect(str(db), read_only=True)
+    v = vdata.pick_vehicle(con, None)
+    p = json.loads(con.execute("SELECT params FROM runs WHERE stage = 'validate' AND status = 'ok' "
+                               "ORDER BY run_id DESC LIMIT 1").fetchone()[0])
+    train, _ = vdata.split_trips(con, v, int(p["trips"]))
+    k = vdata.plan_data(con, v, train)
+    rows = []
+    for name in refs:
+        rows += [{"trip_id": t.trip_id, "strategy": f"steps_{name}",
+                  **drive_steps(t, reference_decider(name, k), budget_kwh, guard=name in SAFETY_NET)} for t in st]
+    with tempfile.TemporaryDirectory(prefix="kerb_lab_") as tmp:
+        car, _ = ship(con, k, tmp)
+        for vmin in speeds:
+            rows += [{"trip_id": t.trip_id, "strategy": f"steps_v{vmin:g}", **drive_steps(t, car_decider(car), budget_kwh, vmin)}
+                     for t in st]
+    rows = pd.DataFrame(rows)
+    bound = con.execute("SELECT trip_id, strategy, energy_used_kwh, exposure_nox_density, overrun_kwh FROM validation "
+                        "WHERE vehicle_id = ? AND strategy = 'hindsight'", [v]).df()
+    rows = pd.concat([rows.replace({"strategy": {"steps_none_opt": "none_opt"}}),
+                      bound[bound["trip_id"].isin(set(rows["trip_id"]))].assign(guard_cut=False)], ignore_index=True)
+    return score(rows, budget_kwh)
+
+
 def agreement(lab_rows: pd.DataFrame, stored: pd.DataFrame, names: list[str]) -> pd.DataFrame:
     """Per strategy: how the lab's per-trip exposure and energy follow the replay's (the lab's
     ``default`` variant against the replay's ``shipped``: the same file when the database's
@@ -179,9 +253,19 @@ def main() -> None:
     print("lab vs replay, per trip:")
     print(agreement(res["rows"], res["stored"], [*refs, *(["default"] if "default" in names else [])]).to_string(index=False))
     print("exports:", json.dumps(res["facts"]))
+    steps = os.environ.get("KERB_LAB_STEPS")
+    if steps:
+        speeds = [float(x) for x in os.environ.get("KERB_LAB_MIN_SPEEDS", "0,0.5,1,2,3,5").split(",") if x]
+        t1 = time.perf_counter()
+        tab = step_lab(db, Path(steps), speeds, refs)
+        print(f"step level ({steps}, {time.perf_counter() - t1:.1f} s): the replay's execution of each x, "
+              "petrol below the minimum electric speed:")
+        print(tab.to_string(index=False))
+        res["steps"] = tab
     out = HERE / "out" / f"bench_policy_lab_{Path(db).stem}.json"
     out.write_text(json.dumps({"db": res["db"], "trips": res["trips"], "lab": res["lab"].to_dict("records"),
-                               "replayed": res["replayed"].to_dict("records"), "facts": res["facts"]}, indent=1))
+                               "replayed": res["replayed"].to_dict("records"), "facts": res["facts"],
+                               "steps": res["steps"].to_dict("records") if "steps" in res else None}, indent=1))
 
 
 if __name__ == "__main__":

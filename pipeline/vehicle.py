@@ -14,7 +14,7 @@ little-endian arrays. The header's and the index's ``kind`` says which payload f
 
 ``trie_policy`` (the adaptive budget-safe policy, :mod:`pipeline.plan.policy`; the default)
     index ``{"kind": "trie_policy", "layout": 3, "hours": H, "segments": S, "nodes": N,
-    "fallback": M, "quantum_kwh": q, "blocks": [[name, bytes], ...]}``; then the blocks
+    "fallback": M, "quantum_kwh": q, "ev_min_speed_ms": v, "blocks": [[name, bytes], ...]}``; then the blocks
     :mod:`pipeline.payload` reads: one segment-id table (S ids, which every block and the
     ``geometry`` section refer to by index, :attr:`VehicleSchedule.segments`), the trie nodes
     (segment index, n - parent, c_n float32, route count), their thresholds a_n (N x H codes
@@ -27,7 +27,9 @@ little-endian arrays. The header's and the index's ``kind`` says which payload f
     passes the segment the segment's Markov fallback threshold answers while the trip keeps its
     node (the next stored segment continues from it). Then
     ``x = 1 if c <= 0 else clamp((E - a)/c, 0, 1)``, which never plans more than the energy left
-    (``x·c <= E - a`` and ``a >= 0``).
+    (``x·c <= E - a`` and ``a >= 0``). Executing x: the first x·L metres of the segment are
+    electric, except while the car is slower than ``ev_min_speed_ms`` (standing at a light, in a
+    queue): then it is petrol (:func:`electric_now`; an older file without the field: 0, none).
 
 Either kind may be followed by named sections (index ``"sections": [[name, bytes], ...]``,
 in that order after the arrays): ``geometry`` is the car runtime's map (:mod:`pipeline.car.geometry`).
@@ -54,6 +56,17 @@ NEVER = 65535
 ANCHOR_DEPTH = 64
 #: Payload kinds this loader reads.
 KINDS = ("closed_form", "trie_policy")
+#: Speed under which an electric stretch is driven petrol (m/s), the export's default. Standing or
+#: creeping, the electric drive draws the auxiliaries' ~0.9 Wh/s and avoids next to no NOx (the
+#: engine of the HBEFA4 plug-in hybrid emits none at standstill and ~0.005 mg/s at 1 m/s): the
+#: energy is worth more where the car moves (``python -m bench policy_lab``, issue #13).
+EV_MIN_SPEED_MS = 1.0
+
+
+def electric_now(planned_ev: bool, speed_ms: float | None, min_speed_ms: float) -> bool:
+    """The car's mode for the coming step: electric where the plan's x makes this stretch
+    electric and the car (at its last known speed) is not standing or creeping."""
+    return planned_ev and (speed_ms is None or speed_ms >= min_speed_ms)
 
 
 class Decision(NamedTuple):
@@ -102,6 +115,12 @@ def _arr(code: str, buf: memoryview, n: int, off: int) -> tuple[array, int]:
     return a, off + size
 
 
+def _speed(v, path) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v < 100.0:
+        raise ScheduleFileError(f"{path}: malformed payload index (ev_min_speed_ms {v!r})")
+    return float(v)
+
+
 def _check_index(index, header: dict, path) -> tuple[list, int, str]:
     """The payload index's origins, hours and kind, checked against the header."""
     if not isinstance(index, dict):
@@ -144,6 +163,7 @@ class VehicleSchedule:
         self._t = table
         self.sections: dict[str, bytes] = {}   # name -> bytes of the payload's extra sections
         self.segments: list[str] | None = None  # trie_policy: the shared segment table (geometry.decode)
+        self.ev_min_speed_ms = float(table.get("ev_min_speed_ms", 0.0)) if kind == "trie_policy" else 0.0
 
     @classmethod
     def load(cls, path, public_key=None, state: dict | None = None, vehicle_id: str | None = None,
@@ -216,7 +236,8 @@ class VehicleSchedule:
         fallback = {segs[blk["fb_seg"][j]]: j for j in range(M)}
         return {"child": child, "parent": parent, "name": names, "at": at, "cost": blk["node_cost"],
                 "a": blk["node_a"], "fb": fallback, "fb_cost": blk["fb_cost"], "fb_a": blk["fb_a"],
-                "q": float(index["quantum_kwh"]), "H": H, "segments": segs}, off
+                "q": float(index["quantum_kwh"]), "H": H, "segments": segs,
+                "ev_min_speed_ms": _speed(index.get("ev_min_speed_ms", 0.0), path)}, off
 
     def __contains__(self, segment: str) -> bool:
         if self.kind == "closed_form":

@@ -50,3 +50,33 @@ def test_score_reports_validate_columns():
     s = score(rows, 0.2).set_index("strategy")
     assert s.loc["p", "red_vs_none_opt"] == pytest.approx(0.4) and s.loc["p", "share_hindsight"] == pytest.approx(0.5)
     assert s.loc["p", "over_1wh"] == 1 and s.loc["none_opt", "over_1wh"] == 0
+
+
+def step_trip() -> "StepTrip":
+    import numpy as np
+
+    from pipeline.validate.offline import StepTrip
+
+    # a: 10 m with a stop in the middle (steps 1-2 standing); b: 10 m at 5 m/s
+    speed = np.array([5.0, 0.0, 0.0, 5.0, 5.0, 5.0])
+    return StepTrip("t", 8, ["a", "a", "a", "a", "b", "b"], speed, speed.copy(),
+                    cost=np.array([0.01, 0.009, 0.009, 0.01, 0.01, 0.01]), base=np.zeros(6),
+                    gain=np.array([1.0, 0.0, 0.0, 2.0, 4.0, 4.0]), expo_p=11.0)
+
+
+def test_steps_head_first_speed_rule_and_guard():
+    from pipeline.validate.offline import drive_steps
+
+    seen = []
+    # a whole, b's first half (5 m): a's last step ends at b, already electric
+    out = drive_steps(step_trip(), fixed([1.0, 0.5], seen), budget_kwh=1.0)
+    assert out["energy_used_kwh"] == pytest.approx(0.048) and out["exposure_nox_density"] == pytest.approx(4.0)
+    assert [p for _, p, _, _ in seen] == [["a"], ["a", "b"]]
+    assert seen[1][2] == pytest.approx(1.0 - 0.038)  # b decided one step early, at a's last step
+    # petrol while the last step's speed is under 1 m/s: the second standing step and the start
+    out = drive_steps(step_trip(), fixed([1.0, 0.5], []), budget_kwh=1.0, min_speed_ms=1.0)
+    assert out["energy_used_kwh"] == pytest.approx(0.029) and out["exposure_nox_density"] == pytest.approx(6.0)
+    # the replay's guard: petrol from the step where energy used + the largest step reaches the budget
+    out = drive_steps(step_trip(), fixed([1.0, 0.5], []), budget_kwh=0.025, min_speed_ms=1.0)
+    assert out["guard_cut"] and out["energy_used_kwh"] == pytest.approx(0.019)
+    assert out["exposure_nox_density"] == pytest.approx(10.0) and out["overrun_kwh"] == 0.0

@@ -97,6 +97,20 @@ def test_fraction_index_splits_a_segment_over_two_edges():
     assert idx.locate("e1", 5) == "A" and base_segment("A" + TAIL) == "A"
 
 
+def test_fraction_index_drives_heads_petrol_below_the_minimum_speed():
+    idx = FractionIndex([("A", "e1", 0, 100, 0, 100)])
+    idx.reset(min_speed_ms=1.0)
+    idx.fraction["A"] = 0.5
+    assert idx.on_edge("e1") == [("A", 0.0, 50.0), ("A" + TAIL, 50.0, 100.0)]  # no speed yet: as planned
+    idx.speed_ms = 0.3  # standing: the head is presented as petrol, so the controller switches
+    assert idx.on_edge("e1") == [("A" + TAIL, 0.0, 100.0)]
+    idx.speed_ms = 1.0
+    assert idx.locate("e1", 10) == "A"
+    idx.reset()  # a run without the rule
+    idx.fraction["A"], idx.speed_ms = 0.5, 0.0
+    assert idx.locate("e1", 10) == "A"
+
+
 def test_segment_table_folds_pieces_and_books_exposure():
     from pipeline.validate.metrics import run_summary, segment_table
 

@@ -46,6 +46,8 @@ class Policy:
 
     def __post_init__(self):
         self._trip_aware = callable(getattr(self.schedule, "decide", None))
+        #: the export's execution rule: petrol below this speed on an electric stretch (m/s)
+        self.ev_min_speed_ms = float(getattr(self.schedule, "ev_min_speed_ms", 0.0) or 0.0)
         self._covers: dict[str, bool] = {}
         self._trip = None  # the schedule's Trip cursor, kept in step with the runtime's prefix
 

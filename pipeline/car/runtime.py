@@ -17,7 +17,9 @@ GPS has gone stale) — and keeps the trip state:
   to electric then too (:class:`pipeline.sumo.phev.ModeController`'s rule: EV when anything
   reachable within the next step is driven electric). A look-ahead answer holds for the entry
   from the segment it was asked on; entered by another way, the segment is asked again.
-  :mod:`pipeline.car.agreement` checks all of this against the replay's own decisions.
+  :mod:`pipeline.car.agreement` checks all of this against the replay's own decisions. Below
+  the export's ``ev_min_speed_ms`` (standing, creeping) an electric stretch is driven petrol
+  (reason ``standing``, :func:`pipeline.vehicle.electric_now`), as the replay does.
 
 Safety. ``hybrid`` (the factory behaviour) whenever the runtime cannot vouch for ``ev``: no
 usable export, no energy reading or a stale one, a stale or implausible fix, a place off the
@@ -36,6 +38,7 @@ from dataclasses import dataclass
 from pipeline.car.matcher import MatchStep, OnlineMatcher
 from pipeline.car.policy import Policy
 from pipeline.car.streams import Fix
+from pipeline.vehicle import electric_now
 
 #: Car's strongest acceleration for the look-ahead (m/s², as ModeController).
 MAX_ACCEL = 3.0
@@ -194,7 +197,10 @@ class CarRuntime:
                 nid = geo.ids[nxt]
                 if self.policy.covers(nid) and self._peek(t, nid, seg, left, hour) > 0.0:
                     ahead = True
-        if step.along_m < x * L:
+        planned = step.along_m < x * L
+        if (planned or ahead) and not electric_now(True, fix.speed_ms, self.policy.ev_min_speed_ms):
+            return self._out(t, seg, x, "hybrid", "standing")  # the export's rule: petrol while standing
+        if planned:
             return self._out(t, seg, x, "ev", "plan")
         if ahead:
             return self._out(t, seg, x, "ev", "lookahead")

@@ -40,6 +40,7 @@ from pipeline.network import stored_fingerprint
 from pipeline.packing import encode_ids, encode_profiles, put_int, put_uint, table_order
 from pipeline.payload import BLOCKS, LAYOUT  # the blocks' reader, and its layout (3)
 from pipeline.plan.policy import build_policy
+from pipeline.vehicle import EV_MIN_SPEED_MS
 
 #: The trip's EV budget written into the header when the caller states none (kWh): ``kerb
 #: validate``'s default, the paper's 5 % of a 4.4 kWh pack. The car's runtime reads it.
@@ -121,12 +122,13 @@ def _node_costs(policy) -> np.ndarray:
     return cost[sorted(first.values())]
 
 
-def policy_payload(policy, geometry=None) -> tuple[bytes, str, int, dict[str, int]]:
+def policy_payload(policy, geometry=None, ev_min_speed_ms: float = EV_MIN_SPEED_MS) -> tuple[bytes, str, int, dict[str, int]]:
     """The uncompressed ``trie_policy`` payload of a :class:`pipeline.plan.policy.Policy`, its kind,
     the number of segments in its table and each block's / section's uncompressed bytes.
 
     ``geometry`` is :func:`pipeline.car.geometry.collect`'s ``(ids, lines, successors)``: its
     segments join the one table every block refers to by index, and the section stores indices.
+    ``ev_min_speed_ms``: the car drives petrol below this speed (:func:`pipeline.vehicle.electric_now`).
     """
     trie = policy.trie
     table = table_order(set(policy_segments(policy)) | set(geometry[0] if geometry else ()))
@@ -143,7 +145,8 @@ def policy_payload(policy, geometry=None) -> tuple[bytes, str, int, dict[str, in
         "fb_seg": _uints(pos[s] for s in policy.fb_segments), "fb_cost": policy.fb_cost.astype("<f4").tobytes(),
         "fb_a": encode_profiles(policy.fb_code, HOURS)}
     index = {"kind": "trie_policy", "layout": LAYOUT, "hours": HOURS, "segments": len(table), "nodes": n,
-             "fallback": m, "quantum_kwh": policy.quantum_kwh, "node_cost": _cost_mode(policy), "blocks": [[k, len(blocks[k])] for k in BLOCKS]}
+             "fallback": m, "quantum_kwh": policy.quantum_kwh, "node_cost": _cost_mode(policy),
+             "ev_min_speed_ms": float(ev_min_speed_ms), "blocks": [[k, len(blocks[k])] for k in BLOCKS]}
     sections = None
     if geometry:
         sections = {"geometry": encode_lines(*geometry, table=pos)}
@@ -157,7 +160,8 @@ def policy_segments(policy) -> list[str]:
 
 
 def export_knowledge(con, knowledge, out: str | os.PathLike, key=None, valid_days: float = 30.0,
-                     version: int = 1, protect=(), budget_kwh: float = DEFAULT_BUDGET_KWH, **policy_options) -> dict:
+                     version: int = 1, protect=(), budget_kwh: float = DEFAULT_BUDGET_KWH,
+                     ev_min_speed_ms: float = EV_MIN_SPEED_MS, **policy_options) -> dict:
     """Plan the adaptive policy from ``knowledge`` and write it to ``out`` (``trie_policy``).
 
     Parameters
@@ -175,6 +179,8 @@ def export_knowledge(con, knowledge, out: str | os.PathLike, key=None, valid_day
         Paths the write must never replace (the database).
     budget_kwh : float
         The trip's EV budget, a header field the car's runtime uses.
+    ev_min_speed_ms : float
+        Execution: below this speed the car drives petrol even on an electric stretch (0: never).
     **policy_options
         Passed to :func:`pipeline.plan.policy.build_policy` (weight, cost, reserve_scale...).
 
@@ -187,12 +193,13 @@ def export_knowledge(con, knowledge, out: str | os.PathLike, key=None, valid_day
     geometry = None
     if table_exists(con, "segments"):
         geometry = collect(con, policy_segments(pol))
-    body, kind, n_seg, sizes = policy_payload(pol, geometry)
+    body, kind, n_seg, sizes = policy_payload(pol, geometry, ev_min_speed_ms)
     fields = {"vehicle_id": knowledge.vehicle, "network_fingerprint": stored_fingerprint(con), "problem": POLICY,
               "energy": pol.params["cost"], "n_origins": n_seg, "kind": kind, "version": version,
               "x_formula": "x = 1 if c <= 0 else clamp((E - a) / c, 0, 1)",
               "n_nodes": len(pol.trie.seg), "n_fallback": len(pol.fb_segments), "policy": pol.params,
-              "quantum_kwh": pol.quantum_kwh, "budget_kwh": check_budget(budget_kwh)}
+              "quantum_kwh": pol.quantum_kwh, "budget_kwh": check_budget(budget_kwh),
+              "execution": {"head_first": True, "ev_min_speed_ms": float(ev_min_speed_ms)}}
     data = carfile.build(fields, body, key, valid_days)
     header = json.loads(data[len(carfile.MAGIC):data.index(b"\n", len(carfile.MAGIC))])
     carfile.write(out, data, protect)
@@ -200,7 +207,7 @@ def export_knowledge(con, knowledge, out: str | os.PathLike, key=None, valid_day
             "segments": n_seg, "nodes": len(pol.trie.seg), "fallback_segments": len(pol.fb_segments),
             "quantum_kwh": pol.quantum_kwh, "policy": pol.params, "payload_bytes": header["payload_bytes"],
             "network_fingerprint": header["network_fingerprint"], "payload_sha256": header["payload_sha256"],
-            "version": version, "key_id": header["key_id"], "signed": header["key_id"] is not None,
+            "ev_min_speed_ms": float(ev_min_speed_ms), "version": version, "key_id": header["key_id"], "signed": header["key_id"] is not None,
             "expires_at": header["expires_at"], "payload_uncompressed_bytes": len(body), "budget_kwh": budget_kwh,
             "geometry_bytes": sizes.get("geometry", 0), "geometry_segments": len(geometry[0]) if geometry else 0,
             "block_bytes": sizes}

@@ -20,11 +20,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import pandas as pd
 
 from pipeline.validate import hindsight as hs
 from pipeline.validate.metrics import hindsight_share, reductions
+from pipeline.validate.replay import base_segment
 from pipeline.validate.strategies import Context, decide_fraction
+from pipeline.vehicle import electric_now
 
 #: The replay's rule: a share under half a metre is not worth a mode switch.
 MIN_EV_M = 0.5
@@ -129,3 +132,109 @@ def score(rows: pd.DataFrame, budget_kwh: float) -> pd.DataFrame:
                     "share_hindsight": round(float(share.loc[name, "median"]), 3) if name in share.index else None,
                     "exposure_sum": round(float(g["exposure_nox_density"].sum()), 0)})
     return pd.DataFrame(out)
+
+
+# -- step level: the execution inside a segment ------------------------------------------------
+# The replay drives every run of a trip on one trajectory, and SUMO's energy and exhaust of a step
+# depend only on the step's speed, acceleration and class. So a trip's all-electric and
+# all-petrol runs, kept step by step (:func:`step_frame`), give any per-step execution of a
+# policy exactly — head first, one step early, the guard, and a speed rule — without SUMO.
+
+#: Columns of :func:`step_frame` (one row per step of a run).
+STEP_COLUMNS = ["trip_id", "strategy", "hour", "t", "seg", "speed_ms", "accel_ms2", "elec_kwh", "nox_mg", "density"]
+
+
+def step_frame(runs, density_of) -> pd.DataFrame:
+    """The steps of a trip's finished all-electric / all-petrol runs (:data:`STEP_COLUMNS`)."""
+    out = []
+    for r in runs:
+        if r.error or r.steps is None or r.steps.empty or r.strategy not in (hs.EV_RUN, hs.PETROL_RUN):
+            continue
+        st = r.steps
+        seg = [base_segment(x) for x in st["segment_id"]]
+        out.append(pd.DataFrame({"trip_id": r.trip_id, "strategy": r.strategy, "hour": r.hour, "t": st["t"].to_numpy(float),
+                                 "seg": seg, "speed_ms": st["speed_ms"].to_numpy(float),
+                                 "accel_ms2": st["accel_ms2"].to_numpy(float),
+                                 "elec_kwh": st["elec_wh"].to_numpy(float) / 1000.0, "nox_mg": st["nox_mg"].to_numpy(float),
+                                 "density": [density_of(s, r.hour) if s else 0.0 for s in seg]}))
+    return pd.concat(out, ignore_index=True) if out else pd.DataFrame(columns=STEP_COLUMNS)
+
+
+@dataclass
+class StepTrip:
+    """One held-out trip step by step: the all-electric run's steps beside the all-petrol run's."""
+
+    trip_id: str
+    hour: int
+    seg: list            # segment of each step (None: a junction's inside or no segment)
+    speed: np.ndarray    # m/s at the end of each step (the class of step i is set after step i-1)
+    dist: np.ndarray     # metres driven in each step
+    cost: np.ndarray     # kWh electric minus petrol, per step
+    base: np.ndarray     # kWh of the step in petrol
+    gain: np.ndarray     # exposure (NOx × d_s) petrol minus electric, per step
+    expo_p: float        # the trip's exposure all petrol
+
+
+def step_trips(frame: pd.DataFrame, dt: float = 1.0) -> list[StepTrip]:
+    """:class:`StepTrip` per trip of :func:`step_frame` whose two runs have the same steps."""
+    out = []
+    for tid, g in frame.groupby("trip_id", sort=True):
+        e, p = g[g["strategy"] == hs.EV_RUN], g[g["strategy"] == hs.PETROL_RUN]
+        if not len(e) or len(e) != len(p) or list(e["seg"]) != list(p["seg"]):
+            continue  # not one trajectory (a teleport): left out, as the bound does
+        we = e["nox_mg"].to_numpy(float) * e["density"].to_numpy(float)
+        wp = p["nox_mg"].to_numpy(float) * p["density"].to_numpy(float)
+        ee, ep = e["elec_kwh"].to_numpy(float), p["elec_kwh"].to_numpy(float)
+        out.append(StepTrip(tid, int(e["hour"].iloc[0]), list(e["seg"]), e["speed_ms"].to_numpy(float),
+                            e["speed_ms"].to_numpy(float) * dt, ee - ep, ep, wp - we, float(np.sum(wp))))
+    return out
+
+
+def drive_steps(trip: StepTrip, new_trip, budget_kwh: float, min_speed_ms: float = 0.0, guard: bool = True) -> dict:
+    """Drive ``trip`` step by step as the replay executes a per-segment x: the first x·L metres of
+    each traversal electric (L: the metres driven in it), a step electric when it starts inside
+    the head or ends in the next traversal's head (the controller's one-step look-ahead; that
+    traversal is decided then, with the energy left then), petrol while the speed at the last
+    step is under ``min_speed_ms`` (:func:`pipeline.vehicle.electric_now`), and the replay's
+    guard (petrol for the rest once the energy used plus the largest step so far reaches the
+    budget). ``new_trip`` as for :func:`drive`."""
+    seg, n = trip.seg, len(trip.seg)
+    starts = [i for i in range(n) if seg[i] is not None and (i == 0 or seg[i] != seg[i - 1])]
+    span = {a: b for a, b in zip(starts, [*starts[1:], n])}
+    length = {a: float(sum(trip.dist[a:b][[s == seg[a] for s in seg[a:b]]])) for a, b in span.items()}
+    decide = new_trip()
+    prefix: list[str] = []
+    x_of: dict[int, float] = {}
+    used = expo = big = 0.0
+    spent = cut = False
+
+    def ask(a: int) -> float:
+        if a not in x_of:
+            if not prefix or prefix[-1] != seg[a]:
+                prefix.append(seg[a])
+            left = budget_kwh - used
+            x = min(max(float(decide(seg[a], prefix, left, trip.hour)), 0.0), 1.0) if left > 0 else 0.0
+            x_of[a] = 0.0 if x * length[a] < MIN_EV_M else x
+        return x_of[a]
+
+    cur, into = None, 0.0
+    nxt_of = dict(zip(starts, [*starts[1:], None]))
+    for i in range(n):
+        if i in span:
+            cur, into = i, 0.0
+        ev = False
+        if cur is not None and seg[i] == seg[cur]:
+            ev = into < ask(cur) * length[cur] - 1e-9
+            nxt = nxt_of[cur]
+            if not ev and nxt == i + 1 and into + trip.dist[i] >= length[cur] - 1e-9:
+                ev = ask(nxt) > 0  # the step ends in the next traversal's head: switched one step early
+        if guard and not spent and used + big >= budget_kwh:  # as the replay: checked before every step
+            spent = cut = True
+        ev = ev and not spent and electric_now(True, trip.speed[i - 1] if i else None, min_speed_ms)
+        step_e = trip.base[i] + (trip.cost[i] if ev else 0.0)
+        big = max(big, step_e)
+        used += step_e
+        expo += (trip.gain[i] if ev else 0.0)
+        into += trip.dist[i]
+    return {"energy_used_kwh": used, "exposure_nox_density": trip.expo_p - expo,
+            "overrun_kwh": max(0.0, used - budget_kwh), "guard_cut": cut}

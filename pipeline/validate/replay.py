@@ -12,7 +12,10 @@ segment to it as two pieces: the *head* (the first x·L metres, electric) and th
 segment until the controller asks for its mode (one step before entry), at which moment the
 strategy re-plans and the split point is set. The tail (``<segment>#petrol``) is always petrol.
 Driving the electric part first means the decision made at entry is acted on at once, with
-the energy left known exactly.
+the energy left known exactly. A run given a minimum electric speed (the shipped file's
+``ev_min_speed_ms``, :func:`pipeline.vehicle.electric_now`) drives its heads petrol while the
+car, at its speed of the last step, stands or creeps: the controller is asked about the step to
+come after every step, and the head is then presented as the tail.
 
 Pedestrians. Before each trip, walkers are added next to the route (origins within
 ``WALKER_RADIUS_M`` of it, drawn in proportion to ``pedestrian_density`` of the trip's hour on
@@ -56,6 +59,7 @@ from pipeline.simulate.drive import Battery, drive_trip
 from pipeline.sumo import Simulation, SumoOptions, add_phev_type
 from pipeline.sumo.phev import PHEV_EV_CLASS, PHEV_ICE_CLASS
 from pipeline.validate.walkers import Walkers, route_xy, walkers_for_route
+from pipeline.vehicle import electric_now
 
 #: Suffix of a segment's petrol tail piece.
 TAIL = "#petrol"
@@ -95,6 +99,9 @@ class FractionIndex:
         self.fraction: dict[str, float] = {}
         #: When set and true, every piece is petrol (the budget guard: the energy is spent).
         self.exhausted: Callable[[], bool] | None = None
+        #: The car's speed at the last step and the run's minimum electric speed (0: no rule).
+        self.speed_ms: float | None = None
+        self.min_speed_ms = 0.0
 
     @classmethod
     def from_db(cls, con) -> "FractionIndex":
@@ -104,10 +111,11 @@ class FractionIndex:
         lengths = dict(con.execute("SELECT segment_id, length_m FROM segments").fetchall())
         return cls(rows, lengths)
 
-    def reset(self) -> None:
-        """Forget the fractions and the guard (a new run)."""
+    def reset(self, min_speed_ms: float = 0.0) -> None:
+        """Forget the fractions, the guard and the speed (a new run, with its minimum electric speed)."""
         self.fraction.clear()
         self.exhausted = None
+        self.speed_ms, self.min_speed_ms = None, float(min_speed_ms)
 
     def edges(self) -> list[str]:
         return list(self._ranges)
@@ -116,6 +124,8 @@ class FractionIndex:
         """Pieces on an edge, sorted by start (head before tail where they start together)."""
         out = []
         spent = self.exhausted is not None and self.exhausted()
+        # standing or creeping: the electric heads are driven petrol for the coming step
+        spent = spent or not electric_now(True, self.speed_ms, self.min_speed_ms)
         for e0, e1, seg, s0, s1 in self._ranges.get(edge, []):
             if spent:  # new piece ids, so the controller asks again (and hears "petrol")
                 out.append((seg + TAIL, e0, e1))
@@ -187,6 +197,7 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
                 progress: Callable | None = None,
                 on_run: Callable[[Run], None] | None = None,
                 schedule: Callable[[str, HeldOutTrip], Collection[float] | None] | None = None,
+                min_speed: dict[str, float] | None = None,
                 ) -> tuple[list[Run], pd.DataFrame, dict]:
     """Drive every (trip, strategy) in one libsumo simulation, every run of a trip from the
     same saved state (see the module docstring).
@@ -210,6 +221,9 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
         ``(strategy, trip) -> steps or None``: a run given steps (run clock ``t`` of the
         steps to drive electric) is driven step by step instead of by segment fractions (the
         hindsight bound's replay: every run of a trip drives the same trajectory).
+    min_speed : dict, optional
+        Strategy -> minimum electric speed (m/s): that strategy's heads are petrol while the car
+        is slower (the shipped file's rule, :func:`pipeline.vehicle.electric_now`).
 
     Returns
     -------
@@ -260,7 +274,7 @@ def replay_runs(net: Path, trips: Sequence[HeldOutTrip], strategies: Sequence[st
                 guarded = guard if isinstance(guard, bool) else name in guard
                 steps = schedule(name, trip) if schedule is not None else None
                 runs.append(_one_run(sim, t, trip, name, index, decide, budget_kwh, capacity_kwh, vtype, n_w, guarded,
-                                     steps))
+                                     steps, (min_speed or {}).get(name, 0.0)))
                 if on_run is not None:
                     on_run(runs[-1])
                 if progress is not None:
@@ -324,8 +338,8 @@ def trip_rng(seed: int, trip_id: str) -> np.random.Generator:
 
 def _one_run(sim, t, trip: HeldOutTrip, name: str, index: FractionIndex, decide, budget_kwh: float,
              capacity_kwh: float, vtype: str, n_walkers: int, guard: bool = False,
-             electric_steps: Collection[float] | None = None) -> Run:
-    index.reset()
+             electric_steps: Collection[float] | None = None, min_speed_ms: float = 0.0) -> Run:
+    index.reset(min_speed_ms)
     s0 = sim.time
 
     def clock() -> float:  # the run's own clock: every run of every trip departs at SETTLE_STEPS s
@@ -376,6 +390,7 @@ def _one_run(sim, t, trip: HeldOutTrip, name: str, index: FractionIndex, decide,
         t.vehicle.setEmissionClass(planned.trip_id, PHEV_EV_CLASS if ev else PHEV_ICE_CLASS)
 
     def count(r) -> None:  # walkers on the car's edge now (a junction's inside has no pavement)
+        index.speed_ms = r.speed_ms  # the controller sets the coming step's class right after this
         met.append(0 if r.edge.startswith(":") or not r.edge else len(t.edge.getLastStepPersonIDs(r.edge)))
         if electric_steps is not None:
             next_class()

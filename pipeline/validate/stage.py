@@ -245,7 +245,8 @@ def validate(con, vehicle: str | None = None, trips: int = 50, report_dir: str |
                 walker_cap=walker_cap, guard=guarded_strategies(names, guard, robust_net),
                 progress=lambda: next(bar, None), on_run=_each(hind.on_run if hind is not None else None,
                                                                   recorder.on_run if recorder is not None else None),
-                schedule=hind.schedule if hind is not None else None)
+                schedule=hind.schedule if hind is not None else None,
+                min_speed={"shipped": car["file"].ev_min_speed_ms} if "file" in car else None)
         wall = time.perf_counter() - w0
         segs = [segment_table(r, density_of, persons) for r in runs]
         if bound:
