@@ -115,8 +115,13 @@ def _arr(code: str, buf: memoryview, n: int, off: int) -> tuple[array, int]:
     return a, off + size
 
 
+def valid_min_speed(v) -> bool:
+    """Whether ``v`` may be a file's ``ev_min_speed_ms`` (a number of m/s in [0, 100))."""
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and 0.0 <= v < 100.0
+
+
 def _speed(v, path) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v < 100.0:
+    if not valid_min_speed(v):
         raise ScheduleFileError(f"{path}: malformed payload index (ev_min_speed_ms {v!r})")
     return float(v)
 

@@ -453,3 +453,18 @@ def test_trip_budget_comes_from_the_export_header(world, tmp_path):
     bad = run_kerb("export", "--vehicle", "car1", "--out", str(tmp_path / "c.kerb"), "--problem", "expected",
                    "--budget-kwh", "-1", db=world["db"])
     assert bad.returncode != 0 and "--budget-kwh" in bad.stderr.splitlines()[-1] and not (tmp_path / "c.kerb").exists()
+
+
+def test_standing_on_an_electric_stretch_is_petrol(world):
+    """The export's execution rule: below ``ev_min_speed_ms`` the car is never electric."""
+    from pipeline.vehicle import EV_MIN_SPEED_MS
+
+    out, s = _run(world)
+    assert s.runtime.policy.ev_min_speed_ms == EV_MIN_SPEED_MS > 0
+    on_fix = [r for r in out if r["reason"] != "stale_gps"]
+    speed = [float(r["speed_kmh"]) / 3.6 for r in _rows(world)]
+    assert len(on_fix) == len(speed)
+    ev = [v for r, v in zip(on_fix, speed) if r["mode"] == "ev"]
+    standing = [v for r, v in zip(on_fix, speed) if r["reason"] == "standing"]
+    assert ev and min(ev) >= EV_MIN_SPEED_MS
+    assert standing and max(standing) < EV_MIN_SPEED_MS

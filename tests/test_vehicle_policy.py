@@ -143,6 +143,27 @@ def test_off_the_stored_routes_reanchor_then_the_markov_fallback(shipped):
     assert car.decision("zz", 0.1, 9, ["s1", "zz"]) == (0.0, "unknown", None, None)
 
 
+def test_the_file_carries_the_execution_rule(shipped, tmp_path):
+    from pipeline.db import connect
+    from pipeline.errors import KerbError
+    from pipeline.plan.vehicle_file import export_knowledge
+    from pipeline.vehicle import EV_MIN_SPEED_MS, VehicleSchedule, electric_now
+
+    db, info, _, know, _ = shipped
+    car = VehicleSchedule.load(info["path"])
+    assert car.ev_min_speed_ms == EV_MIN_SPEED_MS > 0 and car.header["execution"]["ev_min_speed_ms"] == EV_MIN_SPEED_MS
+    assert electric_now(True, 5.0, car.ev_min_speed_ms) and not electric_now(True, 0.0, car.ev_min_speed_ms)
+    assert electric_now(True, None, car.ev_min_speed_ms) and not electric_now(False, 5.0, car.ev_min_speed_ms)
+    con = connect(db, read_only=True)
+    try:
+        export_knowledge(con, know, tmp_path / "none.kerb", ev_min_speed_ms=0.0)
+        assert VehicleSchedule.load(tmp_path / "none.kerb").ev_min_speed_ms == 0.0  # no rule: electric at any speed
+        with pytest.raises(KerbError, match="ev_min_speed_ms"):
+            export_knowledge(con, know, tmp_path / "bad.kerb", ev_min_speed_ms=-1.0)
+    finally:
+        con.close()
+
+
 def test_old_x_api_is_the_prefix_of_one(shipped):
     from pipeline.vehicle import ScheduleFileError, VehicleSchedule
 

@@ -40,7 +40,7 @@ from pipeline.network import stored_fingerprint
 from pipeline.packing import encode_ids, encode_profiles, put_int, put_uint, table_order
 from pipeline.payload import BLOCKS, LAYOUT  # the blocks' reader, and its layout (3)
 from pipeline.plan.policy import build_policy
-from pipeline.vehicle import EV_MIN_SPEED_MS
+from pipeline.vehicle import EV_MIN_SPEED_MS, valid_min_speed
 
 #: The trip's EV budget written into the header when the caller states none (kWh): ``kerb
 #: validate``'s default, the paper's 5 % of a 4.4 kWh pack. The car's runtime reads it.
@@ -189,6 +189,8 @@ def export_knowledge(con, knowledge, out: str | os.PathLike, key=None, valid_day
     dict
         Path, bytes, trie nodes, fallback segments, threshold quantum, the policy's parameters.
     """
+    if not valid_min_speed(ev_min_speed_ms):
+        raise KerbError(f"ev_min_speed_ms must be a speed in [0, 100) m/s, got {ev_min_speed_ms!r}")
     pol = build_policy(knowledge, **policy_options)
     geometry = None
     if table_exists(con, "segments"):
