@@ -35,7 +35,8 @@ all-electric and all-petrol runs, step by step (replayed once in libsumo from th
 validate parameters and kept in PATH; a few minutes), drive the default policy's file as the
 replay executes it — head first, one step early, the guard — with each minimum electric speed
 of ``KERB_LAB_MIN_SPEEDS`` (m/s, default ``0,0.5,1,2,3,5``: petrol below it,
-:func:`pipeline.vehicle.electric_now`). Rows ``steps_v<speed>``, beside the step-level
+:func:`pipeline.vehicle.electric_now`), for each variant of ``KERB_LAB_STEP_VARIANTS`` (names of
+:data:`VARIANTS`, default ``default``). Rows ``steps_[variant_]v<speed>``, beside the step-level
 reference strategies (``steps_none_opt`` ...), scored on the same steps.
 """
 
@@ -178,8 +179,10 @@ def capture_steps(db: str | Path, out: Path) -> pd.DataFrame:
     return frame
 
 
-def step_lab(db: str | Path, steps: Path, speeds: list[float], refs: list[str], budget_kwh: float = 0.22) -> pd.DataFrame:
-    """The step-level rows (see the module docstring) scored as :func:`run_lab`'s."""
+def step_lab(db: str | Path, steps: Path, speeds: list[float], refs: list[str], budget_kwh: float = 0.22,
+             variants: dict[str, dict] | None = None) -> pd.DataFrame:
+    """The step-level rows (see the module docstring) scored as :func:`run_lab`'s: each policy
+    variant (default: the defaults) with each minimum electric speed."""
     from pipeline.db import connect
     from pipeline.validate import data as vdata
     from pipeline.validate.stage import SAFETY_NET
@@ -198,10 +201,12 @@ def step_lab(db: str | Path, steps: Path, speeds: list[float], refs: list[str], 
         rows += [{"trip_id": t.trip_id, "strategy": f"steps_{name}",
                   **drive_steps(t, reference_decider(name, k), budget_kwh, guard=name in SAFETY_NET)} for t in st]
     with tempfile.TemporaryDirectory(prefix="kerb_lab_") as tmp:
-        car, _ = ship(con, k, tmp)
-        for vmin in speeds:
-            rows += [{"trip_id": t.trip_id, "strategy": f"steps_v{vmin:g}", **drive_steps(t, car_decider(car), budget_kwh, vmin)}
-                     for t in st]
+        for name, opts in (variants or {"default": {}}).items():
+            car, _ = ship(con, k, tmp, **opts)
+            tag = "" if name == "default" else f"{name}_"
+            for vmin in speeds:
+                rows += [{"trip_id": t.trip_id, "strategy": f"steps_{tag}v{vmin:g}",
+                          **drive_steps(t, car_decider(car), budget_kwh, vmin)} for t in st]
     rows = pd.DataFrame(rows)
     bound = con.execute("SELECT trip_id, strategy, energy_used_kwh, exposure_nox_density, overrun_kwh FROM validation "
                         "WHERE vehicle_id = ? AND strategy = 'hindsight'", [v]).df()
@@ -257,7 +262,8 @@ def main() -> None:
     if steps:
         speeds = [float(x) for x in os.environ.get("KERB_LAB_MIN_SPEEDS", "0,0.5,1,2,3,5").split(",") if x]
         t1 = time.perf_counter()
-        tab = step_lab(db, Path(steps), speeds, refs)
+        sv = [n for n in os.environ.get("KERB_LAB_STEP_VARIANTS", "default").split(",") if n]
+        tab = step_lab(db, Path(steps), speeds, refs, variants={n: VARIANTS[n] for n in sv})
         print(f"step level ({steps}, {time.perf_counter() - t1:.1f} s): the replay's execution of each x, "
               "petrol below the minimum electric speed:")
         print(tab.to_string(index=False))
