@@ -11,9 +11,10 @@ car's budget guard, and composes each traversal's energy and exposure linearly b
 extremes: ``e = e_P + x·(e_E − e_P)``, ``exposure = w_P + x·(w_E − w_P)``. :func:`score` gives the
 columns of ``kerb validate``. ``python -m bench policy_lab`` compares policy variants with it.
 
-What the composition leaves out (so it ranks policies, the replay confirms them): the electric
-idling of a stop and the head-first execution (the head of a segment after a junction holds more
-than its share of the NOx).
+What the traversal composition leaves out (so it ranks policies, the replay confirms them): the
+electric idling of a stop and the head-first execution (the head of a segment after a junction
+holds more than its share of the NOx). The step-level composition (:func:`drive_steps`, on the
+runs' steps, :func:`step_frame`) has both: it executes x as the replay does.
 """
 
 from __future__ import annotations
@@ -180,24 +181,43 @@ def step_trips(frame: pd.DataFrame, dt: float = 1.0) -> list[StepTrip]:
     out = []
     for tid, g in frame.groupby("trip_id", sort=True):
         e, p = g[g["strategy"] == hs.EV_RUN], g[g["strategy"] == hs.PETROL_RUN]
-        if not len(e) or len(e) != len(p) or list(e["seg"]) != list(p["seg"]):
+        if not len(e) or len(e) != len(p) or list(e["seg"].fillna("")) != list(p["seg"].fillna("")):
             continue  # not one trajectory (a teleport): left out, as the bound does
         we = e["nox_mg"].to_numpy(float) * e["density"].to_numpy(float)
         wp = p["nox_mg"].to_numpy(float) * p["density"].to_numpy(float)
         ee, ep = e["elec_kwh"].to_numpy(float), p["elec_kwh"].to_numpy(float)
-        out.append(StepTrip(tid, int(e["hour"].iloc[0]), list(e["seg"]), e["speed_ms"].to_numpy(float),
+        segs = [x if isinstance(x, str) else None for x in e["seg"]]  # None comes back as NaN
+        out.append(StepTrip(tid, int(e["hour"].iloc[0]), segs, e["speed_ms"].to_numpy(float),
                             e["speed_ms"].to_numpy(float) * dt, ee - ep, ep, wp - we, float(np.sum(wp))))
     return out
 
 
-def drive_steps(trip: StepTrip, new_trip, budget_kwh: float, min_speed_ms: float = 0.0, guard: bool = True) -> dict:
+def best_window(trip: StepTrip, a: int, b: int, x: float, length: float, k: int = 10) -> float:
+    """Hindsight placement of an electric window of x·L metres in the traversal of steps a..b-1:
+    the start (of ``k`` + 1 evenly spaced ones) whose steps avoid the most exposure per kWh —
+    the ceiling of "where in the segment" (lead 2 of issue #13); 0 is head first."""
+    into = np.concatenate([[0.0], np.cumsum(trip.dist[a:b])])[:-1]
+    best, best_r = 0.0, -np.inf
+    for o in np.linspace(0.0, max(length - x * length, 0.0), k + 1):
+        m = (into >= o - 1e-9) & (into < o + x * length - 1e-9)
+        c, g = float(trip.cost[a:b][m].sum()), float(trip.gain[a:b][m].sum())
+        r = g / c if c > 1e-12 else (np.inf if g > 0 else 0.0)
+        if r > best_r + 1e-12:
+            best, best_r = float(o), r
+    return best
+
+
+def drive_steps(trip: StepTrip, new_trip, budget_kwh: float, min_speed_ms: float = 0.0, guard: bool = True,
+                window=None) -> dict:
     """Drive ``trip`` step by step as the replay executes a per-segment x: the first x·L metres of
     each traversal electric (L: the metres driven in it), a step electric when it starts inside
     the head or ends in the next traversal's head (the controller's one-step look-ahead; that
     traversal is decided then, with the energy left then), petrol while the speed at the last
     step is under ``min_speed_ms`` (:func:`pipeline.vehicle.electric_now`), and the replay's
     guard (petrol for the rest once the energy used plus the largest step so far reaches the
-    budget). ``new_trip`` as for :func:`drive`."""
+    budget). ``new_trip`` as for :func:`drive`; ``window``: ``(trip, a, b, x, L) -> start (m)`` of
+    the electric stretch in the traversal of steps a..b-1 instead of its head (:func:`best_window`;
+    no look-ahead switching then)."""
     seg, n = trip.seg, len(trip.seg)
     starts = [i for i in range(n) if seg[i] is not None and (i == 0 or seg[i] != seg[i - 1])]
     span = {a: b for a, b in zip(starts, [*starts[1:], n])}
@@ -205,6 +225,7 @@ def drive_steps(trip: StepTrip, new_trip, budget_kwh: float, min_speed_ms: float
     decide = new_trip()
     prefix: list[str] = []
     x_of: dict[int, float] = {}
+    start: dict[int, float] = {}
     used = expo = big = 0.0
     spent = cut = False
 
@@ -224,9 +245,13 @@ def drive_steps(trip: StepTrip, new_trip, budget_kwh: float, min_speed_ms: float
             cur, into = i, 0.0
         ev = False
         if cur is not None and seg[i] == seg[cur]:
-            ev = into < ask(cur) * length[cur] - 1e-9
+            x = ask(cur)
+            o = 0.0
+            if window is not None and 0.0 < x < 1.0:
+                o = start.setdefault(cur, window(trip, cur, span[cur], x, length[cur]))
+            ev = o - 1e-9 <= into < o + x * length[cur] - 1e-9
             nxt = nxt_of[cur]
-            if not ev and nxt == i + 1 and into + trip.dist[i] >= length[cur] - 1e-9:
+            if window is None and not ev and nxt == i + 1 and into + trip.dist[i] >= length[cur] - 1e-9:
                 ev = ask(nxt) > 0  # the step ends in the next traversal's head: switched one step early
         if guard and not spent and used + big >= budget_kwh:  # as the replay: checked before every step
             spent = cut = True
