@@ -80,3 +80,16 @@ def test_steps_head_first_speed_rule_and_guard():
     out = drive_steps(step_trip(), fixed([1.0, 0.5], []), budget_kwh=0.025, min_speed_ms=1.0)
     assert out["guard_cut"] and out["energy_used_kwh"] == pytest.approx(0.019)
     assert out["exposure_nox_density"] == pytest.approx(10.0) and out["overrun_kwh"] == 0.0
+
+
+def test_best_window_places_a_partial_stretch_where_it_pays_most():
+    from pipeline.validate.offline import best_window, drive_steps
+
+    t = step_trip()
+    # b (steps 4-5, 5 m each): both halves avoid as much for the same energy, so the head stays;
+    # make the second half pay more and the window moves there
+    assert best_window(t, 4, 6, 0.5, 10.0) == 0.0
+    t.gain[5] = 8.0
+    assert 0.0 < best_window(t, 4, 6, 0.5, 10.0) <= 5.0  # the first start whose window holds only step 5
+    out = drive_steps(t, fixed([0.0, 0.5], []), budget_kwh=1.0, window=best_window)
+    assert out["energy_used_kwh"] == pytest.approx(0.01) and out["exposure_nox_density"] == pytest.approx(t.expo_p - 8.0)
