@@ -37,7 +37,11 @@ replay executes it — head first, one step early, the guard — with each minim
 of ``KERB_LAB_MIN_SPEEDS`` (m/s, default ``0,0.5,1,2,3,5``: petrol below it,
 :func:`pipeline.vehicle.electric_now`), for each variant of ``KERB_LAB_STEP_VARIANTS`` (names of
 :data:`VARIANTS`, default ``default``). Rows ``steps_[variant_]v<speed>``, beside the step-level
-reference strategies (``steps_none_opt`` ...), scored on the same steps.
+reference strategies (``steps_none_opt`` ...), scored on the same steps; ``steps_best_window_v*``:
+the default file with each partial segment's electric stretch placed where it pays most in
+hindsight (:func:`pipeline.validate.offline.best_window`, the ceiling of "where in the segment");
+``steps_per_segment_bound_v*``: the exact optimum with one x per traversal under each speed rule
+(:func:`pipeline.validate.offline.per_traversal_bound`).
 """
 
 from __future__ import annotations
@@ -50,8 +54,9 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline.validate.offline import (LabTrip, car_decider, drive, drive_steps, lab_trips, reference_decider, score,
-                                       step_frame, step_trips)
+from pipeline.vehicle import EV_MIN_SPEED_MS
+from pipeline.validate.offline import (LabTrip, best_window, car_decider, drive, drive_steps, lab_trips,
+                                       per_traversal_bound, reference_decider, score, step_frame, step_trips)
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_DB = HERE / "out" / "val_dublin_core_seed4_t160_validated.duckdb"
@@ -207,6 +212,13 @@ def step_lab(db: str | Path, steps: Path, speeds: list[float], refs: list[str], 
             for vmin in speeds:
                 rows += [{"trip_id": t.trip_id, "strategy": f"steps_{tag}v{vmin:g}",
                           **drive_steps(t, car_decider(car), budget_kwh, vmin)} for t in st]
+            if name == "default":  # where in the segment: a partial segment's stretch placed in hindsight
+                rows += [{"trip_id": t.trip_id, "strategy": f"steps_best_window_v{vmin:g}",
+                          **drive_steps(t, car_decider(car), budget_kwh, vmin, window=best_window)}
+                         for vmin in (0.0, EV_MIN_SPEED_MS) for t in st]
+    for vmin in sorted({0.0, *speeds}):  # the ceiling of a per-segment policy under each speed rule
+        rows += [{"trip_id": t.trip_id, "strategy": f"steps_per_segment_bound_v{vmin:g}",
+                  **per_traversal_bound(t, budget_kwh, vmin)} for t in st]
     rows = pd.DataFrame(rows)
     bound = con.execute("SELECT trip_id, strategy, energy_used_kwh, exposure_nox_density, overrun_kwh FROM validation "
                         "WHERE vehicle_id = ? AND strategy = 'hindsight'", [v]).df()

@@ -93,3 +93,13 @@ def test_best_window_places_a_partial_stretch_where_it_pays_most():
     assert 0.0 < best_window(t, 4, 6, 0.5, 10.0) <= 5.0  # the first start whose window holds only step 5
     out = drive_steps(t, fixed([0.0, 0.5], []), budget_kwh=1.0, window=best_window)
     assert out["energy_used_kwh"] == pytest.approx(0.01) and out["exposure_nox_density"] == pytest.approx(t.expo_p - 8.0)
+
+
+def test_per_traversal_bound_under_the_speed_rule():
+    from pipeline.validate.offline import per_traversal_bound
+
+    # budget 0.02: without the rule a costs 0.038 for 3 (ratio 79), b 0.02 for 8 (400): b whole,
+    # nothing of a; with it a's standing step 2 and its start (step 3) drop out: 0.019 for 1
+    assert per_traversal_bound(step_trip(), 0.02)["exposure_nox_density"] == pytest.approx(11.0 - 8.0)
+    b = per_traversal_bound(step_trip(), 0.039, min_speed_ms=1.0)
+    assert b["energy_used_kwh"] == pytest.approx(0.039) and b["exposure_nox_density"] == pytest.approx(11.0 - 9.0)

@@ -263,3 +263,23 @@ def drive_steps(trip: StepTrip, new_trip, budget_kwh: float, min_speed_ms: float
         into += trip.dist[i]
     return {"energy_used_kwh": used, "exposure_nox_density": trip.expo_p - expo,
             "overrun_kwh": max(0.0, used - budget_kwh), "guard_cut": cut}
+
+
+def per_traversal_bound(trip: StepTrip, budget_kwh: float, min_speed_ms: float = 0.0) -> dict:
+    """The exact optimum with one electric share per traversal on the steps (true route, realised
+    energies and exhaust), its traversals driven under the speed rule: a traversal's cost and gain
+    are those of its steps the rule leaves electric (the previous step at ``min_speed_ms`` or
+    more). With 0 it is :data:`bench.bench_policy_lab`'s ``hindsight_per_segment`` on steps; the
+    difference is how much the rule lifts the ceiling of any per-segment policy."""
+    seg = trip.seg
+    trav = np.cumsum([s is not None and (i == 0 or s != seg[i - 1]) for i, s in enumerate(seg)]) - 1
+    on = np.array([s is not None for s in seg])
+    prev = np.concatenate([[np.inf], trip.speed[:-1]])
+    keep = on & (prev >= min_speed_ms)
+    n = int(trav[on].max()) + 1 if on.any() else 0
+    cost = np.bincount(trav[keep], weights=trip.cost[keep], minlength=n)
+    gain = np.bincount(trav[keep], weights=trip.gain[keep], minlength=n)
+    base = float(trip.base.sum())
+    x = hs.knapsack_x(cost, gain, budget_kwh - base)
+    return {"energy_used_kwh": base + float(cost @ x), "exposure_nox_density": trip.expo_p - float(gain @ x),
+            "overrun_kwh": 0.0, "guard_cut": False}
