@@ -1,6 +1,6 @@
 """Reader of the ``trie_policy`` payload's blocks (layout 3; standard library only, the car imports it).
 
-After the payload's JSON index (:mod:`pipeline.vehicle`) come these blocks, in this order, each
+After the payload's JSON index (:mod:`pipeline.vehicle_payload`) come these blocks, in this order, each
 as long as the index's ``"blocks": [[name, bytes], ...]`` says (written by
 :func:`pipeline.plan.vehicle_file.policy_payload`):
 

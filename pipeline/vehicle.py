@@ -1,61 +1,41 @@
 """What the car runs: load an exported schedule file, verify it, answer the EV fraction x.
 
-Standard library plus ``cryptography`` (with :mod:`pipeline.carfile`, :mod:`pipeline.keys` and
-:mod:`pipeline.safeio` this module may be copied onto the vehicle alone). The container (magic,
-signed JSON header, capped zlib payload, version/expiry/vehicle/network checks) is
-:mod:`pipeline.carfile`'s; this module parses the payload.
+Standard library plus ``cryptography``: with :mod:`pipeline.vehicle_payload` (the payload read
+into tables), :mod:`pipeline.payload` and :mod:`pipeline.packing` (its blocks), and
+:mod:`pipeline.carfile`, :mod:`pipeline.keys` and :mod:`pipeline.safeio` (the signed container)
+this module may be copied onto the vehicle alone. The file layout is :mod:`pipeline.vehicle_payload`'s;
+this module decides.
 
-Decompressed payload: a 4-byte little-endian length, that many bytes of JSON index, then packed
-little-endian arrays. The header's and the index's ``kind`` says which payload follows:
-
-``closed_form`` (Problems 1-3 as planned by ``kerb plan``, blind to the prefix)
-    index ``{"origins": [...], "hours": 24, "kind": "closed_form"}``; float64 ``a[O*H]``,
-    ``c[O*H]`` (row-major: origin, then hour); ``x = 1 if c <= 0 else clamp((E - a)/c, 0, 1)``.
-
-``trie_policy`` (the adaptive budget-safe policy, :mod:`pipeline.plan.policy`; the default)
-    index ``{"kind": "trie_policy", "layout": 3, "hours": H, "segments": S, "nodes": N,
-    "fallback": M, "quantum_kwh": q, "ev_min_speed_ms": v, "blocks": [[name, bytes], ...]}``; then the blocks
-    :mod:`pipeline.payload` reads: one segment-id table (S ids, which every block and the
-    ``geometry`` section refer to by index, :attr:`VehicleSchedule.segments`), the trie nodes
-    (segment index, n - parent, c_n float32, route count), their thresholds a_n (N x H codes
-    in units of q, 65535 = never electric, stored as hourly profiles) and the Markov fallback
-    (segment index, cost, M x H codes). The car keeps
-    the segments driven since ignition (the *prefix*) and its trie node: entering a segment, the
-    node moves to its child of that segment; where there is none (the driver left the stored
-    route, or started mid-route) it re-anchors on the node of that segment whose path agrees
-    with the longest tail of the prefix (the route store's back-off), and where no stored route
-    passes the segment the segment's Markov fallback threshold answers while the trip keeps its
-    node (the next stored segment continues from it). Then
-    ``x = 1 if c <= 0 else clamp((E - a)/c, 0, 1)``, which never plans more than the energy left
-    (``x·c <= E - a`` and ``a >= 0``). Executing x: the first x·L metres of the segment are
-    electric, except while the car is slower than ``ev_min_speed_ms`` (standing at a light, in a
-    queue): then it is petrol (:func:`electric_now`; an older file without the field: 0, none).
-
-Either kind may be followed by named sections (index ``"sections": [[name, bytes], ...]``,
-in that order after the arrays): ``geometry`` is the car runtime's map (:mod:`pipeline.car.geometry`).
+``closed_form`` files answer from the origin's row: ``x = 1 if c <= 0 else clamp((E - a)/c, 0, 1)``.
+``trie_policy`` files (the adaptive budget-safe policy, the default): the car keeps
+the segments driven since ignition (the *prefix*) and its trie node: entering a segment, the
+node moves to its child of that segment; where there is none (the driver left the stored
+route, or started mid-route) it re-anchors on the node of that segment whose path agrees
+with the longest tail of the prefix (the route store's back-off), and where no stored route
+passes the segment the segment's Markov fallback threshold answers while the trip keeps its
+node (the next stored segment continues from it). Then
+``x = 1 if c <= 0 else clamp((E - a)/c, 0, 1)``, which never plans more than the energy left
+(``x·c <= E - a`` and ``a >= 0``). Executing x: the first x·L metres of the segment are
+electric, except while the car is slower than ``ev_min_speed_ms`` (standing at a light, in a
+queue): then it is petrol (:func:`electric_now`; an older file without the field: 0, none).
 """
 
 from __future__ import annotations
 
-import json
 import math
 import operator
-import sys
 import time
-from array import array
 from typing import NamedTuple
 
 from pipeline import carfile
 from pipeline.carfile import HEADER_KEYS, MAGIC, SCHEMA_VERSION, ScheduleFileError, header_digest  # noqa: F401
-from pipeline.payload import read_policy
+from pipeline.vehicle_payload import KINDS, read_payload, valid_min_speed  # noqa: F401  (this module's API)
 
 
 #: uint16 threshold code of "never electric" in ``trie_policy`` payloads.
 NEVER = 65535
 #: Longest tail of the prefix compared when the car re-anchors on the trie (segments).
 ANCHOR_DEPTH = 64
-#: Payload kinds this loader reads.
-KINDS = ("closed_form", "trie_policy")
 #: Speed under which an electric stretch is driven petrol (m/s), the export's default. Standing or
 #: creeping, the electric drive draws the auxiliaries' ~0.9 Wh/s and avoids next to no NOx (the
 #: engine of the HBEFA4 plug-in hybrid emits none at standstill and ~0.005 mg/s at 1 m/s): the
@@ -100,63 +80,6 @@ def _clamp(remaining_kwh: float, a: float, c: float) -> float:
     return 0.0 if v <= 0.0 else (1.0 if v >= 1.0 else v)
 
 
-#: array type codes of the payload's fixed-size integers (``I`` is 4 bytes on every usual ABI)
-_CODES = {"I": "I" if array("I").itemsize == 4 else "L", "H": "H", "f": "f", "d": "d"}
-
-
-def _arr(code: str, buf: memoryview, n: int, off: int) -> tuple[array, int]:
-    a = array(_CODES[code])
-    size = a.itemsize * n
-    if off + size > len(buf):
-        raise ScheduleFileError("payload shorter than its index says")
-    a.frombytes(buf[off:off + size])
-    if sys.byteorder == "big":
-        a.byteswap()
-    return a, off + size
-
-
-def valid_min_speed(v) -> bool:
-    """Whether ``v`` may be a file's ``ev_min_speed_ms`` (a number of m/s in [0, 100))."""
-    return not isinstance(v, bool) and isinstance(v, (int, float)) and 0.0 <= v < 100.0
-
-
-def _speed(v, path) -> float:
-    if not valid_min_speed(v):
-        raise ScheduleFileError(f"{path}: malformed payload index (ev_min_speed_ms {v!r})")
-    return float(v)
-
-
-def _check_index(index, header: dict, path) -> tuple[list, int, str]:
-    """The payload index's origins, hours and kind, checked against the header."""
-    if not isinstance(index, dict):
-        raise ScheduleFileError(f"{path}: malformed payload index (not an object)")
-    origins, H, kind = index.get("origins"), index.get("hours"), index.get("kind")
-    if not isinstance(origins, list) or not all(isinstance(o, str) for o in origins):
-        raise ScheduleFileError(f"{path}: malformed payload index (origins must be a list of strings)")
-    if len(set(origins)) != len(origins):
-        raise ScheduleFileError(f"{path}: malformed payload index (an origin appears twice)")
-    if len(origins) != header["n_origins"]:
-        raise ScheduleFileError(f"{path}: payload has {len(origins)} origins, header says n_origins = "
-                                f"{header['n_origins']}")
-    if isinstance(H, bool) or H != header["hours"]:
-        raise ScheduleFileError(f"{path}: payload hours {H!r} differ from the header's {header['hours']}")
-    if kind != header["kind"]:
-        raise ScheduleFileError(f"{path}: payload kind {kind!r} differs from the header's {header['kind']!r}")
-    return origins, H, kind
-
-
-def _sections(index: dict, body: memoryview, off: int, path) -> tuple[dict[str, bytes], int]:
-    """The payload's extra sections after the policy arrays (#18: ``geometry``), as the index lists them."""
-    out: dict[str, bytes] = {}
-    for name, size in index.get("sections", []):
-        if not isinstance(name, str) or isinstance(size, bool) or not isinstance(size, int) or size < 0:
-            raise ScheduleFileError(f"{path}: malformed payload index (sections)")
-        if off + size > len(body):
-            raise ScheduleFileError(f"{path}: payload shorter than its index says (section {name[:40]})")
-        out[name], off = bytes(body[off:off + size]), off + size
-    return out, off
-
-
 class VehicleSchedule:
     """A verified schedule file in memory; :meth:`x` answers in about a microsecond."""
 
@@ -181,68 +104,12 @@ class VehicleSchedule:
         checked: kerb re-reading its own exports; the car always passes its key.
         """
         header, body = carfile.read(path, public_key, vehicle_id, network_fingerprint, state, now)
-        try:
-            return cls._parse(header, memoryview(body), path)
-        except ScheduleFileError:
-            raise
-        except (ValueError, KeyError, TypeError, IndexError, AttributeError, RecursionError, OverflowError) as e:
-            raise ScheduleFileError(f"{path}: malformed payload index ({type(e).__name__}: {str(e)[:80]})") from None
-
-    @classmethod
-    def _parse(cls, header: dict, body: memoryview, path) -> "VehicleSchedule":
-        n = int.from_bytes(body[:4], "little")
-        if len(body) < 4 or 4 + n > len(body):
-            raise ScheduleFileError(f"{path}: malformed payload index (length {n} beyond the payload)")
-        index = json.loads(bytes(body[4:4 + n]))
-        if not isinstance(index, dict):
-            raise ScheduleFileError(f"{path}: malformed payload index (not an object)")
-        kind = index.get("kind")
-        if kind not in KINDS or kind != header.get("kind"):
-            raise ScheduleFileError(f"{path}: unknown payload kind {kind!r} (header says {header.get('kind')!r})")
-        off = 4 + n
-        if kind == "closed_form":
-            origins, H, kind = _check_index(index, header, path)
-            m = len(origins) * H
-            a, off = _arr("d", body, m, off)
-            c, off = _arr("d", body, m, off)
-            if not all(map(math.isfinite, a)) or not all(map(math.isfinite, c)):
-                raise ScheduleFileError(f"{path}: payload holds NaN or infinite energies")
-            table = {s: tuple((a[o * H + h], c[o * H + h]) for h in range(H)) for o, s in enumerate(origins)}
-        else:
-            H = index.get("hours")
-            if isinstance(H, bool) or H != header["hours"]:
-                raise ScheduleFileError(f"{path}: payload hours {H!r} differ from the header's {header['hours']}")
-            table, off = cls._parse_policy(index, body, off, H, path)
-        sections, off = _sections(index, body, off, path)
-        if off != len(body):
-            raise ScheduleFileError(f"{path}: payload longer than its index says")
+        kind, table, sections = read_payload(header, memoryview(body), path)
         sched = cls(header, table, kind)
         sched.sections = sections
         if kind == "trie_policy":  # the table the geometry section's indices refer to
             sched.segments = table["segments"]
         return sched
-
-    @staticmethod
-    def _parse_policy(index: dict, body: memoryview, off: int, H: int, path) -> tuple[dict, int]:
-        blk, off = read_policy(index, body, off, H, path)
-        segs, seg, up, count = blk["segments"], blk["node_seg"], blk["node_up"], blk["node_count"]
-        N, M = len(seg), len(blk["fb_seg"])
-        child: dict[tuple[int, str], int] = {}
-        parent = [k - up[k] for k in range(N)]
-        names = [segs[i] for i in seg]
-        at: dict[str, list[int]] = {}
-        for k in range(N):
-            if parent[k] < -1:
-                raise ScheduleFileError(f"{path}: trie node {k} has a parent before the first node")
-            child[(parent[k], names[k])] = k
-            at.setdefault(names[k], []).append(k)
-        for nodes in at.values():  # anchoring prefers the most driven node
-            nodes.sort(key=lambda k: (-count[k], k))
-        fallback = {segs[blk["fb_seg"][j]]: j for j in range(M)}
-        return {"child": child, "parent": parent, "name": names, "at": at, "cost": blk["node_cost"],
-                "a": blk["node_a"], "fb": fallback, "fb_cost": blk["fb_cost"], "fb_a": blk["fb_a"],
-                "q": float(index["quantum_kwh"]), "H": H, "segments": segs,
-                "ev_min_speed_ms": _speed(index.get("ev_min_speed_ms", 0.0), path)}, off
 
     def __contains__(self, segment: str) -> bool:
         if self.kind == "closed_form":

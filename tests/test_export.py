@@ -124,10 +124,11 @@ def test_lookup_imports_nothing_heavy(exported):
 def test_vehicle_module_is_stdlib_only():
     import ast
 
-    tree = ast.parse((REPO / "pipeline" / "vehicle.py").read_text())
-    mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
-    mods |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
-    assert mods <= set(sys.stdlib_module_names) | {"__future__", "pipeline"}, mods
+    for name in ("vehicle", "vehicle_payload", "payload", "packing"):  # the loader, its payload reader
+        tree = ast.parse((REPO / "pipeline" / f"{name}.py").read_text())
+        mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        mods |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+        assert mods <= set(sys.stdlib_module_names) | {"__future__", "pipeline"}, (name, mods)
     for name in ("carfile", "keys", "safeio"):  # what the car copies with it: stdlib + cryptography
         tree = ast.parse((REPO / "pipeline" / f"{name}.py").read_text())
         mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}

@@ -1,6 +1,6 @@
 """A vehicle's plan as the car's file: payload, header fields and the signed container written.
 
-Two payload kinds (layout and loader in :mod:`pipeline.vehicle`):
+Two payload kinds (layout and reader in :mod:`pipeline.vehicle_payload`, the car's loader :mod:`pipeline.vehicle`):
 
 * ``trie_policy`` (``--problem policy``, the default): the adaptive budget-safe policy of
   :mod:`pipeline.plan.policy`, planned from the vehicle's knowledge; the same function
