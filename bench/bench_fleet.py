@@ -179,6 +179,7 @@ def _nightly(cfg: Path, template: Path, tag: str, workers: int) -> dict:
         sums = table_checksums(con)
     finally:
         con.close()
+    phases = _phases(cp.stdout, wall)
     t1 = time.perf_counter()
     subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=dict(os.environ, KERB_PROGRESS="0"))
     noop = time.perf_counter() - t1
@@ -186,11 +187,25 @@ def _nightly(cfg: Path, template: Path, tag: str, workers: int) -> dict:
          "load_avg_after": round(os.getloadavg()[0], 2), "gps_points": points,
          "can_rows": can_rows, "can_frames_decoded": frames,
          "points_per_s": round(points / wall, 1), "noop_rerun_s": round(noop, 1), "stage_s": stages,
+         "phases_s": phases,
          "peak_rss_mb": round(peak_mb, 1),
          "checksums": sums}
     print(f"[{tag}] workers={workers}: {wall:.1f} s, {points} GPS points, {points / wall:.0f} points/s, "
           f"no-op rerun {noop:.1f} s, load average {load0} -> {r['load_avg_after']}", flush=True)
+    print(f"[{tag}]   phases (s): {json.dumps(phases)}", flush=True)
     return r
+
+
+def _phases(stdout: str, wall: float) -> dict:
+    """The nightly's own wall-time account (``phases_s`` of its ``--json`` summary) plus ``process``:
+    interpreter start-up, imports and exit, i.e. this run's wall time outside ``run_nightly``."""
+    try:
+        summary = json.loads(stdout)
+    except ValueError:
+        return {}
+    out = dict(summary.get("phases_s", {}))
+    out["process"] = round(wall - summary.get("wall_s", wall), 2)
+    return out
 
 
 def main() -> dict:
@@ -290,6 +305,8 @@ def _fleet(cfg: Path, template: Path, sim: dict, n_vehicles: int, days: int) -> 
     c1, c2 = sums[1], sums[2]
     stage_w1 = {st: median(r["stage_s"].get(st, 0.0) for r in runs[1]) for st in runs[1][0]["stage_s"]}
     stage_w2 = {st: median(r["stage_s"].get(st, 0.0) for r in runs[2]) for st in runs[2][0]["stage_s"]}
+    phase_w = {w: {ph: median(r["phases_s"].get(ph, 0.0) for r in runs[w])
+                   for ph in sorted({p for r in runs[w] for p in r["phases_s"]})} for w in (1, 2)}
     rss = max(r.get("peak_rss_mb") or 0 for r in runs[1] + runs[2])
     proj = projection(stage_w1, speedup, n_vehicles, days, rss)
     out = {"simulation": sim, "runs": runs, "ceilings": ceilings, "median_wall_s": {"1": m1, "2": m2},
@@ -297,6 +314,7 @@ def _fleet(cfg: Path, template: Path, sim: dict, n_vehicles: int, days: int) -> 
            "share_of_ceiling": round((speedup - 1) / (ceil - 1), 3) if ceil > 1 else None,
            "speedup_over_ceiling": round(speedup / ceil, 3),
            "stage_s_median": {"1": stage_w1, "2": stage_w2},
+           "phases_s_median": {str(w): v for w, v in phase_w.items()},
            "identical_output": c1 == c2, "tables_differing": sorted(t for t in set(c1) | set(c2) if c1.get(t) != c2.get(t)),
            "projection": proj}
     print(f"fleet {n_vehicles} x {days} d: median wall 1 worker {m1:.1f} s, 2 workers {m2:.1f} s "
@@ -304,6 +322,8 @@ def _fleet(cfg: Path, template: Path, sim: dict, n_vehicles: int, days: int) -> 
           f"speed-up / ceiling {speedup / ceil:.2f}; identical tables: {c1 == c2}")
     print(f"  stage seconds (median), 1 worker: {json.dumps(stage_w1)}")
     print(f"  stage seconds (median), 2 workers: {json.dumps(stage_w2)}")
+    for w in (1, 2):
+        print(f"  wall-time phases (median s), {w} worker(s): {json.dumps(phase_w[w])}")
     print(f"  projection: {json.dumps(proj)}")
     return out
 

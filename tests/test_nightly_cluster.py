@@ -1,8 +1,8 @@
 """The nightly's read-ahead (:mod:`pipeline.nightly.cluster_ingest`) on a real local Dask cluster.
 
-GPS files and CAN logs are parsed / decoded on two worker processes ahead of the writer, in a
-bounded window; the batch ingest fed with those futures writes the same rows as the serial
-batch path.
+GPS files and CAN logs are parsed / decoded on a worker process ahead of the writer, in a
+bounded window, and by the writer itself where it gets to a file first; the batch ingest fed
+with those results writes the same rows as the serial batch path.
 """
 
 from __future__ import annotations
@@ -27,44 +27,60 @@ def _rows(con) -> dict:
     return out
 
 
-def test_read_ahead_window_and_rows_equal_serial(tmp_path, bus, monkeypatch):  # noqa: F811
-    from pipeline.ingest.can.batch import ingest_can_batch
-    from pipeline.ingest.gps.batch import ingest_gps_batch
-    from pipeline.nightly import cluster_ingest
-
-    dbc, smap, db = bus
+def _inputs(tmp_path, db):
     logs = [write_candump(tmp_path / f"d{k}.log", can_messages(db, n_s=40, t0=T0 + 100 * k, ignition_off_after=35))
             for k in range(3)]
     gps = []
     for k in range(3):
         t, lat, lon, sp = drive(120, t0=T0 + 100 * k)
         gps.append(write_csv(tmp_path / f"g{k}.csv", t, lat, lon, sp))
+    return gps, logs
+
+
+def _ingest(con, ahead, todo, gps, logs, dbc, smap) -> tuple[dict, dict]:
+    from pipeline.ingest.can.batch import ingest_can_batch
+    from pipeline.ingest.gps.batch import ingest_gps_batch
+
+    shas = {str(p): sha for _, _, new in todo for p, sha in new}
+    got = ahead.take("gps", todo[0][2]) if ahead else None
+    g = ingest_gps_batch(con, gps, vehicle="car", parsed=got, shas=shas)
+    c = ingest_can_batch(con, logs, "car", dbc, smap, decoded=ahead.take("can", todo[1][2]) if ahead else None,
+                         shas=shas)
+    return g, c
+
+
+def test_read_ahead_by_workers_and_writer_rows_equal_serial(tmp_path, bus, monkeypatch):  # noqa: F811
+    """Files parsed on the workers only, by the writer only, and shared between them: each
+    file once, and the same rows as the serial batch path."""
+    from pipeline.nightly import cluster_ingest
+
+    dbc, smap, db = bus
+    gps, logs = _inputs(tmp_path, db)
     v = SimpleNamespace(vehicle_id="car", dbc=dbc, signals=smap)
     todo = [(v, "gps", [(p, file_sha256(p)) for p in gps]), (v, "can", [(p, file_sha256(p)) for p in logs])]
-    shas = {str(p): sha for _, _, new in todo for p, sha in new}
-
     monkeypatch.setattr(cluster_ingest, "PARSE_AHEAD_FILES", 4)
     cluster = SharedCluster(2, None)
     cluster.start()
+    got = {}
     try:
-        ahead = cluster_ingest.Ahead(cluster, todo)
-        assert len(ahead.futures) == 4  # the window: 3 GPS files and the first CAN log
-        con = connect(tmp_path / "ahead.duckdb")
-        got = ahead.take("gps", todo[0][2])
-        assert len(got) == 3 and len(ahead.futures) == 3  # topped up with the other two logs
-        g = ingest_gps_batch(con, gps, vehicle="car", parsed=got, shas=shas)
-        c = ingest_can_batch(con, logs, "car", dbc, smap, decoded=ahead.take("can", todo[1][2]), shas=shas)
-        assert not ahead.futures and g["files_ingested"] == 3 and c["files_ingested"] == 3 and not c["errors"]
-        ahead_rows = _rows(con)
-        con.close()
+        for name, kw in (("workers", {"writer_helps": False}), ("writer", {"per_worker": 0}), ("shared", {})):
+            ahead = cluster_ingest.Ahead(cluster, todo, **kw)
+            if name == "workers":  # the memory window: 3 GPS files and the first CAN log wait for the writer
+                assert len(ahead.futures) == 4
+            con = connect(tmp_path / f"{name}.duckdb")
+            g, c = _ingest(con, ahead, todo, gps, logs, dbc, smap)
+            assert g["files_ingested"] == 3 and c["files_ingested"] == 3 and not c["errors"] and not g["errors"]
+            assert not ahead.futures and ahead.parsed_here + ahead.parsed_on_cluster == 6
+            got[name] = (_rows(con), ahead.parsed_here)
+            con.close()
     finally:
         cluster.close()
+    assert got["workers"][1] == 0 and got["writer"][1] == 6  # who parsed, in the two extreme cases
     con = connect(tmp_path / "serial.duckdb")
-    ingest_gps_batch(con, gps, vehicle="car")
-    ingest_can_batch(con, logs, "car", dbc, smap)
+    _ingest(con, None, todo, gps, logs, dbc, smap)
     serial_rows = _rows(con)
     con.close()
-    assert serial_rows == ahead_rows
+    assert all(rows == serial_rows for rows, _ in got.values())
     assert serial_rows["can_signals"] and serial_rows["gps_points"] and len(serial_rows["ingested_files"]) == 6
 
 

@@ -42,6 +42,7 @@ from pipeline.nightly.config import KINDS, NightlyConfig, load_config
 from pipeline.nightly.lineage import input_files, record_plan_lineage, schedule_runs, write_sidecar
 from pipeline.nightly.snapshot import clean_stale, maybe_publish, publish_snapshot
 from pipeline.nightly.state import FileHashes, columns, combine, get_state, ingested_set, rows_fingerprint, set_state
+from pipeline.nightly.timing import Phases
 
 #: Tables a vehicle's mining reads / planning reads (their rows for that vehicle).
 MINE_INPUTS = ("trips", "matched_segments", "can_signals")
@@ -71,8 +72,9 @@ def _record(con, step: str, items: list[tuple[str, str]], vehicles_for_lineage: 
 class _Batch:
     """State of one batch: the connection, the config, and what each step did."""
 
-    def __init__(self, cfg: NightlyConfig, db_path: Path, workers: int, scheduler: str | None):
+    def __init__(self, cfg: NightlyConfig, db_path: Path, workers: int, scheduler: str | None, phases: Phases):
         self.cfg, self.db_path, self.workers, self.scheduler = cfg, db_path, workers, scheduler
+        self.phases = phases
         self.con = connect(db_path)
         self.summary: dict = {"config": str(cfg.path), "db": str(db_path), "steps": {}}
         self.hashes = FileHashes(self.con)
@@ -82,7 +84,8 @@ class _Batch:
 
     def address(self) -> str | None:
         """The Dask scheduler every distributing stage uses (a local cluster starts on first use)."""
-        return self.cluster.address()
+        with self.phases("cluster.start"):  # waiting for the background start, if still running
+            return self.cluster.address()
 
     def committed(self) -> None:
         """After a stage commit: publish a snapshot for readers when that is cheap.
@@ -93,7 +96,8 @@ class _Batch:
         """
         now = time.monotonic()
         if self._published is None or now - self._published >= SNAPSHOT_EVERY_S:
-            maybe_publish(self.con, self.db_path)
+            with self.phases("snapshot"):
+                maybe_publish(self.con, self.db_path)
             self._published = now
 
     def note(self, step: str, value) -> None:
@@ -151,28 +155,34 @@ class _Batch:
         con, cfg = self.con, self.cfg
         done: dict = {}
         any_new = False
-        already = ingested_set(con)
-        todo = []
-        for v in cfg.vehicles:
-            for kind in KINDS:
-                new, seen = [], set()
-                for f in v.files(kind):
-                    sha = self.hashes.sha256(f)
-                    if sha in seen or (sha, kind) in already:
-                        continue  # the same content delivered again (maybe under another name)
-                    seen.add(sha)
-                    new.append((f, sha))
-                if new:
-                    todo.append((v, kind, new))
-                    self.cluster.start()  # a local cluster's workers start while the rest is hashed
-        self.hashes.flush()
+        with self.phases("ingest.scan"):  # hashing the inbox (cached by size and mtime)
+            already = ingested_set(con)
+            todo = []
+            for v in cfg.vehicles:
+                for kind in KINDS:
+                    new, seen = [], set()
+                    for f in v.files(kind):
+                        sha = self.hashes.sha256(f)
+                        if sha in seen or (sha, kind) in already:
+                            continue  # the same content delivered again (maybe under another name)
+                        seen.add(sha)
+                        new.append((f, sha))
+                    if new:
+                        todo.append((v, kind, new))
+                        self.cluster.start()  # a local cluster's workers start while the rest is hashed
+            self.hashes.flush()
         shas = {str(f): sha for _, _, new in todo for f, sha in new}
-        ahead = Ahead(self.cluster, todo)
+        with self.phases("cluster.start"):  # the first submission waits for the workers
+            ahead = Ahead(self.cluster, todo)
         for v, kind, new in todo:
             any_new = True
             progress.step(f"nightly: ingest {kind} {v.vehicle_id}: {len(new)} new file(s)")
             agg: dict = {}
-            for r in self._ingest_kind(v, kind, new, ahead.take(kind, new), shas):
+            with self.phases("ingest.wait"):  # the workers' parsed files of this vehicle (and the writer's)
+                before = ahead.seconds_here
+                ready = ahead.take(kind, new)
+                self.phases.add("ingest.parse", ahead.seconds_here - before)
+            for r in self._ingest_kind(v, kind, new, ready, shas):
                 for k, val in (r or {}).items():
                     if isinstance(val, (int, float)) and not isinstance(val, bool):
                         agg[k] = agg.get(k, 0) + val
@@ -198,11 +208,17 @@ class _Batch:
                 self.committed()
             else:  # layouts keyed on more than the file (footfall + locations) were already in
                 any_new = bool(done)
+        if ahead.queue:
+            self.summary["ingest_parsed_by"] = {"writer": ahead.parsed_here, "workers": ahead.parsed_on_cluster}
         self.note("ingest", done or "no new files")
         return any_new
 
     def _ingest_kind(self, v, kind: str, new: list, ahead: dict, shas: dict) -> list:
         """Ingest one vehicle's new files of one kind; a broken file is reported, the others go on."""
+        with self.phases("ingest.write"):
+            return self._ingest_files(v, kind, new, ahead, shas)
+
+    def _ingest_files(self, v, kind: str, new: list, ahead: dict, shas: dict) -> list:
         con, files = self.con, [f for f, _ in new]
         if kind == "gps":  # all files at once (parsed ahead on the cluster), one transaction
             out = self.guard("ingest", f"{v.vehicle_id}/gps", stages.ingest_gps_batch, con, files, v,
@@ -213,6 +229,7 @@ class _Batch:
         else:  # file by file
             return [self.guard("ingest", f"{v.vehicle_id}/{kind} {f.name}", stages.ingest, con, kind, [f], v)
                     for f in files]
+        self.phases.add("ingest.parse", (out or {}).get("parse_s", 0.0))  # serial parsing, in this process
         for e in (out or {}).get("errors", []):
             self.summary.setdefault("errors", []).append(f"ingest {v.vehicle_id}/{kind}: {e}")
             progress.step(f"nightly: ingest {v.vehicle_id}/{kind} failed: {e}")
@@ -259,16 +276,18 @@ class _Batch:
         return done
 
     def mine(self) -> list[str]:
-        todo = []
-        net = rows_fingerprint(self.con, "segments")
-        for v in self.cfg.vehicles:
-            vid = v.vehicle_id
-            fp = combine(net, _vehicle_fp(self.con, MINE_INPUTS, vid), self._density_fp())
-            if get_state(self.con, "mine", vid) == fp:
-                continue
-            if not self.con.execute("SELECT count(*) FROM matched_segments WHERE vehicle_id = ?", [vid]).fetchone()[0]:
-                continue  # nothing matched yet for this vehicle: nothing to mine
-            todo.append((vid, fp))
+        with self.phases("mine.check"):  # the fingerprints of every vehicle's inputs
+            todo = []
+            net = rows_fingerprint(self.con, "segments")
+            for v in self.cfg.vehicles:
+                vid = v.vehicle_id
+                fp = combine(net, _vehicle_fp(self.con, MINE_INPUTS, vid), self._density_fp())
+                if get_state(self.con, "mine", vid) == fp:
+                    continue
+                if not self.con.execute("SELECT count(*) FROM matched_segments WHERE vehicle_id = ?",
+                                        [vid]).fetchone()[0]:
+                    continue  # nothing matched yet for this vehicle: nothing to mine
+                todo.append((vid, fp))
         if not todo:
             self.note("mine", "unchanged")
             return []
@@ -280,15 +299,16 @@ class _Batch:
 
     def plan(self) -> list[str]:
         cfg, todo = self.cfg, []
-        for v in cfg.vehicles:
-            vid = v.vehicle_id
-            fp = combine(_vehicle_fp(self.con, PLAN_INPUTS, vid), self._density_fp(), cfg.problems,
-                         cfg.energy_statistic)
-            if get_state(self.con, "plan", vid) == fp:
-                continue
-            if not self.con.execute("SELECT count(*) FROM routes WHERE vehicle_id = ?", [vid]).fetchone()[0]:
-                continue  # not mined yet (no trips): nothing to plan
-            todo.append((vid, fp))
+        with self.phases("plan.check"):
+            for v in cfg.vehicles:
+                vid = v.vehicle_id
+                fp = combine(_vehicle_fp(self.con, PLAN_INPUTS, vid), self._density_fp(), cfg.problems,
+                             cfg.energy_statistic)
+                if get_state(self.con, "plan", vid) == fp:
+                    continue
+                if not self.con.execute("SELECT count(*) FROM routes WHERE vehicle_id = ?", [vid]).fetchone()[0]:
+                    continue  # not mined yet (no trips): nothing to plan
+                todo.append((vid, fp))
         if not todo:
             self.note("plan", "unchanged")
             return []
@@ -323,10 +343,9 @@ class _Batch:
             self.committed()
         self.note("validate", out or "unchanged")
 
-    def export(self) -> None:
+    def _export_jobs(self) -> list[tuple]:
+        """``(vehicle, problem, scope, fingerprint, path)`` of every export whose inputs changed."""
         cfg, con = self.cfg, self.con
-        out = {}
-        cfg.export_dir.mkdir(parents=True, exist_ok=True)
         net = rows_fingerprint(con, "segments")
         jobs = []
         for v in cfg.vehicles:
@@ -348,13 +367,25 @@ class _Batch:
                     continue
                 if ready:
                     jobs.append((vid, problem, scope, fp, path))
+        return jobs
+
+    def export(self) -> None:
+        cfg, con = self.cfg, self.con
+        out = {}
+        cfg.export_dir.mkdir(parents=True, exist_ok=True)
+        with self.phases("export.check"):
+            jobs = self._export_jobs()
         # The policies' planning knowledge is built on the workers (one vehicle a task) while this
         # process signs and writes the files in order; serially it is built inside the export.
         policy = [vid for vid, problem, *_ in jobs if problem == POLICY]
-        knowledge = submit_knowledge(self.cluster.client() if len(policy) > 1 else None, con, policy)
+        with self.phases("export.submit"):  # reading and shipping each vehicle's rows to the workers
+            knowledge = submit_knowledge(self.cluster.client() if len(policy) > 1 else None, con, policy)
         for vid, problem, scope, fp, path in jobs:
-            res = self.guard("export", scope, _export_with, con, vid, problem, path, cfg, knowledge.pop(vid, None)
-                             if problem == POLICY else None)
+            kn = knowledge.pop(vid, None) if problem == POLICY else None
+            if kn is not None and hasattr(kn, "result"):
+                with self.phases("export.wait"):  # the worker's knowledge of this vehicle
+                    kn = kn.result()
+            res = self.guard("export", scope, _export_with, con, vid, problem, path, cfg, kn)
             if res is None:
                 continue
             sha = self.hashes.sha256(path)
@@ -377,11 +408,9 @@ class _Batch:
 
 
 def _export_with(con, vid: str, problem: str, path: Path, cfg, knowledge):
-    """One export; ``knowledge``: the policy's knowledge, or the future / error text of its worker task."""
+    """One export; ``knowledge``: the policy's knowledge, or the error text of its worker task."""
     from pipeline.errors import KerbError
 
-    if knowledge is not None and hasattr(knowledge, "result"):
-        knowledge = knowledge.result()
     if isinstance(knowledge, str):  # the worker's KerbError for this vehicle
         raise KerbError(knowledge)
     return stages.export(con, vid, problem, path, cfg, knowledge=knowledge)
@@ -408,30 +437,37 @@ def run_nightly(config_path: str | os.PathLike, db_path: str | os.PathLike, work
         What each step did (``"unchanged"`` when skipped), the snapshot path and the wall time.
     """
     t0 = time.perf_counter()
-    cfg = load_config(config_path)
-    b = _Batch(cfg, Path(db_path), workers, scheduler)
+    ph = Phases()
+    with ph("start"):
+        cfg = load_config(config_path)
+        b = _Batch(cfg, Path(db_path), workers, scheduler, ph)
     try:
-        clean_stale(b.db_path)
-        b.network()
-        with limits(max_decompressed_bytes=cfg.max_decompressed_bytes):  # [ingest] of kerb.toml
+        with ph("start"):
+            clean_stale(b.db_path)
+        with ph("network"):
+            b.network()
+        with limits(max_decompressed_bytes=cfg.max_decompressed_bytes), ph("ingest"):  # [ingest] of kerb.toml
             b.ingest()
-        b.match()
-        b.mine()
-        b.plan()
-        b.validate()
-        b.export()
-        b.hashes.flush()
-        with stage_run(b.con, "nightly", {"config": str(cfg.path), "workers": workers, "scheduler": scheduler}) as rec:
-            rec.message = "; ".join(f"{k}: {v if isinstance(v, str) else 'done'}"
-                                    for k, v in b.summary["steps"].items())
+        for step in (b.match, b.mine, b.plan, b.validate, b.export):
+            with ph(step.__name__):
+                step()
+        with ph("finish"):
+            b.hashes.flush()
+            with stage_run(b.con, "nightly", {"config": str(cfg.path), "workers": workers,
+                                              "scheduler": scheduler}) as rec:
+                rec.message = "; ".join(f"{k}: {v if isinstance(v, str) else 'done'}"
+                                        for k, v in b.summary["steps"].items())
         worked = any(not isinstance(v, str) for v in b.summary["steps"].values())
         snap = snapshot_path(b.db_path)
         # A batch that changed nothing leaves the last snapshot as it is (no copy of a big file).
-        b.summary["snapshot"] = str(publish_snapshot(b.con, b.db_path) if worked or not snap.exists() else snap)
+        with ph("snapshot"):
+            b.summary["snapshot"] = str(publish_snapshot(b.con, b.db_path) if worked or not snap.exists() else snap)
         b.summary["export_dir"] = str(cfg.export_dir)
         b.summary["report_dir"] = str(cfg.report_dir)
     finally:
-        b.cluster.close()
-        b.con.close()
+        with ph("cluster.close"):
+            b.cluster.close()
+            b.con.close()
     b.summary["wall_s"] = round(time.perf_counter() - t0, 3)
+    b.summary["phases_s"] = ph.report()
     return b.summary

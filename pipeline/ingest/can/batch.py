@@ -21,6 +21,8 @@ same paths).
 
 from __future__ import annotations
 
+import time
+
 from pipeline.dask_pool import results_with_ahead
 from pipeline.db import stage_run
 from pipeline.errors import KerbError
@@ -101,8 +103,10 @@ def ingest_can_batch(con, paths, vehicle: str, dbc, signals=None, gap_s: float =
     if not todo:
         return out
     con.execute("SET enable_progress_bar = false")
+    t_parse = time.perf_counter()
     dec = results_with_ahead([(str(p), sha) for p, sha in todo], decoded, decode_task, dbc, signals,
                              workers=workers, scheduler=scheduler, desc=f"decoding CAN {vehicle}")
+    out["parse_s"] = round(time.perf_counter() - t_parse, 3)  # the nightly reports it apart from the writes
     good = []
     for (p, sha), d in zip(todo, dec):
         if isinstance(d, str):

@@ -21,6 +21,7 @@ reported in ``errors`` and not marked, so the next run tries it again; the other
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -129,8 +130,10 @@ def ingest_gps_batch(con, paths, vehicle: str | None = None, fmt: str | None = N
     if not todo:
         return out
     con.execute("SET enable_progress_bar = false")
+    t_parse = time.perf_counter()
     res = results_with_ahead([((str(p), sha), sha) for p, sha in todo], parsed, parse_gps_task, vehicle, fmt,
                              columns, t0, max_speed_mps, workers=workers, scheduler=scheduler, desc="parsing GPS")
+    out["parse_s"] = round(time.perf_counter() - t_parse, 3)  # the nightly reports it apart from the writes
     good = []
     for d in res:
         (out["errors"] if isinstance(d, str) else good).append(d)
