@@ -53,6 +53,10 @@ def resplit_trips(con, vehicles, gap_s: float = GAP_S, min_points: int = MIN_POI
     if not vehicles:
         return {"trips": 0, "short_trips": 0, "trips_unmatched": 0}
     windows = windows or {}
+    # The vehicles as constants too: a constant filter lets DuckDB skip the row groups of other
+    # vehicles (zone maps), where a join with _kerb_veh scans the whole fleet's rows; a fleet's
+    # vehicles all cover the same days, so the time bounds alone skip nothing.
+    in_veh = "(" + ", ".join("?" * len(vehicles)) + ")"
     lo = [windows.get(v, (_T_ALL[0], _T_ALL[1]))[0] for v in vehicles]
     hi = [windows.get(v, (_T_ALL[0], _T_ALL[1]))[1] for v in vehicles]
     con.register("_kerb_veh", pd.DataFrame({
@@ -70,7 +74,7 @@ def resplit_trips(con, vehicles, gap_s: float = GAP_S, min_points: int = MIN_POI
                  AND epoch(t.t_end) >= epoch(w.lo) - ? AND epoch(t.t_start) <= epoch(w.hi) + ?
             GROUP BY w.vehicle_id, w.lo, w.hi
             """, [gap_s, gap_s])
-        con.execute(_SPLIT_SQL, [gap_s])
+        con.execute(_SPLIT_SQL.format(in_veh=in_veh), [*vehicles, *vehicles, gap_s])
         con.execute(
             """
             CREATE OR REPLACE TEMP TABLE _kerb_new_trips AS
@@ -113,22 +117,26 @@ def resplit_trips(con, vehicles, gap_s: float = GAP_S, min_points: int = MIN_POI
             FROM (SELECT p.vehicle_id, p.t, k.trip_id FROM _kerb_pts p
                   JOIN _kerb_trips k ON k.vehicle_id = p.vehicle_id AND k.seq = p.seq) m
             WHERE gps_points.vehicle_id = m.vehicle_id AND gps_points.t = m.t
-              AND gps_points.trip_id IS DISTINCT FROM m.trip_id
-            """
+              AND gps_points.trip_id IS DISTINCT FROM m.trip_id AND gps_points.vehicle_id IN """ + in_veh,
+            vehicles,
         )
         # The constant bounds let DuckDB skip the row groups outside all windows (zone maps);
         # without them this update scanned the fleet's whole CAN history for every file.
         w_lo, w_hi = con.execute("SELECT min(lo), max(hi) FROM _kerb_win").fetchone()
+        # Each signal row in a window gets the trip that contains its second, or NULL. A vehicle's
+        # trips do not overlap, so the containing trip is the last one starting at or before the
+        # row (an ASOF join, one pass) if the row is not past its end; only changed rows are written.
         con.execute(
             """
-            UPDATE can_signals SET trip_id = (
-                SELECT k.trip_id FROM _kerb_trips k
-                WHERE k.vehicle_id = can_signals.vehicle_id AND can_signals.t BETWEEN k.t_start AND k.t_end
-                LIMIT 1)
-            WHERE can_signals.t BETWEEN ? AND ?
-              AND EXISTS (SELECT 1 FROM _kerb_win w WHERE w.vehicle_id = can_signals.vehicle_id
-                          AND can_signals.t BETWEEN w.lo AND w.hi)
-            """, [w_lo, w_hi]
+            UPDATE can_signals SET trip_id = m.trip_id
+            FROM (SELECT c.rid, CASE WHEN c.t <= k.t_end THEN k.trip_id END AS trip_id, c.trip_id AS old
+                  FROM (SELECT rowid AS rid, vehicle_id, t, trip_id FROM can_signals c
+                        WHERE c.t BETWEEN ? AND ? AND c.vehicle_id IN """ + in_veh + """
+                          AND EXISTS (SELECT 1 FROM _kerb_win w WHERE w.vehicle_id = c.vehicle_id
+                                      AND c.t BETWEEN w.lo AND w.hi)) c
+                  ASOF LEFT JOIN _kerb_trips k ON k.vehicle_id = c.vehicle_id AND c.t >= k.t_start) m
+            WHERE can_signals.rowid = m.rid AND m.trip_id IS DISTINCT FROM m.old
+            """, [w_lo, w_hi, *vehicles]
         )
         con.execute(
             """
@@ -160,12 +168,13 @@ WITH off AS (
     FROM (SELECT vehicle_id, t, ignition_on,
                  lag(ignition_on) OVER (PARTITION BY vehicle_id ORDER BY t) AS prev_on
           FROM can_signals
-          WHERE vehicle_id IN (SELECT vehicle_id FROM _kerb_veh) AND ignition_on IS NOT NULL)
+          WHERE vehicle_id IN {in_veh} AND ignition_on IS NOT NULL)
     WHERE NOT ignition_on AND prev_on
 ), p AS (
     SELECT g.vehicle_id, g.t, g.source_trip, coalesce(o.k, 0) AS k
     FROM (SELECT g.vehicle_id, g.t, g.source_trip FROM gps_points g
-          JOIN _kerb_win w ON w.vehicle_id = g.vehicle_id AND g.t BETWEEN w.lo AND w.hi) g
+          JOIN _kerb_win w ON w.vehicle_id = g.vehicle_id AND g.t BETWEEN w.lo AND w.hi
+          WHERE g.vehicle_id IN {in_veh}) g
     ASOF LEFT JOIN off o ON o.vehicle_id = g.vehicle_id AND g.t >= o.t
 ), l AS (
     SELECT *, lag(t) OVER w AS prev_t, lag(source_trip) OVER w AS prev_trip, lag(k) OVER w AS prev_k
