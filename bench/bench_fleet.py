@@ -158,6 +158,7 @@ def _nightly(cfg: Path, template: Path, tag: str, workers: int) -> dict:
     cmd = [sys.executable, "-m", "cli.main", "--db", str(db), "--json", "nightly", "--config", str(cfg),
            "--workers", str(workers)]
     load0 = round(os.getloadavg()[0], 2)
+    uptime0 = [round(x, 2) for x in os.getloadavg()]  # 1, 5 and 15 min, as `uptime` shows them
     t0 = time.perf_counter()
     cp = subprocess.run(["/usr/bin/time", "-f", "%M", *cmd], capture_output=True, text=True, cwd=REPO,
                         env=dict(os.environ, KERB_PROGRESS="0"))
@@ -183,7 +184,8 @@ def _nightly(cfg: Path, template: Path, tag: str, workers: int) -> dict:
     t1 = time.perf_counter()
     subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=dict(os.environ, KERB_PROGRESS="0"))
     noop = time.perf_counter() - t1
-    r = {"workers": workers, "wall_s": round(wall, 1), "load_avg_before": load0,
+    r = {"workers": workers, "wall_s": round(wall, 1), "load_avg_before": load0, "uptime_before": uptime0,
+         "uptime_after": [round(x, 2) for x in os.getloadavg()],
          "load_avg_after": round(os.getloadavg()[0], 2), "gps_points": points,
          "can_rows": can_rows, "can_frames_decoded": frames,
          "points_per_s": round(points / wall, 1), "noop_rerun_s": round(noop, 1), "stage_s": stages,
@@ -297,8 +299,12 @@ def _fleet(cfg: Path, template: Path, sim: dict, n_vehicles: int, days: int) -> 
         ceilings.append(dict(ceiling(), load_avg=round(os.getloadavg()[0], 2)))
         for w in (1, 2) if k % 2 == 0 else (2, 1):
             r = _nightly(cfg, template, f"w{w}", w)
-            sums.setdefault(w, r.pop("checksums"))
+            got = r.pop("checksums")
+            r["identical_to_first_run"] = sums.setdefault("first", got) == got
+            sums.setdefault(w, got)
             runs[w].append(r)
+            # what is done so far, in case the machine is too busy for every round to finish
+            (OUT / "bench_fleet_partial.json").write_text(json.dumps({"runs": runs, "ceilings": ceilings}, indent=2))
     m1, m2 = median(r["wall_s"] for r in runs[1]), median(r["wall_s"] for r in runs[2])
     ceil = median(c["speedup"] for c in ceilings)
     speedup = m1 / m2

@@ -158,10 +158,15 @@ class _Batch:
         with self.phases("ingest.scan"):  # hashing the inbox (cached by size and mtime)
             already = ingested_set(con)
             todo = []
+            inbox = {(v.vehicle_id, kind): v.files(kind) for v in cfg.vehicles for kind in KINDS}
+            # Files not hashed before are new content (most likely): a local cluster's workers
+            # start while they are hashed, one thread per worker process (hashlib frees the GIL).
+            self.hashes.prefetch([f for files in inbox.values() for f in files], self.workers,
+                                 before=self.cluster.start)
             for v in cfg.vehicles:
                 for kind in KINDS:
                     new, seen = [], set()
-                    for f in v.files(kind):
+                    for f in inbox[(v.vehicle_id, kind)]:
                         sha = self.hashes.sha256(f)
                         if sha in seen or (sha, kind) in already:
                             continue  # the same content delivered again (maybe under another name)
@@ -169,7 +174,7 @@ class _Batch:
                         new.append((f, sha))
                     if new:
                         todo.append((v, kind, new))
-                        self.cluster.start()  # a local cluster's workers start while the rest is hashed
+                        self.cluster.start()  # (if not yet) the workers start while the rest is checked
             self.hashes.flush()
         shas = {str(f): sha for _, _, new in todo for f, sha in new}
         with self.phases("cluster.start"):  # the first submission waits for the workers

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -125,15 +126,46 @@ class FileHashes:
 
     def sha256(self, path: str | os.PathLike) -> str:
         """The file's SHA-256 (from the cache when size and mtime are unchanged)."""
+        row = self._hash_new(path)
+        if row is None:
+            return self.known[str(Path(path).resolve())][2]
+        self.known[row[0]] = row[1:]
+        self._new.append(row)
+        return row[3]
+
+    def prefetch(self, paths, threads: int, before=None) -> int:
+        """Hash the ``paths`` not in the cache on ``threads`` threads, so :meth:`sha256` finds them.
+
+        hashlib releases the GIL on the blocks it digests, so a 2.5 GB inbox hashes on every
+        core the batch has; results and the cache are the same as hashing one by one.
+        ``before``: called first when there is anything to hash. Returns how many were hashed.
+        """
+        todo = []
+        for path in paths:
+            p = Path(path).resolve()
+            st = p.stat()
+            r = self.known.get(str(p))
+            if not (r and r[0] == st.st_size and r[1] == st.st_mtime_ns):
+                todo.append(p)
+        if not todo:
+            return 0
+        if before is not None:
+            before()
+        with ThreadPoolExecutor(max(1, threads)) as ex:
+            for row in ex.map(self._hash_new, todo):
+                if row is not None:
+                    self.known[row[0]] = row[1:]
+                    self._new.append(row)
+        return len(todo)
+
+    def _hash_new(self, path) -> tuple | None:
+        """``(resolved path, size, mtime_ns, sha256)`` of a file not in the cache (None: cached)."""
         p = Path(path).resolve()
         st = p.stat()
         r = self.known.get(str(p))
         if r and r[0] == st.st_size and r[1] == st.st_mtime_ns:
-            return r[2]
-        sha = file_sha256(p)
-        self.known[str(p)] = (st.st_size, st.st_mtime_ns, sha)
-        self._new.append((str(p), st.st_size, st.st_mtime_ns, sha))
-        return sha
+            return None
+        return str(p), st.st_size, st.st_mtime_ns, file_sha256(p)
 
     def flush(self) -> None:
         """Write the hashes computed since the last flush to the cache in one statement
