@@ -288,6 +288,33 @@ def projection(stage_s: dict, speedup: float, n_vehicles: int, days: int, peak_r
             "two_worker_efficiency": round(eff, 3), "peak_rss_mb_per_process": peak_rss_mb}
 
 
+#: Wall-time phases (see :mod:`pipeline.nightly.timing`) that grow with the data (per vehicle-day),
+#: with the vehicles whose trips changed (per vehicle), or not at all (per batch).
+PER_DAY_PHASES = ("ingest", "match")
+PER_VEHICLE_PHASES = ("mine", "plan", "validate", "export")
+
+
+def projection_from_phases(phases: dict, speedup: float, n_vehicles: int, days: int, peak_rss_mb: float,
+                           fleet: int = 10_000) -> dict:
+    """A daily increment for ``fleet`` vehicles from a 1-worker nightly's whole wall time.
+
+    Unlike :func:`projection` (stage runs only), every second of the batch is assigned:
+    ingest and matching phases per vehicle-day, mining to export per vehicle, the rest
+    (start-up, cluster, snapshot, process) once per batch.
+    """
+    per_day = sum(v for k, v in phases.items() if k.split(".")[0] in PER_DAY_PHASES)
+    per_vehicle = sum(v for k, v in phases.items() if k.split(".")[0] in PER_VEHICLE_PHASES)
+    fixed = sum(phases.values()) - per_day - per_vehicle
+    vd, veh = per_day / (n_vehicles * days), per_vehicle / n_vehicles
+    work_h = fleet * (vd + veh) / 3600
+    eff = speedup / 2
+    return {"vehicle_day_s": round(vd, 4), "vehicle_s": round(veh, 3), "batch_fixed_s": round(fixed, 1),
+            "daily_1_worker_h": round(work_h + fixed / 3600, 2),
+            "daily_one_machine_2_workers_h": round(work_h / speedup + fixed / 3600, 2),
+            **{f"daily_{n}_workers_h": round(work_h / (n * eff) + fixed / 3600, 3) for n in (8, 32, 128)},
+            "two_worker_efficiency": round(eff, 3), "peak_rss_mb_per_process": peak_rss_mb}
+
+
 def _fleet(cfg: Path, template: Path, sim: dict, n_vehicles: int, days: int) -> dict:
     """1 and 2 workers alternated ROUNDS times, the 2-process ceiling measured between them."""
     from statistics import median
@@ -315,6 +342,7 @@ def _fleet(cfg: Path, template: Path, sim: dict, n_vehicles: int, days: int) -> 
                    for ph in sorted({p for r in runs[w] for p in r["phases_s"]})} for w in (1, 2)}
     rss = max(r.get("peak_rss_mb") or 0 for r in runs[1] + runs[2])
     proj = projection(stage_w1, speedup, n_vehicles, days, rss)
+    proj_all = projection_from_phases(phase_w[1], speedup, n_vehicles, days, rss)
     out = {"simulation": sim, "runs": runs, "ceilings": ceilings, "median_wall_s": {"1": m1, "2": m2},
            "speedup_2_vs_1": round(speedup, 3), "ceiling_2_process": ceil,
            "share_of_ceiling": round((speedup - 1) / (ceil - 1), 3) if ceil > 1 else None,
@@ -322,7 +350,7 @@ def _fleet(cfg: Path, template: Path, sim: dict, n_vehicles: int, days: int) -> 
            "stage_s_median": {"1": stage_w1, "2": stage_w2},
            "phases_s_median": {str(w): v for w, v in phase_w.items()},
            "identical_output": c1 == c2, "tables_differing": sorted(t for t in set(c1) | set(c2) if c1.get(t) != c2.get(t)),
-           "projection": proj}
+           "projection": proj, "projection_whole_wall": proj_all}
     print(f"fleet {n_vehicles} x {days} d: median wall 1 worker {m1:.1f} s, 2 workers {m2:.1f} s "
           f"(x{speedup:.2f}); 2-process ceiling now x{ceil:.2f} (runs {[c['speedup'] for c in ceilings]}); "
           f"speed-up / ceiling {speedup / ceil:.2f}; identical tables: {c1 == c2}")
@@ -330,7 +358,8 @@ def _fleet(cfg: Path, template: Path, sim: dict, n_vehicles: int, days: int) -> 
     print(f"  stage seconds (median), 2 workers: {json.dumps(stage_w2)}")
     for w in (1, 2):
         print(f"  wall-time phases (median s), {w} worker(s): {json.dumps(phase_w[w])}")
-    print(f"  projection: {json.dumps(proj)}")
+    print(f"  projection (stage runs): {json.dumps(proj)}")
+    print(f"  projection (whole wall time): {json.dumps(proj_all)}")
     return out
 
 

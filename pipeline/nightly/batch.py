@@ -8,15 +8,18 @@ one recorded in ``nightly_state`` and is skipped when they are equal, so a batch
 files only hashes what changed on disk and finishes in seconds.
 
 Scale-out: with ``--workers N`` (or ``--scheduler ADDR``) one Dask cluster is started in the
-background as soon as the inbox has a new file (while the rest is hashed), or on first use,
-and shared by every distributing step (:class:`pipeline.dask_pool.SharedCluster`): GPS parsing and CAN decoding (every vehicle's new
-files submitted ahead in writer order, :mod:`pipeline.nightly.cluster_ingest`; each vehicle then
-one :func:`pipeline.ingest.gps.batch.ingest_gps_batch` and one
+background as soon as the inbox has a new file (while it is hashed, one thread per worker),
+or on first use, and shared by every distributing step (:class:`pipeline.dask_pool.SharedCluster`):
+GPS parsing and CAN decoding (:mod:`pipeline.nightly.cluster_ingest`: N-1 local workers take
+the files in writer order and the writer itself parses those it reaches first, so N, not N+1,
+CPU-bound processes share the machine while the inbox is parsed; each vehicle then one
+:func:`pipeline.ingest.gps.batch.ingest_gps_batch` and one
 :func:`pipeline.ingest.can.batch.ingest_can_batch` call), matching, mining and planning (all
 changed vehicles in one stage run each) and the policy knowledge behind each export
-(:mod:`pipeline.nightly.cluster_export`). This process is the single DuckDB writer and only
-receives ready frames. Results do not depend on the number of workers for ingest, mine, plan
-and export (tested); matching is the match stage's own contract.
+(:mod:`pipeline.nightly.cluster_export`). This process is the single DuckDB writer. Results do
+not depend on the number of workers for ingest, mine, plan and export (tested); matching is
+the match stage's own contract. The summary's ``phases_s`` says where the wall time went
+(:mod:`pipeline.nightly.timing`).
 
 Crash safety comes from the stages (each commits its rows and its ``runs`` row in one
 transaction; a file is marked ingested in the transaction of its rows) plus the order used
