@@ -63,7 +63,8 @@ def test_read_ahead_by_workers_and_writer_rows_equal_serial(tmp_path, bus, monke
     cluster.start()
     got = {}
     try:
-        for name, kw in (("workers", {"writer_helps": False}), ("writer", {"per_worker": 0}), ("shared", {})):
+        for name, kw in (("workers", {"writer_helps": False}), ("writer", {"writer_helps": True, "per_worker": 0}),
+                         ("shared", {"writer_helps": True})):
             ahead = cluster_ingest.Ahead(cluster, todo, **kw)
             if name == "workers":  # the memory window: 3 GPS files and the first CAN log wait for the writer
                 assert len(ahead.futures) == 4

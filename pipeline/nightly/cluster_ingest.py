@@ -14,7 +14,9 @@ pure per-file work, done by two kinds of hands:
 So with a local cluster of N processes, the writer is one of the N: the read-ahead uses N-1 of
 the workers (the writer is the N-th), and N CPU-bound processes, not N+1, share the machine
 while the inbox is parsed. With an existing scheduler (``--scheduler``) every one of its
-workers takes files, and the writer helps as well. Each file is parsed exactly once, by the
+workers takes files, and the writer helps as well. The writer's help is off by default
+(:data:`WRITER_HELPS`, measured): then all N workers take files, up to
+:data:`PARSE_AHEAD_FILES` ahead, and the writer only writes. Each file is parsed exactly once, by the
 same function wherever it runs, and written in the same order, so the tables do not depend
 on who parsed what.
 """
@@ -30,9 +32,16 @@ from pipeline.ingest.gps.fixes import MAX_SPEED_MPS
 
 #: Files parsed / decoded ahead of the writer (their frames wait in worker memory until written).
 PARSE_AHEAD_FILES = 400
-#: Files a worker holds at a time (one running, the next one queued behind it); the writer takes
-#: everything else that it reaches first.
+#: Files a worker holds at a time when the writer helps (one running, the next one queued behind
+#: it); the writer takes everything else that it reaches first.
 PER_WORKER = 2
+#: Whether the nightly's writer parses files itself (see the module docstring). Off: measured on
+#: the 20-vehicle x 90-day fleet with 2 workers on a loaded 2-core machine (load 12-16), the
+#: writer parsed most files itself and the nightly took 1906 s against 1077 s serially. Its
+#: pure-Python parsing holds the GIL that its own Dask client thread needs to hand the worker
+#: its next file, so the worker starved. With it off, every local worker takes files, up to
+#: :data:`PARSE_AHEAD_FILES` ahead, and the writer only writes.
+WRITER_HELPS = False
 
 
 def _task(item: tuple):
@@ -52,8 +61,9 @@ class Ahead:
         Serial (no cluster): nothing is submitted and the stages parse in process.
     todo : list of (vehicle, kind, [(path, sha256), ...])
         In the order the writer ingests them.
-    writer_helps : bool
-        The writer parses the files of the vehicle it needs that no worker took yet.
+    writer_helps : bool, optional
+        The writer parses the files of the vehicle it needs that no worker took yet (default
+        :data:`WRITER_HELPS`).
     per_worker : int, optional
         Files a worker holds at a time (default :data:`PER_WORKER`; 0: the cluster takes none).
 
@@ -65,7 +75,8 @@ class Ahead:
         The writer's seconds spent parsing (the rest of :meth:`take` is waiting for workers).
     """
 
-    def __init__(self, cluster, todo: list, writer_helps: bool = True, per_worker: int | None = None):
+    def __init__(self, cluster, todo: list, writer_helps: bool | None = None, per_worker: int | None = None):
+        writer_helps = WRITER_HELPS if writer_helps is None else writer_helps
         self.queue = []
         if cluster.scheduler is not None or cluster.workers > 1:
             self.queue = [(kind, v, f, sha) for v, kind, new in todo if kind == "gps" or (kind == "can" and v.dbc)
@@ -84,7 +95,8 @@ class Ahead:
             if cluster.scheduler is None and writer_helps:
                 workers = workers[:max(1, cluster.workers - 1)]  # the writer is the N-th process
                 self._where = workers
-            self._limit = len(workers) * (PER_WORKER if per_worker is None else per_worker)
+            self._limit = (len(workers) * (PER_WORKER if per_worker is None else per_worker) if writer_helps
+                           else PARSE_AHEAD_FILES)
         self._fill()
 
     def _fill(self) -> None:
