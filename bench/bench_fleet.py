@@ -158,6 +158,7 @@ def _nightly(cfg: Path, template: Path, tag: str, workers: int) -> dict:
     cmd = [sys.executable, "-m", "cli.main", "--db", str(db), "--json", "nightly", "--config", str(cfg),
            "--workers", str(workers)]
     load0 = round(os.getloadavg()[0], 2)
+    uptime0 = [round(x, 2) for x in os.getloadavg()]  # 1, 5 and 15 min, as `uptime` shows them
     t0 = time.perf_counter()
     cp = subprocess.run(["/usr/bin/time", "-f", "%M", *cmd], capture_output=True, text=True, cwd=REPO,
                         env=dict(os.environ, KERB_PROGRESS="0"))
@@ -179,18 +180,34 @@ def _nightly(cfg: Path, template: Path, tag: str, workers: int) -> dict:
         sums = table_checksums(con)
     finally:
         con.close()
+    phases = _phases(cp.stdout, wall)
     t1 = time.perf_counter()
     subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=dict(os.environ, KERB_PROGRESS="0"))
     noop = time.perf_counter() - t1
-    r = {"workers": workers, "wall_s": round(wall, 1), "load_avg_before": load0,
+    r = {"workers": workers, "wall_s": round(wall, 1), "load_avg_before": load0, "uptime_before": uptime0,
+         "uptime_after": [round(x, 2) for x in os.getloadavg()],
          "load_avg_after": round(os.getloadavg()[0], 2), "gps_points": points,
          "can_rows": can_rows, "can_frames_decoded": frames,
          "points_per_s": round(points / wall, 1), "noop_rerun_s": round(noop, 1), "stage_s": stages,
+         "phases_s": phases,
          "peak_rss_mb": round(peak_mb, 1),
          "checksums": sums}
     print(f"[{tag}] workers={workers}: {wall:.1f} s, {points} GPS points, {points / wall:.0f} points/s, "
           f"no-op rerun {noop:.1f} s, load average {load0} -> {r['load_avg_after']}", flush=True)
+    print(f"[{tag}]   phases (s): {json.dumps(phases)}", flush=True)
     return r
+
+
+def _phases(stdout: str, wall: float) -> dict:
+    """The nightly's own wall-time account (``phases_s`` of its ``--json`` summary) plus ``process``:
+    interpreter start-up, imports and exit, i.e. this run's wall time outside ``run_nightly``."""
+    try:
+        summary = json.loads(stdout)
+    except ValueError:
+        return {}
+    out = dict(summary.get("phases_s", {}))
+    out["process"] = round(wall - summary.get("wall_s", wall), 2)
+    return out
 
 
 def main() -> dict:
@@ -271,6 +288,33 @@ def projection(stage_s: dict, speedup: float, n_vehicles: int, days: int, peak_r
             "two_worker_efficiency": round(eff, 3), "peak_rss_mb_per_process": peak_rss_mb}
 
 
+#: Wall-time phases (see :mod:`pipeline.nightly.timing`) that grow with the data (per vehicle-day),
+#: with the vehicles whose trips changed (per vehicle), or not at all (per batch).
+PER_DAY_PHASES = ("ingest", "match")
+PER_VEHICLE_PHASES = ("mine", "plan", "validate", "export")
+
+
+def projection_from_phases(phases: dict, speedup: float, n_vehicles: int, days: int, peak_rss_mb: float,
+                           fleet: int = 10_000) -> dict:
+    """A daily increment for ``fleet`` vehicles from a 1-worker nightly's whole wall time.
+
+    Unlike :func:`projection` (stage runs only), every second of the batch is assigned:
+    ingest and matching phases per vehicle-day, mining to export per vehicle, the rest
+    (start-up, cluster, snapshot, process) once per batch.
+    """
+    per_day = sum(v for k, v in phases.items() if k.split(".")[0] in PER_DAY_PHASES)
+    per_vehicle = sum(v for k, v in phases.items() if k.split(".")[0] in PER_VEHICLE_PHASES)
+    fixed = sum(phases.values()) - per_day - per_vehicle
+    vd, veh = per_day / (n_vehicles * days), per_vehicle / n_vehicles
+    work_h = fleet * (vd + veh) / 3600
+    eff = speedup / 2
+    return {"vehicle_day_s": round(vd, 4), "vehicle_s": round(veh, 3), "batch_fixed_s": round(fixed, 1),
+            "daily_1_worker_h": round(work_h + fixed / 3600, 2),
+            "daily_one_machine_2_workers_h": round(work_h / speedup + fixed / 3600, 2),
+            **{f"daily_{n}_workers_h": round(work_h / (n * eff) + fixed / 3600, 3) for n in (8, 32, 128)},
+            "two_worker_efficiency": round(eff, 3), "peak_rss_mb_per_process": peak_rss_mb}
+
+
 def _fleet(cfg: Path, template: Path, sim: dict, n_vehicles: int, days: int) -> dict:
     """1 and 2 workers alternated ROUNDS times, the 2-process ceiling measured between them."""
     from statistics import median
@@ -282,29 +326,40 @@ def _fleet(cfg: Path, template: Path, sim: dict, n_vehicles: int, days: int) -> 
         ceilings.append(dict(ceiling(), load_avg=round(os.getloadavg()[0], 2)))
         for w in (1, 2) if k % 2 == 0 else (2, 1):
             r = _nightly(cfg, template, f"w{w}", w)
-            sums.setdefault(w, r.pop("checksums"))
+            got = r.pop("checksums")
+            r["identical_to_first_run"] = sums.setdefault("first", got) == got
+            sums.setdefault(w, got)
             runs[w].append(r)
+            # what is done so far, in case the machine is too busy for every round to finish
+            (OUT / "bench_fleet_partial.json").write_text(json.dumps({"runs": runs, "ceilings": ceilings}, indent=2))
     m1, m2 = median(r["wall_s"] for r in runs[1]), median(r["wall_s"] for r in runs[2])
     ceil = median(c["speedup"] for c in ceilings)
     speedup = m1 / m2
     c1, c2 = sums[1], sums[2]
     stage_w1 = {st: median(r["stage_s"].get(st, 0.0) for r in runs[1]) for st in runs[1][0]["stage_s"]}
     stage_w2 = {st: median(r["stage_s"].get(st, 0.0) for r in runs[2]) for st in runs[2][0]["stage_s"]}
+    phase_w = {w: {ph: median(r["phases_s"].get(ph, 0.0) for r in runs[w])
+                   for ph in sorted({p for r in runs[w] for p in r["phases_s"]})} for w in (1, 2)}
     rss = max(r.get("peak_rss_mb") or 0 for r in runs[1] + runs[2])
     proj = projection(stage_w1, speedup, n_vehicles, days, rss)
+    proj_all = projection_from_phases(phase_w[1], speedup, n_vehicles, days, rss)
     out = {"simulation": sim, "runs": runs, "ceilings": ceilings, "median_wall_s": {"1": m1, "2": m2},
            "speedup_2_vs_1": round(speedup, 3), "ceiling_2_process": ceil,
            "share_of_ceiling": round((speedup - 1) / (ceil - 1), 3) if ceil > 1 else None,
            "speedup_over_ceiling": round(speedup / ceil, 3),
            "stage_s_median": {"1": stage_w1, "2": stage_w2},
+           "phases_s_median": {str(w): v for w, v in phase_w.items()},
            "identical_output": c1 == c2, "tables_differing": sorted(t for t in set(c1) | set(c2) if c1.get(t) != c2.get(t)),
-           "projection": proj}
+           "projection": proj, "projection_whole_wall": proj_all}
     print(f"fleet {n_vehicles} x {days} d: median wall 1 worker {m1:.1f} s, 2 workers {m2:.1f} s "
           f"(x{speedup:.2f}); 2-process ceiling now x{ceil:.2f} (runs {[c['speedup'] for c in ceilings]}); "
           f"speed-up / ceiling {speedup / ceil:.2f}; identical tables: {c1 == c2}")
     print(f"  stage seconds (median), 1 worker: {json.dumps(stage_w1)}")
     print(f"  stage seconds (median), 2 workers: {json.dumps(stage_w2)}")
-    print(f"  projection: {json.dumps(proj)}")
+    for w in (1, 2):
+        print(f"  wall-time phases (median s), {w} worker(s): {json.dumps(phase_w[w])}")
+    print(f"  projection (stage runs): {json.dumps(proj)}")
+    print(f"  projection (whole wall time): {json.dumps(proj_all)}")
     return out
 
 
