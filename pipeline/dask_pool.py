@@ -16,6 +16,7 @@ address to every stage as ``scheduler``, instead of each stage starting its own.
 from __future__ import annotations
 
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable
 from contextlib import contextmanager
@@ -173,8 +174,6 @@ class SharedCluster:
         import numpy, pandas and the pipeline; the batch hashes its inbox meanwhile)."""
         if self.scheduler is not None or self.workers <= 1 or self._cluster is not None or self._starting:
             return
-        import threading
-
         box: dict = {}
 
         def run():

@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import lzma
 import re
 import sys
 from array import array
@@ -202,8 +203,6 @@ def encode_profiles(rows, hours: int) -> bytes:
     modulo 2**16 (exact for uint16), 16 bits each, low bytes of all of them then high bytes
     (lzma finds the small high bytes' runs; the car reads the planes with C-level slicing).
     """
-    import lzma
-
     refs = bytearray()
     seen: dict[tuple, int] = {}
     deltas: list[int] = []
@@ -232,8 +231,6 @@ def encode_profiles(rows, hours: int) -> bytes:
 
 def decode_profiles(data: bytes, n: int, hours: int) -> array:
     """The ``n * hours`` codes (row-major, ``array('H')``) of a block from :func:`encode_profiles`."""
-    import lzma
-
     cap = 10 + 5 * n + 2 * n * hours  # the largest the inner stream can be for n rows
     d = lzma.LZMADecompressor(format=lzma.FORMAT_XZ)
     try:

@@ -7,7 +7,7 @@ import ast
 
 import pytest
 
-from tests.structure import REPO, against_flow, cycles, figures, imports, modules
+from tests.structure import REPO, against_flow, cycles, figures, imports, in_function_all, modules
 
 
 @pytest.fixture(scope="module")
@@ -29,10 +29,11 @@ def test_no_private_name_imported_across_modules(graph):
     assert bad == [], bad
 
 
-def test_every_internal_import_inside_a_function_says_why(graph):
-    # The car's runtime (pipeline/car) and the nightly batch are other helpers' rooms (#17 notes).
-    todo = [f"{src}:{line}" for src, line, ok in graph["in_function"]
-            if not ok and not src.startswith(("pipeline.car.", "pipeline.nightly.batch"))]
+def test_every_import_inside_a_function_says_why():
+    # Every import statement inside a function, of any module (the pipeline's, the standard
+    # library's, a third party's), car/ and the nightly batch included: each one needs its reason
+    # (libsumo's one simulation per process, a slow or optional library) in a comment above it.
+    todo = [f"{src}:{line}" for src, line, ok in in_function_all() if not ok]
     assert todo == [], todo
 
 
@@ -46,13 +47,17 @@ def test_the_counter_sees_what_it_counts(tmp_path):
     (pkg / "network" / "__init__.py").write_text("")
     (pkg / "ingest" / "__init__.py").write_text("")
     (pkg / "network" / "a.py").write_text("from pipeline.ingest.b import _hidden\n")
-    (pkg / "ingest" / "b.py").write_text("_hidden = 1\n\ndef f():\n    from pipeline.network import a\n")
+    (pkg / "ingest" / "b.py").write_text("_hidden = 1\n\ndef f():\n    from pipeline.network import a\n\n"
+                                       "def g():\n    import json\n\ndef h():\n    # why\n    import csv\n")
     mods = modules(tmp_path)
     edges = imports(mods)
     assert cycles(edges) == [["pipeline.ingest.b", "pipeline.network.a"]]
     assert [(e.src, e.dst) for e in against_flow(edges)] == [("pipeline.network.a", "pipeline.ingest.b")]
     assert [e.private for e in edges if e.private] == [("_hidden",)]
     assert {(e.src, e.line, e.explained) for e in edges if e.in_function} == {("pipeline.ingest.b", 4, False)}
+    # Every import inside a function, the standard library's too; a comment above explains one.
+    assert in_function_all(tmp_path) == [("pipeline.ingest.b", 4, False), ("pipeline.ingest.b", 7, False),
+                                         ("pipeline.ingest.b", 11, True)]
 
 
 def test_no_test_imports_bench():

@@ -39,6 +39,12 @@ import math
 import time
 from pathlib import Path
 
+from pipeline.car.loop import run
+from pipeline.car.policy import load_policy
+from pipeline.car.runtime import MIN_EV_M, CarRuntime, RuntimeConfig
+from pipeline.car.session import open_session
+from pipeline.car.streams import read_fixes
+
 #: |Δx| at or below this is the same decision (the decision stream rounds x to 6 digits).
 EXACT = 1e-6
 CLOSE = 0.05
@@ -48,10 +54,6 @@ CAUSES = ("lag", "wrong_segment", "energy", "other")
 def run_recorded(export, public_key, nmea, energy, budget_kwh: float | None = None) -> list[dict]:
     """The runtime's decision lines for one recorded trip (the wiring of ``kerb vehicle run``
     with ``--trace``)."""
-    from pipeline.car.loop import run
-    from pipeline.car.runtime import RuntimeConfig
-    from pipeline.car.session import open_session
-
     s = open_session(export, str(nmea), public_key=public_key, energy=str(energy), budget_kwh=budget_kwh,
                      config=RuntimeConfig(trace=True))
     out: list[dict] = []
@@ -184,10 +186,6 @@ def closed_loop(export, public_key, nmea, replay: dict, feed: tuple[list[float],
     """The trip's EV energy with the battery following the runtime's own modes (an estimate on the
     replay's drive, as :func:`_energy_under_runtime` prices a second): the runtime reads that
     energy back, so its budget guard acts on what it spent itself."""
-    from pipeline.car.policy import load_policy
-    from pipeline.car.runtime import CarRuntime
-    from pipeline.car.streams import read_fixes
-
     steps, mean = _seconds(replay["modes"], feed)
     price = {round(a[0], 3): (e if b[1] else mean) for a, b, e in steps}  # the second after each fix
     rt = CarRuntime(load_policy(export, public_key, budget_kwh=budget_kwh))
@@ -203,8 +201,6 @@ def closed_loop(export, public_key, nmea, replay: dict, feed: tuple[list[float],
 def planned_x(policy, seg: str, left: float, hour: int, prefix: list[str]) -> float:
     """The runtime's fraction for ``seg`` after ``prefix`` (the file's, less a head under
     :data:`pipeline.car.runtime.MIN_EV_M`, which validation's replay drops as well)."""
-    from pipeline.car.runtime import MIN_EV_M
-
     x = policy.decide(seg, max(left, 0.0), hour, prefix)
     i = policy.geometry.index.get(seg)
     return 0.0 if i is not None and x * policy.geometry.length[i] < MIN_EV_M else x
@@ -289,8 +285,6 @@ def compare_dir(folder, lines_of=None) -> dict:
         ``(export, public_key, nmea, energy, budget_kwh) -> decision lines`` (default
         :func:`run_recorded`, in-process; a benchmark may run the CLI instead).
     """
-    from pipeline.car.policy import load_policy
-
     folder = Path(folder)
     man = json.loads((folder / "manifest.json").read_text())
     export, pub = Path(man["export"]), Path(man["public_key"])

@@ -17,11 +17,13 @@ the runtime reports the energy as stale instead of guessing.
 from __future__ import annotations
 
 import csv
+import io
 import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 from pipeline.car.streams import parse_time
+from pipeline.ingest.signals import load_signal_map
 
 #: Battery frames further apart than this are a gap, not a step (s).
 MAX_GAP_S = 2.0
@@ -62,9 +64,9 @@ class CanEnergy:
     """
 
     def __init__(self, dbc, signals=None, max_gap_s: float = MAX_GAP_S, speed: bool = True):
+        # Only a CAN energy source needs cantools (about 0.5 s to import): a car on the energy CSV
+        # feed or OBD starts without it.
         import cantools
-
-        from pipeline.ingest.signals import load_signal_map
 
         try:
             self.db = cantools.database.load_file(str(dbc), strict=False)
@@ -184,8 +186,7 @@ def _frames(lines: Iterable[str], owner: CanEnergy) -> Iterator[tuple[float, str
 
 def _fd_frame(line: str) -> tuple[float, str, tuple[int, bool], bytes]:
     """A CAN FD candump line, read by python-can."""
-    import io
-
+    # Only CAN FD lines need python-can (close to 1 s to import, most of the car's start-up).
     import can
 
     msg = next(iter(can.CanutilsLogReader(io.StringIO(line + "\n"))))

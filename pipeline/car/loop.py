@@ -18,6 +18,7 @@ import ipaddress
 import json
 import queue
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -51,8 +52,6 @@ def open_sink(spec: str | None, stream=None) -> Callable[[str], None]:
     SinkError
         An address that is not loopback, or a socket nobody listens on.
     """
-    import sys
-
     if spec in (None, "-"):
         out = stream or sys.stdout
 

@@ -14,6 +14,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from pipeline.car.geometry import Geometry, GeometryError, decode
+from pipeline.carfile import load_state, save_state
+from pipeline.keys import load_public_key
+from pipeline.vehicle import VehicleSchedule
 
 
 #: Trip budget when neither the export nor the caller states one (kWh): ``kerb validate``'s
@@ -159,10 +162,6 @@ def load_policy(path, public_key=None, state=None, budget_kwh: float | None = No
 def _load_schedule(path, public_key, state):
     """The one place that knows the file layout: the signed container of :mod:`pipeline.carfile`
     read by :mod:`pipeline.vehicle` (signature, key id, expiry, version against the state)."""
-    from pipeline.carfile import load_state, save_state
-    from pipeline.keys import load_public_key
-    from pipeline.vehicle import VehicleSchedule
-
     key = load_public_key(public_key) if public_key is not None else None
     st = load_state(state) if state is not None else {}
     sched = VehicleSchedule.load(path, key, state=st)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import io
+import ipaddress
 import json
 import math
 import os
@@ -20,6 +21,9 @@ import sys
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from datetime import date, datetime, timezone
+
+import pynmea2
+import serial
 
 #: Knots to m/s.
 KNOT_MS = 0.514444
@@ -110,9 +114,6 @@ def _text_lines(fh) -> Iterator[str]:
 
 
 def _serial_lines(src: str, baud: int, url: bool) -> Iterator[str]:
-    import ipaddress
-    import serial
-
     if url and src.split("://", 1)[0] in ("socket", "rfc2217"):  # a network port: this machine only
         host = src.split("://", 1)[1].rsplit(":", 1)[0].strip("[]")
         try:
@@ -131,8 +132,6 @@ def _serial_lines(src: str, baud: int, url: bool) -> Iterator[str]:
 
 def port_lines(port) -> Iterator[str]:
     """Lines from an open pyserial port; stops when the port closes or returns EOF."""
-    import serial
-
     buf = b""
     try:
         while True:
@@ -198,8 +197,6 @@ def _finite(*v) -> bool:
 
 
 def _nmea(lines: Iterable[str], stats: StreamStats, offset: int) -> Iterator[Fix]:
-    import pynmea2
-
     day: date | None = None
     seen_rmc = False
     n_gga = 0
@@ -333,8 +330,6 @@ def _csv(lines: Iterable[str], stats: StreamStats, offset: int) -> Iterator[Fix]
 def nmea_lines(fixes: Iterable[tuple]) -> Iterator[str]:
     """``$GPGGA`` + ``$GPRMC`` sentences for ``(t, lat, lon, speed_ms[, course_deg])`` tuples
     (tests, bench replays, :mod:`pipeline.validate.record`)."""
-    import pynmea2
-
     for t, lat, lon, spd, *course in fixes:
         dt = datetime.fromtimestamp(t, timezone.utc)
         hms = dt.strftime("%H%M%S") + f".{dt.microsecond // 10000:02d}"

@@ -28,12 +28,14 @@ from __future__ import annotations
 
 import os
 import time
+import traceback
 from pathlib import Path
 
 from pipeline import progress
 from pipeline.dask_pool import SharedCluster
 from pipeline.ingest.textio import limits
 from pipeline.db import connect, snapshot_path, stage_run
+from pipeline.errors import KerbError
 from pipeline.export.stage import POLICY
 from pipeline.nightly import stages
 from pipeline.nightly.cluster_export import submit_knowledge
@@ -107,16 +109,12 @@ class _Batch:
         bugs (validation is a check on the results, it must not hold back the exports); their
         traceback goes to stderr.
         """
-        from pipeline.errors import KerbError
-
         try:
             return fn(*args)
         except Exception as e:
             if not (isinstance(e, KerbError) or any_error):
                 raise
             if not isinstance(e, KerbError):
-                import traceback
-
                 traceback.print_exc()
                 e = f"{type(e).__name__}: {e}"
             self.summary.setdefault("errors", []).append(f"{step} {scope}: {e}")
@@ -239,8 +237,6 @@ class _Batch:
         KerbError, each vehicle is retried on its own and only the failing ones are reported.
         Returns vehicle -> result of the vehicles that completed (their state is recorded).
         """
-        from pipeline.errors import KerbError
-
         vids = [v for v, _ in todo]
         try:
             res = run(vids)
@@ -378,8 +374,6 @@ class _Batch:
 
 def _export_with(con, vid: str, problem: str, path: Path, cfg, knowledge):
     """One export; ``knowledge``: the policy's knowledge, or the future / error text of its worker task."""
-    from pipeline.errors import KerbError
-
     if knowledge is not None and hasattr(knowledge, "result"):
         knowledge = knowledge.result()
     if isinstance(knowledge, str):  # the worker's KerbError for this vehicle

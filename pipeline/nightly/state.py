@@ -16,6 +16,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import duckdb
+import pandas as pd
 
 from pipeline.db import table_exists
 from pipeline.safeio import file_sha256
@@ -139,8 +140,6 @@ class FileHashes:
         """Write the hashes computed since the last flush to the cache in one statement
         (one autocommit per file cost the nightly's single writer ~10 ms a file)."""
         if self._new:
-            import pandas as pd
-
             rows = pd.DataFrame(self._new, columns=["path", "size", "mtime_ns", "sha256"])  # noqa: F841 (read by SQL)
             self.con.execute("INSERT OR REPLACE INTO nightly_files (path, size, mtime_ns, sha256) "
                              "SELECT path, size, mtime_ns, sha256 FROM rows")

@@ -29,7 +29,10 @@ from __future__ import annotations
 import calendar
 import json
 import math
+import shutil
 from pathlib import Path
+
+import pandas as pd
 
 from pipeline.car.streams import nmea_lines
 from pipeline.errors import KerbError
@@ -62,8 +65,6 @@ def _unix(t) -> float | None:
         return None
     if isinstance(t, (int, float)):
         return float(t)
-    import pandas as pd
-
     ts = pd.Timestamp(t)
     return (ts.tz_localize("UTC") if ts.tzinfo is None else ts).timestamp()
 
@@ -100,8 +101,6 @@ class StreamRecorder:
 
     def keep_export(self, path: Path, public_key: Path) -> None:
         """Copy the (signed) file the replay loads next to the streams."""
-        import shutil
-
         self.export = self.dir / EXPORT_NAME
         shutil.copyfile(path, self.export)
         self.public_key = public_key

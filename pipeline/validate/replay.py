@@ -301,6 +301,7 @@ class Signals:
 
     @classmethod
     def capture(cls) -> "Signals":
+        # libsumo: loaded only where a simulation runs (one per process)
         import libsumo as t
 
         now = t.simulation.getTime()
@@ -308,6 +309,7 @@ class Signals:
                      t.trafficlight.getNextSwitch(tl) - now) for tl in t.trafficlight.getIDList()])
 
     def restore(self) -> None:
+        # libsumo: loaded only where a simulation runs (one per process)
         import libsumo as t
 
         for tl, prog, phase, left in self.state:

@@ -12,6 +12,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 #: Walkers start within this distance of the route (m).
 WALKER_RADIUS_M = 400.0
@@ -34,8 +35,8 @@ class Walkers:
 
     @classmethod
     def from_simulation(cls, weight_of, seed: int) -> "Walkers":
+        # libsumo: loaded only where a simulation runs (one per process)
         import libsumo as t
-        from scipy.spatial import cKDTree
 
         ids, xy, ln = [], [], []
         for e in t.edge.getIDList():
@@ -58,6 +59,7 @@ class Walkers:
              dist_m: tuple[float, float] = (200.0, 1200.0)) -> list[tuple[int, float, tuple]]:
         """Draw up to ``n`` walks starting near the route, weighted by the hour's density (from
         :attr:`rng`): (origin edge, start position, stages)."""
+        # libsumo: loaded only where a simulation runs (one per process)
         import libsumo as t
 
         if n <= 0 or len(self.edges) < 2:
@@ -86,6 +88,7 @@ class Walkers:
 
     def add(self, walks: Sequence[tuple[int, float, tuple]]) -> int:
         """Put the planned walks into the simulation now (new person ids each time)."""
+        # libsumo: loaded only where a simulation runs (one per process)
         import libsumo as t
 
         for a, pos, stages in walks:
@@ -107,6 +110,7 @@ def walkers_for_route(trip, density_of: Callable[[str, int], float], lengths: di
 
 def route_xy(edges: Sequence[str]) -> np.ndarray:
     """Points along the route's edges (a few per lane shape), net coordinates."""
+    # libsumo: loaded only where a simulation runs (one per process)
     import libsumo as t
 
     pts = []
