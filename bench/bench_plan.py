@@ -139,7 +139,8 @@ def fill_db(db: Path, routes, length, segs, vehicle="bench"):
 def paper_figures() -> dict:
     """The paper's case studies through the planner (Y network, worked example, 4-route sweep)
     and the exact path against HiGHS on 1,000 random instances."""
-    from pipeline.constructs.schedule import Instance, Route, SegmentData
+    from pipeline.constructs.route import Route
+    from pipeline.constructs.schedule import Instance, SegmentData
     from pipeline.plan.examples import four_routes, worked_example, y_network
     from pipeline.plan.instance import parse_instance
     from pipeline.plan.problems import KnapsackLP, RobustLP

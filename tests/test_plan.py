@@ -11,7 +11,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pipeline.constructs.schedule import Instance, Route, SegmentData
+from pipeline.constructs.route import Route
+from pipeline.constructs.schedule import Instance, SegmentData
 from pipeline.errors import KerbError
 from pipeline.plan.examples import four_routes, worked_example, y_network
 from pipeline.plan.instance import load_instance, parse_instance

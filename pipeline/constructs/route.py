@@ -1,9 +1,10 @@
-"""Value types of route mining: a driven trip and a stored route."""
+"""Value types of route mining: a driven trip and a stored route (the pipeline's one route type)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from datetime import datetime
+from typing import NamedTuple
 
 
 @dataclass
@@ -30,22 +31,25 @@ class DrivenTrip:
     t_end: datetime | None = None
 
 
-@dataclass
-class StoredRoute:
-    """One entry of a vehicle's bounded route store.
+class Route(NamedTuple):
+    """A stored route: its segments in driving order and how often it was driven.
+
+    The one route type of the pipeline: the route store's entries (:mod:`pipeline.mine.routes`),
+    the rows of table ``routes``, a planning instance's routes (:mod:`pipeline.plan.instance`) and
+    what :mod:`pipeline.mine.probability` reads. A named tuple, so code that unpacks
+    ``(route_id, segments, count)`` reads it as it is.
 
     Attributes
     ----------
     route_id : str
-        Derived from the segment sequence (same sequence, same id).
+        Derived from the segment sequence in the store (same sequence, same id); any string in
+        an instance file.
     segments : tuple of str
-    count : int
-        N_t, how many trips drove exactly this sequence.
-    first_seen, last_seen : datetime, optional
+    count : float
+        N_t, how many trips drove exactly this sequence (a whole number in the store; a weight
+        in an instance file).
     """
 
     route_id: str
     segments: tuple[str, ...]
-    count: int = 0
-    first_seen: datetime | None = None
-    last_seen: datetime | None = None
+    count: float

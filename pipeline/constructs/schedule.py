@@ -9,21 +9,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from pipeline.constructs.route import Route
+
 #: Contract names of the three problems of the paper.
 PROBLEMS = ("expected", "robust", "flow")
-
-
-@dataclass(frozen=True)
-class Route:
-    """A stored route: its segments in driving order and how often it was driven."""
-
-    route_id: str
-    segments: tuple[str, ...]
-    count: float
-
-    def as_tuple(self) -> tuple[str, tuple[str, ...], float]:
-        """The ``(route_id, segments, count)`` triple that :mod:`pipeline.mine.probability` takes."""
-        return (self.route_id, self.segments, self.count)
 
 
 @dataclass(frozen=True)

@@ -97,7 +97,7 @@ def evaluate_models(trips: Sequence[DrivenTrip], train_sizes: Sequence[int] | No
     for n in train_sizes:
         seen = train[: min(n, len(train))]
         store = build_store(seen, capacity)
-        routes = RouteIndex(store.as_tuples())
+        routes = RouteIndex(store.routes())
         model = MarkovModel(count_transitions((t.segments for t in seen), order), order)
         acc = {"routes": [0, 0], "markov": [0, 0]}
         err = {m: [0.0, 0.0, 0] for m in acc}

@@ -13,8 +13,11 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from fractions import Fraction
 
-#: A route store as the functions here take it: (route_id, segments, count) rows.
-RouteRows = Iterable[tuple[str, Sequence[str], float]]
+from pipeline.constructs.route import Route
+
+#: A route store as the functions here take it: :class:`pipeline.constructs.route.Route` rows
+#: (a named tuple: any ``(route_id, segments, count)`` row reads the same).
+RouteRows = Iterable[Route]
 
 #: Marks "the trip ends here" in next-segment distributions (same convention as ``transitions``).
 END = ""

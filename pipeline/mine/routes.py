@@ -20,7 +20,7 @@ from datetime import datetime
 
 import duckdb
 
-from pipeline.constructs.route import DrivenTrip, StoredRoute
+from pipeline.constructs.route import DrivenTrip, Route
 
 #: The paper's figure for how many routes a car keeps.
 DEFAULT_CAPACITY = 100
@@ -113,40 +113,43 @@ class RouteStore:
         if capacity < 1:
             raise ValueError(f"capacity must be at least 1 (got {capacity})")
         self.capacity = int(capacity)
-        self._routes: dict[tuple[str, ...], StoredRoute] = {}
+        self._routes: dict[tuple[str, ...], Route] = {}
+        # When each stored sequence was last driven (None: never dated), for the eviction order.
+        self._last_seen: dict[tuple[str, ...], datetime | None] = {}
         self.evicted = 0
 
     def __len__(self) -> int:
         return len(self._routes)
 
-    def add(self, segments: Sequence[str], seen: datetime | None = None, count: int = 1) -> StoredRoute:
+    def add(self, segments: Sequence[str], seen: datetime | None = None, count: int = 1) -> Route:
         """Record one drive of ``segments`` (a canonical sequence) seen at ``seen``."""
         key = tuple(segments)
         r = self._routes.get(key)
         if r is None:
             if len(self._routes) >= self.capacity:
                 victim = min(self._routes.values(), key=self._rarity)
-                del self._routes[victim.segments]
+                del self._routes[victim.segments], self._last_seen[victim.segments]
                 self.evicted += 1
-            r = StoredRoute(route_id_of(key), key, 0, seen, seen)
-            self._routes[key] = r
-        r.count += count
-        if seen is not None and (r.last_seen is None or seen > r.last_seen):
-            r.last_seen = seen
+            r = Route(route_id_of(key), key, 0)
+            self._last_seen[key] = seen
+        r = self._routes[key] = r._replace(count=r.count + count)
+        last = self._last_seen[key]
+        if seen is not None and (last is None or seen > last):
+            self._last_seen[key] = seen
         return r
 
-    @staticmethod
-    def _rarity(r: StoredRoute):
+    def _rarity(self, r: Route):
         # Lowest count first, then the least recently seen (never-dated routes count as oldest).
-        return (r.count, r.last_seen is not None, r.last_seen or datetime.min, r.route_id)
+        last = self._last_seen[r.segments]
+        return (r.count, last is not None, last or datetime.min, r.route_id)
 
-    def routes(self) -> list[StoredRoute]:
-        """The stored routes, most frequent first."""
+    def last_seen(self, r: Route) -> datetime | None:
+        """When a trip last drove the stored route ``r`` (None: never dated)."""
+        return self._last_seen[r.segments]
+
+    def routes(self) -> list[Route]:
+        """The stored routes, most frequent first (the rows :mod:`pipeline.mine.probability` reads)."""
         return sorted(self._routes.values(), key=lambda r: (-r.count, r.route_id))
-
-    def as_tuples(self) -> list[tuple[str, tuple[str, ...], int]]:
-        """(route_id, segments, count) triples, the input of :mod:`pipeline.mine.probability`."""
-        return [(r.route_id, r.segments, r.count) for r in self.routes()]
 
 
 def build_store(trips: Iterable[DrivenTrip], capacity: int = DEFAULT_CAPACITY) -> RouteStore:
@@ -160,7 +163,7 @@ def build_store(trips: Iterable[DrivenTrip], capacity: int = DEFAULT_CAPACITY) -
 def write_routes(con: duckdb.DuckDBPyConnection, vehicle: str, store: RouteStore) -> int:
     """Replace ``vehicle``'s rows of ``routes`` by the store's content; returns rows written."""
     con.execute("DELETE FROM routes WHERE vehicle_id = ?", [vehicle])
-    rows = [(vehicle, r.route_id, list(r.segments), r.count, r.last_seen) for r in store.routes()]
+    rows = [(vehicle, r.route_id, list(r.segments), r.count, store.last_seen(r)) for r in store.routes()]
     if rows:
         con.executemany(
             "INSERT INTO routes (vehicle_id, route_id, segments, count, last_seen) VALUES (?, ?, ?, ?, ?)", rows
@@ -168,10 +171,10 @@ def write_routes(con: duckdb.DuckDBPyConnection, vehicle: str, store: RouteStore
     return len(rows)
 
 
-def load_routes(con: duckdb.DuckDBPyConnection, vehicle: str) -> list[tuple[str, list[str], int]]:
-    """``vehicle``'s stored routes as (route_id, segments, count), most frequent first."""
+def load_routes(con: duckdb.DuckDBPyConnection, vehicle: str) -> list[Route]:
+    """``vehicle``'s stored routes, most frequent first."""
     return [
-        (rid, list(segs), int(c))
+        Route(rid, tuple(segs), int(c))
         for rid, segs, c in con.execute(
             "SELECT route_id, segments, count FROM routes WHERE vehicle_id = ? ORDER BY count DESC, route_id",
             [vehicle],

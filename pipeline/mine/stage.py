@@ -49,7 +49,7 @@ def mine_vehicle(con: duckdb.DuckDBPyConnection, v: str, capacity: int, order: i
         "routes": routes.write_routes(con, v, store),
         "routes_evicted": store.evicted,
         "transitions": markov.write_transitions(con, v, model),
-        "routes_bytes": markov.storage_bytes(routes=store.as_tuples()),
+        "routes_bytes": markov.storage_bytes(routes=store.routes()),
         "markov_bytes": markov.storage_bytes(transitions=model.rows()),
         "energy": energy.segment_energy(con, v),
         "exhaust": exhaust.segment_exhaust(con, v),

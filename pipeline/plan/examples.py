@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.constructs.schedule import Route
+from pipeline.constructs.route import Route
 
 
 def y_network(problem: str = "expected", budget: float = 0.01, **extra) -> dict:

@@ -13,8 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.errors import KerbError
 from pipeline.carfile import HOURS
+from pipeline.constructs.route import Route
+from pipeline.errors import KerbError
 from pipeline.plan import knowledge
 
 
@@ -24,7 +25,7 @@ class PlanInputs:
 
     vehicle: str
     energy_source: str
-    routes: list[tuple[str, tuple[str, ...], float]]
+    routes: list[Route]
     seg_ids: list[str]
     index: dict[str, int]
     energy: np.ndarray            # (n,) kWh
@@ -36,7 +37,7 @@ class PlanInputs:
     missing_density: int = 0
     missing_flow: int = 0
 
-    def routes_through(self, segment: str) -> list[tuple[str, tuple[str, ...], float]]:
+    def routes_through(self, segment: str) -> list[Route]:
         """Only the routes that pass ``segment`` (the others have probability 0 there)."""
         return [self.routes[k] for k in self.by_segment.get(segment, [])]
 

@@ -13,7 +13,8 @@ import os
 from pathlib import Path
 from typing import Any
 
-from pipeline.constructs.schedule import PROBLEMS, FleetGroup, Instance, Route, SegmentData
+from pipeline.constructs.route import Route
+from pipeline.constructs.schedule import PROBLEMS, FleetGroup, Instance, SegmentData
 from pipeline.errors import KerbError
 from pipeline.safeio import read_small
 

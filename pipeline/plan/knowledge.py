@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.carfile import HOURS
-from pipeline.constructs.route import DrivenTrip
+from pipeline.constructs.route import DrivenTrip, Route
 from pipeline.errors import KerbError
 from pipeline.mine import energy as energy_mod
 from pipeline.mine.allowance import realisation_allowance
@@ -59,7 +59,7 @@ class PlanKnowledge:
         Segment -> bool array of the hours that have a density (for the gap counts).
     """
 
-    routes: list[tuple[str, tuple[str, ...], float]]
+    routes: list[Route]
     e_mean: dict[str, float]
     e_max: dict[str, float]
     density: dict[str, np.ndarray]
@@ -75,7 +75,7 @@ class PlanKnowledge:
     #: Routes since ignition for the policy's trie: the pieces of one trip joined in time order
     #: (:func:`whole_trips`); none = :attr:`routes`. A trip the matcher broke at a gap is several
     #: routes of the store, but one trip for the car, whose prefix runs on across the gap.
-    trip_routes: list[tuple[str, tuple[str, ...], float]] | None = None
+    trip_routes: list[Route] | None = None
     #: Segments of a :attr:`trip_routes` row -> its trips counted by UTC departure hour (24
     #: values): the policy's hour-dependent branch probabilities (:mod:`pipeline.plan.branching`).
     trip_hours: dict[tuple[str, ...], np.ndarray] = field(default_factory=dict)
@@ -192,9 +192,9 @@ def whole_trips(pieces) -> list:
     return out
 
 
-def trip_routes(pieces) -> list[tuple[str, tuple[str, ...], float]]:
+def trip_routes(pieces) -> list[Route]:
     """Route store rows of :func:`whole_trips` (the policy's trie)."""
-    return [(str(r), tuple(s), float(c)) for r, s, c in build_store(whole_trips(pieces)).as_tuples() if c > 0]
+    return [Route(str(r), tuple(s), float(c)) for r, s, c in build_store(whole_trips(pieces)).routes() if c > 0]
 
 
 def utc_hour(t) -> int:
@@ -218,7 +218,7 @@ def build(con, vehicle: str, routes, energy: pd.DataFrame, allowance=None, marko
           exhaust: dict[str, float] | None = None) -> PlanKnowledge:
     """The one builder: routes, an energy frame (``segment_id, mean_kwh, max_kwh``), the city's
     hourly densities and flows, an allowance and a Markov model -> :class:`PlanKnowledge`."""
-    routes = [(str(r), tuple(s), float(c)) for r, s, c in routes if c > 0]
+    routes = [Route(str(r), tuple(s), float(c)) for r, s, c in routes if c > 0]
     if not routes:
         raise KerbError(f"vehicle {vehicle!r}: no routes to plan from (run `kerb mine` first)")
     if energy.empty:
@@ -263,7 +263,7 @@ def from_trips(con, vehicle: str, train) -> PlanKnowledge:
     the allowance and the Markov model rebuilt from them with the mining stage's own functions."""
     train = list(train)
     store = build_store(train)
-    routes = store.as_tuples()
+    routes = store.routes()
     if not routes:
         raise KerbError(f"vehicle {vehicle!r}: no training routes left after holding out trips")
     train_ids = {p.trip_id for p in train}

@@ -12,7 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.constructs.schedule import Route, SegmentData
+from pipeline.constructs.route import Route
+from pipeline.constructs.schedule import SegmentData
 from pipeline.mine.probability import consistent_routes, segment_probabilities
 from pipeline.plan.knapsack import FEAS_TOL, solve_knapsack
 from pipeline.plan.problems import KnapsackLP, RobustLP
@@ -65,12 +66,11 @@ class Prepared:
 def prepare(problem: str, origin: str, budget: float, routes: tuple[Route, ...],
             segments: dict[str, SegmentData], green: frozenset[str]) -> Prepared:
     """Probabilities and arrays for one origin (segments ordered as first met on the routes)."""
-    triples = [r.as_tuple() for r in routes]
-    probs = segment_probabilities(triples, origin)
+    probs = segment_probabilities(routes, origin)
     seg_ids: list[str] = []
     index: dict[str, int] = {}
     route_ids, rest = [], []
-    for rid, _, tail in consistent_routes(triples, origin):
+    for rid, _, tail in consistent_routes(routes, origin):
         route_ids.append(rid)
         for s in tail:
             if s not in index:

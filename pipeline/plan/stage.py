@@ -19,7 +19,7 @@ import time
 import numpy as np
 import pandas as pd
 
-from pipeline.constructs.schedule import PROBLEMS, Route, ScheduleTable, SegmentData
+from pipeline.constructs.schedule import PROBLEMS, ScheduleTable, SegmentData
 from pipeline.dask_pool import check_workers, client_for, map_ordered
 from pipeline.db import insert_frame, stage_run
 from pipeline.errors import KerbError
@@ -180,7 +180,7 @@ def schedule_show(con, vehicle: str, segment: str, budget: float, hour: int,
     x_now = x_closed_form(a, c, budget)
 
     inp = load_inputs(con, vehicle, energy or "mean")
-    routes = tuple(Route(r, s, n) for r, s, n in inp.routes_through(segment))
+    routes = tuple(inp.routes_through(segment))
     segs = {s: SegmentData(float(inp.energy[k]), float(inp.density[hour, k]), float(inp.flow[hour, k]))
             for s, k in inp.index.items()}
     pr = prepare(problem, segment, budget, routes, segs, frozenset())
