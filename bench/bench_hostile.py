@@ -227,7 +227,7 @@ def _dev_zero(d: Path, keys: dict) -> dict:
 def _export_out(d: Path, keys: dict) -> dict:
     from pipeline.db import connect
     from pipeline.plan.stage import plan
-    from tests.test_plan_schedule import fill_tables
+    from tests.plan_fixtures import fill_tables
 
     db = d / "exp.duckdb"
     con = connect(db)

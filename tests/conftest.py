@@ -1,5 +1,9 @@
 """Shared fixtures: paths to real inputs, a temporary database, the CLI runner.
 
+Fixtures that several test modules share are defined here or in the plugins listed in
+``pytest_plugins`` (``ingest_fixtures``: small input files and the test DBC; ``plan_fixtures``:
+the planner's small tables); a test asks for them as arguments and imports no other test module.
+
 Tests that need ``../shared`` use the ``shared_dir`` fixture (or ``SHARED``), which skips
 with a reason when the folder is absent: a user's fresh clone has no ``../shared``.
 
@@ -21,6 +25,8 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 
 os.environ.setdefault("KERB_PROGRESS", "0")
+
+pytest_plugins = ["tests.ingest_fixtures", "tests.plan_fixtures"]
 
 #: ``KERB_SLOW=1`` runs the tests marked ``slow`` too (CI sets it).
 RUN_SLOW = os.environ.get("KERB_SLOW") == "1"
@@ -60,6 +66,39 @@ def helsinki_pbf() -> Path:
 @pytest.fixture
 def tmp_db(tmp_path) -> Path:
     return tmp_path / "kerb.duckdb"
+
+
+@pytest.fixture
+def con(tmp_db):
+    """An open connection to a fresh database under ``tmp_path`` (closed after the test). A
+    module that needs another database (read-only network, in memory) defines its own ``con``."""
+    from pipeline.db import connect
+
+    c = connect(tmp_db)
+    yield c
+    c.close()
+
+
+@pytest.fixture
+def in_process(capsys):
+    """``in_process(*argv) -> (exit code, stdout, stderr)``: the CLI's ``main()`` in this process
+    (no interpreter start per case), its global options restored afterwards."""
+    from cli.common import STATE
+    from cli.main import main
+
+    def run(*argv: str) -> tuple[int, str, str]:
+        saved = (STATE.db, STATE.json)
+        try:
+            main(list(argv))
+            code = 0
+        except SystemExit as e:
+            code = e.code
+        finally:
+            STATE.db, STATE.json = saved
+        cap = capsys.readouterr()
+        return code, cap.out, cap.err
+
+    return run
 
 
 def run_kerb(*args: str, db: Path | None = None, check: bool = False, env: dict | None = None,

@@ -43,12 +43,12 @@ def sample_export(folder: Path, vehicle: str = "car1", version: int = 1, network
     return out
 
 
-def _split(data: bytes) -> tuple[dict, bytes]:
+def split_file(data: bytes) -> tuple[dict, bytes]:
     nl = data.index(b"\n", len(carfile.MAGIC))
     return json.loads(data[len(carfile.MAGIC):nl]), data[nl + 1:]
 
 
-def _join(header: dict, payload: bytes, redigest: bool = True) -> bytes:
+def join_file(header: dict, payload: bytes, redigest: bool = True) -> bytes:
     if redigest:
         header["payload_sha256"] = hashlib.sha256(payload).hexdigest()
         header["payload_bytes"] = len(payload)
@@ -58,13 +58,13 @@ def _join(header: dict, payload: bytes, redigest: bool = True) -> bytes:
 
 def forge_all_electric(data: bytes) -> bytes:
     """The issue's forgery: every a = -1, c = 1e-9 (x = 1 everywhere), digests recomputed."""
-    h, payload = _split(data)
+    h, payload = split_file(data)
     body = zlib.decompress(payload)
     n = int.from_bytes(body[:4], "little")
     m = (len(body) - 4 - n) // 16
     body = body[:4 + n] + struct.pack(f"<{m}d", *([-1.0] * m)) + struct.pack(f"<{m}d", *([1e-9] * m))
     h["uncompressed_bytes"] = len(body)
-    return _join(h, zlib.compress(body))
+    return join_file(h, zlib.compress(body))
 
 
 def _mutate_header(h: dict, rng: random.Random) -> None:
@@ -108,24 +108,24 @@ def _mutate_body(body: bytes, rng: random.Random) -> bytes:
 def mutate(data: bytes, rng: random.Random) -> bytes:
     """One attacker's edit of a signed file, re-digested (never equal to ``data``)."""
     while True:
-        h, payload = _split(data)
+        h, payload = split_file(data)
         r = rng.random()
         if r < 0.35:
             _mutate_header(h, rng)
-            out = _join(h, payload, redigest=rng.random() < 0.5)
+            out = join_file(h, payload, redigest=rng.random() < 0.5)
             if rng.random() < 0.5:
                 try:
                     h["header_sha256"] = carfile.header_digest(h)
-                    out = _join(h, payload, redigest=False)
+                    out = join_file(h, payload, redigest=False)
                 except (TypeError, ValueError):
                     pass
         elif r < 0.75:
             body = _mutate_body(zlib.decompress(payload), rng)
             h["uncompressed_bytes"] = len(body)
-            out = _join(h, zlib.compress(body))
+            out = join_file(h, zlib.compress(body))
         elif r < 0.85:  # signature replaced by a random or another file's signature
             h["signature"] = base64.b64encode(rng.randbytes(64)).decode() if rng.random() < 0.7 else None
-            out = _join(h, payload)
+            out = join_file(h, payload)
         else:  # raw bytes anywhere
             b = bytearray(data)
             for _ in range(rng.randrange(1, 6)):

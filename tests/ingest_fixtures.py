@@ -2,6 +2,10 @@
 
 A synthetic drive moves north-east at a given speed profile; writers put it in each
 supported format; a small DBC with speed/engine/ignition/battery signals encodes CAN frames.
+
+A pytest plugin too (registered in ``tests/conftest.py``): the ``bus`` fixture. The writers stay
+plain functions imported by the tests: each takes its own path and data, so a fixture around them
+would only add a layer.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 T0 = 1_714_557_600.0  # 2024-05-01T10:00:00Z
 
@@ -180,3 +185,16 @@ def write_can_log(path: Path, msgs):
         writer.on_message_received(m)
     writer.stop()
     return path
+
+
+@pytest.fixture
+def bus(tmp_path):
+    """``(dbc path, signal map path, cantools database)`` of :data:`TEST_DBC` / :data:`TEST_MAP`
+    written under ``tmp_path``."""
+    import cantools
+
+    dbc = tmp_path / "test.dbc"
+    dbc.write_text(TEST_DBC)
+    smap = tmp_path / "map.toml"
+    smap.write_text(TEST_MAP)
+    return dbc, smap, cantools.database.load_file(str(dbc))

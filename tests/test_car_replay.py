@@ -11,7 +11,7 @@ import shutil
 import pytest
 
 from tests.conftest import run_kerb
-from tests.test_validate import BUDGET, _fill_history
+from tests.history import BUDGET, simulated_history
 
 TRIPS = 3
 
@@ -21,7 +21,7 @@ def recorded(helsinki_network, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("car_replay")
     db = tmp / "kerb.duckdb"
     shutil.copyfile(helsinki_network, db)
-    _fill_history(db, tmp)
+    simulated_history(db, tmp)
     out = tmp / "streams"
     cp = run_kerb("--json", "validate", "--strategies", "shipped", "--trips", str(TRIPS), "--budget-kwh", str(BUDGET),
                   "--walker-cap", "20", "--record-streams", str(out), db=db)

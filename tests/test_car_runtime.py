@@ -14,7 +14,8 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from tests.car_fixtures import BUDGET, build_export
+from tests.car_fixtures import OBD_PIDS, build_export, obd_poll_lines
+from tests.history import BUDGET
 from tests.conftest import run_kerb
 
 KEYS = {"t", "segment_id", "x", "mode", "energy_left_kwh", "reason"}
@@ -331,7 +332,6 @@ def test_runtime_path_imports_nothing_heavy(world, tmp_path):
     import sys
 
     from tests.conftest import REPO
-    from tests.test_car_streams import OBD_PIDS, obd_poll_lines
 
     (tmp_path / "pids.csv").write_text(OBD_PIDS)
     (tmp_path / "obd.csv").write_text("\n".join(obd_poll_lines([(1767614276.0 + k, 5.0, 200.0) for k in range(9)])))
@@ -399,8 +399,6 @@ def test_obd_polls_as_the_battery_source(world, tmp_path):
     (Prius Gen III PIDs) instead of the 10 Hz CAN broadcast, give the same trip energy and the
     same modes as the CAN run, through the CLI."""
     import cantools
-
-    from tests.test_car_streams import OBD_PIDS, obd_poll_lines
 
     db = cantools.database.load_file(str(world["sim"] / "kerb_phev.dbc"))
     bat = db.get_message_by_name("BATTERY")

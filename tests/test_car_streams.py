@@ -13,6 +13,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from tests.car_fixtures import OBD_PIDS, obd_poll_lines
+
 T0 = 1767614276.0  # 2026-01-05T11:57:56Z
 
 
@@ -197,29 +199,6 @@ def test_candump_split_matches_python_can(tmp_path):
     full = [r.used_kwh for r in CanEnergy(DBC_PATH, SIGNALS_PATH).readings(lines) if r.used_kwh is not None]
     lean = list(CanEnergy(DBC_PATH, SIGNALS_PATH, speed=False).readings(lines))
     assert all(r.speed_ms is None for r in lean) and [r.used_kwh for r in lean] == full
-
-
-#: The two Prius Gen III rows the car needs, in the PID table's layout (kerb ingest obd's reader).
-OBD_PIDS = ('"Name","ShortName","ModeAndPID","Equation","Min Value","Max Value","Units","Header"\n'
-            '"VL-Voltage before Boosting","VLB","2174","(F * 256 + G) / 2","0","300","V","7E2"\n'
-            '"Batt Pack Current Val","Bty Curr","2198","(A * 256 + B) / 100 - 327.68","-200","200","Amperes","7E2"\n'
-            '"Engine Speed","RPM","010C","(A * 256 + B) / 4","0","16383.75","rpm","7E0"\n')
-
-
-def obd_poll_lines(samples, t0: float = T0) -> list[str]:
-    """A polled log (time,header,pid,data) from ``(t, current_a, voltage_v)``: the voltage asked
-    0.2 s before each current, as a dongle cycling through its PIDs does."""
-    from datetime import datetime, timezone
-
-    def iso(t):
-        return datetime.fromtimestamp(t, timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
-
-    out = ["time,header,pid,data"]
-    for t, i, v in samples:
-        raw_v, raw_i = round(v * 2), round((i + 327.68) * 100)
-        out.append(f"{iso(t - 0.2)},7E2,2174,3C 3C 3C 3C 00 {raw_v >> 8:02X} {raw_v & 255:02X} 00")
-        out.append(f"{iso(t)},7E2,2198,{raw_i >> 8:02X} {raw_i & 255:02X} 10 20")
-    return out
 
 
 def test_obd_energy_integrates_polled_v_times_i(tmp_path):

@@ -95,10 +95,10 @@ def test_signed_file_accepted_and_every_attack_refused(keys, tmp_path):
     (lambda h: h.update(version=True), "wrong type"),
 ])
 def test_header_fields_checked_even_when_rechecksummed(tmp_path, edit, word):
-    from tests.hostile import _join, _split
+    from tests.hostile import join_file, split_file
     from pipeline.vehicle import ScheduleFileError, VehicleSchedule
 
-    h, payload = _split(sample_export(tmp_path).read_bytes())
+    h, payload = split_file(sample_export(tmp_path).read_bytes())
     edit(h)
     p = tmp_path / "edit.kerb"
     p.write_bytes(_rechecksum(h, payload))
@@ -107,21 +107,21 @@ def test_header_fields_checked_even_when_rechecksummed(tmp_path, edit, word):
 
 
 def _rechecksum(h, payload):
-    from tests.hostile import _join
+    from tests.hostile import join_file
     from pipeline import carfile
 
     h["header_sha256"] = carfile.header_digest(h)
-    return _join(h, payload, redigest=False)
+    return join_file(h, payload, redigest=False)
 
 
 def test_nan_energies_malformed_index_deep_header(tmp_path):
     import struct
     import zlib
 
-    from tests.hostile import _join, _split
+    from tests.hostile import join_file, split_file
     from pipeline.vehicle import ScheduleFileError, VehicleSchedule
 
-    h, payload = _split(sample_export(tmp_path).read_bytes())
+    h, payload = split_file(sample_export(tmp_path).read_bytes())
     body = zlib.decompress(payload)
     n = int.from_bytes(body[:4], "little")
     cases = {
@@ -136,7 +136,7 @@ def test_nan_energies_malformed_index_deep_header(tmp_path):
     for word, b in cases.items():
         h2 = dict(h, uncompressed_bytes=len(b))
         p = tmp_path / "x.kerb"
-        p.write_bytes(_join(h2, zlib.compress(b)))
+        p.write_bytes(join_file(h2, zlib.compress(b)))
         with pytest.raises(ScheduleFileError, match=word.replace("(", r"\(")):
             VehicleSchedule.load(p)
     p.write_bytes(b"KERB-SCHEDULE\n" + b"[" * 50_000 + b"\n")
@@ -174,9 +174,8 @@ def test_fuzz_loader_accepts_nothing_and_never_crashes(keys, tmp_path):
     assert mutate(data, random.Random(1)) != data
 
 
-def test_cli_lookup_refusals_state_and_keep_last_good(keys, kerb, capsys, tmp_path):
-    from tests.test_export_safety import _in_process
-
+def test_cli_lookup_refusals_state_and_keep_last_good(keys, kerb, tmp_path, in_process):
+    
     pub = keys["a"]["public_key"]
     v2 = sample_export(tmp_path, key=keys["sk"], version=2)
     v1 = sample_export(tmp_path, key=keys["sk"], version=1)
@@ -184,7 +183,7 @@ def test_cli_lookup_refusals_state_and_keep_last_good(keys, kerb, capsys, tmp_pa
     args = ["--public-key", pub, "--state", str(state), "--segment", "s1", "--remaining-kwh", "0.02", "--hour", "3"]
 
     def look(path, *extra):
-        return _in_process(capsys, "vehicle", "lookup", str(path), *args, *extra)
+        return in_process("vehicle", "lookup", str(path), *args, *extra)
 
     cp = kerb("vehicle", "lookup", str(v2), *args, "--json")  # the real command once, in its own process
     assert cp.returncode == 0, cp.stderr
@@ -198,7 +197,7 @@ def test_cli_lookup_refusals_state_and_keep_last_good(keys, kerb, capsys, tmp_pa
                         (["--segment", ""], "non-empty"), (["--vehicle", "car9"], "this is 'car9'")]:
         code, _, err = look(v2, *extra)
         assert code == 2 and word in err, (extra, err)
-    code, _, err = _in_process(capsys, "vehicle", "lookup", str(v2), "--segment", "s1", "--remaining-kwh", "0.02")
+    code, _, err = in_process("vehicle", "lookup", str(v2), "--segment", "s1", "--remaining-kwh", "0.02")
     assert code == 2 and "--public-key" in err
     fifo = tmp_path / "fifo"
     os.mkfifo(fifo)

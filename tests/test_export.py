@@ -11,11 +11,10 @@ import numpy as np
 import pytest
 
 from tests.conftest import REPO
-from tests.test_plan_schedule import fill_tables
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory):
+def exported(tmp_path_factory, fill_tables):
     from pipeline.db import connect
     from pipeline.export.stage import export_vehicle
     from pipeline.keys import init_keys

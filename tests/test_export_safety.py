@@ -8,11 +8,10 @@ import os
 
 import pytest
 
-from tests.test_plan_schedule import fill_tables
 
 
 @pytest.fixture(scope="module")
-def planned(tmp_path_factory):
+def planned(tmp_path_factory, fill_tables):
     from pipeline.db import connect
     from pipeline.keys import init_keys
     from pipeline.plan.stage import plan
@@ -26,24 +25,7 @@ def planned(tmp_path_factory):
     return db, init_keys(d / "keys")
 
 
-def _in_process(capsys, *argv) -> tuple[int, str, str]:
-    """The CLI's main() in this process (no interpreter start per case): exit code, stdout, stderr."""
-    from cli.common import STATE
-    from cli.main import main
-
-    saved = (STATE.db, STATE.json)
-    try:
-        main(list(argv))
-        code = 0
-    except SystemExit as e:
-        code = e.code
-    finally:
-        STATE.db, STATE.json = saved
-    cap = capsys.readouterr()
-    return code, cap.out, cap.err
-
-
-def test_out_refused_nothing_replaced(planned, capsys, tmp_path):
+def test_out_refused_nothing_replaced(planned, tmp_path, in_process):
     db, _ = planned
     db_bytes = db.read_bytes()
     fifo = tmp_path / "fifo.kerb"
@@ -63,7 +45,7 @@ def test_out_refused_nothing_replaced(planned, capsys, tmp_path):
         "/proc/self/kerb.out": "system folder",
     }
     for out, word in cases.items():
-        code, _, err = _in_process(capsys, "--db", str(db), "export", "--vehicle", "v1", "--out", out)
+        code, _, err = in_process("--db", str(db), "export", "--vehicle", "v1", "--out", out)
         assert code == 2, out
         assert word in err and err.count("\n") == 1, (out, err)
     assert db.read_bytes() == db_bytes
@@ -71,12 +53,12 @@ def test_out_refused_nothing_replaced(planned, capsys, tmp_path):
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
 
 
-def test_versions_grow_and_signed_export_verifies(planned, capsys, tmp_path):
+def test_versions_grow_and_signed_export_verifies(planned, tmp_path, in_process):
     db, keys = planned
     out = tmp_path / "v1.kerb"
     seen = []
     for _ in range(2):
-        code, stdout, err = _in_process(capsys, "--db", str(db), "--json", "export", "--vehicle", "v1", "--out",
+        code, stdout, err = in_process("--db", str(db), "--json", "export", "--vehicle", "v1", "--out",
                                         str(out), "--key", keys["private_key"])
         assert code == 0, err
         seen.append(json.loads(stdout)["version"])
@@ -91,12 +73,12 @@ def test_versions_grow_and_signed_export_verifies(planned, capsys, tmp_path):
     victim.write_text("keep")
     for pid in range(os.getpid() - 5, os.getpid() + 50):
         (tmp_path / f".v1.kerb.{pid}.tmp").symlink_to(victim)
-    assert _in_process(capsys, "--db", str(db), "export", "--vehicle", "v1", "--out", str(out),
+    assert in_process("--db", str(db), "export", "--vehicle", "v1", "--out", str(out),
                        "--key", keys["private_key"])[0] == 0
     assert victim.read_text() == "keep"
 
-def test_vehicle_ids_checked_at_the_door(planned, capsys, tmp_path):
+def test_vehicle_ids_checked_at_the_door(planned, tmp_path, in_process):
     db, _ = planned
     for vid, word in [("a\nb", "control character"), ("x" * 200, "characters long"), ("", "non-empty")]:
-        code, _, err = _in_process(capsys, "--db", str(db), "export", "--out", str(tmp_path / "x.kerb"), "--vehicle", vid)
+        code, _, err = in_process("--db", str(db), "export", "--out", str(tmp_path / "x.kerb"), "--vehicle", vid)
         assert code == 2 and word in err, err

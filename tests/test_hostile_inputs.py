@@ -10,8 +10,7 @@ import pytest
 
 from pipeline.errors import KerbError
 from pipeline.nightly.config import load_config
-from tests.test_export_safety import _in_process
-from tests.test_nightly_config import GOOD, _write
+from tests.nightly_fixtures import GOOD, write_config
 
 
 @pytest.mark.parametrize("edit, word", [
@@ -25,7 +24,7 @@ from tests.test_nightly_config import GOOD, _write
 ])
 def test_config_problems_named(tmp_path, edit, word):
     text = edit(GOOD, tmp_path)
-    cfg = _write(tmp_path, text if isinstance(text, str) else GOOD)
+    cfg = write_config(tmp_path, text if isinstance(text, str) else GOOD)
     with pytest.raises(KerbError, match=word.replace("[", r"\[").replace("]", r"\]")):
         load_config(cfg)
 
@@ -37,7 +36,7 @@ def test_missing_density_file_is_said(tmp_path, helsinki_network, helsinki_pbf):
 
     db = tmp_path / "k.duckdb"
     shutil.copyfile(helsinki_network, db)
-    cfg = _write(tmp_path, GOOD.replace('osm = "city.osm"', f'osm = "{helsinki_pbf}"')
+    cfg = write_config(tmp_path, GOOD.replace('osm = "city.osm"', f'osm = "{helsinki_pbf}"')
                  .replace('path = "peds/*.xml"', 'path = "peds/counts.csv"'))
     out = run_nightly(cfg, db)
     assert any("density[0]: no file matches" in w and "counts.csv" in w for w in out.get("warnings", [])), out
@@ -70,23 +69,22 @@ def _instance(tmp_path, **over):
     return p
 
 
-def test_solve_refuses_overflowing_numbers(tmp_path, capsys):
+def test_solve_refuses_overflowing_numbers(tmp_path, in_process):
     p = _instance(tmp_path)
-    code, out, err = _in_process(capsys, "--json", "solve", str(p))
+    code, out, err = in_process("--json", "solve", str(p))
     assert code == 0 and json.loads(out)["status"] == "optimal", err
     p.write_text(p.read_text().replace('"budget_kwh": 0.05', '"budget_kwh": ' + "1" * 5001))
-    code, _, err = _in_process(capsys, "solve", str(p))
+    code, _, err = in_process("solve", str(p))
     assert code == 2 and "integer of 5001 digits" in err and err.count("\n") == 1, err
     p = _instance(tmp_path, segments={"r1": {"energy_kwh": 1e308, "pedestrians": 1e308},
                                       "r2": {"energy_kwh": 0.03, "pedestrians": 9}})
-    code, _, err = _in_process(capsys, "solve", str(p))
+    code, _, err = in_process("solve", str(p))
     assert code == 2 and "must be at most 1e+12" in err, err
 
 
-def test_nan_budget_unknown_segment_tiny_segment_length(tmp_path, capsys, helsinki_pbf):
+def test_nan_budget_unknown_segment_tiny_segment_length(tmp_path, helsinki_pbf, fill_tables, in_process):
     from pipeline.db import connect
     from pipeline.plan.stage import plan
-    from tests.test_plan_schedule import fill_tables
 
     db = tmp_path / "k.duckdb"
     con = connect(db)
@@ -94,11 +92,11 @@ def test_nan_budget_unknown_segment_tiny_segment_length(tmp_path, capsys, helsin
     plan(con, "v1", "expected")
     con.close()
     base = ["--db", str(db), "schedule", "show", "--vehicle", "v1", "--segment", "s1", "--hour", "8", "--budget-kwh"]
-    assert _in_process(capsys, *base, "0.02")[0] == 0
-    code, _, err = _in_process(capsys, *base, "nan")
+    assert in_process(*base, "0.02")[0] == 0
+    code, _, err = in_process(*base, "nan")
     assert code == 2 and "--budget-kwh must be a finite number" in err
-    code, _, err = _in_process(capsys, "--db", str(db), "predict", "--vehicle", "v1", "--segment", "nowhere")
+    code, _, err = in_process("--db", str(db), "predict", "--vehicle", "v1", "--segment", "nowhere")
     assert code == 2 and "'nowhere' is not on any mined route" in err, err
-    code, _, err = _in_process(capsys, "--db", str(tmp_path / "n.duckdb"), "network", "build", str(helsinki_pbf),
+    code, _, err = in_process("--db", str(tmp_path / "n.duckdb"), "network", "build", str(helsinki_pbf),
                                "--max-segment-m", "0.05")
     assert code == 2 and "--max-segment-m: must be a length of at least 5 m" in err, err

@@ -12,7 +12,6 @@ import pytest
 from tests.hostile import write_gzip_bomb, write_long_line, write_wide_header
 from pipeline.errors import KerbError
 from tests.ingest_fixtures import T0, TEST_DBC, TEST_MAP, can_messages, drive, write_candump, write_csv
-from tests.test_ingest_gps import con  # noqa: F401 - the same database fixture
 
 # Small caps keep the tests fast; the bench runs the real ones (2 GB / 1 MB) on real sizes.
 SMALL = {"max_decompressed_bytes": 8 << 20, "max_line_bytes": 64 << 10}

@@ -13,25 +13,7 @@ from pipeline.errors import KerbError
 from pipeline.ingest.can.stage import ingest_can
 from pipeline.ingest.gps.stage import ingest_gps
 from tests.conftest import run_kerb, shared_path
-from tests.ingest_fixtures import T0, TEST_DBC, TEST_MAP, can_messages, drive, write_can_log, write_candump, write_csv
-
-
-@pytest.fixture
-def bus(tmp_path):
-    import cantools
-
-    dbc = tmp_path / "test.dbc"
-    dbc.write_text(TEST_DBC)
-    smap = tmp_path / "map.toml"
-    smap.write_text(TEST_MAP)
-    return dbc, smap, cantools.database.load_file(str(dbc))
-
-
-@pytest.fixture
-def con(tmp_db):
-    c = connect(tmp_db)
-    yield c
-    c.close()
+from tests.ingest_fixtures import T0, can_messages, drive, write_can_log, write_candump, write_csv
 
 
 @pytest.mark.parametrize("suffix", [".log", ".log.gz", ".asc", ".blf", ".trc"])

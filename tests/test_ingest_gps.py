@@ -21,13 +21,6 @@ def snapshot(con) -> dict:
     return {t: con.execute(f"SELECT * FROM {t} ORDER BY ALL").fetchall() for t in TABLES}
 
 
-@pytest.fixture
-def con(tmp_db):
-    c = connect(tmp_db)
-    yield c
-    c.close()
-
-
 def reasons(con):
     return [r[0] for r in con.execute("SELECT reason FROM quarantine ORDER BY row_number").fetchall()]
 

@@ -15,27 +15,7 @@ import pytest
 from pipeline.db import connect, snapshot_path
 from pipeline.nightly.batch import run_nightly
 from pipeline.nightly.lineage import sidecar_path
-from pipeline.nightly.state import table_checksums
-
-
-def _write_trips(con, folder, seeds, day: int, vehicle: str = "car1") -> list:
-    from pipeline.match.compact import MatchNetwork
-    from pipeline.match.synthetic import make_trace
-
-    net = MatchNetwork.from_db(con)
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"day{day:02d}.csv"
-    # VED layout: GPS and HV-battery signals in one file, so mining has energy to plan with.
-    lines = ["DayNum,VehId,Trip,Timestamp(ms),Latitude[deg],Longitude[deg],Vehicle Speed[km/h],"
-             "Engine RPM[RPM],HV Battery Current[A],HV Battery SOC[%],HV Battery Voltage[V]"]
-    for k, seed in enumerate(seeds):
-        tr = make_trace(net, seed, length_m=1500.0)
-        start = 100 + day + k / 24
-        for i, (la, lo) in enumerate(zip(tr.lat, tr.lon)):
-            lines.append(f"{start:.6f},{vehicle},{day}_{k},{i * 1000},{la:.7f},{lo:.7f},{30 + i % 20},"
-                         f"0,{20 + (i * 7) % 30:.1f},{60 - i * 0.01:.2f},300.0")
-    path.write_text("\n".join(lines) + "\n")
-    return path
+from tests.nightly_fixtures import batch_config, db_checksums, write_ved_day
 
 
 @pytest.fixture(scope="module")
@@ -45,22 +25,9 @@ def setup(tmp_path_factory, helsinki_network, helsinki_pbf):
     shutil.copyfile(helsinki_network, db)
     inbox = root / "inbox" / "car1"
     con = connect(db)
-    _write_trips(con, inbox, [1, 2, 3], day=1)
+    write_ved_day(con, inbox, [1, 2, 3], day=1)
     con.close()
-    cfg = root / "kerb.toml"
-    cfg.write_text(f'''[network]
-osm = "{helsinki_pbf}"
-[[vehicles]]
-id = "car1"
-inbox = "inbox/car1"
-gps = ["*.csv"]
-[plan]
-problems = ["expected"]
-[validate]
-trips = 0
-[export]
-folder = "exports"
-''')
+    cfg = batch_config(root, helsinki_pbf, ["car1"], ["expected"])
     first = run_nightly(cfg, db)
     return {"root": root, "db": db, "cfg": cfg, "inbox": inbox, "first": first}
 
@@ -94,20 +61,20 @@ def test_lineage_links_schedules_and_export_to_input_files(setup):
 
 
 def test_no_new_files_is_a_no_op(setup):
-    before = _sums(setup["db"])
+    before = db_checksums(setup["db"])
     out = run_nightly(setup["cfg"], setup["db"])
     assert all(v in ("unchanged", "no new files", "no unmatched trips") or str(v).startswith("skipped")
                for k, v in out["steps"].items()), out["steps"]
-    assert _sums(setup["db"]) == before
+    assert db_checksums(setup["db"]) == before
 
 
 def test_same_file_under_another_name_is_not_ingested_again(setup):
     src = sorted(setup["inbox"].glob("*.csv"))[0]
     shutil.copyfile(src, setup["inbox"] / ("copy_of_" + src.name))
-    before = _sums(setup["db"])
+    before = db_checksums(setup["db"])
     out = run_nightly(setup["cfg"], setup["db"])
     assert out["steps"]["ingest"] == "no new files"
-    assert _sums(setup["db"]) == before
+    assert db_checksums(setup["db"]) == before
 
 
 def test_tampered_export_is_rewritten(setup):
@@ -127,7 +94,7 @@ def test_tampered_export_is_rewritten(setup):
 
 def test_a_new_file_re_runs_only_what_depends_on_it(setup):
     con = connect(setup["db"])
-    _write_trips(con, setup["inbox"], [7, 8], day=2)
+    write_ved_day(con, setup["inbox"], [7, 8], day=2)
     con.close()
     out = run_nightly(setup["cfg"], setup["db"])
     assert out["steps"]["ingest"]["car1/gps"]["files_ingested"] == 1
@@ -135,19 +102,11 @@ def test_a_new_file_re_runs_only_what_depends_on_it(setup):
     assert out["steps"]["network"] == "unchanged"
 
 
-def _sums(db) -> dict:
-    con = duckdb.connect(str(db), read_only=True)
-    try:
-        return table_checksums(con)
-    finally:
-        con.close()
-
-
 def test_a_broken_file_is_reported_and_the_rest_goes_on(setup):
     bad = setup["inbox"] / "zz_broken.csv"
     bad.write_text("this is not a gps file\n")
     con = connect(setup["db"])
-    good = _write_trips(con, setup["inbox"], [11], day=3)
+    good = write_ved_day(con, setup["inbox"], [11], day=3)
     con.close()
     out = run_nightly(setup["cfg"], setup["db"])
     assert any("zz_broken.csv" in e for e in out["errors"]), out.get("errors")

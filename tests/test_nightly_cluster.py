@@ -13,7 +13,6 @@ from pipeline.dask_pool import SharedCluster
 from pipeline.db import connect
 from pipeline.safeio import file_sha256
 from tests.ingest_fixtures import T0, can_messages, drive, write_candump, write_csv
-from tests.test_ingest_can import bus  # noqa: F401 (fixture)
 
 
 def _rows(con) -> dict:

@@ -8,42 +8,13 @@ import pytest
 
 from pipeline.errors import KerbError
 from pipeline.nightly.config import load_config
+from tests.nightly_fixtures import GOOD, write_config
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _write(tmp_path: Path, body: str) -> Path:
-    (tmp_path / "city.osm").write_text("<osm/>")
-    (tmp_path / "inbox" / "car1").mkdir(parents=True, exist_ok=True)
-    (tmp_path / "car.dbc").write_text("VERSION \"\"")
-    p = tmp_path / "kerb.toml"
-    p.write_text(body)
-    return p
-
-
-GOOD = """
-[network]
-osm = "city.osm"
-[[vehicles]]
-id = "car1"
-inbox = "inbox/car1"
-gps = ["*.csv"]
-can = ["*.log"]
-dbc = "car.dbc"
-[[density]]
-path = "peds/*.xml"
-[plan]
-problems = ["expected", "robust"]
-budget_kwh = 2
-[validate]
-trips = 0
-[export]
-folder = "out"
-"""
-
-
 def test_good_config_resolves_paths_relative_to_the_file(tmp_path):
-    cfg = load_config(_write(tmp_path, GOOD))
+    cfg = load_config(write_config(tmp_path, GOOD))
     assert cfg.osm == tmp_path / "city.osm"
     assert cfg.vehicles[0].folders == (tmp_path / "inbox" / "car1",)
     assert cfg.vehicles[0].dbc == tmp_path / "car.dbc"
@@ -82,7 +53,7 @@ def test_example_config_is_valid_toml_with_every_section():
 ])
 def test_bad_keys_are_named(tmp_path, edit, key):
     with pytest.raises(KerbError) as e:
-        load_config(_write(tmp_path, edit(GOOD)))
+        load_config(write_config(tmp_path, edit(GOOD)))
     assert f": {key}" in str(e.value), str(e.value)
 
 
@@ -90,6 +61,6 @@ def test_missing_and_broken_files(tmp_path):
     with pytest.raises(KerbError, match="config file not found"):
         load_config(tmp_path / "none.toml")
     with pytest.raises(KerbError, match="not valid TOML"):
-        load_config(_write(tmp_path, "[network\nosm="))
+        load_config(write_config(tmp_path, "[network\nosm="))
     with pytest.raises(KerbError, match="vehicles: missing"):
-        load_config(_write(tmp_path, '[network]\nosm = "city.osm"\n'))
+        load_config(write_config(tmp_path, '[network]\nosm = "city.osm"\n'))

@@ -17,15 +17,7 @@ from pipeline.db import connect
 from pipeline.errors import KerbError
 from pipeline.nightly.batch import run_nightly
 from pipeline.nightly.state import table_checksums
-from tests.test_nightly_batch import _write_trips
-
-
-def _sums(db) -> dict:
-    con = duckdb.connect(str(db), read_only=True)
-    try:
-        return table_checksums(con)
-    finally:
-        con.close()
+from tests.nightly_fixtures import batch_config, db_checksums, write_ved_day
 
 
 @pytest.fixture(scope="module")
@@ -33,26 +25,9 @@ def fleet(tmp_path_factory, helsinki_network, helsinki_pbf):
     root = tmp_path_factory.mktemp("nightly_dask")
     con = connect(helsinki_network, read_only=True)
     for v, seeds in (("car1", [1, 2, 3]), ("car2", [4, 5, 6, 7])):
-        _write_trips(con, root / "inbox" / v, seeds, day=1, vehicle=v)
+        write_ved_day(con, root / "inbox" / v, seeds, day=1, vehicle=v)
     con.close()
-    cfg = root / "kerb.toml"
-    cfg.write_text(f'''[network]
-osm = "{helsinki_pbf}"
-[[vehicles]]
-id = "car1"
-inbox = "inbox/car1"
-gps = ["*.csv"]
-[[vehicles]]
-id = "car2"
-inbox = "inbox/car2"
-gps = ["*.csv"]
-[plan]
-problems = ["expected", "robust"]
-[validate]
-trips = 0
-[export]
-folder = "exports"
-''')
+    cfg = batch_config(root, helsinki_pbf, ["car1", "car2"], ["expected", "robust"])
     out = {}
     for tag, workers in (("w1", 1), ("w2", 2)):
         db = root / f"{tag}.duckdb"
@@ -65,7 +40,7 @@ def test_nightly_one_and_two_workers_identical_tables(fleet):
     (db1, r1), (db2, r2) = fleet["w1"], fleet["w2"]
     assert not r1.get("errors") and not r2.get("errors")
     assert set(r2["steps"]["mine"]) >= {"car1", "car2"} and set(r2["steps"]["plan"]) == {"car1", "car2"}
-    s1, s2 = _sums(db1), _sums(db2)
+    s1, s2 = db_checksums(db1), db_checksums(db2)
     for t in ("matched_segments", "routes", "transitions", "segment_energy", "segment_flow", "schedules"):
         assert not s1[t].startswith("0:"), f"{t} is empty: the comparison would prove nothing"
     assert s1 == s2, [t for t in s1 if s1[t] != s2.get(t)]
@@ -197,7 +172,7 @@ def test_nightly_cli_on_an_external_cluster_equals_serial(fleet, external_cluste
     with Client(external_cluster["address"], timeout=30) as c:  # the cluster ran the parsing and matching
         prefixes = c.run_on_scheduler(lambda dask_scheduler: sorted(dask_scheduler.task_prefixes))
     assert "parse_gps_task" in prefixes and len(prefixes) >= 3, prefixes
-    s1, s2 = _sums(db1), _sums(db)
+    s1, s2 = db_checksums(db1), db_checksums(db)
     assert not s1["gps_points"].startswith("0:") and not s1["schedules"].startswith("0:")
     assert s1 == s2, [t for t in s1 if s1[t] != s2.get(t)]
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import pandas as pd
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -76,48 +75,15 @@ def test_problem2_closed_form_breakpoints_and_direct_solves_agree():
     assert worst <= 1e-7
 
 
-# ---- the plan stage on tables -------------------------------------------------------------
-
-def fill_tables(con, vehicle="v1", hours_missing=(3,)):
-    """A small route store with energies, hourly densities (one hour missing) and flows."""
-    rng = np.random.default_rng(5)
-    routes = {"A": (["s1", "s2", "s3", "s4"], 5), "B": (["s1", "s2", "s5"], 3), "C": (["s6", "s2", "s5", "s7"], 2)}
-    for rid, (segs, n) in routes.items():
-        con.execute("INSERT INTO routes (vehicle_id, route_id, segments, count) VALUES (?, ?, ?, ?)",
-                    [vehicle, rid, segs, n])
-    segs = sorted({s for r, _ in routes.values() for s in r})
-    mean = rng.uniform(0.005, 0.05, len(segs))
-    energy = pd.DataFrame({"vehicle_id": vehicle, "segment_id": segs, "n": 5, "mean_kwh": mean,
-                           "max_kwh": mean * 1.3, "source": "observed"})
-    grid = [(s, h) for s in segs for h in range(24)]
-    dens = pd.DataFrame([(s, h, float(rng.integers(0, 200)), "test") for s, h in grid
-                         if h not in hours_missing or s != "s2"], columns=["segment_id", "hour", "persons", "source"])
-    flow = pd.DataFrame([(s, h, float(rng.uniform(0.5, 2)), "test") for s, h in grid],
-                        columns=["segment_id", "hour", "flow", "source"])
-    for table, df in (("segment_energy", energy), ("pedestrian_density", dens), ("segment_flow", flow)):
-        con.register("_df", df)
-        con.execute(f"INSERT INTO {table} BY NAME SELECT * FROM _df")
-        con.unregister("_df")
-    return routes
-
-
-@pytest.fixture
-def planned_db(tmp_db):
-    from pipeline.db import connect
-
-    con = connect(tmp_db)
-    fill_tables(con)
-    con.close()
-    return tmp_db
-
+# ---- the plan stage on tables (``planned_db``: tests/plan_fixtures.py) ---------------------
 
 def _optimal_with(con, seg, hour, E, x_origin):
-    from pipeline.constructs.schedule import Route, SegmentData
+    from pipeline.constructs.schedule import SegmentData
     from pipeline.plan.inputs import load_inputs
     from pipeline.plan.solve import prepare
 
     inp = load_inputs(con, "v1")
-    routes = tuple(Route(*r) for r in inp.routes_through(seg))
+    routes = tuple(inp.routes_through(seg))
     sd = {s: SegmentData(float(inp.energy[k]), float(inp.density[hour, k])) for s, k in inp.index.items()}
     pr = prepare("robust", seg, E, routes, sd, frozenset())
     free = RobustLP(pr.e, pr.route_cols, pr.value)

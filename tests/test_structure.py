@@ -68,3 +68,15 @@ def test_no_test_imports_bench():
                      else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
             bad += [f"{p.name}:{node.lineno}" for n in names if n == "bench" or n.startswith("bench.")]
     assert bad == [], bad
+
+
+def test_no_test_module_imports_another():
+    """What tests share lives in conftest.py, its plugins and helper modules, never in a test
+    module (importing one runs its module-level set-up and hides its fixtures' origin)."""
+    bad = []
+    for p in sorted((REPO / "tests").glob("*.py")):
+        for node in ast.walk(ast.parse(p.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            bad += [f"{p.name}:{node.lineno} {n}" for n in names if n.startswith("tests.test_")]
+    assert bad == [], bad

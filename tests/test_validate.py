@@ -18,42 +18,9 @@ import pandas as pd
 import pytest
 
 from tests.conftest import run_kerb
+from tests.history import BUDGET, simulated_history
 
 pytestmark = pytest.mark.slow
-
-BUDGET = 0.22
-
-
-def _fill_history(db: Path, tmp: Path) -> None:
-    """Simulate 10 trips on Helsinki; write matched_segments, segment_energy and densities."""
-    from pipeline.db import connect
-    from pipeline.simulate.stage import DriveConfig, simulate_from_db
-
-    con = connect(db)
-    try:
-        cfg = DriveConfig(vehicle_id="hel1", out_dir=tmp / "sim", routes=2, trips=10, days=4, seed=3,
-                          pedestrians=False, artefacts=False, route_length_m=(800.0, 2000.0))
-        simulate_from_db(con, cfg)
-        truth = pd.read_parquet(tmp / "sim" / "truth" / "segments.parquet")
-        ms = truth[["trip_id", "seq", "segment_id", "t_enter", "t_exit"]].assign(vehicle_id="hel1")
-        con.register("_ms", ms)
-        con.execute("INSERT INTO matched_segments (vehicle_id, trip_id, seq, segment_id, t_enter, t_exit) "
-                    "SELECT vehicle_id, trip_id, seq, segment_id, t_enter, t_exit FROM _ms")
-        ev = truth.dropna(subset=["ev_kwh"]).groupby("segment_id")["ev_kwh"].agg(["size", "mean", "max"])
-        # Segments never driven electric get a length-based estimate (as the mining model would).
-        lengths = dict(con.execute("SELECT segment_id, length_m FROM segments").fetchall())
-        rows = [(s, int(r["size"]), float(r["mean"]), float(r["max"])) for s, r in ev.iterrows()]
-        per_m = float(np.median([m / max(lengths[s], 1.0) for s, _, m, _ in rows]))
-        for s in set(truth["segment_id"]) - set(ev.index):
-            rows.append((s, 0, per_m * lengths[s], 1.3 * per_m * lengths[s]))
-        con.executemany("INSERT INTO segment_energy VALUES ('hel1', ?, ?, ?, ?, NULL, NULL, 'test')", rows)
-        rng = np.random.default_rng(0)
-        segs = sorted(set(truth["segment_id"]))
-        dens = [(s, h, float(rng.lognormal(4.0, 1.0))) for s in segs for h in range(24)]
-        con.executemany("INSERT INTO pedestrian_density VALUES (?, ?, ?, 'test')", dens)
-    finally:
-        con.close()
-
 
 @pytest.fixture(scope="module")
 def report_dir(tmp_path_factory) -> Path:
@@ -66,7 +33,7 @@ def validated(helsinki_network, tmp_path_factory, report_dir):
     tmp = tmp_path_factory.mktemp("validate")
     db = tmp / "kerb.duckdb"
     shutil.copyfile(helsinki_network, db)
-    _fill_history(db, tmp)
+    simulated_history(db, tmp)
     cp = run_kerb("validate", "--trips", "3", "--report", str(report_dir), "--budget-kwh", str(BUDGET), "--guard", "--json",
                   db=db)
     assert cp.returncode == 0, cp.stderr

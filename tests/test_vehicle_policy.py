@@ -9,7 +9,6 @@ import json
 import numpy as np
 import pytest
 
-from tests.test_plan_schedule import fill_tables
 
 TRANSITIONS = [("s1", "s2", 8), ("s2", "s3", 5), ("s2", "s5", 5), ("s3", "s4", 5), ("s4", "", 5), ("s5", "s7", 2),
                ("s5", "", 3), ("s6", "s2", 2), ("s7", "", 2), ("s8", "s2", 1), ("s8", "s6", 1), ("s9", "s8", 3),
@@ -17,7 +16,7 @@ TRANSITIONS = [("s1", "s2", 8), ("s2", "s3", 5), ("s2", "s5", 5), ("s3", "s4", 5
 
 
 @pytest.fixture(scope="module")
-def shipped(tmp_path_factory):
+def shipped(tmp_path_factory, fill_tables):
     from pipeline.db import connect
     from pipeline.export.stage import export_vehicle
     from pipeline.plan.vehicle_file import export_knowledge
