@@ -22,7 +22,6 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from datetime import date, datetime, timezone
 
-import pynmea2
 import serial
 
 #: Knots to m/s.
@@ -197,6 +196,11 @@ def _finite(*v) -> bool:
 
 
 def _nmea(lines: Iterable[str], stats: StreamStats, offset: int) -> Iterator[Fix]:
+    # Only an NMEA source needs pynmea2 (gpsd JSON and CSV sources start without it). Imported at the
+    # top, a live run's first fixes beat a file energy feed to the loop and the energy then runs
+    # > 10 s ahead: a stale_gps decision (test_car_runtime's stdin test fails 2 runs of 2).
+    import pynmea2
+
     day: date | None = None
     seen_rmc = False
     n_gga = 0
@@ -330,6 +334,9 @@ def _csv(lines: Iterable[str], stats: StreamStats, offset: int) -> Iterator[Fix]
 def nmea_lines(fixes: Iterable[tuple]) -> Iterator[str]:
     """``$GPGGA`` + ``$GPRMC`` sentences for ``(t, lat, lon, speed_ms[, course_deg])`` tuples
     (tests, bench replays, :mod:`pipeline.validate.record`)."""
+    # NMEA writing is server side (tests, benches, validation's recorder): pynmea2 as above.
+    import pynmea2
+
     for t, lat, lon, spd, *course in fixes:
         dt = datetime.fromtimestamp(t, timezone.utc)
         hms = dt.strftime("%H%M%S") + f".{dt.microsecond // 10000:02d}"
