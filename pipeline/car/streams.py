@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import io
+import ipaddress
 import json
 import math
 import os
@@ -20,6 +21,8 @@ import sys
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from datetime import date, datetime, timezone
+
+import serial
 
 #: Knots to m/s.
 KNOT_MS = 0.514444
@@ -110,9 +113,6 @@ def _text_lines(fh) -> Iterator[str]:
 
 
 def _serial_lines(src: str, baud: int, url: bool) -> Iterator[str]:
-    import ipaddress
-    import serial
-
     if url and src.split("://", 1)[0] in ("socket", "rfc2217"):  # a network port: this machine only
         host = src.split("://", 1)[1].rsplit(":", 1)[0].strip("[]")
         try:
@@ -131,8 +131,6 @@ def _serial_lines(src: str, baud: int, url: bool) -> Iterator[str]:
 
 def port_lines(port) -> Iterator[str]:
     """Lines from an open pyserial port; stops when the port closes or returns EOF."""
-    import serial
-
     buf = b""
     try:
         while True:
@@ -198,6 +196,9 @@ def _finite(*v) -> bool:
 
 
 def _nmea(lines: Iterable[str], stats: StreamStats, offset: int) -> Iterator[Fix]:
+    # Only an NMEA source needs pynmea2 (gpsd JSON and CSV sources start without it). Imported at the
+    # top, a live run's first fixes beat a file energy feed to the loop and the energy then runs
+    # > 10 s ahead: a stale_gps decision (test_car_runtime's stdin test fails 2 runs of 2).
     import pynmea2
 
     day: date | None = None
@@ -333,6 +334,7 @@ def _csv(lines: Iterable[str], stats: StreamStats, offset: int) -> Iterator[Fix]
 def nmea_lines(fixes: Iterable[tuple]) -> Iterator[str]:
     """``$GPGGA`` + ``$GPRMC`` sentences for ``(t, lat, lon, speed_ms[, course_deg])`` tuples
     (tests, bench replays, :mod:`pipeline.validate.record`)."""
+    # NMEA writing is server side (tests, benches, validation's recorder): pynmea2 as above.
     import pynmea2
 
     for t, lat, lon, spd, *course in fixes:
