@@ -164,7 +164,8 @@ def capture_steps(db: str | Path, out: Path) -> pd.DataFrame:
     from pipeline.network import sumo_net_path
     from pipeline.validate import data as vdata
     from pipeline.validate import hindsight as hs
-    from pipeline.validate.replay import FractionIndex, replay_runs
+    from pipeline.validate.replay import replay_runs
+    from pipeline.validate.pieces import FractionIndex
 
     con = connect(str(db), read_only=True)
     p = json.loads(con.execute("SELECT params FROM runs WHERE stage = 'validate' AND status = 'ok' "

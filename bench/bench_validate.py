@@ -114,7 +114,7 @@ def peer_drive(db: Path) -> dict | None:
     from pipeline.constructs.driver import PlannedTrip
     from pipeline.sumo import Simulation, SumoOptions, add_phev_type
     from pipeline.validate import data as vdata
-    from pipeline.validate.replay import FractionIndex
+    from pipeline.validate.pieces import FractionIndex
     from pipeline.validate.strategies import Context, decide_fraction
 
     if not db.exists():

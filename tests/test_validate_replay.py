@@ -8,7 +8,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.validate.replay import FractionIndex, HeldOutTrip, replay_runs
+from pipeline.validate.replay import HeldOutTrip, replay_runs
+from pipeline.validate.pieces import FractionIndex
 
 RUNS = {"ev": 1.0, "petrol": 0.0, "half": 0.5, "ev_again": 1.0, "odd_steps": 0.0}
 #: The run driven step by step: electric on the steps ending at an odd second of its clock.

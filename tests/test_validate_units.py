@@ -9,7 +9,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline.validate.replay import TAIL, FractionIndex, Run, base_segment
+from pipeline.validate.replay import Run
+from pipeline.validate.pieces import TAIL, FractionIndex, base_segment
 from pipeline.validate.strategies import Context, PlanData, decide_fraction, forecast, plan, sweep_budgets
 
 # The paper's example: r1 r2 r3 (100 times), r1 r2 r4 (200), r1 r5 r4 (400).
@@ -258,3 +259,18 @@ def test_safety_net_guards_robust_and_the_shipped_policy():
     assert guarded_strategies(["average"], guard=False, robust_net=True) == set()
     assert guarded_strategies(names, guard=True, robust_net=True) == set(names)
     assert guarded_strategies(names, guard=False, robust_net=False) is False
+
+
+def test_report_map_without_the_strategy_it_shows():
+    """A validation run without shipped/average (e.g. ``--strategies none_opt,robust``) still gets its
+    map: no EV-fraction layer (folium refuses a tooltip on an empty layer), network and density drawn."""
+    import numpy as np
+
+    from pipeline.validate.report import folium_map
+
+    net = [np.array([[-6.26, 53.34], [-6.25, 53.35]])]
+    dens = [(net[0], 12.0)]
+    html = folium_map([], dens, net, None).get_root().render()
+    assert "road network" in html and "EV fraction (" not in html
+    html = folium_map([(net[0], 0.5)], dens, net, "shipped").get_root().render()
+    assert "EV fraction (shipped)" in html

@@ -43,25 +43,17 @@ from pipeline.export.stage import POLICY
 from pipeline.nightly import stages
 from pipeline.nightly.cluster_export import submit_knowledge
 from pipeline.nightly.cluster_ingest import Ahead
-from pipeline.nightly.config import KINDS, NightlyConfig, load_config
-from pipeline.nightly.lineage import input_files, record_plan_lineage, schedule_runs, write_sidecar
+from pipeline.nightly.config import NightlyConfig, load_config
+from pipeline.nightly.lineage import record_plan_lineage
 from pipeline.nightly.snapshot import clean_stale, maybe_publish, publish_snapshot
-from pipeline.nightly.state import FileHashes, columns, combine, get_state, ingested_set, rows_fingerprint, set_state
+from pipeline.nightly.exporting import export_jobs, export_with, record_export
+from pipeline.nightly.inbox import new_density_files, new_inbox_files
+from pipeline.nightly.state import (MINE_INPUTS, PLAN_INPUTS, FileHashes, combine, get_state, ingested_set,
+                                    rows_fingerprint, set_state, vehicle_fingerprint)
 from pipeline.nightly.timing import Phases
 
-#: Tables a vehicle's mining reads / planning reads (their rows for that vehicle).
-MINE_INPUTS = ("trips", "matched_segments", "can_signals")
-PLAN_INPUTS = ("routes", "transitions", "segment_energy", "segment_flow")
-#: What the adaptive policy is planned from (the plan inputs plus the matched trips behind Robust's reserve).
-POLICY_INPUTS = PLAN_INPUTS + ("matched_segments",)
 #: Seconds between two snapshots published after stage commits (readers' staleness bound).
 SNAPSHOT_EVERY_S = 30.0
-
-
-def _vehicle_fp(con, tables, vehicle: str) -> dict:
-    """Fingerprints of the vehicle's rows in ``tables`` (whole table for fleet-wide ones)."""
-    return {t: rows_fingerprint(con, t, "vehicle_id = ?", [vehicle]) if "vehicle_id" in columns(con, t)
-            else rows_fingerprint(con, t) for t in tables}
 
 
 def _record(con, step: str, items: list[tuple[str, str]], vehicles_for_lineage: list[str] = (),
@@ -158,25 +150,7 @@ class _Batch:
         any_new = False
         with self.phases("ingest.scan"):  # hashing the inbox (cached by size and mtime)
             already = ingested_set(con)
-            todo = []
-            inbox = {(v.vehicle_id, kind): v.files(kind) for v in cfg.vehicles for kind in KINDS}
-            # Files not hashed before are new content (most likely): a local cluster's workers
-            # start while they are hashed, one thread per worker process (hashlib frees the GIL).
-            self.hashes.prefetch([f for files in inbox.values() for f in files], self.workers,
-                                 before=self.cluster.start)
-            for v in cfg.vehicles:
-                for kind in KINDS:
-                    new, seen = [], set()
-                    for f in inbox[(v.vehicle_id, kind)]:
-                        sha = self.hashes.sha256(f)
-                        if sha in seen or (sha, kind) in already:
-                            continue  # the same content delivered again (maybe under another name)
-                        seen.add(sha)
-                        new.append((f, sha))
-                    if new:
-                        todo.append((v, kind, new))
-                        self.cluster.start()  # (if not yet) the workers start while the rest is checked
-            self.hashes.flush()
+            todo = new_inbox_files(cfg, self.hashes, already, self.workers, self.cluster.start)
         shas = {str(f): sha for _, _, new in todo for f, sha in new}
         with self.phases("cluster.start"):  # the first submission waits for the workers
             ahead = Ahead(self.cluster, todo)
@@ -194,14 +168,10 @@ class _Batch:
                         agg[k] = agg.get(k, 0) + val
             done[f"{v.vehicle_id}/{kind}"] = agg
             self.committed()
-        density_new = []
-        for i, src in enumerate(cfg.density):
-            if not src.files():  # a glob that matches nothing is said, not silently skipped
-                self.summary.setdefault("warnings", []).append(f"density[{i}]: no file matches {src.pattern}")
-            for f in src.files():
-                sha = self.hashes.sha256(f)
-                if (sha, "density") not in already:
-                    density_new.append((f, src))
+        warnings: list[str] = []
+        density_new = new_density_files(cfg, self.hashes, already, warnings)
+        if warnings:
+            self.summary.setdefault("warnings", []).extend(warnings)
         if density_new:
             any_new = True
             progress.step(f"nightly: ingest density: {len(density_new)} new file(s)")
@@ -285,7 +255,7 @@ class _Batch:
             net = rows_fingerprint(self.con, "segments")
             for v in self.cfg.vehicles:
                 vid = v.vehicle_id
-                fp = combine(net, _vehicle_fp(self.con, MINE_INPUTS, vid), self._density_fp())
+                fp = combine(net, vehicle_fingerprint(self.con, MINE_INPUTS, vid), self._density_fp())
                 if get_state(self.con, "mine", vid) == fp:
                     continue
                 if not self.con.execute("SELECT count(*) FROM matched_segments WHERE vehicle_id = ?",
@@ -306,7 +276,7 @@ class _Batch:
         with self.phases("plan.check"):
             for v in cfg.vehicles:
                 vid = v.vehicle_id
-                fp = combine(_vehicle_fp(self.con, PLAN_INPUTS, vid), self._density_fp(), cfg.problems,
+                fp = combine(vehicle_fingerprint(self.con, PLAN_INPUTS, vid), self._density_fp(), cfg.problems,
                              cfg.energy_statistic)
                 if get_state(self.con, "plan", vid) == fp:
                     continue
@@ -347,38 +317,12 @@ class _Batch:
             self.committed()
         self.note("validate", out or "unchanged")
 
-    def _export_jobs(self) -> list[tuple]:
-        """``(vehicle, problem, scope, fingerprint, path)`` of every export whose inputs changed."""
-        cfg, con = self.cfg, self.con
-        net = rows_fingerprint(con, "segments")
-        jobs = []
-        for v in cfg.vehicles:
-            vid = v.vehicle_id
-            # The adaptive policy (what the car runs by default) is planned from the mined tables at
-            # export time; the per-problem schedule tables of `kerb plan` are exported beside it.
-            for problem in (POLICY, *cfg.problems):
-                scope = f"{vid}/{problem}"
-                if problem == POLICY:
-                    fp = combine(net, _vehicle_fp(con, POLICY_INPUTS, vid), self._density_fp())
-                    ready = con.execute("SELECT count(*) FROM routes WHERE vehicle_id = ?", [vid]).fetchone()[0]
-                else:
-                    fp = combine(net, rows_fingerprint(con, "schedules", "vehicle_id = ? AND problem = ?",
-                                                       [vid, problem]))
-                    ready = con.execute("SELECT count(*) FROM schedules WHERE vehicle_id = ? AND problem = ?",
-                                        [vid, problem]).fetchone()[0]
-                path = cfg.export_dir / f"{vid}.{problem}.kerb"
-                if get_state(con, "export", scope) == fp and stages.export_ok(path, cfg):
-                    continue
-                if ready:
-                    jobs.append((vid, problem, scope, fp, path))
-        return jobs
-
     def export(self) -> None:
         cfg, con = self.cfg, self.con
         out = {}
         cfg.export_dir.mkdir(parents=True, exist_ok=True)
         with self.phases("export.check"):
-            jobs = self._export_jobs()
+            jobs = export_jobs(con, cfg, self._density_fp())
         # The policies' planning knowledge is built on the workers (one vehicle a task) while this
         # process signs and writes the files in order; serially it is built inside the export.
         policy = [vid for vid, problem, *_ in jobs if problem == POLICY]
@@ -389,33 +333,13 @@ class _Batch:
             if kn is not None and hasattr(kn, "result"):
                 with self.phases("export.wait"):  # the worker's knowledge of this vehicle
                     kn = kn.result()
-            res = self.guard("export", scope, _export_with, con, vid, problem, path, cfg, kn)
+            res = self.guard("export", scope, export_with, con, vid, problem, path, cfg, kn)
             if res is None:
                 continue
-            sha = self.hashes.sha256(path)
-            runs = schedule_runs(con, vid, problem)
-            with stage_run(con, "nightly.export", {"vehicle": vid, "problem": problem, "path": str(path)}) as rec:
-                con.execute(
-                    "INSERT OR REPLACE INTO exports (vehicle_id, problem, path, schedule_run_id, run_id, export_sha256, "
-                    "exported_at) VALUES (?, ?, ?, ?, ?, ?, now())",
-                    [vid, problem, str(path), max(runs) if runs else None, rec.run_id, sha])
-                write_sidecar(path, {
-                    "schema": "kerb.lineage/1", "vehicle_id": vid, "problem": problem, "export": path.name,
-                    "export_sha256": sha, "schedule_run_ids": runs, "export_run_id": rec.run_id,
-                    "inputs": [{"sha256": s, "kind": k, "path": p} for s, k, p in input_files(con, vid)]
-                    + ([{"sha256": self.osm_sha, "kind": "osm", "path": str(cfg.osm)}] if self.osm_sha else []),
-                })
-                set_state(con, "export", scope, fp, rec.run_id)
-                rec.rows_out = 1
+            record_export(con, vid, problem, path, self.hashes.sha256(path), scope, fp,
+                          [{"sha256": self.osm_sha, "kind": "osm", "path": str(cfg.osm)}] if self.osm_sha else [])
             out[scope] = {"path": str(path), **(res if isinstance(res, dict) else {})}
         self.note("export", out or "unchanged")
-
-
-def _export_with(con, vid: str, problem: str, path: Path, cfg, knowledge):
-    """One export; ``knowledge``: the policy's knowledge, or the error text of its worker task."""
-    if isinstance(knowledge, str):  # the worker's KerbError for this vehicle
-        raise KerbError(knowledge)
-    return stages.export(con, vid, problem, path, cfg, knowledge=knowledge)
 
 
 def run_nightly(config_path: str | os.PathLike, db_path: str | os.PathLike, workers: int = 1,

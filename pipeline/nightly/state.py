@@ -181,3 +181,16 @@ class FileHashes:
 def ingested_set(con: duckdb.DuckDBPyConnection) -> set[tuple[str, str]]:
     """``(sha256, kind)`` of every file already in ``ingested_files``."""
     return {(r[0], r[1]) for r in con.execute("SELECT sha256, kind FROM ingested_files").fetchall()}
+
+
+#: Tables a vehicle's mining reads / planning reads (their rows for that vehicle).
+MINE_INPUTS = ("trips", "matched_segments", "can_signals")
+PLAN_INPUTS = ("routes", "transitions", "segment_energy", "segment_flow")
+#: What the adaptive policy is planned from (the plan inputs plus the matched trips behind Robust's reserve).
+POLICY_INPUTS = PLAN_INPUTS + ("matched_segments",)
+
+
+def vehicle_fingerprint(con, tables, vehicle: str) -> dict:
+    """Fingerprints of the vehicle's rows in ``tables`` (whole table for fleet-wide ones)."""
+    return {t: rows_fingerprint(con, t, "vehicle_id = ?", [vehicle]) if "vehicle_id" in columns(con, t)
+            else rows_fingerprint(con, t) for t in tables}

@@ -42,7 +42,8 @@ import pandas as pd
 
 from pipeline.plan.knapsack import solve_knapsack
 from pipeline.validate.metrics import run_summary, segment_table
-from pipeline.validate.replay import Run, base_segment
+from pipeline.validate.replay import Run
+from pipeline.validate.pieces import base_segment
 
 #: The bound's row, and the three runs per trip it needs (driven in this order).
 BOUND = "hindsight"

@@ -18,7 +18,8 @@ from collections.abc import Callable
 import numpy as np
 import pandas as pd
 
-from pipeline.validate.replay import Run, base_segment
+from pipeline.validate.replay import Run
+from pipeline.validate.pieces import base_segment
 
 #: Energy above the budget by more than this (kWh, 0.1 Wh) counts as an overrun.
 OVERRUN_TOL_KWH = 1e-4

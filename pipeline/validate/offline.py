@@ -26,7 +26,7 @@ import pandas as pd
 
 from pipeline.validate import hindsight as hs
 from pipeline.validate.metrics import hindsight_share, reductions
-from pipeline.validate.replay import base_segment
+from pipeline.validate.pieces import base_segment
 from pipeline.validate.strategies import Context, decide_fraction
 from pipeline.vehicle import electric_now
 

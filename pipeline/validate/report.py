@@ -58,11 +58,18 @@ def _b64(path: Path) -> str:
     return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode()
 
 
+#: Whose realised EV fractions the map shows: the headline (the exported file) when it was run.
+MAP_STRATEGIES = ("shipped", "average")
+
+
 def _map_layers(con, seg: pd.DataFrame, pdata, hour: int):
     """Polylines (lon/lat arrays) of the map: (segments driven with their realised EV fraction
-    under Average-Forecast, segments with their density at ``hour``, the network around them)."""
+    under the first of :data:`MAP_STRATEGIES` that was replayed, segments with their density at
+    ``hour``, the network around them, that strategy's name or None)."""
     gdf = segments_frame(con)
-    av = seg[(seg["strategy"] == "average") & ~seg["trip_id"].str.startswith(ROUTE_PREFIX)]
+    ran = set(seg["strategy"])
+    who = next((s for s in MAP_STRATEGIES if s in ran), None)
+    av = seg[(seg["strategy"] == who) & ~seg["trip_id"].str.startswith(ROUTE_PREFIX)]
     g = av.groupby("segment_id")[["ev_m", "length_m"]].sum()
     ev = (g["ev_m"] / g["length_m"].where(g["length_m"] > 0)).fillna(0.0)
     geo = gdf.set_index("segment_id")["geometry"]
@@ -77,7 +84,7 @@ def _map_layers(con, seg: pd.DataFrame, pdata, hour: int):
     net = [np.asarray(gm.coords) for gm in box.geometry]
     dens = [(np.asarray(gm.coords), float(pdata.density[s][hour])) for s, gm in zip(box["segment_id"], box.geometry)
             if s in pdata.density and pdata.density[s][hour] > 0]
-    return lines, dens, net
+    return lines, dens, net, who
 
 
 def _geojson(lines, key: str | None = None) -> dict:
@@ -90,8 +97,9 @@ def _geojson(lines, key: str | None = None) -> dict:
     return {"type": "FeatureCollection", "features": feats}
 
 
-def folium_map(lines, dens, net):
-    """The folium map (no tiles): network, density and EV-fraction layers."""
+def folium_map(lines, dens, net, who: str | None = "shipped"):
+    """The folium map (no tiles): network, density and, when ``lines`` has segments, the EV
+    fractions ``who`` realised."""
     # folium's colour maps: only the report's map needs them; folium: only the report's map needs it
     import branca.colormap as cm
     import folium
@@ -106,11 +114,13 @@ def folium_map(lines, dens, net):
                    style_function=lambda f: {"color": "#3b4cc0", "opacity": 0.35,
                                              "weight": 2 + 12 * f["properties"]["persons"] / dmax},
                    tooltip=folium.GeoJsonTooltip(["persons"])).add_to(m)
-    cmap = cm.LinearColormap(["#d73027", "#fee08b", "#1a9850"], vmin=0.0, vmax=1.0,
-                             caption="EV fraction (Average-Forecast, realised)")
-    folium.GeoJson(_geojson(lines, "ev"), name="EV fraction (Average-Forecast)",
-                   style_function=lambda f: {"color": cmap(f["properties"]["ev"]), "weight": 4, "opacity": 0.95},
-                   tooltip=folium.GeoJsonTooltip(["ev"])).add_to(m)
+    if lines:  # a tooltip on an empty layer is an error in folium
+        cmap = cm.LinearColormap(["#d73027", "#fee08b", "#1a9850"], vmin=0.0, vmax=1.0,
+                                 caption=f"EV fraction ({who}, realised)")
+        folium.GeoJson(_geojson(lines, "ev"), name=f"EV fraction ({who})",
+                       style_function=lambda f: {"color": cmap(f["properties"]["ev"]), "weight": 4,
+                                                 "opacity": 0.95},
+                       tooltip=folium.GeoJsonTooltip(["ev"])).add_to(m)
     # branca's own legend needs d3 from a CDN: a plain HTML legend instead.
     legend = ('<div style="position:absolute;bottom:24px;right:12px;z-index:1000;background:white;padding:4px 8px;'
               'font:12px sans-serif;border:1px solid #999">EV fraction '
@@ -262,12 +272,12 @@ def write_report(con, report_dir: Path, out: dict, summary: pd.DataFrame, seg: p
                      "Each bar is a share of the hindsight bound's reduction: the policy's own part, then what the "
                      "route forecast, energy realisation, execution and the density model cost it.",
                      split_figure(out["breakdown"], report_dir / "hindsight_split.png")))
-    lines, dens, net = _map_layers(con, seg, pdata, hour)
+    lines, dens, net, who = _map_layers(con, seg, pdata, hour)
     static = fig.static_map(lines, dens, net, report_dir / "map.png",
-                            f"EV fraction (Average-Forecast) over pedestrian density at {hour}:00")
+                            f"EV fraction ({who}) over pedestrian density at {hour}:00")
     assets = leaflet_assets()
     if assets is not None:
-        page = offline_folium_html(folium_map(lines, dens, net), assets)
+        page = offline_folium_html(folium_map(lines, dens, net, who), assets)
         write_atomic(report_dir / "map.html", page.encode(), owned_magic=page.encode()[:9])
         iframe = (f'<iframe id="map" title="map" style="width:100%;height:520px;border:1px solid #ccc" '
                   f'srcdoc="{html.escape(page, quote=True)}"></iframe>')

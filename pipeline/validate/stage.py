@@ -34,7 +34,8 @@ from pipeline.validate.breakdown import breakdown
 from pipeline.validate.metrics import hindsight_share, reductions, run_summary, segment_table, strategy_table
 from pipeline.validate.data import ROUTE_PREFIX
 from pipeline.validate.record import StreamRecorder, signing_key
-from pipeline.validate.replay import FractionIndex, HeldOutTrip, replay_runs
+from pipeline.validate.replay import HeldOutTrip, replay_runs
+from pipeline.validate.pieces import FractionIndex
 from pipeline.validate.report import write_report
 from pipeline.validate.strategies import STRATEGIES, Context, decide_fraction, ship
 
