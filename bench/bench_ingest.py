@@ -169,7 +169,8 @@ def bench_can(tmp: Path) -> dict:
 
 
 def bench_can_vector(tmp: Path) -> dict:
-    """kerb's numpy parse + vectorised decode vs python-can + cantools frame by frame (same output)."""
+    """kerb's numpy parse + vectorised decode vs python-can + cantools frame by frame (same output;
+    the reference decode is :func:`tests.can_reference.reference_decode`, as the test compares)."""
     sys.path.insert(0, str(REPO))
     import cantools
 
@@ -181,7 +182,7 @@ def bench_can_vector(tmp: Path) -> dict:
     smap.write_text(TEST_MAP)
     log = write_candump(tmp / "vector.log", can_messages(cantools.database.load_file(str(dbc)), n_s=10_000))
     code = ("import json,time\nfrom pipeline.ingest.can.read import load_dbc, read_frames, decode_frames, iter_frames\n"
-            "from pipeline.ingest.signals import load_signal_map\nfrom tests.test_ingest_can_vector import reference_decode\n"
+            "from pipeline.ingest.signals import load_signal_map\nfrom tests.can_reference import reference_decode\n"
             f"db=load_dbc({str(dbc)!r}); sm=load_signal_map({str(smap)!r}, db)\n"
             "t=time.perf_counter(); c=time.process_time()\n"
             f"d=decode_frames(read_frames({str(log)!r}, None, []), db, sm) if MODE == 'kerb' else "

@@ -1,11 +1,13 @@
-"""Shared fixtures: paths to real inputs, a temporary database, the CLI runner.
+"""Shared fixtures: a temporary database, the CLI runner, the Helsinki network built once.
 
 Fixtures that several test modules share are defined here or in the plugins listed in
 ``pytest_plugins`` (``ingest_fixtures``: small input files and the test DBC; ``plan_fixtures``:
 the planner's small tables); a test asks for them as arguments and imports no other test module.
+Nothing imports this file: the plain helpers (``REPO``, ``shared_path``,
+``run_kerb``) live in :mod:`tests.support`, which tests and benches import by name.
 
-Tests that need ``../shared`` use the ``shared_dir`` fixture (or ``SHARED``), which skips
-with a reason when the folder is absent: a user's fresh clone has no ``../shared``.
+Tests that need ``../shared`` take their files through ``tests.support.shared_path``, which
+skips with a reason when the file is absent: a user's fresh clone has no ``../shared``.
 
 Tests marked ``slow`` (the fuzz suites, the SUMO-heavy ones, the end-to-end runs) run only with
 ``KERB_SLOW=1``, which is what CI sets (``.ci/run``): the marker is the one switch, no test
@@ -15,14 +17,11 @@ checks the variable itself.
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
+from tests.support import run_kerb
 
 os.environ.setdefault("KERB_PROGRESS", "0")
 
@@ -40,19 +39,6 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("slow") is not None:
             item.add_marker(skip)
-
-
-def shared_path(*parts: str) -> Path:
-    """Path inside ../shared, skipping the calling test when it is absent."""
-    p = SHARED.joinpath(*parts)
-    if not p.exists():
-        pytest.skip(f"needs {p} (../shared is not present beside the repository)")
-    return p
-
-
-@pytest.fixture
-def shared_dir() -> Path:
-    return shared_path()
 
 
 @pytest.fixture(scope="session")
@@ -101,25 +87,9 @@ def in_process(capsys):
     return run
 
 
-def run_kerb(*args: str, db: Path | None = None, check: bool = False, env: dict | None = None,
-             timeout: float = 600) -> subprocess.CompletedProcess:
-    """Run the real ``kerb`` CLI in a subprocess; returns the CompletedProcess (text)."""
-    cmd = [sys.executable, "-m", "cli.main"]
-    if db is not None:
-        cmd += ["--db", str(db)]
-    cmd += list(args)
-    e = dict(os.environ, KERB_PROGRESS="0")
-    if env:
-        e.update(env)
-    cp = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=e, timeout=timeout)
-    if check and cp.returncode != 0:
-        raise AssertionError(f"kerb {' '.join(args)} failed ({cp.returncode}):\n{cp.stderr}")
-    return cp
-
-
 @pytest.fixture(scope="session")
 def kerb():
-    """The CLI runner as a fixture."""
+    """The CLI runner (:func:`tests.support.run_kerb`) as a fixture."""
     return run_kerb
 
 

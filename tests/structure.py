@@ -3,6 +3,8 @@ imports inside functions and private names imported across modules.
 
 ``python -m tests.structure`` prints the figures (``--list`` every item); ``tests/test_structure.py``
 holds the goals. Nothing of the pipeline is imported or run: the files are parsed as text.
+:func:`imported_modules` lists what any one file imports (the tests' own rules: no test imports
+``conftest``, another test module or ``bench/``).
 
 The data flow runs network -> ingest -> match -> mine -> plan -> validate -> export; a module of an
 earlier stage that imports a later stage's module is an arrow against the flow. Modules outside the
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -208,6 +211,38 @@ def in_function_all(root: Path = REPO, package: str = "pipeline") -> list[tuple[
                 for sub in ast.walk(node):
                     if isinstance(sub, (ast.Import, ast.ImportFrom)):
                         out.append((src, sub.lineno, _commented(lines, sub.lineno)))
+    return sorted(set(out))
+
+
+#: An import written inside a string (code a test or a bench hands to a child ``python -c``).
+_CODE_IMPORT = re.compile(r"(?:\bfrom\s+(\.+|\.*\w[\w.]*)\s+import\s+([\w, ]+)|\bimport\s+([\w.]+))")
+
+
+def imported_modules(path: Path) -> list[tuple[int, str]]:
+    """Every module a file imports, as ``(line, dotted name)``: its import statements and the
+    imports inside its string constants (code run in a child interpreter counts too).
+
+    ``from a import b`` gives both ``a`` and ``a.b`` (``b`` may be a module); a relative import keeps
+    its leading dots (``.conftest``).
+    """
+    tree = ast.parse(path.read_text(), str(path))
+    out: list[tuple[int, str]] = []
+
+    def from_import(line: int, base: str, names: list[str]) -> None:
+        out.append((line, base))
+        out.extend((line, base + n if base.strip(".") == "" else f"{base}.{n}") for n in names)
+
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            from_import(node.lineno, "." * node.level + (node.module or ""), [a.name for a in node.names])
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+            for m in _CODE_IMPORT.finditer(node.value):
+                if m.group(3):
+                    out.append((node.lineno, m.group(3)))
+                else:
+                    from_import(node.lineno, m.group(1), [n.strip() for n in m.group(2).split(",") if n.strip()])
     return sorted(set(out))
 
 

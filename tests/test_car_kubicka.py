@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from tests.conftest import shared_path
+from tests.support import shared_path
 
 
 @pytest.mark.parametrize("track", ["00000005"])

@@ -10,8 +10,8 @@ import shutil
 
 import pytest
 
-from tests.conftest import run_kerb
 from tests.history import BUDGET, simulated_history
+from tests.support import run_kerb
 
 TRIPS = 3
 

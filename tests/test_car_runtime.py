@@ -16,7 +16,7 @@ import pytest
 
 from tests.car_fixtures import OBD_PIDS, build_export, obd_poll_lines
 from tests.history import BUDGET
-from tests.conftest import run_kerb
+from tests.support import REPO, run_kerb, shared_path
 
 KEYS = {"t", "segment_id", "x", "mode", "energy_left_kwh", "reason"}
 
@@ -238,7 +238,6 @@ def test_can_bus_without_the_battery_signal(world):
 
 def test_dbc_without_battery_signal_real_rav4(world, tmp_path):
     """The real comma2k19 RAV4 DBC has no HV-battery signals: the runtime says so and stays hybrid."""
-    from tests.conftest import shared_path
 
     dbc = shared_path("data", "can", "toyota_new_mc_pt.dbc")
     toml = tmp_path / "rav4.toml"
@@ -284,8 +283,6 @@ def test_nmea_on_stdin_and_decisions_to_a_unix_socket(world, tmp_path):
     import subprocess
     import sys
 
-    from tests.conftest import REPO
-
     cp = subprocess.run([sys.executable, "-m", "cli.main", "vehicle", "run", str(world["export"]),
                          "--public-key", str(world["public_key"]), "--gps", "-",
                          "--energy", str(energy), "--budget-kwh", "0.22", "--out", f"unix:{path}"],
@@ -330,8 +327,6 @@ def test_runtime_path_imports_nothing_heavy(world, tmp_path):
     """What runs on the car (CAN or OBD battery source): no DuckDB, pandas, numpy, shapely or pyproj."""
     import subprocess
     import sys
-
-    from tests.conftest import REPO
 
     (tmp_path / "pids.csv").write_text(OBD_PIDS)
     (tmp_path / "obd.csv").write_text("\n".join(obd_poll_lines([(1767614276.0 + k, 5.0, 200.0) for k in range(9)])))

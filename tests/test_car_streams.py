@@ -14,6 +14,7 @@ import pandas as pd
 import pytest
 
 from tests.car_fixtures import OBD_PIDS, obd_poll_lines
+from tests.support import shared_path
 
 T0 = 1767614276.0  # 2026-01-05T11:57:56Z
 
@@ -148,7 +149,6 @@ def test_can_energy_integrates_v_times_i(tmp_path):
 def test_real_rav4_bus_has_no_battery_signal():
     """comma2k19's RAV4 log with its DBC: speed decodes, but there is no pack current/voltage."""
     from pipeline.car.energy import CanEnergy
-    from tests.conftest import shared_path
 
     log = shared_path("data", "can", "comma2k19_rav4_2018-08-02_seg40.candump.log.gz")
     dbc = shared_path("data", "can", "toyota_new_mc_pt.dbc")
@@ -233,7 +233,6 @@ def test_obd_energy_integrates_polled_v_times_i(tmp_path):
 def test_obd_energy_with_the_prius_gen3_table():
     """The real Prius Gen III table (../shared): its current and voltage PIDs drive the integration."""
     from pipeline.car.obd import ObdEnergy
-    from tests.conftest import shared_path
 
     ob = ObdEnergy(shared_path("data", "can", "prius_gen3_obd_pids.csv"))
     rd = list(ob.readings(obd_poll_lines([(T0 + k, 20.0, 201.5) for k in range(61)])))

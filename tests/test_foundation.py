@@ -8,7 +8,6 @@ import pytest
 
 from pipeline import db as kdb
 from pipeline.errors import KerbError
-from tests.conftest import run_kerb
 
 
 def test_schema_is_idempotent(tmp_db):
@@ -52,16 +51,16 @@ def test_read_only_missing_db_is_a_clear_error(tmp_path):
         kdb.connect(tmp_path / "nope.duckdb", read_only=True)
 
 
-def test_cli_global_options_before_and_after(tmp_db):
+def test_cli_global_options_before_and_after(tmp_db, kerb):
     kdb.connect(tmp_db).close()
-    a = run_kerb("--db", str(tmp_db), "--json", "runs")
-    b = run_kerb("runs", "--json", "--db", str(tmp_db))
+    a = kerb("--db", str(tmp_db), "--json", "runs")
+    b = kerb("runs", "--json", "--db", str(tmp_db))
     assert a.returncode == 0 and b.returncode == 0, a.stderr + b.stderr
     assert json.loads(a.stdout) == json.loads(b.stdout) == []
 
 
-def test_cli_bad_db_is_one_line(tmp_path):
-    cp = run_kerb("--db", str(tmp_path / "missing.duckdb"), "runs")
+def test_cli_bad_db_is_one_line(tmp_path, kerb):
+    cp = kerb("--db", str(tmp_path / "missing.duckdb"), "runs")
     assert cp.returncode != 0
     assert cp.stderr.strip().count("\n") == 0 and "missing.duckdb" in cp.stderr
     assert "Traceback" not in cp.stderr

@@ -12,8 +12,8 @@ from pipeline.db import connect
 from pipeline.errors import KerbError
 from pipeline.ingest.can.stage import ingest_can
 from pipeline.ingest.gps.stage import ingest_gps
-from tests.conftest import run_kerb, shared_path
 from tests.ingest_fixtures import T0, can_messages, drive, write_can_log, write_candump, write_csv
+from tests.support import run_kerb, shared_path
 
 
 @pytest.mark.parametrize("suffix", [".log", ".log.gz", ".asc", ".blf", ".trc"])

@@ -10,8 +10,8 @@ import pytest
 from pipeline.db import connect
 from pipeline.errors import KerbError
 from pipeline.ingest.gps.stage import ingest_gps
-from tests.conftest import run_kerb
 from tests.ingest_fixtures import T0, drive, iso, write_csv, write_fcd, write_gpx, write_parquet, write_ved
+from tests.support import REPO, run_kerb
 
 TABLES = ("ingested_files", "quarantine", "gps_points", "can_signals", "trips", "obd_values")
 
@@ -215,8 +215,6 @@ def test_kill_leaves_whole_files_or_nothing(tmp_path, tmp_db):
     import subprocess
     import sys
     import time
-
-    from tests.conftest import REPO
 
     t, lat, lon, sp = drive(80_000, dt=0.2, speed_mps=5.0)
     f = write_csv(tmp_path / "big.csv", t, lat, lon, sp, time_style="s")

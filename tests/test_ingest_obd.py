@@ -9,8 +9,8 @@ from pipeline.errors import KerbError
 from pipeline.ingest.obd.read import load_pid_table, standard_table
 from pipeline.ingest.obd.stage import ingest_obd
 from pipeline.ingest.obd.pid_expr import EquationError, compile_equation
-from tests.conftest import shared_path
 from tests.ingest_fixtures import iso, T0
+from tests.support import shared_path
 
 
 @pytest.mark.parametrize("text,data,expected", [

@@ -15,7 +15,6 @@ from pipeline.match.compact import MatchNetwork
 from pipeline.match.evaluate import score_trip
 from pipeline.match.matcher import HmmMatcher
 from pipeline.match.synthetic import make_trace
-from tests.conftest import run_kerb
 
 
 @pytest.fixture(scope="module")
@@ -225,14 +224,14 @@ def test_dask_two_workers_identical_to_in_process(helsinki_network_copy, net, tm
     pd.testing.assert_frame_equal(tables[0], tables[1])
 
 
-def test_cli_match_and_eval(helsinki_network_copy, net, tmp_path):
+def test_cli_match_and_eval(helsinki_network_copy, net, tmp_path, kerb):
     from pipeline.db import connect
 
     tr = make_trace(net, 21, 2000.0, 1.0, 5.0)
     con = connect(helsinki_network_copy)
     _insert_trip(con, "car", "c1", tr.t, tr.lon, tr.lat)
     con.close()
-    cp = run_kerb("match", "--json", db=helsinki_network_copy)
+    cp = kerb("match", "--json", db=helsinki_network_copy)
     assert cp.returncode == 0, cp.stderr
     out = json.loads(cp.stdout)
     assert out["trips"] == 1 and out["status"] == {"ok": 1}
@@ -242,17 +241,17 @@ def test_cli_match_and_eval(helsinki_network_copy, net, tmp_path):
                           "t_exit": pd.to_datetime(tr.t[-1], unit="s", utc=True)})
     tp = tmp_path / "truth.parquet"
     truth.to_parquet(tp)
-    cp = run_kerb("match-eval", "--truth", str(tp), "--vehicle", "car", "--json", db=helsinki_network_copy)
+    cp = kerb("match-eval", "--truth", str(tp), "--vehicle", "car", "--json", db=helsinki_network_copy)
     assert cp.returncode == 0, cp.stderr
     ev = json.loads(cp.stdout)
     assert ev["n_trips"] == 1 and ev["precision"] > 0.95 and ev["recall"] > 0.95
-    cp = run_kerb("match-eval", "--truth", str(tmp_path / "missing.parquet"), db=helsinki_network_copy)
+    cp = kerb("match-eval", "--truth", str(tmp_path / "missing.parquet"), db=helsinki_network_copy)
     assert cp.returncode == 2 and "truth file not found" in cp.stderr and "Traceback" not in cp.stderr
-    cp = run_kerb("match", "--workers", "0", db=helsinki_network_copy)
+    cp = kerb("match", "--workers", "0", db=helsinki_network_copy)
     assert cp.returncode == 2 and "--workers" in cp.stderr
-    cp = run_kerb("match", "--candidates", "0", db=helsinki_network_copy)
+    cp = kerb("match", "--candidates", "0", db=helsinki_network_copy)
     assert cp.returncode == 2 and "--candidates 0" in cp.stderr and "Traceback" not in cp.stderr
-    cp = run_kerb("match", "--scheduler", "tcp://127.0.0.1:9", db=helsinki_network_copy)
+    cp = kerb("match", "--scheduler", "tcp://127.0.0.1:9", db=helsinki_network_copy)
     assert cp.returncode == 2 and "--scheduler tcp://127.0.0.1:9" in cp.stderr and "Traceback" not in cp.stderr
 
 

@@ -9,8 +9,8 @@ import shapely
 
 from pipeline.match.evaluate import score_trip
 from pipeline.match.matcher import HmmMatcher
-from tests.conftest import shared_path
 from tests.kubicka import load_track, write_osm_xml
+from tests.support import shared_path
 
 
 def test_kubicka_track_matches_its_true_route(tmp_path):

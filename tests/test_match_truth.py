@@ -18,7 +18,6 @@ import shapely
 from shapely.geometry import LineString
 
 from pipeline.simulate.truth import segment_runs
-from tests.conftest import run_kerb
 
 #: Runs SUMO (a simulated drive history): with the slow tests, KERB_SLOW=1.
 pytestmark = pytest.mark.slow
@@ -28,9 +27,9 @@ ARGS = ["--vehicle", "hel2", "--trips", "20", "--days", "4", "--seed", "2", "--o
 
 
 @pytest.fixture(scope="module")
-def sim(helsinki_network, tmp_path_factory):
+def sim(helsinki_network, tmp_path_factory, kerb):
     out = tmp_path_factory.mktemp("truth") / "out"
-    run_kerb("simulate", "drives", "--out", str(out), *ARGS, db=helsinki_network, check=True)
+    kerb("simulate", "drives", "--out", str(out), *ARGS, db=helsinki_network, check=True)
     return out
 
 
@@ -98,11 +97,11 @@ def test_truth_fractions(sim):
     assert starts >= 15 and ends >= 15
 
 
-def test_match_eval_scores_the_observed_drive(sim, helsinki_network_copy):
+def test_match_eval_scores_the_observed_drive(sim, helsinki_network_copy, kerb):
     db = helsinki_network_copy
-    run_kerb("ingest", "gps", *map(str, sorted((sim / "gps").glob("*.csv"))), "--vehicle", "hel2", db=db, check=True)
-    run_kerb("match", db=db, check=True)
-    cp = run_kerb("match-eval", "--truth", str(sim / "truth" / "segments.parquet"), "--vehicle", "hel2",
+    kerb("ingest", "gps", *map(str, sorted((sim / "gps").glob("*.csv"))), "--vehicle", "hel2", db=db, check=True)
+    kerb("match", db=db, check=True)
+    cp = kerb("match-eval", "--truth", str(sim / "truth" / "segments.parquet"), "--vehicle", "hel2",
                   "--json", db=db, check=True)
     r = json.loads(cp.stdout)
     assert r["n_trips"] == 20 and r["truth"] == "observed_fraction"

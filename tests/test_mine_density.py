@@ -10,6 +10,7 @@ import pytest
 
 from pipeline.db import connect
 from pipeline.ingest.density.footfall import match_counters, normalise_name
+from tests.support import shared_path
 
 CORE = (53.338, 53.374, -6.284, -6.224)
 
@@ -17,7 +18,6 @@ CORE = (53.338, 53.374, -6.284, -6.224)
 @pytest.fixture(scope="module")
 def dublin_network(tmp_path_factory):
     """The real Dublin extract's drivable network (no SUMO net: placement needs only geometry)."""
-    from tests.conftest import shared_path
     from pipeline.network import build_network
 
     pbf = shared_path("data", "dublin", "dublin.osm.pbf")
@@ -38,8 +38,6 @@ def test_counter_names_match_up_to_spelling():
 
 
 def test_dublin_footfall_density(dublin_network, tmp_path, kerb):
-    from tests.conftest import shared_path
-
     ff = shared_path("data", "dublin", "footfall_2023_hourly.csv")
     db = tmp_path / "kerb.duckdb"
     shutil.copyfile(dublin_network, db)
@@ -179,7 +177,6 @@ def test_dublin_counters_against_the_osm_proxy(dublin_network):
     features and a mean day, and the held-out rank correlation is computed (and positive)."""
     from pipeline.ingest.density import osm as dosm
     from pipeline.ingest.density import osm_fit as fit
-    from tests.conftest import shared_path
 
     d = shared_path("data", "dublin")
     con = connect(dublin_network, read_only=True)

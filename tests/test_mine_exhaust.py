@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tests.conftest import run_kerb
+from tests.support import run_kerb
 
 #: Runs SUMO (a simulated drive history): with the slow tests, KERB_SLOW=1.
 pytestmark = pytest.mark.slow

@@ -10,8 +10,6 @@ import numpy as np
 import pytest
 import shapely
 
-from tests.conftest import run_kerb
-
 
 @pytest.fixture(scope="module")
 def con(helsinki_network):
@@ -192,15 +190,15 @@ def test_sumo_route_for_a_segment_walk_is_connected(con):
     assert sumo_route_for_segments(con, []) == []
 
 
-def test_info_and_export_through_the_cli(helsinki_network, tmp_path):
+def test_info_and_export_through_the_cli(helsinki_network, tmp_path, kerb):
     import geopandas as gpd
 
-    cp = run_kerb("network", "info", "--json", db=helsinki_network)
+    cp = kerb("network", "info", "--json", db=helsinki_network)
     assert cp.returncode == 0, cp.stderr
     info = json.loads(cp.stdout)
     assert info["segments"] > 300 and len(info["bbox"]) == 4 and 0.95 <= info["sumo_coverage"] <= 1
     out = tmp_path / "segments.parquet"
-    cp = run_kerb("network", "export", "--out", str(out), db=helsinki_network)
+    cp = kerb("network", "export", "--out", str(out), db=helsinki_network)
     assert cp.returncode == 0, cp.stderr
     gdf = gpd.read_parquet(out)
     assert gdf.crs.to_epsg() == 4326 and len(gdf) == info["segments"]

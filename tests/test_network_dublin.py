@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from tests.conftest import shared_path
+from tests.support import shared_path
 
 pytestmark = pytest.mark.shared
 

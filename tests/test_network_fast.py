@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pytest
 
-from tests.conftest import shared_path
+from tests.support import shared_path
 
 #: ``tables_digest`` of the osmnx-based build (commit fe173aa) of these extracts, max segment 100 m.
 OSMNX_DIGEST = {

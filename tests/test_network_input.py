@@ -9,7 +9,6 @@ import shapely
 
 from pipeline.network.osm import copy_osm as _copy_osm
 from pipeline.network.segments import independent_ways
-from tests.conftest import run_kerb
 
 
 def _ids(path) -> set[str]:
@@ -70,7 +69,8 @@ def _db_state(db):
         con.close()
 
 
-def test_bad_inputs_fail_in_one_line_and_leave_the_db_as_it_was(helsinki_pbf, helsinki_network_copy, tmp_path):
+def test_bad_inputs_fail_in_one_line_and_leave_the_db_as_it_was(helsinki_pbf, helsinki_network_copy, tmp_path,
+                                                               kerb):
     empty = tmp_path / "empty.osm"
     empty.write_bytes(b"")
     text = tmp_path / "notes.osm"
@@ -93,7 +93,7 @@ def test_bad_inputs_fail_in_one_line_and_leave_the_db_as_it_was(helsinki_pbf, he
     runs = [(args, needle, helsinki_network_copy) for args, needle in cases]
     runs.append((*cases[3], fresh))  # the most expensive failure (a whole read), on no database
     for args, needle, db in runs:
-        cp = run_kerb("network", "build", *args, db=db)
+        cp = kerb("network", "build", *args, db=db)
         assert cp.returncode != 0, args
         lines = cp.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("kerb: error: "), cp.stderr
@@ -102,12 +102,12 @@ def test_bad_inputs_fail_in_one_line_and_leave_the_db_as_it_was(helsinki_pbf, he
     assert not fresh.exists()  # bad input never creates a database either
 
 
-def test_info_without_a_network_is_a_clear_error(tmp_path):
+def test_info_without_a_network_is_a_clear_error(tmp_path, kerb):
     from pipeline.db import connect
 
     db = tmp_path / "empty.duckdb"
     connect(db).close()
-    cp = run_kerb("network", "info", db=db)
+    cp = kerb("network", "info", db=db)
     assert cp.returncode != 0 and "run `kerb network build" in cp.stderr and "Traceback" not in cp.stderr
 
 

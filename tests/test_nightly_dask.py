@@ -18,6 +18,7 @@ from pipeline.errors import KerbError
 from pipeline.nightly.batch import run_nightly
 from pipeline.nightly.state import table_checksums
 from tests.nightly_fixtures import batch_config, db_checksums, write_ved_day
+from tests.support import run_kerb
 
 
 @pytest.fixture(scope="module")
@@ -156,8 +157,6 @@ def external_cluster(tmp_path_factory):
 def test_nightly_cli_on_an_external_cluster_equals_serial(fleet, external_cluster, helsinki_network, tmp_path):
     """``kerb nightly --scheduler ADDR`` against real scheduler/worker processes: same tables as serial."""
     import json
-
-    from tests.conftest import run_kerb
 
     db1 = fleet["w1"][0]
     db = tmp_path / "cluster.duckdb"

@@ -17,7 +17,7 @@ import duckdb
 from pipeline.db import connect, snapshot_path, stage_run
 from pipeline.nightly.snapshot import clean_stale, publish_snapshot
 from pipeline.nightly.state import rows_fingerprint, table_checksums
-from tests.conftest import REPO, run_kerb
+from tests.support import REPO, run_kerb
 
 
 def _holder(db, seconds: float) -> subprocess.Popen:

@@ -11,8 +11,8 @@ from types import SimpleNamespace
 
 from pipeline.keys import init_keys, load_private_key
 from pipeline.nightly import stages
-from tests.conftest import REPO
 from tests.hostile import sample_export
+from tests.support import REPO
 
 
 def test_every_stage_call_passes_only_declared_options():

@@ -16,7 +16,7 @@ import sys
 import duckdb
 import pytest
 
-from tests.conftest import REPO, run_kerb
+from tests.support import REPO, run_kerb
 
 SECTION = "## Your own data in a few commands"
 

@@ -158,9 +158,20 @@ def gps_rows(draw):
 # --------------------------------------------------------------------------------------------
 # GPS: CSV and GPX through the real ingest stage
 # --------------------------------------------------------------------------------------------
-def _check_ingest(reader: str, con, fn, path: Path, n_rows: int, tables=("gps_points",)):
+def _rows_ok_bad(out: dict) -> int:
+    return out["rows_ok"] + out["rows_bad"]
+
+
+def _one_row_per_bad_row(out: dict) -> range:
+    return range(out["rows_bad"], out["rows_bad"] + 1)
+
+
+def _check_ingest(reader: str, con, fn, path: Path, n_rows: int, accounted=_rows_ok_bad,
+                  quarantined=_one_row_per_bad_row):
+    """One ingest call on a fuzzed file: refused whole (one KerbError, quarantine untouched) or
+    every written row accounted for (``accounted(result) == n_rows``, and the quarantine rows added
+    ``in quarantined(result)``); any other exception fails the test."""
     before_q = _rows(con, "quarantine")
-    before = {t: _rows(con, t) for t in tables}
     try:
         out = fn(con, [str(path)])
     except KerbError:
@@ -172,10 +183,11 @@ def _check_ingest(reader: str, con, fn, path: Path, n_rows: int, tables=("gps_po
     if out.get("files_skipped_as_already_ingested"):
         _count(reader, skipped_duplicate=1)
         return
-    lost = n_rows - (out["rows_ok"] + out["rows_bad"])
+    lost = n_rows - accounted(out)
     _count(reader, rows_lost=abs(lost), rows=n_rows)
-    assert lost == 0, f"{reader}: {n_rows} rows written, {out['rows_ok']} ok + {out['rows_bad']} bad"
-    assert _rows(con, "quarantine") - before_q == out["rows_bad"]
+    assert lost == 0, f"{reader}: {n_rows} rows written, {accounted(out)} accounted for: {out}"
+    added = _rows(con, "quarantine") - before_q
+    assert added in quarantined(out), f"{reader}: {added} quarantine rows for {out}"
 
 
 def _read_rows(reader: str, path: Path, fmt: str, n_rows: int) -> str:
@@ -547,21 +559,13 @@ def test_fuzz_can_ingest(con, workdir, can_db, lines):
     from pipeline.ingest.can.stage import ingest_can
 
     path = _file(workdir, ".log", "\n".join(lines) + "\n")
-    before_q = _rows(con, "quarantine")
-    try:
-        out = ingest_can(con, [str(path)], vehicle="fz", dbc=can_db[0])
-    except KerbError:
-        _count("can_ingest", refused=1)
-        assert _rows(con, "quarantine") == before_q
-        return
-    except Exception as e:  # noqa: BLE001
-        _crash("can_ingest", f"CAN ingest crashed on {path}: {type(e).__name__}: {e}")
-    if out.get("files_skipped_as_already_ingested"):
-        return
-    bad_lines = out["rows_bad"] - out["frames_failed"]
-    lost = len(lines) - (out["frames_read"] + bad_lines)
-    _count("can_ingest", rows=len(lines), rows_lost=abs(lost))
-    assert lost == 0
+    # A line is a frame read (decoded, unknown or failed) or a bad line; failed frames count in
+    # rows_bad too, so they are taken out of it once. A bad line is one quarantine row, failed
+    # frames one row per (frame id, error): at least one for any failures, at most one each.
+    _check_ingest("can_ingest", con, lambda c, p: ingest_can(c, p, vehicle="fz", dbc=can_db[0]), path, len(lines),
+                  accounted=lambda out: out["frames_read"] + out["rows_bad"] - out["frames_failed"],
+                  quarantined=lambda out: range(out["rows_bad"] - out["frames_failed"] + (out["frames_failed"] > 0),
+                                                out["rows_bad"] + 1))
 
 
 # --------------------------------------------------------------------------------------------
@@ -587,20 +591,7 @@ def test_fuzz_density_csv(con, workdir, rows):
     if not _rows(con, "segments"):
         con.execute("INSERT INTO segments (segment_id, length_m) VALUES ('s1', 10), ('s2', 20)")
     path = _file(workdir, ".csv", "\n".join(["segment_id,hour,persons", *rows]) + "\n")
-    before_q = _rows(con, "quarantine")
-    try:
-        out = ingest_density(con, path)
-    except KerbError:
-        _count("density_csv", refused=1)
-        assert _rows(con, "quarantine") == before_q
-        return
-    except Exception as e:  # noqa: BLE001
-        _crash("density_csv", f"density reader crashed on {rows}: {type(e).__name__}: {e}")
-    if out.get("files_skipped_as_already_ingested"):
-        return
-    lost = len(rows) - (out["rows_ok"] + out["rows_bad"])
-    _count("density_csv", rows=len(rows), rows_lost=abs(lost))
-    assert lost == 0, out
+    _check_ingest("density_csv", con, lambda c, p: ingest_density(c, p[0]), path, len(rows))
 
 
 def test_empty_gpx_is_not_a_crash(con, workdir):

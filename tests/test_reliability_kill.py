@@ -30,7 +30,7 @@ import duckdb
 import pytest
 
 from pipeline.nightly.state import table_checksums
-from tests.conftest import REPO
+from tests.support import REPO
 
 #: Long (SUMO simulation, many batches): skipped in the default run so that CI stays fast.
 pytestmark = pytest.mark.slow

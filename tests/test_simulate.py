@@ -15,7 +15,6 @@ import pandas as pd
 import pytest
 
 from pipeline.simulate.truth import compare_quarantine
-from tests.conftest import run_kerb
 
 #: Runs SUMO (a simulated drive history): with the slow tests, KERB_SLOW=1.
 pytestmark = pytest.mark.slow
@@ -29,10 +28,10 @@ def _tree_digest(root: Path) -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def sim(helsinki_network, tmp_path_factory):
+def sim(helsinki_network, tmp_path_factory, kerb):
     """One small simulated history (4 trips, pedestrians) on the session's Helsinki network."""
     out = tmp_path_factory.mktemp("sim") / "out"
-    cp = run_kerb("--json", "simulate", "drives", "--out", str(out), *ARGS, db=helsinki_network, check=True)
+    cp = kerb("--json", "simulate", "drives", "--out", str(out), *ARGS, db=helsinki_network, check=True)
     return out, json.loads(cp.stdout)
 
 
@@ -62,10 +61,10 @@ def test_files_are_written(sim):
     assert dens["persons"].sum() > 0 and dens["hour"].between(0, 23).all()
 
 
-def test_same_seed_same_bytes(sim, helsinki_network, tmp_path):
+def test_same_seed_same_bytes(sim, helsinki_network, tmp_path, kerb):
     out, _ = sim
     again = tmp_path / "again"
-    run_kerb("simulate", "drives", "--out", str(again), *ARGS, db=helsinki_network, check=True)
+    kerb("simulate", "drives", "--out", str(again), *ARGS, db=helsinki_network, check=True)
     a, b = _tree_digest(out), _tree_digest(again)
     assert a.keys() == b.keys()
     assert a == b
@@ -124,13 +123,13 @@ def test_truth_consistent_with_network(sim, helsinki_network):
     assert len(first) == 1  # all habitual routes leave from home
 
 
-def test_ingest_quarantines_exactly_the_injected_artefacts(sim, helsinki_network_copy):
+def test_ingest_quarantines_exactly_the_injected_artefacts(sim, helsinki_network_copy, kerb):
     out, _ = sim
     db = helsinki_network_copy
     gps = sorted(str(p) for p in (out / "gps").glob("*.csv"))
     can = sorted(str(p) for p in (out / "can").glob("*.log"))
-    g = json.loads(run_kerb("--json", "ingest", "gps", *gps, "--vehicle", "hel1", db=db, check=True).stdout)
-    c = json.loads(run_kerb("--json", "ingest", "can", *can, "--vehicle", "hel1", "--dbc", str(out / "kerb_phev.dbc"),
+    g = json.loads(kerb("--json", "ingest", "gps", *gps, "--vehicle", "hel1", db=db, check=True).stdout)
+    c = json.loads(kerb("--json", "ingest", "can", *can, "--vehicle", "hel1", "--dbc", str(out / "kerb_phev.dbc"),
                             "--signals", str(out / "kerb_phev_signals.toml"), db=db, check=True).stdout)
     art = pd.read_parquet(out / "truth" / "gps_artefacts.parquet")
     want = art[art["expect_quarantine"]]
@@ -151,26 +150,26 @@ def test_ingest_quarantines_exactly_the_injected_artefacts(sim, helsinki_network
     assert power == pytest.approx(segs["elec_kwh"].sum(), rel=0.02)
 
 
-def test_bad_input_is_one_line(helsinki_network, tmp_path):
-    cp = run_kerb("simulate", "drives", "--vehicle", "a,b", "--out", str(tmp_path / "x"), db=helsinki_network)
+def test_bad_input_is_one_line(helsinki_network, tmp_path, kerb):
+    cp = kerb("simulate", "drives", "--vehicle", "a,b", "--out", str(tmp_path / "x"), db=helsinki_network)
     assert cp.returncode == 2 and cp.stderr.startswith("kerb: error: --vehicle") and "Traceback" not in cp.stderr
-    cp = run_kerb("simulate", "drives", "--vehicle", "v", "--out", str(tmp_path / "x"), "--sampling-s", "0",
+    cp = kerb("simulate", "drives", "--vehicle", "v", "--out", str(tmp_path / "x"), "--sampling-s", "0",
                   db=helsinki_network)
     assert cp.returncode == 2 and "--sampling-s" in cp.stderr
-    cp = run_kerb("simulate", "drives", "--vehicle", "v", "--out", str(tmp_path / "x"), db=tmp_path / "empty.duckdb")
+    cp = kerb("simulate", "drives", "--vehicle", "v", "--out", str(tmp_path / "x"), db=tmp_path / "empty.duckdb")
     assert cp.returncode == 2 and "network" in cp.stderr and "Traceback" not in cp.stderr
 
 
-def test_home_near_without_an_edge_there_is_one_line(helsinki_network, tmp_path):
+def test_home_near_without_an_edge_there_is_one_line(helsinki_network, tmp_path, kerb):
     # (0, 0) is in the Gulf of Guinea: no edge of the Helsinki net within 300 m (edge positions
     # come from the SUMO net's own geo-projection)
-    cp = run_kerb("simulate", "drives", "--vehicle", "v", "--out", str(tmp_path / "x"), "--home-near", "0,0",
+    cp = kerb("simulate", "drives", "--vehicle", "v", "--out", str(tmp_path / "x"), "--home-near", "0,0",
                   "--home-radius-m", "300", db=helsinki_network)
     assert cp.returncode == 2 and "Traceback" not in cp.stderr, cp.stderr
     line = cp.stderr.strip().splitlines()[-1]
     assert line.startswith("kerb: error: --home-near") and "no drivable edge within 300 m" in line
     nearest_km = float(line.split("the nearest is ")[1].split(" m")[0]) / 1000
     assert 6800 < nearest_km < 7200  # Helsinki is ~7,000 km from (0, 0): the geo-conversion is real
-    cp = run_kerb("simulate", "drives", "--vehicle", "v", "--out", str(tmp_path / "x"), "--home-near", "60.2",
+    cp = kerb("simulate", "drives", "--vehicle", "v", "--out", str(tmp_path / "x"), "--home-near", "60.2",
                   db=helsinki_network)
     assert cp.returncode == 2 and "--home-near '60.2': expected 2 numbers" in cp.stderr

@@ -3,11 +3,12 @@
 
 from __future__ import annotations
 
-import ast
+from pathlib import Path
 
 import pytest
 
-from tests.structure import REPO, against_flow, cycles, figures, imports, in_function_all, modules
+from tests.structure import (REPO, against_flow, cycles, figures, imported_modules, imports, in_function_all,
+                             modules)
 
 
 @pytest.fixture(scope="module")
@@ -60,23 +61,44 @@ def test_the_counter_sees_what_it_counts(tmp_path):
                                          ("pipeline.ingest.b", 11, True)]
 
 
+def _py_files(*folders: str) -> list[Path]:
+    return [p for f in folders for p in sorted((REPO / f).rglob("*.py"))]
+
+
 def test_no_test_imports_bench():
-    bad = []
-    for p in sorted((REPO / "tests").glob("*.py")):
-        for node in ast.walk(ast.parse(p.read_text())):
-            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
-                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
-            bad += [f"{p.name}:{node.lineno}" for n in names if n == "bench" or n.startswith("bench.")]
+    bad = [f"{p.name}:{line} {m}" for p in _py_files("tests") for line, m in imported_modules(p)
+           if m == "bench" or m.startswith("bench.")]
     assert bad == [], bad
 
 
-def test_no_test_module_imports_another():
-    """What tests share lives in conftest.py, its plugins and helper modules, never in a test
-    module (importing one runs its module-level set-up and hides its fixtures' origin)."""
-    bad = []
-    for p in sorted((REPO / "tests").glob("*.py")):
-        for node in ast.walk(ast.parse(p.read_text())):
-            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
-                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
-            bad += [f"{p.name}:{node.lineno} {n}" for n in names if n.startswith("tests.test_")]
+def test_no_module_imports_a_test_module():
+    """What tests and benches share lives in conftest.py, its plugins and plain helper modules,
+    never in a test module (importing one runs its module-level set-up and hides its fixtures'
+    origin): not in a test, not in a bench, not in code a bench hands to a child interpreter."""
+    bad = [f"{p.relative_to(REPO)}:{line} {m}" for p in _py_files("tests", "bench", "pipeline", "cli")
+           for line, m in imported_modules(p)
+           if m.startswith("tests.test_") or (p.parent.name == "tests" and m.startswith(".test_"))]
     assert bad == [], bad
+
+
+def test_nothing_imports_conftest():
+    """Pytest loads conftest.py itself; what a test needs from it is a fixture (an argument), and
+    a plain helper lives in tests/support.py. Imported as a module, conftest would be loaded twice
+    under two names (``conftest`` and ``tests.conftest``), each with its own state."""
+    bad = [f"{p.relative_to(REPO)}:{line} {m}" for p in _py_files("tests", "bench", "pipeline", "cli")
+           for line, m in imported_modules(p) if "conftest" in m.split(".")]
+    assert bad == [], bad
+
+
+def test_the_import_lister_sees_strings_and_relative_imports(tmp_path):
+    """The lister behind the three rules above finds each way of importing, a child's code too."""
+    f = tmp_path / "t.py"
+    # Written with IMPORT for the word, so that this test's own strings break none of the rules.
+    f.write_text("IMPORT tests.conftest\nfrom . IMPORT conftest\nfrom .conftest IMPORT x\n"
+                 "from tests IMPORT test_a\n"
+                 "CODE = 'IMPORT json\\nfrom tests.test_b IMPORT f, g\\n'\n"
+                 "def h():\n    IMPORT bench.tables\n".replace("IMPORT", "im" + "port"))
+    assert imported_modules(f) == [
+        (1, "tests.conftest"), (2, "."), (2, ".conftest"), (3, ".conftest"), (3, ".conftest.x"),
+        (4, "tests"), (4, "tests.test_a"), (5, "json"), (5, "tests.test_b"), (5, "tests.test_b.f"),
+        (5, "tests.test_b.g"), (7, "bench.tables")]

@@ -17,8 +17,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tests.conftest import run_kerb
 from tests.history import BUDGET, simulated_history
+from tests.support import run_kerb
 
 pytestmark = pytest.mark.slow
 
