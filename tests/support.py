@@ -1,9 +1,11 @@
-"""Plain helpers the tests, their fixtures and the benches share: the repository's paths, the real
-inputs in ``../shared`` and the CLI in a subprocess.
+"""Plain helpers the tests share: the repository's path, the real inputs in ``../shared`` and the
+CLI in a subprocess.
 
-A plain module, not a pytest plugin: ``conftest.py`` builds its fixtures on these (``kerb``,
-``shared_dir``), and a module-level helper, a parametrised test or a bench imports them by name.
-Pytest's ``conftest.py`` itself is never imported (``tests/test_structure.py`` holds that).
+A plain module, not a pytest plugin: ``conftest.py`` builds its ``kerb`` fixture on
+:func:`run_kerb` (a test asks for ``kerb``; some still import ``run_kerb``, the same function), and
+a test imports ``REPO`` or ``shared_path`` by name (``shared_path`` skips the calling test when its
+file is absent, so it takes the file's parts as arguments). Pytest's
+``conftest.py`` itself is never imported (``tests/test_structure.py`` holds that).
 """
 
 from __future__ import annotations
