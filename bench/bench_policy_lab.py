@@ -28,7 +28,9 @@ the same strategies as the validate run replayed them (the check of the lab itse
 Environment: ``KERB_LAB_DB`` (default: the headline copy ``bench/out/val_dublin_core_seed4_t160_validated.duckdb``),
 ``KERB_LAB_VARIANTS`` (comma-separated names of :data:`VARIANTS`, default all), ``KERB_LAB_REFS``
 (reference strategies, default ``none_opt,depleting,robust``), ``KERB_LAB_ROUTE_KNOWN=1`` (also the
-route lever's ceiling: the default policy told each trip's own route).
+route lever's ceiling: the default policy told each trip's own route, row ``route_known``; and the
+forecast's ceiling: its trie built from every trip of the history, held-out ones included, row
+``distribution_known``).
 
 Step level (``KERB_LAB_STEPS=PATH.parquet``): the execution inside a segment. The held-out trips'
 all-electric and all-petrol runs, step by step (replayed once in libsumo from the database's
@@ -90,6 +92,14 @@ VARIANTS: dict[str, dict] = {
     "default_all_day": {"hour_kernel_h": None},
     "default_hours_k1_p2": {"hour_kernel_h": 1.0, "hour_prior": 2.0},
     "default_hours_k3_p8": {"hour_kernel_h": 3.0, "hour_prior": 8.0},
+    # branch counts pooled over the nodes with the same last k segments
+    "default_pool4": {"context_k": 4},
+    "default_pool8": {"context_k": 8},
+    "default_pool16": {"context_k": 16},
+    "default_pool8_all_day": {"context_k": 8, "hour_kernel_h": None},
+    # the floor without the wait part of the reserve (the car drives petrol while standing)
+    "default_floor_moving": {"floor_wait": False},
+    "default_floor_moving_pool8": {"floor_wait": False, "context_k": 8},
 }
 
 #: Row of the hindsight optimum with one electric share per traversal, in the lab's linear
@@ -98,6 +108,9 @@ PER_SEGMENT_BOUND = "hindsight_per_segment"
 SHIPPED = "shipped"
 #: Row of the default policy whose trie is the trip's own driven route (``KERB_LAB_ROUTE_KNOWN=1``).
 ROUTE_KNOWN = "route_known"
+#: Row of the default policy (all-day branching) whose trie holds every trip of the history,
+#: the held-out ones too (``KERB_LAB_ROUTE_KNOWN=1``): the route distribution known in-sample.
+DISTRIBUTION_KNOWN = "distribution_known"
 def run_lab(db: str | Path, variants: dict[str, dict], refs: list[str], budget_kwh: float = 0.22,
             trips: int | None = None, route_known: bool = False) -> dict:
     """Every variant and reference strategy on the held-out trips of ``db``'s last validate run
@@ -117,7 +130,7 @@ def run_lab(db: str | Path, variants: dict[str, dict], refs: list[str], budget_k
         if row is None:
             raise SystemExit(f"policy_lab: {db} has no finished validate run")
         trips = int(json.loads(row[0])["trips"])
-    train, _ = vdata.split_trips(con, v, trips)
+    train, held = vdata.split_trips(con, v, trips)
     k = vdata.plan_data(con, v, train)
     lt = lab_trips(con, v)
     stored = con.execute("SELECT trip_id, strategy, energy_used_kwh, exposure_nox_density, overrun_kwh FROM validation "
@@ -146,6 +159,16 @@ def run_lab(db: str | Path, variants: dict[str, dict], refs: list[str], budget_k
                 kt.trip_routes, kt.trip_hours = [("own", seq, 1.0)], {}
                 car, _ = ship(con, kt, tmp)
                 rows.append({"trip_id": t.trip_id, "strategy": ROUTE_KNOWN, **drive(t, car_decider(car), budget_kwh)})
+            # the forecast's ceiling: the default policy whose trie holds every trip of the history
+            # (held-out ones too, all day): the route distribution as well as this history can know it
+            from pipeline.plan.knowledge import trip_route_hours, trip_routes
+
+            kd = copy.copy(k)
+            every = [*train, *held]
+            kd.trip_routes, kd.trip_hours = trip_routes(every), trip_route_hours(every)
+            car, _ = ship(con, kd, tmp, hour_kernel_h=None)
+            rows += [{"trip_id": t.trip_id, "strategy": DISTRIBUTION_KNOWN, **drive(t, car_decider(car), budget_kwh)}
+                     for t in lt]
     for t in lt:  # the lab's own ceiling: the exact optimum with one x per traversal, composed linearly
         b = hs.solve(t.trip_id, t.trav, budget_kwh)
         rows.append({"trip_id": t.trip_id, "strategy": PER_SEGMENT_BOUND, "energy_used_kwh": b.energy_kwh,

@@ -36,6 +36,9 @@ from pipeline.vehicle_payload import KINDS, read_payload, valid_min_speed  # noq
 NEVER = 65535
 #: Longest tail of the prefix compared when the car re-anchors on the trie (segments).
 ANCHOR_DEPTH = 64
+#: Whether a segment one stored segment beyond the trip's node continues the trip there
+#: (:meth:`VehicleSchedule._skip`) before the car re-anchors on the longest tail.
+SKIP_ONE = True
 #: Speed under which an electric stretch is driven petrol (m/s), the export's default. Standing or
 #: creeping, the electric drive draws the auxiliaries' ~0.9 Wh/s and avoids next to no NOx (the
 #: engine of the HBEFA4 plug-in hybrid emits none at standstill and ~0.005 mg/s at 1 m/s): the
@@ -189,8 +192,26 @@ class VehicleSchedule:
             nxt = self._t["child"].get((state, prefix[k]))
             if nxt is not None:
                 return nxt, nxt
+            nxt = self._skip(state, prefix[k])
+            if nxt is not None:
+                return nxt, nxt
         node = self._anchor(prefix, k)
         return (state if node is None else node), node
+
+    def _skip(self, state: int, segment: str) -> int | None:
+        """The most driven grandchild of ``state`` on ``segment``, if the skip is allowed: a
+        segment the car did not report between two stored ones (a connector too short for its
+        matcher, or one the simulator's network merged into a junction) keeps the trip on its
+        own branch instead of re-anchoring on a one-segment tail, which would pick the most
+        driven node of ``segment`` anywhere (another start's subtree, another route's counts)."""
+        if not SKIP_ONE or state < 0:
+            return None
+        parent = self._t["parent"]
+        for c in self._t["at"].get(segment, ()):
+            p = parent[c]
+            if p >= 0 and parent[p] == state:
+                return c
+        return None
 
     def _anchor(self, prefix, k: int) -> int | None:
         """Where ``prefix[:k + 1]`` left the trie: the node of ``prefix[k]`` whose path agrees

@@ -60,9 +60,19 @@ class Allowance:
     max_wait_s: float = 0.0
     max_head_kwh: float = 0.0
     stop_segments: int = 0
+    #: The wait part (kWh) of the segments in ``stops`` (and of the default): idle_kw x max_wait_s.
+    wait_kwh: float = 0.0
+    stops: frozenset = frozenset()
 
     def of(self, segment: str) -> float:
         return float(self.per_segment.get(segment, self.default_kwh))
+
+    def moving(self, segment: str) -> float:
+        """The allowance without its wait (the head's part: what a car that drives petrol while
+        standing can still spend beyond x·ē_max)."""
+        known = segment in self.per_segment
+        wait = self.wait_kwh if (segment in self.stops or not known) else 0.0
+        return max(self.of(segment) - wait, 0.0)
 
     def facts(self) -> dict:
         v = np.array(list(self.per_segment.values()) or [0.0])
@@ -130,4 +140,5 @@ def realisation_allowance(con, vehicle: str, train_ids: set[str]) -> Allowance:
     stops = {s for s in wait if wait[s] > 0 or passes[s] < MIN_PASSES}
     per = {s: wait_kwh * (s in stops) + max(head.get(s, max_head), 0.0) for s in wait}
     return Allowance(per_segment=per, default_kwh=wait_kwh + max_head, idle_kw=idle_kw,
-                     max_wait_s=max_wait, max_head_kwh=float(max_head), stop_segments=len(stops))
+                     max_wait_s=max_wait, max_head_kwh=float(max_head), stop_segments=len(stops),
+                     wait_kwh=wait_kwh, stops=frozenset(stops))

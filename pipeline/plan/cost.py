@@ -40,6 +40,11 @@ RESERVE_SHARE = 0.0
 #: step so far) could stop it; 0.5 overran the same trip alike. On the headline replay 0 gave
 #: 51.5 % vs 51.3 % (0 over). The floor is what keeps such a burst inside the budget: 1.
 FLOOR_SHARE = 1.0
+#: Whether the floor holds the wait part of the reserve (the electric idling of a stop in front,
+#: :meth:`pipeline.mine.allowance.Allowance.moving`). The car drives petrol below
+#: ``ev_min_speed_ms`` (standing at a light), so that idling no longer draws on the budget; the
+#: export sets it from its execution rule (True when the car idles electric, ev_min_speed_ms = 0).
+FLOOR_WAIT = True
 #: Planned EV energy of a segment: ``"mean"`` (ē_mean) or ``"max"`` (ē_max).
 DEFAULT_COST = "mean"
 #: Standard deviations of one traversal's EV energy added to the planned cost (a cost between
@@ -69,3 +74,11 @@ def segment_costs(k: PlanKnowledge, segs, cost: str = DEFAULT_COST, cost_scale: 
         e = e + ksd * k.spread(segs)
     c = np.maximum(e + share * r, COST_FLOOR_KWH)
     return c, r
+
+
+def floor_reserve(k: PlanKnowledge, segs, r: np.ndarray, reserve_scale: float = 1.0, wait: bool = FLOOR_WAIT) -> np.ndarray:
+    """The reserve the threshold floor holds for ``segs``: r_n (``wait``) or r_n without the wait
+    part of a stop in front (× ``reserve_scale``, as r_n)."""
+    if wait:
+        return r
+    return np.array([k.reserve(s, wait=False) for s in segs], dtype=float) * reserve_scale

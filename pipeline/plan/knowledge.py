@@ -121,10 +121,13 @@ class PlanKnowledge:
         den = np.maximum(n + prior_n, 1e-12)
         return np.sqrt((n * sd ** 2 + prior_n * (cv * e) ** 2) / den)
 
-    def reserve(self, segment: str) -> float:
+    def reserve(self, segment: str, wait: bool = True) -> float:
         """The realisation reserve of ``segment`` (kWh): what executing a share x > 0 of it can
-        cost beyond x·ē_max (:mod:`pipeline.mine.allowance`)."""
-        return self.allowance.of(segment) if self.allowance is not None else 0.0
+        cost beyond x·ē_max (:mod:`pipeline.mine.allowance`); ``wait=False``: without the
+        electric idling of a stop in front (a car that drives petrol while standing)."""
+        if self.allowance is None:
+            return 0.0
+        return self.allowance.of(segment) if wait else self.allowance.moving(segment)
 
     def nox(self, segs: Sequence[str]) -> np.ndarray:
         """Petrol-mode NOx (mg) of ``segs``; a segment without one gets its ē_mean × the median

@@ -38,8 +38,9 @@ import multiprocessing as mp
 import numpy as np
 
 from pipeline.plan.bellman import solve_tree
-from pipeline.plan.branching import hourly_prob
-from pipeline.plan.cost import COST_SD, DEFAULT_COST, FLOOR_SHARE, RESERVE_SHARE, segment_costs
+from pipeline.plan.branching import hourly_prob, pooled
+from pipeline.plan.cost import (COST_SD, DEFAULT_COST, FLOOR_SHARE, FLOOR_WAIT, RESERVE_SHARE, floor_reserve,
+                               segment_costs)
 from pipeline.plan.knowledge import HOURS, WEIGHTS, PlanKnowledge
 
 #: Depth of the Markov chain unrolled for the fallback (segments ahead).
@@ -64,6 +65,9 @@ DEFAULT_WEIGHT = "exhaust"
 #: history (5 trips) median +37.6 % -> +39.2 % vs None-Opt.
 HOUR_KERNEL_H: float | None = 2.0
 HOUR_PRIOR = 4.0
+#: Branch counts pooled over trie nodes with the same last k segments
+#: (:func:`pipeline.plan.branching.pooled`; None: each node's own counts).
+CONTEXT_K: int | None = None
 #: uint16 code of "never electric" (threshold beyond the grid).
 NEVER = 65535
 
@@ -99,13 +103,10 @@ class Trie:
             t.end[node] += c
         return t
 
-    def prob(self) -> np.ndarray:
-        """P(n | parent(n)) from the counts (root children: share of all routes)."""
-        cnt = np.asarray(self.count, float)
-        total = cnt[[k for k, p in enumerate(self.parent) if p < 0]].sum()
-        par = np.asarray(self.parent)
-        base = np.where(par >= 0, cnt[np.maximum(par, 0)], total)
-        return np.divide(cnt, base, out=np.zeros_like(cnt), where=base > 0)
+    def prob(self, context_k: int | None = None) -> np.ndarray:
+        """P(n | parent(n)) from the counts (root children: share of all routes; ``context_k``:
+        pooled over the nodes with the same last k segments, :func:`pipeline.plan.branching.pooled`)."""
+        return pooled(self, self.count, context_k)[0]
 
     def walk(self, prefix) -> int | None:
         """Node of ``prefix`` (segments since ignition), None when it leaves the trie."""
@@ -253,7 +254,8 @@ def build_policy(k: PlanKnowledge, weight: str = DEFAULT_WEIGHT, cost: str = DEF
                  markov_depth: int = MARKOV_DEPTH, margin_kwh: float = MARGIN_KWH,
                  reserve_share: float = RESERVE_SHARE, workers: int = 1,
                  hour_kernel_h: float | None = HOUR_KERNEL_H, hour_prior: float = HOUR_PRIOR,
-                 cost_sd: float = COST_SD, floor_share: float = FLOOR_SHARE) -> Policy:
+                 cost_sd: float = COST_SD, floor_share: float = FLOOR_SHARE,
+                 context_k: int | None = CONTEXT_K, floor_wait: bool = FLOOR_WAIT) -> Policy:
     """Plan the adaptive policy of one vehicle: every trie node and fallback segment × 24 hours.
 
     Parameters
@@ -277,6 +279,13 @@ def build_policy(k: PlanKnowledge, weight: str = DEFAULT_WEIGHT, cost: str = DEF
         Processes the 24 hours of the trie DP are spread over (forked; 1 = here).
     hour_kernel_h, hour_prior : float
         Branch probabilities per hour (:func:`pipeline.plan.branching.hourly_prob`); None: all day.
+    floor_wait : bool
+        Whether the threshold floor holds the wait part of r_n (the electric idling of a stop in
+        front; :data:`pipeline.plan.cost.FLOOR_WAIT`); False for a car that drives petrol while
+        standing, where only the head's part of r_n can still be spent beyond x·c_n.
+    context_k : int, optional
+        Branch counts pooled over the nodes with the same last ``context_k`` segments
+        (:func:`pipeline.plan.branching.pooled`); None: each node's own.
     margin_kwh : float
         Energy the policy never plans to spend (added to every threshold): a guard against
         realised costs beyond x·c_n on the last segments of a trip.
@@ -296,12 +305,12 @@ def build_policy(k: PlanKnowledge, weight: str = DEFAULT_WEIGHT, cost: str = DEF
     c, r = segment_costs(k, trie.seg, cost, cost_scale, reserve_scale, reserve_share, cost_sd)
     c = _f32_up(c)
     if hour_kernel_h is None:
-        prob = np.tile(trie.prob(), (HOURS, 1))
+        prob = np.tile(trie.prob(context_k), (HOURS, 1))
     else:
-        prob = hourly_prob(trie, routes, k.trip_hours if k.trip_routes else {}, hour_kernel_h, hour_prior)
+        prob = hourly_prob(trie, routes, k.trip_hours if k.trip_routes else {}, hour_kernel_h, hour_prior, context_k)
     W = np.array([wfun(k, trie.seg, h) for h in range(HOURS)])
     a = _trie_thresholds(trie, prob, c, W, workers)
-    a = np.maximum(a, floor_share * r[:, None]) + margin_kwh
+    a = np.maximum(a, floor_share * floor_reserve(k, trie.seg, r, reserve_scale, floor_wait)[:, None]) + margin_kwh
     fb_segs, fb_c, fb_a = [], np.zeros(0), np.zeros((0, HOURS))
     succ = _successors(k)
     # The car re-anchors on the trie wherever a stored route passes the segment, so the fallback
@@ -313,15 +322,17 @@ def build_policy(k: PlanKnowledge, weight: str = DEFAULT_WEIGHT, cost: str = DEF
         st_c = _f32_up(st_c)
         W = np.array([wfun(k, states, h) for h in range(HOURS)])
         st_a = np.maximum(markov_thresholds(succ, states, st_c, W, depth=markov_depth).T,
-                          floor_share * st_r[:, None]) + margin_kwh
+                          floor_share * floor_reserve(k, states, st_r, reserve_scale, floor_wait)[:, None]) + margin_kwh
         n_src = len(sources)  # _reachable lists them first
         fb_segs, fb_c, fb_a = sources, st_c[:n_src], st_a[:n_src]
     finite = np.concatenate([a[np.isfinite(a)], fb_a[np.isfinite(fb_a)], [0.0]])
     q = quantum_kwh or max(1e-5, float(np.ceil(finite.max() / QUANTUM_CODES / 1e-5)) * 1e-5)
     params = {"weight": weight, "cost": cost, "cost_scale": cost_scale, "reserve_scale": reserve_scale,
               "margin_kwh": margin_kwh, "reserve_share": reserve_share, "cost_sd": cost_sd, "floor_share": floor_share,
+              "floor_wait": floor_wait,
               "markov_depth": markov_depth, "markov_grid": MARKOV_GRID, "markov_top_kwh": MARKOV_TOP_KWH,
-              "hour_kernel_h": hour_kernel_h, "hour_prior": hour_prior if hour_kernel_h is not None else None}
+              "hour_kernel_h": hour_kernel_h, "hour_prior": hour_prior if hour_kernel_h is not None else None,
+              "context_k": context_k}
     return Policy(trie=trie, cost=c, a_code=_quantise(a, q), fb_segments=fb_segs, fb_cost=fb_c,
                   fb_code=_quantise(fb_a, q), quantum_kwh=q, a_exact=a, fb_exact=fb_a, params=params)
 
