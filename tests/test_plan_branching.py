@@ -65,3 +65,50 @@ def test_trip_hours_count_whole_trips_by_utc_departure_hour():
     assert set(got) == {("a", "b", "c"), ("a",)}
     assert got[("a", "b", "c")][7] == 1 and got[("a", "b", "c")][18] == 1 and got[("a", "b", "c")].sum() == 2
     assert got[("a",)][18] == 1 and got[("a",)].sum() == 1
+
+
+#: Trips that started one segment earlier (at h) drive the same a -> b as the others: the trie
+#: keeps them in two subtrees; b's branch counts differ between the two.
+POOL = [("r1", ("h", "a", "b", "c"), 3.0), ("r2", ("a", "b", "d"), 3.0), ("r3", ("h", "a", "b", "d"), 1.0),
+        ("r4", ("a", "b", "c"), 1.0), ("r5", ("a", "b", "e"), 2.0), ("r6", ("h", "a", "b"), 2.0)]
+
+
+def test_pooled_branching_counts_every_node_with_the_same_last_segments():
+    from pipeline.plan.branching import pooled
+
+    trie = Trie.of(POOL)
+    own, _ = pooled(trie, trie.count, None)
+    assert np.allclose(own, trie.prob())
+    hab, ab = trie.walk(["h", "a", "b"]), trie.walk(["a", "b"])
+    assert abs(own[trie.walk(["h", "a", "b", "c"])] - 3 / 6) < 1e-12  # its own counts: 3 of 6 trips
+    p, seen = pooled(trie, trie.count, 2)
+    # the group {h-a-b, a-b}: 12 trips, c 4, d 4, e 2, 2 ending at b
+    for path, want in {("h", "a", "b", "c"): 4 / 10, ("h", "a", "b", "d"): 4 / 10,
+                       ("a", "b", "c"): 4 / 12, ("a", "b", "d"): 4 / 12, ("a", "b", "e"): 2 / 12}.items():
+        assert abs(p[trie.walk(list(path))] - want) < 1e-12, path
+    # h-a-b has no child e: e's pooled share stays out (renormalised over c, d and ending there)
+    par = np.asarray(trie.parent)
+    assert abs(1.0 - p[par == hab].sum() - 2 / 10) < 1e-12 and abs(1.0 - p[par == ab].sum() - 2 / 12) < 1e-12
+    assert seen[trie.walk(["a", "b", "c"])] == 12.0
+    # nodes with shorter paths than k keep their own counts (the roots' children: shares of all trips)
+    assert np.allclose(p[par < 0], own[par < 0])
+    # per hour with the counts spread evenly and no prior, the same as all day
+    hourly = hourly_prob(trie, POOL, {}, kernel_h=2.0, prior=0.0, context_k=2)
+    assert np.allclose(hourly, p[None, :], atol=1e-12)
+
+
+def test_pooled_branching_keeps_the_policy_exact_and_safe():
+    """With pooled probabilities the trie is still a scenario tree (children sum to at most 1),
+    so the exact DP and its budget safety hold; pooled and own counts give other thresholds."""
+    segs = ["h", "a", "b", "c", "d", "e"]
+    # at h-a-b, c is worth keeping energy for when P(c) x 22 > 10 (d and e are worth nothing):
+    # with its own counts (P = 1/2) it is, pooled (P = 0.4) it is not
+    dens = {s: np.full(24, {"c": 22.0, "d": 0.0, "e": 0.0}.get(s, 10.0)) for s in segs}
+    e = {s: 0.05 for s in segs}
+    k = PlanKnowledge(routes=POOL, e_mean=e, e_max=dict(e), density=dens, trip_routes=POOL, trip_hours={})
+    own = build_policy(k, hour_kernel_h=None, margin_kwh=0.0, context_k=None)
+    pool = build_policy(k, hour_kernel_h=None, margin_kwh=0.0, context_k=2)
+    assert pool.params["context_k"] == 2 and own.params["context_k"] is None
+    assert np.all(pool.a_exact >= 0)
+    n = pool.trie.walk(["h", "a", "b"])
+    assert np.allclose(own.a_exact[n], 0.05, atol=1e-9) and np.allclose(pool.a_exact[n], 0.0, atol=1e-9)

@@ -260,3 +260,31 @@ def test_the_trie_holds_whole_trips():
               DrivenTrip("v", "t2", 0, ["a", "b"], None, None)]
     assert [(t.trip_id, t.segments) for t in whole_trips(pieces)] == [("t1", ["a", "b", "c", "d"]), ("t2", ["a", "b"])]
     assert sorted((s, c) for _, s, c in trip_routes(pieces)) == [(("a", "b"), 1.0), (("a", "b", "c", "d"), 1.0)]
+
+
+def test_one_unreported_segment_keeps_the_trip_on_its_branch(shipped):
+    """A segment the car did not report between two stored ones (a connector too short for its
+    matcher, or merged into a junction by the replay's network): s6 → s5 continues the trip's
+    own s6 → s2 → s5, where the one-segment tail would re-anchor on the more driven s1 → s2 → s5."""
+    from pipeline.vehicle import VehicleSchedule
+
+    _, info, pol, _, _ = shipped
+    car = VehicleSchedule.load(info["path"])
+    own, other = _node(pol, ["s6", "s2", "s5"]), _node(pol, ["s1", "s2", "s5"])
+    assert own != other
+    differ = 0
+    for h in (0, 9, 17):
+        for E in np.linspace(0.0, 0.3, 31):
+            trip = car.trip()
+            trip.enter("s6", float(E), h)
+            d = trip.enter("s5", float(E), h)
+            assert d == car.decision("s5", float(E), h, ["s6", "s5"])
+            assert d.source == "route"
+            assert d.x == _planner_x(pol, int(pol.a_code[own, h]), float(pol.cost[own]), float(E))
+            differ += d.x != _planner_x(pol, int(pol.a_code[other, h]), float(pol.cost[other]), float(E))
+    assert differ > 0
+    # two unreported segments are no skip: the car re-anchors on the tail as before (no node of
+    # s7 has s6 before it: the most driven node of s7)
+    d = car.decision("s7", 0.2, 9, ["s6", "s7"])
+    n = max((m for m in range(len(pol.trie.seg)) if pol.trie.seg[m] == "s7"), key=lambda m: (pol.trie.count[m], -m))
+    assert d.x == _planner_x(pol, int(pol.a_code[n, 9]), float(pol.cost[n]), 0.2)

@@ -67,7 +67,7 @@ HOUR_KERNEL_H: float | None = 2.0
 HOUR_PRIOR = 4.0
 #: Branch counts pooled over trie nodes with the same last k segments
 #: (:func:`pipeline.plan.branching.pooled`; None: each node's own counts).
-CONTEXT_K: int | None = None
+CONTEXT_K: int | None = 8
 #: uint16 code of "never electric" (threshold beyond the grid).
 NEVER = 65535
 

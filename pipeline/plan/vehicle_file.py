@@ -191,6 +191,8 @@ def export_knowledge(con, knowledge, out: str | os.PathLike, key=None, valid_day
     """
     if not valid_min_speed(ev_min_speed_ms):
         raise KerbError(f"ev_min_speed_ms must be a speed in [0, 100) m/s, got {ev_min_speed_ms!r}")
+    # the threshold floor keeps a stop's electric idling only for a car that idles electric
+    policy_options.setdefault("floor_wait", not ev_min_speed_ms > 0)
     pol = build_policy(knowledge, **policy_options)
     geometry = None
     if table_exists(con, "segments"):
