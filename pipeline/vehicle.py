@@ -9,7 +9,8 @@ this module decides.
 ``closed_form`` files answer from the origin's row: ``x = 1 if c <= 0 else clamp((E - a)/c, 0, 1)``.
 ``trie_policy`` files (the adaptive budget-safe policy, the default): the car keeps
 the segments driven since ignition (the *prefix*) and its trie node: entering a segment, the
-node moves to its child of that segment; where there is none (the driver left the stored
+node moves to its child of that segment (or its grandchild: one stored segment the car did not
+report, a connector too short for its matcher); where there is none (the driver left the stored
 route, or started mid-route) it re-anchors on the node of that segment whose path agrees
 with the longest tail of the prefix (the route store's back-off), and where no stored route
 passes the segment the segment's Markov fallback threshold answers while the trip keeps its

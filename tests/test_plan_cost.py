@@ -68,3 +68,22 @@ def test_spread_table_reads_the_observed_rows_of_the_energy_frame():
                        "n": [3, 1, 0], "std_kwh": [0.01, 0.0, np.nan]})
     assert spread_table(en) == {"a": (3, 0.01), "b": (1, 0.0)}  # model rows (n = 0) have none
     assert spread_table(en[["segment_id", "mean_kwh", "max_kwh"]]) == {}
+
+
+def test_the_floor_keeps_a_stops_idling_only_for_a_car_that_idles_electric(tmp_path):
+    """b has a stop in front (80 Wh: 72 Wh of electric idling, 8 Wh of head): a car that drives
+    petrol while standing keeps only the head's part back on b; one that idles electric keeps it all."""
+    k = knowledge()
+    k.allowance = Allowance(per_segment={"a": 0.002, "b": 0.08, "c": 0.001, "e": 0.003}, default_kwh=0.075,
+                            wait_kwh=0.072, stops=frozenset({"b"}))
+    assert k.reserve("b", wait=False) == k.allowance.moving("b") and abs(k.reserve("b", wait=False) - 0.008) < 1e-12
+    assert k.reserve("a", wait=False) == 0.002           # no stop in front: all of it is head
+    assert abs(k.allowance.moving("zz") - 0.003) < 1e-12  # unknown: the default less the wait
+    opts = {"hour_kernel_h": None, "margin_kwh": 0.0, "weight": "ev_energy"}
+    idle = build_policy(k, floor_wait=True, **opts)
+    moving = build_policy(k, floor_wait=False, **opts)
+    none = build_policy(k, floor_share=0.0, **opts)
+    b = moving.trie.walk(["a", "b"])
+    assert abs(idle.a_exact[b, 12] - 0.08) < 1e-12
+    assert abs(moving.a_exact[b, 12] - max(none.a_exact[b, 12], 0.008)) < 1e-12 and moving.a_exact[b, 12] < 0.08
+    assert moving.params["floor_wait"] is False and idle.params["floor_wait"] is True

@@ -288,3 +288,16 @@ def test_one_unreported_segment_keeps_the_trip_on_its_branch(shipped):
     d = car.decision("s7", 0.2, 9, ["s6", "s7"])
     n = max((m for m in range(len(pol.trie.seg)) if pol.trie.seg[m] == "s7"), key=lambda m: (pol.trie.count[m], -m))
     assert d.x == _planner_x(pol, int(pol.a_code[n, 9]), float(pol.cost[n]), 0.2)
+
+
+def test_the_header_says_how_the_floor_and_the_branching_were_made(shipped):
+    """The file's execution rule (petrol below ev_min_speed_ms) decides whether the threshold
+    floor keeps a stop's electric idling; the header carries it and the branch pooling."""
+    from pipeline.plan.policy import CONTEXT_K
+    from pipeline.vehicle import VehicleSchedule
+
+    _, info, _, _, _ = shipped
+    car = VehicleSchedule.load(info["path"])
+    assert car.header["execution"]["ev_min_speed_ms"] > 0
+    assert car.header["policy"]["floor_wait"] is False
+    assert car.header["policy"]["context_k"] == CONTEXT_K

@@ -44,6 +44,12 @@ FLOOR_SHARE = 1.0
 #: :meth:`pipeline.mine.allowance.Allowance.moving`). The car drives petrol below
 #: ``ev_min_speed_ms`` (standing at a light), so that idling no longer draws on the budget; the
 #: export sets it from its execution rule (True when the car idles electric, ev_min_speed_ms = 0).
+#: Why it matters: the wait part is 72 Wh on the second Dublin history, a third of the budget,
+#: and it sits on the busiest segments (a light in front), so the floor kept the last 72-79 Wh
+#: off exactly the segments the hindsight bound drives electric. ``policy_lab`` without it (the
+#: head's part kept): share of the bound, headline 93.2 % -> 93.8 % (exposure −7.7 %), second
+#: history 53.2 % -> 57.4 %; at step level (petrol below 1 m/s, the guard) second history
+#: exposure −1.1 %, 0 trips over.
 FLOOR_WAIT = True
 #: Planned EV energy of a segment: ``"mean"`` (ē_mean) or ``"max"`` (ē_max).
 DEFAULT_COST = "mean"

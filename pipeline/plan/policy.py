@@ -4,7 +4,9 @@ Two parts, both solved by the same Bellman recursion (:mod:`pipeline.plan.bellma
 
 * **on the stored routes** — the trie of the routes from their first segment: a node is the
   prefix driven since ignition, P(child | node) comes from the route counts (per hour: the trips
-  near that hour of day, shrunk to the all-day counts, :mod:`pipeline.plan.branching`) and a
+  near that hour of day, shrunk to the all-day counts; pooled over the nodes whose last
+  :data:`CONTEXT_K` segments agree, so that trips which started one segment apart or differ in a
+  connector count together, :mod:`pipeline.plan.branching`) and a
   route ending at the node is a terminal child of value 0. The exact policy gives one threshold a_n per node
   and hour: x = clamp((E − a_n)/c_n, 0, 1).
 * **off them** — when the prefix leaves the trie, the first-order Markov model of the driver's
@@ -66,7 +68,11 @@ DEFAULT_WEIGHT = "exhaust"
 HOUR_KERNEL_H: float | None = 2.0
 HOUR_PRIOR = 4.0
 #: Branch counts pooled over trie nodes with the same last k segments
-#: (:func:`pipeline.plan.branching.pooled`; None: each node's own counts).
+#: (:func:`pipeline.plan.branching.pooled`; None: each node's own counts). On the second Dublin
+#: history the 35 training trips start on one of two segments (the home segment matched or not),
+#: so the trie holds every route twice with half the counts. ``policy_lab``: exposure summed over
+#: the held-out trips, second history 167.2k -> 165.3k (k = 4, 8, 16 alike; step level 164.6k ->
+#: 162.6k), headline unchanged (82.2k both), medians unchanged.
 CONTEXT_K: int | None = 8
 #: uint16 code of "never electric" (threshold beyond the grid).
 NEVER = 65535
