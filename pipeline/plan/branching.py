@@ -63,9 +63,12 @@ def pooled(trie, cnt: np.ndarray, context_k: int | None) -> tuple[np.ndarray, np
     np.add.at(g_total, node_g, cnt)
     # continuation counts of a parent group: (parent group, segment) -> summed over its nodes' children
     cont: dict = {}
+    every: dict = {}  # parent group -> all its continuations
     for i in range(n):
-        kk = (-1 if root[i] else int(node_g[par[i]]), trie.seg[i])
+        pg = -1 if root[i] else int(node_g[par[i]])
+        kk = (pg, trie.seg[i])
         cont[kk] = cont.get(kk, zero) + cnt[i]
+        every[pg] = every.get(pg, zero) + cnt[i]
     kids: list[list[int]] = [[] for _ in range(n + 1)]
     for i in range(n):
         kids[par[i] if par[i] >= 0 else n].append(i)
@@ -79,8 +82,7 @@ def pooled(trie, cnt: np.ndarray, context_k: int | None) -> tuple[np.ndarray, np
         if p < 0:
             den = num.sum(axis=0)  # every trip starts with a root child
         else:
-            every = sum((v for (g, _), v in cont.items() if g == pg), zero)
-            ends = np.maximum(g_total[pg] - every, 0.0)  # the group's trips ending there
+            ends = np.maximum(g_total[pg] - every[pg], 0.0)  # the group's trips ending there
             den = num.sum(axis=0) + ends
         out[ch] = np.divide(num, den, out=np.zeros_like(num), where=den > 0)
         seen[ch] = den
