@@ -93,6 +93,9 @@ VARIANTS: dict[str, dict] = {
     "default_hours_k1_p2": {"hour_kernel_h": 1.0, "hour_prior": 2.0},
     "default_hours_k3_p8": {"hour_kernel_h": 3.0, "hour_prior": 8.0},
     # branch counts pooled over the nodes with the same last k segments
+    "default_own_counts": {"context_k": None},
+    "default_pool1": {"context_k": 1},
+    "default_pool2": {"context_k": 2},
     "default_pool4": {"context_k": 4},
     "default_pool8": {"context_k": 8},
     "default_pool16": {"context_k": 16},
