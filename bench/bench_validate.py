@@ -27,7 +27,8 @@ mined — prints how many held-out trips pass pedestrians, and runs the whole va
 ``KERB_BENCH_VALIDATE_HISTORY=second`` picks the second, independently seeded history (seed 11,
 40 trips over 15 days, 5 held out) instead of the headline one (seed 4, 160 trips over 60 days,
 50 held out); ``KERB_BENCH_VALIDATE_SEED`` / ``KERB_BENCH_VALIDATE_HISTORY_TRIPS`` /
-``KERB_BENCH_VALIDATE_TRIPS`` override seed, simulated trips and held-out trips. The validated
+``KERB_BENCH_VALIDATE_TRIPS`` / ``KERB_BENCH_VALIDATE_DAYS`` override seed, simulated trips,
+held-out trips and days (a cached history built with other days is refused). The validated
 copy is kept as ``..._validated.duckdb`` beside it (the report and the breakdown read it).
 ``python -m bench.bench_validate replace-bound SRC DST`` copies the hindsight rows of one validate
 run over another's on the same history (e.g. the bound recomputed with newer code, ``kerb validate
@@ -212,6 +213,7 @@ def history() -> tuple[Path, int, bool]:
     seed, n, days, held = vs.SECOND if os.environ.get("KERB_BENCH_VALIDATE_HISTORY") == "second" else vs.HEADLINE
     seed = int(os.environ.get("KERB_BENCH_VALIDATE_SEED", seed))
     n = int(os.environ.get("KERB_BENCH_VALIDATE_HISTORY_TRIPS", n))
+    days = int(os.environ.get("KERB_BENCH_VALIDATE_DAYS", days))
     db, facts = vs.build_history(seed, n, days)
     how = "cached" if facts.get("cached") else f"built in {facts['build_wall_s']} s"
     print(f"validation history: {db} ({how})")

@@ -114,6 +114,7 @@ def build_history(seed: int, trips: int, days: int, vehicle: str = VEHICLE, work
     it was cached and how long each step took."""
     db = history_path(seed, trips)
     if db.exists():
+        _check_cached(db, {"seed": seed, "trips": trips, "days": days, "vehicle": vehicle})
         return db, {"cached": True}
     net = network_db()
     work = db.with_suffix(".work")
@@ -141,8 +142,27 @@ def build_history(seed: int, trips: int, days: int, vehicle: str = VEHICLE, work
     _kerb(tmp, "mine", "--workers", str(workers), log=log)
     facts["build_wall_s"] = round(time.perf_counter() - t0, 1)
     (work / "facts.json").write_text(json.dumps(facts, indent=1))
+    facts_path(db).write_text(json.dumps(facts, indent=1))
     os.replace(tmp, db)
     return db, facts
+
+
+def facts_path(db: Path) -> Path:
+    """The build facts kept beside a built history (the ``.work`` folder may be cleaned away)."""
+    return db.with_suffix(".facts.json")
+
+
+def _check_cached(db: Path, asked: dict) -> None:
+    """Refuse a cached history built with other settings than ``asked``: the cache name holds
+    seed and trips only, so the days (or the vehicle) of an earlier build must match too."""
+    for p in (facts_path(db), db.with_suffix(".work") / "facts.json"):
+        if p.exists():
+            built = json.loads(p.read_text())
+            differ = {k: (built[k], v) for k, v in asked.items() if k in built and built[k] != v}
+            if differ:
+                what = ", ".join(f"{k} {b} (asked {a})" for k, (b, a) in differ.items())
+                raise ValueError(f"{db}: cached history was built with {what}; remove it to rebuild")
+            return
 
 
 def pedestrian_share(db: Path, held: int, vehicle: str = VEHICLE) -> dict:
@@ -178,7 +198,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--check", type=int, metavar="HELD", default=None,
                     help="Also count the HELD held-out trips that pass pedestrians (see pedestrian_share).")
     a = ap.parse_args(argv)
-    db, facts = build_history(a.seed, a.trips, a.days, workers=a.workers)
+    try:
+        db, facts = build_history(a.seed, a.trips, a.days, workers=a.workers)
+    except (ValueError, FileNotFoundError, RuntimeError) as e:
+        sys.exit(f"python -m bench.validate_setup: {e}")
     if a.check:
         facts["pedestrians"] = pedestrian_share(db, a.check)
     print(json.dumps({"db": str(db), **facts}))
