@@ -76,6 +76,17 @@ def test_headline_uses_shipped_and_hindsight_when_present():
     assert "kept the 0.22 kWh budget on all 10 trips" in s
 
 
+def test_headline_share_is_the_median_over_trips():
+    """With the bound's per-trip shares (kerb validate's hindsight_share_vs_none_opt), the sentence
+    gives their median, the goal's figure, not the ratio of mean exposures (50 % here)."""
+    out = _out({"none_opt": 1000.0, "depleting": 800.0, "shipped": 600.0, "hindsight": 200.0})
+    out["hindsight_share_vs_none_opt"] = [{"strategy": "shipped", "median": 0.717, "q25": 0.672, "q75": 0.752},
+                                          {"strategy": "hindsight", "median": 1.0, "q25": 1.0, "q75": 1.0}]
+    s = headline(out)
+    assert "a median 72 % per trip of the reduction the hindsight bound" in s and "IQR 67 % to 75 %" in s
+    assert "50 % of the reduction" not in s
+
+
 def test_headline_falls_back_and_says_which():
     s = headline(_out({"none_opt": 1000.0, "depleting": 900.0, "average": 400.0, "robust": 700.0, "oracle": 100.0},
                       overruns=2))

@@ -109,7 +109,14 @@ def headline(out: dict) -> str:
     e_ref, e_pol = _mean_exposure(out, "none_opt"), _mean_exposure(out, pol)
     e_bnd = _mean_exposure(out, bound) if bound else None
     g = lambda e: f"{e / 1000:.1f}"  # noqa: E731 - mg NOx x persons/h -> g
-    if None not in (e_ref, e_pol, e_bnd) and e_ref - e_bnd > 0 and e_bnd <= e_pol:
+    # The share as the goal counts it: per trip, then the median over trips (the table's column);
+    # the ratio of mean exposures below is only for the oracle standing in for the bound.
+    per_trip = _medians(out, "hindsight_share_vs_none_opt").get(pol) if bound == "hindsight" else None
+    if per_trip is not None and None not in (e_ref, e_pol, e_bnd):
+        sentence += (f"; that is a median {_pct(per_trip['median'])} per trip of the reduction {bname} reaches "
+                     f"(IQR {_pct(per_trip['q25'])} to {_pct(per_trip['q75'])}; mean exposure {g(e_pol)} vs "
+                     f"{g(e_bnd)} g NOx × persons/h, None-Opt {g(e_ref)})")
+    elif None not in (e_ref, e_pol, e_bnd) and e_ref - e_bnd > 0 and e_bnd <= e_pol:
         share = (e_ref - e_pol) / (e_ref - e_bnd)
         sentence += (f"; that is {_pct(share)} of the reduction {bname} reaches (mean exposure {g(e_pol)} vs "
                      f"{g(e_bnd)} g NOx × persons/h, None-Opt {g(e_ref)})")
