@@ -52,9 +52,13 @@ def local_cluster(workers: int, fork: bool = False):
     from dask.distributed import LocalCluster
 
     method = "fork" if fork and sys.platform == "linux" else "spawn"
-    # No statistical profiler in the workers: it samples every thread every 10 ms.
+    # No statistical profiler in the workers: it samples every thread every 10 ms. The system
+    # monitor (psutil every 500 ms, host-wide disk counters) runs in the scheduler, i.e. in the
+    # writer's process: it cost the single writer ~2 % of a fleet nightly, for a dashboard we do not open.
     with dask.config.set({"distributed.worker.multiprocessing-method": method,
-                          "distributed.worker.profile.enabled": False}):
+                          "distributed.worker.profile.enabled": False,
+                          "distributed.admin.system-monitor.interval": "10s",
+                          "distributed.admin.system-monitor.disk": False}):
         return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                             silence_logs=40)
 
@@ -212,7 +216,9 @@ class SharedCluster:
             from dask.distributed import Client
 
             try:
-                self._client = Client(addr, timeout="5s")
+                # A local cluster's scheduler runs in this (the writer's) process: results fetched
+                # straight from the workers are not also relayed through it.
+                self._client = Client(addr, timeout="5s", direct_to_workers=self.scheduler is None)
             except (OSError, ValueError, TypeError) as e:
                 raise KerbError(f"--scheduler {addr}: cannot connect to a Dask scheduler ({e})") from None
         return self._client
@@ -262,8 +268,12 @@ def private_db(tables: dict):
 
     How a worker runs a stage's own per-vehicle code without opening the database file: the
     writer ships the rows the code reads, the worker answers from its private copy.
+
+    One DuckDB thread: a worker is one single-threaded process per core, and DuckDB's default
+    (a thread per core) made each of 2 workers run 2 threads on a 2-core machine, so the
+    workers' queries and their Python fought for the same cores as the writer's.
     """
-    con = duckdb.connect(":memory:")
+    con = duckdb.connect(":memory:", config={"threads": 1})
     ensure_schema(con)
     for name, rows in tables.items():
         insert_frame(con, name, from_wire(rows), by_name=True)

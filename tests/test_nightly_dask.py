@@ -178,28 +178,25 @@ def test_nightly_cli_on_an_external_cluster_equals_serial(fleet, external_cluste
 
 
 def test_policy_knowledge_built_on_a_worker_equals_in_process(fleet):
-    """The export's knowledge from a worker's private copy of the vehicle's rows is the one
-    ``from_tables`` builds on the database; and the 2-worker nightly (which exports from it)
-    wrote the same policy payloads as the serial one."""
-    import numpy as np
-
+    """The export's policy from a worker's private copy of the vehicle's rows (knowledge, policy,
+    payload with its geometry section) is the one ``from_tables`` + ``prepare_policy`` build on
+    the database; and the 2-worker nightly (which exports from it) wrote the same policy
+    payloads as the serial one."""
     from pipeline.nightly.cluster_export import fleet_rows, knowledge_task, vehicle_rows
     from pipeline.plan.knowledge import from_tables
+    from pipeline.plan.vehicle_file import PreparedPolicy, prepare_policy
 
     (db1, r1), (_, r2) = fleet["w1"], fleet["w2"]
     con = duckdb.connect(str(db1), read_only=True)
     try:
         shared = fleet_rows(con)
         for v in ("car1", "car2"):
-            a, b = from_tables(con, v), knowledge_task(vehicle_rows(con, v), shared)
-            assert a.routes and a.routes == b.routes and a.trip_routes == b.trip_routes
-            assert (a.e_mean, a.e_max, a.fallback_kwh, a.max_ratio, a.exhaust) == \
-                   (b.e_mean, b.e_max, b.fallback_kwh, b.max_ratio, b.exhaust)
-            assert a.markov.counts == b.markov.counts and a.markov.counts
-            assert a.allowance.per_segment and a.allowance == b.allowance  # measured from the CAN/VED signals
-            for name in ("density", "flow", "density_known"):
-                x, y = getattr(a, name), getattr(b, name)
-                assert x.keys() == y.keys() and all(np.array_equal(x[s], y[s]) for s in x)
+            a, b = prepare_policy(con, from_tables(con, v)), knowledge_task(vehicle_rows(con, v), shared)
+            assert isinstance(b, PreparedPolicy), b
+            assert a.geometry is not None and a.geometry == b.geometry  # the network rode along
+            assert len(a.policy.trie.seg) > 0 and a.policy.trie.seg == b.policy.trie.seg
+            assert a.policy.params == b.policy.params and a.sizes == b.sizes
+            assert a.body == b.body  # every block: trie, costs, thresholds, fallback, geometry
     finally:
         con.close()
     for v in ("car1", "car2"):

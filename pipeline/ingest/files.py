@@ -48,12 +48,30 @@ def record_file(con: duckdb.DuckDBPyConnection, sha256: str, path, kind: str, ve
     run_id : int, optional
         The ``runs`` row of the stage run.
     """
-    con.execute(
-        "INSERT INTO ingested_files (sha256, path, kind, vehicle_id, rows_ok, rows_bad, ingested_at, run_id) "
-        "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-        [sha256, str(Path(path)), kind, vehicle_id, int(rows_ok), int(rows_bad),
-         datetime.now(timezone.utc), run_id],
-    )
+    record_files(con, [(sha256, path, kind, vehicle_id, rows_ok, rows_bad)], run_id)
+
+
+def record_files(con: duckdb.DuckDBPyConnection, files: list[tuple], run_id: int | None) -> int:
+    """The ``ingested_files`` rows of many files in one insert (a batch's files, one transaction).
+
+    ``files``: ``(sha256, path, kind, vehicle_id, rows_ok, rows_bad)`` each, as for
+    :func:`record_file`. One statement instead of one per file: the nightly's single writer
+    spent ~10 ms an insert, thousands of times a batch. Returns the rows written.
+    """
+    if not files:
+        return 0
+    df = pd.DataFrame({  # noqa: F841 (a relation below, as in quarantine_files)
+        "sha256": pd.array([f[0] for f in files], dtype="string"),
+        "path": pd.array([str(Path(f[1])) for f in files], dtype="string"),
+        "kind": pd.array([f[2] for f in files], dtype="string"),
+        "vehicle_id": pd.array([f[3] for f in files], dtype="string"),
+        "rows_ok": pd.array([int(f[4]) for f in files], dtype="Int64"),
+        "rows_bad": pd.array([int(f[5]) for f in files], dtype="Int64"),
+        "ingested_at": pd.Timestamp(datetime.now(timezone.utc)),
+        "run_id": pd.array([run_id] * len(files), dtype="Int64"),
+    })
+    con.from_df(df).insert_into("ingested_files")
+    return len(files)
 
 
 def quarantine(con: duckdb.DuckDBPyConnection, source_path, rows: list[tuple[int, str, str]],
@@ -76,16 +94,23 @@ def quarantine(con: duckdb.DuckDBPyConnection, source_path, rows: list[tuple[int
     int
         Number of rows written.
     """
-    if not rows:
-        return 0
+    return quarantine_files(con, [(source_path, rows, file_sha256)], run_id)
 
+
+def quarantine_files(con: duckdb.DuckDBPyConnection, files: list[tuple], run_id: int | None) -> int:
+    """Quarantine rows of many files in one insert: ``files`` is ``(source_path, rows, file_sha256)``
+    each (``rows`` as for :func:`quarantine`); rows go in file order, each file's in its order."""
+    files = [f for f in files if f[1]]
+    if not files:
+        return 0
+    rows = [r for f in files for r in f[1]]
     df = pd.DataFrame(
         {
-            "source_path": str(Path(source_path)),
+            "source_path": [str(Path(f[0])) for f in files for _ in f[1]],
             "row_number": pd.array([r[0] for r in rows], dtype="Int64"),
             "reason": [str(r[1]) for r in rows],
             "raw": [None if r[2] is None else str(r[2]) for r in rows],
-            "file_sha256": file_sha256,
+            "file_sha256": [f[2] for f in files for _ in f[1]],
             "run_id": pd.array([run_id] * len(rows), dtype="Int64"),
         }
     )

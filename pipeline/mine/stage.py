@@ -56,10 +56,23 @@ def mine_vehicle(con: duckdb.DuckDBPyConnection, v: str, capacity: int, order: i
     }
 
 
+#: The ``can_signals`` columns the per-vehicle code reads (:func:`pipeline.mine.energy.hv_signals`,
+#: ``pipeline.mine.exhaust._signals``; the planning knowledge reads them through the same two).
+#: A worker gets only these: the rest (``file_sha256``, 64 characters a row, ``trip_id``, ...) was
+#: two thirds of the ~20 MB a vehicle-quarter shipped, twice a batch (mine, then export).
+SIGNAL_COLUMNS = ("vehicle_id", "t", "speed_kmh", "engine_running", "ev_mode", "hv_power_kw", "hv_voltage_v",
+                  "hv_current_a", "fuel_rate_lph")
+
+
+def vehicle_table(con: duckdb.DuckDBPyConnection, table: str, vehicle: str) -> bytes:
+    """The rows of ``vehicle`` in ``table`` for a worker (Arrow IPC; ``can_signals``: :data:`SIGNAL_COLUMNS`)."""
+    cols = ", ".join(SIGNAL_COLUMNS) if table == "can_signals" else "*"
+    return to_wire(con.execute(f"SELECT {cols} FROM {table} WHERE vehicle_id = ?", [vehicle]).to_arrow_table())
+
+
 def _vehicle_inputs(con: duckdb.DuckDBPyConnection, v: str) -> tuple:
     """(vehicle, {table: Arrow rows of v}) — what a worker needs besides the segments."""
-    return v, {t: to_wire(con.execute(f"SELECT * FROM {t} WHERE vehicle_id = ?", [v]).to_arrow_table())
-               for t in _READS}
+    return v, {t: vehicle_table(con, t, v) for t in _READS}
 
 
 def mine_on_worker(task: tuple, segments, capacity: int, order: int, min_fraction: float) -> tuple:

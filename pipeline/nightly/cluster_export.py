@@ -1,4 +1,4 @@
-"""The export step's heavy half on the cluster: each vehicle's planning knowledge built on a worker.
+"""The export step's heavy half on the cluster: each vehicle's policy planned on a worker.
 
 Exporting the adaptive policy starts from :func:`pipeline.plan.knowledge.from_tables` (route
 store, energy, Markov model, fleet densities and flows, and the realisation allowance measured
@@ -6,26 +6,30 @@ over every matched traversal against the decoded signals). That is seconds of Py
 vehicle, and for a fleet it was the largest step left in the single writer. Vehicles are
 independent, so, as the mine stage does (:mod:`pipeline.mine.stage`), the writer ships each
 vehicle's rows of the tables ``from_tables`` reads, plus the fleet-wide tables once, a worker
-runs the very same ``from_tables`` against a private in-memory copy, and the writer signs and
-writes the files in vehicle order from the returned knowledge. The files are the same as
-building the knowledge in process (tested).
+runs the very same ``from_tables`` against a private in-memory copy, then plans the policy and
+builds its payload from it (:func:`pipeline.plan.vehicle_file.prepare_policy`: the policy's
+solves, the geometry section and the block compression were the seconds left in the writer),
+and the writer signs and writes the files in vehicle order. The signing key never leaves the
+writer. The files are the same as exporting in process (tested).
 """
 
 from __future__ import annotations
 
 from pipeline.dask_pool import private_db, to_wire
 from pipeline.errors import KerbError
+from pipeline.mine.stage import vehicle_table
 from pipeline.plan.knowledge import from_tables
+from pipeline.plan.vehicle_file import prepare_policy
 
-#: Tables from_tables reads: the vehicle's rows of each, and fleet-wide ones in full.
+#: Tables from_tables reads: the vehicle's rows of each, and fleet-wide ones in full (with the
+#: network's segments and successors: the policy file's geometry section).
 VEHICLE_TABLES = ("routes", "segment_energy", "transitions", "matched_segments", "can_signals", "segment_exhaust")
-FLEET_TABLES = ("pedestrian_density", "segment_flow")
+FLEET_TABLES = ("pedestrian_density", "segment_flow", "segments", "segment_successors")
 
 
 def vehicle_rows(con, vehicle: str) -> tuple[str, dict]:
     """``(vehicle, {table: Arrow IPC bytes})``: the vehicle's rows that its knowledge is built from."""
-    return vehicle, {t: to_wire(con.execute(f"SELECT * FROM {t} WHERE vehicle_id = ?", [vehicle]).to_arrow_table())
-                     for t in VEHICLE_TABLES}
+    return vehicle, {t: vehicle_table(con, t, vehicle) for t in VEHICLE_TABLES}
 
 
 def fleet_rows(con) -> dict:
@@ -34,18 +38,20 @@ def fleet_rows(con) -> dict:
 
 
 def knowledge_task(task: tuple[str, dict], fleet: dict):
-    """:func:`pipeline.plan.knowledge.from_tables` of one vehicle, on a worker (private copy of its rows).
+    """One vehicle's policy, on a worker (private copy of its rows): the knowledge
+    (:func:`pipeline.plan.knowledge.from_tables`), the policy planned from it and its payload
+    (:func:`pipeline.plan.vehicle_file.prepare_policy`), everything the export does but sign and write.
 
     Returns
     -------
-    PlanKnowledge or str
-        The knowledge, or the error text when the vehicle cannot be planned (a KerbError: the
-        writer reports it for that vehicle, the others go on).
+    PreparedPolicy or str
+        The prepared policy, or the error text when the vehicle cannot be planned (a KerbError:
+        the writer reports it for that vehicle, the others go on).
     """
     vehicle, tables = task
     con = private_db(dict(tables, **fleet))
     try:
-        return from_tables(con, vehicle)
+        return prepare_policy(con, from_tables(con, vehicle))
     except KerbError as e:
         return str(e)
     finally:

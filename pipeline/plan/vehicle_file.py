@@ -28,6 +28,7 @@ import json
 import math
 import os
 import struct
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -159,6 +160,37 @@ def policy_segments(policy) -> list[str]:
     return sorted(set(policy.trie.seg) | set(policy.fb_segments))
 
 
+@dataclass
+class PreparedPolicy:
+    """The adaptive policy planned from a vehicle's knowledge and its uncompressed payload: all of
+    :func:`export_knowledge` but the header, the signature and the write (the nightly builds it on
+    a Dask worker, :mod:`pipeline.nightly.cluster_export`; the writer signs and writes it)."""
+
+    vehicle: str
+    policy: object          # pipeline.plan.policy.Policy
+    geometry: tuple | None  # pipeline.car.geometry.collect's (ids, lines, successors)
+    body: bytes
+    kind: str
+    n_segments: int
+    sizes: dict
+    ev_min_speed_ms: float
+
+
+def prepare_policy(con, knowledge, ev_min_speed_ms: float = EV_MIN_SPEED_MS, **policy_options) -> PreparedPolicy:
+    """Plan the policy from ``knowledge`` and build its payload (``con``: the segments' geometry).
+
+    ``**policy_options`` go to :func:`pipeline.plan.policy.build_policy`.
+    """
+    if not valid_min_speed(ev_min_speed_ms):
+        raise KerbError(f"ev_min_speed_ms must be a speed in [0, 100) m/s, got {ev_min_speed_ms!r}")
+    pol = build_policy(knowledge, **policy_options)
+    geometry = None
+    if table_exists(con, "segments"):
+        geometry = collect(con, policy_segments(pol))
+    body, kind, n_seg, sizes = policy_payload(pol, geometry, ev_min_speed_ms)
+    return PreparedPolicy(knowledge.vehicle, pol, geometry, body, kind, n_seg, sizes, float(ev_min_speed_ms))
+
+
 def export_knowledge(con, knowledge, out: str | os.PathLike, key=None, valid_days: float = 30.0,
                      version: int = 1, protect=(), budget_kwh: float = DEFAULT_BUDGET_KWH,
                      ev_min_speed_ms: float = EV_MIN_SPEED_MS, **policy_options) -> dict:
@@ -168,7 +200,9 @@ def export_knowledge(con, knowledge, out: str | os.PathLike, key=None, valid_day
     ----------
     con : duckdb.DuckDBPyConnection
         For the network fingerprint and the geometry.
-    knowledge : pipeline.plan.knowledge.PlanKnowledge
+    knowledge : pipeline.plan.knowledge.PlanKnowledge or PreparedPolicy
+        A :class:`PreparedPolicy` is written as it is (``ev_min_speed_ms`` and
+        ``policy_options`` were applied when it was prepared).
     out : path
     key : Ed25519PrivateKey, optional
         Unsigned when None (``kerb validate`` re-reads its own file without a key).
@@ -189,14 +223,11 @@ def export_knowledge(con, knowledge, out: str | os.PathLike, key=None, valid_day
     dict
         Path, bytes, trie nodes, fallback segments, threshold quantum, the policy's parameters.
     """
-    if not valid_min_speed(ev_min_speed_ms):
-        raise KerbError(f"ev_min_speed_ms must be a speed in [0, 100) m/s, got {ev_min_speed_ms!r}")
-    pol = build_policy(knowledge, **policy_options)
-    geometry = None
-    if table_exists(con, "segments"):
-        geometry = collect(con, policy_segments(pol))
-    body, kind, n_seg, sizes = policy_payload(pol, geometry, ev_min_speed_ms)
-    fields = {"vehicle_id": knowledge.vehicle, "network_fingerprint": stored_fingerprint(con), "problem": POLICY,
+    prep = knowledge if isinstance(knowledge, PreparedPolicy) else prepare_policy(con, knowledge, ev_min_speed_ms,
+                                                                                 **policy_options)
+    pol, geometry, body, kind, n_seg, sizes = prep.policy, prep.geometry, prep.body, prep.kind, prep.n_segments, prep.sizes
+    ev_min_speed_ms = prep.ev_min_speed_ms
+    fields = {"vehicle_id": prep.vehicle, "network_fingerprint": stored_fingerprint(con), "problem": POLICY,
               "energy": pol.params["cost"], "n_origins": n_seg, "kind": kind, "version": version,
               "x_formula": "x = 1 if c <= 0 else clamp((E - a) / c, 0, 1)",
               "n_nodes": len(pol.trie.seg), "n_fallback": len(pol.fb_segments), "policy": pol.params,
@@ -205,7 +236,7 @@ def export_knowledge(con, knowledge, out: str | os.PathLike, key=None, valid_day
     data = carfile.build(fields, body, key, valid_days)
     header = json.loads(data[len(carfile.MAGIC):data.index(b"\n", len(carfile.MAGIC))])
     carfile.write(out, data, protect)
-    return {"path": str(out), "bytes": len(data), "vehicle": knowledge.vehicle, "problem": POLICY, "kind": kind,
+    return {"path": str(out), "bytes": len(data), "vehicle": prep.vehicle, "problem": POLICY, "kind": kind,
             "segments": n_seg, "nodes": len(pol.trie.seg), "fallback_segments": len(pol.fb_segments),
             "quantum_kwh": pol.quantum_kwh, "policy": pol.params, "payload_bytes": header["payload_bytes"],
             "network_fingerprint": header["network_fingerprint"], "payload_sha256": header["payload_sha256"],

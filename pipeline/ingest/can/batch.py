@@ -27,8 +27,8 @@ from pipeline.dask_pool import results_with_ahead
 from pipeline.db import stage_run
 from pipeline.errors import KerbError
 from pipeline.ingest.can.read import load_dbc
-from pipeline.ingest.can.stage import decode_can_file, write_can_file
-from pipeline.ingest.files import record_file
+from pipeline.ingest.can.stage import can_file_result, decode_can_file
+from pipeline.ingest.files import quarantine_files, record_files
 from pipeline.ingest.gps.batch import new_files
 from pipeline.ingest.resample import insert_grids
 from pipeline.ingest.signals import load_signal_map
@@ -120,9 +120,12 @@ def ingest_can_batch(con, paths, vehicle: str, dbc, signals=None, gap_s: float =
         with stage_run(con, "ingest.can", dict(params, files=[str(p) for p, _, _ in group])) as rec:
             lo, hi = None, None
             inserted = insert_grids(con, [(d.grid, sha) for _, sha, d in group], vehicle, "can")
-            for (p, sha, d), (n_in, n_over) in zip(group, inserted):
-                fr = write_can_file(con, d, sha, rec.run_id, vehicle, grid_rows=(n_in, n_over))
-                record_file(con, sha, p, "can", vehicle, fr.rows_ok, fr.rows_bad, rec.run_id)
+            # One insert each for the group's quarantine and ingested_files rows (not one per log).
+            quarantine_files(con, [(d.path, d.quarantine, sha) for _, sha, d in group], rec.run_id)
+            files = []
+            for (p, sha, d), rows in zip(group, inserted):
+                fr = can_file_result(d, sha, vehicle, rows)
+                files.append((sha, p, "can", vehicle, fr.rows_ok, fr.rows_bad))
                 rec.rows_in += fr.rows_ok + fr.rows_bad
                 rec.rows_out += fr.rows_ok
                 out["files_ingested"] += 1
@@ -133,6 +136,7 @@ def ingest_can_batch(con, paths, vehicle: str, dbc, signals=None, gap_s: float =
                 if vehicle in fr.windows:
                     a, b = fr.windows[vehicle]
                     lo, hi = (a, b) if lo is None else (min(lo, a), max(hi, b))
+            record_files(con, files, rec.run_id)
             if lo is not None:  # ignition events and trip ids of the new signal rows
                 resplit_trips(con, [vehicle], gap_s=gap_s, windows={vehicle: (lo, hi)})
             rec.message = f"{len(group)} CAN log(s) of {vehicle}: {rec.rows_out} frames decoded"

@@ -91,7 +91,14 @@ def write_can_file(con, d: DecodedFile, sha: str, run_id, vehicle: str, grid_row
     (:mod:`pipeline.ingest.can.batch` inserts a whole group at once).
     """
     quarantine(con, d.path, d.quarantine, sha, run_id)
-    inserted, overlapping = grid_rows if grid_rows is not None else insert_grid(con, d.grid, vehicle, sha, "can")
+    return can_file_result(d, sha, vehicle, grid_rows if grid_rows is not None
+                           else insert_grid(con, d.grid, vehicle, sha, "can"))
+
+
+def can_file_result(d: DecodedFile, sha: str, vehicle: str, grid_rows: tuple) -> FileResult:
+    """The FileResult of one decoded log whose grid rows are written: ``grid_rows`` is (inserted,
+    overlapping). Its quarantine rows are the caller's (:func:`write_can_file`, or one insert for a batch)."""
+    inserted, overlapping = grid_rows
     c = d.counts
     return FileResult(
         path=d.path, sha256=sha, kind="can", rows_ok=c.frames_decoded, rows_bad=d.rows_bad, vehicles=[vehicle],

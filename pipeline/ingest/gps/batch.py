@@ -30,7 +30,7 @@ import pandas as pd
 from pipeline.dask_pool import results_with_ahead
 from pipeline.db import stage_run
 from pipeline.errors import KerbError
-from pipeline.ingest.files import is_ingested, quarantine, record_file
+from pipeline.ingest.files import quarantine_files, record_files
 from pipeline.ingest.gps.read import read_gps
 from pipeline.ingest.gps.stage import (POINT_COLUMNS, VED_SIGNALS, ChunkRows, ved_signals_to_grid,
                                       merge_windows, parse_chunk, trip_summary)
@@ -141,23 +141,25 @@ def ingest_gps_batch(con, paths, vehicle: str | None = None, fmt: str | None = N
         return out
     params = {"vehicle": vehicle, "format": fmt, "gap_s": gap_s, "files": [d.path for d in good]}
     with stage_run(con, "ingest.gps", params) as rec:
-        for d in good:
-            quarantine(con, d.path, d.bad, d.sha256, rec.run_id)
+        # One insert each for the batch's quarantine and ingested_files rows (not one per file).
+        quarantine_files(con, [(d.path, d.bad, d.sha256) for d in good], rec.run_id)
         dups = _insert_new_fixes(con, good, rec.run_id)
         windows: dict = {}
+        files = []
         for k, d in enumerate(good):
             n_dup = dups.get(k, 0)
             ok, bad = d.ok - n_dup, len(d.bad) + n_dup
             if d.signals is not None:
                 out["signal_rows"] += _signals(con, d)
             vid = vehicle if vehicle is not None else (d.vehicles[0] if len(d.vehicles) == 1 else None)
-            record_file(con, d.sha256, d.path, "gps", vid, ok, bad, rec.run_id)
+            files.append((d.sha256, d.path, "gps", vid, ok, bad))
             merge_windows(windows, d.windows)
             rec.rows_in += ok + bad
             rec.rows_out += ok
             out["files_ingested"] += 1
             out["rows_ok"] += ok
             out["rows_bad"] += bad
+        record_files(con, files, rec.run_id)
         resplit_trips(con, list(windows), gap_s=gap_s, windows=windows)
         rec.message = f"{len(good)} GPS file(s): {rec.rows_out} fixes ok, {rec.rows_in - rec.rows_out} quarantined"
     out["vehicles"] = sorted({v for d in good for v in d.vehicles})
@@ -191,8 +193,7 @@ def _insert_new_fixes(con, good: list[ParsedGps], run_id) -> dict[int, int]:
     for k, r, t, lat, lon, sp in rows:
         by_file.setdefault(int(k), []).append(
             (int(r), _DUP_REASON, f"{t.isoformat()},{lat},{lon},{'' if sp is None else sp}"))
-    for k, q in by_file.items():
-        quarantine(con, good[k].path, q, good[k].sha256, run_id)
+    quarantine_files(con, [(good[k].path, q, good[k].sha256) for k, q in by_file.items()], run_id)
     return {k: len(q) for k, q in by_file.items()}
 
 
