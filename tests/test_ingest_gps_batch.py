@@ -69,3 +69,32 @@ def test_batch_writes_the_same_rows_as_file_by_file(tmp_path, workers=1):
     assert out_ved["signal_rows"] > 0 and out["errors"] == []
     assert again["files_ingested"] == 0 and again["files_skipped_as_already_ingested"] == 5
     assert runs == 2  # one run per batch
+
+
+def test_one_insert_for_many_files_equals_one_per_file(tmp_path):
+    """``record_files`` / ``quarantine_files`` (one insert per batch) write the rows, in the
+    order, that ``record_file`` / ``quarantine`` write file by file (a NULL vehicle, a file
+    without quarantine rows, a NULL raw and row number included)."""
+    from pipeline.ingest.files import quarantine, quarantine_files, record_file, record_files
+
+    files = [("a" * 64, tmp_path / "a.csv", "gps", "car", 10, 2), ("b" * 64, tmp_path / "b.csv", "gps", None, 0, 1),
+             ("c" * 64, tmp_path / "c.csv", "can", "car", 5, 0)]
+    bad = [(tmp_path / "a.csv", [(3, "bad time", "x,1"), (None, "gap", None)], "a" * 64),
+           (tmp_path / "c.csv", [], "c" * 64), (tmp_path / "b.csv", [(1, "bad lat", "91,0")], None)]
+    got = {}
+    for tag in ("each", "batch"):
+        con = connect(tmp_path / f"{tag}.duckdb")
+        if tag == "each":
+            for f in files:
+                record_file(con, *f, 7)
+            n = sum(quarantine(con, p, rows, sha, 7) for p, rows, sha in bad)
+        else:
+            assert record_files(con, files, 7) == 3
+            n = quarantine_files(con, bad, 7)
+        assert n == 3
+        got[tag] = [con.execute("SELECT sha256, path, kind, vehicle_id, rows_ok, rows_bad, run_id, "
+                                "ingested_at IS NOT NULL FROM ingested_files").fetchall(),
+                    con.execute("SELECT * FROM quarantine").fetchall()]  # insertion order
+        con.close()
+    assert got["each"] == got["batch"]
+    assert got["batch"][0][1][3] is None and got["batch"][1][1][1] is None and len(got["batch"][1]) == 3
