@@ -15,7 +15,7 @@ the files in writer order and the writer itself parses those it reaches first, s
 CPU-bound processes share the machine while the inbox is parsed; each vehicle then one
 :func:`pipeline.ingest.gps.batch.ingest_gps_batch` and one
 :func:`pipeline.ingest.can.batch.ingest_can_batch` call), matching, mining and planning (all
-changed vehicles in one stage run each) and the policy knowledge behind each export
+changed vehicles in one stage run each) and the policy (knowledge, plan, payload) of each export
 (:mod:`pipeline.nightly.cluster_export`). This process is the single DuckDB writer. Results do
 not depend on the number of workers for ingest, mine, plan and export (tested); matching is
 the match stage's own contract. The summary's ``phases_s`` says where the wall time went
@@ -323,7 +323,7 @@ class _Batch:
         cfg.export_dir.mkdir(parents=True, exist_ok=True)
         with self.phases("export.check"):
             jobs = export_jobs(con, cfg, self._density_fp())
-        # The policies' planning knowledge is built on the workers (one vehicle a task) while this
+        # The policies are planned and packed on the workers (one vehicle a task) while this
         # process signs and writes the files in order; serially it is built inside the export.
         policy = [vid for vid, problem, *_ in jobs if problem == POLICY]
         with self.phases("export.submit"):  # reading and shipping each vehicle's rows to the workers
