@@ -35,6 +35,15 @@ def _import_numpy() -> None:
     import numpy  # noqa: F401
 
 
+def _threads() -> int | None:
+    """OS threads of this process (Linux ``/proc``; None elsewhere): OpenBLAS starts its own at import."""
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(ln.split()[1]) for ln in f if ln.startswith("Threads:"))
+    except (OSError, StopIteration):
+        return None
+
+
 def ceiling(n: int = 12_000_000, repeats: int = 3) -> dict:
     """The machine's 2-process ceiling now: 2 x (time of the task alone) / (wall of two at once).
 
@@ -47,7 +56,8 @@ def ceiling(n: int = 12_000_000, repeats: int = 3) -> dict:
     (:data:`SINGLE_THREAD_ENV`) at 1 in their environment, which BLAS reads when numpy is
     first imported there. An initializer would be too late for a forked child or one that
     imported numpy while unpickling its task. ``cpu_per_wall`` of the task alone shows it:
-    ~1.0 single-threaded, up to the core count when BLAS threads. Each figure is the best of
+    ~1.0 single-threaded on an idle core, up to the core count when BLAS threads, and
+    ``threads_per_process`` (OS threads of a pool process with numpy loaded) is 1. Each figure is the best of
     ``repeats`` (other processes on a shared machine can only make a run slower).
     """
     import multiprocessing
@@ -59,6 +69,7 @@ def ceiling(n: int = 12_000_000, repeats: int = 3) -> dict:
         # A Pool starts both processes at once (an executor spawns them on demand, maybe mid-measure).
         with multiprocessing.get_context("spawn").Pool(2, initializer=_import_numpy) as pool:
             pool.map(_burn, [10_000, 10_000], chunksize=1)
+            threads = pool.apply(_threads)  # with numpy loaded: 1 when BLAS runs on the caller's thread
             for _ in range(repeats):  # the best of each: other load on a shared machine only slows
                 alone.append(pool.apply(_burn, (n,)))
                 t0 = time.perf_counter()
@@ -73,4 +84,4 @@ def ceiling(n: int = 12_000_000, repeats: int = 3) -> dict:
     one, one_cpu = min(alone)
     two = min(pair)
     return {"one_s": round(one, 2), "two_wall_s": round(two, 2), "speedup": round(2 * one / two, 3),
-            "cpu_per_wall": round(one_cpu / one, 2)}
+            "cpu_per_wall": round(one_cpu / one, 2), "threads_per_process": threads}
