@@ -55,10 +55,11 @@ def ceiling(n: int = 12_000_000, repeats: int = 3) -> dict:
     whose numpy is loaded with its threads) with every BLAS/OpenMP thread variable
     (:data:`SINGLE_THREAD_ENV`) at 1 in their environment, which BLAS reads when numpy is
     first imported there. An initializer would be too late for a forked child or one that
-    imported numpy while unpickling its task. ``cpu_per_wall`` of the task alone shows it:
-    ~1.0 single-threaded on an idle core, up to the core count when BLAS threads, and
-    ``threads_per_process`` (OS threads of a pool process with numpy loaded) is 1. Each figure is the best of
-    ``repeats`` (other processes on a shared machine can only make a run slower).
+    imported numpy while unpickling its task. ``threads_per_process`` shows it (OS threads of a
+    pool process with numpy loaded: 1, where OpenBLAS's own start a second one on 2 cores), and
+    ``cpu_per_wall`` of the task alone (~1.0 on an idle core; below 1 when the machine is busy,
+    above 1 when BLAS threads). Each figure is the best of ``repeats`` (other processes on a
+    shared machine can only make a run slower).
     """
     import multiprocessing
 
