@@ -4,7 +4,7 @@
    (``../shared/data/dublin/dublin.osm.pbf``; skipped with a message when absent), about
    ``KERB_FLEET_TRIPS_PER_DAY`` (2) trips a day at 1 Hz with CAN. One nightly over the whole
    inbox with 1 and with 2 Dask workers, alternated ``KERB_FLEET_ROUNDS`` (3) times, each on a fresh
-   copy of the same network database, with the machine's 2-process ceiling (:func:`ceiling`)
+   copy of the same network database, with the machine's 2-process ceiling (:func:`bench.ceiling.ceiling`)
    measured before each round: median wall times, the speed-up against the ceiling, median stage
    times, whether every table checksum is identical, and a projection to a daily increment of
    10,000 vehicles from the measured cost per vehicle-day.
@@ -30,6 +30,8 @@ import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+from bench.ceiling import ceiling
 
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "bench" / "out"
@@ -239,34 +241,6 @@ def main() -> dict:
     return res
 
 
-def _burn(n: int) -> float:
-    """A fixed CPU-bound task (pure Python + numpy, like the pipeline's mix); its seconds."""
-    import numpy as np
-
-    t0 = time.perf_counter()
-    acc = 0
-    for i in range(n):
-        acc += i * i % 7
-    a = np.random.default_rng(0).random((400, 400))
-    for _ in range(8):
-        a = a @ a
-        a /= a.max()
-    return time.perf_counter() - t0
-
-
-def ceiling(n: int = 3_000_000) -> dict:
-    """The machine's 2-process ceiling now: 2 x (time of the task alone) / (wall of two at once)."""
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(2) as ex:
-        list(ex.map(_burn, [10_000, 10_000]))  # start both processes first
-        one = ex.submit(_burn, n).result()
-        t0 = time.perf_counter()
-        list(ex.map(_burn, [n, n]))
-        two = time.perf_counter() - t0
-    return {"one_s": round(one, 2), "two_wall_s": round(two, 2), "speedup": round(2 * one / two, 3)}
-
-
 def projection(stage_s: dict, speedup: float, n_vehicles: int, days: int, peak_rss_mb: float,
                fleet: int = 10_000) -> dict:
     """A daily increment for ``fleet`` vehicles from the measured serial stage seconds.
@@ -352,7 +326,8 @@ def _fleet(cfg: Path, template: Path, sim: dict, n_vehicles: int, days: int) -> 
            "identical_output": c1 == c2, "tables_differing": sorted(t for t in set(c1) | set(c2) if c1.get(t) != c2.get(t)),
            "projection": proj, "projection_whole_wall": proj_all}
     print(f"fleet {n_vehicles} x {days} d: median wall 1 worker {m1:.1f} s, 2 workers {m2:.1f} s "
-          f"(x{speedup:.2f}); 2-process ceiling now x{ceil:.2f} (runs {[c['speedup'] for c in ceilings]}); "
+          f"(x{speedup:.2f}); 2-process ceiling now x{ceil:.2f} (runs {[c['speedup'] for c in ceilings]}, "
+          f"CPU/wall of the task alone {[c['cpu_per_wall'] for c in ceilings]}: 1.0 = one thread); "
           f"speed-up / ceiling {speedup / ceil:.2f}; identical tables: {c1 == c2}")
     print(f"  stage seconds (median), 1 worker: {json.dumps(stage_w1)}")
     print(f"  stage seconds (median), 2 workers: {json.dumps(stage_w2)}")
