@@ -59,10 +59,14 @@ class Allowance:
     idle_kw: float = 0.0
     max_wait_s: float = 0.0
     max_head_kwh: float = 0.0
-    stop_segments: int = 0
     #: The wait part (kWh) of the segments in ``stops`` (and of the default): idle_kw x max_wait_s.
     wait_kwh: float = 0.0
     stops: frozenset = frozenset()
+
+    @property
+    def stop_segments(self) -> int:
+        """How many segments carry the wait part (counted from ``stops``, so the two cannot disagree)."""
+        return len(self.stops)
 
     def of(self, segment: str) -> float:
         return float(self.per_segment.get(segment, self.default_kwh))
@@ -140,5 +144,5 @@ def realisation_allowance(con, vehicle: str, train_ids: set[str]) -> Allowance:
     stops = {s for s in wait if wait[s] > 0 or passes[s] < MIN_PASSES}
     per = {s: wait_kwh * (s in stops) + max(head.get(s, max_head), 0.0) for s in wait}
     return Allowance(per_segment=per, default_kwh=wait_kwh + max_head, idle_kw=idle_kw,
-                     max_wait_s=max_wait, max_head_kwh=float(max_head), stop_segments=len(stops),
-                     wait_kwh=wait_kwh, stops=frozenset(stops))
+                     max_wait_s=max_wait, max_head_kwh=float(max_head), wait_kwh=wait_kwh,
+                     stops=frozenset(stops))
