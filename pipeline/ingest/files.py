@@ -60,7 +60,7 @@ def record_files(con: duckdb.DuckDBPyConnection, files: list[tuple], run_id: int
     """
     if not files:
         return 0
-    df = pd.DataFrame({  # noqa: F841 (a relation below, as in quarantine_files)
+    df = pd.DataFrame({
         "sha256": pd.array([f[0] for f in files], dtype="string"),
         "path": pd.array([str(Path(f[1])) for f in files], dtype="string"),
         "kind": pd.array([f[2] for f in files], dtype="string"),
