@@ -55,10 +55,21 @@ def local_cluster(workers: int, fork: bool = False):
     # No statistical profiler in the workers: it samples every thread every 10 ms. The system
     # monitor (psutil every 500 ms, host-wide disk counters) runs in the scheduler, i.e. in the
     # writer's process: it cost the single writer ~2 % of a fleet nightly, for a dashboard we do not open.
+    # Dask starts workers with MALLOC_TRIM_THRESHOLD_=65536 (to return freed memory to the OS
+    # at once), which also turns off glibc's adaptive mmap threshold: every large array is then
+    # a fresh mmap, and decoding a vehicle's CAN logs took 4.1 s instead of 2.6 s (5x the page
+    # faults); our workers live for one batch, so glibc keeps its defaults. Tasks go to the
+    # workers as soon as they are submitted (worker-saturation inf), not one at a time as each
+    # finishes, since the scheduler shares the busy writer's process (the 2-worker fleet nightly:
+    # 227 -> 214 s). The preload lowers the workers' CPU priority below the writer's
+    # (:mod:`pipeline.dask_worker`).
     with dask.config.set({"distributed.worker.multiprocessing-method": method,
                           "distributed.worker.profile.enabled": False,
                           "distributed.admin.system-monitor.interval": "10s",
-                          "distributed.admin.system-monitor.disk": False}):
+                          "distributed.admin.system-monitor.disk": False,
+                          "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+                          "distributed.worker.preload": ["pipeline.dask_worker"],
+                          "distributed.scheduler.worker-saturation": float("inf")}):
         return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                             silence_logs=40)
 
@@ -99,7 +110,7 @@ def client_for(workers: int, scheduler: str | None, fork: bool = False):
 
 
 def map_ordered(client, fn: Callable, items: Iterable, *args, desc: str = "tasks", broadcast: tuple = (),
-                total: int | None = None) -> tuple[list, float]:
+                total: int | None = None, priority: int = 0) -> tuple[list, float]:
     """``[fn(item, *broadcast, *args) for item in items]`` on the cluster, in order.
 
     Parameters
@@ -118,6 +129,9 @@ def map_ordered(client, fn: Callable, items: Iterable, *args, desc: str = "tasks
         Big shared arguments: scattered once to every worker, passed before ``args``.
     total : int, optional
         Number of items (for the progress bar when ``items`` has no length).
+    priority : int
+        Dask priority of the tasks: above 0 they run before tasks queued earlier on the same
+        cluster (the nightly's policy tasks, submitted ahead while the writer plans).
 
     Returns
     -------
@@ -129,7 +143,7 @@ def map_ordered(client, fn: Callable, items: Iterable, *args, desc: str = "tasks
         out = [fn(it, *broadcast, *args) for it in track(items, desc, total=total)]
         return out, time.perf_counter() - t0
     shared = [client.scatter(b, broadcast=True) for b in broadcast]
-    futs = [client.submit(fn, it, *shared, *args, pure=False) for it in items]
+    futs = [client.submit(fn, it, *shared, *args, pure=False, priority=priority) for it in items]
     out = [f.result() for f in track(futs, desc, total=len(futs))]
     return out, time.perf_counter() - t0
 
@@ -172,6 +186,11 @@ class SharedCluster:
         self._cluster = None
         self._client = None
         self._starting = None
+
+    @property
+    def serial(self) -> bool:
+        """True when the batch runs in process (one worker, no scheduler): nothing to submit."""
+        return self.scheduler is None and self.workers <= 1
 
     def start(self) -> None:
         """Start a local cluster now, in the background (its worker processes take seconds to

@@ -1,8 +1,8 @@
 """The nightly's read-ahead (:mod:`pipeline.nightly.cluster_ingest`) on a real local Dask cluster.
 
-GPS files and CAN logs are parsed / decoded on a worker process ahead of the writer, in a
-bounded window, and by the writer itself where it gets to a file first; the batch ingest fed
-with those results writes the same rows as the serial batch path.
+GPS files and CAN logs are parsed / decoded on worker processes ahead of the writer, a few
+files a task, in a bounded window; the batch ingest fed with those results writes the same
+rows as the serial batch path.
 """
 
 from __future__ import annotations
@@ -48,9 +48,9 @@ def _ingest(con, ahead, todo, gps, logs, dbc, smap) -> tuple[dict, dict]:
     return g, c
 
 
-def test_read_ahead_by_workers_and_writer_rows_equal_serial(tmp_path, bus, monkeypatch):  # noqa: F811
-    """Files parsed on the workers only, by the writer only, and shared between them: each
-    file once, and the same rows as the serial batch path."""
+def test_read_ahead_in_chunks_rows_equal_serial(tmp_path, bus, monkeypatch):  # noqa: F811
+    """Files parsed on the workers a chunk at a time, inside a bounded window: each file once,
+    and the same rows as the serial batch path."""
     from pipeline.nightly import cluster_ingest
 
     dbc, smap, db = bus
@@ -58,30 +58,56 @@ def test_read_ahead_by_workers_and_writer_rows_equal_serial(tmp_path, bus, monke
     v = SimpleNamespace(vehicle_id="car", dbc=dbc, signals=smap)
     todo = [(v, "gps", [(p, file_sha256(p)) for p in gps]), (v, "can", [(p, file_sha256(p)) for p in logs])]
     monkeypatch.setattr(cluster_ingest, "PARSE_AHEAD_FILES", 4)
+    monkeypatch.setattr(cluster_ingest, "CHUNK_FILES", 2)
     cluster = SharedCluster(2, None)
     cluster.start()
-    got = {}
     try:
-        for name, kw in (("workers", {"writer_helps": False}), ("writer", {"writer_helps": True, "per_worker": 0}),
-                         ("shared", {"writer_helps": True})):
-            ahead = cluster_ingest.Ahead(cluster, todo, **kw)
-            if name == "workers":  # the memory window: 3 GPS files and the first CAN log wait for the writer
-                assert len(ahead.futures) == 4
-            con = connect(tmp_path / f"{name}.duckdb")
-            g, c = _ingest(con, ahead, todo, gps, logs, dbc, smap)
-            assert g["files_ingested"] == 3 and c["files_ingested"] == 3 and not c["errors"] and not g["errors"]
-            assert not ahead.futures and ahead.parsed_here + ahead.parsed_on_cluster == 6
-            got[name] = (_rows(con), ahead.parsed_here)
-            con.close()
+        ahead = cluster_ingest.Ahead(cluster, todo)
+        # chunks gps[0:2], gps[2:3], can[0:2], can[2:3]; the window (4 files) holds the first three
+        assert [len(shas) for _, shas, _ in ahead.chunks] == [2, 1, 2, 1] and ahead.tasks == 3
+        con = connect(tmp_path / "cluster.duckdb")
+        g, c = _ingest(con, ahead, todo, gps, logs, dbc, smap)
+        assert g["files_ingested"] == 3 and c["files_ingested"] == 3 and not c["errors"] and not g["errors"]
+        assert not ahead.futures and ahead.files_on_cluster == 6 and ahead.tasks == 4
+        rows = _rows(con)
+        con.close()
+        # A delivery larger than the window: taking it submits its remaining chunks at once.
+        monkeypatch.setattr(cluster_ingest, "PARSE_AHEAD_FILES", 1)
+        monkeypatch.setattr(cluster_ingest, "CHUNK_FILES", 1)
+        ahead = cluster_ingest.Ahead(cluster, todo)
+        assert ahead.tasks == 1
+        got = ahead.take("gps", todo[0][2])
+        assert sorted(got) == sorted(sha for _, sha in todo[0][2]) and not any(isinstance(r, str) for r in got.values())
     finally:
         cluster.close()
-    assert got["workers"][1] == 0 and got["writer"][1] == 6  # who parsed, in the two extreme cases
     con = connect(tmp_path / "serial.duckdb")
     _ingest(con, None, todo, gps, logs, dbc, smap)
     serial_rows = _rows(con)
     con.close()
-    assert all(rows == serial_rows for rows, _ in got.values())
+    assert rows == serial_rows
     assert serial_rows["can_signals"] and serial_rows["gps_points"] and len(serial_rows["ingested_files"]) == 6
+
+
+def test_local_workers_yield_to_the_writer_and_keep_glibc_defaults():
+    """A local cluster's workers run below the writer's CPU priority and without Dask's
+    MALLOC_TRIM_THRESHOLD_ (which made CAN decoding ~1.5x slower on a worker)."""
+    import os
+
+    from pipeline.dask_pool import local_cluster
+
+    def probe():
+        import os
+
+        return (os.getpriority(os.PRIO_PROCESS, 0), os.environ.get("MALLOC_TRIM_THRESHOLD_"),
+                {os.getpriority(os.PRIO_PROCESS, int(t)) for t in os.listdir("/proc/self/task")})
+
+    from dask.distributed import Client
+
+    mine = os.getpriority(os.PRIO_PROCESS, 0)
+    with local_cluster(1) as cluster, Client(cluster) as client:
+        ((nice, trim, threads),) = client.run(probe).values()
+    assert nice >= min(19, mine + 10) and threads == {nice} and trim is None
+    assert os.getpriority(os.PRIO_PROCESS, 0) == mine  # the writer itself is untouched
 
 
 def test_no_cluster_submits_nothing():
@@ -89,4 +115,4 @@ def test_no_cluster_submits_nothing():
 
     v = SimpleNamespace(vehicle_id="car", dbc="x.dbc", signals=None)
     ahead = Ahead(SharedCluster(1, None), [(v, "gps", [("a.csv", "0" * 64)])])
-    assert ahead.futures == {} and ahead.take("gps", [("a.csv", "0" * 64)]) == {}
+    assert ahead.futures == {} and ahead.tasks == 0 and ahead.take("gps", [("a.csv", "0" * 64)]) == {}

@@ -2,18 +2,17 @@
 
 Order: network (only when the OSM file or its options changed) -> ingest new inbox files ->
 match unmatched trips -> re-mine vehicles whose trips changed -> re-plan vehicles whose mined
-model or the pedestrian density changed -> validate a sample (when the validate stage exists)
--> export schedules that changed. Every step compares the fingerprint of its inputs with the
+model or the pedestrian density changed (with a cluster, the changed policies are submitted
+first) -> validate a sample (when the validate stage exists) -> export schedules that changed. Every step compares the fingerprint of its inputs with the
 one recorded in ``nightly_state`` and is skipped when they are equal, so a batch with no new
 files only hashes what changed on disk and finishes in seconds.
 
 Scale-out: with ``--workers N`` (or ``--scheduler ADDR``) one Dask cluster is started in the
 background as soon as the inbox has a new file (while it is hashed, one thread per worker),
 or on first use, and shared by every distributing step (:class:`pipeline.dask_pool.SharedCluster`):
-GPS parsing and CAN decoding (:mod:`pipeline.nightly.cluster_ingest`: N-1 local workers take
-the files in writer order and the writer itself parses those it reaches first, so N, not N+1,
-CPU-bound processes share the machine while the inbox is parsed; each vehicle then one
-:func:`pipeline.ingest.gps.batch.ingest_gps_batch` and one
+GPS parsing and CAN decoding (:mod:`pipeline.nightly.cluster_ingest`: the workers parse
+the files in writer order, a few files a task, while the writer writes the vehicles before;
+each vehicle then one :func:`pipeline.ingest.gps.batch.ingest_gps_batch` and one
 :func:`pipeline.ingest.can.batch.ingest_can_batch` call), matching, mining and planning (all
 changed vehicles in one stage run each) and the policy (knowledge, plan, payload) of each export
 (:mod:`pipeline.nightly.cluster_export`). This process is the single DuckDB writer. Results do
@@ -41,7 +40,7 @@ from pipeline.db import connect, snapshot_path, stage_run
 from pipeline.errors import KerbError
 from pipeline.export.stage import POLICY
 from pipeline.nightly import stages
-from pipeline.nightly.cluster_export import submit_knowledge
+from pipeline.nightly.cluster_export import PolicyAhead
 from pipeline.nightly.cluster_ingest import Ahead
 from pipeline.nightly.config import NightlyConfig, load_config
 from pipeline.nightly.lineage import record_plan_lineage
@@ -76,6 +75,7 @@ class _Batch:
         self.summary: dict = {"config": str(cfg.path), "db": str(db_path), "steps": {}}
         self.hashes = FileHashes(self.con)
         self.osm_sha = None
+        self.policies = PolicyAhead()
         self.cluster = SharedCluster(workers, scheduler)
         self._published: float | None = None
 
@@ -85,12 +85,8 @@ class _Batch:
             return self.cluster.address()
 
     def committed(self) -> None:
-        """After a stage commit: publish a snapshot for readers when that is cheap.
-
-        At most every :data:`SNAPSHOT_EVERY_S` seconds: a copy after each vehicle's commit made
-        the single writer copy the growing file (CHECKPOINT, cp, fsync) 40 times for 20 vehicles;
-        the batch's end always publishes one.
-        """
+        """After a stage commit: publish a snapshot for readers, at most every :data:`SNAPSHOT_EVERY_S`
+        seconds (one per vehicle's commit copied the growing file 40 times for 20 vehicles)."""
         now = time.monotonic()
         if self._published is None or now - self._published >= SNAPSHOT_EVERY_S:
             with self.phases("snapshot"):
@@ -158,11 +154,11 @@ class _Batch:
             any_new = True
             progress.step(f"nightly: ingest {kind} {v.vehicle_id}: {len(new)} new file(s)")
             agg: dict = {}
-            with self.phases("ingest.wait"):  # the workers' parsed files of this vehicle (and the writer's)
-                before = ahead.seconds_here
+            with self.phases("ingest.wait"):  # the workers' parsed files of this vehicle
                 ready = ahead.take(kind, new)
-                self.phases.add("ingest.parse", ahead.seconds_here - before)
-            for r in self._ingest_kind(v, kind, new, ready, shas):
+            with self.phases("ingest.write"):
+                results = self._ingest_files(v, kind, new, ready, shas)
+            for r in results:
                 for k, val in (r or {}).items():
                     if isinstance(val, (int, float)) and not isinstance(val, bool):
                         agg[k] = agg.get(k, 0) + val
@@ -184,17 +180,13 @@ class _Batch:
                 self.committed()
             else:  # layouts keyed on more than the file (footfall + locations) were already in
                 any_new = bool(done)
-        if ahead.queue:
-            self.summary["ingest_parsed_by"] = {"writer": ahead.parsed_here, "workers": ahead.parsed_on_cluster}
+        if ahead.tasks:
+            self.summary["ingest_on_cluster"] = {"files": ahead.files_on_cluster, "tasks": ahead.tasks}
         self.note("ingest", done or "no new files")
         return any_new
 
-    def _ingest_kind(self, v, kind: str, new: list, ahead: dict, shas: dict) -> list:
-        """Ingest one vehicle's new files of one kind; a broken file is reported, the others go on."""
-        with self.phases("ingest.write"):
-            return self._ingest_files(v, kind, new, ahead, shas)
-
     def _ingest_files(self, v, kind: str, new: list, ahead: dict, shas: dict) -> list:
+        """Ingest one vehicle's new files of one kind; a broken file is reported, the others go on."""
         con, files = self.con, [f for f, _ in new]
         if kind == "gps":  # all files at once (parsed ahead on the cluster), one transaction
             out = self.guard("ingest", f"{v.vehicle_id}/gps", stages.ingest_gps_batch, con, files, v,
@@ -317,17 +309,25 @@ class _Batch:
             self.committed()
         self.note("validate", out or "unchanged")
 
+    def policy_ahead(self) -> None:
+        """The changed policies go to the cluster before the plan step: they read only mined
+        tables (plan and validate write none), so workers plan them while this process plans."""
+        if not self.cluster.serial:
+            with self.phases("export.submit"):
+                jobs = export_jobs(self.con, self.cfg, self._density_fp(), problems=(POLICY,))
+                self.policies.submit(self.cluster, self.con, jobs)
+
     def export(self) -> None:
         cfg, con = self.cfg, self.con
         out = {}
         cfg.export_dir.mkdir(parents=True, exist_ok=True)
         with self.phases("export.check"):
             jobs = export_jobs(con, cfg, self._density_fp())
-        # The policies are planned and packed on the workers (one vehicle a task) while this
-        # process signs and writes the files in order; serially it is built inside the export.
-        policy = [vid for vid, problem, *_ in jobs if problem == POLICY]
+        # The policies are planned and packed on the workers (one vehicle a task, most of them
+        # submitted by policy_ahead) while this process signs and writes the files in order;
+        # serially each is built inside its export.
         with self.phases("export.submit"):  # reading and shipping each vehicle's rows to the workers
-            knowledge = submit_knowledge(self.cluster.client() if len(policy) > 1 else None, con, policy)
+            knowledge = self.policies.knowledge(self.cluster, con, jobs)
         for vid, problem, scope, fp, path in jobs:
             kn = knowledge.pop(vid, None) if problem == POLICY else None
             if kn is not None and hasattr(kn, "result"):
@@ -374,7 +374,7 @@ def run_nightly(config_path: str | os.PathLike, db_path: str | os.PathLike, work
             b.network()
         with limits(max_decompressed_bytes=cfg.max_decompressed_bytes), ph("ingest"):  # [ingest] of kerb.toml
             b.ingest()
-        for step in (b.match, b.mine, b.plan, b.validate, b.export):
+        for step in (b.match, b.mine, b.policy_ahead, b.plan, b.validate, b.export):
             with ph(step.__name__):
                 step()
         with ph("finish"):

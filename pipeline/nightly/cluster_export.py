@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from pipeline.dask_pool import private_db, to_wire
 from pipeline.errors import KerbError
+from pipeline.export.stage import POLICY
 from pipeline.mine.stage import vehicle_table
 from pipeline.plan.knowledge import from_tables
 from pipeline.plan.vehicle_file import prepare_policy
@@ -64,3 +65,31 @@ def submit_knowledge(client, con, vehicles: list[str]) -> dict:
         return {}
     fleet = client.scatter(fleet_rows(con), broadcast=True)
     return {v: client.submit(knowledge_task, vehicle_rows(con, v), fleet, pure=False) for v in vehicles}
+
+
+class PolicyAhead:
+    """The policies of a batch's export step, submitted to the cluster as early as their inputs exist.
+
+    :meth:`submit` right after the mine step (the nightly's ``policy_ahead``), :meth:`knowledge`
+    at the export step: a policy submitted ahead is used when its export fingerprint is still
+    the same (plan and validate do not write what a policy reads); any other is submitted then.
+    """
+
+    def __init__(self):
+        self._ahead: dict = {}  # vehicle -> (export fingerprint, future)
+
+    def submit(self, cluster, con, jobs: list[tuple]) -> None:
+        """Submit the policy exports among ``jobs`` (:func:`pipeline.nightly.exporting.export_jobs` rows)."""
+        vids = [vid for vid, problem, *_ in jobs if problem == POLICY]
+        futs = submit_knowledge(cluster.client() if len(vids) > 1 else None, con, vids)
+        self._ahead.update({vid: (fp, futs[vid]) for vid, problem, _, fp, _ in jobs if vid in futs})
+
+    def knowledge(self, cluster, con, jobs: list[tuple]) -> dict:
+        """vehicle -> future of the prepared policy of each policy export in ``jobs`` (none: serial)."""
+        out = {}
+        for vid, problem, _, fp, _ in jobs:
+            pre = self._ahead.pop(vid, None) if problem == POLICY else None
+            if pre is not None and pre[0] == fp:
+                out[vid] = pre[1]
+        rest = [vid for vid, problem, *_ in jobs if problem == POLICY and vid not in out]
+        return out | submit_knowledge(cluster.client() if len(rest) > 1 else None, con, rest)

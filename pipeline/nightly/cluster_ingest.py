@@ -2,29 +2,22 @@
 
 The single DuckDB writer ingests vehicle after vehicle (one transaction per vehicle and kind,
 :mod:`pipeline.ingest.gps.batch`, :mod:`pipeline.ingest.can.batch`). Parsing and decoding are
-pure per-file work, done by two kinds of hands:
+pure per-file work, done on the cluster's workers in the order the writer will consume the
+files, up to :data:`PARSE_AHEAD_FILES` files ahead of it (each file the writer takes lets
+the next ones in), so while the writer writes vehicle k the workers parse vehicle k+1 and
+beyond. The writer only writes: each file is parsed exactly once, by the same function
+wherever it runs, and written in the same order, so the tables do not depend on who parsed what.
 
-- the cluster's workers take files in the order the writer will consume them, a few at a time
-  (each finished file lets the next one in), so while the writer writes vehicle k they already
-  parse vehicle k+1 and beyond;
-- the writer itself, when it needs a vehicle whose files are not all done, parses the ones no
-  worker has taken yet, from the last one backwards, until it meets the workers; then it waits
-  only for the few files they hold.
-
-So with a local cluster of N processes, the writer is one of the N: the read-ahead uses N-1 of
-the workers (the writer is the N-th), and N CPU-bound processes, not N+1, share the machine
-while the inbox is parsed. With an existing scheduler (``--scheduler``) every one of its
-workers takes files, and the writer helps as well. The writer's help is off by default
-(:data:`WRITER_HELPS`, measured): then all N workers take files, up to
-:data:`PARSE_AHEAD_FILES` ahead, and the writer only writes. Each file is parsed exactly once, by the
-same function wherever it runs, and written in the same order, so the tables do not depend
-on who parsed what.
+A task parses :data:`CHUNK_FILES` consecutive files of one vehicle's delivery, not one file:
+a file takes 25-70 ms to parse, and every task costs the process that holds the scheduler
+and the client (the writer, for a local cluster) a few milliseconds of its own CPU. Measured
+with two workers on 2 cores: 3,000 one-file tasks of 30 ms took the client's process 24.4 CPU
+seconds and 61 s of wall time; the same work in 375 tasks of 8 files, 5.7 s and 49 s.
 """
 
 from __future__ import annotations
 
 import threading
-import time
 
 from pipeline.ingest.can.batch import decode_task
 from pipeline.ingest.gps.batch import parse_gps_task
@@ -32,28 +25,24 @@ from pipeline.ingest.gps.fixes import MAX_SPEED_MPS
 
 #: Files parsed / decoded ahead of the writer (their frames wait in worker memory until written).
 PARSE_AHEAD_FILES = 400
-#: Files a worker holds at a time when the writer helps (one running, the next one queued behind
-#: it); the writer takes everything else that it reaches first.
-PER_WORKER = 2
-#: Whether the nightly's writer parses files itself (see the module docstring). Off: measured on
-#: the 20-vehicle x 90-day fleet with 2 workers on a loaded 2-core machine (load 12-16), the
-#: writer parsed most files itself and the nightly took 1906 s against 1077 s serially. Its
-#: pure-Python parsing holds the GIL that its own Dask client thread needs to hand the worker
-#: its next file, so the worker starved. With it off, every local worker takes files, up to
-#: :data:`PARSE_AHEAD_FILES` ahead, and the writer only writes.
-WRITER_HELPS = False
+#: Files of one vehicle's delivery parsed by one task (see the module docstring).
+CHUNK_FILES = 8
 
 
-def _task(item: tuple):
-    """The parse of one queued file: ``(function, *args)`` (the same on a worker or in the writer)."""
-    kind, v, f, sha = item
+def _call(kind: str, v, f, sha: str) -> tuple:
+    """The parse of one queued file: ``(function, *args)`` (plain values: it is shipped to a worker)."""
     if kind == "gps":
         return parse_gps_task, (str(f), sha), v.vehicle_id, None, None, None, MAX_SPEED_MPS
     return decode_task, str(f), str(v.dbc), str(v.signals) if v.signals else None
 
 
+def parse_files(calls: list[tuple]) -> list:
+    """Run several :func:`_call` parses in one task (on a worker): their results, in order."""
+    return [fn(*args) for fn, *args in calls]
+
+
 class Ahead:
-    """Every vehicle's new GPS files and CAN logs, parsed by the cluster and by the writer.
+    """Every vehicle's new GPS files and CAN logs, parsed on the cluster ahead of the writer.
 
     Parameters
     ----------
@@ -61,98 +50,55 @@ class Ahead:
         Serial (no cluster): nothing is submitted and the stages parse in process.
     todo : list of (vehicle, kind, [(path, sha256), ...])
         In the order the writer ingests them.
-    writer_helps : bool, optional
-        The writer parses the files of the vehicle it needs that no worker took yet (default
-        :data:`WRITER_HELPS`).
-    per_worker : int, optional
-        Files a worker holds at a time (default :data:`PER_WORKER`; 0: the cluster takes none).
 
     Attributes
     ----------
-    parsed_here, parsed_on_cluster : int
-        How many files the writer and the workers parsed (reported in the nightly's summary).
-    seconds_here : float
-        The writer's seconds spent parsing (the rest of :meth:`take` is waiting for workers).
+    files_on_cluster, tasks : int
+        How many files were parsed on the cluster, in how many tasks (the nightly's summary).
     """
 
-    def __init__(self, cluster, todo: list, writer_helps: bool | None = None, per_worker: int | None = None):
-        writer_helps = WRITER_HELPS if writer_helps is None else writer_helps
-        self.queue = []
-        if cluster.scheduler is not None or cluster.workers > 1:
-            self.queue = [(kind, v, f, sha) for v, kind, new in todo if kind == "gps" or (kind == "can" and v.dbc)
-                          for f, sha in new]
-        self.index = {(kind, sha): i for i, (kind, _, _, sha) in enumerate(self.queue)}
-        self.claimed = [False] * len(self.queue)
-        self.cluster, self.writer_helps, self.futures = cluster, writer_helps, {}
-        self.pos, self.running = 0, 0
-        self.parsed_here = self.parsed_on_cluster = 0
-        self.seconds_here = 0.0
+    def __init__(self, cluster, todo: list):
+        self.chunks: list[tuple[str, list[str], list[tuple]]] = []  # (kind, shas, calls)
+        if not cluster.serial:
+            for v, kind, new in todo:
+                if kind == "gps" or (kind == "can" and v.dbc):
+                    for i in range(0, len(new), CHUNK_FILES):
+                        part = new[i:i + CHUNK_FILES]
+                        self.chunks.append((kind, [sha for _, sha in part],
+                                            [_call(kind, v, f, sha) for f, sha in part]))
+        self.where = {(kind, sha): k for k, (kind, shas, _) in enumerate(self.chunks) for sha in shas}
+        self.futures: dict = {}  # chunk index -> future, submitted and not yet taken
+        self.pos = 0  # the next chunk to submit
+        self.files_on_cluster = self.tasks = 0
         self._lock = threading.RLock()
-        self._client, self._where, self._limit = None, None, 0
-        if self.queue:
-            self._client = cluster.client()
-            workers = sorted(self._client.scheduler_info()["workers"])
-            if cluster.scheduler is None and writer_helps:
-                workers = workers[:max(1, cluster.workers - 1)]  # the writer is the N-th process
-                self._where = workers
-            self._limit = (len(workers) * (PER_WORKER if per_worker is None else per_worker) if writer_helps
-                           else PARSE_AHEAD_FILES)
+        self._client = cluster.client() if self.chunks else None
         self._fill()
 
-    def _fill(self) -> None:
-        """Let the workers take the next unclaimed files, up to their share and the memory window."""
+    def _in_flight(self) -> int:
+        return sum(len(self.chunks[k][1]) for k in self.futures)
+
+    def _fill(self, upto: int = -1) -> None:
+        """Submit the next chunks while the window has room, and at least those up to ``upto``."""
         with self._lock:
-            while (self.pos < len(self.queue) and self.running < self._limit
-                   and len(self.futures) < PARSE_AHEAD_FILES):
-                i = self.pos
+            while self.pos < len(self.chunks) and (self.pos <= upto or self._in_flight() < PARSE_AHEAD_FILES):
+                k = self.pos
                 self.pos += 1
-                if self.claimed[i]:
-                    continue  # the writer parsed it
-                self.claimed[i] = True
-                fn, *args = _task(self.queue[i])
-                fut = self._client.submit(fn, *args, pure=False, workers=self._where)
-                kind, _, _, sha = self.queue[i]
-                self.futures[(kind, sha)] = fut
-                self.running += 1
-                self.parsed_on_cluster += 1
-                fut.add_done_callback(self._done)  # runs in the client's callback thread
-
-    def _done(self, _fut) -> None:
-        with self._lock:
-            self.running -= 1
-        self._fill()
-
-    def _claim(self, key) -> bool:
-        """Claim one queued file for the writer (False: a worker has it already)."""
-        with self._lock:
-            i = self.index.get(key)
-            if i is None or self.claimed[i]:
-                return False
-            self.claimed[i] = True
-            return True
+                self.futures[k] = self._client.submit(parse_files, self.chunks[k][2], pure=False)
+                self.files_on_cluster += len(self.chunks[k][1])
+                self.tasks += 1
 
     def take(self, kind: str, new: list) -> dict:
-        """sha256 -> parse result of one vehicle's new files of ``kind`` (every one of them).
-
-        The writer first parses, from the last file backwards, those no worker has taken, then
-        waits for the workers' ones; the workers meanwhile go on with the next vehicles.
-        """
-        out: dict = {}
-        if not self.queue:
-            return out
-        if self.writer_helps:
-            t0 = time.perf_counter()
-            for _, sha in reversed(new):
-                if not self._claim((kind, sha)):
-                    break  # the workers took every file before this one
-                fn, *args = _task(self.queue[self.index[(kind, sha)]])
-                out[sha] = fn(*args)
-                with self._lock:
-                    self.parsed_here += 1
-            self.seconds_here += time.perf_counter() - t0
+        """sha256 -> parse result of one vehicle's new files of ``kind`` (every one of them)."""
+        if not self.chunks:
+            return {}
+        ks = sorted({self.where[(kind, sha)] for _, sha in new if (kind, sha) in self.where})
+        if not ks:
+            return {}
+        self._fill(upto=ks[-1])  # a delivery larger than the window: its last chunks now
         with self._lock:
-            futs = {sha: self.futures.pop((kind, sha)) for _, sha in new if (kind, sha) in self.futures}
-        self._fill()
-        if futs:
-            out.update(zip(futs, self._client.gather(list(futs.values()))))
+            futs = [self.futures.pop(k) for k in ks]
+        self._fill()  # the files taken free the window for the next vehicles
+        out: dict = {}
+        for k, res in zip(ks, self._client.gather(futs)):
+            out.update(zip(self.chunks[k][1], res))
         return out

@@ -18,10 +18,11 @@ from pipeline.nightly.lineage import input_files, schedule_runs, write_sidecar
 from pipeline.nightly.state import POLICY_INPUTS, combine, get_state, rows_fingerprint, set_state, vehicle_fingerprint
 
 
-def export_jobs(con, cfg, density_fp: str) -> list[tuple]:
+def export_jobs(con, cfg, density_fp: str, problems: tuple | None = None) -> list[tuple]:
     """``(vehicle, problem, scope, fingerprint, path)`` of every export whose inputs changed.
 
     ``density_fp`` is the pedestrian density's fingerprint (the policy's weights read it).
+    ``problems``: only these exports (default: the policy and every ``[plan] problems`` table).
     """
     net = rows_fingerprint(con, "segments")
     jobs = []
@@ -29,7 +30,7 @@ def export_jobs(con, cfg, density_fp: str) -> list[tuple]:
         vid = v.vehicle_id
         # The adaptive policy (what the car runs by default) is planned from the mined tables at
         # export time; the per-problem schedule tables of `kerb plan` are exported beside it.
-        for problem in (POLICY, *cfg.problems):
+        for problem in problems or (POLICY, *cfg.problems):
             scope = f"{vid}/{problem}"
             if problem == POLICY:
                 fp = combine(net, vehicle_fingerprint(con, POLICY_INPUTS, vid), density_fp)

@@ -93,7 +93,9 @@ def _tables(con, vehicles: list[str], problem: str, energy: str, client):
         return
     inputs = {v: load_inputs(con, v, energy) for v in vehicles}
     tasks = [(v, part) for v in vehicles for part in origin_batches(inputs[v])]
-    res, secs = map_ordered(client, plan_on_worker, [p for _, p in tasks], problem, desc=f"plan ({problem})")
+    # Ahead of queued tasks: the nightly's policy tasks are on the cluster while it plans.
+    res, secs = map_ordered(client, plan_on_worker, [p for _, p in tasks], problem, desc=f"plan ({problem})",
+                            priority=1)
     for v in vehicles:
         parts = [t for (tv, _), t in zip(tasks, res) if tv == v]
         yield v, inputs[v], join_tables(parts), secs / max(len(vehicles), 1)
