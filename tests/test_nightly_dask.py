@@ -170,7 +170,7 @@ def test_nightly_cli_on_an_external_cluster_equals_serial(fleet, external_cluste
 
     with Client(external_cluster["address"], timeout=30) as c:  # the cluster ran the parsing and matching
         prefixes = c.run_on_scheduler(lambda dask_scheduler: sorted(dask_scheduler.task_prefixes))
-    assert "parse_gps_task" in prefixes and len(prefixes) >= 3, prefixes
+    assert "parse_files" in prefixes and len(prefixes) >= 3, prefixes
     s1, s2 = db_checksums(db1), db_checksums(db)
     assert not s1["gps_points"].startswith("0:") and not s1["schedules"].startswith("0:")
     assert s1 == s2, [t for t in s1 if s1[t] != s2.get(t)]
