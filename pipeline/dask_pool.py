@@ -15,6 +15,7 @@ address to every stage as ``scheduler``, instead of each stage starting its own.
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -52,6 +53,12 @@ def local_cluster(workers: int, fork: bool = False):
     from dask.distributed import LocalCluster
 
     method = "fork" if fork and sys.platform == "linux" else "spawn"
+    # A Nanny writes its pre-spawn environment into its own process's os.environ, so a plain
+    # LocalCluster started earlier in this process left Dask's value there for every later
+    # child to inherit; the parent's malloc read its settings at start and is not affected.
+    if os.environ.get("MALLOC_TRIM_THRESHOLD_") == str(dask.config.get(
+            "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_", None)):
+        del os.environ["MALLOC_TRIM_THRESHOLD_"]
     # No statistical profiler in the workers: it samples every thread every 10 ms. The system
     # monitor (psutil every 500 ms, host-wide disk counters) runs in the scheduler, i.e. in the
     # writer's process: it cost the single writer ~2 % of a fleet nightly, for a dashboard we do not open.

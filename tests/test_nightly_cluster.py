@@ -116,3 +116,27 @@ def test_no_cluster_submits_nothing():
     v = SimpleNamespace(vehicle_id="car", dbc="x.dbc", signals=None)
     ahead = Ahead(SharedCluster(1, None), [(v, "gps", [("a.csv", "0" * 64)])])
     assert ahead.futures == {} and ahead.tasks == 0 and ahead.take("gps", [("a.csv", "0" * 64)]) == {}
+
+
+def test_policies_submitted_ahead_are_used_unless_their_inputs_changed(monkeypatch):
+    """The export uses a policy submitted before the plan step when its fingerprint is unchanged,
+    and submits again the one whose inputs changed since (and nothing for non-policy exports)."""
+    from pipeline.export.stage import POLICY
+    from pipeline.nightly import cluster_export
+
+    submitted: list[list[str]] = []
+
+    def fake_submit(client, con, vehicles):
+        submitted.append(list(vehicles))
+        return {v: (v, len(submitted)) for v in vehicles}  # stands for a future
+
+    monkeypatch.setattr(cluster_export, "submit_knowledge", fake_submit)
+    cluster = SimpleNamespace(client=lambda: "client")
+    ahead = cluster_export.PolicyAhead()
+    ahead.submit(cluster, None, [("a", POLICY, "a/p", "fa", None), ("b", POLICY, "b/p", "fb", None)])
+    assert submitted == [["a", "b"]]
+    jobs = [("a", POLICY, "a/p", "fa", None), ("a", "expected", "a/e", "x", None),
+            ("b", POLICY, "b/p", "fb-changed", None), ("c", POLICY, "c/p", "fc", None)]
+    got = ahead.knowledge(cluster, None, jobs)
+    assert submitted[1] == ["b", "c"]  # b's inputs changed, c was not submitted ahead
+    assert got == {"a": ("a", 1), "b": ("b", 2), "c": ("c", 2)}

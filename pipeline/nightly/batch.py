@@ -328,7 +328,8 @@ class _Batch:
         # serially each is built inside its export.
         with self.phases("export.submit"):  # reading and shipping each vehicle's rows to the workers
             knowledge = self.policies.knowledge(self.cluster, con, jobs)
-        for vid, problem, scope, fp, path in jobs:
+        # The schedule tables first (no worker needed): the policies have that long to finish.
+        for vid, problem, scope, fp, path in sorted(jobs, key=lambda job: job[1] == POLICY):
             kn = knowledge.pop(vid, None) if problem == POLICY else None
             if kn is not None and hasattr(kn, "result"):
                 with self.phases("export.wait"):  # the worker's knowledge of this vehicle
