@@ -69,14 +69,20 @@ def local_cluster(workers: int, fork: bool = False):
     # workers as soon as they are submitted (worker-saturation inf), not one at a time as each
     # finishes, since the scheduler shares the busy writer's process (the 2-worker fleet nightly:
     # 227 -> 214 s). The preload lowers the workers' CPU priority below the writer's
-    # (:mod:`pipeline.dask_worker`).
+    # (:mod:`pipeline.dask_worker`). The event-loop tick (every 20 ms in every process, to log
+    # a blocked loop), work stealing and the memory monitors (100 ms) run once a second: an
+    # idle 2-worker cluster cost the writer's process 0.89 and each worker 0.37 CPU seconds in
+    # 20 s; 0.18 and 0.07 with these.
     with dask.config.set({"distributed.worker.multiprocessing-method": method,
                           "distributed.worker.profile.enabled": False,
                           "distributed.admin.system-monitor.interval": "10s",
                           "distributed.admin.system-monitor.disk": False,
                           "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
                           "distributed.worker.preload": ["pipeline.dask_worker"],
-                          "distributed.scheduler.worker-saturation": float("inf")}):
+                          "distributed.scheduler.worker-saturation": float("inf"),
+                          "distributed.admin.tick.interval": "1s",
+                          "distributed.scheduler.work-stealing-interval": "1s",
+                          "distributed.worker.memory.monitor-interval": "1s"}):
         return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                             silence_logs=40)
 
