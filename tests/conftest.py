@@ -31,6 +31,29 @@ pytest_plugins = ["tests.ingest_fixtures", "tests.plan_fixtures"]
 RUN_SLOW = os.environ.get("KERB_SLOW") == "1"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _dask_scratch_under_basetemp(tmp_path_factory):
+    """Dask's scratch space (worker directories, lock files) under pytest's temporary folder.
+
+    A local cluster's workers otherwise create ``dask-scratch-space`` in the system temporary
+    folder. The variable reaches the CLI runs of ``run_kerb`` too; the config covers clusters
+    started in this process.
+    """
+    import dask
+
+    scratch = tmp_path_factory.mktemp("dask")
+    saved = os.environ.get("DASK_TEMPORARY_DIRECTORY")
+    os.environ["DASK_TEMPORARY_DIRECTORY"] = str(scratch)
+    try:
+        with dask.config.set({"temporary-directory": str(scratch)}):
+            yield scratch
+    finally:
+        if saved is None:
+            os.environ.pop("DASK_TEMPORARY_DIRECTORY", None)
+        else:
+            os.environ["DASK_TEMPORARY_DIRECTORY"] = saved
+
+
 def pytest_collection_modifyitems(config, items):
     """Skip the ``slow`` tests unless ``KERB_SLOW=1``, with the way to run them as the reason."""
     if RUN_SLOW:
