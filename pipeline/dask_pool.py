@@ -19,7 +19,7 @@ import os
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 
 import duckdb
@@ -152,13 +152,24 @@ def map_ordered(client, fn: Callable, items: Iterable, *args, desc: str = "tasks
         The results in item order, and the seconds spent computing them.
     """
     t0 = time.perf_counter()
+    out = list(iter_ordered(client, fn, items, *args, desc=desc, broadcast=broadcast, total=total,
+                            priority=priority))
+    return out, time.perf_counter() - t0
+
+
+def iter_ordered(client, fn: Callable, items: Iterable, *args, desc: str = "tasks", broadcast: tuple = (),
+                 total: int | None = None, priority: int = 0) -> Iterator:
+    """:func:`map_ordered`'s results one by one, in item order, each as soon as it is done.
+
+    All tasks are submitted first, so the caller can store a result while the workers compute
+    the next ones (serially, each item is computed when the caller asks for it).
+    """
     if client is None:
-        out = [fn(it, *broadcast, *args) for it in track(items, desc, total=total)]
-        return out, time.perf_counter() - t0
+        yield from (fn(it, *broadcast, *args) for it in track(items, desc, total=total))
+        return
     shared = [client.scatter(b, broadcast=True) for b in broadcast]
     futs = [client.submit(fn, it, *shared, *args, pure=False, priority=priority) for it in items]
-    out = [f.result() for f in track(futs, desc, total=len(futs))]
-    return out, time.perf_counter() - t0
+    yield from (f.result() for f in track(futs, desc, total=len(futs)))
 
 
 def results_with_ahead(todo: list[tuple], ahead: dict | None, fn: Callable, *args, workers: int = 1,

@@ -125,18 +125,32 @@ def test_policies_submitted_ahead_are_used_unless_their_inputs_changed(monkeypat
     from pipeline.nightly import cluster_export
 
     submitted: list[list[str]] = []
+    events: list[tuple[str, str]] = []
 
     def fake_submit(client, con, vehicles):
-        submitted.append(list(vehicles))
-        return {v: (v, len(submitted)) for v in vehicles}  # stands for a future
+        submitted.append([])
+        for v in vehicles:
+            submitted[-1].append(v)
+            events.append(("submit", v))
+        return {v: (v, len(submitted)) for v in submitted[-1]}  # stands for a future
+
+    def jobs(rows):
+        for row in rows:
+            events.append(("job", row[0]))
+            yield row
 
     monkeypatch.setattr(cluster_export, "submit_knowledge", fake_submit)
     cluster = SimpleNamespace(client=lambda: "client")
     ahead = cluster_export.PolicyAhead()
-    ahead.submit(cluster, None, [("a", POLICY, "a/p", "fa", None), ("b", POLICY, "b/p", "fb", None)])
-    assert submitted == [["a", "b"]]
+    ahead.submit(cluster, None, jobs([("a", POLICY, "a/p", "fa", None)]))
+    assert submitted == []  # one policy: left to the export step, in process
+    ahead.submit(cluster, None, jobs([("a", POLICY, "a/p", "fa", None), ("b", POLICY, "b/p", "fb", None),
+                                      ("x", "expected", "x/e", "fx", None), ("c", POLICY, "c/p", "fc0", None)]))
+    assert submitted == [["a", "b", "c"]]
+    # streamed: a and b went to the workers before the later jobs were even fingerprinted
+    assert events.index(("submit", "b")) < events.index(("job", "x")) < events.index(("submit", "c"))
     jobs = [("a", POLICY, "a/p", "fa", None), ("a", "expected", "a/e", "x", None),
             ("b", POLICY, "b/p", "fb-changed", None), ("c", POLICY, "c/p", "fc", None)]
     got = ahead.knowledge(cluster, None, jobs)
-    assert submitted[1] == ["b", "c"]  # b's inputs changed, c was not submitted ahead
+    assert submitted[1] == ["b", "c"]  # b's and c's inputs changed since
     assert got == {"a": ("a", 1), "b": ("b", 2), "c": ("c", 2)}

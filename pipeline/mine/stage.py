@@ -12,7 +12,8 @@ Parallelism (Dask, see :mod:`pipeline.dask_pool`): vehicles are independent. Wit
 decoded signals (Arrow tables) and ships them with the network's segments to a worker;
 the worker loads them into a private in-memory DuckDB with the same schema and runs the
 very same per-vehicle code (:func:`mine_vehicle`), then returns that vehicle's ``routes``,
-``transitions`` and ``segment_energy`` rows, which this process writes in vehicle order.
+``transitions`` and ``segment_energy`` rows, which this process writes as they arrive (the
+largest vehicles are submitted first).
 The tables are the same as mining serially (tested: checksums of 1 vs 2 workers and of
 serial vs Dask).
 """
@@ -23,7 +24,7 @@ import time
 
 import duckdb
 
-from pipeline.dask_pool import check_workers, client_for, from_wire, map_ordered, private_db, to_wire
+from pipeline.dask_pool import check_workers, client_for, from_wire, iter_ordered, private_db, to_wire
 from pipeline.db import insert_frame, stage_run
 from pipeline.errors import KerbError
 from pipeline.mine import energy, exhaust, flow, markov, routes
@@ -157,14 +158,20 @@ def mine(con: duckdb.DuckDBPyConnection, vehicle: str | None = None, capacity: i
             results = [(v, mine_vehicle(con, v, capacity, order, min_fraction)) for v in track(todo, "mining vehicles")]
             out["mine_s"] = round(time.perf_counter() - t0, 3)
         else:
+            t0 = time.perf_counter()
             segs = to_wire(con.execute("SELECT * FROM segments").to_arrow_table())
-            res, secs = map_ordered(client, mine_on_worker, (_vehicle_inputs(con, v) for v in todo), capacity, order,
-                                    min_fraction, desc="mining vehicles", broadcast=(segs,), total=len(todo))
-            results = []
-            for v, (facts, rows) in zip(todo, res):
+            # Largest first, so that no long vehicle starts last; each result is stored while
+            # the workers mine the next ones.
+            size = dict(con.execute("SELECT vehicle_id, count(*) FROM matched_segments GROUP BY ALL").fetchall())
+            big_first = sorted(todo, key=lambda v: -size.get(v, 0))
+            res = iter_ordered(client, mine_on_worker, (_vehicle_inputs(con, v) for v in big_first), capacity, order,
+                               min_fraction, desc="mining vehicles", broadcast=(segs,), total=len(todo))
+            facts_of = {}
+            for v, (facts, rows) in zip(big_first, res):
                 _store(con, v, rows)
-                results.append((v, facts))
-            out["mine_s"] = round(secs, 3)
+                facts_of[v] = facts
+            results = [(v, facts_of[v]) for v in todo]
+            out["mine_s"] = round(time.perf_counter() - t0, 3)
         for v, facts in results:
             for k in ("trips", "routes", "routes_evicted", "transitions", "routes_bytes", "markov_bytes"):
                 out[k] += facts[k]

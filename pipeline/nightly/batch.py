@@ -13,8 +13,9 @@ or on first use, and shared by every distributing step (:class:`pipeline.dask_po
 GPS parsing and CAN decoding (:mod:`pipeline.nightly.cluster_ingest`: the workers parse
 the files in writer order, a few files a task, while the writer writes the vehicles before;
 each vehicle then one :func:`pipeline.ingest.gps.batch.ingest_gps_batch` and one
-:func:`pipeline.ingest.can.batch.ingest_can_batch` call), matching, mining and planning (all
-changed vehicles in one stage run each) and the policy (knowledge, plan, payload) of each export
+:func:`pipeline.ingest.can.batch.ingest_can_batch` call), matching, mining and planning Problem 2
+(all changed vehicles in one stage run each; the closed-form problems are planned here, while
+the workers build the policies) and the policy (knowledge, plan, payload) of each export
 (:mod:`pipeline.nightly.cluster_export`). This process is the single DuckDB writer. Results do
 not depend on the number of workers for ingest, mine, plan and export (tested); matching is
 the match stage's own contract. The summary's ``phases_s`` says where the wall time went
@@ -45,11 +46,12 @@ from pipeline.nightly.cluster_ingest import Ahead
 from pipeline.nightly.config import NightlyConfig, load_config
 from pipeline.nightly.lineage import record_plan_lineage
 from pipeline.nightly.snapshot import clean_stale, maybe_publish, publish_snapshot
-from pipeline.nightly.exporting import export_jobs, export_with, record_export
+from pipeline.nightly.exporting import export_jobs, export_with, iter_export_jobs, record_export
 from pipeline.nightly.inbox import new_density_files, new_inbox_files
 from pipeline.nightly.state import (MINE_INPUTS, PLAN_INPUTS, FileHashes, combine, get_state, ingested_set,
                                     rows_fingerprint, set_state, vehicle_fingerprint)
 from pipeline.nightly.timing import Phases
+from pipeline.plan.schedule import CLOSED_FORM_PROBLEMS
 
 #: Seconds between two snapshots published after stage commits (readers' staleness bound).
 SNAPSHOT_EVERY_S = 30.0
@@ -280,8 +282,10 @@ class _Batch:
             return []
         progress.step(f"nightly: planning {len(todo)} vehicle(s) ({', '.join(cfg.problems)})")
 
-        def run(vids):
-            return {p: stages.plan(self.con, vids, p, cfg, self.workers, self.address()) for p in cfg.problems}
+        def run(vids):  # closed-form problems here: cheaper than shipping, and the workers have the policies
+            return {p: stages.plan(self.con, vids, p, cfg, *((1, None) if p in CLOSED_FORM_PROBLEMS
+                                                              else (self.workers, self.address())))
+                    for p in cfg.problems}
 
         done = self._batched("plan", todo, run)
         self.note("plan", {v: {p: (r[p].get("vehicles") or {}).get(v, r[p]) for p in r} for v, r in done.items()})
@@ -314,8 +318,8 @@ class _Batch:
         tables (plan and validate write none), so workers plan them while this process plans."""
         if not self.cluster.serial:
             with self.phases("export.submit"):
-                jobs = export_jobs(self.con, self.cfg, self._density_fp(), problems=(POLICY,))
-                self.policies.submit(self.cluster, self.con, jobs)
+                self.policies.submit(self.cluster, self.con,
+                                     iter_export_jobs(self.con, self.cfg, self._density_fp(), problems=(POLICY,)))
 
     def export(self) -> None:
         cfg, con = self.cfg, self.con

@@ -15,6 +15,9 @@ writer. The files are the same as exporting in process (tested).
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Iterable
+
 from pipeline.dask_pool import private_db, to_wire
 from pipeline.errors import KerbError
 from pipeline.export.stage import POLICY
@@ -59,12 +62,17 @@ def knowledge_task(task: tuple[str, dict], fleet: dict):
         con.close()
 
 
-def submit_knowledge(client, con, vehicles: list[str]) -> dict:
-    """vehicle -> Dask future of :func:`knowledge_task`, submitted in vehicle order."""
-    if client is None or not vehicles:
-        return {}
-    fleet = client.scatter(fleet_rows(con), broadcast=True)
-    return {v: client.submit(knowledge_task, vehicle_rows(con, v), fleet, pure=False) for v in vehicles}
+def submit_knowledge(client, con, vehicles: Iterable[str], fleet=None) -> dict:
+    """vehicle -> Dask future of :func:`knowledge_task`, each submitted as soon as ``vehicles`` yields it.
+
+    ``fleet``: the fleet-wide tables already scattered (default: scattered here, before the first).
+    """
+    out = {}
+    for v in vehicles if client is not None else ():
+        if fleet is None:
+            fleet = client.scatter(fleet_rows(con), broadcast=True)
+        out[v] = client.submit(knowledge_task, vehicle_rows(con, v), fleet, pure=False)
+    return out
 
 
 class PolicyAhead:
@@ -78,11 +86,25 @@ class PolicyAhead:
     def __init__(self):
         self._ahead: dict = {}  # vehicle -> (export fingerprint, future)
 
-    def submit(self, cluster, con, jobs: list[tuple]) -> None:
-        """Submit the policy exports among ``jobs`` (:func:`pipeline.nightly.exporting.export_jobs` rows)."""
-        vids = [vid for vid, problem, *_ in jobs if problem == POLICY]
-        futs = submit_knowledge(cluster.client() if len(vids) > 1 else None, con, vids)
-        self._ahead.update({vid: (fp, futs[vid]) for vid, problem, _, fp, _ in jobs if vid in futs})
+    def submit(self, cluster, con, jobs: Iterable[tuple]) -> None:
+        """Submit the policy exports among ``jobs`` (:func:`pipeline.nightly.exporting.iter_export_jobs`
+        rows), each as soon as ``jobs`` yields it: the workers start on the first vehicles while this
+        process fingerprints the others. A single policy export is left to the export step (in
+        process: shipping one vehicle's rows costs more than it saves)."""
+        policies = ((vid, fp) for vid, problem, _, fp, _ in jobs if problem == POLICY)
+        first = next(policies, None)
+        second = next(policies, None)
+        if second is None:
+            return
+        fps = dict([first, second])
+
+        def vehicles():
+            for vid, fp in itertools.chain([first, second], policies):
+                fps[vid] = fp
+                yield vid
+
+        futs = submit_knowledge(cluster.client(), con, vehicles())
+        self._ahead.update({vid: (fps[vid], fut) for vid, fut in futs.items()})
 
     def knowledge(self, cluster, con, jobs: list[tuple]) -> dict:
         """vehicle -> future of the prepared policy of each policy export in ``jobs`` (none: serial)."""

@@ -8,6 +8,7 @@ its ``nightly_state`` entry in one stage run (:func:`record_export`).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 from pipeline.db import stage_run
@@ -24,8 +25,12 @@ def export_jobs(con, cfg, density_fp: str, problems: tuple | None = None) -> lis
     ``density_fp`` is the pedestrian density's fingerprint (the policy's weights read it).
     ``problems``: only these exports (default: the policy and every ``[plan] problems`` table).
     """
+    return list(iter_export_jobs(con, cfg, density_fp, problems))
+
+
+def iter_export_jobs(con, cfg, density_fp: str, problems: tuple | None = None) -> Iterator[tuple]:
+    """:func:`export_jobs` one by one, in vehicle order (each as soon as its fingerprint is known)."""
     net = rows_fingerprint(con, "segments")
-    jobs = []
     for v in cfg.vehicles:
         vid = v.vehicle_id
         # The adaptive policy (what the car runs by default) is planned from the mined tables at
@@ -44,8 +49,7 @@ def export_jobs(con, cfg, density_fp: str, problems: tuple | None = None) -> lis
             if get_state(con, "export", scope) == fp and stages.export_ok(path, cfg):
                 continue
             if ready:
-                jobs.append((vid, problem, scope, fp, path))
-    return jobs
+                yield vid, problem, scope, fp, path
 
 
 def export_with(con, vid: str, problem: str, path: Path, cfg, knowledge):

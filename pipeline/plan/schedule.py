@@ -29,6 +29,12 @@ from pipeline.plan.problems import RobustThreshold
 from pipeline.progress import track
 
 
+#: The problems whose schedule is closed form per origin (Problems 1 and 3: no LP). Solving one
+#: vehicle's origins costs less than loading its inputs (0.06 s against 0.09 s on the fleet
+#: bench) and about as much as pickling its origin batches for a worker (7 MB for 20 vehicles).
+CLOSED_FORM_PROBLEMS = frozenset({"expected", "flow"})
+
+
 def x_closed_form(a: float, c: float, budget: float) -> float:
     """``clamp((E − a)/c, 0, 1)``; 1 when the origin's group costs nothing."""
     if c <= 0:
@@ -106,7 +112,7 @@ def compute_schedule(inp: PlanInputs, problem: str = "expected", progress: bool 
         ratio = inp.density[:, idx]
         if problem == "flow":
             ratio = ratio * inp.flow[:, idx]
-        if problem != "robust":
+        if problem in CLOSED_FORM_PROBLEMS:
             a[o], c[o] = closed_form(p * e, ratio, col)
             continue
         if len({r.tobytes() for r in rcols}) == 1:
