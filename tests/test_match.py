@@ -198,7 +198,7 @@ def test_dask_two_workers_identical_to_in_process(helsinki_network_copy, net, tm
     import shutil
 
     from pipeline.db import connect
-    from pipeline.match import stage
+    from pipeline.match import batches, stage
 
     con = connect(helsinki_network_copy)
     for seed in range(6):
@@ -207,8 +207,8 @@ def test_dask_two_workers_identical_to_in_process(helsinki_network_copy, net, tm
     con.close()
     other = tmp_path / "other.duckdb"
     shutil.copyfile(helsinki_network_copy, other)
-    old = stage.BATCH_POINTS
-    stage.BATCH_POINTS = 300  # several batches, so both workers get work
+    old = batches.BATCH_POINTS
+    batches.BATCH_POINTS = 300  # several batches, so both workers get work
     try:
         tables = []
         for db, workers in ((helsinki_network_copy, 1), (other, 2)):
@@ -220,7 +220,7 @@ def test_dask_two_workers_identical_to_in_process(helsinki_network_copy, net, tm
             tables.append(con.execute("SELECT * FROM matched_segments ORDER BY ALL").df())
             con.close()
     finally:
-        stage.BATCH_POINTS = old
+        batches.BATCH_POINTS = old
     pd.testing.assert_frame_equal(tables[0], tables[1])
 
 
