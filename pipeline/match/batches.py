@@ -25,6 +25,9 @@ from pipeline.progress import track
 #: Fixes per batch sent to a worker (big enough to hide scheduling overhead).
 BATCH_POINTS = 20000
 
+#: Fixes of a vehicle its sigma is estimated from (an even sample of all of them).
+SIGMA_FIXES = 2000
+
 #: One matcher per (network, params) in each process (workers keep it between batches).
 _MATCHERS: dict = {}
 
@@ -78,7 +81,11 @@ def vehicle_sigma(net: MatchNetwork, lon: np.ndarray, lat: np.ndarray) -> float:
     A trip of ten fixes (30 s sampling) cannot estimate a sigma on its own; the vehicle's
     whole history can.
     """
-    return sigma_from_fixes(net, net.to_metric(lon, lat))
+    # Only the fixes sigma_from_fixes samples are projected (it reads ~2000 of them).
+    ok = np.isfinite(lon) & np.isfinite(lat)
+    lon, lat = lon[ok], lat[ok]
+    step = max(1, len(lon) // SIGMA_FIXES)
+    return sigma_from_fixes(net, net.to_metric(lon[::step], lat[::step]), max_fixes=SIGMA_FIXES)
 
 
 def vehicle_batches(trips: list[tuple[str, str]], first: int, k: np.ndarray, t: np.ndarray, lon: np.ndarray,

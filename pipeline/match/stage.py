@@ -31,6 +31,9 @@ from pipeline.match.batches import BatchRunner, vehicle_batches, vehicle_sigma
 from pipeline.match.compact import MatchNetwork
 from pipeline.progress import step
 
+#: Matched segment rows stored at once while the workers match the next batches.
+STORE_ROWS = 50000
+
 
 def _frames(results: list[TripMatch], net: MatchNetwork, run_id: int):
     seg_rows, q_rows = [], []
@@ -45,6 +48,21 @@ def _frames(results: list[TripMatch], net: MatchNetwork, run_id: int):
                                       "n_segments", "score", "mean_dist_m", "sigma_m", "beta_m", "message",
                                       "run_id"])
     return seg, q
+
+
+def _store(con, results: list[TripMatch], net: MatchNetwork, run_id: int, status: Counter) -> int:
+    """Insert these trips' rows (``matched_segments``, ``match_quality``); returns the segment rows."""
+    if not results:
+        return 0
+    seg, q = _frames(results, net, run_id)
+    if len(seg):
+        insert_frame(con, "matched_segments", seg,
+                     ["vehicle_id", "trip_id", "seq", "segment_id", "t_enter", "t_exit", "piece", "fraction", "n_fixes"],
+                     "vehicle_id, trip_id, seq, segment_id, to_timestamp(t_enter), to_timestamp(t_exit), piece, "
+                     "fraction, n_fixes")
+    insert_frame(con, "match_quality", q)
+    status.update(r.status for r in results)
+    return len(seg)
 
 
 def match_trips(con, vehicle: str | None = None, workers: int = 1, scheduler: str | None = None,
@@ -119,17 +137,13 @@ def match_trips(con, vehicle: str | None = None, workers: int = 1, scheduler: st
                 for table in ("matched_segments", "match_quality"):
                     con.execute(f"DELETE FROM {table} WHERE (vehicle_id, trip_id) IN "
                                 "(SELECT vehicle_id, trip_id FROM _kerb_match_todo)")
+                done: list[TripMatch] = []
                 for results in run.results():
-                    seg, q = _frames(results, net, rec.run_id)
-                    if len(seg):
-                        insert_frame(con, "matched_segments", seg,
-                                     ["vehicle_id", "trip_id", "seq", "segment_id", "t_enter", "t_exit", "piece",
-                                      "fraction", "n_fixes"],
-                                     "vehicle_id, trip_id, seq, segment_id, to_timestamp(t_enter), "
-                                     "to_timestamp(t_exit), piece, fraction, n_fixes")
-                    insert_frame(con, "match_quality", q)
-                    status.update(r.status for r in results)
-                    n_segments += len(seg)
+                    done += results
+                    if sum(len(r.rows) for r in done) >= STORE_ROWS:  # an insert costs ~25 ms besides its rows
+                        n_segments += _store(con, done, net, rec.run_id, status)
+                        done = []
+                n_segments += _store(con, done, net, rec.run_id, status)
                 con.execute("UPDATE trips SET matched = TRUE WHERE (vehicle_id, trip_id) IN "
                             "(SELECT vehicle_id, trip_id FROM _kerb_match_todo)")
         wall = time.perf_counter() - t0
