@@ -57,7 +57,8 @@ def _store(con, results: list[TripMatch], net: MatchNetwork, run_id: int, status
     seg, q = _frames(results, net, run_id)
     if len(seg):
         insert_frame(con, "matched_segments", seg,
-                     ["vehicle_id", "trip_id", "seq", "segment_id", "t_enter", "t_exit", "piece", "fraction", "n_fixes"],
+                     ["vehicle_id", "trip_id", "seq", "segment_id", "t_enter", "t_exit", "piece", "fraction",
+                      "n_fixes"],
                      "vehicle_id, trip_id, seq, segment_id, to_timestamp(t_enter), to_timestamp(t_exit), piece, "
                      "fraction, n_fixes")
     insert_frame(con, "match_quality", q)

@@ -3,9 +3,9 @@
 Order: network (only when the OSM file or its options changed) -> ingest new inbox files ->
 match unmatched trips -> re-mine vehicles whose trips changed -> re-plan vehicles whose mined
 model or the pedestrian density changed (with a cluster, the changed policies are submitted
-first) -> validate a sample (when the validate stage exists) -> export schedules that changed. Every step compares the fingerprint of its inputs with the
-one recorded in ``nightly_state`` and is skipped when they are equal, so a batch with no new
-files only hashes what changed on disk and finishes in seconds.
+first) -> validate a sample (when the validate stage exists) -> export schedules that changed.
+Every step compares the fingerprint of its inputs with the one recorded in ``nightly_state``
+and is skipped when equal: a batch with no new files only hashes what changed on disk.
 
 Scale-out: with ``--workers N`` (or ``--scheduler ADDR``) one Dask cluster is started in the
 background as soon as the inbox has a new file (while it is hashed, one thread per worker),
@@ -87,8 +87,8 @@ class _Batch:
             return self.cluster.address()
 
     def committed(self) -> None:
-        """After a stage commit: publish a snapshot for readers, at most every :data:`SNAPSHOT_EVERY_S`
-        seconds (one per vehicle's commit copied the growing file 40 times for 20 vehicles)."""
+        """After a stage commit: publish a snapshot for readers, at most every :data:`SNAPSHOT_EVERY_S` s
+        (one per vehicle's commit copied the growing file 40 times for 20 vehicles)."""
         now = time.monotonic()
         if self._published is None or now - self._published >= SNAPSHOT_EVERY_S:
             with self.phases("snapshot"):
@@ -101,10 +101,9 @@ class _Batch:
     def guard(self, step: str, scope: str, fn, *args, any_error: bool = False):
         """Run one vehicle's step; bad input of one vehicle must not stop the fleet's batch.
 
-        The error is kept in the summary (and the state is not recorded, so the next batch
-        tries again); the CLI exits non-zero when any step failed. ``any_error``: also catch
-        bugs (validation is a check on the results, it must not hold back the exports); their
-        traceback goes to stderr.
+        The error is kept in the summary (the state is not recorded: the next batch tries again);
+        the CLI exits non-zero when any step failed. ``any_error``: also catch bugs (validation
+        checks the results, it must not hold back the exports); their traceback goes to stderr.
         """
         try:
             return fn(*args)
@@ -283,9 +282,8 @@ class _Batch:
         progress.step(f"nightly: planning {len(todo)} vehicle(s) ({', '.join(cfg.problems)})")
 
         def run(vids):  # closed-form problems here: cheaper than shipping, and the workers have the policies
-            return {p: stages.plan(self.con, vids, p, cfg, *((1, None) if p in CLOSED_FORM_PROBLEMS
-                                                              else (self.workers, self.address())))
-                    for p in cfg.problems}
+            on = {p: (1, None) if p in CLOSED_FORM_PROBLEMS else (self.workers, self.address()) for p in cfg.problems}
+            return {p: stages.plan(self.con, vids, p, cfg, *on[p]) for p in cfg.problems}
 
         done = self._batched("plan", todo, run)
         self.note("plan", {v: {p: (r[p].get("vehicles") or {}).get(v, r[p]) for p in r} for v, r in done.items()})
