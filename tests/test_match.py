@@ -201,9 +201,9 @@ def test_dask_two_workers_identical_to_in_process(helsinki_network_copy, net, tm
     from pipeline.match import batches, stage
 
     con = connect(helsinki_network_copy)
-    for seed in range(6):
-        tr = make_trace(net, 100 + seed, 1500.0, 1.0, 5.0, t0=1.7e9 + 10000 * seed)
-        _insert_trip(con, "car", f"trip{seed}", tr.t, tr.lon, tr.lat)
+    for seed in range(6):  # two vehicles: batches are cut per vehicle, each with its own sigma
+        tr = make_trace(net, 100 + seed, 1500.0, 1.0, 5.0 + 5.0 * (seed % 2), t0=1.7e9 + 10000 * seed)
+        _insert_trip(con, ("car", "van")[seed % 2], f"trip{seed}", tr.t, tr.lon, tr.lat)
     con.close()
     other = tmp_path / "other.duckdb"
     shutil.copyfile(helsinki_network_copy, other)
@@ -217,11 +217,51 @@ def test_dask_two_workers_identical_to_in_process(helsinki_network_copy, net, tm
             assert r["matched"] == 6
             # Start-up is reported apart from matching; CPU seconds cover every batch.
             assert r["startup_s"] >= 0 and r["match_s"] > 0 and r["match_cpu_s"] > 0
-            tables.append(con.execute("SELECT * FROM matched_segments ORDER BY ALL").df())
+            tables.append([con.execute(f"SELECT * EXCLUDE (run_id) FROM {t} ORDER BY ALL" if t == "match_quality"
+                                       else f"SELECT * FROM {t} ORDER BY ALL").df()
+                           for t in ("matched_segments", "match_quality")])
             con.close()
     finally:
         batches.BATCH_POINTS = old
-    pd.testing.assert_frame_equal(tables[0], tables[1])
+    assert tables[0][1]["vehicle_id"].nunique() == 2 and tables[0][1]["sigma_m"].nunique() == 2
+    for a, b in zip(*tables):
+        pd.testing.assert_frame_equal(a, b)
+
+
+def test_vehicle_batches_cut_per_trip_in_order(net):
+    """Each trip's fixes are one slice of the vehicle's arrays; a trip without fixes gets empty
+    arrays; a batch closes once it holds BATCH_POINTS fixes."""
+    from pipeline.match import batches
+
+    trips = [("car", f"t{i}") for i in range(4)]
+    # trips are numbered 5..8; t6 has no fixes
+    k = np.array([5, 5, 5, 7, 7, 8, 8, 8, 8])
+    t = np.arange(len(k), dtype=float)
+    old = batches.BATCH_POINTS
+    batches.BATCH_POINTS = 4
+    try:
+        got = batches.vehicle_batches(trips, 5, k, t, t + 100, t + 200, 7.5)
+    finally:
+        batches.BATCH_POINTS = old
+    flat = [item for b in got for item in b]
+    assert [(v, tid) for v, tid, *_ in flat] == trips
+    assert [len(item[2]) for item in flat] == [3, 0, 2, 4]
+    assert flat[3][2].tolist() == [5.0, 6.0, 7.0, 8.0] and flat[3][3].tolist() == [105.0, 106.0, 107.0, 108.0]
+    assert [len(b) for b in got] == [3, 1]  # 3 + 0 + 2 fixes reach 4: the batch closes
+    assert all(item[5] == 7.5 for item in flat)
+
+
+def test_vehicle_sigma_equals_the_estimate_from_every_fix(net):
+    """Projecting only the fixes the estimate samples gives the same sigma as projecting all."""
+    from pipeline.match.batches import SIGMA_FIXES, vehicle_sigma
+    from pipeline.match.matcher import sigma_from_fixes
+
+    trs = [make_trace(net, 300 + s, 3000.0, 0.2, 8.0) for s in range(8)]
+    lon, lat = np.concatenate([tr.lon for tr in trs]), np.concatenate([tr.lat for tr in trs])
+    lon[7] = np.nan  # a broken fix is left out by both
+    assert len(lon) > 2 * SIGMA_FIXES
+    want = sigma_from_fixes(net, net.to_metric(lon, lat), max_fixes=SIGMA_FIXES)
+    assert vehicle_sigma(net, lon, lat) == want
 
 
 def test_cli_match_and_eval(helsinki_network_copy, net, tmp_path, kerb):

@@ -56,9 +56,36 @@ def scheduler():
     cluster.close()
 
 
+def test_two_worker_nightly_plans_the_closed_form_problems_here(fleet):
+    """Problem 1 (closed form) is planned in the writer, Problem 2 (LPs) on the cluster."""
+    db2, _ = fleet["w2"]
+    con = duckdb.connect(str(db2), read_only=True)
+    try:
+        runs = {p: (w, s) for p, w, s in con.execute(
+            "SELECT params->>'problem', params->>'workers', params->>'scheduler' FROM runs WHERE stage = 'plan'"
+        ).fetchall()}
+    finally:
+        con.close()
+    assert runs["expected"] == ("1", None)
+    assert runs["robust"][1] is not None and runs["robust"][1].startswith("tcp://")
+
+
 def test_mine_and_plan_on_an_existing_scheduler_equal_serial(fleet, scheduler, tmp_path, monkeypatch):
+    from pipeline.mine import stage as mine_stage
     from pipeline.mine.stage import mine
     from pipeline.plan import stage as plan_stage
+
+    submitted = []  # the vehicles in the order their mine tasks went to the cluster
+    real = mine_stage.iter_ordered
+
+    def spy(client, fn, items, *args, **kw):
+        def record():
+            for item in items:
+                submitted.append(item[0])
+                yield item
+        return real(client, fn, record(), *args, **kw)
+
+    monkeypatch.setattr(mine_stage, "iter_ordered", spy)
 
     monkeypatch.setattr(plan_stage, "ORIGIN_BATCH", 7)  # many batches per vehicle, joined in order
     src = fleet["w1"][0]
@@ -70,6 +97,9 @@ def test_mine_and_plan_on_an_existing_scheduler_equal_serial(fleet, scheduler, t
     try:
         a = mine(serial, order=2)
         b = mine(dask, order=2, scheduler=scheduler)
+        sizes = dict(dask.execute("SELECT vehicle_id, count(*) FROM matched_segments GROUP BY ALL").fetchall())
+        assert len(set(sizes.values())) == len(sizes) == 2 and submitted == sorted(sizes, key=lambda v: -sizes[v])
+        assert submitted != sorted(submitted)  # largest first is not the vehicle order here
         assert (a["routes"], a["transitions"], a["trips"]) == (b["routes"], b["transitions"], b["trips"]) and a["routes"]
         for problem in ("expected", "robust", "flow"):
             pa = plan_stage.plan(serial, problem=problem)

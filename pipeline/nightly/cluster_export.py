@@ -62,12 +62,10 @@ def knowledge_task(task: tuple[str, dict], fleet: dict):
         con.close()
 
 
-def submit_knowledge(client, con, vehicles: Iterable[str], fleet=None) -> dict:
-    """vehicle -> Dask future of :func:`knowledge_task`, each submitted as soon as ``vehicles`` yields it.
-
-    ``fleet``: the fleet-wide tables already scattered (default: scattered here, before the first).
-    """
-    out = {}
+def submit_knowledge(client, con, vehicles: Iterable[str]) -> dict:
+    """vehicle -> Dask future of :func:`knowledge_task`, each submitted as soon as ``vehicles`` yields
+    it (the fleet-wide tables are scattered before the first)."""
+    out, fleet = {}, None
     for v in vehicles if client is not None else ():
         if fleet is None:
             fleet = client.scatter(fleet_rows(con), broadcast=True)
@@ -96,7 +94,7 @@ class PolicyAhead:
         second = next(policies, None)
         if second is None:
             return
-        fps = dict([first, second])
+        fps = {}
 
         def vehicles():
             for vid, fp in itertools.chain([first, second], policies):
