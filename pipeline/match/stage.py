@@ -139,11 +139,13 @@ def match_trips(con, vehicle: str | None = None, workers: int = 1, scheduler: st
                     con.execute(f"DELETE FROM {table} WHERE (vehicle_id, trip_id) IN "
                                 "(SELECT vehicle_id, trip_id FROM _kerb_match_todo)")
                 done: list[TripMatch] = []
+                rows = 0
                 for results in run.results():
                     done += results
-                    if sum(len(r.rows) for r in done) >= STORE_ROWS:  # an insert costs ~25 ms besides its rows
+                    rows += sum(len(r.rows) for r in results)
+                    if rows >= STORE_ROWS:  # an insert costs ~25 ms besides its rows
                         n_segments += _store(con, done, net, rec.run_id, status)
-                        done = []
+                        done, rows = [], 0
                 n_segments += _store(con, done, net, rec.run_id, status)
                 con.execute("UPDATE trips SET matched = TRUE WHERE (vehicle_id, trip_id) IN "
                             "(SELECT vehicle_id, trip_id FROM _kerb_match_todo)")

@@ -90,14 +90,13 @@ class PolicyAhead:
         process fingerprints the others. A single policy export is left to the export step (in
         process: shipping one vehicle's rows costs more than it saves)."""
         policies = ((vid, fp) for vid, problem, _, fp, _ in jobs if problem == POLICY)
-        first = next(policies, None)
-        second = next(policies, None)
-        if second is None:
+        head = list(itertools.islice(policies, 2))
+        if len(head) < 2:
             return
         fps = {}
 
         def vehicles():
-            for vid, fp in itertools.chain([first, second], policies):
+            for vid, fp in itertools.chain(head, policies):
                 fps[vid] = fp
                 yield vid
 
