@@ -122,6 +122,35 @@ def client_for(workers: int, scheduler: str | None, fork: bool = False):
             cluster.close()
 
 
+def writer_threads(workers: int, scheduler: str | None) -> int | None:
+    """DuckDB threads for this (the writer's) process while a local cluster of ``workers`` runs.
+
+    The cores the workers leave, at least one. None: DuckDB's default (a thread per core)
+    stays, because nothing else runs here (serial) or the workers are another machine's
+    (``scheduler``). Beside 2 local workers on 2 cores the default made the writer's queries
+    run on two threads that took the workers' cores: a 2-worker fleet nightly spent 30 s more
+    CPU and took 10 % longer (see the README's scale-out section).
+    """
+    if scheduler is not None or workers <= 1:
+        return None
+    return max(1, len(os.sched_getaffinity(0)) - workers)
+
+
+@contextmanager
+def beside_workers(con: duckdb.DuckDBPyConnection, workers: int, scheduler: str | None) -> Iterator[None]:
+    """For the block, ``con`` uses :func:`writer_threads` threads (its setting is restored after)."""
+    n = writer_threads(workers, scheduler)
+    if n is None:
+        yield
+        return
+    before = con.execute("SELECT current_setting('threads')").fetchone()[0]
+    con.execute(f"SET threads = {n}")
+    try:
+        yield
+    finally:
+        con.execute(f"SET threads = {int(before)}")
+
+
 def map_ordered(client, fn: Callable, items: Iterable, *args, desc: str = "tasks", broadcast: tuple = (),
                 total: int | None = None, priority: int = 0) -> tuple[list, float]:
     """``[fn(item, *broadcast, *args) for item in items]`` on the cluster, in order.

@@ -110,6 +110,31 @@ def test_local_workers_yield_to_the_writer_and_keep_glibc_defaults():
     assert os.getpriority(os.PRIO_PROCESS, 0) == mine  # the writer itself is untouched
 
 
+def test_writer_threads_are_the_cores_local_workers_leave(monkeypatch):
+    import duckdb
+    import pytest
+
+    from pipeline import dask_pool
+    from pipeline.dask_pool import beside_workers, writer_threads
+
+    monkeypatch.setattr(dask_pool.os, "sched_getaffinity", lambda pid: set(range(8)))
+    assert writer_threads(2, None) == 6 and writer_threads(8, None) == 1 and writer_threads(12, None) == 1
+    assert writer_threads(1, None) is None  # serial: nothing else runs here
+    assert writer_threads(4, "tcp://10.0.0.1:8786") is None  # the workers are another machine's
+    con = duckdb.connect(":memory:")
+    con.execute("SET threads = 3")
+
+    def threads():
+        return con.execute("SELECT current_setting('threads')").fetchone()[0]
+
+    with beside_workers(con, 1, None):
+        assert threads() == 3
+    with pytest.raises(RuntimeError, match="stage failed"), beside_workers(con, 2, None):
+        assert threads() == 6
+        raise RuntimeError("stage failed")
+    assert threads() == 3  # restored, also when the block fails
+
+
 def test_no_cluster_submits_nothing():
     from pipeline.nightly.cluster_ingest import Ahead
 

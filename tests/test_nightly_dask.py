@@ -47,6 +47,15 @@ def test_nightly_one_and_two_workers_identical_tables(fleet):
     assert s1 == s2, [t for t in s1 if s1[t] != s2.get(t)]
 
 
+def test_two_worker_nightly_writer_leaves_the_workers_their_cores(fleet):
+    """Beside 2 local workers the writer's DuckDB runs on the cores they leave; serial keeps the default."""
+    import os
+
+    default = duckdb.connect(":memory:").execute("SELECT current_setting('threads')").fetchone()[0]
+    assert fleet["w1"][1]["writer_threads"] == default
+    assert fleet["w2"][1]["writer_threads"] == max(1, len(os.sched_getaffinity(0)) - 2)
+
+
 @pytest.fixture(scope="module")
 def scheduler():
     from dask.distributed import LocalCluster

@@ -24,7 +24,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.constructs.match import MatchParams, TripMatch
-from pipeline.dask_pool import check_workers
+from pipeline.dask_pool import beside_workers, check_workers
 from pipeline.db import insert_frame, registered, stage_run
 from pipeline.errors import KerbError
 from pipeline.match.batches import BatchRunner, vehicle_batches, vehicle_sigma
@@ -110,7 +110,7 @@ def match_trips(con, vehicle: str | None = None, workers: int = 1, scheduler: st
     status, n_points, n_segments = Counter(), 0, 0
     # Also with nothing to match the runner connects: a wrong --scheduler is reported every
     # time, not only on nights with new trips.
-    with stage_run(con, "match", run_params) as rec, \
+    with stage_run(con, "match", run_params) as rec, beside_workers(con, workers if trips else 1, scheduler), \
             BatchRunner(net, params, workers, scheduler, any_work=bool(trips)) as run:
         con.execute("DELETE FROM match_quality WHERE (vehicle_id, trip_id) NOT IN "
                     "(SELECT vehicle_id, trip_id FROM trips)")

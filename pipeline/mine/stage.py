@@ -24,7 +24,7 @@ import time
 
 import duckdb
 
-from pipeline.dask_pool import check_workers, client_for, from_wire, iter_ordered, private_db, to_wire
+from pipeline.dask_pool import beside_workers, check_workers, client_for, from_wire, iter_ordered, private_db, to_wire
 from pipeline.db import insert_frame, stage_run
 from pipeline.errors import KerbError
 from pipeline.mine import energy, exhaust, flow, markov, routes
@@ -152,7 +152,7 @@ def mine(con: duckdb.DuckDBPyConnection, vehicle: str | None = None, capacity: i
     # One vehicle: nothing to spread, and shipping its rows costs more than mining them here.
     serial = len(todo) <= 1
     with client_for(1 if serial else workers, None if serial else scheduler) as client, \
-            stage_run(con, "mine", params) as rec:
+            beside_workers(con, 1 if serial else workers, scheduler), stage_run(con, "mine", params) as rec:
         if client is None:
             t0 = time.perf_counter()
             results = [(v, mine_vehicle(con, v, capacity, order, min_fraction)) for v in track(todo, "mining vehicles")]

@@ -7,19 +7,15 @@ first) -> validate a sample (when the validate stage exists) -> export schedules
 Every step compares the fingerprint of its inputs with the one recorded in ``nightly_state``
 and is skipped when equal: a batch with no new files only hashes what changed on disk.
 
-Scale-out: with ``--workers N`` (or ``--scheduler ADDR``) one Dask cluster is started in the
-background as soon as the inbox has a new file (while it is hashed, one thread per worker),
-or on first use, and shared by every distributing step (:class:`pipeline.dask_pool.SharedCluster`):
-GPS parsing and CAN decoding (:mod:`pipeline.nightly.cluster_ingest`: the workers parse
-the files in writer order, a few files a task, while the writer writes the vehicles before;
-each vehicle then one :func:`pipeline.ingest.gps.batch.ingest_gps_batch` and one
-:func:`pipeline.ingest.can.batch.ingest_can_batch` call), matching, mining and planning Problem 2
-(all changed vehicles in one stage run each; the closed-form problems are planned here, while
-the workers build the policies) and the policy (knowledge, plan, payload) of each export
-(:mod:`pipeline.nightly.cluster_export`). This process is the single DuckDB writer. Results do
-not depend on the number of workers for ingest, mine, plan and export (tested); matching is
-the match stage's own contract. The summary's ``phases_s`` says where the wall time went
-(:mod:`pipeline.nightly.timing`).
+Scale-out: with ``--workers N`` (or ``--scheduler ADDR``) one Dask cluster, started in the background
+once the inbox has a new file, is shared by every distributing step (:class:`pipeline.dask_pool.SharedCluster`):
+GPS parsing and CAN decoding (:mod:`pipeline.nightly.cluster_ingest`, in writer order, a few files a
+task, while the writer writes the vehicles before), matching, mining, planning Problem 2 (the
+closed-form problems are planned here while the workers build the policies) and each export's
+policy (:mod:`pipeline.nightly.cluster_export`). This process is the single DuckDB writer, its queries
+on the cores local workers leave (:func:`pipeline.dask_pool.writer_threads`). Results do not depend on
+the number of workers for ingest, mine, plan and export (tested); matching is the match stage's own
+contract. The summary's ``phases_s`` says where the wall time went (:mod:`pipeline.nightly.timing`).
 
 Crash safety comes from the stages (each commits its rows and its ``runs`` row in one
 transaction; a file is marked ingested in the transaction of its rows) plus the order used
@@ -35,7 +31,7 @@ import traceback
 from pathlib import Path
 
 from pipeline import progress
-from pipeline.dask_pool import SharedCluster
+from pipeline.dask_pool import SharedCluster, writer_threads
 from pipeline.ingest.textio import limits
 from pipeline.db import connect, snapshot_path, stage_run
 from pipeline.errors import KerbError
@@ -74,6 +70,8 @@ class _Batch:
         self.cfg, self.db_path, self.workers, self.scheduler = cfg, db_path, workers, scheduler
         self.phases = phases
         self.con = connect(db_path)
+        if (threads := writer_threads(workers, scheduler)) is not None:  # the local workers' cores are theirs
+            self.con.execute(f"SET threads = {threads}")
         self.summary: dict = {"config": str(cfg.path), "db": str(db_path), "steps": {}}
         self.hashes = FileHashes(self.con)
         self.osm_sha = None
@@ -391,6 +389,7 @@ def run_nightly(config_path: str | os.PathLike, db_path: str | os.PathLike, work
         # A batch that changed nothing leaves the last snapshot as it is (no copy of a big file).
         with ph("snapshot"):
             b.summary["snapshot"] = str(publish_snapshot(b.con, b.db_path) if worked or not snap.exists() else snap)
+        b.summary["writer_threads"] = b.con.execute("SELECT current_setting('threads')").fetchone()[0]
         b.summary["export_dir"] = str(cfg.export_dir)
         b.summary["report_dir"] = str(cfg.report_dir)
     finally:

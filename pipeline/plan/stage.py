@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.constructs.schedule import PROBLEMS, ScheduleTable, SegmentData
-from pipeline.dask_pool import check_workers, client_for, map_ordered
+from pipeline.dask_pool import beside_workers, check_workers, client_for, map_ordered
 from pipeline.db import insert_frame, stage_run
 from pipeline.errors import KerbError
 from pipeline.plan.inputs import HOURS, PlanInputs, load_inputs
@@ -136,7 +136,8 @@ def plan(con, vehicle: str | None = None, problem: str = "expected", energy: str
     out = {"problem": problem, "energy": energy, "vehicles": {}, "rows": 0}
     params = {"vehicle": vehicle, "vehicles": vehicles if vehicle is None else None, "problem": problem,
               "energy": energy, "workers": workers, "scheduler": scheduler}
-    with client_for(workers, scheduler) as client, stage_run(con, "plan", params) as rec:
+    with client_for(workers, scheduler) as client, beside_workers(con, workers, scheduler), \
+            stage_run(con, "plan", params) as rec:
         for v, inp, table, secs in _tables(con, vehicles, problem, energy, client):
             df = schedule_frame(table)
             con.execute("DELETE FROM schedules WHERE vehicle_id = ? AND problem = ?", [v, problem])
