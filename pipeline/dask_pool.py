@@ -128,8 +128,8 @@ def writer_threads(workers: int, scheduler: str | None) -> int | None:
     The cores the workers leave, at least one. None: DuckDB's default (a thread per core)
     stays, because nothing else runs here (serial) or the workers are another machine's
     (``scheduler``). Beside 2 local workers on 2 cores the default made the writer's queries
-    run on two threads that took the workers' cores: a 2-worker fleet nightly spent 30 s more
-    CPU and took 10 % longer (see the README's scale-out section).
+    run on two threads that took the workers' cores: a 2-worker fleet nightly spent ~30 s more
+    CPU and took 10–17 % longer (see the README's scale-out section).
     """
     if scheduler is not None or workers <= 1:
         return None
