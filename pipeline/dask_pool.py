@@ -239,6 +239,7 @@ class SharedCluster:
         self._cluster = None
         self._client = None
         self._starting = None
+        self._closing = None
 
     @property
     def serial(self) -> bool:
@@ -295,8 +296,32 @@ class SharedCluster:
                 raise KerbError(f"--scheduler {addr}: cannot connect to a Dask scheduler ({e})") from None
         return self._client
 
+    def close_in_background(self) -> None:
+        """Start stopping the cluster in a thread, while the batch does its last writes (a local
+        cluster's workers take ~0.5 s to exit, and nothing is left to submit); :meth:`close` waits."""
+        if self._closing is None and not self.serial:
+            box: dict = {}
+
+            def run():
+                try:
+                    self._close_now()
+                except BaseException as e:  # re-raised by close(), in the batch's thread
+                    box["error"] = e
+
+            self._closing = (threading.Thread(target=run, name="kerb-cluster-close", daemon=True), box)
+            self._closing[0].start()
+
     def close(self) -> None:
-        """Stop the local cluster if one was started."""
+        """Stop the local cluster if one was started (or wait for :meth:`close_in_background`)."""
+        if self._closing is not None:
+            thread, box = self._closing
+            thread.join()
+            self._closing = None
+            if "error" in box:
+                raise box["error"]
+        self._close_now()
+
+    def _close_now(self) -> None:
         if self._starting is not None:
             try:
                 self.address()

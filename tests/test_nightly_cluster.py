@@ -135,6 +135,28 @@ def test_writer_threads_are_the_cores_local_workers_leave(monkeypatch):
     assert threads() == 3  # restored, also when the block fails
 
 
+def test_shared_cluster_stops_in_background_and_close_waits():
+    """The nightly's last writes overlap the workers' exit: the thread stops the cluster, close() waits."""
+    from distributed.core import Status
+
+    serial = SharedCluster(1, None)
+    serial.close_in_background()
+    assert serial._closing is None  # serial: nothing to stop
+    cluster = SharedCluster(2, None)
+    cluster.start()
+    cluster.client()  # the batch's own client, closed by the thread too
+    local = cluster._cluster
+    assert local.status == Status.running
+    try:
+        cluster.close_in_background()
+        thread = cluster._closing[0]
+        thread.join(timeout=120)
+        assert not thread.is_alive() and local.status == Status.closed  # stopped before close() is called
+    finally:
+        cluster.close()
+    assert cluster._cluster is None and cluster._client is None and cluster._closing is None
+
+
 def test_no_cluster_submits_nothing():
     from pipeline.nightly.cluster_ingest import Ahead
 

@@ -378,6 +378,7 @@ def run_nightly(config_path: str | os.PathLike, db_path: str | os.PathLike, work
         for step in (b.match, b.mine, b.policy_ahead, b.plan, b.validate, b.export):
             with ph(step.__name__):
                 step()
+        b.cluster.close_in_background()  # the steps below write here only
         with ph("finish"):
             b.hashes.flush()
             with stage_run(b.con, "nightly", {"config": str(cfg.path), "workers": workers,
