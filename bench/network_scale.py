@@ -26,7 +26,10 @@ BEFORE_REF = os.environ.get("KERB_BENCH_BEFORE_REF", "fe173aa")
 
 _CHILD = r"""
 import json, resource, sys, time
-from pipeline.network.stage import prepare_network
+try:
+    from pipeline.network.stage import prepare_network
+except ModuleNotFoundError:  # the code before 644dc02 named the module network/build.py
+    from pipeline.network.build import prepare_network
 t0 = time.perf_counter()
 prep = prepare_network(sys.argv[1], 100.0, build_sumo=False)
 wall = time.perf_counter() - t0
