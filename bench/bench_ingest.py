@@ -14,12 +14,13 @@ from __future__ import annotations
 import json
 import math
 import os
-import resource
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from bench.child_rss import run_measured
 
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "bench" / "out"
@@ -65,7 +66,7 @@ def bench_gps(tmp: Path) -> dict:
         "rows": N_ROWS, "file_mb": round(size_mb, 1), "generate_s": round(gen_s, 2),
         "kerb_s": round(kerb["s"], 2), "kerb_rows_per_s": round(N_ROWS / kerb["s"]),
         "kerb_rows_ok": kerb["ok"], "kerb_rows_bad": kerb["bad"], "kerb_trips": kerb["trips"],
-        "kerb_peak_rss_mb": round(rss, 1), "kerb_peak_rss_bytes_per_row": round(rss * 1024 * 1024 / N_ROWS),
+        "kerb_peak_rss_mb": rss and round(rss, 1), "kerb_peak_rss_bytes_per_row": rss and round(rss * 1024 * 1024 / N_ROWS),
         "duckdb_read_csv_rows_per_s": round(duck["n"] / duck["s"]),
         "pandas_read_csv_rows_per_s": round(pdres["n"] / pdres["s"]),
         "ratio_kerb_vs_duckdb": round((N_ROWS / kerb["s"]) / (duck["n"] / duck["s"]), 3),
@@ -126,11 +127,9 @@ def bench_gps_batch(tmp: Path) -> dict:
 
 
 def _child_args(code: str, args: list[str]) -> tuple[dict, float]:
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    cp = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, cwd=REPO,
-                        env=dict(os.environ, KERB_PROGRESS="0"), check=True)
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return json.loads(cp.stdout.strip().splitlines()[-1]), max(peak, before) / 1024.0
+    cp, peak_mb = run_measured([sys.executable, "-c", code, *args], capture_output=True, text=True, cwd=REPO,
+                               env=dict(os.environ, KERB_PROGRESS="0"), check=True)
+    return json.loads(cp.stdout.strip().splitlines()[-1]), peak_mb
 
 
 def bench_can(tmp: Path) -> dict:

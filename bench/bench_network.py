@@ -10,12 +10,13 @@ network, the code before and after the array graph). Results also go to ``bench/
 from __future__ import annotations
 
 import json
-import resource
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from bench.child_rss import mb, run_measured
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
@@ -117,12 +118,12 @@ def main() -> dict:
         db = work / "bench.duckdb"
         # 1. the real command, end to end, in its own process (wall time and peak memory)
         t0 = time.perf_counter()
-        cp = subprocess.run([sys.executable, "-m", "cli.main", "--db", str(db), "network", "build", str(pbf)],
-                            cwd=REPO, capture_output=True, text=True, env={**__import__("os").environ, "KERB_PROGRESS": "0"})
+        cp, rss_mb = run_measured([sys.executable, "-m", "cli.main", "--db", str(db), "network", "build", str(pbf)],
+                                  cwd=REPO, capture_output=True, text=True,
+                                  env={**__import__("os").environ, "KERB_PROGRESS": "0"})
         wall = time.perf_counter() - t0
         if cp.returncode != 0:
             raise RuntimeError(cp.stderr.strip())
-        rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
         con = connect(db, read_only=True)
         info = network_info(con)
         seg = con.execute("SELECT segment_id, osm_way_id, osm_way_ids, from_node, to_node, geometry FROM segments").df()
@@ -138,7 +139,7 @@ def main() -> dict:
         stability = _id_stability(pbf, work, seg)
     result = {
         "input": str(pbf),
-        "wall_s_cli": round(wall, 2), "peak_rss_mb": round(rss_mb, 1),
+        "wall_s_cli": round(wall, 2), "peak_rss_mb": rss_mb and round(rss_mb, 1),
         "segments": info["segments"], "total_km": info["total_km"], "undirected_km": round(undirected_km, 3),
         "max_segment_length_m": info["max_segment_length_m"],
         "length_vs_graph_pct": info["length_vs_graph_pct"], "osmnx_graph_total_km": info["osmnx_graph_total_km"],
@@ -151,7 +152,7 @@ def main() -> dict:
           f"spherical); {result['undirected_km']} km as roads (pyrosm driving: {peers.get('pyrosm_km')} km)")
     print(f"max segment {result['max_segment_length_m']} m; segment total vs graph {result['length_vs_graph_pct']:+.4f} %; "
           f"with successor {100 * result['share_with_successor']:.2f} %; SUMO coverage {100 * result['sumo_coverage']:.2f} %")
-    print(f"wall {wall:.1f} s CLI (peak RSS {rss_mb:.0f} MB); phases {json.dumps(phases)} (sum {sec:.1f} s)")
+    print(f"wall {wall:.1f} s CLI (peak RSS {mb(rss_mb)}); phases {json.dumps(phases)} (sum {sec:.1f} s)")
     print(f"netconvert is {100 * phases['netconvert_s'] / sec:.0f} % of the build; osmnx graph_from_xml "
           f"{peers['osmnx_graph_from_xml_s']} s; pyrosm driving network {peers.get('pyrosm_driving_s')} s")
     print(f"id stability: {json.dumps(stability)}")

@@ -17,6 +17,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from bench.child_rss import mb, run_measured
+
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 SHARED = REPO.parent / "shared" / "data"
@@ -25,7 +27,7 @@ SHARED = REPO.parent / "shared" / "data"
 BEFORE_REF = os.environ.get("KERB_BENCH_BEFORE_REF", "fe173aa")
 
 _CHILD = r"""
-import json, resource, sys, time
+import json, sys, time
 try:
     from pipeline.network.stage import prepare_network
 except ModuleNotFoundError:  # the code before 644dc02 named the module network/build.py
@@ -36,8 +38,7 @@ wall = time.perf_counter() - t0
 prep.segments.to_parquet(sys.argv[2])
 prep.successors.to_parquet(sys.argv[3])
 prep.cleanup()
-print(json.dumps({"wall_s": wall, "segments": len(prep.segments),
-                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+print(json.dumps({"wall_s": wall, "segments": len(prep.segments)}))
 """
 
 
@@ -66,11 +67,12 @@ def maps(work: Path) -> list[tuple[str, Path]]:
 def _build(code: Path, osm: Path, work: Path, tag: str) -> dict:
     seg, succ = work / f"{tag}-seg.parquet", work / f"{tag}-succ.parquet"
     env = {**os.environ, "PYTHONPATH": str(code), "KERB_PROGRESS": "0"}
-    cp = subprocess.run([sys.executable, "-c", _CHILD, str(osm), str(seg), str(succ)], cwd=code, env=env,
-                        capture_output=True, text=True)
+    cp, peak_mb = run_measured([sys.executable, "-c", _CHILD, str(osm), str(seg), str(succ)], cwd=code, env=env,
+                               capture_output=True, text=True)
     if cp.returncode != 0:
         raise RuntimeError(f"{tag}: {cp.stderr.strip().splitlines()[-1]}")
     out = json.loads(cp.stdout.strip().splitlines()[-1])
+    out["peak_rss_mb"] = peak_mb
     import pandas as pd
 
     from pipeline.network.segments import tables_digest
@@ -100,11 +102,11 @@ def main() -> dict:
                 results[name] = row
                 a = row["after"]
                 line = (f"{name}: after {a['wall_s']:.1f} s, {a['segments']:,} segments, "
-                        f"{a['segments_per_s']:,.0f} segments/s, peak RSS {a['peak_rss_mb']:.0f} MB")
+                        f"{a['segments_per_s']:,.0f} segments/s, peak RSS {mb(a['peak_rss_mb'])}")
                 if "before" in row:
                     b = row["before"]
                     line += (f"; before ({BEFORE_REF}) {b['wall_s']:.1f} s, {b['segments_per_s']:,.0f} segments/s, "
-                             f"peak RSS {b['peak_rss_mb']:.0f} MB; speed-up {row['speedup']:.2f}x; "
+                             f"peak RSS {mb(b['peak_rss_mb'])}; speed-up {row['speedup']:.2f}x; "
                              f"identical tables: {row['identical_tables']}")
                 print(line, flush=True)
         finally:
