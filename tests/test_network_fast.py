@@ -101,3 +101,32 @@ def test_dublin_same_tables_as_the_osmnx_build():
     seg, succ, _ = _tables(pbf, "arrays")
     assert len(seg) > 6000
     assert tables_digest(seg, succ) == OSMNX_DIGEST["dublin"]
+
+
+def test_the_map_is_read_without_the_cyclic_gc_and_it_is_restored(tmp_path, monkeypatch):
+    """A third of a large build was the cyclic collector scanning the objects of the map being read."""
+    import gc
+
+    from pipeline.network import stage
+
+    seen = []
+    real = stage.segment_edges
+
+    def recording(*a, **kw):
+        seen.append(gc.isenabled())
+        return real(*a, **kw)
+
+    monkeypatch.setattr(stage, "segment_edges", recording)
+    src = _write_map(tmp_path / "corner.osm")
+    assert gc.isenabled()
+    prep = stage.prepare_network(src, 100.0, build_sumo=False)
+    prep.cleanup()
+    assert seen == [False] and gc.isenabled()
+
+    def failing(*a, **kw):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(stage, "segment_edges", failing)
+    with pytest.raises(RuntimeError, match="boom"):
+        stage.prepare_network(src, 100.0, build_sumo=False)
+    assert gc.isenabled()  # back on after a failed build too

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import shutil
 import tempfile
 import time
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -63,6 +66,24 @@ def drive_graph(ex, source: Path, graph: str = "arrays"):
     return E
 
 
+@contextmanager
+def without_cyclic_gc() -> Iterator[None]:
+    """Run the block with Python's cyclic garbage collector off (restored after, also on error).
+
+    Reading a map makes a few Python objects per way and node (a 307k-way map: ~2 M lists, dicts
+    and tuples that all stay alive), and every 700 new objects the collector scans the young ones,
+    every few thousand the whole growing heap: on that map a third of the build (10.0 s with it,
+    7.0 s without). The objects hold no reference cycles, so reference counting frees them all.
+    """
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
 def prepare_network(osm_path, max_segment_m: float = 100.0, build_sumo: bool = True,
                     graph: str = "arrays") -> PreparedNetwork:
     """Compute a network from an OSM file without touching any database.
@@ -93,12 +114,13 @@ def prepare_network(osm_path, max_segment_m: float = 100.0, build_sumo: bool = T
     scratch = tempfile.TemporaryDirectory(prefix="kerb-network-")
     tmpd = Path(scratch.name)
     try:
-        step(f"reading {src}")
-        ex = convert_osm(src, tmpd, drive_xml=graph == "osmnx")
-        step(f"drivable graph from {ex.n_drivable_ways:,} drivable ways ({graph})")
-        E = drive_graph(ex, src, graph)
-        step(f"cutting {len(E):,} edges into segments of at most {max_m:g} m")
-        seg, succ, crs, graph_len, osmnx_len = segment_edges(E, max_m, ex.way_tags)
+        with without_cyclic_gc():
+            step(f"reading {src}")
+            ex = convert_osm(src, tmpd, drive_xml=graph == "osmnx")
+            step(f"drivable graph from {ex.n_drivable_ways:,} drivable ways ({graph})")
+            E = drive_graph(ex, src, graph)
+            step(f"cutting {len(E):,} edges into segments of at most {max_m:g} m")
+            seg, succ, crs, graph_len, osmnx_len = segment_edges(E, max_m, ex.way_tags)
         mapping = net_tmp = None
         if build_sumo:
             # sumolib: start-up time; only the SUMO steps read nets with it
