@@ -222,6 +222,28 @@ def results_with_ahead(todo: list[tuple], ahead: dict | None, fn: Callable, *arg
     return out
 
 
+class _Background:
+    """``fn()`` in a daemon thread; :meth:`result` waits and re-raises its error in the caller's thread."""
+
+    def __init__(self, fn: Callable, name: str):
+        self._box: dict = {}
+
+        def run():
+            try:
+                self._box["value"] = fn()
+            except BaseException as e:  # re-raised by result()
+                self._box["error"] = e
+
+        self.thread = threading.Thread(target=run, name=name, daemon=True)
+        self.thread.start()
+
+    def result(self):
+        self.thread.join()
+        if "error" in self._box:
+            raise self._box["error"]
+        return self._box.get("value")
+
+
 class SharedCluster:
     """One Dask cluster for a whole batch, started on first use.
 
@@ -249,18 +271,10 @@ class SharedCluster:
     def start(self) -> None:
         """Start a local cluster now, in the background (its worker processes take seconds to
         import numpy, pandas and the pipeline; the batch hashes its inbox meanwhile)."""
-        if self.scheduler is not None or self.workers <= 1 or self._cluster is not None or self._starting:
+        if (self.scheduler is not None or self.workers <= 1 or self._cluster is not None
+                or self._starting is not None):
             return
-        box: dict = {}
-
-        def run():
-            try:
-                box["cluster"] = local_cluster(self.workers)
-            except BaseException as e:  # re-raised by address(), in the batch's thread
-                box["error"] = e
-
-        self._starting = (threading.Thread(target=run, name="kerb-cluster-start", daemon=True), box)
-        self._starting[0].start()
+        self._starting = _Background(lambda: local_cluster(self.workers), "kerb-cluster-start")
 
     def address(self) -> str | None:
         """Scheduler address for the stages (None: serial)."""
@@ -269,12 +283,8 @@ class SharedCluster:
         if self.workers <= 1:
             return None
         if self._starting is not None:
-            thread, box = self._starting
-            thread.join()
-            self._starting = None
-            if "error" in box:
-                raise box["error"]
-            self._cluster = box["cluster"]
+            starting, self._starting = self._starting, None
+            self._cluster = starting.result()
         if self._cluster is None:
             self._cluster = local_cluster(self.workers)
         return self._cluster.scheduler_address
@@ -300,25 +310,13 @@ class SharedCluster:
         """Start stopping the cluster in a thread, while the batch does its last writes (a local
         cluster's workers take ~0.5 s to exit, and nothing is left to submit); :meth:`close` waits."""
         if self._closing is None and not self.serial:
-            box: dict = {}
-
-            def run():
-                try:
-                    self._close_now()
-                except BaseException as e:  # re-raised by close(), in the batch's thread
-                    box["error"] = e
-
-            self._closing = (threading.Thread(target=run, name="kerb-cluster-close", daemon=True), box)
-            self._closing[0].start()
+            self._closing = _Background(self._close_now, "kerb-cluster-close")
 
     def close(self) -> None:
         """Stop the local cluster if one was started (or wait for :meth:`close_in_background`)."""
         if self._closing is not None:
-            thread, box = self._closing
-            thread.join()
-            self._closing = None
-            if "error" in box:
-                raise box["error"]
+            closing, self._closing = self._closing, None
+            closing.result()
         self._close_now()
 
     def _close_now(self) -> None:

@@ -149,7 +149,7 @@ def test_shared_cluster_stops_in_background_and_close_waits():
     assert local.status == Status.running
     try:
         cluster.close_in_background()
-        thread = cluster._closing[0]
+        thread = cluster._closing.thread
         thread.join(timeout=120)
         assert not thread.is_alive() and local.status == Status.closed  # stopped before close() is called
     finally:
