@@ -32,6 +32,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from bench.ceiling import ceiling
+from bench.child_rss import run_measured
 
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "bench" / "out"
@@ -162,10 +163,8 @@ def _nightly(cfg: Path, template: Path, tag: str, workers: int) -> dict:
     load0 = round(os.getloadavg()[0], 2)
     uptime0 = [round(x, 2) for x in os.getloadavg()]  # 1, 5 and 15 min, as `uptime` shows them
     t0 = time.perf_counter()
-    cp = subprocess.run(["/usr/bin/time", "-f", "%M", *cmd], capture_output=True, text=True, cwd=REPO,
-                        env=dict(os.environ, KERB_PROGRESS="0"))
+    cp, peak_mb = run_measured(cmd, capture_output=True, text=True, cwd=REPO, env=dict(os.environ, KERB_PROGRESS="0"))
     wall = time.perf_counter() - t0
-    peak_mb = int(cp.stderr.strip().splitlines()[-1]) / 1024 if cp.returncode == 0 else None
     if cp.returncode != 0:
         raise SystemExit(f"nightly failed ({tag}): {cp.stderr[-2000:]}")
     import duckdb
@@ -192,7 +191,7 @@ def _nightly(cfg: Path, template: Path, tag: str, workers: int) -> dict:
          "can_rows": can_rows, "can_frames_decoded": frames,
          "points_per_s": round(points / wall, 1), "noop_rerun_s": round(noop, 1), "stage_s": stages,
          "phases_s": phases,
-         "peak_rss_mb": round(peak_mb, 1),
+         "peak_rss_mb": peak_mb and round(peak_mb, 1),
          "checksums": sums}
     print(f"[{tag}] workers={workers}: {wall:.1f} s, {points} GPS points, {points / wall:.0f} points/s, "
           f"no-op rerun {noop:.1f} s, load average {load0} -> {r['load_avg_after']}", flush=True)
